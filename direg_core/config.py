@@ -1,0 +1,311 @@
+"""Typed configuration: one small dataclass per stage, every default here and only here.
+
+YAML files under ``config/`` override these defaults; unknown keys and wrongly typed values raise
+``ConfigError`` naming the key path (``train.lr``), never a silent ignore.
+"""
+from __future__ import annotations
+
+import dataclasses
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+
+from direg_core.errors import ConfigError
+from direg_core.sim.config import SimConfig
+
+
+@dataclass
+class VoxelConfig:
+    """Voxelisation and per-point input channels."""
+
+    dim: Literal[2, 3] = 2
+    voxel_size: float = 0.5
+    # Per-point channels fed to the network, by name, in this order; none means constant ones
+    # (3DMatch). Each is normalised as (x - offset) / scale.
+    feature_fields: list[str] = field(default_factory=lambda: ["rcs"])
+    feature_offset: list[float] = field(default_factory=lambda: [0.0])
+    feature_scale: list[float] = field(default_factory=lambda: [10.0])
+
+
+@dataclass
+class ModelConfig:
+    """FCGF ResUNetBN2C layout."""
+
+    out_channels: int = 32
+    encoder_channels: list[int] = field(default_factory=lambda: [32, 64, 128, 256])
+    decoder_channels: list[int] = field(default_factory=lambda: [64, 64, 64, 128])
+    conv1_kernel_size: int = 5
+    bn_momentum: float = 0.05
+    normalize_feature: bool = True
+
+
+@dataclass
+class MatchingConfig:
+    """Feature nearest neighbours, source -> target (not mutual), as DiReg does."""
+
+    backend: Literal["auto", "faiss", "torch"] = "auto"
+
+
+@dataclass
+class RansacConfig:
+    """Correspondence RANSAC: 2-point SE(2) in 2-D, open3d 3-point in 3-D."""
+
+    iterations: int = 5000
+    # tau_1 = inlier_threshold_voxels * voxel_size (the paper: 2 voxels)
+    inlier_threshold_voxels: float = 2.0
+    confidence: float = 0.999
+    # 3-D: open3d CorrespondenceCheckerBasedOnEdgeLength similarity
+    edge_length_ratio: float = 0.8
+    # 2-D: reject samples whose two points are closer than this (m) (FINDINGS pitfall 1)
+    min_sample_distance: float = 1.0
+    refine: bool = True
+    seed: int = 0
+
+
+@dataclass
+class IcpConfig:
+    """Point-to-point ICP after RANSAC (3DMatch: on at 0.07 m; radar: off)."""
+
+    enabled: bool = False
+    max_correspondence_distance: float = 0.07
+    iterations: int = 30
+
+
+@dataclass
+class RegistrarConfig:
+    """Gates on one registration, used by the nodes and by pseudo-label gating."""
+
+    min_points: int = 10
+    min_inlier_ratio: float = 0.0
+    min_inliers: int = 3
+
+
+@dataclass
+class PairMiningConfig:
+    """How training / evaluation pairs are mined from drives by their coarse poses."""
+
+    cross_drive_radius: float = 15.0
+    max_heading_diff_deg: float = 60.0
+    within_drive_gaps: list[int] = field(default_factory=lambda: [])
+    max_pairs_per_scan: int = 2
+    tile_size: float = 250.0
+    split_fractions: list[float] = field(default_factory=lambda: [0.7, 0.1, 0.2])
+    seed: int = 0
+
+
+@dataclass
+class AugmentConfig:
+    """Student augmentation: random rotation (about z in 2-D, a random axis in 3-D), centring."""
+
+    max_rotation_deg: float = 360.0
+    center: bool = True
+
+
+@dataclass
+class TrainConfig:
+    """The one trainer and its modes."""
+
+    mode: Literal["direg", "shared", "teacher_aug", "supervised", "sgp"] = "direg"
+    epochs: int = 20
+    max_steps: int = 0  # 0: epochs decide
+    time_budget_s: float = 0.0  # 0: no budget; else stop (and schedule EMA) by wall time
+    batch_size: int = 8
+    lr: float = 0.1
+    momentum: float = 0.8
+    weight_decay: float = 1e-4
+    lr_decay: float = 0.99  # ExponentialLR gamma, per epoch
+    ema_start: float = 0.9
+    ema_end: float = 1.0
+    # tau_2 = positive_threshold_voxels * voxel_size
+    positive_threshold_voxels: float = 2.0
+    num_pos: int = 1024
+    num_neg: int = 256
+    pos_margin: float = 0.1
+    neg_margin: float = 1.4
+    # Negatives closer than this (voxels) to a positive's match are not mined (FINDINGS pitfall 2)
+    neg_exclusion_voxels: float = 2.0
+    # Optional gate on pseudo-labels: skip a pair whose teacher inlier ratio is below this
+    min_label_inlier_ratio: float = 0.0
+    sgp_every_epochs: int = 2
+    sgp_min_fitness: float = 0.3
+    augment: AugmentConfig = field(default_factory=AugmentConfig)
+    val_every_steps: int = 0  # 0: once per epoch
+    val_pairs: int = 64
+    checkpoint_every_steps: int = 200
+    seed: int = 0
+    device: str = "cpu"
+    num_threads: int = 0  # 0: torch default
+
+
+@dataclass
+class EvalConfig:
+    """Success thresholds: one definition each, used by eval, bench and the demo."""
+
+    rte_threshold: float = 0.5
+    rre_threshold_deg: float = 1.0
+    fmr_inlier_distance: float = 1.0
+    fmr_inlier_ratio: float = 0.05
+
+
+@dataclass
+class DataConfig:
+    """Where training data comes from."""
+
+    source: Literal["sim", "bags", "oxford", "threedmatch"] = "sim"
+    paths: list[str] = field(default_factory=list)
+    points_topic: str = "/radar/points"
+    coarse_topic: str = "/gnss/odom"
+    gt_topic: str = "/ground_truth/odom"
+    mining: PairMiningConfig = field(default_factory=PairMiningConfig)
+
+
+@dataclass
+class DiregConfig:
+    """Everything one run needs; stored inside every checkpoint."""
+
+    voxel: VoxelConfig = field(default_factory=VoxelConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    matching: MatchingConfig = field(default_factory=MatchingConfig)
+    ransac: RansacConfig = field(default_factory=RansacConfig)
+    icp: IcpConfig = field(default_factory=IcpConfig)
+    registrar: RegistrarConfig = field(default_factory=RegistrarConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
+    data: DataConfig = field(default_factory=DataConfig)
+    sim: SimConfig = field(default_factory=SimConfig)
+
+
+def _convert(tp: Any, value: Any, path: str) -> Any:
+    origin = typing.get_origin(tp)
+    args = typing.get_args(tp)
+    if dataclasses.is_dataclass(tp):
+        if not isinstance(value, dict):
+            raise ConfigError(f"{path}: expected a mapping, got {value!r}")
+        return from_dict(tp, value, path)
+    if origin is Literal:
+        if value not in args:
+            raise ConfigError(f"{path}: {value!r} is not one of {list(args)}")
+        return value
+    if origin in (typing.Union, types.UnionType):
+        if value is None and type(None) in args:
+            return None
+        last: ConfigError | None = None
+        for a in args:
+            if a is type(None):
+                continue
+            try:
+                return _convert(a, value, path)
+            except ConfigError as e:
+                last = e
+        raise last or ConfigError(f"{path}: invalid value {value!r}")
+    if origin in (list, tuple):
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{path}: expected a list, got {value!r}")
+        inner = args[0] if args else Any
+        return [_convert(inner, v, f"{path}[{i}]") for i, v in enumerate(value)]
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{path}: expected a number, got {value!r}")
+        return float(value)
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{path}: expected an integer, got {value!r}")
+        return value
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{path}: expected true/false, got {value!r}")
+        return value
+    if tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{path}: expected a string, got {value!r}")
+        return value
+    return value
+
+
+def from_dict(cls: type, data: dict[str, Any], path: str = "") -> Any:
+    """Build dataclass ``cls`` from a (partial) mapping; unknown keys are errors."""
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = set(data) - names
+    if unknown:
+        where = f"{path}." if path else ""
+        raise ConfigError(f"unknown config key(s) {sorted(where + k for k in unknown)}; "
+                          f"valid keys{' of ' + path if path else ''}: {sorted(names)}")
+    kwargs = {k: _convert(hints[k], v, f"{path}.{k}" if path else k) for k, v in data.items()}
+    return cls(**kwargs)
+
+
+def to_dict(cfg: Any) -> dict[str, Any]:
+    """Plain-dict form (for YAML, JSON and checkpoints)."""
+    return dataclasses.asdict(cfg)
+
+
+def merge(base: dict[str, Any], override: dict[str, Any]) -> dict[str, Any]:
+    """Recursive dict merge, override wins."""
+    out = dict(base)
+    for k, v in override.items():
+        out[k] = merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> DiregConfig:
+    """Load a YAML config (missing keys take the dataclass defaults) and apply overrides."""
+    data: dict[str, Any] = {}
+    if path is not None:
+        p = Path(path)
+        if not p.is_file():
+            raise ConfigError(f"config file not found: {p}")
+        try:
+            data = yaml.safe_load(p.read_text()) or {}
+        except yaml.YAMLError as e:
+            raise ConfigError(f"config file {p} is not valid YAML: {e}") from None
+        if not isinstance(data, dict):
+            raise ConfigError(f"config file {p} must hold a mapping at top level")
+    if overrides:
+        data = merge(data, overrides)
+    cfg = from_dict(DiregConfig, data)
+    validate(cfg)
+    return cfg
+
+
+def parse_override(text: str) -> dict[str, Any]:
+    """``train.lr=0.05`` -> ``{'train': {'lr': 0.05}}`` (value parsed as YAML)."""
+    if "=" not in text:
+        raise ConfigError(f"override '{text}' must look like key.path=value")
+    key, raw = text.split("=", 1)
+    value = yaml.safe_load(raw)
+    out: dict[str, Any] = {}
+    cur = out
+    parts = key.strip().split(".")
+    for p in parts[:-1]:
+        cur = cur.setdefault(p, {})
+    cur[parts[-1]] = value
+    return out
+
+
+def validate(cfg: DiregConfig) -> None:
+    """Cross-field checks that a schema alone cannot express."""
+    v = cfg.voxel
+    if v.voxel_size <= 0:
+        raise ConfigError(f"voxel.voxel_size must be > 0, got {v.voxel_size}")
+    n = len(v.feature_fields)
+    if len(v.feature_offset) != n or len(v.feature_scale) != n:
+        raise ConfigError(f"voxel.feature_offset and voxel.feature_scale need {n} entries, one per "
+                          f"voxel.feature_fields {v.feature_fields}")
+    if any(s == 0 for s in v.feature_scale):
+        raise ConfigError("voxel.feature_scale entries must be non-zero")
+    if cfg.ransac.iterations < 1:
+        raise ConfigError("ransac.iterations must be >= 1")
+    if cfg.train.batch_size < 1:
+        raise ConfigError("train.batch_size must be >= 1")
+    if not 0 <= cfg.train.ema_start <= cfg.train.ema_end <= 1:
+        raise ConfigError("train.ema_start <= train.ema_end must both lie in [0, 1]")
+
+
+def in_channels(cfg: VoxelConfig) -> int:
+    """Input channels of the network for this voxel config (constant ones when no fields)."""
+    return max(1, len(cfg.feature_fields))

@@ -1,0 +1,1 @@
+"""direg_core.sparse"""

@@ -1,0 +1,65 @@
+"""Points + per-point channels -> one kept point per voxel, with index maps both ways."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from direg_core.cloud import Scan
+from direg_core.config import VoxelConfig
+from direg_core.errors import DiregInputError
+
+
+@dataclass
+class Voxels:
+    """A voxelised cloud.
+
+    ``coords`` (M, D) int64 integer voxel coordinates; ``points`` (M, D) float64 the kept input
+    point of each voxel (the first one in input order, as FCGF's ``ME.utils.sparse_quantize``);
+    ``features`` (M, C) float32 normalised channels of that point; ``kept`` (M,) its index in the
+    input; ``point_to_voxel`` (N,) the voxel of every input point.
+    """
+
+    coords: np.ndarray
+    points: np.ndarray
+    features: np.ndarray
+    kept: np.ndarray
+    point_to_voxel: np.ndarray
+    voxel_size: float
+
+    def __len__(self) -> int:
+        return len(self.coords)
+
+
+def voxelize_points(points: np.ndarray, features: np.ndarray, voxel_size: float) -> Voxels:
+    """Quantise (N, D) points at ``voxel_size``, keeping the first point of each voxel."""
+    if points.ndim != 2 or len(points) == 0:
+        raise DiregInputError(f"cannot voxelise an empty or non-2-D point array {points.shape}")
+    if not np.all(np.isfinite(points)):
+        raise DiregInputError("points contain NaN or inf; filter them before voxelising")
+    coords = np.floor(points / voxel_size).astype(np.int64)
+    _, kept, inverse = np.unique(coords, axis=0, return_index=True, return_inverse=True)
+    return Voxels(coords=coords[kept], points=points[kept], features=features[kept],
+                  kept=kept, point_to_voxel=inverse.reshape(-1), voxel_size=voxel_size)
+
+
+def input_features(scan: Scan, cfg: VoxelConfig) -> np.ndarray:
+    """The network's (N, C) input channels of a scan: configured fields normalised, else ones."""
+    if not cfg.feature_fields:
+        return np.ones((len(scan), 1), np.float32)
+    missing = [f for f in cfg.feature_fields if f not in scan.feature_names]
+    if missing:
+        raise DiregInputError(f"cloud lacks feature field(s) {missing} that the model needs "
+                              f"(it has {list(scan.feature_names)}; config voxel.feature_fields)")
+    cols = [(scan.feature(f) - o) / s for f, o, s in
+            zip(cfg.feature_fields, cfg.feature_offset, cfg.feature_scale)]
+    return np.stack(cols, axis=1).astype(np.float32)
+
+
+def voxelize_scan(scan: Scan, cfg: VoxelConfig, T: np.ndarray | None = None) -> Voxels:
+    """Voxelise a scan in D = cfg.dim, optionally after applying the 4x4 transform ``T``.
+
+    2-D drops z (the radar is planar); 3-D keeps it.
+    """
+    pts = scan.points if T is None else scan.points @ T[:3, :3].T + T[:3, 3]
+    return voxelize_points(pts[:, : cfg.dim], input_features(scan, cfg), cfg.voxel_size)

@@ -1,0 +1,1 @@
+"""direg_ros: ROS 2 nodes around direg_core."""
