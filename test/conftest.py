@@ -1,0 +1,27 @@
+"""Shared fixtures: the real data beside the repo (skipped where absent) and a quiet torch."""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+import torch
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED_DATA = Path(os.environ.get("DIREG_SHARED_DATA", REPO.parent / "shared" / "data"))
+
+# CI has 2 cores; one intra-op thread keeps parallel test processes from oversubscribing.
+torch.set_num_threads(1)
+
+
+@pytest.fixture
+def shared_data() -> Path:
+    """Path of ../shared/data; the test is skipped where it is absent (fresh clone elsewhere)."""
+    if not SHARED_DATA.is_dir():
+        pytest.skip(f"real data folder {SHARED_DATA} is absent (set DIREG_SHARED_DATA)")
+    return SHARED_DATA
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    config.addinivalue_line("markers", "slow: end-to-end checks (still run by CI)")
+    config.addinivalue_line("markers", "ros: needs rclpy and a DDS middleware")
