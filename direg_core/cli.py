@@ -1,0 +1,207 @@
+"""`direg` command line: thin argparse layer over direg_core (each verb calls one function)."""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from direg_core.errors import DiregError
+
+REPO_CONFIG = Path(__file__).resolve().parents[1] / "config"
+
+
+def _config(args: argparse.Namespace) -> Any:
+    from direg_core.config import load_config, merge, parse_override
+    overrides: dict[str, Any] = {}
+    for o in getattr(args, "set", None) or []:
+        overrides = merge(overrides, parse_override(o))
+    path = args.config
+    if path is None:
+        default = REPO_CONFIG / "radar.yaml"
+        path = default if default.is_file() else None
+    return load_config(path, overrides)
+
+
+def _add_config_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", type=Path, default=None,
+                   help="YAML config (default: config/radar.yaml)")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE",
+                   help="override one option, e.g. --set train.lr=0.05 (repeatable)")
+
+
+def _matrix_str(T: np.ndarray) -> str:
+    return "\n".join(" ".join(f"{v: .6f}" for v in row) for row in T)
+
+
+def cmd_register(args: argparse.Namespace) -> int:
+    from direg_core.io.files import load_cloud, load_matrix_txt
+    from direg_core.registrar import Registrar
+    from direg_core.training.checkpoint import load_model_for_inference
+    cfg, model = load_model_for_inference(args.checkpoint, args.device)
+    fields = tuple(cfg.voxel.feature_fields)
+    source = load_cloud(args.source, feature_names=fields, dim=cfg.voxel.dim)
+    target = load_cloud(args.target, feature_names=fields, dim=cfg.voxel.dim)
+    prior = load_matrix_txt(args.prior) if args.prior else np.eye(4)
+    reg = Registrar(cfg, model, args.device).register(source, target, prior)
+    out = {"T_target_from_source": reg.T_target_from_source.tolist(), "inlier_ratio": reg.inlier_ratio,
+           "num_correspondences": reg.num_correspondences, "num_inliers": reg.num_inliers,
+           "ok": reg.ok, "reason": reg.reason, "runtime_s": reg.runtime_s}
+    if args.json:
+        print(json.dumps(out, indent=2))
+    else:
+        print("T_target_from_source =")
+        print(_matrix_str(reg.T_target_from_source))
+        print(f"inlier_ratio = {reg.inlier_ratio:.4f}")
+        print(f"correspondences = {reg.num_correspondences} ({reg.num_inliers} inliers)")
+        if not reg.ok:
+            print(f"warning: registration not trusted: {reg.reason}", file=sys.stderr)
+    return 0
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    from direg_core.evaluation.evaluate import evaluate, fpfh_method, learned_method, prior_method
+    from direg_core.evaluation.metrics import format_table
+    from direg_core.io.files import load_pairs_csv
+    if args.checkpoint is None and args.method is None:
+        raise DiregError("give --checkpoint CKPT or --method fpfh|prior")
+    if args.checkpoint is not None:
+        from direg_core.registrar import Registrar
+        from direg_core.training.checkpoint import load_model_for_inference
+        cfg, model = load_model_for_inference(args.checkpoint, args.device)
+        method, label = learned_method(Registrar(cfg, model, args.device)), "direg"
+    else:
+        cfg = _config(args)
+        method, label = (fpfh_method(cfg), "fpfh") if args.method == "fpfh" else (prior_method(), "prior")
+    if args.rte is not None:
+        cfg.eval.rte_threshold = args.rte
+    if args.rre is not None:
+        cfg.eval.rre_threshold_deg = args.rre
+    pairs = load_pairs_csv(args.pairs, feature_names=tuple(cfg.voxel.feature_fields), dim=cfg.voxel.dim)
+    summary, records = evaluate(method, pairs, cfg, label)
+    print(format_table({label: summary}))
+    print(f"(success: RTE < {cfg.eval.rte_threshold} m and RRE < {cfg.eval.rre_threshold_deg} deg; "
+          f"FMR: inlier ratio > {cfg.eval.fmr_inlier_ratio} at {cfg.eval.fmr_inlier_distance} m)")
+    if args.json:
+        Path(args.json).write_text(json.dumps({"method": label, "summary": summary, "pairs": [
+            r.to_dict() for r in records]}, indent=2))
+    return 0
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from direg_core.sources import training_pairs
+    from direg_core.training.trainer import Trainer
+    cfg = _config(args)
+    if args.mode:
+        cfg.train.mode = args.mode
+    if args.budget is not None:
+        cfg.train.time_budget_s = args.budget * 60.0
+    if args.data:
+        cfg.data.source, cfg.data.paths = "bags", [str(p) for p in args.data]
+    splits = training_pairs(cfg)
+    trainer = Trainer(cfg, splits["train"], splits["val"], Path(args.out), resume=args.resume)
+    result = trainer.fit(progress=True)
+    print(f"best checkpoint: {result.best_checkpoint}")
+    return 0
+
+
+def cmd_simulate(args: argparse.Namespace) -> int:
+    from direg_core.sim.record import simulate
+    cfg = _config(args)
+    summary = simulate(cfg, Path(args.out), storage=args.storage)
+    print(summary)
+    return 0
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    from direg_core.demo import run_demo
+    cfg = _config(args)
+    run_demo(cfg, Path(args.out), budget_min=args.budget, quick=args.quick, ros=args.ros)
+    return 0
+
+
+def cmd_play(args: argparse.Namespace) -> int:
+    from direg_ros.play import run_play
+    return run_play(args)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of every `direg` verb."""
+    parser = argparse.ArgumentParser(prog="direg", description=(
+        "Unsupervised point-cloud registration by self-distillation (DiReg): simulate radar drives, "
+        "train without ground truth, register and evaluate."))
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("register", help="register SOURCE to TARGET with a trained checkpoint")
+    p.add_argument("source", type=Path, help="cloud .npy (N x D or N x (D + features)), .pcd or .ply")
+    p.add_argument("target", type=Path)
+    p.add_argument("--checkpoint", type=Path, required=True)
+    p.add_argument("--prior", type=Path, help="4x4 initial guess of T_target_from_source (text)")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--json", action="store_true", help="print JSON instead of text")
+    p.set_defaults(func=cmd_register)
+
+    p = sub.add_parser("eval", help="score a checkpoint or a classical method on PAIRS.csv")
+    p.add_argument("--pairs", type=Path, required=True,
+                   help="CSV: source,target,T_target_from_source[,prior] (16 numbers row-major)")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--checkpoint", type=Path)
+    g.add_argument("--method", choices=["fpfh", "prior"])
+    p.add_argument("--rte", type=float, help="success threshold on RTE (m)")
+    p.add_argument("--rre", type=float, help="success threshold on RRE (deg)")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--json", type=Path, help="write per-pair results and the summary here")
+    _add_config_args(p)
+    p.set_defaults(func=cmd_eval)
+
+    p = sub.add_parser("train", help="train a model (default mode: unsupervised direg)")
+    _add_config_args(p)
+    p.add_argument("--data", type=Path, nargs="*", help="bag files or folders (default: config data)")
+    p.add_argument("--mode", choices=["direg", "shared", "teacher_aug", "supervised", "sgp"])
+    p.add_argument("--budget", type=float, help="time budget in minutes")
+    p.add_argument("--out", type=Path, default=Path("runs/train"))
+    p.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
+    p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser("simulate", help="simulate a radar world and a fleet's drives as ROS 2 bags")
+    _add_config_args(p)
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--storage", choices=["mcap", "sqlite3"], default="mcap")
+    p.set_defaults(func=cmd_simulate)
+
+    p = sub.add_parser("demo", help="simulate, train direg from scratch, evaluate, write a report")
+    _add_config_args(p)
+    p.add_argument("--out", type=Path, default=Path("runs/demo"))
+    p.add_argument("--budget", type=float, default=15.0, help="training minutes per trained method")
+    p.add_argument("--quick", action="store_true", help="3-minute smoke run")
+    p.add_argument("--ros", action="store_true", help="also evaluate through the ROS 2 graph")
+    p.set_defaults(func=cmd_demo)
+
+    p = sub.add_parser("play", help="publish a recording's topics through rclpy (ros2 bag play stand-in)")
+    try:
+        from direg_ros.play import add_play_arguments
+        add_play_arguments(p)
+    except ImportError:
+        p.add_argument("bags", nargs="+")
+    p.set_defaults(func=cmd_play)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of `direg`; input errors are printed as one line, exit code 2."""
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except DiregError as e:
+        print(f"direg {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"direg {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,74 @@
+"""Run a registration method over pairs with ground truth and score it (eval, bench, demo)."""
+from __future__ import annotations
+
+import time
+from typing import Callable, Sequence
+
+import numpy as np
+from tqdm import tqdm
+
+from direg_core.cloud import ScanPair
+from direg_core.config import DiregConfig
+from direg_core.evaluation.baselines import fpfh_register
+from direg_core.evaluation.metrics import PairRecord, summarize
+from direg_core.registrar import Registrar
+from direg_core.transforms import invert
+from direg_core.voxelize import voxelize_scan
+
+# A method maps a pair to (T_target_from_source, source corr points, target corr points) where the
+# correspondence points are in the prior frame (source moved by T_prior), for the GT inlier ratio.
+Method = Callable[[ScanPair], tuple[np.ndarray, np.ndarray, np.ndarray]]
+
+
+def gt_inlier_ratio(pair: ScanPair, src_c: np.ndarray, tgt_c: np.ndarray, threshold: float) -> float:
+    """Fraction of correspondences (prior frame) within ``threshold`` under the GT pose."""
+    if len(src_c) == 0 or pair.T_gt is None:
+        return 0.0
+    T = pair.T_gt @ invert(pair.T_prior)
+    D = src_c.shape[1]
+    moved = src_c @ T[:D, :D].T + T[:D, 3]
+    return float(np.mean(np.linalg.norm(moved - tgt_c, axis=1) < threshold))
+
+
+def learned_method(registrar: Registrar) -> Method:
+    """The network + RANSAC (+ ICP) as an evaluation method."""
+    def run(pair: ScanPair) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        reg = registrar.register(pair.source, pair.target, pair.T_prior)
+        if reg.source_voxels is None:
+            return reg.T_target_from_source, np.zeros((0, 3)), np.zeros((0, 3))
+        c = reg.correspondences
+        return (reg.T_target_from_source, reg.source_voxels.points[c[:, 0]],
+                reg.target_voxels.points[c[:, 1]])
+    return run
+
+
+def fpfh_method(cfg: DiregConfig) -> Method:
+    """Classical FPFH + the same RANSAC (+ ICP) on the same voxels."""
+    def run(pair: ScanPair) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        sv = voxelize_scan(pair.source, cfg.voxel, pair.T_prior)
+        tv = voxelize_scan(pair.target, cfg.voxel)
+        res, src_c, tgt_c = fpfh_register(sv.points, tv.points, cfg.voxel.dim, cfg.voxel.voxel_size,
+                                          cfg.ransac, cfg.icp, return_correspondences=True)
+        return res.T @ pair.T_prior, src_c, tgt_c
+    return run
+
+
+def prior_method() -> Method:
+    """The coarse prior (e.g. GNSS) alone."""
+    def run(pair: ScanPair) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        return pair.T_prior.copy(), np.zeros((0, 3)), np.zeros((0, 3))
+    return run
+
+
+def evaluate(method: Method, pairs: Sequence[ScanPair], cfg: DiregConfig, label: str = "eval",
+             progress: bool = True) -> tuple[dict[str, float], list[PairRecord]]:
+    """Score ``method`` on ``pairs`` (each must carry ``T_gt``) with the thresholds of ``cfg.eval``."""
+    records = []
+    for pair in tqdm(pairs, desc=label, disable=not progress, leave=False):
+        t0 = time.perf_counter()
+        T, src_c, tgt_c = method(pair)
+        dt = time.perf_counter() - t0
+        ir = gt_inlier_ratio(pair, src_c, tgt_c, cfg.eval.fmr_inlier_distance)
+        records.append(PairRecord(name=pair.name, T_est=T, T_gt=pair.T_gt, inlier_ratio=ir,
+                                  runtime_s=dt, num_correspondences=len(src_c)))
+    return summarize(records, cfg.eval), records

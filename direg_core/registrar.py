@@ -1,0 +1,131 @@
+"""One pair in -> pose, correspondences and inlier ratio out.
+
+The same object serves the trainer's teacher, ``direg register``, ``direg eval`` and
+``register_node``, so online poses and training pseudo-poses are computed by the same code.
+The source is first moved by the prior (``T_prior``, a guess of ``T_target_from_source``, e.g. from
+GNSS) so the network sees both scans in one coarse frame; RANSAC then finds the correction.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Sequence
+
+import numpy as np
+import torch
+
+from direg_core.cloud import Scan, ScanPair
+from direg_core.config import DiregConfig
+from direg_core.matching import feature_correspondences
+from direg_core.model.features import extract_features
+from direg_core.solvers import solve
+from direg_core.solvers.icp import icp
+from direg_core.voxelize import Voxels, voxelize_scan
+
+
+@dataclass
+class Registration:
+    """Result of registering one pair.
+
+    ``T_target_from_source`` is the full estimate (correction @ prior). ``correspondences`` index
+    ``source_voxels`` / ``target_voxels``; the source voxels are expressed in the prior frame
+    (after ``T_prior``), so ``T_correction`` aligns them with the target voxels.
+    """
+
+    T_target_from_source: np.ndarray
+    T_correction: np.ndarray
+    inlier_ratio: float
+    num_correspondences: int
+    correspondences: np.ndarray
+    inliers: np.ndarray
+    source_voxels: Voxels | None
+    target_voxels: Voxels | None
+    runtime_s: float
+    ok: bool
+    reason: str = ""
+    timings: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def num_inliers(self) -> int:
+        return int(self.inliers.sum())
+
+
+def failed_registration(T_prior: np.ndarray, reason: str, runtime_s: float = 0.0) -> Registration:
+    """A failed result that keeps the prior as its pose (callers must check ``ok``)."""
+    return Registration(T_target_from_source=T_prior.copy(), T_correction=np.eye(4), inlier_ratio=0.0,
+                        num_correspondences=0, correspondences=np.zeros((0, 2), np.int64),
+                        inliers=np.zeros(0, bool), source_voxels=None, target_voxels=None,
+                        runtime_s=runtime_s, ok=False, reason=reason)
+
+
+class Registrar:
+    """Teacher network + nearest-neighbour matching + RANSAC (+ ICP) on one or many pairs."""
+
+    def __init__(self, cfg: DiregConfig, model: torch.nn.Module, device: str = "cpu") -> None:
+        self.cfg = cfg
+        self.device = device
+        self.model = model
+        self.inlier_threshold = cfg.ransac.inlier_threshold_voxels * cfg.voxel.voxel_size
+
+    def set_model(self, model: torch.nn.Module) -> None:
+        """Swap the network (hot reload); the caller makes sure no registration is running."""
+        self.model = model
+
+    def register(self, source: Scan, target: Scan, T_prior: np.ndarray | None = None) -> Registration:
+        """Register ``source`` to ``target``; ``T_prior`` guesses ``T_target_from_source``."""
+        return self.register_many([ScanPair(source, target, np.eye(4) if T_prior is None else T_prior)])[0]
+
+    def voxelize_pair(self, pair: ScanPair) -> tuple[Voxels, Voxels]:
+        """Source voxelised in the prior frame, target in its own frame."""
+        return (voxelize_scan(pair.source, self.cfg.voxel, pair.T_prior),
+                voxelize_scan(pair.target, self.cfg.voxel))
+
+    def register_many(self, pairs: Sequence[ScanPair],
+                      voxels: Sequence[tuple[Voxels, Voxels]] | None = None) -> list[Registration]:
+        """Register several pairs with one batched network forward; failures are marked, not raised."""
+        t0 = time.perf_counter()
+        if voxels is None:
+            voxels = [self.voxelize_pair(p) for p in pairs]
+        min_pts = self.cfg.registrar.min_points
+        usable = [i for i, (sv, tv) in enumerate(voxels) if len(sv) >= min_pts and len(tv) >= min_pts]
+        clouds = [v for i in usable for v in voxels[i]]
+        feats = extract_features(self.model, clouds, self.device) if clouds else []
+        t_net = (time.perf_counter() - t0) / max(1, len(usable))
+        out: list[Registration] = []
+        feat_of = {i: (feats[2 * k], feats[2 * k + 1]) for k, i in enumerate(usable)}
+        for i, pair in enumerate(pairs):
+            sv, tv = voxels[i]
+            if i not in feat_of:
+                out.append(failed_registration(
+                    pair.T_prior, f"too few voxels (source {len(sv)}, target {len(tv)}; "
+                    f"need registrar.min_points={min_pts})", t_net))
+                continue
+            out.append(self._solve(pair, sv, tv, *feat_of[i], t_net))
+        return out
+
+    def _solve(self, pair: ScanPair, sv: Voxels, tv: Voxels, fs: torch.Tensor, ft: torch.Tensor,
+               t_net: float) -> Registration:
+        t0 = time.perf_counter()
+        dim = self.cfg.voxel.dim
+        corr = feature_correspondences(fs, ft, self.cfg.matching.backend)
+        t_nn = time.perf_counter() - t0
+        src_c, tgt_c = sv.points[corr[:, 0]], tv.points[corr[:, 1]]
+        res = solve(src_c, tgt_c, dim, self.inlier_threshold, self.cfg.ransac)
+        T_corr = res.T
+        if self.cfg.icp.enabled:
+            T_corr = icp(sv.points, tv.points, T_corr, self.cfg.icp, dim)
+        # Unsupervised inlier ratio (the paper's): correspondences within tau_1 under the estimate.
+        moved = src_c @ T_corr[:dim, :dim].T + T_corr[:dim, 3]
+        inliers = np.linalg.norm(moved - tgt_c, axis=1) < self.inlier_threshold
+        ratio = float(inliers.mean()) if len(inliers) else 0.0
+        gate = self.cfg.registrar
+        ok = ratio >= gate.min_inlier_ratio and int(inliers.sum()) >= gate.min_inliers
+        reason = "" if ok else (f"inlier ratio {ratio:.3f} < registrar.min_inlier_ratio "
+                                f"{gate.min_inlier_ratio} or inliers {int(inliers.sum())} < "
+                                f"registrar.min_inliers {gate.min_inliers}")
+        t_solve = time.perf_counter() - t0 - t_nn
+        return Registration(T_target_from_source=T_corr @ pair.T_prior, T_correction=T_corr,
+                            inlier_ratio=ratio, num_correspondences=len(corr), correspondences=corr,
+                            inliers=inliers, source_voxels=sv, target_voxels=tv,
+                            runtime_s=t_net + t_nn + t_solve, ok=ok, reason=reason,
+                            timings={"network": t_net, "matching": t_nn, "solver": t_solve})
