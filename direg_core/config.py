@@ -122,6 +122,8 @@ class TrainConfig:
     ema_end: float = 1.0
     # tau_2 = positive_threshold_voxels * voxel_size
     positive_threshold_voxels: float = 2.0
+    # Many-to-many cap: a voxel keeps at most this many positives, its nearest (0: all; FINDINGS 2)
+    max_positives_per_voxel: int = 4
     num_pos: int = 1024
     num_neg: int = 256
     pos_margin: float = 0.1

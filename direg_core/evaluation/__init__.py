@@ -1,1 +1,1 @@
-"""direg_core.evaluation"""
+"""direg_core.evaluation: metrics (one definition each), baselines and the evaluation runner."""

@@ -1,1 +1,28 @@
-"""direg_core.solvers"""
+"""Pose solvers over putative correspondences: RANSAC (2-D SE(2), 3-D open3d), rigid fit, ICP."""
+from __future__ import annotations
+
+import numpy as np
+
+from direg_core.config import RansacConfig
+from direg_core.errors import DiregInputError
+from direg_core.solvers.icp import icp
+from direg_core.solvers.ransac2d import ransac_2d
+from direg_core.solvers.ransac3d import ransac_3d
+from direg_core.solvers.result import SolverResult
+from direg_core.solvers.rigid_fit import rigid_fit
+
+__all__ = ["SolverResult", "icp", "ransac_2d", "ransac_3d", "rigid_fit", "solve"]
+
+
+def solve(src_corr_pts: np.ndarray, tgt_corr_pts: np.ndarray, dim: int, threshold: float,
+          cfg: RansacConfig) -> SolverResult:
+    """RANSAC pose ``T_target_from_source`` of row-aligned correspondences, dispatching on ``dim``.
+
+    dim = 2: ``ransac_2d`` (2-point SE(2), numpy); dim = 3: ``ransac_3d`` (open3d, 3-point).
+    ``threshold`` is tau_1 in metres (``cfg.inlier_threshold_voxels * voxel_size``).
+    """
+    if dim == 2:
+        return ransac_2d(src_corr_pts, tgt_corr_pts, threshold, cfg)
+    if dim == 3:
+        return ransac_3d(src_corr_pts, tgt_corr_pts, threshold, cfg)
+    raise DiregInputError(f"dim must be 2 or 3 (voxel.dim), got {dim!r}")

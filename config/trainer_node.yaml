@@ -1,0 +1,21 @@
+# Defaults of trainer_node; they mirror direg_ros/params.py (TrainerNodeParams), and a test checks that
+# they agree. Descriptions: `ros2 run direg_ros trainer_node --help`.
+trainer_node:
+  ros__parameters:
+    mode: "offline"
+    bags: []
+    config: ""
+    overrides: []
+    out_dir: "runs/trainer_node"
+    device: "cpu"
+    checkpoint_every_steps: 200
+    max_steps: 0
+    resume: true
+    points_topic: "/radar/points"
+    coarse_topic: "/gnss/odom"
+    buffer_size: 2000
+    min_pairs: 16
+    steps_per_round: 50
+    qos_reliability: "sensor_data"
+    qos_depth: 10
+    diagnostics_period_s: 1.0

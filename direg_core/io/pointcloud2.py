@@ -1,0 +1,435 @@
+"""sensor_msgs/PointCloud2 <-> numpy structured arrays and ``Scan``, for rclpy and rosbags messages.
+
+One decoder serves the trainer, the nodes and the bag reader. It is duck-typed on the message's
+attributes (``height``, ``width``, ``fields`` [``name``, ``offset``, ``datatype``, ``count``],
+``is_bigendian``, ``point_step``, ``row_step``, ``data``, ``header``), so an rclpy message (``data``
+an ``array.array('B')``), a rosbags message (``data`` a numpy uint8 array) or any look-alike decode
+the same way. The message layout becomes one numpy structured dtype whose ``itemsize`` is
+``point_step`` and whose row stride is ``row_step``: padding inside a point and at the end of a row,
+big-endian data and organised (height > 1) clouds are read in place, without a per-point loop.
+
+Every layout problem raises ``PointCloud2Error`` naming the field or size that is wrong; the
+decoder never returns values other than those encoded.
+"""
+from __future__ import annotations
+
+import array
+import functools
+import operator
+import sys
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from direg_core.cloud import Scan
+from direg_core.errors import PointCloud2Error
+
+# sensor_msgs/PointField datatype constants -> numpy scalar type (byte order applied later).
+DATATYPES: dict[int, np.dtype] = {
+    1: np.dtype(np.int8), 2: np.dtype(np.uint8), 3: np.dtype(np.int16), 4: np.dtype(np.uint16),
+    5: np.dtype(np.int32), 6: np.dtype(np.uint32), 7: np.dtype(np.float32), 8: np.dtype(np.float64),
+}
+DATATYPE_NAMES: dict[int, str] = {1: "INT8", 2: "UINT8", 3: "INT16", 4: "UINT16", 5: "INT32",
+                                  6: "UINT32", 7: "FLOAT32", 8: "FLOAT64"}
+_DATATYPE_OF: dict[tuple[str, int], int] = {(dt.kind, dt.itemsize): code
+                                            for code, dt in DATATYPES.items()}
+
+# Vendors name the same channel differently; the first alias present (in this order) is read as
+# the canonical name. Strength: ARS408 'rcs', Continental/Bosch 'amplitude', TI mmWave 'snr',
+# Velodyne/Ouster 'intensity'. Radial velocity: 'v_r', 'doppler', 'velocity', 'range_rate'.
+FEATURE_ALIASES: dict[str, tuple[str, ...]] = {
+    "rcs": ("rcs", "amplitude", "snr", "intensity"),
+    "v_r": ("v_r", "doppler", "velocity", "range_rate"),
+}
+COORDINATES = ("x", "y", "z")
+
+
+# ---------------------------------------------------------------------------------------------
+# Layout: message fields -> structured dtype
+# ---------------------------------------------------------------------------------------------
+def _attr(msg: Any, name: str) -> Any:
+    try:
+        return getattr(msg, name)
+    except AttributeError:
+        raise PointCloud2Error(f"message has no attribute '{name}'; not a sensor_msgs/PointCloud2 "
+                               f"({type(msg).__name__})") from None
+
+
+def _uint(value: Any, what: str) -> int:
+    """A non-negative integer message field (numpy integers allowed, bools and floats not)."""
+    if isinstance(value, bool):
+        raise PointCloud2Error(f"{what} must be an unsigned integer, got {value!r}")
+    try:
+        v = operator.index(value)
+    except TypeError:
+        raise PointCloud2Error(f"{what} must be an unsigned integer, got {value!r}") from None
+    if v < 0:
+        raise PointCloud2Error(f"{what} must be >= 0, got {v}")
+    return v
+
+
+def message_dtype(fields: Sequence[Any], point_step: int, big_endian: bool) -> np.dtype:
+    """The structured dtype of one point as laid out in the message (``itemsize == point_step``).
+
+    A field with ``count > 1`` becomes a sub-array of that length.
+    """
+    order = ">" if big_endian else "<"
+    names: list[str] = []
+    formats: list[Any] = []
+    offsets: list[int] = []
+    try:
+        field_list = list(fields)
+    except TypeError:
+        raise PointCloud2Error(f"fields must be a sequence of PointField, got {fields!r}") from None
+    if not field_list:
+        raise PointCloud2Error("message has no fields")
+    for f in field_list:
+        name = _attr(f, "name")
+        if not isinstance(name, str) or not name:
+            raise PointCloud2Error(f"field name must be a non-empty string, got {name!r}")
+        if name in names:
+            raise PointCloud2Error(f"field '{name}' appears twice")
+        datatype = _attr(f, "datatype")
+        if isinstance(datatype, bool) or not isinstance(datatype, (int, np.integer)) \
+                or int(datatype) not in DATATYPES:
+            valid = ", ".join(f"{k}={v}" for k, v in DATATYPE_NAMES.items())
+            raise PointCloud2Error(f"field '{name}' has unknown datatype {datatype!r} (valid: {valid})")
+        count = _uint(_attr(f, "count"), f"field '{name}' count")
+        if count == 0:
+            raise PointCloud2Error(f"field '{name}' has count 0")
+        offset = _uint(_attr(f, "offset"), f"field '{name}' offset")
+        base = DATATYPES[int(datatype)]
+        size = base.itemsize * count
+        if offset + size > point_step:
+            raise PointCloud2Error(f"field '{name}' (offset {offset}, {size} bytes) extends past "
+                                   f"point_step {point_step}")
+        fmt = base.newbyteorder(order)
+        names.append(name)
+        formats.append((fmt, (count,)) if count > 1 else fmt)
+        offsets.append(offset)
+    try:
+        return np.dtype({"names": names, "formats": formats, "offsets": offsets,
+                         "itemsize": point_step})
+    except (ValueError, TypeError, OverflowError) as e:
+        raise PointCloud2Error(f"point layout (point_step {point_step}) is not representable: "
+                               f"{e}") from None
+
+
+def _buffer(data: Any) -> np.ndarray:
+    """The message's bytes as a flat uint8 array, without copying where the buffer allows."""
+    if isinstance(data, np.ndarray):
+        if data.dtype != np.uint8:
+            raise PointCloud2Error(f"data must be uint8, got a {data.dtype} array")
+        return data.reshape(-1)
+    try:
+        return np.frombuffer(data, dtype=np.uint8)
+    except (TypeError, ValueError, BufferError):
+        pass
+    # A plain list of ints (rclpy accepts one); reject anything that is not bytes in value.
+    try:
+        arr = np.asarray(data)
+    except Exception:  # noqa: BLE001 - any failure here means 'not bytes'
+        raise PointCloud2Error(f"data is not a byte buffer ({type(data).__name__})") from None
+    if arr.size == 0:
+        return np.zeros(0, np.uint8)
+    if arr.dtype.kind not in "iu" or arr.min() < 0 or arr.max() > 255:
+        raise PointCloud2Error(f"data is not a byte buffer ({type(data).__name__} of {arr.dtype})")
+    return arr.astype(np.uint8).reshape(-1)
+
+
+def _layout_view(msg: Any, allow_empty: bool) -> np.ndarray:
+    """A read-only (height, width) structured view of the message's points (message byte order)."""
+    height = _uint(_attr(msg, "height"), "height")
+    width = _uint(_attr(msg, "width"), "width")
+    point_step = _uint(_attr(msg, "point_step"), "point_step")
+    row_step = _uint(_attr(msg, "row_step"), "row_step")
+    big_endian = bool(_attr(msg, "is_bigendian"))
+    dtype = message_dtype(_attr(msg, "fields"), point_step, big_endian)
+    names = dtype.names or ()
+    for c in ("x", "y"):
+        if c not in names:
+            raise PointCloud2Error(f"cloud has no '{c}' field (fields: {', '.join(names)})")
+    for c in COORDINATES:
+        if c in names and dtype[c].shape != ():
+            raise PointCloud2Error(f"coordinate field '{c}' has count {dtype[c].shape[0]}; "
+                                   f"expected 1")
+    if width * height == 0 and not allow_empty:
+        raise PointCloud2Error(f"empty cloud (width {width} x height {height})")
+    if row_step < point_step * width:
+        raise PointCloud2Error(f"row_step {row_step} is smaller than point_step * width = "
+                               f"{point_step} * {width}")
+    buf = _buffer(_attr(msg, "data"))
+    if len(buf) < row_step * height:
+        raise PointCloud2Error(f"data has {len(buf)} bytes; row_step * height = {row_step} * "
+                               f"{height} = {row_step * height} expected")
+    if width * height == 0:
+        return np.zeros((height, width), dtype)
+    try:
+        return np.ndarray(shape=(height, width), dtype=dtype, buffer=buf, offset=0,
+                          strides=(row_step, point_step))
+    except (ValueError, TypeError, OverflowError) as e:
+        raise PointCloud2Error(f"cannot lay out {height} x {width} points of {point_step} bytes "
+                               f"(row_step {row_step}) over {len(buf)} bytes: {e}") from None
+
+
+def _native(dt: np.dtype) -> np.dtype:
+    return dt.newbyteorder("=") if dt.shape == () else np.dtype((dt.base.newbyteorder("="), dt.shape))
+
+
+def pointcloud2_to_array(msg: Any, *, allow_empty: bool = False) -> np.ndarray:
+    """Decode a PointCloud2 into a packed, native-endian structured array (all points, as stored).
+
+    The shape is ``(height, width)`` for an organised cloud (height > 1), ``(width,)`` otherwise
+    (ros_numpy's convention). Fields keep their message names and order; ``count > 1`` fields are
+    sub-arrays. Non-finite points are kept here; ``pointcloud2_to_scan`` filters them.
+    """
+    view = _layout_view(msg, allow_empty)
+    names = view.dtype.names or ()
+    out = np.empty(view.shape, np.dtype([(n, _native(view.dtype[n])) for n in names]))
+    for n in names:
+        out[n] = view[n]
+    return out if view.shape[0] > 1 else out.reshape(-1)
+
+
+# ---------------------------------------------------------------------------------------------
+# Scan
+# ---------------------------------------------------------------------------------------------
+def resolve_feature_field(requested: str, available: Sequence[str]) -> str | None:
+    """The field that holds feature ``requested``: itself, else the first alias present.
+
+    Matching is case-insensitive (``RCS``, ``Intensity``); ``None`` if no field matches.
+    """
+    by_lower = {a.lower(): a for a in available}
+    if requested in available:
+        return requested
+    group = next((g for g in FEATURE_ALIASES.values() if requested.lower() in g), (requested.lower(),))
+    for cand in (requested.lower(), *group):
+        if cand in by_lower:
+            return by_lower[cand]
+    return None
+
+
+def default_feature_map(available: Sequence[str]) -> dict[str, str]:
+    """All non-coordinate fields as {feature name: field name}, aliases given canonical names.
+
+    The first strength alias present is named 'rcs' and the first velocity alias 'v_r'; other
+    fields (and further aliases) keep their own names.
+    """
+    out: dict[str, str] = {}
+    taken: set[str] = set()
+    for canonical in FEATURE_ALIASES:
+        field = resolve_feature_field(canonical, available)
+        if field is not None and field not in COORDINATES:
+            out[canonical] = field
+            taken.add(field)
+    for name in available:
+        if name not in COORDINATES and name not in taken and name not in out:
+            out[name] = name
+    return out
+
+
+def _stamp_and_frame(msg: Any) -> tuple[int, str]:
+    header = getattr(msg, "header", None)
+    if header is None:
+        return 0, ""
+    stamp = getattr(header, "stamp", None)
+    try:
+        stamp_ns = int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec) if stamp is not None else 0
+    except (AttributeError, TypeError, ValueError):
+        raise PointCloud2Error(f"header.stamp is not a builtin_interfaces/Time: {stamp!r}") from None
+    frame = getattr(header, "frame_id", "")
+    return stamp_ns, frame if isinstance(frame, str) else str(frame)
+
+
+def pointcloud2_to_scan(msg: Any, feature_names: Sequence[str] | None = None, *,
+                        allow_empty: bool = False, drive: str = "", index: int = 0) -> Scan:
+    """Decode a PointCloud2 into a ``Scan`` (points x, y, z float64 with z = 0 when absent).
+
+    ``feature_names`` picks the per-point channels by name, aliases resolved (asking for 'rcs'
+    reads an 'intensity' field when that is what the cloud has); ``None`` takes every
+    non-coordinate field (``default_feature_map``), a ``count > 1`` field as ``name_0, name_1 …``.
+    A point is dropped when any used column is non-finite after conversion (float64 points,
+    float32 features), whatever ``is_dense`` says. An empty result raises unless ``allow_empty``.
+    """
+    view = _layout_view(msg, allow_empty).reshape(-1)
+    names = view.dtype.names or ()
+    if feature_names is None:
+        fmap = default_feature_map(names)
+    else:
+        fmap = {}
+        for req in feature_names:
+            field = resolve_feature_field(req, names)
+            if field is None:
+                looked = FEATURE_ALIASES.get(req, next(
+                    (g for g in FEATURE_ALIASES.values() if req.lower() in g), (req,)))
+                raise PointCloud2Error(f"cloud has no field for feature '{req}' (looked for "
+                                       f"{', '.join(looked)}; fields: {', '.join(names)})")
+            fmap[req] = field
+    n = view.shape[0]
+    points = np.zeros((n, 3), np.float64)
+    with np.errstate(invalid="ignore"):  # signalling NaNs in the data; masked below
+        for k, c in enumerate(COORDINATES):
+            if c in names:
+                points[:, k] = view[c]
+    cols: list[np.ndarray] = []
+    out_names: list[str] = []
+    for feat, field in fmap.items():
+        # A float64 beyond float32 becomes inf (then masked); signalling NaNs are masked too.
+        with np.errstate(over="ignore", invalid="ignore"):
+            col = view[field].astype(np.float32)
+        if col.ndim == 1:
+            cols.append(col)
+            out_names.append(feat)
+        else:
+            cols.extend(col[:, j] for j in range(col.shape[1]))
+            out_names.extend(f"{feat}_{j}" for j in range(col.shape[1]))
+    features = np.stack(cols, axis=1) if cols else np.zeros((n, 0), np.float32)
+    # One mask over every used column: a point with a NaN rcs is as unusable as one with a NaN x.
+    finite = np.isfinite(points).all(axis=1) & np.isfinite(features).all(axis=1)
+    if not finite.all():
+        points, features = points[finite], features[finite]
+    if len(points) == 0 and not allow_empty:
+        raise PointCloud2Error(f"cloud has no finite points ({n} stored)")
+    stamp_ns, frame = _stamp_and_frame(msg)
+    return Scan(points=points, features=features, feature_names=tuple(out_names),
+                stamp_ns=stamp_ns, frame_id=frame, drive=drive, index=index)
+
+
+# ---------------------------------------------------------------------------------------------
+# Encoding
+# ---------------------------------------------------------------------------------------------
+@functools.lru_cache(maxsize=1)
+def default_typestore() -> Any:
+    """The rosbags typestore direg writes with (ROS 2 Humble definitions; built once, ~0.2 ms)."""
+    from rosbags.typesys import Stores, get_typestore
+    return get_typestore(Stores.ROS2_HUMBLE)
+
+
+def _rosbags_types(msg_cls: type, typestore: Any | None) -> tuple[type, type, type, type]:
+    """PointCloud2, PointField, Header and Time classes of a rosbags message flavour."""
+    types = (typestore or default_typestore()).types
+    # Prefer siblings from the class's own typestore module so equality checks stay meaningful.
+    mod = sys.modules.get(getattr(msg_cls, "__module__", ""), None)
+
+    def pick(short: str, full: str) -> type:
+        return getattr(mod, short, None) or types[full]
+    return (msg_cls, pick("sensor_msgs__msg__PointField", "sensor_msgs/msg/PointField"),
+            pick("std_msgs__msg__Header", "std_msgs/msg/Header"),
+            pick("builtin_interfaces__msg__Time", "builtin_interfaces/msg/Time"))
+
+
+def _resolve_msg_cls(msg_cls: Any) -> tuple[str, type]:
+    """('rosbags' | 'rclpy', PointCloud2 class) from a class, 'rosbags', 'rclpy' or None."""
+    if msg_cls is None or msg_cls == "rosbags":
+        return "rosbags", default_typestore().types["sensor_msgs/msg/PointCloud2"]
+    if msg_cls == "rclpy":
+        from sensor_msgs.msg import PointCloud2
+        return "rclpy", PointCloud2
+    if isinstance(msg_cls, type):
+        return ("rosbags" if hasattr(msg_cls, "__msgtype__") else "rclpy"), msg_cls
+    raise PointCloud2Error(f"msg_cls must be a PointCloud2 class, 'rclpy' or 'rosbags', got "
+                           f"{msg_cls!r}")
+
+
+def _field_datatype(name: str, dt: np.dtype) -> tuple[int, int]:
+    """(PointField datatype, count) of one numpy field."""
+    base, shape = (dt.base, dt.shape) if dt.shape else (dt, ())
+    if len(shape) > 1:
+        raise PointCloud2Error(f"field '{name}' has shape {shape}; PointCloud2 holds 1-D counts only")
+    code = _DATATYPE_OF.get((base.kind, base.itemsize))
+    if code is None:
+        raise PointCloud2Error(f"field '{name}' has dtype {base}, which PointCloud2 cannot hold "
+                               f"(int8..uint32, float32, float64)")
+    return code, int(shape[0]) if shape else 1
+
+
+def array_to_pointcloud2(points: np.ndarray, *, frame_id: str = "", stamp_ns: int = 0,
+                         msg_cls: Any = None, big_endian: bool = False, row_step: int | None = None,
+                         is_dense: bool | None = None, typestore: Any | None = None) -> Any:
+    """Encode a structured array as a PointCloud2 of the given flavour.
+
+    The array's dtype is the point layout: its offsets and ``itemsize`` become the field offsets
+    and ``point_step`` (so a padded dtype writes padded points). A 2-D array is an organised cloud
+    (height, width). ``row_step`` larger than ``point_step * width`` pads every row with zeros.
+    ``msg_cls``: None or 'rosbags' (rosbags ROS2_HUMBLE type, no ROS install needed), 'rclpy'
+    (sensor_msgs.msg.PointCloud2) or either class. ``is_dense`` defaults to "no non-finite value".
+    """
+    points = np.asarray(points)
+    if points.dtype.names is None:
+        raise PointCloud2Error(f"expected a structured array with named fields, got {points.dtype}")
+    if points.ndim not in (1, 2):
+        raise PointCloud2Error(f"expected a 1-D or 2-D structured array, got shape {points.shape}")
+    if stamp_ns < 0:
+        raise PointCloud2Error(f"stamp_ns must be >= 0, got {stamp_ns}")
+    grid = points.reshape(1, -1) if points.ndim == 1 else points
+    height, width = grid.shape
+    order = ">" if big_endian else "<"
+    names = list(points.dtype.names)
+    fields_spec = []
+    formats = []
+    for n in names:
+        dt, offset = points.dtype.fields[n][:2]
+        code, count = _field_datatype(n, dt)
+        fields_spec.append((n, offset, code, count))
+        base = DATATYPES[code].newbyteorder(order)
+        formats.append((base, (count,)) if dt.shape else base)
+    point_step = points.dtype.itemsize
+    out_dtype = np.dtype({"names": names, "formats": formats,
+                          "offsets": [f[1] for f in fields_spec], "itemsize": point_step})
+    packed = np.zeros(grid.shape, out_dtype)  # zeros: padding bytes are deterministic
+    for n in names:
+        packed[n] = grid[n]
+    row = point_step * width
+    row_step = row if row_step is None else int(row_step)
+    if row_step < row:
+        raise PointCloud2Error(f"row_step {row_step} is smaller than point_step * width = {row}")
+    raw = np.ascontiguousarray(packed).view(np.uint8).reshape(height, row)
+    if row_step > row:
+        raw = np.concatenate([raw, np.zeros((height, row_step - row), np.uint8)], axis=1)
+    data = np.ascontiguousarray(raw).reshape(-1)
+    if is_dense is None:
+        is_dense = all(bool(np.isfinite(grid[n]).all()) for n in names
+                       if points.dtype.fields[n][0].base.kind == "f")
+    sec, nanosec = divmod(int(stamp_ns), 1_000_000_000)
+    flavour, cls = _resolve_msg_cls(msg_cls)
+    if flavour == "rosbags":
+        PC, PF, Header, Time = _rosbags_types(cls, typestore)
+        return PC(header=Header(stamp=Time(sec=sec, nanosec=nanosec), frame_id=frame_id),
+                  height=height, width=width,
+                  fields=[PF(name=n, offset=o, datatype=d, count=c) for n, o, d, c in fields_spec],
+                  is_bigendian=big_endian, point_step=point_step, row_step=row_step,
+                  data=data, is_dense=bool(is_dense))
+    from builtin_interfaces.msg import Time as RTime
+    from sensor_msgs.msg import PointField as RPointField
+    from std_msgs.msg import Header as RHeader
+    buf = array.array("B")
+    buf.frombytes(data.tobytes())  # rclpy's fast path: an array('B') is taken as is
+    return cls(header=RHeader(stamp=RTime(sec=sec, nanosec=nanosec), frame_id=frame_id),
+               height=height, width=width,
+               fields=[RPointField(name=n, offset=int(o), datatype=d, count=c)
+                       for n, o, d, c in fields_spec],
+               is_bigendian=bool(big_endian), point_step=int(point_step), row_step=int(row_step),
+               data=buf, is_dense=bool(is_dense))
+
+
+def scan_to_array(scan: Scan) -> np.ndarray:
+    """A packed structured array: float32 x, y, z, then one float32 field per feature."""
+    dtype = np.dtype([(c, "<f4") for c in COORDINATES] + [(f, "<f4") for f in scan.feature_names])
+    out = np.empty(len(scan), dtype)
+    for k, c in enumerate(COORDINATES):
+        out[c] = scan.points[:, k]
+    for k, f in enumerate(scan.feature_names):
+        out[f] = scan.features[:, k]
+    return out
+
+
+def scan_to_pointcloud2(scan: Scan, *, msg_cls: Any = None, frame_id: str | None = None,
+                        stamp_ns: int | None = None, typestore: Any | None = None) -> Any:
+    """Encode a ``Scan`` as PointCloud2 (float32 x, y, z + features) with its stamp and frame."""
+    if len(set(scan.feature_names) | set(COORDINATES)) != len(scan.feature_names) + 3:
+        raise PointCloud2Error(f"feature names {scan.feature_names} repeat or shadow x, y, z")
+    return array_to_pointcloud2(
+        scan_to_array(scan), frame_id=scan.frame_id if frame_id is None else frame_id,
+        stamp_ns=scan.stamp_ns if stamp_ns is None else stamp_ns, msg_cls=msg_cls,
+        typestore=typestore)

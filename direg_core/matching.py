@@ -1,0 +1,107 @@
+"""Putative correspondences: nearest neighbour in feature space, source -> target.
+
+DiReg (like FCGF) matches every source voxel to its nearest target feature, without a mutual
+check: RANSAC handles the outliers and the trainer wants a match for every source point.
+Backends: faiss ``IndexFlatL2`` (exact) on CPU, the fastest there; torch (chunked matmul + argmin)
+for CUDA tensors or when faiss is not installed (``bench/bench_solvers.py`` compares them).
+"""
+from __future__ import annotations
+
+from typing import Literal
+
+import numpy as np
+import torch
+
+from direg_core.errors import DiregInputError
+
+try:  # faiss-cpu is optional: torch covers everything, only slower on CPU
+    import faiss
+except ImportError:  # pragma: no cover - exercised only where faiss is absent
+    faiss = None
+
+Backend = Literal["auto", "faiss", "torch"]
+# Distance-matrix elements per torch chunk (float32: 64 MB), to bound memory on 20k x 20k inputs.
+_TORCH_CHUNK_ELEMENTS = 1 << 24
+
+
+def faiss_available() -> bool:
+    """True if the faiss backend can be used."""
+    return faiss is not None
+
+
+def _check(f: np.ndarray | torch.Tensor, name: str) -> None:
+    if f.ndim != 2:
+        raise DiregInputError(f"{name} must be a 2-D (N, C) feature array, got shape {tuple(f.shape)}")
+    if f.shape[0] == 0 or f.shape[1] == 0:
+        raise DiregInputError(f"{name} is empty (shape {tuple(f.shape)}): no features to match")
+
+
+def _to_numpy(f: np.ndarray | torch.Tensor) -> np.ndarray:
+    if isinstance(f, torch.Tensor):
+        f = f.detach().to("cpu", torch.float32).numpy()
+    return np.ascontiguousarray(f, dtype=np.float32)
+
+
+def _to_torch(f: np.ndarray | torch.Tensor, device: torch.device) -> torch.Tensor:
+    if isinstance(f, torch.Tensor):
+        return f.detach().to(device=device, dtype=torch.float32)
+    return torch.from_numpy(np.ascontiguousarray(f, dtype=np.float32)).to(device)
+
+
+def _nn_faiss(fs: np.ndarray, ft: np.ndarray) -> np.ndarray:
+    index = faiss.IndexFlatL2(ft.shape[1])
+    index.add(ft)
+    _, j = index.search(fs, 1)
+    return j[:, 0].astype(np.int64)
+
+
+def _nn_torch(fs: torch.Tensor, ft: torch.Tensor) -> np.ndarray:
+    # argmin_j ||a - b_j||^2 = argmin_j (||b_j||^2 - 2 a.b_j): one matmul per chunk, no sqrt and no
+    # ||a||^2 term (constant per row); ~10x faster than torch.cdist + argmin on CPU. This is also
+    # what faiss IndexFlatL2 computes, so both backends round alike.
+    rows = max(1, _TORCH_CHUNK_ELEMENTS // ft.shape[0])
+    out = []
+    with torch.no_grad():
+        sq = (ft * ft).sum(1)
+        ftt = ft.t().contiguous()
+        for a in range(0, fs.shape[0], rows):
+            out.append(torch.addmm(sq, fs[a:a + rows], ftt, beta=1.0, alpha=-2.0).argmin(dim=1))
+    return torch.cat(out).cpu().numpy().astype(np.int64)
+
+
+def feature_correspondences(f_src: np.ndarray | torch.Tensor, f_tgt: np.ndarray | torch.Tensor,
+                            backend: Backend = "auto") -> np.ndarray:
+    """(N_src, 2) int64 ``[i_src, j_tgt]``: for every source row its nearest target row (L2).
+
+    ``f_src`` (N, C), ``f_tgt`` (M, C): numpy arrays or torch tensors (any device; gradients are
+    not tracked). ``backend``: ``"auto"`` uses torch when either input is a CUDA tensor, else
+    faiss when installed, else torch; ``"faiss"`` / ``"torch"`` force one. Ties go to the lowest
+    target index in both backends up to float rounding. Empty or mismatched inputs raise
+    ``DiregInputError``.
+    """
+    _check(f_src, "f_src")
+    _check(f_tgt, "f_tgt")
+    if f_src.shape[1] != f_tgt.shape[1]:
+        raise DiregInputError(f"f_src and f_tgt must have the same feature width, got "
+                              f"{f_src.shape[1]} and {f_tgt.shape[1]}")
+    if backend not in ("auto", "faiss", "torch"):
+        raise DiregInputError(f"matching backend must be 'auto', 'faiss' or 'torch', got {backend!r}")
+    on_cuda = any(isinstance(f, torch.Tensor) and f.is_cuda for f in (f_src, f_tgt))
+    if backend == "auto":
+        backend = "torch" if on_cuda or faiss is None else "faiss"
+    if backend == "faiss":
+        if faiss is None:
+            raise DiregInputError("matching backend 'faiss' requested but faiss is not installed "
+                                  "(pip install faiss-cpu, or set matching.backend: torch)")
+        fs, ft = _to_numpy(f_src), _to_numpy(f_tgt)
+        if not (np.all(np.isfinite(fs)) and np.all(np.isfinite(ft))):
+            raise DiregInputError("f_src / f_tgt contain NaN or inf")
+        j = _nn_faiss(fs, ft)
+    else:
+        device = torch.device("cuda") if on_cuda else torch.device("cpu")
+        fs, ft = _to_torch(f_src, device), _to_torch(f_tgt, device)
+        if not (torch.isfinite(fs).all() and torch.isfinite(ft).all()):
+            raise DiregInputError("f_src / f_tgt contain NaN or inf")
+        j = _nn_torch(fs, ft)
+    i = np.arange(len(j), dtype=np.int64)
+    return np.stack([i, j], axis=1)

@@ -1,0 +1,23 @@
+"""Per-voxel descriptors of clouds: one batched network forward, split back per cloud."""
+from __future__ import annotations
+
+from typing import Sequence
+
+import torch
+from torch import Tensor, nn
+
+from direg_core.sparse.tensor import batch_voxels, split_rows
+from direg_core.voxelize import Voxels
+
+
+def extract_features(model: nn.Module, voxels: Sequence[Voxels], device: torch.device | str,
+                     grad: bool = False) -> list[Tensor]:
+    """Descriptors (M_i, out) of each cloud, row-aligned with its ``Voxels``, on ``device``.
+
+    One forward over the whole batch. Autograd is off unless ``grad``; the model's train/eval
+    mode is the caller's (BatchNorm in train mode mixes statistics across the batch).
+    """
+    x = batch_voxels(voxels, device)
+    with torch.set_grad_enabled(grad):
+        out = model(x)
+    return split_rows(out, x.cache.batch_sizes)

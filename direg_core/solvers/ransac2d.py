@@ -1,0 +1,149 @@
+"""SE(2) RANSAC from 2-point samples, vectorised over batches of hypotheses in numpy.
+
+Why not open3d in 2-D: its 3-point samples waste draws on a planar problem with 3 DoF, and a
+2-point sample fixes an SE(2) pose exactly, so the same number of draws hits an all-inlier sample
+far more often (probability w^2 instead of w^3).
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from direg_core.config import RansacConfig
+from direg_core.solvers.result import (SolverResult, check_pair, check_threshold, failed_result,
+                                       is_degenerate, residual_inliers)
+from direg_core.solvers.rigid_fit import rigid_fit
+from direg_core.transforms import se2
+
+# Hypotheses scored at once; the residual arrays are (batch, K), so the batch shrinks with K to keep
+# each temporary near 4 M float32 (16 MB): 5000 hypotheses for K <= 800, 800 for K = 5000.
+MAX_BATCH = 5000
+MAX_BATCH_ELEMENTS = 1 << 22
+REFINE_ROUNDS = 3
+
+
+def _required_iterations(inlier_fraction: float, confidence: float, sample_size: int = 2) -> float:
+    """Standard RANSAC bound: draws needed to hit one all-inlier sample with ``confidence``."""
+    if not 0.0 < confidence < 1.0:
+        return math.inf
+    p = inlier_fraction ** sample_size
+    if p <= 0.0:
+        return math.inf
+    if p >= 1.0:
+        return 0.0
+    return math.log(1.0 - confidence) / math.log(1.0 - p)
+
+
+def ransac_2d(src: np.ndarray, tgt: np.ndarray, threshold: float, cfg: RansacConfig) -> SolverResult:
+    """Robust SE(2) pose from putative correspondences ``src[k] <-> tgt[k]``.
+
+    ``src``, ``tgt``: (K, 2) (or (K, 3) with z ignored) row-aligned points; ``threshold``: inlier
+    distance tau_1 in metres (the caller passes ``cfg.inlier_threshold_voxels * voxel_size``).
+    Up to ``cfg.iterations`` 2-point samples are drawn with ``np.random.default_rng(cfg.seed)``
+    (same seed and input -> same result). Samples are rejected before scoring when their two source
+    points are closer than ``cfg.min_sample_distance`` (a short baseline makes the angle
+    ill-conditioned) or when the source and target segment lengths differ by more than
+    ``2 * threshold`` (two true inliers cannot, by the triangle inequality); see FINDINGS pitfall 1.
+    Hypotheses are scored by inlier count; the best is refit by least squares on its inliers a few
+    times (refit -> recompute inliers) when ``cfg.refine``. Stops early once the draws reach the
+    ``cfg.confidence`` bound for the best inlier fraction so far. Too few correspondences,
+    coincident points or no valid sample give ``ok=False`` with the identity, never an exception;
+    malformed arrays or a non-positive threshold raise ``DiregInputError``.
+    """
+    P, Q = check_pair(src, tgt, 2, "src", "tgt")
+    tau = check_threshold(threshold)
+    K = len(P)
+    if K < 2:
+        return failed_result(K, f"ransac_2d needs at least 2 correspondences, got {K}")
+    bad = is_degenerate(P, Q)
+    if bad:
+        return failed_result(K, bad)
+
+    # Centre both sets: float32 scoring stays exact to ~1e-4 m even for map-frame coordinates.
+    cp, cq = P.mean(0), Q.mean(0)
+    P32 = (P - cp).astype(np.float32)
+    Q32 = (Q - cq).astype(np.float32)
+    Pc, Qc = P - cp, Q - cq
+    px, py, qx, qy = P32[:, 0], P32[:, 1], Q32[:, 0], Q32[:, 1]
+    tau2 = np.float32(tau * tau)
+    min_d = float(cfg.min_sample_distance)
+    max_len_diff = 2.0 * tau
+
+    rng = np.random.default_rng(cfg.seed)
+    batch_cap = max(1, min(MAX_BATCH, MAX_BATCH_ELEMENTS // K))
+    best_count, best = -1, None  # best = (c, s, tx, ty) in centred coordinates
+    drawn = 0
+    valid_total = 0
+    while drawn < cfg.iterations:
+        B = min(batch_cap, cfg.iterations - drawn)
+        drawn += B
+        i = rng.integers(K, size=B)
+        j = rng.integers(K - 1, size=B)
+        j += j >= i  # distinct pair without rejection sampling
+        ds, dt = Pc[j] - Pc[i], Qc[j] - Qc[i]
+        ls, lt = np.hypot(ds[:, 0], ds[:, 1]), np.hypot(dt[:, 0], dt[:, 1])
+        ok = (ls >= min_d) & (ls > 0) & (np.abs(ls - lt) <= max_len_diff)
+        if not ok.any():
+            continue
+        i, j, ds, dt = i[ok], j[ok], ds[ok], dt[ok]
+        valid_total += len(i)
+        # Least-squares SE(2) of two points: rotate ds onto dt, then match the midpoints.
+        ang = np.arctan2(ds[:, 0] * dt[:, 1] - ds[:, 1] * dt[:, 0], (ds * dt).sum(1))
+        c, s = np.cos(ang), np.sin(ang)
+        mp = 0.5 * (Pc[i] + Pc[j])
+        mq = 0.5 * (Qc[i] + Qc[j])
+        tx = mq[:, 0] - (c * mp[:, 0] - s * mp[:, 1])
+        ty = mq[:, 1] - (s * mp[:, 0] + c * mp[:, 1])
+        c32, s32 = c.astype(np.float32)[:, None], s.astype(np.float32)[:, None]
+        ex = c32 * px - s32 * py + tx.astype(np.float32)[:, None] - qx
+        ey = s32 * px + c32 * py + ty.astype(np.float32)[:, None] - qy
+        ex *= ex
+        ey *= ey
+        ex += ey
+        counts = np.count_nonzero(ex < tau2, axis=1)
+        k = int(np.argmax(counts))  # first maximum: deterministic tie-break
+        if counts[k] > best_count:
+            best_count = int(counts[k])
+            best = (c[k], s[k], tx[k], ty[k])
+        if drawn >= _required_iterations(best_count / K, cfg.confidence):
+            break
+
+    if best is None:
+        return failed_result(K, f"ransac_2d: no valid 2-point sample in {drawn} draws (all "
+                                f"pairs closer than ransac.min_sample_distance={min_d} m or with "
+                                f"segment lengths differing by > 2*threshold)", drawn)
+    c, s, tx, ty = best
+    Tc = se2(float(tx), float(ty), float(np.arctan2(s, c)))
+    # Back to the input frame: q = R (p - cp) + t_c + cq.
+    T = Tc.copy()
+    T[:2, 3] = Tc[:2, 3] + cq - Tc[:2, :2] @ cp
+    inl = residual_inliers(P, Q, T, tau)
+    if cfg.refine:
+        T, inl = refine(P, Q, T, inl, tau)
+    n = int(inl.sum())
+    return SolverResult(T=T, inliers=inl, inlier_ratio=n / K, num_inliers=n, iterations=drawn,
+                        ok=n >= 2, reason="" if n >= 2 else "fewer than 2 inliers")
+
+
+def refine(P: np.ndarray, Q: np.ndarray, T: np.ndarray, inliers: np.ndarray, tau: float,
+           rounds: int = REFINE_ROUNDS) -> tuple[np.ndarray, np.ndarray]:
+    """Least-squares refit on the inliers, then recompute them; repeated up to ``rounds`` times.
+
+    A minimal sample's pose carries the noise of 2-3 points; the refit averages it over all
+    inliers, which is what brings RRE under 1 deg (FINDINGS pitfall 1). A refit that loses more
+    than half of the inliers (a fit dragged by a structured outlier group) is not taken.
+    """
+    for _ in range(rounds):
+        n = int(inliers.sum())
+        if n < P.shape[1]:
+            break
+        T_new = rigid_fit(P[inliers], Q[inliers])
+        inl_new = residual_inliers(P, Q, T_new, tau)
+        if inl_new.sum() < max(P.shape[1], n // 2):
+            break
+        same = np.array_equal(inl_new, inliers)
+        T, inliers = T_new, inl_new
+        if same:
+            break
+    return T, inliers

@@ -1,0 +1,138 @@
+"""Sparse convolution in pure torch: gather -> per-tap matmul -> scatter-add, any D, any device.
+
+Weights are (K^D, C_in, C_out), tap ``k`` in the raveled order of a dense ``torch.conv{D}d``
+kernel (see ``kernel_map.kernel_offsets``), so ``dense.permute(2, ..., 1, 0).reshape(K^D, Cin, Cout)``
+converts a dense conv weight (and ``permute(2, ..., 0, 1)`` a dense transposed-conv weight).
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor, nn
+from torch.autograd.function import once_differentiable
+
+from direg_core.errors import DiregInputError
+from direg_core.sparse.kernel_map import KernelMap, strided_map, submanifold_map, transposed_map
+from direg_core.sparse.tensor import SparseTensor
+
+
+def _forward(feats: Tensor, weight: Tensor, kmap: KernelMap) -> Tensor:
+    """out[o] = sum over taps k and pairs (i, o) of feats[i] @ weight[k]."""
+    if kmap.identity is not None:
+        # The centre tap of a submanifold conv touches every row once, in order: a plain matmul
+        # that also initialises the output (no zero fill, no scatter).
+        out = feats @ weight[kmap.identity]
+    else:
+        out = feats.new_zeros((kmap.n_out, weight.shape[2]))
+    for k, i, o in kmap.per_offset():
+        out.index_add_(0, o, feats.index_select(0, i) @ weight[k])
+    return out
+
+
+class _SparseConvFunction(torch.autograd.Function):
+    """Custom backward: saves only the input, never the per-tap gathered copies that plain
+    autograd would keep (K^D x pairs x C floats), and gathers each tap's gradient rows once for
+    both the input and the weight gradient."""
+
+    @staticmethod
+    def forward(ctx, feats: Tensor, weight: Tensor, kmap: KernelMap) -> Tensor:  # type: ignore[override]
+        ctx.kmap = kmap
+        ctx.save_for_backward(feats, weight)
+        return _forward(feats, weight, kmap)
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad_out: Tensor):  # type: ignore[override]
+        feats, weight = ctx.saved_tensors
+        kmap: KernelMap = ctx.kmap
+        need_x, need_w = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
+        grad_out = grad_out.contiguous()
+        grad_x = grad_w = None
+        if need_w:
+            grad_w = torch.zeros_like(weight)
+        if need_x:
+            if kmap.identity is not None:
+                grad_x = grad_out @ weight[kmap.identity].T
+            else:
+                grad_x = feats.new_zeros(feats.shape)
+        if need_w and kmap.identity is not None:
+            grad_w[kmap.identity] = feats.T @ grad_out
+        for k, i, o in kmap.per_offset():
+            g = grad_out.index_select(0, o)
+            if need_w:
+                torch.mm(feats.index_select(0, i).T, g, out=grad_w[k])
+            if need_x:
+                grad_x.index_add_(0, i, g @ weight[k].T)
+        return grad_x, grad_w, None
+
+
+def sparse_conv(feats: Tensor, weight: Tensor, kmap: KernelMap) -> Tensor:
+    """Differentiable sparse conv of (n_in, Cin) ``feats`` with (K, Cin, Cout) ``weight``."""
+    if weight.shape[0] == 1 and kmap.identity == 0:
+        return feats @ weight[0]  # 1x1 conv: plain autograd matmul
+    return _SparseConvFunction.apply(feats, weight, kmap)
+
+
+class SparseConv(nn.Module):
+    """Sparse convolution on a :class:`SparseTensor` (MinkowskiEngine semantics).
+
+    - ``stride == 1``: submanifold, output coords = input coords (same rows, same order);
+    - ``stride > 1``: output at ``floor(c / (s * stride)) * s * stride`` (a new, cached set);
+    - ``transposed``: from stride ``s`` back onto the cached finer set at ``s / stride``.
+    Odd hypercube kernels; ``weight`` is (kernel_size^dim, in_channels, out_channels).
+    """
+
+    def __init__(self, in_channels: int, out_channels: int, kernel_size: int = 3, stride: int = 1,
+                 dilation: int = 1, dim: int = 3, transposed: bool = False, bias: bool = False) -> None:
+        super().__init__()
+        if kernel_size < 1 or kernel_size % 2 == 0:
+            raise DiregInputError(f"SparseConv kernel_size must be odd, got {kernel_size}")
+        if stride < 1 or dilation < 1 or dim < 1:
+            raise DiregInputError(f"SparseConv needs stride, dilation, dim >= 1 "
+                                  f"(got {stride}, {dilation}, {dim})")
+        self.in_channels, self.out_channels = in_channels, out_channels
+        self.kernel_size, self.stride, self.dilation = kernel_size, stride, dilation
+        self.dim, self.transposed = dim, transposed
+        self.weight = nn.Parameter(torch.empty(kernel_size ** dim, in_channels, out_channels))
+        self.bias = nn.Parameter(torch.empty(out_channels)) if bias else None
+        self.reset_parameters()
+
+    def reset_parameters(self) -> None:
+        """MinkowskiEngine's default: uniform(+-1/sqrt(fan)), fan over the kernel volume."""
+        fan = (self.out_channels if self.transposed else self.in_channels) * self.weight.shape[0]
+        bound = 1.0 / math.sqrt(fan)
+        nn.init.uniform_(self.weight, -bound, bound)
+        if self.bias is not None:
+            nn.init.uniform_(self.bias, -bound, bound)
+
+    def kernel_map(self, x: SparseTensor) -> tuple[KernelMap, int]:
+        """The (cached) kernel map for input ``x`` and the output tensor stride."""
+        k, s, d = self.kernel_size, self.stride, self.dilation
+        if self.transposed:
+            if s == 1:
+                return submanifold_map(x.cache, x.stride, k, d).transposed(), x.stride
+            if x.stride % s:
+                raise DiregInputError(f"transposed conv with stride {s} cannot run on a tensor "
+                                      f"of stride {x.stride}")
+            return transposed_map(x.cache, x.stride, k, s, d), x.stride // s
+        if s == 1:
+            return submanifold_map(x.cache, x.stride, k, d), x.stride
+        return strided_map(x.cache, x.stride, k, s, d), x.stride * s
+
+    def forward(self, x: SparseTensor) -> SparseTensor:
+        if x.dim != self.dim or x.feats.shape[1] != self.in_channels:
+            raise DiregInputError(f"SparseConv(dim={self.dim}, in={self.in_channels}) got a "
+                                  f"tensor of dim {x.dim} with {x.feats.shape[1]} channels")
+        kmap, out_stride = self.kernel_map(x)
+        # A transposed map already runs coarse -> fine and tap k keeps weight k (ME convention),
+        # so one code path serves every kind.
+        out = sparse_conv(x.feats, self.weight, kmap)
+        if self.bias is not None:
+            out = out + self.bias
+        return SparseTensor(x.cache.coords[out_stride], out, out_stride, x.cache)
+
+    def extra_repr(self) -> str:
+        return (f"{self.in_channels}, {self.out_channels}, kernel_size={self.kernel_size}, "
+                f"stride={self.stride}, dilation={self.dilation}, dim={self.dim}, "
+                f"transposed={self.transposed}, bias={self.bias is not None}")

@@ -1,0 +1,266 @@
+"""Coordinate sets per stride and kernel maps, by hashing integer voxel coordinates.
+
+A kernel map lists, for each kernel offset ``k``, the pairs (in_row, out_row) with
+``coord_in = coord_out + offset_k * step``: the rows that one dense-conv tap connects. Coordinates
+(batch included) are packed into one int64 key; the input keys are sorted once and every
+(output, offset) query is a ``searchsorted`` -- no Python hash tables, and it runs on any device.
+
+Semantics follow MinkowskiEngine (hypercube kernels, cross-correlation like ``torch.conv*d``):
+- submanifold (stride 1): output set = input set, ``step = tensor_stride * dilation``;
+- strided (stride t): output set = ``unique(floor(c / (s t)) * s t)``, taps at ``offset * s * dilation``
+  around each output (equals a dense conv with stride t, padding k // 2, at the occupied sites);
+- transposed: the strided map from the finer cached set, with in and out swapped.
+"""
+from __future__ import annotations
+
+import itertools
+import math
+from dataclasses import dataclass, field
+
+import torch
+from torch import Tensor
+
+from direg_core.errors import DiregInputError
+from direg_core.sparse.tensor import CoordinateCache
+
+# Queries are built in chunks of at most this many (offset, output) entries, bounding the
+# temporary memory of big kernels on big clouds (5^3 taps x 100k voxels would be 100 MB per array).
+_QUERY_CHUNK = 1 << 22
+
+
+def kernel_offsets(kernel_size: int, dim: int, device: torch.device | str = "cpu") -> Tensor:
+    """(K^D, D) int64 tap offsets of an odd hypercube kernel, in the raveled order of a dense
+    ``torch.conv{D}d`` weight's spatial axes (last axis fastest), so weights convert by reshape."""
+    if kernel_size < 1 or kernel_size % 2 == 0:
+        raise DiregInputError(f"sparse conv kernel_size must be odd and >= 1, got {kernel_size}")
+    r = kernel_size // 2
+    grid = list(itertools.product(range(-r, r + 1), repeat=dim))
+    return torch.tensor(grid, dtype=torch.int64, device=device).reshape(-1, dim)
+
+
+class _Packer:
+    """Packs (batch, x, ...) rows into int64 keys; linear, so key(c + o) = key(c) + key_offset(o)."""
+
+    def __init__(self, sets: list[Tensor], margin: Tensor) -> None:
+        allc = torch.cat(sets)
+        lo = allc.amin(0)
+        hi = allc.amax(0)
+        lo[1:] -= margin
+        hi[1:] += margin
+        ext = (hi - lo + 1).tolist()
+        total = 1
+        for e in ext:
+            total *= int(e)
+        if total >= 2 ** 62:
+            raise DiregInputError(f"voxel coordinate range {ext} is too large to hash into int64; "
+                                  "use a larger voxel size or crop the cloud")
+        mult = [1] * len(ext)
+        for d in range(len(ext) - 2, -1, -1):
+            mult[d] = mult[d + 1] * int(ext[d + 1])
+        self.lo = lo
+        self.mult = torch.tensor(mult, dtype=torch.int64, device=allc.device)
+
+    def keys(self, coords: Tensor) -> Tensor:
+        return ((coords - self.lo) * self.mult).sum(1)
+
+    def offset_keys(self, offsets: Tensor) -> Tensor:
+        return (offsets * self.mult[1:]).sum(1)
+
+
+@dataclass(eq=False)
+class KernelMap:
+    """Pairs per kernel offset, concatenated in offset order.
+
+    ``in_idx``/``out_idx`` (P,) int64; ``counts[k]`` pairs of offset ``k``. ``identity`` is the
+    offset whose pairs are (i, i) for every row (a submanifold centre tap); its pairs are not
+    stored, the conv applies that tap as a plain matmul. Within one offset every output and every
+    input row occurs at most once, which is why the scatter needs no conflict handling.
+    """
+
+    in_idx: Tensor
+    out_idx: Tensor
+    counts: list[int]
+    n_in: int
+    n_out: int
+    identity: int | None = None
+    _split: list[tuple[int, Tensor, Tensor]] | None = field(default=None, repr=False)
+
+    @property
+    def volume(self) -> int:
+        """Number of kernel taps K^D."""
+        return len(self.counts)
+
+    def per_offset(self) -> list[tuple[int, Tensor, Tensor]]:
+        """[(offset index, in rows, out rows)] for offsets with at least one pair (cached views)."""
+        if self._split is None:
+            ins = torch.split(self.in_idx, self.counts)
+            outs = torch.split(self.out_idx, self.counts)
+            self._split = [(k, i, o) for k, (i, o) in enumerate(zip(ins, outs))
+                           if self.counts[k] > 0]
+        return self._split
+
+    def transposed(self) -> KernelMap:
+        """The same taps seen from the other side (for a transposed conv)."""
+        return KernelMap(self.out_idx, self.in_idx, self.counts, self.n_out, self.n_in,
+                         self.identity)
+
+
+class _KeyTable:
+    """Open-addressing (linear probing) hash table from int64 keys >= 0 to row indices.
+
+    Built and queried with whole-array torch ops, one probe step per round, so it runs on any
+    device. ``torch.searchsorted`` was ~70 ns per query on the target CPU (75 ms for one 3^3 map
+    of 20k voxels); a hash probe round is a gather and a compare, ~10x cheaper.
+    """
+
+    _GOLDEN = -7046029254386353131  # 0x9E3779B97F4A7C15 as int64: Fibonacci hashing multiplier
+
+    def __init__(self, keys: Tensor) -> None:
+        n = len(keys)
+        # Load factor <= 1/4 keeps misses (most queries of a sparse kernel) at ~1 probe.
+        self.bits = max(4, int(math.ceil(math.log2(max(1, 4 * n)))))
+        size = 1 << self.bits
+        self.mask = size - 1
+        self.slot_keys = torch.full((size,), -1, dtype=torch.int64, device=keys.device)
+        self.slot_rows = torch.full((size,), -1, dtype=torch.int64, device=keys.device)
+        rows = torch.arange(n, device=keys.device)
+        slot = self._hash(keys)
+        self.max_probe = 0
+        while len(rows):
+            occupant = self.slot_keys[slot]
+            if bool((occupant == keys[rows]).any()):
+                raise DiregInputError("sparse tensor has duplicate coordinates (the same voxel "
+                                      "twice in one cloud); voxelise before batching")
+            empty = occupant == -1
+            c_slot, c_row = slot[empty], rows[empty]
+            self.slot_rows[c_slot] = c_row  # rows racing for one slot: exactly one write survives
+            won = self.slot_rows[c_slot] == c_row
+            self.slot_keys[c_slot[won]] = keys[c_row[won]]
+            if bool((self.slot_keys[c_slot[~won]] == keys[c_row[~won]]).any()):
+                raise DiregInputError("sparse tensor has duplicate coordinates (the same voxel "
+                                      "twice in one cloud); voxelise before batching")
+            retry = ~empty  # slot taken before this round, or by a rival in this round
+            retry[empty.nonzero(as_tuple=True)[0][~won]] = True
+            rows, slot = rows[retry], (slot[retry] + 1) & self.mask
+            self.max_probe += 1
+
+    def _hash(self, keys: Tensor) -> Tensor:
+        # int64 multiplication wraps on every torch backend; the top bits are the well-mixed ones.
+        return ((keys * self._GOLDEN) >> (64 - self.bits)) & self.mask
+
+    def lookup(self, queries: Tensor) -> Tensor:
+        """Row of each query key, -1 where absent."""
+        # Round 0 over all queries without compaction (index_select is ~5x faster than boolean
+        # or advanced indexing on CPU); only the few queries that hit a foreign key probe on.
+        slot = self._hash(queries)
+        occupant = self.slot_keys.index_select(0, slot)
+        hit = occupant == queries
+        found = torch.where(hit, self.slot_rows.index_select(0, slot), -1)
+        active = ((~hit) & (occupant != -1)).nonzero().squeeze(1)
+        slot = slot.index_select(0, active)
+        q = queries.index_select(0, active)
+        for _ in range(1, self.max_probe):
+            if len(active) == 0:
+                break
+            slot = (slot + 1) & self.mask
+            occupant = self.slot_keys.index_select(0, slot)
+            hit = occupant == q
+            found.index_copy_(0, active[hit], self.slot_rows.index_select(0, slot[hit]))
+            go_on = (~hit) & (occupant != -1)
+            active, slot, q = active[go_on], slot[go_on], q[go_on]
+        return found
+
+
+def _find_pairs(in_coords: Tensor, out_coords: Tensor, offsets: Tensor) -> tuple[Tensor, Tensor, list[int]]:
+    """All (in_row, out_row) with coord_in = coord_out + offset, grouped by offset."""
+    dim = in_coords.shape[1] - 1
+    margin = (offsets.abs().amax(0) if len(offsets)
+              else torch.zeros(dim, dtype=torch.int64, device=in_coords.device))
+    packer = _Packer([in_coords, out_coords], margin)
+    table = _KeyTable(packer.keys(in_coords))
+    out_keys = packer.keys(out_coords)
+    off_keys = packer.offset_keys(offsets)
+    n_out = len(out_keys)
+    step = max(1, _QUERY_CHUNK // max(1, n_out))
+    ins: list[Tensor] = []
+    outs: list[Tensor] = []
+    counts: list[Tensor] = []
+    for k0 in range(0, len(off_keys), step):
+        nk = len(off_keys[k0:k0 + step])
+        rows = table.lookup((out_keys[None, :] + off_keys[k0:k0 + step, None]).reshape(-1))
+        hit = rows >= 0
+        flat = hit.nonzero().squeeze(1)  # ascending: grouped by offset, outputs ascending
+        ins.append(rows.index_select(0, flat))
+        outs.append(flat % n_out)
+        counts.append(hit.view(nk, n_out).sum(1))
+    if not counts:  # a 1-tap kernel with its centre handled elsewhere
+        empty = torch.zeros(0, dtype=torch.int64, device=in_coords.device)
+        return empty, empty, []
+    # One host sync per map build (not per forward): the split sizes live as Python ints.
+    return torch.cat(ins), torch.cat(outs), torch.cat(counts).tolist()
+
+
+def coords_at(cache: CoordinateCache, stride: int, from_stride: int) -> Tensor:
+    """The coordinate set at ``stride``, derived (and cached) by flooring the set at ``from_stride``.
+
+    Rows are sorted by (batch, x, y, z) so the order depends only on each cloud's own voxels.
+    """
+    if stride in cache.coords:
+        return cache.coords[stride]
+    if from_stride not in cache.coords or stride % from_stride:
+        raise DiregInputError(f"cannot derive stride {stride} coordinates from stride {from_stride} "
+                              f"(cached strides: {sorted(cache.coords)})")
+    fine = cache.coords[from_stride]
+    coarse = fine.clone()
+    coarse[:, 1:] = torch.div(fine[:, 1:], stride, rounding_mode="floor") * stride
+    packer = _Packer([coarse], torch.zeros(fine.shape[1] - 1, dtype=torch.int64, device=fine.device))
+    uniq, inverse = torch.unique(packer.keys(coarse), sorted=True, return_inverse=True)
+    out = coarse.new_empty((len(uniq), coarse.shape[1]))
+    out[inverse] = coarse  # every row of one group is identical, so any writer wins the same
+    cache.coords[stride] = out
+    return out
+
+
+def submanifold_map(cache: CoordinateCache, stride: int, kernel_size: int, dilation: int = 1) -> KernelMap:
+    """Kernel map of a stride-1 conv on the set at ``stride`` (output set = input set)."""
+    key = (stride, kernel_size, dilation, "sub")
+    if key not in cache.kernel_maps:
+        coords = cache.coords[stride]
+        offsets = kernel_offsets(kernel_size, coords.shape[1] - 1, coords.device)
+        centre = len(offsets) // 2
+        # Offsets are symmetric (offset K-1-j = -offset j) and both sides are one set, so the
+        # pairs of -o are those of o swapped: query only the first half of the taps.
+        half_in, half_out, counts = _find_pairs(coords, coords, offsets[:centre] * (stride * dilation))
+        # Flipping the concatenation reverses the offset groups too: group j becomes K-1-j.
+        i = torch.cat([half_in, half_out.flip(0)])
+        o = torch.cat([half_out, half_in.flip(0)])
+        counts = counts + [0] + counts[::-1]
+        cache.kernel_maps[key] = KernelMap(i, o, counts, len(coords), len(coords), identity=centre)
+    return cache.kernel_maps[key]
+
+
+def strided_map(cache: CoordinateCache, stride: int, kernel_size: int, conv_stride: int,
+                dilation: int = 1) -> KernelMap:
+    """Kernel map of a conv from the set at ``stride`` down to the set at ``stride * conv_stride``."""
+    key = (stride, kernel_size, dilation, "down", conv_stride)
+    if key not in cache.kernel_maps:
+        fine = cache.coords[stride]
+        coarse = coords_at(cache, stride * conv_stride, stride)
+        offsets = kernel_offsets(kernel_size, fine.shape[1] - 1, fine.device) * (stride * dilation)
+        i, o, counts = _find_pairs(fine, coarse, offsets)
+        cache.kernel_maps[key] = KernelMap(i, o, counts, len(fine), len(coarse))
+    return cache.kernel_maps[key]
+
+
+def transposed_map(cache: CoordinateCache, stride: int, kernel_size: int, conv_stride: int,
+                   dilation: int = 1) -> KernelMap:
+    """Kernel map of a transposed conv from ``stride`` up onto the cached set at ``stride / conv_stride``."""
+    if stride % conv_stride or (stride // conv_stride) not in cache.coords:
+        raise DiregInputError(f"transposed conv from stride {stride} needs the stride "
+                              f"{stride // conv_stride} coordinates of the encoder in the cache "
+                              f"(cached strides: {sorted(cache.coords)})")
+    key = (stride, kernel_size, dilation, "up", conv_stride)
+    if key not in cache.kernel_maps:
+        down = strided_map(cache, stride // conv_stride, kernel_size, conv_stride, dilation)
+        cache.kernel_maps[key] = down.transposed()
+    return cache.kernel_maps[key]

@@ -1,0 +1,115 @@
+"""Per-pair inputs of a training step: cached where they do not depend on augmentation.
+
+What a step needs per pair: the teacher's voxels (source moved by ``T_prior``, target as is:
+exactly what ``Registrar.voxelize_pair`` makes, so they are cached and handed to
+``register_many``), the network input channels of each scan (cached), and the student's
+augmented voxels (drawn fresh every step, with the original-frame coordinates of every kept
+point so pseudo-labels are exact).
+
+Data order and randomness are functions of (seed, epoch) and (seed, step) only, so a run resumed
+at any step draws the same batches, augmentations and loss samples as the run it continues.
+"""
+from __future__ import annotations
+
+from collections import OrderedDict
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+
+from direg_core.cloud import Scan, ScanPair
+from direg_core.config import DiregConfig
+from direg_core.training.augment import augment_points
+from direg_core.voxelize import Voxels, input_features, voxelize_points, voxelize_scan
+
+
+@dataclass
+class StudentPair:
+    """The student's view of one pair: augmented voxels plus the maps back to the originals.
+
+    ``source`` / ``target`` are voxelised *after* augmentation; ``T_aug_*`` are the
+    ``T_aug_from_orig`` 4x4s; ``*_orig`` (M, D) the kept points in the scans' own frames.
+    """
+
+    source: Voxels
+    target: Voxels
+    T_aug_source: np.ndarray
+    T_aug_target: np.ndarray
+    source_orig: np.ndarray
+    target_orig: np.ndarray
+
+
+def steps_per_epoch(num_pairs: int, batch_size: int) -> int:
+    """Full batches per epoch (the last partial batch is dropped, as FCGF's loader does)."""
+    return max(1, num_pairs // batch_size)
+
+
+def epoch_order(num_pairs: int, seed: int, epoch: int) -> np.ndarray:
+    """The shuffled pair order of ``epoch`` (a pure function of seed and epoch)."""
+    return np.random.default_rng([seed, epoch, 0xDA7A]).permutation(num_pairs)
+
+
+def batch_indices(step: int, num_pairs: int, batch_size: int, seed: int) -> np.ndarray:
+    """Pair indices of global ``step`` (epoch = step // steps_per_epoch)."""
+    spe = steps_per_epoch(num_pairs, batch_size)
+    epoch, k = divmod(step, spe)
+    order = epoch_order(num_pairs, seed, epoch)
+    return order[k * batch_size:(k + 1) * batch_size]
+
+
+def step_rng(seed: int, step: int) -> np.random.Generator:
+    """The generator of everything random in one step (augmentation, loss sampling)."""
+    return np.random.default_rng([seed, step, 0x57E9])
+
+
+class PairData:
+    """Training or validation pairs with their augmentation-independent inputs cached.
+
+    ``max_cached_pairs`` bounds the teacher-voxel cache (least recently used out): radar pairs are
+    small, but 3DMatch fragments are ~30k voxels each.
+    """
+
+    def __init__(self, pairs: Sequence[ScanPair], cfg: DiregConfig, max_cached_pairs: int = 4096):
+        self.pairs = list(pairs)
+        self.cfg = cfg
+        self.dim = cfg.voxel.dim
+        self.max_cached_pairs = max_cached_pairs
+        self._teacher: OrderedDict[int, tuple[Voxels, Voxels]] = OrderedDict()
+        self._features: dict[int, np.ndarray] = {}
+
+    def __len__(self) -> int:
+        return len(self.pairs)
+
+    def features(self, scan: Scan) -> np.ndarray:
+        """The scan's (N, C) network input channels (scans are shared by pairs: keyed by object)."""
+        key = id(scan)
+        f = self._features.get(key)
+        if f is None:
+            f = self._features[key] = input_features(scan, self.cfg.voxel)
+        return f
+
+    def teacher_voxels(self, idx: int) -> tuple[Voxels, Voxels]:
+        """Source voxelised after ``T_prior`` and target as is (``Registrar.voxelize_pair``'s)."""
+        hit = self._teacher.get(idx)
+        if hit is not None:
+            self._teacher.move_to_end(idx)
+            return hit
+        p = self.pairs[idx]
+        vox = (voxelize_scan(p.source, self.cfg.voxel, p.T_prior), voxelize_scan(p.target, self.cfg.voxel))
+        self._teacher[idx] = vox
+        if len(self._teacher) > self.max_cached_pairs:
+            self._teacher.popitem(last=False)
+        return vox
+
+    def _student_cloud(self, scan: Scan, rng: np.random.Generator
+                       ) -> tuple[Voxels, np.ndarray, np.ndarray]:
+        pts, T = augment_points(scan.points, self.dim, self.cfg.train.augment, rng)
+        vox = voxelize_points(pts[:, : self.dim], self.features(scan), self.cfg.voxel.voxel_size)
+        return vox, T, scan.points[vox.kept, : self.dim]
+
+    def student_pair(self, idx: int, rng: np.random.Generator) -> StudentPair:
+        """Fresh augmentation of both scans of pair ``idx`` (each its own rotation, as FCGF)."""
+        p = self.pairs[idx]
+        sv, Ts, so = self._student_cloud(p.source, rng)
+        tv, Tt, to = self._student_cloud(p.target, rng)
+        return StudentPair(sv, tv, Ts, Tt, so, to)

@@ -1,0 +1,142 @@
+"""FCGF's hardest-contrastive loss, as ``HardestContrastiveLossTrainer`` in FCGF's lib/trainer.py
+computes it (and DiReg's copy of it), plus an optional spatial exclusion of negatives.
+
+Over a batch (features of all source clouds concatenated in ``F0``, of all target clouds in
+``F1``, positives offset accordingly, as FCGF's collate does):
+
+1. sample ``num_pos`` positive pairs and ``num_hn`` hard-negative candidates per side (uniformly,
+   without replacement);
+2. ``D01`` = L2 feature distances from the sampled positives' source features to the target
+   candidates (``sqrt(d^2 + 1e-7)``, FCGF's ``pdist``), ``D10`` likewise the other way;
+3. the hardest negative of each anchor is the nearest candidate; FCGF then *drops the anchor* when
+   that nearest candidate forms a true positive pair (index pairs hashed and looked up among all
+   positives) -- it does not search for the next nearest;
+4. ``pos = mean relu(||f0 - f1||^2 - m_pos)`` (squared distance, hinge not squared),
+   ``neg = (mean relu(m_neg - D01min)^2 + mean relu(m_neg - D10min)^2) / 2``, loss = pos + neg.
+
+The option FCGF lacks (FINDINGS pitfall 2): with ``exclusion_radius > 0`` candidates of the same
+cloud closer than that to the positive's matched point are removed *before* the minimum, so on a
+dense guardrail the hardest negative is not the positive's own neighbour. Distances are measured
+in each cloud's own frame, so any rigid frame of the coordinates gives the same result.
+
+The feature distances are expanded as ``|a|^2 + |b|^2 - 2ab`` (a matrix product) instead of
+FCGF's broadcast (P, H, C) difference, which on CPU would allocate gigabytes per step; the value
+and gradient are the same function.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+
+@dataclass
+class LossOutput:
+    """The loss and its parts; counts say how many terms each mean ran over."""
+
+    loss: Tensor
+    pos_loss: Tensor
+    neg_loss: Tensor
+    num_pos: int
+    num_neg0: int
+    num_neg1: int
+
+
+@dataclass
+class NegativeExclusion:
+    """Where every voxel of ``F0`` / ``F1`` lies, for the spatial exclusion of negatives.
+
+    ``points*`` (N, D) coordinates in each cloud's own frame, ``cloud*`` (N,) the cloud (batch
+    item) every row belongs to, ``radius`` in the units of the points (0 disables).
+    """
+
+    points0: np.ndarray
+    points1: np.ndarray
+    cloud0: np.ndarray
+    cloud1: np.ndarray
+    radius: float
+
+
+def feature_distances(a: Tensor, b: Tensor) -> Tensor:
+    """(P, H) L2 distances ``sqrt(||a_p - b_h||^2 + 1e-7)`` (FCGF's ``pdist(..., 'L2')``)."""
+    d2 = (a * a).sum(1, keepdim=True) + (b * b).sum(1)[None, :] - 2.0 * (a @ b.T)
+    return torch.sqrt(d2.clamp_min(0.0) + 1e-7)
+
+
+def pair_keys(i: np.ndarray, j: np.ndarray, n: int) -> np.ndarray:
+    """One integer per index pair (FCGF's ``_hash`` with seed ``n = max(N0, N1)``)."""
+    return np.asarray(i, np.int64) + np.asarray(j, np.int64) * n
+
+
+def _excluded(anchor_rows: np.ndarray, cand_rows: np.ndarray, points: np.ndarray,
+              cloud: np.ndarray, radius: float) -> np.ndarray:
+    """(P, H) bool: candidate h lies in the anchor's matched point's cloud within ``radius``."""
+    same = cloud[anchor_rows][:, None] == cloud[cand_rows][None, :]
+    a = torch.from_numpy(np.ascontiguousarray(points[anchor_rows], np.float64))
+    c = torch.from_numpy(np.ascontiguousarray(points[cand_rows], np.float64))
+    # Squared distances by a matrix product: (P, H) without a (P, H, D) intermediate.
+    d2 = (a * a).sum(1, keepdim=True) + (c * c).sum(1)[None, :] - 2.0 * (a @ c.T)
+    return same & (d2 < radius * radius).numpy()
+
+
+def _masked_hardest(D: Tensor, excluded: np.ndarray | None) -> tuple[Tensor, np.ndarray, np.ndarray]:
+    """Per-row minimum over non-excluded columns: (values, argmin columns, rows that have one)."""
+    if excluded is not None:
+        D = D.masked_fill(torch.from_numpy(excluded).to(D.device), float("inf"))
+    dmin, dind = D.min(1)
+    has = torch.isfinite(dmin).cpu().numpy() if excluded is not None else np.ones(len(dmin), bool)
+    return dmin, dind.cpu().numpy(), has
+
+
+def _mean_or_zero(x: Tensor, like: Tensor) -> Tensor:
+    # An empty mean is NaN in FCGF; a batch with no term contributes nothing instead.
+    return x.mean() if x.numel() else like.sum() * 0.0
+
+
+def hardest_contrastive_loss(F0: Tensor, F1: Tensor, positives: np.ndarray,
+                             rng: np.random.Generator, num_pos: int = 1024, num_hn: int = 256,
+                             pos_margin: float = 0.1, neg_margin: float = 1.4,
+                             exclusion: NegativeExclusion | None = None) -> LossOutput:
+    """FCGF's ``contrastive_hardest_negative_loss`` (pos + neg, neg weight 1).
+
+    ``F0`` (N0, C) / ``F1`` (N1, C) features, ``positives`` (P, 2) int64 rows of (F0 row, F1 row),
+    ``rng`` drives all sampling (so a resumed run draws the same samples).
+    """
+    N0, N1 = len(F0), len(F1)
+    positives = np.asarray(positives, np.int64).reshape(-1, 2)
+    if len(positives) == 0:
+        zero = (F0.sum() + F1.sum()) * 0.0
+        return LossOutput(zero, zero, zero, 0, 0, 0)
+    sel0 = rng.choice(N0, min(N0, num_hn), replace=False)
+    sel1 = rng.choice(N1, min(N1, num_hn), replace=False)
+    sampled = (positives[rng.choice(len(positives), num_pos, replace=False)]
+               if len(positives) > num_pos else positives)
+    pos0, pos1 = sampled[:, 0], sampled[:, 1]
+    dev = F0.device
+
+    def rows(a: np.ndarray) -> Tensor:
+        return torch.from_numpy(a).to(dev)
+
+    posF0, posF1 = F0[rows(pos0)], F1[rows(pos1)]
+
+    ex01 = ex10 = None
+    if exclusion is not None and exclusion.radius > 0:
+        ex01 = _excluded(pos1, sel1, exclusion.points1, exclusion.cloud1, exclusion.radius)
+        ex10 = _excluded(pos0, sel0, exclusion.points0, exclusion.cloud0, exclusion.radius)
+    D01min, D01ind, has01 = _masked_hardest(feature_distances(posF0, F1[rows(sel1)]), ex01)
+    D10min, D10ind, has10 = _masked_hardest(feature_distances(posF1, F0[rows(sel0)]), ex10)
+
+    seed = max(N0, N1)
+    pos_keys = pair_keys(positives[:, 0], positives[:, 1], seed)
+    mask0 = has01 & ~np.isin(pair_keys(pos0, sel1[D01ind], seed), pos_keys)
+    mask1 = has10 & ~np.isin(pair_keys(sel0[D10ind], pos1, seed), pos_keys)
+
+    pos_loss = F.relu((posF0 - posF1).pow(2).sum(1) - pos_margin).mean()
+    neg0 = F.relu(neg_margin - D01min[rows(mask0)]).pow(2)
+    neg1 = F.relu(neg_margin - D10min[rows(mask1)]).pow(2)
+    neg_loss = (_mean_or_zero(neg0, F0) + _mean_or_zero(neg1, F1)) / 2
+    return LossOutput(pos_loss + neg_loss, pos_loss, neg_loss, len(sampled),
+                      int(mask0.sum()), int(mask1.sum()))

@@ -1,0 +1,127 @@
+"""Pseudo-labels: the positive voxel pairs of the student's clouds under a (pseudo-)pose.
+
+A positive is a pair (i, j) of student voxels, source i and target j, with
+``||T_hat p_src_orig(i) - p_tgt_orig(j)|| < tau_2``, ``tau_2 = positive_threshold_voxels *
+voxel_size`` (the paper: 2 voxels, as SGP). The student's voxels are the *augmented* clouds
+voxelised, but each voxel keeps the index of its input point (``Voxels.kept``), so its
+original-frame coordinates are known exactly and ``T_hat`` (found by the teacher in the original
+frames) never needs approximating in the augmented ones.
+
+On dense lines (guardrails) "every pair within tau_2" is many-to-many (FINDINGS pitfall 2); an
+optional cap keeps, for every voxel on either side, only its ``max_per_voxel`` nearest partners.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Sequence
+
+import numpy as np
+import torch
+from scipy.spatial import cKDTree
+
+from direg_core.config import DiregConfig
+from direg_core.transforms import apply
+from direg_core.voxelize import Voxels
+
+
+@dataclass
+class PoseLabel:
+    """A pseudo-pose for one training pair, as the label source (teacher, FPFH, GT) gave it.
+
+    ``T_target_from_source`` maps the source's original (sensor) frame into the target's;
+    ``inlier_ratio`` is the source's own confidence (the teacher's unsupervised inlier ratio);
+    ``usable`` false means the pair gets no positives this time, with ``reason`` saying why.
+    """
+
+    T_target_from_source: np.ndarray
+    inlier_ratio: float = 1.0
+    usable: bool = True
+    reason: str = ""
+
+
+def gate_label(label: PoseLabel, min_inlier_ratio: float) -> PoseLabel:
+    """Mark a label unusable when its inlier ratio is below the gate (0 disables the gate)."""
+    if label.usable and min_inlier_ratio > 0 and label.inlier_ratio < min_inlier_ratio:
+        return PoseLabel(label.T_target_from_source, label.inlier_ratio, False,
+                         f"inlier ratio {label.inlier_ratio:.3f} < gate {min_inlier_ratio}")
+    return label
+
+
+def labels_to_state(labels: Sequence[PoseLabel]) -> dict[str, torch.Tensor]:
+    """Labels as tensors (checkpointable with ``weights_only`` loading)."""
+    return {"T": torch.from_numpy(np.stack([x.T_target_from_source for x in labels])),
+            "inlier_ratio": torch.tensor([x.inlier_ratio for x in labels], dtype=torch.float64),
+            "usable": torch.tensor([x.usable for x in labels])}
+
+
+def labels_from_state(state: dict[str, torch.Tensor]) -> list[PoseLabel]:
+    """Inverse of :func:`labels_to_state` (reasons are not kept)."""
+    return [PoseLabel(T.numpy().copy(), float(r), bool(u))
+            for T, r, u in zip(state["T"], state["inlier_ratio"], state["usable"])]
+
+
+def _rank_within_groups(groups: np.ndarray, dist: np.ndarray) -> np.ndarray:
+    """Rank (0 = nearest) of every record among the records of its group, by distance."""
+    order = np.lexsort((dist, groups))
+    g_sorted = groups[order]
+    starts = np.r_[0, np.flatnonzero(np.diff(g_sorted)) + 1]
+    first_of_group = np.repeat(starts, np.diff(np.r_[starts, len(order)]))
+    rank = np.empty(len(order), np.int64)
+    rank[order] = np.arange(len(order)) - first_of_group
+    return rank
+
+
+def positive_pairs(src_points: np.ndarray, tgt_points: np.ndarray, T_target_from_source: np.ndarray,
+                   radius: float, max_per_voxel: int = 0) -> np.ndarray:
+    """(P, 2) int64 ``[i_src, j_tgt]`` with ``||T p_src(i) - p_tgt(j)|| < radius``, sorted.
+
+    ``src_points`` (M, D), ``tgt_points`` (K, D), D = 2 or 3, in their own frames. With
+    ``max_per_voxel > 0`` a pair is kept only if it is among the ``max_per_voxel`` nearest partners
+    of both its source and its target voxel, so no voxel takes part in more positives than that.
+    """
+    if len(src_points) == 0 or len(tgt_points) == 0:
+        return np.zeros((0, 2), np.int64)
+    moved = apply(T_target_from_source, src_points)
+    rec = cKDTree(moved).sparse_distance_matrix(cKDTree(tgt_points), radius, output_type="ndarray")
+    i, j, d = rec["i"].astype(np.int64), rec["j"].astype(np.int64), rec["v"]
+    # cKDTree includes the boundary (<= r); the definition is strict.
+    keep = d < radius
+    i, j, d = i[keep], j[keep], d[keep]
+    if max_per_voxel > 0 and len(i):
+        keep = ((_rank_within_groups(i, d) < max_per_voxel)
+                & (_rank_within_groups(j, d) < max_per_voxel))
+        i, j = i[keep], j[keep]
+    pairs = np.stack([i, j], axis=1)
+    return pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))]
+
+
+def map_pose_to_augmented(T_target_from_source: np.ndarray, T_aug_src: np.ndarray,
+                          T_aug_tgt: np.ndarray) -> np.ndarray:
+    """The same pose between the augmented frames: ``T_aug_tgt @ T @ inv(T_aug_src)``."""
+    return T_aug_tgt @ T_target_from_source @ np.linalg.inv(T_aug_src)
+
+
+def map_pose_from_augmented(T_augt_from_augs: np.ndarray, T_aug_src: np.ndarray,
+                            T_aug_tgt: np.ndarray) -> np.ndarray:
+    """A pose found between augmented frames, back in the original frames (``teacher_aug``)."""
+    return np.linalg.inv(T_aug_tgt) @ T_augt_from_augs @ T_aug_src
+
+
+def registration_labels(regs: Sequence[Any]) -> list[PoseLabel]:
+    """Labels from ``Registrar`` results (the teacher): its pose, its unsupervised inlier ratio."""
+    return [PoseLabel(r.T_target_from_source, float(r.inlier_ratio), bool(r.ok), r.reason)
+            for r in regs]
+
+
+def fpfh_label(T_prior: np.ndarray, source_voxels: Voxels, target_voxels: Voxels,
+               cfg: DiregConfig) -> PoseLabel:
+    """SGP's bootstrap label: FPFH + the same RANSAC on the prior-frame voxels of one pair.
+
+    Its confidence is the FPFH correspondences' inlier ratio under the RANSAC pose (SGP's
+    fitness, the quantity its verifier thresholds).
+    """
+    from direg_core.evaluation.baselines import fpfh_register  # late: pulls in open3d
+
+    res = fpfh_register(source_voxels.points, target_voxels.points, cfg.voxel.dim,
+                        cfg.voxel.voxel_size, cfg.ransac, cfg.icp)
+    return PoseLabel(res.T @ T_prior, float(res.inlier_ratio), bool(res.ok), res.reason)

@@ -1,0 +1,402 @@
+"""The one trainer: DiReg self-distillation and its baselines, chosen by ``cfg.train.mode``.
+
+One step (``direg``): the EMA teacher registers the *un-augmented* pairs in the shared coarse frame
+(source moved by ``T_prior``) through the ``Registrar`` -- the code ``register_node`` runs -- and
+its poses become pseudo-labels between the student's rotated, centred copies; the student is
+trained with FCGF's hardest-contrastive loss by SGD, then the teacher takes an EMA step.
+
+Modes: ``direg``; ``shared`` (the teacher *is* the student, used in eval mode without grad);
+``teacher_aug`` (EYOC-style: the teacher registers the augmented copies, with no prior);
+``supervised`` (positives from ``pair.T_gt``: the only mode that reads ground truth);
+``sgp`` (labels from a labelling round every ``sgp_every_epochs`` epochs, gated by a fitness
+verifier, the first round from FPFH + RANSAC). Model selection uses the unsupervised validation
+FMR (``validation.py``), so no mode but ``supervised`` ever sees ``T_gt``.
+"""
+from __future__ import annotations
+
+import signal
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+import numpy as np
+import torch
+from torch import nn
+from tqdm import tqdm
+
+from direg_core.cloud import ScanPair
+from direg_core.config import DiregConfig
+from direg_core.errors import CheckpointError, DiregInputError
+from direg_core.training import checkpoint as ckpt_io
+from direg_core.training import pseudo_labels as pl
+from direg_core.training.augment import transformed_scan
+from direg_core.training.data import PairData, StudentPair, batch_indices, step_rng, steps_per_epoch
+from direg_core.training.ema import ema_momentum, make_teacher, update_teacher
+from direg_core.training.hardest_contrastive import NegativeExclusion, hardest_contrastive_loss
+from direg_core.training.logging import MetricsLog, StepStats, Window, plot_curves
+from direg_core.training.validation import ValidationResult, validate
+
+EMA_MODES = ("direg", "teacher_aug")
+PROBE_STEPS = 5  # steps timed before the step count is fitted to a time budget
+RegistrarFactory = Callable[[DiregConfig, nn.Module, str], Any]
+
+
+@dataclass
+class TrainResult:
+    """What one ``fit`` did; paths point at checkpoints loadable by ``load_model_for_inference``."""
+
+    steps: int
+    total_steps: int
+    epochs: float
+    stopped_by: str  # "steps", "time_budget", "until_step", "interrupt"
+    elapsed_s: float
+    pairs_per_s: float
+    best_fmr: float | None
+    best_step: int | None
+    last_validation: ValidationResult | None
+    last_checkpoint: Path
+    best_checkpoint: Path | None
+    timings: dict[str, float] = field(default_factory=dict)
+
+
+def _default_registrar(cfg: DiregConfig, model: nn.Module, device: str) -> Any:
+    from direg_core.registrar import Registrar  # late: pulls in matching, solvers, open3d
+    return Registrar(cfg, model, device)
+
+
+def _default_model(cfg: DiregConfig) -> nn.Module:
+    from direg_core.model import build_model
+    return build_model(cfg)
+
+
+def student_step(student: nn.Module, teacher: nn.Module | None, optimizer: torch.optim.Optimizer,
+                 students: Sequence[StudentPair], positives: Sequence[np.ndarray],
+                 rng: np.random.Generator, cfg: DiregConfig, device: str, alpha: float,
+                 stats: StepStats) -> None:
+    """Student forward on the labelled pairs, hardest-contrastive loss, SGD step, EMA update.
+
+    Sources and targets go through two forwards, as FCGF's trainer does (BatchNorm statistics
+    per side); their rows are concatenated and positives offset, so negatives come from the whole
+    batch. A batch without a single positive skips the update (and the EMA step).
+    """
+    from direg_core.model.features import extract_features  # late: the model package is heavy
+
+    tc = cfg.train
+    keep = [k for k, p in enumerate(positives) if len(p)]
+    stats.values["labelled_pairs"] = float(len(keep))
+    if not keep:
+        return
+    sp = [students[k] for k in keep]
+    n0, n1 = [len(s.source) for s in sp], [len(s.target) for s in sp]
+    o0, o1 = np.cumsum([0] + n0[:-1]), np.cumsum([0] + n1[:-1])
+    pos = np.concatenate([positives[k] + [a, b] for k, a, b in zip(keep, o0, o1)])
+    excl = NegativeExclusion(
+        points0=np.concatenate([s.source.points for s in sp]),
+        points1=np.concatenate([s.target.points for s in sp]),
+        cloud0=np.repeat(np.arange(len(sp)), n0), cloud1=np.repeat(np.arange(len(sp)), n1),
+        radius=tc.neg_exclusion_voxels * cfg.voxel.voxel_size)
+    with stats.timer("student_fwd_loss"):
+        student.train()
+        f0 = torch.cat(extract_features(student, [s.source for s in sp], device, grad=True))
+        f1 = torch.cat(extract_features(student, [s.target for s in sp], device, grad=True))
+        out = hardest_contrastive_loss(f0, f1, pos, rng, tc.num_pos * len(sp), tc.num_neg * len(sp),
+                                       tc.pos_margin, tc.neg_margin, excl)
+    with stats.timer("backward_ema"):
+        optimizer.zero_grad(set_to_none=True)
+        out.loss.backward()
+        optimizer.step()
+        if teacher is not None:
+            update_teacher(teacher, student, alpha)
+    stats.values.update(loss=float(out.loss), pos_loss=float(out.pos_loss),
+                        neg_loss=float(out.neg_loss), sampled_positives=float(out.num_pos))
+
+
+class Trainer:
+    """Train on ``train_pairs``, select on ``val_pairs``, write everything under ``out_dir``.
+
+    ``model`` (default ``build_model(cfg)``) and ``registrar_factory`` (default ``Registrar``)
+    exist for tests and benchmarks; ``resume_from`` continues the run a ``last.pt`` holds.
+    """
+
+    def __init__(self, cfg: DiregConfig, train_pairs: Sequence[ScanPair],
+                 val_pairs: Sequence[ScanPair], out_dir: str | Path, *,
+                 model: nn.Module | None = None, registrar_factory: RegistrarFactory | None = None,
+                 resume_from: str | Path | None = None) -> None:
+        tc = cfg.train
+        if len(train_pairs) == 0:
+            raise DiregInputError("no training pairs (check data.paths and data.mining)")
+        if tc.mode == "supervised":
+            missing = [p.name or str(i) for i, p in enumerate(train_pairs) if p.T_gt is None]
+            if missing:
+                raise DiregInputError(f"train.mode=supervised needs T_gt on every training pair; "
+                                      f"{len(missing)} lack it (first: {missing[:3]})")
+        self.cfg, self.mode, self.out_dir = cfg, tc.mode, Path(out_dir)
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        if tc.num_threads > 0:
+            torch.set_num_threads(tc.num_threads)
+        torch.manual_seed(tc.seed)
+        self.device = tc.device
+        self.student = (model if model is not None else _default_model(cfg)).to(self.device)
+        self.teacher = make_teacher(self.student) if self.mode in EMA_MODES else self.student
+        self.optimizer = torch.optim.SGD(self.student.parameters(), lr=tc.lr, momentum=tc.momentum,
+                                         weight_decay=tc.weight_decay)
+        self.scheduler = torch.optim.lr_scheduler.ExponentialLR(self.optimizer, tc.lr_decay)
+        self.registrar = (registrar_factory or _default_registrar)(cfg, self.teacher, self.device)
+        self.train_data, self.val_data = PairData(train_pairs, cfg), PairData(val_pairs, cfg)
+        self.spe = steps_per_epoch(len(train_pairs), tc.batch_size)
+        self.planned_steps = tc.max_steps if tc.max_steps > 0 else tc.epochs * self.spe
+        self.val_interval = tc.val_every_steps if tc.val_every_steps > 0 else self.spe
+        self.tau2 = tc.positive_threshold_voxels * cfg.voxel.voxel_size
+        self.log = MetricsLog(self.out_dir / "metrics.jsonl")
+        # Run state (all of it checkpointed).
+        self.step, self.total_steps, self.elapsed_s = 0, self.planned_steps, 0.0
+        self.best_key: tuple[float, float] | None = None
+        self.best_step: int | None = None
+        self.last_val: ValidationResult | None = None
+        self.last_val_step = -1
+        self.sgp_labels: list[pl.PoseLabel] | None = None
+        self.sgp_round_epoch = -1
+        self._stop_requested = False
+        self._in_step = False
+        if resume_from is not None:
+            self._restore(Path(resume_from))
+        else:
+            self.log.path.unlink(missing_ok=True)
+
+    # ----------------------------------------------------------------------------- labels
+    def _labels(self, idx: np.ndarray, students: list[StudentPair], stats: StepStats) -> list[pl.PoseLabel]:
+        """Pseudo-poses (original frames) of the batch's pairs, from this mode's label source."""
+        pairs = [self.train_data.pairs[i] for i in idx]
+        if self.mode == "supervised":
+            return [pl.PoseLabel(p.T_gt) for p in pairs]
+        if self.mode == "sgp":
+            assert self.sgp_labels is not None
+            return [self.sgp_labels[i] for i in idx]
+        self.teacher.eval()
+        with stats.timer("teacher"):
+            if self.mode == "teacher_aug":
+                aug = [ScanPair(transformed_scan(p.source, s.T_aug_source),
+                                transformed_scan(p.target, s.T_aug_target), np.eye(4))
+                       for p, s in zip(pairs, students)]
+                regs = self.registrar.register_many(aug, voxels=[(s.source, s.target) for s in students])
+                labels = pl.registration_labels(regs)
+                for lab, s in zip(labels, students):
+                    lab.T_target_from_source = pl.map_pose_from_augmented(
+                        lab.T_target_from_source, s.T_aug_source, s.T_aug_target)
+            else:
+                regs = self.registrar.register_many(
+                    pairs, voxels=[self.train_data.teacher_voxels(i) for i in idx])
+                labels = pl.registration_labels(regs)
+        stats.add_registrations(regs)
+        return [pl.gate_label(lab, self.cfg.train.min_label_inlier_ratio) for lab in labels]
+
+    def _sgp_round(self, epoch: int) -> None:
+        """Relabel every training pair (FPFH first, then the current model) behind a verifier."""
+        t0, data, n = time.perf_counter(), self.train_data, len(self.train_data)
+        if self.sgp_round_epoch < 0:
+            labels = [pl.fpfh_label(data.pairs[i].T_prior, *data.teacher_voxels(i), self.cfg)
+                      for i in range(n)]
+            source = "fpfh"
+        else:
+            self.teacher.eval()
+            labels, B = [], self.cfg.train.batch_size
+            for s in range(0, n, B):
+                ids = range(s, min(n, s + B))
+                labels += pl.registration_labels(self.registrar.register_many(
+                    [data.pairs[i] for i in ids], voxels=[data.teacher_voxels(i) for i in ids]))
+            source = "model"
+        self.sgp_labels = [pl.gate_label(lab, self.cfg.train.sgp_min_fitness) for lab in labels]
+        self.sgp_round_epoch = epoch
+        self.log.write({"kind": "labels", "step": self.step, "epoch": epoch, "source": source,
+                        "usable": float(np.mean([lab.usable for lab in self.sgp_labels])),
+                        "mean_fitness": float(np.mean([lab.inlier_ratio for lab in labels])),
+                        "time_s": time.perf_counter() - t0})
+
+    # ------------------------------------------------------------------------------ step
+    def _train_step(self) -> StepStats:
+        tc = self.cfg.train
+        stats = StepStats()
+        idx = batch_indices(self.step, len(self.train_data), tc.batch_size, tc.seed)
+        rng = step_rng(tc.seed, self.step)
+        with stats.timer("data"):
+            students = [self.train_data.student_pair(int(i), rng) for i in idx]
+        labels = self._labels(idx, students, stats)
+        with stats.timer("data"):
+            positives = [pl.positive_pairs(s.source_orig, s.target_orig, lab.T_target_from_source,
+                                           self.tau2, tc.max_positives_per_voxel)
+                         if lab.usable else np.zeros((0, 2), np.int64)
+                         for s, lab in zip(students, labels)]
+        stats.record_labels(labels, positives)
+        alpha = ema_momentum(self.step, self.total_steps, tc.ema_start, tc.ema_end)
+        teacher = self.teacher if self.mode in EMA_MODES else None
+        student_step(self.student, teacher, self.optimizer, students, positives, rng, self.cfg,
+                     self.device, alpha, stats)
+        stats.values["alpha"] = alpha
+        stats.values["lr"] = self.optimizer.param_groups[0]["lr"]
+        return stats
+
+    # ------------------------------------------------------------------------ validation
+    def _validate(self) -> ValidationResult | None:
+        if len(self.val_data) == 0:
+            return None
+        self.teacher.eval()
+        res = validate(self.registrar, self.val_data, self.cfg, self.cfg.train.batch_size)
+        self.student.train()
+        self.last_val, self.last_val_step = res, self.step
+        improved = self.best_key is None or res.selection_key() > self.best_key
+        if improved:
+            self.best_key, self.best_step = res.selection_key(), self.step
+            self._save("best.pt")
+        self.log.write({"kind": "val", "step": self.step, "epoch": self.step / self.spe,
+                        **res.as_record(), "best": improved})
+        return res
+
+    # ----------------------------------------------------------------------- checkpoints
+    def _state(self) -> ckpt_io.Checkpoint:
+        ts: dict[str, Any] = {"total_steps": self.total_steps, "elapsed_s": self.elapsed_s,
+                              "best_key": list(self.best_key) if self.best_key else None,
+                              "best_step": self.best_step, "last_val_step": self.last_val_step,
+                              "mode": self.mode, "mid_step": self._in_step,
+                              "sgp_round_epoch": self.sgp_round_epoch}
+        if self.sgp_labels is not None:
+            ts["sgp_labels"] = pl.labels_to_state(self.sgp_labels)
+        return ckpt_io.Checkpoint(
+            config=self.cfg, model=self.student.state_dict(), teacher=self.teacher.state_dict(),
+            optimizer=self.optimizer.state_dict(), scheduler=self.scheduler.state_dict(),
+            step=self.step, epoch=self.step // self.spe,
+            best_metric=self.best_key[0] if self.best_key else None,
+            rng=ckpt_io.rng_states(), trainer_state=ts)
+
+    def _save(self, name: str) -> Path:
+        return ckpt_io.save_checkpoint(self.out_dir / name, self._state())
+
+    def _restore(self, path: Path) -> None:
+        ck = ckpt_io.load_checkpoint(path)
+        for part in ("voxel", "model"):
+            if getattr(ck.config, part) != getattr(self.cfg, part):
+                raise CheckpointError(f"cannot resume from {path}: its {part} config differs from "
+                                      f"this run's ({getattr(ck.config, part)})")
+        ts = ck.trainer_state
+        if ts.get("mode") != self.mode:
+            raise CheckpointError(f"cannot resume from {path}: it was trained with mode "
+                                  f"{ts.get('mode')!r}, this run is {self.mode!r}")
+        ckpt_io.load_state(self.student, ck.model, path, "student")
+        if self.teacher is not self.student:
+            ckpt_io.load_state(self.teacher, ck.teacher, path, "teacher")
+        self.optimizer.load_state_dict(ck.optimizer)
+        self.scheduler.load_state_dict(ck.scheduler)
+        ckpt_io.set_rng_states(ck.rng)
+        self.step, self.total_steps = ck.step, int(ts["total_steps"])
+        self.elapsed_s = float(ts.get("elapsed_s", 0.0))
+        self.best_key = tuple(ts["best_key"]) if ts.get("best_key") else None
+        self.best_step, self.last_val_step = ts.get("best_step"), int(ts.get("last_val_step", -1))
+        self.sgp_round_epoch = int(ts.get("sgp_round_epoch", -1))
+        if "sgp_labels" in ts:
+            self.sgp_labels = pl.labels_from_state(ts["sgp_labels"])
+        self.log.truncate_after(self.step)
+
+    # ------------------------------------------------------------------------------- fit
+    def _fit_budget(self, step_time: float) -> None:
+        """Fit the planned step count (and so the EMA schedule) into ``time_budget_s``."""
+        val_time = self.last_val.runtime_s if self.last_val else 0.0
+        remaining = self.cfg.train.time_budget_s - self.elapsed_s - val_time
+        per_step = step_time + val_time / self.val_interval
+        fit = self.step + int(max(0.0, remaining) / max(per_step, 1e-9))
+        self.total_steps = max(self.step + 1, min(self.planned_steps, fit))
+
+    def _on_sigint(self, signum: int, frame: Any) -> None:
+        # First Ctrl-C: finish the step so the checkpoint is consistent; the second interrupts.
+        self._stop_requested = True
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+
+    def fit(self, progress: bool = True, until_step: int | None = None) -> TrainResult:
+        """Train until the planned steps, the time budget or ``until_step`` (which keeps the plan
+        and so the EMA schedule: a later resume continues the same run)."""
+        tc, budget = self.cfg.train, self.cfg.train.time_budget_s
+        old_handler = None
+        if threading.current_thread() is threading.main_thread():
+            old_handler = signal.signal(signal.SIGINT, self._on_sigint)
+        t_start, elapsed0, run_steps, step_time_sum = time.perf_counter(), self.elapsed_s, 0, 0.0
+        window, stopped_by = Window(), "steps"
+        bar = tqdm(total=self.total_steps, initial=self.step, disable=not progress,
+                   desc=f"train[{self.mode}]", dynamic_ncols=True)
+        try:
+            if self.step == 0 and self.last_val_step < 0:
+                bar.set_postfix_str("stage=validate")
+                self._validate()
+            while self.step < self.total_steps:
+                if until_step is not None and self.step >= until_step:
+                    stopped_by = "until_step"
+                    break
+                if budget > 0 and self.elapsed_s >= budget:
+                    stopped_by = "time_budget"
+                    break
+                epoch = self.step // self.spe
+                if self.mode == "sgp" and epoch % tc.sgp_every_epochs == 0 and self.sgp_round_epoch != epoch:
+                    bar.set_postfix_str("stage=label")
+                    self._sgp_round(epoch)
+                t0 = time.perf_counter()
+                self._in_step = True
+                stats = self._train_step()
+                self.step += 1
+                if self.step % self.spe == 0:
+                    self.scheduler.step()  # ExponentialLR per epoch, as FCGF and DiReg
+                self._in_step = False
+                run_steps += 1
+                step_time_sum += time.perf_counter() - t0
+                window.add(stats)
+                self.elapsed_s = elapsed0 + time.perf_counter() - t_start
+                if budget > 0 and run_steps == PROBE_STEPS:
+                    self._fit_budget(step_time_sum / run_steps)
+                    bar.total = self.total_steps
+                end_of_epoch = self.step % self.spe == 0
+                if self.step % self.val_interval == 0 or end_of_epoch:
+                    self._flush(window)
+                if self.step % self.val_interval == 0:
+                    bar.set_postfix_str("stage=validate")
+                    self._validate()
+                    if budget > 0 and run_steps >= PROBE_STEPS:
+                        self._fit_budget(step_time_sum / run_steps)
+                        bar.total = self.total_steps
+                if self.step % tc.checkpoint_every_steps == 0:
+                    self._save("last.pt")
+                bar.update(1)
+                fmr = self.last_val.fmr if self.last_val else float("nan")
+                bar.set_postfix_str(f"stage=train epoch={self.step / self.spe:.2f} "
+                                    f"loss={stats.values.get('loss', float('nan')):.3f} fmr={fmr:.2f}")
+                if self._stop_requested:
+                    raise KeyboardInterrupt
+            if stopped_by != "until_step" and self.last_val_step != self.step:
+                self._validate()
+        except KeyboardInterrupt:
+            # A usable checkpoint of the steps done; consistent unless a second Ctrl-C (or one
+            # outside the main thread) cut a step short, which ``mid_step`` records.
+            self._finish(window, elapsed0, t_start)
+            raise
+        finally:
+            bar.close()
+            if old_handler is not None:
+                signal.signal(signal.SIGINT, old_handler)
+        last = self._finish(window, elapsed0, t_start)
+        best = self.out_dir / "best.pt"
+        return TrainResult(
+            steps=self.step, total_steps=self.total_steps, epochs=self.step / self.spe,
+            stopped_by=stopped_by, elapsed_s=self.elapsed_s,
+            pairs_per_s=run_steps * tc.batch_size / max(step_time_sum, 1e-9),
+            best_fmr=self.best_key[0] if self.best_key else None, best_step=self.best_step,
+            last_validation=self.last_val, last_checkpoint=last,
+            best_checkpoint=best if best.is_file() else None, timings=window.total_means())
+
+    def _finish(self, window: Window, elapsed0: float, t_start: float) -> Path:
+        self.elapsed_s = elapsed0 + time.perf_counter() - t_start
+        self._flush(window)
+        last = self._save("last.pt")
+        plot_curves(self.log.read(), self.out_dir / "curves.png")
+        return last
+
+    def _flush(self, window: Window) -> None:
+        rec = window.flush()
+        if rec:
+            self.log.write({"kind": "train", "step": self.step, "epoch": self.step / self.spe, **rec})

@@ -1,0 +1,597 @@
+"""register_node: online registration of radar scans with a DiReg checkpoint (a thin rclpy shell).
+
+Inputs (relative names; remap them): ``points`` (pairing ``consecutive``) or ``points_source`` +
+``points_target`` (pairing ``synced``), all sensor_msgs/PointCloud2; ``initial_guess``
+(nav_msgs/Odometry, optional); ``~/checkpoint`` (std_msgs/String, transient local).
+Outputs: ``~/relative_pose`` (PoseWithCovarianceStamped: the scan's pose in the reference scan's
+frame, stamped with the scan's stamp), ``~/odometry`` (consecutive only), ``~/correspondences``
+(MarkerArray) with ``~/correspondences/scan`` and ``~/correspondences/reference`` (PointCloud2), built
+only while subscribed, ``/diagnostics``, TF ``odom -> base_frame`` where tf2_ros is installed.
+Service ``~/reload`` (std_srvs/Trigger). Registration itself is ``direg_core.registrar.Registrar``.
+
+Roles: the *reference* is the keyframe (consecutive) or the ``points_source`` cloud (synced); the
+*scan* is the newest cloud (consecutive) or the ``points_target`` cloud (synced). The registrar gets
+(source = scan, target = reference), so it returns ``T_reference_from_scan`` directly: the target's
+pose in the source frame of the issue's wording.
+"""
+from __future__ import annotations
+
+import concurrent.futures
+import copy
+import hashlib
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import PoseWithCovarianceStamped
+from nav_msgs.msg import Odometry
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.node import Node
+from sensor_msgs.msg import PointCloud2
+from std_msgs.msg import String
+from std_srvs.srv import Trigger
+from visualization_msgs.msg import MarkerArray
+
+from direg_core.cloud import Scan
+from direg_core.errors import DiregError, DiregInputError
+from direg_core.transforms import apply, invert
+from direg_ros import messages
+from direg_ros.keyframes import KeyframeTracker
+from direg_ros.params import RegisterNodeParams, declare_parameters, help_text
+from direg_ros.qos import input_qos, latched_qos, output_qos
+from direg_ros.sync import PoseBuffer, StampSynchroniser
+
+try:  # tf2_ros is part of a full ROS install, not of the PyPI wheels
+    from tf2_ros import Buffer as TfBuffer
+    from tf2_ros import TransformBroadcaster, TransformListener
+except ImportError:  # pragma: no cover - depends on the install
+    TfBuffer = TransformBroadcaster = TransformListener = None
+
+SUMMARY = ("register_node: registers each radar scan against a keyframe (or a synced pair) with a "
+           "DiReg checkpoint and publishes relative poses, odometry, correspondences and "
+           "diagnostics.")
+
+
+# ---------------------------------------------------------------------------------------------
+# Model loading (worker thread) and validation
+# ---------------------------------------------------------------------------------------------
+@dataclass
+class LoadedModel:
+    """A validated registrar ready to be swapped in."""
+
+    registrar: Any
+    version: str
+    path: str
+    load_s: float
+
+
+def resolve_device(requested: str, warn: Any = None) -> str:
+    """``cuda`` where CUDA is there, else ``cpu`` (with a warning through ``warn``)."""
+    import torch
+    if requested.startswith("cuda") and not torch.cuda.is_available():
+        if warn is not None:
+            warn(f"device '{requested}' requested but CUDA is not available: falling back to cpu")
+        return "cpu"
+    return requested
+
+
+def probe_scan(feature_names: Sequence[str], n: int = 200, seed: int = 0) -> Scan:
+    """A synthetic planar scan for the dry-run forward pass when no real scan has arrived yet."""
+    rng = np.random.default_rng(seed)
+    r, a = rng.uniform(5, 60, n), rng.uniform(-1.0, 1.0, n)
+    pts = np.stack([r * np.cos(a), r * np.sin(a), np.zeros(n)], axis=1)
+    return Scan(points=pts, features=rng.normal(size=(n, len(feature_names))).astype(np.float32),
+                feature_names=tuple(feature_names), frame_id="probe")
+
+
+def load_registrar(path: str, device: str, gates: RegisterNodeParams,
+                   probe: Scan | None = None) -> LoadedModel:
+    """Load a checkpoint's teacher, build a ``Registrar`` with the node's gates and dry-run it.
+
+    The dry run registers ``probe`` (the newest real scan where one exists, so a checkpoint whose
+    config wants fields the stream lacks is refused) against itself and checks that the forward
+    pass and solver return a finite pose. Any problem raises ``DiregError`` naming the file.
+    """
+    from direg_core.model import build_model
+    from direg_core.registrar import Registrar
+    from direg_core.training.checkpoint import load_checkpoint, load_state
+    t0 = time.perf_counter()
+    if not path:
+        raise DiregInputError("no checkpoint path (set the 'checkpoint' parameter or publish one "
+                              "on ~/checkpoint)")
+    ckpt = load_checkpoint(path)  # one read: weights and version come from the same file
+    cfg = copy.deepcopy(ckpt.config)
+    cfg.registrar.min_points = gates.min_points
+    cfg.registrar.min_inliers = gates.min_inliers
+    cfg.registrar.min_inlier_ratio = gates.min_inlier_ratio
+    model = build_model(cfg)
+    # The teacher is the deployed model, as in direg_core.training.checkpoint.load_model_for_inference.
+    load_state(model, ckpt.teacher, path, "teacher")
+    model = model.to(device).eval()
+    registrar = Registrar(cfg, model, device)
+    scan = probe if probe is not None else probe_scan(cfg.voxel.feature_fields)
+    try:
+        reg = registrar.register(scan, scan)
+    except DiregError as e:
+        raise DiregInputError(f"checkpoint {path}: dry run on a {len(scan)}-point scan failed: {e}") \
+            from None
+    except Exception as e:  # a model that crashes on real input must never be swapped in
+        raise DiregInputError(f"checkpoint {path}: dry run raised {type(e).__name__}: {e}") from None
+    if not np.all(np.isfinite(reg.T_target_from_source)):
+        raise DiregInputError(f"checkpoint {path}: dry run gave a non-finite pose")
+    version = f"{ckpt.model_version}/step-{ckpt.step}/{Path(path).name}"
+    digest = hashlib.sha1(f"{Path(path).resolve()}:{ckpt.step}:{ckpt.epoch}".encode()).hexdigest()
+    return LoadedModel(registrar, f"{version}#{digest[:8]}", str(path), time.perf_counter() - t0)
+
+
+# ---------------------------------------------------------------------------------------------
+# Counters reported on /diagnostics
+# ---------------------------------------------------------------------------------------------
+@dataclass
+class RegisterStats:
+    """What /diagnostics reports."""
+
+    scans_received: int = 0
+    inputs_rejected: int = 0
+    registrations_ok: int = 0
+    registrations_failed: int = 0
+    consecutive_failures: int = 0
+    keyframes: int = 0
+    keyframe_resets: int = 0
+    reloads_ok: int = 0
+    reloads_failed: int = 0
+    sync_dropped: int = 0
+    last_inlier_ratio: float = 0.0
+    last_num_inliers: int = 0
+    last_runtime_s: float = 0.0
+    runtimes_s: list[float] = field(default_factory=list)
+
+    def runtime_p50(self) -> float:
+        return float(np.median(self.runtimes_s[-200:])) if self.runtimes_s else 0.0
+
+
+
+# ---------------------------------------------------------------------------------------------
+# The node
+# ---------------------------------------------------------------------------------------------
+class RegisterNode(Node):
+    """rclpy shell around ``Registrar``: decode, pair, register, publish; never dies on input."""
+
+    def __init__(self, node_name: str = "register_node", **kwargs: Any) -> None:
+        super().__init__(node_name, **kwargs)
+        self.p = declare_parameters(self, RegisterNodeParams)
+        self.device = resolve_device(self.p.device, self.get_logger().warning)
+        self.stats = RegisterStats()
+        self.tracker = KeyframeTracker(self.p.keyframe_distance_m, self.p.keyframe_angle_deg,
+                                       self.p.keyframe_reset_after_failures)
+        self.sync: StampSynchroniser[Scan] = StampSynchroniser(
+            int(self.p.sync_slop_s * 1e9), self.p.sync_queue_size)
+        self.poses = PoseBuffer(int(self.p.initial_guess_max_gap_s * 1e9))
+        self._poses_lock = threading.Lock()
+        self._guess_child_frame = ""
+        self._stream_frame = self.p.sensor_frame
+        self._T_base_from_sensor = messages.matrix_from_xyz_rpy(list(self.p.base_from_sensor))
+        self._mount_from_tf = False
+        self._last_odom: tuple[int, np.ndarray] | None = None
+        self._last_scan: Scan | None = None
+        # Model: the active one is touched only by callbacks of the scan group; a loaded one waits
+        # in _pending until the next of those callbacks swaps it in.
+        self.model: LoadedModel | None = None
+        self._pending: LoadedModel | None = None
+        self._pending_errors: list[str] = []
+        self._pending_lock = threading.Lock()
+        self._loader = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="direg_reload")
+        self._last_checkpoint_topic = ""
+        self._level, self._message = "OK", "waiting for scans"
+        self._published_state: tuple[str, str] = ("", "")
+
+        scan_group = MutuallyExclusiveCallbackGroup()  # scans, diagnostics timer, model swap
+        side_group = MutuallyExclusiveCallbackGroup()  # initial guess, checkpoint topic
+        reload_group = MutuallyExclusiveCallbackGroup()  # the blocking ~/reload service
+        qin = input_qos(self.p.qos_reliability, self.p.qos_depth)
+        self.pub_pose = self.create_publisher(PoseWithCovarianceStamped, "~/relative_pose",
+                                              output_qos())
+        self.pub_odom = self.create_publisher(Odometry, "~/odometry", output_qos())
+        self.pub_markers = self.create_publisher(MarkerArray, "~/correspondences", output_qos(2))
+        self.pub_cloud_scan = self.create_publisher(PointCloud2, "~/correspondences/scan",
+                                                    output_qos(2))
+        self.pub_cloud_ref = self.create_publisher(PointCloud2, "~/correspondences/reference",
+                                                   output_qos(2))
+        self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", output_qos())
+        if self.p.pairing == "consecutive":
+            self.create_subscription(PointCloud2, "points", self._on_points, qin,
+                                     callback_group=scan_group)
+        else:
+            self.create_subscription(PointCloud2, "points_source",
+                                     lambda m: self._on_synced("source", m), qin,
+                                     callback_group=scan_group)
+            self.create_subscription(PointCloud2, "points_target",
+                                     lambda m: self._on_synced("target", m), qin,
+                                     callback_group=scan_group)
+        if self.p.use_initial_guess:
+            self.create_subscription(Odometry, "initial_guess", self._on_initial_guess, qin,
+                                     callback_group=side_group)
+        self.create_subscription(String, "~/checkpoint", self._on_checkpoint_topic, latched_qos(),
+                                 callback_group=side_group)
+        self.create_service(Trigger, "~/reload", self._on_reload, callback_group=reload_group)
+        self.create_timer(self.p.diagnostics_period_s, self._on_timer, callback_group=scan_group)
+
+        self.tf_broadcaster = None
+        self.tf_buffer = None
+        if self.p.publish_tf:
+            if TransformBroadcaster is None:
+                self.get_logger().warning("tf2_ros is not installed: TF odom -> base is not "
+                                          "published (~/odometry still is)")
+            else:
+                self.tf_broadcaster = TransformBroadcaster(self)
+        if TfBuffer is not None:
+            self.tf_buffer = TfBuffer()
+            self._tf_listener = TransformListener(self.tf_buffer, self)
+
+        if self.p.checkpoint:
+            # Synchronous at start: a replay with reliable QoS then loses no scan to a cold model.
+            try:
+                self.model = self._load(self.p.checkpoint)
+            except DiregError as e:
+                self._set_state("ERROR", f"checkpoint not loaded: {e}")
+                self.get_logger().error(str(e))
+        else:
+            self._set_state("WARN", "no model loaded: set 'checkpoint' or publish on ~/checkpoint")
+        self.get_logger().info(
+            f"register_node up: pairing={self.p.pairing} device={self.device} "
+            f"qos={self.p.qos_reliability}/{self.p.qos_depth} model="
+            f"{self.model.version if self.model else 'none'}")
+
+    # -- model loading -------------------------------------------------------------------------
+    def _load(self, path: str) -> LoadedModel:
+        loaded = load_registrar(path, self.device, self.p, self._last_scan)
+        self.get_logger().info(f"loaded {loaded.version} from {path} in {loaded.load_s:.2f} s")
+        return loaded
+
+    def request_reload(self, path: str) -> concurrent.futures.Future:
+        """Load ``path`` on the worker thread; the result is swapped in between callbacks.
+
+        The future resolves to ``(ok, message)``; on failure the current model stays.
+        """
+        def work() -> tuple[bool, str]:
+            try:
+                loaded = self._load(path)
+            except Exception as e:  # never let a bad file take the node down
+                msg = f"reload of {path!r} failed, keeping " \
+                      f"{self.model.version if self.model else 'no model'}: {e}"
+                self.get_logger().error(msg)
+                with self._pending_lock:
+                    self._pending_errors.append(msg)
+                return False, msg
+            with self._pending_lock:
+                self._pending = loaded
+            return True, f"loaded {loaded.version}; active from the next scan"
+        return self._loader.submit(work)
+
+    def _swap_pending_model(self) -> None:
+        with self._pending_lock:
+            loaded, self._pending = self._pending, None
+            errors, self._pending_errors = self._pending_errors, []
+        for msg in errors:
+            self.stats.reloads_failed += 1
+            self._set_state("WARN", msg)
+        if loaded is None:
+            return
+        old = self.model.version if self.model else "none"
+        self.model = loaded
+        self.stats.reloads_ok += 1
+        self.get_logger().info(f"model swapped: {old} -> {loaded.version}")
+        self._set_state("OK", f"model {loaded.version} active")
+
+    def _on_checkpoint_topic(self, msg: String) -> None:
+        path = msg.data.strip()
+        if not path or path == self._last_checkpoint_topic:
+            return
+        self._last_checkpoint_topic = path
+        self.get_logger().info(f"~/checkpoint announced {path}: reloading")
+        self.request_reload(path)
+
+    def _on_reload(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
+        path = self.get_parameter("checkpoint").value or self._last_checkpoint_topic
+        if not path:
+            response.success, response.message = False, "no checkpoint path: set the " \
+                "'checkpoint' parameter or publish one on ~/checkpoint"
+            return response
+        # Blocks this service's own callback group only; scans go on in theirs.
+        response.success, response.message = self.request_reload(path).result()
+        return response
+
+    # -- inputs --------------------------------------------------------------------------------
+    def _on_initial_guess(self, msg: Odometry) -> None:
+        try:
+            stamp, T = messages.odometry_pose(msg)
+        except ValueError as e:
+            self._warn_throttled(f"initial_guess message ignored: {e}")
+            return
+        with self._poses_lock:
+            self.poses.add(stamp, T)
+            self._guess_child_frame = msg.child_frame_id
+
+    def _decode(self, msg: PointCloud2, role: str = "points") -> Scan | None:
+        """Decode and validate a cloud; None (counted, reported) when it is unusable."""
+        from direg_core.io.pointcloud2 import pointcloud2_to_scan
+        self.stats.scans_received += 1
+        try:
+            fields = self.model.registrar.cfg.voxel.feature_fields if self.model else None
+            scan = pointcloud2_to_scan(msg, fields)
+            frame = scan.frame_id
+            if not frame:
+                raise DiregInputError("cloud has an empty header.frame_id")
+            if self.p.pairing == "consecutive":
+                if not self._stream_frame:
+                    self._stream_frame = frame
+                elif frame != self._stream_frame:
+                    raise DiregInputError(f"cloud frame_id '{frame}' is not the stream's frame "
+                                          f"'{self._stream_frame}' (parameter sensor_frame)")
+            elif self.p.sensor_frame and frame != self.p.sensor_frame:
+                raise DiregInputError(f"cloud frame_id '{frame}' is not sensor_frame "
+                                      f"'{self.p.sensor_frame}'")
+        except DiregError as e:
+            self._reject(f"{role}: rejected cloud: {e}")
+            return None
+        except Exception as e:  # a decoder bug must not kill the node either
+            self._reject(f"{role}: rejected cloud ({type(e).__name__}): {e}")
+            return None
+        return scan
+
+    def _reject(self, why: str) -> None:
+        self.stats.inputs_rejected += 1
+        self._set_state("WARN", why)
+        self._warn_throttled(why)
+
+    def _coarse_pose(self, scan: Scan) -> Scan:
+        """Attach ``T_map_from_sensor_coarse`` from the initial guess, where one is close enough."""
+        if not self.p.use_initial_guess:
+            return scan
+        with self._poses_lock:
+            T_map_from_child = self.poses.pose_at(scan.stamp_ns)
+            child = self._guess_child_frame
+        if T_map_from_child is None:
+            self._warn_throttled(f"no initial_guess within {self.p.initial_guess_max_gap_s} s of "
+                                 f"scan stamp {scan.stamp_ns * 1e-9:.3f}: registering without prior")
+            return scan
+        T_child_from_sensor = np.eye(4) if child == scan.frame_id else self._base_from_sensor(scan)
+        scan.T_map_from_sensor_coarse = T_map_from_child @ T_child_from_sensor
+        return scan
+
+    def _base_from_sensor(self, scan: Scan) -> np.ndarray:
+        if self.tf_buffer is not None and not self._mount_from_tf:
+            try:
+                tf = self.tf_buffer.lookup_transform(self.p.base_frame, scan.frame_id,
+                                                     rclpy.time.Time())
+                self._T_base_from_sensor = messages.matrix_from_transform(tf.transform)
+                self._mount_from_tf = True
+            except Exception:  # not (yet) on TF: the base_from_sensor parameter stands in
+                pass
+        return self._T_base_from_sensor
+
+    # -- pairing -------------------------------------------------------------------------------
+    def _on_points(self, msg: PointCloud2) -> None:
+        self._swap_pending_model()
+        scan = self._decode(msg)
+        if scan is None:
+            return
+        scan = self._coarse_pose(scan)
+        self._last_scan = scan
+        kf = self.tracker.keyframe
+        if kf is None:
+            self.tracker.start(scan, scan.T_map_from_sensor_coarse, np.eye(4))
+            self._publish_odometry(scan.stamp_ns, np.eye(4), np.zeros((6, 6)))
+            return
+        if scan.stamp_ns == kf.scan.stamp_ns:
+            self._reject(f"cloud stamp {scan.stamp_ns * 1e-9:.6f} repeats the keyframe's: skipped")
+            return
+        if scan.stamp_ns < kf.scan.stamp_ns:
+            why = (f"stamps went backwards by {(kf.scan.stamp_ns - scan.stamp_ns) * 1e-9:.3f} s "
+                   "(a replay restarted?): keyframe reset to this scan")
+            self.tracker.reset(scan, scan.T_map_from_sensor_coarse)
+            self._last_odom = None
+            self.stats.keyframe_resets += 1
+            self._reject(why)
+            return
+        reg = self._register(scan, kf.scan, self.tracker.prior(scan.T_map_from_sensor_coarse))
+        if reg is None or not reg.ok:
+            if self.tracker.reject(scan, scan.T_map_from_sensor_coarse):
+                self.stats.keyframe_resets += 1
+                self._last_odom = None
+            return
+        cov = self._covariance(reg)
+        T_odom, cov_odom, _ = self.tracker.accept(scan, reg.T_target_from_source,
+                                                  scan.T_map_from_sensor_coarse, cov)
+        self.stats.keyframes = self.tracker.keyframes
+        self._publish_result(scan, kf.scan, reg, cov)
+        self._publish_odometry(scan.stamp_ns, T_odom, cov_odom)
+
+    def _on_synced(self, role: str, msg: PointCloud2) -> None:
+        self._swap_pending_model()
+        scan = self._decode(msg, f"points_{role}")
+        if scan is None:
+            return
+        scan = self._coarse_pose(scan)
+        self._last_scan = scan
+        dropped = self.sync.dropped
+        pair = self.sync.add(role, scan.stamp_ns, scan)
+        self.stats.sync_dropped = self.sync.dropped
+        if self.sync.dropped > dropped:
+            self._warn_throttled(f"synchroniser dropped {self.sync.dropped - dropped} cloud(s) "
+                                 f"with no partner within {self.p.sync_slop_s} s")
+        if pair is None:
+            return
+        reference, scan = pair.source, pair.target
+        prior = np.eye(4)
+        if reference.T_map_from_sensor_coarse is not None and scan.T_map_from_sensor_coarse is not None:
+            prior = invert(reference.T_map_from_sensor_coarse) @ scan.T_map_from_sensor_coarse
+        reg = self._register(scan, reference, prior)
+        if reg is not None and reg.ok:
+            self._publish_result(scan, reference, reg, self._covariance(reg))
+
+    # -- registration and outputs --------------------------------------------------------------
+    def _register(self, scan: Scan, reference: Scan, prior: np.ndarray) -> Any:
+        """``Registrar.register(scan -> reference)``; None or a failed result is reported."""
+        if self.model is None:
+            self._fail("no model loaded: set 'checkpoint', publish on ~/checkpoint or call ~/reload")
+            return None
+        try:
+            reg = self.model.registrar.register(scan, reference, prior)
+        except DiregError as e:
+            self._fail(f"registration refused the pair: {e}")
+            return None
+        except Exception as e:  # a solver / network error on odd input: report, carry on
+            self._fail(f"registration raised {type(e).__name__}: {e}")
+            return None
+        self.stats.last_runtime_s = reg.runtime_s
+        self.stats.runtimes_s.append(reg.runtime_s)
+        del self.stats.runtimes_s[:-1000]
+        self.stats.last_inlier_ratio = reg.inlier_ratio
+        self.stats.last_num_inliers = reg.num_inliers
+        if not np.all(np.isfinite(reg.T_target_from_source)):
+            self._fail("registration gave a non-finite pose")
+            return None
+        if not reg.ok:
+            self._fail(f"registration failed: {reg.reason}")
+            return reg
+        self.stats.registrations_ok += 1
+        self.stats.consecutive_failures = 0
+        self._set_state("OK", f"registered: inlier ratio {reg.inlier_ratio:.3f}, "
+                              f"{reg.num_inliers} inliers, {reg.runtime_s * 1e3:.0f} ms")
+        return reg
+
+    def _fail(self, why: str) -> None:
+        self.stats.registrations_failed += 1
+        self.stats.consecutive_failures += 1
+        self._set_state("WARN", why)
+        self._warn_throttled(why)
+
+    def _covariance(self, reg: Any) -> np.ndarray:
+        """Covariance of ``T_reference_from_scan`` from the inlier correspondences."""
+        corr = reg.correspondences[reg.inliers]
+        moved = apply(reg.T_correction, reg.source_voxels.points[corr[:, 0]])
+        return messages.covariance_from_inliers(moved, reg.target_voxels.points[corr[:, 1]],
+                                                self.model.registrar.cfg.voxel.dim,
+                                                self.model.registrar.cfg.voxel.voxel_size)
+
+    def _publish_result(self, scan: Scan, reference: Scan, reg: Any, cov: np.ndarray) -> None:
+        self.pub_pose.publish(messages.relative_pose_msg(reg.T_target_from_source, cov,
+                                                         scan.stamp_ns, reference.frame_id))
+        want_markers = self.pub_markers.get_subscription_count() > 0
+        want_clouds = (self.pub_cloud_scan.get_subscription_count() > 0
+                       or self.pub_cloud_ref.get_subscription_count() > 0)
+        if not (want_markers or want_clouds):
+            return  # nobody looks: build nothing
+        src = _pad3(apply(reg.T_correction, reg.source_voxels.points))  # in the reference frame
+        ref = _pad3(reg.target_voxels.points)
+        if want_markers:
+            c = reg.correspondences
+            self.pub_markers.publish(messages.correspondence_markers(
+                src[c[:, 0]], ref[c[:, 1]], reg.inliers, scan.stamp_ns, reference.frame_id))
+        if want_clouds:
+            from direg_core.io.pointcloud2 import scan_to_pointcloud2
+            for pub, pts in ((self.pub_cloud_scan, src), (self.pub_cloud_ref, ref)):
+                pub.publish(scan_to_pointcloud2(
+                    Scan(points=pts), msg_cls="rclpy",
+                    frame_id=reference.frame_id, stamp_ns=scan.stamp_ns))
+
+    def _publish_odometry(self, stamp_ns: int, T_odom_from_sensor: np.ndarray,
+                          cov: np.ndarray) -> None:
+        T_b_s = self._T_base_from_sensor
+        # odom is the base pose at the first scan: T_odom_from_base = T_b_s T_s0_from_s T_s_b
+        T_odom_from_base = T_b_s @ T_odom_from_sensor @ invert(T_b_s)
+        twist, twist_cov = np.zeros(6), np.eye(6) * 1e6
+        if self._last_odom is not None and stamp_ns > self._last_odom[0]:
+            dt = (stamp_ns - self._last_odom[0]) * 1e-9
+            twist = messages.twist_between(self._last_odom[1], T_odom_from_base, dt)
+            twist_cov = np.diag(np.clip(np.diag(cov), 1e-9, None)) * (2.0 / dt ** 2)
+        self._last_odom = (stamp_ns, T_odom_from_base)
+        self.pub_odom.publish(messages.odometry_msg(T_odom_from_base, twist, cov, twist_cov,
+                                                    stamp_ns, self.p.odom_frame,
+                                                    self.p.base_frame))
+        if self.tf_broadcaster is not None:
+            self.tf_broadcaster.sendTransform(messages.transform_msg(
+                T_odom_from_base, stamp_ns, self.p.odom_frame, self.p.base_frame))
+
+    # -- diagnostics ---------------------------------------------------------------------------
+    def _set_state(self, level: str, message: str) -> None:
+        self._level, self._message = level, message
+        if level != "OK" or self._published_state[0] != "OK":
+            self._publish_diagnostics()
+
+    def _on_timer(self) -> None:
+        self._swap_pending_model()
+        self._publish_diagnostics()
+
+    def _publish_diagnostics(self) -> None:
+        s = self.stats
+        values = {"model_version": self.model.version if self.model else "none",
+                  "model_path": self.model.path if self.model else "",
+                  "device": self.device, "pairing": self.p.pairing,
+                  "scans_received": s.scans_received, "inputs_rejected": s.inputs_rejected,
+                  "registrations_ok": s.registrations_ok,
+                  "registrations_failed": s.registrations_failed,
+                  "consecutive_failures": s.consecutive_failures,
+                  "keyframes": self.tracker.keyframes, "keyframe_resets": s.keyframe_resets,
+                  "inlier_ratio": s.last_inlier_ratio, "num_inliers": s.last_num_inliers,
+                  "runtime_s": s.last_runtime_s, "runtime_p50_s": s.runtime_p50(),
+                  "reloads_ok": s.reloads_ok, "reloads_failed": s.reloads_failed,
+                  "sync_dropped": s.sync_dropped}
+        now = self.get_clock().now().nanoseconds
+        self.pub_diag.publish(messages.diagnostic_array(
+            f"{self.get_name()}: registration", self._stream_frame or "radar", self._level,
+            self._message, values, now))
+        self._published_state = (self._level, self._message)
+
+    def _warn_throttled(self, text: str) -> None:
+        self.get_logger().warning(text, throttle_duration_sec=self.p.log_throttle_s)
+
+    def destroy_node(self) -> None:
+        self._loader.shutdown(wait=False, cancel_futures=True)
+        super().destroy_node()
+
+
+def _pad3(points: np.ndarray) -> np.ndarray:
+    """(N, D) -> (N, 3) with z = 0 for planar points."""
+    return points if points.shape[1] == 3 else np.hstack([points, np.zeros((len(points), 1))])
+
+
+def run(args: Sequence[str] | None = None, node_name: str = "register_node") -> int:
+    """Start rclpy, spin a ``RegisterNode`` until shutdown."""
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = RegisterNode(node_name)
+        executor = MultiThreadedExecutor(num_threads=3)
+        executor.add_node(node)
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.destroy_node()
+        if rclpy.ok():
+            rclpy.shutdown()
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point (``ros2 run direg_ros register_node``); ``--help`` prints the parameters."""
+    args = list(sys.argv[1:] if argv is None else argv)
+    user_args = args[:args.index("--ros-args")] if "--ros-args" in args else args
+    if "-h" in user_args or "--help" in user_args:
+        print(help_text(RegisterNodeParams, "register_node", SUMMARY))
+        return 0
+    return run(["register_node", *args])
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,102 @@
+"""Pseudo-labels: positives within tau_2, the many-to-many cap, exactness after augmentation."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from direg_core.cloud import Scan, ScanPair
+from direg_core.config import DiregConfig
+from direg_core.training.data import PairData
+from direg_core.training.pseudo_labels import (PoseLabel, gate_label, labels_from_state,
+                                               labels_to_state, map_pose_from_augmented,
+                                               map_pose_to_augmented, positive_pairs)
+from direg_core.transforms import apply, from_rt, invert, rotation_about_axis, se2
+
+
+def _brute_force(src: np.ndarray, tgt: np.ndarray, T: np.ndarray, r: float) -> set[tuple[int, int]]:
+    d = np.linalg.norm(apply(T, src)[:, None, :] - tgt[None, :, :], axis=2)
+    return {(int(i), int(j)) for i, j in zip(*np.nonzero(d < r))}
+
+
+def test_positive_pairs_equal_brute_force() -> None:
+    rng = np.random.default_rng(0)
+    src, tgt = rng.uniform(0, 10, (300, 2)), rng.uniform(0, 10, (280, 2))
+    T = se2(0.5, -0.3, 0.2)
+    pairs = positive_pairs(src, tgt, T, 0.7)
+    assert {tuple(p) for p in pairs.tolist()} == _brute_force(src, tgt, T, 0.7)
+    assert pairs.dtype == np.int64 and len(pairs) > 100
+    assert np.all(np.diff(pairs[:, 0]) >= 0)  # sorted
+
+
+def test_cap_bounds_every_voxel_and_keeps_a_subset() -> None:
+    # A dense "guardrail": many-to-many without the cap.
+    x = np.linspace(0, 20, 200)
+    src = np.stack([x, np.zeros_like(x)], 1)
+    tgt = src + [0.03, 0.0]
+    full = positive_pairs(src, tgt, np.eye(4), 1.0)
+    capped = positive_pairs(src, tgt, np.eye(4), 1.0, max_per_voxel=3)
+    assert np.bincount(full[:, 0]).max() > 10
+    assert np.bincount(capped[:, 0]).max() <= 3 and np.bincount(capped[:, 1]).max() <= 3
+    assert {tuple(p) for p in capped.tolist()} <= {tuple(p) for p in full.tolist()}
+    # Every source voxel keeps its exact partner (the nearest on both sides).
+    assert {(i, i) for i in range(200)} <= {tuple(p) for p in capped.tolist()}
+
+
+def _pair(dim: int, seed: int = 0) -> tuple[ScanPair, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    n = 400
+    world = rng.uniform(-15, 15, (n, 3))
+    if dim == 2:
+        world[:, 2] = 0.0
+        T_gt = se2(1.5, -0.7, 0.3)
+    else:
+        T_gt = from_rt(rotation_about_axis(np.array([0.3, -0.2, 1.0]), 0.4), np.array([1.0, 0.5, -0.2]))
+    # target = world; source = the same world seen from another pose, different subset + noise.
+    tgt_idx, src_idx = rng.permutation(n)[:300], rng.permutation(n)[:300]
+    src_pts = apply(invert(T_gt), world[src_idx]) + rng.normal(0, 0.02, (300, 3)) * (
+        [1, 1, 0] if dim == 2 else 1)
+    feats = rng.uniform(0, 20, (n, 1)).astype(np.float32)
+    src = Scan(points=src_pts, features=feats[src_idx], feature_names=("rcs",))
+    tgt = Scan(points=world[tgt_idx], features=feats[tgt_idx], feature_names=("rcs",))
+    return ScanPair(src, tgt, np.eye(4), T_gt), T_gt
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_labels_under_true_pose_are_exact_after_augmentation(dim: int) -> None:
+    cfg = DiregConfig()
+    cfg.voxel.dim, cfg.voxel.voxel_size = dim, 0.5
+    pair, T_gt = _pair(dim)
+    data = PairData([pair], cfg)
+    tau2 = cfg.train.positive_threshold_voxels * cfg.voxel.voxel_size
+    for k in range(3):
+        sp = data.student_pair(0, np.random.default_rng(k))
+        assert not np.allclose(sp.T_aug_source, np.eye(4))
+        pos = positive_pairs(sp.source_orig, sp.target_orig, T_gt, tau2)
+        # The true transform between the student's augmented frames.
+        T_aug = map_pose_to_augmented(T_gt, sp.T_aug_source, sp.T_aug_target)
+        moved = apply(T_aug, sp.source.points)
+        d = np.linalg.norm(moved[pos[:, 0]] - sp.target.points[pos[:, 1]], axis=1)
+        assert len(pos) > 50 and np.all(d < tau2 + 1e-9)
+        # ... and the set is exactly the GT positives of the augmented voxels.
+        assert {tuple(p) for p in pos.tolist()} == _brute_force(sp.source.points, sp.target.points,
+                                                                T_aug, tau2)
+        # Original coordinates are the kept input points of the augmented voxels.
+        np.testing.assert_allclose(apply(sp.T_aug_source, sp.source_orig) if dim == 3 else
+                                   apply(sp.T_aug_source, sp.source_orig), sp.source.points,
+                                   atol=1e-9)
+
+
+def test_pose_maps_between_frames_are_inverse() -> None:
+    Ts, Tt, T = se2(3, 1, 0.5), se2(-2, 4, -1.2), se2(0.3, 0.1, 0.05)
+    np.testing.assert_allclose(map_pose_from_augmented(map_pose_to_augmented(T, Ts, Tt), Ts, Tt), T,
+                               atol=1e-12)
+
+
+def test_gate_and_state_roundtrip() -> None:
+    lab = PoseLabel(se2(1, 2, 0.3), 0.2)
+    assert gate_label(lab, 0.0).usable and gate_label(lab, 0.1).usable
+    gated = gate_label(lab, 0.5)
+    assert not gated.usable and "0.5" in gated.reason
+    back = labels_from_state(labels_to_state([lab, gated]))
+    np.testing.assert_array_equal(back[0].T_target_from_source, lab.T_target_from_source)
+    assert [b.usable for b in back] == [True, False]

@@ -1,0 +1,86 @@
+"""Parameter defaults: one dataclass per node, mirrored by config/*.yaml, declared on real nodes."""
+from __future__ import annotations
+
+import dataclasses
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from direg_ros.params import (RegisterNodeParams, TrainerNodeParams, parameter_defaults,
+                              yaml_parameters)
+
+REPO = Path(__file__).resolve().parents[1]
+NODES = [(RegisterNodeParams, "register_node"), (TrainerNodeParams, "trainer_node")]
+
+
+@pytest.mark.parametrize("cls,name", NODES)
+def test_yaml_mirrors_dataclass_defaults(cls: type, name: str) -> None:
+    from_yaml = yaml_parameters(REPO / "config" / f"{name}.yaml", name)
+    defaults = parameter_defaults(cls)
+    assert sorted(from_yaml) == sorted(defaults), "config/*.yaml and params.py name different keys"
+    for k, v in defaults.items():
+        assert from_yaml[k] == v and type(from_yaml[k]) is type(v), f"{name}.{k}: yaml " \
+            f"{from_yaml[k]!r} != dataclass {v!r}"
+
+
+@pytest.mark.parametrize("cls,name", NODES)
+def test_every_parameter_has_a_description(cls: type, name: str) -> None:
+    for f in dataclasses.fields(cls):
+        assert len(f.metadata["description"]) > 10, f"{name}.{f.name} lacks a description"
+
+
+@pytest.mark.parametrize("module", ["direg_ros.register_node", "direg_ros.trainer_node"])
+def test_help_prints_parameters_without_ros(module: str) -> None:
+    env = dict(os.environ, RMW_IMPLEMENTATION="rmw_does_not_exist")  # ROS would fail to start
+    out = subprocess.run([sys.executable, "-m", module, "--help"], capture_output=True, text=True,
+                         env=env, timeout=60)
+    assert out.returncode == 0, out.stderr
+    cls = RegisterNodeParams if "register" in module else TrainerNodeParams
+    for f in dataclasses.fields(cls):
+        assert f"  {f.name} (" in out.stdout
+
+
+def test_declared_parameters_match_and_yaml_overrides(ros_domain: int) -> None:
+    import rclpy
+    from rcl_interfaces.msg import ParameterType
+
+    from direg_ros.params import declare_parameters
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx, domain_id=ros_domain, args=[
+        "x", "--ros-args", "--params-file", str(REPO / "config" / "register_node.yaml"),
+        "-p", "keyframe_distance_m:=3.5", "-p", "pairing:=synced"])
+    try:
+        node = rclpy.create_node("register_node", context=ctx)
+        p = declare_parameters(node, RegisterNodeParams)
+        assert p.keyframe_distance_m == 3.5 and p.pairing == "synced"
+        assert dataclasses.replace(p, keyframe_distance_m=2.0, pairing="consecutive") == \
+            RegisterNodeParams()
+        d = node.describe_parameter("keyframe_distance_m")
+        assert d.type == ParameterType.PARAMETER_DOUBLE and d.floating_point_range
+        assert node.describe_parameter("pairing").read_only
+        # Ranges hold at run time too.
+        from rclpy.parameter import Parameter
+        res = node.set_parameters([Parameter("keyframe_distance_m", value=-1.0)])
+        assert not res[0].successful
+        node.destroy_node()
+    finally:
+        rclpy.shutdown(context=ctx)
+
+
+def test_bad_choice_is_refused_by_name(ros_domain: int) -> None:
+    import rclpy
+
+    from direg_core.errors import ConfigError
+    from direg_ros.params import declare_parameters
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx, domain_id=ros_domain, args=["x", "--ros-args", "-p", "pairing:=pairs"])
+    try:
+        node = rclpy.create_node("register_node", context=ctx)
+        with pytest.raises(ConfigError, match="pairing"):
+            declare_parameters(node, RegisterNodeParams)
+        node.destroy_node()
+    finally:
+        rclpy.shutdown(context=ctx)
