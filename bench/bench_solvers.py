@@ -10,6 +10,7 @@ problems (80 % outliers), so a speed-up that breaks the solver shows up here too
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from pathlib import Path
@@ -65,7 +66,11 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="smaller matching sizes, fewer repeats")
     ap.add_argument("--reps", type=int, default=0, help="repeats per measurement (0: by mode)")
+    ap.add_argument("--threads", type=int, default=1,
+                    help="torch (and so faiss) threads; 1 by default, as in the tests (0: torch default)")
     args = ap.parse_args()
+    if args.threads > 0:
+        torch.set_num_threads(args.threads)
     reps = args.reps or (5 if args.quick else 20)
     rng = np.random.default_rng(0)
     rows: list[tuple[str, float, float, str]] = []
@@ -106,9 +111,8 @@ def main() -> None:
     med, p95, _ = timeit(lambda: fpfh_features(pts2, 0.5, 2), reps)
     rows.append(("fpfh_features 2-D, N=500, voxel 0.5 m", med, p95, ""))
 
-    import os
-    print(f"# bench_solvers ({'quick' if args.quick else 'full'}, {reps} reps; "
-          f"{os.cpu_count()} CPUs, torch threads {torch.get_num_threads()})")
+    print(f"# bench_solvers ({'quick' if args.quick else 'full'}, {reps} reps; {os.cpu_count()} CPUs, "
+          f"torch/faiss threads {torch.get_num_threads()}, load average {os.getloadavg()[0]:.2f})")
     print("| case | median (ms) | p95 (ms) | note |\n|---|---|---|---|")
     for name, med, p95, note in rows:
         print(f"| {name} | {med:.1f} | {p95:.1f} | {note} |")

@@ -15,7 +15,8 @@ trainer_node:
     coarse_topic: "/gnss/odom"
     buffer_size: 2000
     min_pairs: 16
-    steps_per_round: 50
+    live_gaps: [1, 3]
+    keep_checkpoints: 3
     qos_reliability: "sensor_data"
     qos_depth: 10
     diagnostics_period_s: 1.0

@@ -87,7 +87,9 @@ def cmd_eval(args: argparse.Namespace) -> int:
           f"FMR: inlier ratio > {cfg.eval.fmr_inlier_ratio} at {cfg.eval.fmr_inlier_distance} m)")
     if args.json:
         Path(args.json).write_text(json.dumps({"method": label, "summary": summary, "pairs": [
-            r.to_dict() for r in records]}, indent=2))
+            {"name": r.name, "T_est": np.asarray(r.T_est).tolist(), "inlier_ratio": r.inlier_ratio,
+             "runtime_s": r.runtime_s, "num_correspondences": r.num_correspondences}
+            for r in records]}, indent=2))
     return 0
 
 

@@ -162,6 +162,10 @@ class DataConfig:
     points_topic: str = "/radar/points"
     coarse_topic: str = "/gnss/odom"
     gt_topic: str = "/ground_truth/odom"
+    tf_static_topic: str = "/tf_static"  # sensor mount base -> sensor; identity where absent
+    # Odometry samples further apart than this are not interpolated across (a GNSS outage must
+    # not become a straight-line pose); such scans get no pose.
+    max_pose_gap_s: float = 1.0
     mining: PairMiningConfig = field(default_factory=PairMiningConfig)
 
 

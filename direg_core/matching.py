@@ -49,6 +49,10 @@ def _to_torch(f: np.ndarray | torch.Tensor, device: torch.device) -> torch.Tenso
 
 
 def _nn_faiss(fs: np.ndarray, ft: np.ndarray) -> np.ndarray:
+    # faiss has its own OpenMP pool; follow torch's thread setting (train.num_threads, 1 in the
+    # tests) so one knob governs both. Measured on 2 busy cores: 2 spinning faiss threads made a
+    # 20k x 20k search 10x slower (6 s vs 0.6 s with 1 thread).
+    faiss.omp_set_num_threads(max(1, torch.get_num_threads()))
     index = faiss.IndexFlatL2(ft.shape[1])
     index.add(ft)
     _, j = index.search(fs, 1)

@@ -98,8 +98,8 @@ class TrainerNodeParams:
     device: str = _param("cpu", "torch device (cuda falls back to cpu with a warning)",
                          choices=("cpu", "cuda"), read_only=True)
     checkpoint_every_steps: int = _param(200, "write and publish a checkpoint every this many "
-                                              "optimizer steps", low=1, high=10000000,
-                                         read_only=True)
+                                              "optimizer steps (live: also re-mine the buffer)",
+                                         low=1, high=10000000, read_only=True)
     max_steps: int = _param(0, "stop after this many steps (0: the config's epochs decide)",
                             low=0, high=100000000, read_only=True)
     resume: bool = _param(True, "continue from the newest checkpoint in out_dir", read_only=True)
@@ -110,8 +110,11 @@ class TrainerNodeParams:
                               low=2, high=1000000, read_only=True)
     min_pairs: int = _param(16, "live: pairs mined before training starts", low=1, high=1000000,
                             read_only=True)
-    steps_per_round: int = _param(50, "live: optimizer steps between two re-minings of the buffer",
-                                  low=1, high=1000000, read_only=True)
+    live_gaps: list[int] = _param([1, 3], "live: within-drive pairs, scan i+gap against scan i "
+                                          "(cross-drive pairs come from data.mining as offline)",
+                                  read_only=True)
+    keep_checkpoints: int = _param(3, "step-numbered checkpoints kept besides last.pt / best.pt",
+                                   low=1, high=1000, read_only=True)
     qos_reliability: str = _param("sensor_data", "live input QoS", choices=("sensor_data",
                                                                             "reliable"),
                                   read_only=True)

@@ -36,8 +36,8 @@ class StampSynchroniser(Generic[T]):
     within the slop. Once a pair is emitted, older messages of both roles are dropped (a later
     match for them would run backwards in time). Each queue holds at most ``queue_size`` messages,
     the oldest dropped first; ``dropped`` counts every message that left without a partner.
-    A stamp more than ``reset_after_ns`` older than the newest seen (a bag looping, a clock reset)
-    clears both queues.
+    A stamp more than ``reset_after_ns`` older than the newest of its own role (a bag looping, a
+    clock reset) clears both queues; the two topics may lag each other by any amount.
     """
 
     def __init__(self, slop_ns: int, queue_size: int = 10, reset_after_ns: int = 1_000_000_000):
@@ -47,7 +47,7 @@ class StampSynchroniser(Generic[T]):
         self.queue_size = int(queue_size)
         self.reset_after_ns = int(reset_after_ns)
         self._queues: dict[str, deque[tuple[int, T]]] = {r: deque() for r in ROLES}
-        self._newest_ns: int | None = None
+        self._newest_ns: dict[str, int] = {}
         self.dropped = 0
         self.resets = 0
 
@@ -60,17 +60,18 @@ class StampSynchroniser(Generic[T]):
         self.dropped += sum(len(q) for q in self._queues.values())
         for q in self._queues.values():
             q.clear()
-        self._newest_ns = None
+        self._newest_ns.clear()
 
     def add(self, role: str, stamp_ns: int, item: T) -> SyncedPair[T] | None:
         """Add one message; return the pair it completes, if any."""
         if role not in ROLES:
             raise ValueError(f"role {role!r} is not one of {ROLES}")
         stamp_ns = int(stamp_ns)
-        if self._newest_ns is not None and stamp_ns < self._newest_ns - self.reset_after_ns:
+        newest = self._newest_ns.get(role)
+        if newest is not None and stamp_ns < newest - self.reset_after_ns:
             self.resets += 1
             self.reset()
-        self._newest_ns = stamp_ns if self._newest_ns is None else max(self._newest_ns, stamp_ns)
+        self._newest_ns[role] = max(stamp_ns, self._newest_ns.get(role, stamp_ns))
         other = self._queues[ROLES[1 - ROLES.index(role)]]
         best = min(range(len(other)), key=lambda i: abs(other[i][0] - stamp_ns), default=None)
         if best is not None and abs(other[best][0] - stamp_ns) <= self.slop_ns:

@@ -149,6 +149,24 @@ def test_not_a_message() -> None:
         pointcloud2_to_scan(object())
 
 
+@pytest.mark.parametrize("change, words", [
+    ({"height": -1}, "height must be >= 0"), ({"width": 1.5}, "width must be an unsigned integer"),
+    ({"point_step": True}, "point_step must be an unsigned"), ({"data": None}, "not a byte buffer"),
+    ({"data": [1, 300]}, "not a byte buffer"), ({"data": np.zeros(8, np.float32)}, "must be uint8"),
+    ({"fields": None}, "fields must be a sequence"), ({"header": SimpleNamespace(stamp="now")},
+                                                       "header.stamp"),
+])
+def test_wrong_types_raise_pointcloud2error(change: dict, words: str) -> None:
+    msg = _msg(XY, 1)
+    for k, v in change.items():
+        setattr(msg, k, v)
+    with pytest.raises(PointCloud2Error, match=words):
+        pointcloud2_to_scan(msg)
+    bad_field = _msg([("x", 0, None, 1), ("y", 4, 7, 1)], 1, point_step=8)
+    with pytest.raises(PointCloud2Error, match="unknown datatype None"):
+        pointcloud2_to_scan(bad_field)
+
+
 def test_nonfinite_mask_and_aliases() -> None:
     arr = np.zeros(5, [("x", "<f4"), ("y", "<f4"), ("intensity", "<f4"), ("doppler", "<f8"),
                        ("ring", "<u2"), ("t", "<f4")])

@@ -81,8 +81,7 @@ def test_labels_under_true_pose_are_exact_after_augmentation(dim: int) -> None:
         assert {tuple(p) for p in pos.tolist()} == _brute_force(sp.source.points, sp.target.points,
                                                                 T_aug, tau2)
         # Original coordinates are the kept input points of the augmented voxels.
-        np.testing.assert_allclose(apply(sp.T_aug_source, sp.source_orig) if dim == 3 else
-                                   apply(sp.T_aug_source, sp.source_orig), sp.source.points,
+        np.testing.assert_allclose(apply(sp.T_aug_source, sp.source_orig), sp.source.points,
                                    atol=1e-9)
 
 

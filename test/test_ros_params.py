@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from ros_support import ros_domain  # noqa: F401  (fixture)
 
 from direg_ros.params import (RegisterNodeParams, TrainerNodeParams, parameter_defaults,
                               yaml_parameters)
@@ -34,7 +35,9 @@ def test_every_parameter_has_a_description(cls: type, name: str) -> None:
 
 @pytest.mark.parametrize("module", ["direg_ros.register_node", "direg_ros.trainer_node"])
 def test_help_prints_parameters_without_ros(module: str) -> None:
-    env = dict(os.environ, RMW_IMPLEMENTATION="rmw_does_not_exist")  # ROS would fail to start
+    # No ROS environment at all: --help must not need one (nor start a node).
+    env = {k: v for k, v in os.environ.items()
+           if k not in ("AMENT_PREFIX_PATH", "RMW_IMPLEMENTATION", "ROS_DOMAIN_ID")}
     out = subprocess.run([sys.executable, "-m", module, "--help"], capture_output=True, text=True,
                          env=env, timeout=60)
     assert out.returncode == 0, out.stderr

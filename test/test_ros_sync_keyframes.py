@@ -40,10 +40,12 @@ def test_synchroniser_out_of_order_arrival_and_reset() -> None:
     s.add("source", 220 * MS, "s220")
     s.add("source", 200 * MS, "s200")  # arrives late: still sorted in
     assert s.add("target", 201 * MS, "t201").source == "s200"
-    # A stamp far in the past (a replay restarting) clears the queues.
-    s.add("source", 10_000 * MS, "late")
-    s.add("target", 0, "restart")
-    assert s.resets == 1 and s.pending("source") == 0 and s.pending("target") == 1
+    # One topic lagging the other by seconds is no restart...
+    s.add("source", 10_000 * MS, "s10000")
+    assert s.add("target", 3_000 * MS, "t3000") is None and s.resets == 0
+    # ...but a topic's own stamps jumping back (a replay restarting) clears the queues.
+    s.add("source", 0, "restart")
+    assert s.resets == 1 and s.pending("source") == 1 and s.pending("target") == 0
 
 
 def test_synchroniser_rejects_bad_role() -> None:

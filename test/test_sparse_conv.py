@@ -8,6 +8,7 @@ import torch.nn.functional as F
 
 from direg_core.errors import DiregInputError
 from direg_core.sparse import SparseConv, SparseTensor, batch_voxels, kernel_offsets, split_rows
+from direg_core.sparse import kernel_map as km
 from direg_core.sparse.kernel_map import _KeyTable, coords_at
 from direg_core.voxelize import Voxels
 
@@ -53,9 +54,13 @@ def _conv(cin: int, cout: int, k: int, dim: int, w_dense: torch.Tensor, **kw) ->
     return conv
 
 
+METHODS = pytest.mark.parametrize("method", ["gather", "im2col"])
+
+
+@METHODS
 @pytest.mark.parametrize("dim,n,k,dilation", [(2, 12, 3, 1), (2, 12, 5, 1), (2, 12, 3, 2),
                                               (3, 8, 3, 1), (3, 8, 5, 1)])
-def test_submanifold_matches_dense(dim, n, k, dilation):
+def test_submanifold_matches_dense(dim, n, k, dilation, method):
     torch.manual_seed(0)
     cin, cout = 3, 4
     mask = _grid(dim, n, 2, 0.35, seed=dim + k)
@@ -64,7 +69,7 @@ def test_submanifold_matches_dense(dim, n, k, dilation):
     w_d = torch.randn(cout, cin, *(k,) * dim, dtype=torch.float64, requires_grad=True)
     coords, feats = _sparse_from_mask(mask, dense.detach())
     feats.requires_grad_(True)
-    conv = _conv(cin, cout, k, dim, w_d.detach(), dilation=dilation)
+    conv = _conv(cin, cout, k, dim, w_d.detach(), dilation=dilation, method=method)
     out = conv(SparseTensor(coords, feats))
     assert out.stride == 1 and torch.equal(out.coords, coords)
     # Dense conv on the masked grid, read at the occupied sites.
@@ -78,8 +83,9 @@ def test_submanifold_matches_dense(dim, n, k, dilation):
     torch.testing.assert_close(conv.weight.grad, _sparse_weight(w_d.grad, False), **TOL)
 
 
+@METHODS
 @pytest.mark.parametrize("dim,n", [(2, 16), (3, 8)])
-def test_strided_chain_matches_dense(dim, n):
+def test_strided_chain_matches_dense(dim, n, method):
     """Two stride-2 convs then a submanifold conv at stride 4 (taps scale with tensor stride)."""
     torch.manual_seed(1)
     conv_d = DENSE[dim][0]
@@ -93,8 +99,9 @@ def test_strided_chain_matches_dense(dim, n):
     coords, feats = _sparse_from_mask(mask, dense.detach())
     feats.requires_grad_(True)
     x = SparseTensor(coords, feats)
-    convs = [_conv(cin, c1, 3, dim, w1.detach(), stride=2), _conv(c1, c2, 3, dim, w2.detach(), stride=2),
-             _conv(c2, c2, 3, dim, w3.detach())]
+    convs = [_conv(cin, c1, 3, dim, w1.detach(), stride=2, method=method),
+             _conv(c1, c2, 3, dim, w2.detach(), stride=2, method=method),
+             _conv(c2, c2, 3, dim, w3.detach(), method=method)]
     s2 = convs[0](x)
     s4 = convs[1](s2)
     s4b = convs[2](s4)
@@ -123,8 +130,9 @@ def test_strided_chain_matches_dense(dim, n):
         torch.testing.assert_close(conv.weight.grad, _sparse_weight(w.grad, False), **TOL)
 
 
+@METHODS
 @pytest.mark.parametrize("dim,n,stride", [(2, 12, 2), (3, 8, 2), (2, 12, 1)])
-def test_transposed_matches_dense(dim, n, stride):
+def test_transposed_matches_dense(dim, n, stride, method):
     """Transposed conv from the coarse set back onto the cached fine set."""
     torch.manual_seed(2)
     convt_d = DENSE[dim][1]
@@ -136,7 +144,7 @@ def test_transposed_matches_dense(dim, n, stride):
     feats = torch.randn(len(coarse), cin, dtype=torch.float64, requires_grad=True)
     xc = SparseTensor(coarse, feats, stride, x.cache)
     w_d = torch.randn(cin, cout, *(3,) * dim, dtype=torch.float64, requires_grad=True)
-    conv = _conv(cin, cout, 3, dim, w_d.detach(), stride=stride, transposed=True)
+    conv = _conv(cin, cout, 3, dim, w_d.detach(), stride=stride, transposed=True, method=method)
     out = conv(xc)
     assert out.stride == 1 and out.coords is fine  # the encoder's rows, in the encoder's order
 
@@ -213,6 +221,29 @@ def test_hash_table_many_collisions():
     table = _KeyTable(keys)
     assert torch.equal(table.lookup(keys), torch.arange(5000))
     assert bool((table.lookup(keys + 1) == -1).all())
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_hash_and_dense_indexes_give_the_same_maps(dim, monkeypatch):
+    """Large boxes switch from the dense cell table to the hash table; the maps must not change."""
+    rng = np.random.default_rng(5)
+    c = np.unique(rng.integers(-30, 30, (800, dim)), axis=0)
+    coords = torch.cat([torch.zeros(len(c), 1, dtype=torch.int64), torch.as_tensor(c)], 1)
+    coords = torch.cat([coords, coords + torch.tensor([1] + [3] * dim)])  # a second cloud
+
+    def maps() -> list:
+        x = SparseTensor(coords, torch.zeros(len(coords), 1))
+        out = [km.submanifold_map(x.cache, 1, 5), km.strided_map(x.cache, 1, 3, 2),
+               km.submanifold_map(x.cache, 2, 3), km.strided_map(x.cache, 2, 3, 2)]
+        kinds = {type(v.table).__name__ for k, v in x.cache.kernel_maps.items() if k[0] == "index"}
+        return [(m.counts, m.in_idx, m.out_idx) for m in out], kinds
+
+    dense, kinds_d = maps()
+    monkeypatch.setattr(km, "_DENSE_MAX_CELLS", 0)
+    hashed, kinds_h = maps()
+    assert "_DenseTable" in kinds_d and kinds_h == {"_KeyTable"}
+    for (cd, i_d, o_d), (ch, i_h, o_h) in zip(dense, hashed):
+        assert cd == ch and torch.equal(i_d, i_h) and torch.equal(o_d, o_h)
 
 
 def test_int64_multiplication_wraps():

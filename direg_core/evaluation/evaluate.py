@@ -13,7 +13,6 @@ from direg_core.evaluation.baselines import fpfh_register
 from direg_core.evaluation.metrics import PairRecord, summarize
 from direg_core.registrar import Registrar
 from direg_core.transforms import invert
-from direg_core.voxelize import voxelize_scan
 
 # A method maps a pair to (T_target_from_source, source corr points, target corr points) where the
 # correspondence points are in the prior frame (source moved by T_prior), for the GT inlier ratio.
@@ -21,9 +20,12 @@ Method = Callable[[ScanPair], tuple[np.ndarray, np.ndarray, np.ndarray]]
 
 
 def gt_inlier_ratio(pair: ScanPair, src_c: np.ndarray, tgt_c: np.ndarray, threshold: float) -> float:
-    """Fraction of correspondences (prior frame) within ``threshold`` under the GT pose."""
+    """Fraction of correspondences (prior frame) within ``threshold`` under the GT pose.
+
+    NaN for a method without correspondences (the prior alone), so IR / FMR leave it out.
+    """
     if len(src_c) == 0 or pair.T_gt is None:
-        return 0.0
+        return float("nan")
     T = pair.T_gt @ invert(pair.T_prior)
     D = src_c.shape[1]
     moved = src_c @ T[:D, :D].T + T[:D, 3]
@@ -45,11 +47,10 @@ def learned_method(registrar: Registrar) -> Method:
 def fpfh_method(cfg: DiregConfig) -> Method:
     """Classical FPFH + the same RANSAC (+ ICP) on the same voxels."""
     def run(pair: ScanPair) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        sv = voxelize_scan(pair.source, cfg.voxel, pair.T_prior)
-        tv = voxelize_scan(pair.target, cfg.voxel)
-        res, src_c, tgt_c = fpfh_register(sv.points, tv.points, cfg.voxel.dim, cfg.voxel.voxel_size,
-                                          cfg.ransac, cfg.icp, return_correspondences=True)
-        return res.T @ pair.T_prior, src_c, tgt_c
+        res, src_c, tgt_c = fpfh_register(pair.source.points, pair.target.points, cfg.voxel.dim,
+                                          cfg.voxel.voxel_size, cfg.ransac, cfg.icp,
+                                          T_prior=pair.T_prior, return_correspondences=True)
+        return res.T, src_c, tgt_c
     return run
 
 

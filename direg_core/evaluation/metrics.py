@@ -115,7 +115,7 @@ def summarize(records: Sequence[PairRecord], cfg: EvalConfig) -> dict[str, float
         "IR": _mean(irs),
         "FMR": _mean((irs > cfg.fmr_inlier_ratio).astype(float)),
         "runtime_s": _mean([r.runtime_s for r in records]),
-        "n": float(len(records)),
+        "n": len(records),
     }
 
 

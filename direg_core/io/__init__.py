@@ -1,1 +1,8 @@
-"""direg_core.io"""
+"""Data in and out of direg, one module per format.
+
+``pointcloud2`` (sensor_msgs/PointCloud2 <-> numpy / Scan, rclpy and rosbags messages),
+``bags`` (read / write ROS bags with rosbags), ``pairs`` (pair mining and the geographic split),
+``files`` (.npy / .pcd / .ply clouds, pairs CSV, matrix text), ``datasets/`` (real-data loaders).
+Import from the modules; this package imports nothing so that ``direg_core.io.files`` does not pull
+in rosbags.
+"""

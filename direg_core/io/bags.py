@@ -33,7 +33,7 @@ from direg_core.io.pointcloud2 import default_typestore, pointcloud2_to_scan, sc
 from direg_core.transforms import invert
 
 _DEFAULTS = DataConfig()
-TF_STATIC_TOPIC = "/tf_static"
+TF_STATIC_TOPIC = _DEFAULTS.tf_static_topic
 META_FILE = "direg_meta.json"
 ODOMETRY = "nav_msgs/msg/Odometry"
 POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
@@ -231,7 +231,7 @@ class BagReader:
                  gt_topic: str | None = _DEFAULTS.gt_topic,
                  tf_static_topic: str | None = TF_STATIC_TOPIC,
                  feature_names: Sequence[str] | None = None,
-                 max_pose_gap_s: float = 1.0,
+                 max_pose_gap_s: float = _DEFAULTS.max_pose_gap_s,
                  skip_empty: bool = True) -> None:
         """``max_pose_gap_s``: odometry samples further apart than this are not interpolated
         across (a GNSS outage must not become a straight-line pose). ``skip_empty``: scans with no
@@ -250,9 +250,11 @@ class BagReader:
     @classmethod
     def from_config(cls, cfg: DataConfig, paths: Sequence[str | Path] | None = None,
                     **kwargs: Any) -> BagReader:
-        """A reader on ``paths`` (default ``cfg.paths``) with the topic names of ``cfg``."""
+        """A reader on ``paths`` (default ``cfg.paths``) with the topics and pose gap of ``cfg``."""
         return cls(paths if paths is not None else cfg.paths, points_topic=cfg.points_topic,
-                   coarse_topic=cfg.coarse_topic, gt_topic=cfg.gt_topic, **kwargs)
+                   coarse_topic=cfg.coarse_topic, gt_topic=cfg.gt_topic,
+                   tf_static_topic=cfg.tf_static_topic, max_pose_gap_s=cfg.max_pose_gap_s,
+                   **kwargs)
 
     # -- summaries ------------------------------------------------------------------------
     def _open(self, bag: Path) -> Any:

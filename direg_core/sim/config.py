@@ -35,7 +35,7 @@ class WorldConfig:
     # Per drive, each vegetation cluster is present with p_cluster and each of its points with
     # p_point (leaves move, hedges are trimmed): vegetation partly changes between drives.
     vegetation_p_cluster: float = 0.85
-    vegetation_p_point: float = 0.6
+    vegetation_p_point: float = 0.75
     # Moving vehicles per km and lane.
     traffic_per_km_lane: float = 10.0
 
@@ -89,7 +89,7 @@ class RadarConfig:
     # Thermal false alarms per scan (random Doppler, so the static filter drops most) and
     # ground clutter per scan (static, at random places, mostly near range).
     false_alarms: float = 30.0
-    ground_clutter: float = 60.0
+    ground_clutter: float = 30.0
     ground_clutter_range: float = 40.0  # mean range of ground clutter (exponential)
     # Probability that a strong detection also shows a mirror ghost across a nearby wall/rail.
     ghost_probability: float = 0.05

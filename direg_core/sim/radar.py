@@ -104,14 +104,19 @@ def _visible(r: np.ndarray, az: np.ndarray, wall: np.ndarray, occ: tuple, bin_w:
     return r <= limit + _OCCLUSION_TOLERANCE
 
 
-def _traffic_candidates(scene: Scene, t: float, origin: np.ndarray, reach: float,
-                        rng: np.random.Generator) -> tuple:
+def _traffic_candidates(scene: Scene, t: float, origin: np.ndarray, R: np.ndarray,
+                        ego_speed: float, reach: float, rng: np.random.Generator) -> dict | None:
     """Scattering centres, velocities, ids and box walls of the vehicles near the sensor."""
     tr = scene.traffic
     if len(tr) == 0:
         return None
     centre, heading, vel = tr.poses_at(scene.roads, t)
-    near = np.flatnonzero(np.linalg.norm(centre - origin, axis=1) < reach + 3.0)
+    loc = (centre - origin) @ R
+    # traffic does not see the ego car: drop vehicles that would overlap it or tailgate in its
+    # lane closer than a 1.5 s gap (they would hide the whole field of view)
+    in_lane = (np.abs(loc[:, 1]) < 2.2) & (loc[:, 0] > -9.0) & (loc[:, 0] < max(10.0,
+                                                                              1.5 * ego_speed))
+    near = np.flatnonzero((np.linalg.norm(loc, axis=1) < reach + 3.0) & ~in_lane)
     if len(near) == 0:
         return None
     c, h, v = centre[near], heading[near], vel[near]
@@ -160,7 +165,8 @@ def simulate_scan(scene: Scene, t: float, pose: np.ndarray, v_sensor: np.ndarray
     W = scene.walls
     occl = widx[W.occludes[widx]]
     wa, wb, wid = W.a[occl], W.b[occl], W.wall[occl].astype(np.int64)
-    trf = _traffic_candidates(scene, t, origin, cfg.max_range, rng)
+    trf = _traffic_candidates(scene, t, origin, R, float(np.linalg.norm(v_sensor)), cfg.max_range,
+                              rng)
     if trf is not None:
         n = len(trf["xy"])
         xy = np.concatenate([xy, trf["xy"]])

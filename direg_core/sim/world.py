@@ -13,6 +13,7 @@ from enum import IntEnum
 import numpy as np
 from scipy.spatial import cKDTree
 
+from direg_core.errors import DiregInputError
 from direg_core.sim.config import SimConfig, WorldConfig
 
 
@@ -536,8 +537,21 @@ def _roads(cfg: WorldConfig, rng: np.random.Generator) -> tuple[list[Road], np.n
     return roads, np.array(nodes), kinds
 
 
+def _check(cfg: WorldConfig) -> None:
+    # the layout places guardrail stretches, fences, barriers and an overpass along the roads
+    for name, value, low in (("city_grid", cfg.city_grid, 2), ("city_block", cfg.city_block, 80.0),
+                             ("rural_length", cfg.rural_length, 400.0),
+                             ("highway_length", cfg.highway_length, 600.0)):
+        if value < low:
+            raise DiregInputError(f"sim.world.{name} must be >= {low}, got {value}")
+    for name in ("parking_occupancy", "vegetation_p_cluster", "vegetation_p_point"):
+        if not 0.0 <= getattr(cfg, name) <= 1.0:
+            raise DiregInputError(f"sim.world.{name} must lie in [0, 1], got {getattr(cfg, name)}")
+
+
 def simulate_world(cfg: SimConfig) -> World:
     """The seeded static world: roads, scatterers, walls and parking slots."""
+    _check(cfg.world)
     rng = np.random.default_rng([cfg.seed, 1])
     wcfg = cfg.world
     roads, nodes, kinds = _roads(wcfg, rng)

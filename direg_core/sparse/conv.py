@@ -13,7 +13,8 @@ from torch import Tensor, nn
 from torch.autograd.function import once_differentiable
 
 from direg_core.errors import DiregInputError
-from direg_core.sparse.kernel_map import KernelMap, strided_map, submanifold_map, transposed_map
+from direg_core.sparse.kernel_map import (KernelMap, strided_map, submanifold_map, transposed_map,
+                                          transposed_submanifold_map)
 from direg_core.sparse.tensor import SparseTensor
 
 
@@ -67,11 +68,72 @@ class _SparseConvFunction(torch.autograd.Function):
         return grad_x, grad_w, None
 
 
-def sparse_conv(feats: Tensor, weight: Tensor, kmap: KernelMap) -> Tensor:
-    """Differentiable sparse conv of (n_in, Cin) ``feats`` with (K, Cin, Cout) ``weight``."""
+def _columns(feats: Tensor, table: Tensor) -> Tensor:
+    """(n_out, K * Cin) im2col matrix: every output's K neighbours side by side, zeros where absent."""
+    padded = torch.cat([feats, feats.new_zeros((1, feats.shape[1]))])
+    return padded.index_select(0, table.view(-1)).view(len(table), -1)
+
+
+class _Im2colConvFunction(torch.autograd.Function):
+    """One gather and one GEMM over all taps (absent neighbours multiply a zero row).
+
+    More flops than the per-tap path (all K taps, present or not) but one big GEMM and no
+    scatter in the forward: the faster choice for few input channels (conv1: 1 channel, 5^D taps,
+    where the per-tap scatter of 32-wide rows dominates) and for small clouds (per-op overhead).
+    """
+
+    @staticmethod
+    def forward(ctx, feats: Tensor, weight: Tensor, kmap: KernelMap) -> Tensor:  # type: ignore[override]
+        ctx.kmap = kmap
+        ctx.save_for_backward(feats, weight)
+        return _columns(feats, kmap.neighbour_table()) @ weight.reshape(-1, weight.shape[2])
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad_out: Tensor):  # type: ignore[override]
+        feats, weight = ctx.saved_tensors
+        table = ctx.kmap.neighbour_table()
+        grad_out = grad_out.contiguous()
+        w2 = weight.reshape(-1, weight.shape[2])
+        grad_x = grad_w = None
+        if ctx.needs_input_grad[1]:
+            # Recomputed rather than saved: the columns are K x larger than the input.
+            grad_w = (_columns(feats, table).T @ grad_out).view_as(weight)
+        if ctx.needs_input_grad[0]:
+            grad_cols = (grad_out @ w2.T).view(-1, feats.shape[1])
+            grad_x = feats.new_zeros((len(feats) + 1, feats.shape[1]))
+            grad_x.index_add_(0, table.view(-1), grad_cols)
+            grad_x = grad_x[:-1]
+        return grad_x, grad_w, None
+
+
+# im2col does K/avg-neighbours more GEMM work than the per-tap path but saves a scatter of
+# pairs x C_out floats; measured on the 2-core CPU, it wins below these sizes.
+_IM2COL_MAX_CIN = 4
+_IM2COL_MAX_COLUMNS = 1 << 16
+
+
+def _choose_method(kmap: KernelMap, cin: int) -> str:
+    if cin <= _IM2COL_MAX_CIN or kmap.n_out * kmap.volume * cin <= _IM2COL_MAX_COLUMNS:
+        return "im2col"
+    return "gather"
+
+
+def sparse_conv(feats: Tensor, weight: Tensor, kmap: KernelMap, method: str = "auto") -> Tensor:
+    """Differentiable sparse conv of (n_in, Cin) ``feats`` with (K, Cin, Cout) ``weight``.
+
+    ``method``: ``"gather"`` (per-tap gather -> matmul -> scatter-add), ``"im2col"`` (one gather,
+    one GEMM) or ``"auto"`` (by size; both give the same result to float rounding).
+    """
     if weight.shape[0] == 1 and kmap.identity == 0:
         return feats @ weight[0]  # 1x1 conv: plain autograd matmul
-    return _SparseConvFunction.apply(feats, weight, kmap)
+    if method == "auto":
+        method = _choose_method(kmap, feats.shape[1])
+    if method == "im2col":
+        return _Im2colConvFunction.apply(feats, weight, kmap)
+    if method == "gather":
+        return _SparseConvFunction.apply(feats, weight, kmap)
+    raise DiregInputError(f"sparse_conv method must be auto, gather or im2col, got {method!r}")
 
 
 class SparseConv(nn.Module):
@@ -81,10 +143,12 @@ class SparseConv(nn.Module):
     - ``stride > 1``: output at ``floor(c / (s * stride)) * s * stride`` (a new, cached set);
     - ``transposed``: from stride ``s`` back onto the cached finer set at ``s / stride``.
     Odd hypercube kernels; ``weight`` is (kernel_size^dim, in_channels, out_channels).
+    ``method`` picks the kernel (see :func:`sparse_conv`); results agree to float rounding.
     """
 
     def __init__(self, in_channels: int, out_channels: int, kernel_size: int = 3, stride: int = 1,
-                 dilation: int = 1, dim: int = 3, transposed: bool = False, bias: bool = False) -> None:
+                 dilation: int = 1, dim: int = 3, transposed: bool = False, bias: bool = False,
+                 method: str = "auto") -> None:
         super().__init__()
         if kernel_size < 1 or kernel_size % 2 == 0:
             raise DiregInputError(f"SparseConv kernel_size must be odd, got {kernel_size}")
@@ -94,6 +158,7 @@ class SparseConv(nn.Module):
         self.in_channels, self.out_channels = in_channels, out_channels
         self.kernel_size, self.stride, self.dilation = kernel_size, stride, dilation
         self.dim, self.transposed = dim, transposed
+        self.method = method  # see sparse_conv; "auto" picks by size
         self.weight = nn.Parameter(torch.empty(kernel_size ** dim, in_channels, out_channels))
         self.bias = nn.Parameter(torch.empty(out_channels)) if bias else None
         self.reset_parameters()
@@ -111,7 +176,7 @@ class SparseConv(nn.Module):
         k, s, d = self.kernel_size, self.stride, self.dilation
         if self.transposed:
             if s == 1:
-                return submanifold_map(x.cache, x.stride, k, d).transposed(), x.stride
+                return transposed_submanifold_map(x.cache, x.stride, k, d), x.stride
             if x.stride % s:
                 raise DiregInputError(f"transposed conv with stride {s} cannot run on a tensor "
                                       f"of stride {x.stride}")
@@ -127,7 +192,7 @@ class SparseConv(nn.Module):
         kmap, out_stride = self.kernel_map(x)
         # A transposed map already runs coarse -> fine and tap k keeps weight k (ME convention),
         # so one code path serves every kind.
-        out = sparse_conv(x.feats, self.weight, kmap)
+        out = sparse_conv(x.feats, self.weight, kmap, self.method)
         if self.bias is not None:
             out = out + self.bias
         return SparseTensor(x.cache.coords[out_stride], out, out_stride, x.cache)

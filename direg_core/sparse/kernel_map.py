@@ -39,15 +39,18 @@ def kernel_offsets(kernel_size: int, dim: int, device: torch.device | str = "cpu
 
 
 class _Packer:
-    """Packs (batch, x, ...) rows into int64 keys; linear, so key(c + o) = key(c) + key_offset(o)."""
+    """Packs (batch, x, ...) rows within [lo, hi] into int64 keys ``sum((c - lo) / unit * mult)``.
 
-    def __init__(self, sets: list[Tensor], margin: Tensor) -> None:
-        allc = torch.cat(sets)
-        lo = allc.amin(0)
-        hi = allc.amax(0)
-        lo[1:] -= margin
-        hi[1:] += margin
-        ext = (hi - lo + 1).tolist()
+    ``unit`` is the tensor stride: every coordinate (and offset) at stride s is a multiple of s,
+    so packing in units of s keeps coarse boxes s^D times smaller. Linear, so
+    key(c + o) = key(c) + key_offset(o) for any c + o still inside the bounds.
+    """
+
+    def __init__(self, lo: Tensor, hi: Tensor, unit: int = 1) -> None:
+        self.unit = unit
+        self.scale = torch.ones_like(lo)
+        self.scale[1:] = unit
+        ext = ((hi - lo) // self.scale + 1).tolist()
         total = 1
         for e in ext:
             total *= int(e)
@@ -57,14 +60,24 @@ class _Packer:
         mult = [1] * len(ext)
         for d in range(len(ext) - 2, -1, -1):
             mult[d] = mult[d + 1] * int(ext[d + 1])
-        self.lo = lo
-        self.mult = torch.tensor(mult, dtype=torch.int64, device=allc.device)
+        self.lo, self.hi, self.cells = lo, hi, total
+        self.mult = torch.tensor(mult, dtype=torch.int64, device=lo.device)
+
+    def covers(self, lo: Tensor, hi: Tensor) -> bool:
+        return bool((lo >= self.lo).all() and (hi <= self.hi).all())
 
     def keys(self, coords: Tensor) -> Tensor:
-        return ((coords - self.lo) * self.mult).sum(1)
+        if self.unit == 1:
+            return ((coords - self.lo) * self.mult).sum(1)
+        return ((coords - self.lo) // self.scale * self.mult).sum(1)
 
     def offset_keys(self, offsets: Tensor) -> Tensor:
-        return (offsets * self.mult[1:]).sum(1)
+        return (offsets // self.unit * self.mult[1:]).sum(1)
+
+
+def _duplicate_error() -> DiregInputError:
+    return DiregInputError("sparse tensor has duplicate coordinates (the same voxel twice in one "
+                           "cloud); voxelise before batching")
 
 
 @dataclass(eq=False)
@@ -84,6 +97,7 @@ class KernelMap:
     n_out: int
     identity: int | None = None
     _split: list[tuple[int, Tensor, Tensor]] | None = field(default=None, repr=False)
+    _table: Tensor | None = field(default=None, repr=False)
 
     @property
     def volume(self) -> int:
@@ -98,6 +112,27 @@ class KernelMap:
             self._split = [(k, i, o) for k, (i, o) in enumerate(zip(ins, outs))
                            if self.counts[k] > 0]
         return self._split
+
+    def neighbour_table(self) -> Tensor:
+        """(n_out, K) input row of every (output, tap), ``n_in`` (a zero row) where absent; cached.
+
+        Well defined because each (output, tap) has at most one input (see the class doc).
+        """
+        if self._table is None:
+            dev = self.in_idx.device
+            table = torch.full((self.n_out, self.volume), self.n_in, dtype=torch.int64, device=dev)
+            taps = torch.repeat_interleave(torch.arange(self.volume, device=dev),
+                                           torch.tensor(self.counts, device=dev))
+            table.view(-1).index_copy_(0, self.out_idx * self.volume + taps, self.in_idx)
+            if self.identity is not None:
+                table[:, self.identity] = torch.arange(self.n_out, device=dev)
+            self._table = table
+        return self._table
+
+    @property
+    def num_pairs(self) -> int:
+        """Pairs over all taps, the identity tap included."""
+        return len(self.in_idx) + (self.n_out if self.identity is not None else 0)
 
     def transposed(self) -> KernelMap:
         """The same taps seen from the other side (for a transposed conv)."""
@@ -129,16 +164,14 @@ class _KeyTable:
         while len(rows):
             occupant = self.slot_keys[slot]
             if bool((occupant == keys[rows]).any()):
-                raise DiregInputError("sparse tensor has duplicate coordinates (the same voxel "
-                                      "twice in one cloud); voxelise before batching")
+                raise _duplicate_error()
             empty = occupant == -1
             c_slot, c_row = slot[empty], rows[empty]
             self.slot_rows[c_slot] = c_row  # rows racing for one slot: exactly one write survives
             won = self.slot_rows[c_slot] == c_row
             self.slot_keys[c_slot[won]] = keys[c_row[won]]
             if bool((self.slot_keys[c_slot[~won]] == keys[c_row[~won]]).any()):
-                raise DiregInputError("sparse tensor has duplicate coordinates (the same voxel "
-                                      "twice in one cloud); voxelise before batching")
+                raise _duplicate_error()
             retry = ~empty  # slot taken before this round, or by a rival in this round
             retry[empty.nonzero(as_tuple=True)[0][~won]] = True
             rows, slot = rows[retry], (slot[retry] + 1) & self.mask
@@ -171,31 +204,95 @@ class _KeyTable:
         return found
 
 
-def _find_pairs(in_coords: Tensor, out_coords: Tensor, offsets: Tensor) -> tuple[Tensor, Tensor, list[int]]:
-    """All (in_row, out_row) with coord_in = coord_out + offset, grouped by offset."""
-    dim = in_coords.shape[1] - 1
-    margin = (offsets.abs().amax(0) if len(offsets)
-              else torch.zeros(dim, dtype=torch.int64, device=in_coords.device))
-    packer = _Packer([in_coords, out_coords], margin)
-    table = _KeyTable(packer.keys(in_coords))
-    out_keys = packer.keys(out_coords)
-    off_keys = packer.offset_keys(offsets)
+class _DenseTable:
+    """Row of every cell of the packed box (int32, -1 empty): one gather per query.
+
+    Used when the box is small next to the cloud (radar scans, 3DMatch fragments): no probing.
+    """
+
+    def __init__(self, keys: Tensor, cells: int) -> None:
+        self.rows = torch.full((cells,), -1, dtype=torch.int32, device=keys.device)
+        order = torch.arange(len(keys), dtype=torch.int32, device=keys.device)
+        self.rows.index_copy_(0, keys.long(), order)  # index_copy_ wants int64 indices
+        if len(keys) and bool((self.rows.index_select(0, keys) != order).any()):
+            raise _duplicate_error()  # two rows wrote one cell
+
+    def lookup(self, queries: Tensor) -> Tensor:
+        return self.rows.index_select(0, queries)
+
+
+# Dense tables while the box has at most this many cells (32 MB of int32) and at most this many
+# cells per voxel; beyond, the fill costs more than hashing (~30 ns per query on the 2-core CPU).
+_DENSE_MAX_CELLS = 1 << 23
+_DENSE_MAX_CELLS_PER_ROW = 512
+
+
+class _CoordIndex:
+    """Key lookup for one coordinate set, within a box padded for the kernels' reach."""
+
+    def __init__(self, coords: Tensor, lo: Tensor, hi: Tensor, unit: int) -> None:
+        self.packer = _Packer(lo, hi, unit)
+        keys = self.packer.keys(coords)
+        cells = self.packer.cells
+        # Dense keys fit int32: half the memory traffic of every query pass.
+        self.dense = cells <= _DENSE_MAX_CELLS and cells <= _DENSE_MAX_CELLS_PER_ROW * max(1, len(coords))
+        if self.dense:
+            self.table: _DenseTable | _KeyTable = _DenseTable(keys.int(), cells)
+        else:
+            self.table = _KeyTable(keys)
+
+    def keys(self, coords: Tensor) -> Tensor:
+        keys = self.packer.keys(coords)
+        return keys.int() if self.dense else keys
+
+    def offset_keys(self, offsets: Tensor) -> Tensor:
+        keys = self.packer.offset_keys(offsets)
+        return keys.int() if self.dense else keys
+
+
+def _coord_index(cache: CoordinateCache, stride: int, need_lo: Tensor, need_hi: Tensor) -> _CoordIndex:
+    """The cached index of the set at ``stride`` whose box covers [need_lo, need_hi] (rebuilt,
+    larger, if an earlier one does not: several maps at one stride share one table)."""
+    key = ("index", stride)
+    index = cache.kernel_maps.get(key)
+    if index is None or not index.packer.covers(need_lo, need_hi):
+        coords = cache.coords[stride]
+        # Slack of a few strides on each side so the next maps at this stride fit too.
+        slack = torch.full_like(need_lo, 4 * stride)
+        slack[0] = 0
+        lo = torch.minimum(coords.amin(0), need_lo) - slack
+        hi = torch.maximum(coords.amax(0), need_hi) + slack
+        index = _CoordIndex(coords, lo, hi, stride)
+        cache.kernel_maps[key] = index
+    return index
+
+
+def _find_pairs(cache: CoordinateCache, in_stride: int, out_coords: Tensor,
+                offsets: Tensor) -> tuple[Tensor, Tensor, list[int]]:
+    """All (in_row, out_row) with coord_in = coord_out + offset, grouped by offset, where the
+    input set is the cached set at ``in_stride``."""
+    if len(offsets) == 0 or len(out_coords) == 0:
+        empty = torch.zeros(0, dtype=torch.int64, device=out_coords.device)
+        return empty, empty, [0] * len(offsets)
+    zero = torch.zeros(1, dtype=torch.int64, device=out_coords.device)
+    need_lo = out_coords.amin(0) + torch.cat([zero, offsets.amin(0)])
+    need_hi = out_coords.amax(0) + torch.cat([zero, offsets.amax(0)])
+    index = _coord_index(cache, in_stride, need_lo, need_hi)
+    out_keys = index.keys(out_coords)
+    off_keys = index.offset_keys(offsets)
     n_out = len(out_keys)
-    step = max(1, _QUERY_CHUNK // max(1, n_out))
+    step = max(1, _QUERY_CHUNK // n_out)
     ins: list[Tensor] = []
     outs: list[Tensor] = []
     counts: list[Tensor] = []
     for k0 in range(0, len(off_keys), step):
         nk = len(off_keys[k0:k0 + step])
-        rows = table.lookup((out_keys[None, :] + off_keys[k0:k0 + step, None]).reshape(-1))
+        rows = index.table.lookup((out_keys[None, :] + off_keys[k0:k0 + step, None]).reshape(-1))
         hit = rows >= 0
         flat = hit.nonzero().squeeze(1)  # ascending: grouped by offset, outputs ascending
-        ins.append(rows.index_select(0, flat))
-        outs.append(flat % n_out)
+        ins.append(rows.index_select(0, flat).long())
+        outs.append(flat.remainder(n_out))
         counts.append(hit.view(nk, n_out).sum(1))
-    if not counts:  # a 1-tap kernel with its centre handled elsewhere
-        empty = torch.zeros(0, dtype=torch.int64, device=in_coords.device)
-        return empty, empty, []
     # One host sync per map build (not per forward): the split sizes live as Python ints.
     return torch.cat(ins), torch.cat(outs), torch.cat(counts).tolist()
 
@@ -213,7 +310,7 @@ def coords_at(cache: CoordinateCache, stride: int, from_stride: int) -> Tensor:
     fine = cache.coords[from_stride]
     coarse = fine.clone()
     coarse[:, 1:] = torch.div(fine[:, 1:], stride, rounding_mode="floor") * stride
-    packer = _Packer([coarse], torch.zeros(fine.shape[1] - 1, dtype=torch.int64, device=fine.device))
+    packer = _Packer(coarse.amin(0), coarse.amax(0))
     uniq, inverse = torch.unique(packer.keys(coarse), sorted=True, return_inverse=True)
     out = coarse.new_empty((len(uniq), coarse.shape[1]))
     out[inverse] = coarse  # every row of one group is identical, so any writer wins the same
@@ -230,12 +327,22 @@ def submanifold_map(cache: CoordinateCache, stride: int, kernel_size: int, dilat
         centre = len(offsets) // 2
         # Offsets are symmetric (offset K-1-j = -offset j) and both sides are one set, so the
         # pairs of -o are those of o swapped: query only the first half of the taps.
-        half_in, half_out, counts = _find_pairs(coords, coords, offsets[:centre] * (stride * dilation))
+        half_in, half_out, counts = _find_pairs(cache, stride, coords,
+                                                offsets[:centre] * (stride * dilation))
         # Flipping the concatenation reverses the offset groups too: group j becomes K-1-j.
         i = torch.cat([half_in, half_out.flip(0)])
         o = torch.cat([half_out, half_in.flip(0)])
         counts = counts + [0] + counts[::-1]
         cache.kernel_maps[key] = KernelMap(i, o, counts, len(coords), len(coords), identity=centre)
+    return cache.kernel_maps[key]
+
+
+def transposed_submanifold_map(cache: CoordinateCache, stride: int, kernel_size: int,
+                               dilation: int = 1) -> KernelMap:
+    """A stride-1 transposed conv's map: the submanifold map with its pairs swapped."""
+    key = (stride, kernel_size, dilation, "sub_tr")
+    if key not in cache.kernel_maps:
+        cache.kernel_maps[key] = submanifold_map(cache, stride, kernel_size, dilation).transposed()
     return cache.kernel_maps[key]
 
 
@@ -247,7 +354,7 @@ def strided_map(cache: CoordinateCache, stride: int, kernel_size: int, conv_stri
         fine = cache.coords[stride]
         coarse = coords_at(cache, stride * conv_stride, stride)
         offsets = kernel_offsets(kernel_size, fine.shape[1] - 1, fine.device) * (stride * dilation)
-        i, o, counts = _find_pairs(fine, coarse, offsets)
+        i, o, counts = _find_pairs(cache, stride, coarse, offsets)
         cache.kernel_maps[key] = KernelMap(i, o, counts, len(fine), len(coarse))
     return cache.kernel_maps[key]
 

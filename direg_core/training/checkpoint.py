@@ -121,6 +121,20 @@ def load_checkpoint(path: str | Path) -> Checkpoint:
                       model_version=str(raw.get("model_version", "")))
 
 
+def load_resumable(path: str | Path, cfg: DiregConfig) -> Checkpoint:
+    """A checkpoint that a run with ``cfg`` can continue: same voxels, network and mode."""
+    ckpt = load_checkpoint(path)
+    for part in ("voxel", "model"):
+        if getattr(ckpt.config, part) != getattr(cfg, part):
+            raise CheckpointError(f"cannot resume from {path}: its {part} config "
+                                  f"{getattr(ckpt.config, part)} differs from this run's")
+    mode = ckpt.trainer_state.get("mode")
+    if mode != cfg.train.mode:
+        raise CheckpointError(f"cannot resume from {path}: it was trained with train.mode={mode!r}, "
+                              f"this run has {cfg.train.mode!r}")
+    return ckpt
+
+
 def load_state(model: nn.Module, state: dict[str, torch.Tensor], path: str | Path, what: str) -> None:
     """``model.load_state_dict(state)`` with a ``CheckpointError`` naming file and part on mismatch."""
     try:

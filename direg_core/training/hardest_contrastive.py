@@ -19,9 +19,11 @@ cloud closer than that to the positive's matched point are removed *before* the 
 dense guardrail the hardest negative is not the positive's own neighbour. Distances are measured
 in each cloud's own frame, so any rigid frame of the coordinates gives the same result.
 
-The feature distances are expanded as ``|a|^2 + |b|^2 - 2ab`` (a matrix product) instead of
-FCGF's broadcast (P, H, C) difference, which on CPU would allocate gigabytes per step; the value
-and gradient are the same function.
+Computation differs from FCGF's only where the result cannot: the nearest candidate is found
+without grad on ``|a|^2 + |b|^2 - 2ab`` (a matrix product, not FCGF's broadcast (P, H, C)
+difference, which on CPU would allocate gigabytes per step), and its distance is then recomputed
+with grad for the chosen pairs only -- the gradient of a minimum reaches its arg-min alone, so
+value and gradient are FCGF's while the backward pass skips the (P, H) matrix.
 """
 from __future__ import annotations
 
@@ -30,6 +32,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 import torch.nn.functional as F
+from scipy.spatial import cKDTree
 from torch import Tensor
 
 
@@ -61,9 +64,8 @@ class NegativeExclusion:
 
 
 def feature_distances(a: Tensor, b: Tensor) -> Tensor:
-    """(P, H) L2 distances ``sqrt(||a_p - b_h||^2 + 1e-7)`` (FCGF's ``pdist(..., 'L2')``)."""
-    d2 = (a * a).sum(1, keepdim=True) + (b * b).sum(1)[None, :] - 2.0 * (a @ b.T)
-    return torch.sqrt(d2.clamp_min(0.0) + 1e-7)
+    """Row-wise L2 distances ``sqrt(||a_k - b_k||^2 + 1e-7)`` (FCGF's ``pdist(..., 'L2')``)."""
+    return torch.sqrt((a - b).pow(2).sum(1) + 1e-7)
 
 
 def pair_keys(i: np.ndarray, j: np.ndarray, n: int) -> np.ndarray:
@@ -72,23 +74,36 @@ def pair_keys(i: np.ndarray, j: np.ndarray, n: int) -> np.ndarray:
 
 
 def _excluded(anchor_rows: np.ndarray, cand_rows: np.ndarray, points: np.ndarray,
-              cloud: np.ndarray, radius: float) -> np.ndarray:
-    """(P, H) bool: candidate h lies in the anchor's matched point's cloud within ``radius``."""
-    same = cloud[anchor_rows][:, None] == cloud[cand_rows][None, :]
-    a = torch.from_numpy(np.ascontiguousarray(points[anchor_rows], np.float64))
-    c = torch.from_numpy(np.ascontiguousarray(points[cand_rows], np.float64))
-    # Squared distances by a matrix product: (P, H) without a (P, H, D) intermediate.
-    d2 = (a * a).sum(1, keepdim=True) + (c * c).sum(1)[None, :] - 2.0 * (a @ c.T)
-    return same & (d2 < radius * radius).numpy()
+              cloud: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
+    """(anchor k, candidate h) index pairs with candidate h in the cloud of anchor k's matched
+    point, closer than ``radius`` to it. A KD-tree keeps this O(P k) instead of a (P, H) matrix."""
+    pts = np.asarray(points, np.float64)
+    # Shift every cloud far along x so that points of different clouds are never neighbours.
+    span = float(np.ptp(pts[:, 0])) + 2 * radius + 1.0
+    shifted = pts.copy()
+    shifted[:, 0] += np.asarray(cloud, np.float64) * span
+    rec = cKDTree(shifted[anchor_rows]).sparse_distance_matrix(
+        cKDTree(shifted[cand_rows]), radius, output_type="ndarray")
+    keep = rec["v"] < radius  # the tree includes the boundary, the exclusion is strict
+    return rec["i"][keep].astype(np.int64), rec["j"][keep].astype(np.int64)
 
 
-def _masked_hardest(D: Tensor, excluded: np.ndarray | None) -> tuple[Tensor, np.ndarray, np.ndarray]:
-    """Per-row minimum over non-excluded columns: (values, argmin columns, rows that have one)."""
+@torch.no_grad()
+def _hardest(anchors: Tensor, cands: Tensor,
+             excluded: tuple[np.ndarray, np.ndarray] | None) -> tuple[np.ndarray, np.ndarray]:
+    """Nearest allowed candidate of every anchor: (column per row, rows that have one).
+
+    Only the arg-min is needed here: the minimum's gradient reaches its arg-min alone, so the
+    distance is recomputed with grad for the chosen pairs (P rows) instead of back-propagating
+    through the whole (P, H) matrix. ``|b|^2 - 2ab`` orders every row as the distance does
+    (``|a|^2`` is constant along a row).
+    """
+    d2 = torch.addmm((cands * cands).sum(1)[None, :], anchors, cands.T, alpha=-2.0)
     if excluded is not None:
-        D = D.masked_fill(torch.from_numpy(excluded).to(D.device), float("inf"))
-    dmin, dind = D.min(1)
-    has = torch.isfinite(dmin).cpu().numpy() if excluded is not None else np.ones(len(dmin), bool)
-    return dmin, dind.cpu().numpy(), has
+        rows, cols = (torch.from_numpy(x).to(d2.device) for x in excluded)
+        d2[rows, cols] = float("inf")
+    dmin, dind = d2.min(1)
+    return dind.cpu().numpy(), torch.isfinite(dmin).cpu().numpy()
 
 
 def _mean_or_zero(x: Tensor, like: Tensor) -> Tensor:
@@ -126,8 +141,11 @@ def hardest_contrastive_loss(F0: Tensor, F1: Tensor, positives: np.ndarray,
     if exclusion is not None and exclusion.radius > 0:
         ex01 = _excluded(pos1, sel1, exclusion.points1, exclusion.cloud1, exclusion.radius)
         ex10 = _excluded(pos0, sel0, exclusion.points0, exclusion.cloud0, exclusion.radius)
-    D01min, D01ind, has01 = _masked_hardest(feature_distances(posF0, F1[rows(sel1)]), ex01)
-    D10min, D10ind, has10 = _masked_hardest(feature_distances(posF1, F0[rows(sel0)]), ex10)
+    subF0, subF1 = F0[rows(sel0)], F1[rows(sel1)]
+    D01ind, has01 = _hardest(posF0, subF1, ex01)
+    D10ind, has10 = _hardest(posF1, subF0, ex10)
+    D01min = feature_distances(posF0, subF1[rows(D01ind)])
+    D10min = feature_distances(posF1, subF0[rows(D10ind)])
 
     seed = max(N0, N1)
     pos_keys = pair_keys(positives[:, 0], positives[:, 1], seed)

@@ -28,7 +28,7 @@ from tqdm import tqdm
 
 from direg_core.cloud import ScanPair
 from direg_core.config import DiregConfig
-from direg_core.errors import CheckpointError, DiregInputError
+from direg_core.errors import DiregInputError
 from direg_core.training import checkpoint as ckpt_io
 from direg_core.training import pseudo_labels as pl
 from direg_core.training.augment import transformed_scan
@@ -50,7 +50,7 @@ class TrainResult:
     steps: int
     total_steps: int
     epochs: float
-    stopped_by: str  # "steps", "time_budget", "until_step", "interrupt"
+    stopped_by: str  # "steps", "time_budget" or "until_step" (Ctrl-C re-raises instead)
     elapsed_s: float
     pairs_per_s: float
     best_fmr: float | None
@@ -59,16 +59,6 @@ class TrainResult:
     last_checkpoint: Path
     best_checkpoint: Path | None
     timings: dict[str, float] = field(default_factory=dict)
-
-
-def _default_registrar(cfg: DiregConfig, model: nn.Module, device: str) -> Any:
-    from direg_core.registrar import Registrar  # late: pulls in matching, solvers, open3d
-    return Registrar(cfg, model, device)
-
-
-def _default_model(cfg: DiregConfig) -> nn.Module:
-    from direg_core.model import build_model
-    return build_model(cfg)
 
 
 def student_step(student: nn.Module, teacher: nn.Module | None, optimizer: torch.optim.Optimizer,
@@ -89,14 +79,15 @@ def student_step(student: nn.Module, teacher: nn.Module | None, optimizer: torch
     if not keep:
         return
     sp = [students[k] for k in keep]
-    n0, n1 = [len(s.source) for s in sp], [len(s.target) for s in sp]
-    o0, o1 = np.cumsum([0] + n0[:-1]), np.cumsum([0] + n1[:-1])
-    pos = np.concatenate([positives[k] + [a, b] for k, a, b in zip(keep, o0, o1)])
-    excl = NegativeExclusion(
-        points0=np.concatenate([s.source.points for s in sp]),
-        points1=np.concatenate([s.target.points for s in sp]),
-        cloud0=np.repeat(np.arange(len(sp)), n0), cloud1=np.repeat(np.arange(len(sp)), n1),
-        radius=tc.neg_exclusion_voxels * cfg.voxel.voxel_size)
+    with stats.timer("data"):
+        n0, n1 = [len(s.source) for s in sp], [len(s.target) for s in sp]
+        o0, o1 = np.cumsum([0] + n0[:-1]), np.cumsum([0] + n1[:-1])
+        pos = np.concatenate([positives[k] + [a, b] for k, a, b in zip(keep, o0, o1)])
+        excl = NegativeExclusion(
+            points0=np.concatenate([s.source.points for s in sp]),
+            points1=np.concatenate([s.target.points for s in sp]),
+            cloud0=np.repeat(np.arange(len(sp)), n0), cloud1=np.repeat(np.arange(len(sp)), n1),
+            radius=tc.neg_exclusion_voxels * cfg.voxel.voxel_size)
     with stats.timer("student_fwd_loss"):
         student.train()
         f0 = torch.cat(extract_features(student, [s.source for s in sp], device, grad=True))
@@ -109,21 +100,22 @@ def student_step(student: nn.Module, teacher: nn.Module | None, optimizer: torch
         optimizer.step()
         if teacher is not None:
             update_teacher(teacher, student, alpha)
-    stats.values.update(loss=float(out.loss), pos_loss=float(out.pos_loss),
-                        neg_loss=float(out.neg_loss), sampled_positives=float(out.num_pos))
+    stats.values.update(loss=out.loss.item(), pos_loss=out.pos_loss.item(),
+                        neg_loss=out.neg_loss.item(), sampled_positives=float(out.num_pos))
 
 
 class Trainer:
     """Train on ``train_pairs``, select on ``val_pairs``, write everything under ``out_dir``.
 
     ``model`` (default ``build_model(cfg)``) and ``registrar_factory`` (default ``Registrar``)
-    exist for tests and benchmarks; ``resume_from`` continues the run a ``last.pt`` holds.
+    exist for tests and benchmarks; ``resume_from`` continues the run a checkpoint holds (``True``:
+    ``out_dir/last.pt``).
     """
 
     def __init__(self, cfg: DiregConfig, train_pairs: Sequence[ScanPair],
                  val_pairs: Sequence[ScanPair], out_dir: str | Path, *,
                  model: nn.Module | None = None, registrar_factory: RegistrarFactory | None = None,
-                 resume_from: str | Path | None = None) -> None:
+                 resume_from: str | Path | bool | None = None) -> None:
         tc = cfg.train
         if len(train_pairs) == 0:
             raise DiregInputError("no training pairs (check data.paths and data.mining)")
@@ -138,12 +130,20 @@ class Trainer:
             torch.set_num_threads(tc.num_threads)
         torch.manual_seed(tc.seed)
         self.device = tc.device
-        self.student = (model if model is not None else _default_model(cfg)).to(self.device)
+        if model is None:
+            from direg_core.model import build_model  # late: the model package is heavy
+            model = build_model(cfg)
+        self.student = model.to(self.device)
         self.teacher = make_teacher(self.student) if self.mode in EMA_MODES else self.student
         self.optimizer = torch.optim.SGD(self.student.parameters(), lr=tc.lr, momentum=tc.momentum,
                                          weight_decay=tc.weight_decay)
         self.scheduler = torch.optim.lr_scheduler.ExponentialLR(self.optimizer, tc.lr_decay)
-        self.registrar = (registrar_factory or _default_registrar)(cfg, self.teacher, self.device)
+        if registrar_factory is None:
+            from direg_core.registrar import Registrar  # late: pulls in matching, solvers, open3d
+            registrar_factory = Registrar
+        # One Registrar holds the teacher (the student in shared / supervised / sgp modes): its
+        # poses label training pairs and score validation pairs, as register_node would.
+        self.registrar = registrar_factory(cfg, self.teacher, self.device)
         self.train_data, self.val_data = PairData(train_pairs, cfg), PairData(val_pairs, cfg)
         self.spe = steps_per_epoch(len(train_pairs), tc.batch_size)
         self.planned_steps = tc.max_steps if tc.max_steps > 0 else tc.epochs * self.spe
@@ -160,12 +160,13 @@ class Trainer:
         self.sgp_round_epoch = -1
         self._stop_requested = False
         self._in_step = False
-        if resume_from is not None:
+        if resume_from is True:
+            resume_from = self.out_dir / "last.pt"
+        if resume_from not in (None, False):
             self._restore(Path(resume_from))
         else:
             self.log.path.unlink(missing_ok=True)
 
-    # ----------------------------------------------------------------------------- labels
     def _labels(self, idx: np.ndarray, students: list[StudentPair], stats: StepStats) -> list[pl.PoseLabel]:
         """Pseudo-poses (original frames) of the batch's pairs, from this mode's label source."""
         pairs = [self.train_data.pairs[i] for i in idx]
@@ -214,7 +215,6 @@ class Trainer:
                         "mean_fitness": float(np.mean([lab.inlier_ratio for lab in labels])),
                         "time_s": time.perf_counter() - t0})
 
-    # ------------------------------------------------------------------------------ step
     def _train_step(self) -> StepStats:
         tc = self.cfg.train
         stats = StepStats()
@@ -237,7 +237,6 @@ class Trainer:
         stats.values["lr"] = self.optimizer.param_groups[0]["lr"]
         return stats
 
-    # ------------------------------------------------------------------------ validation
     def _validate(self) -> ValidationResult | None:
         if len(self.val_data) == 0:
             return None
@@ -253,7 +252,6 @@ class Trainer:
                         **res.as_record(), "best": improved})
         return res
 
-    # ----------------------------------------------------------------------- checkpoints
     def _state(self) -> ckpt_io.Checkpoint:
         ts: dict[str, Any] = {"total_steps": self.total_steps, "elapsed_s": self.elapsed_s,
                               "best_key": list(self.best_key) if self.best_key else None,
@@ -273,15 +271,8 @@ class Trainer:
         return ckpt_io.save_checkpoint(self.out_dir / name, self._state())
 
     def _restore(self, path: Path) -> None:
-        ck = ckpt_io.load_checkpoint(path)
-        for part in ("voxel", "model"):
-            if getattr(ck.config, part) != getattr(self.cfg, part):
-                raise CheckpointError(f"cannot resume from {path}: its {part} config differs from "
-                                      f"this run's ({getattr(ck.config, part)})")
+        ck = ckpt_io.load_resumable(path, self.cfg)
         ts = ck.trainer_state
-        if ts.get("mode") != self.mode:
-            raise CheckpointError(f"cannot resume from {path}: it was trained with mode "
-                                  f"{ts.get('mode')!r}, this run is {self.mode!r}")
         ckpt_io.load_state(self.student, ck.model, path, "student")
         if self.teacher is not self.student:
             ckpt_io.load_state(self.teacher, ck.teacher, path, "teacher")
@@ -297,7 +288,6 @@ class Trainer:
             self.sgp_labels = pl.labels_from_state(ts["sgp_labels"])
         self.log.truncate_after(self.step)
 
-    # ------------------------------------------------------------------------------- fit
     def _fit_budget(self, step_time: float) -> None:
         """Fit the planned step count (and so the EMA schedule) into ``time_budget_s``."""
         val_time = self.last_val.runtime_s if self.last_val else 0.0
@@ -311,28 +301,36 @@ class Trainer:
         self._stop_requested = True
         signal.signal(signal.SIGINT, signal.default_int_handler)
 
+    def request_stop(self) -> None:
+        """Ask a running (or the next) ``fit`` to stop after its current step, as Ctrl-C does:
+        it writes ``last.pt`` and raises ``KeyboardInterrupt``. Safe from any thread."""
+        self._stop_requested = True
+
+    def _stop_reason(self, until_step: int | None) -> str | None:
+        if self.step >= self.total_steps:
+            return "steps"
+        if until_step is not None and self.step >= until_step:
+            return "until_step"
+        budget = self.cfg.train.time_budget_s
+        return "time_budget" if budget > 0 and self.elapsed_s >= budget else None
+
     def fit(self, progress: bool = True, until_step: int | None = None) -> TrainResult:
         """Train until the planned steps, the time budget or ``until_step`` (which keeps the plan
-        and so the EMA schedule: a later resume continues the same run)."""
+        and so the EMA schedule: a later resume continues the same run). Ctrl-C finishes the
+        current step, writes ``last.pt`` and re-raises ``KeyboardInterrupt``."""
         tc, budget = self.cfg.train, self.cfg.train.time_budget_s
         old_handler = None
         if threading.current_thread() is threading.main_thread():
             old_handler = signal.signal(signal.SIGINT, self._on_sigint)
-        t_start, elapsed0, run_steps, step_time_sum = time.perf_counter(), self.elapsed_s, 0, 0.0
-        window, stopped_by = Window(), "steps"
+        t_start, elapsed0, run_steps, step_time = time.perf_counter(), self.elapsed_s, 0, 0.0
+        window = Window()
         bar = tqdm(total=self.total_steps, initial=self.step, disable=not progress,
                    desc=f"train[{self.mode}]", dynamic_ncols=True)
         try:
             if self.step == 0 and self.last_val_step < 0:
                 bar.set_postfix_str("stage=validate")
                 self._validate()
-            while self.step < self.total_steps:
-                if until_step is not None and self.step >= until_step:
-                    stopped_by = "until_step"
-                    break
-                if budget > 0 and self.elapsed_s >= budget:
-                    stopped_by = "time_budget"
-                    break
+            while (stopped_by := self._stop_reason(until_step)) is None:
                 epoch = self.step // self.spe
                 if self.mode == "sgp" and epoch % tc.sgp_every_epochs == 0 and self.sgp_round_epoch != epoch:
                     bar.set_postfix_str("stage=label")
@@ -344,22 +342,18 @@ class Trainer:
                 if self.step % self.spe == 0:
                     self.scheduler.step()  # ExponentialLR per epoch, as FCGF and DiReg
                 self._in_step = False
-                run_steps += 1
-                step_time_sum += time.perf_counter() - t0
+                run_steps, step_time = run_steps + 1, step_time + time.perf_counter() - t0
                 window.add(stats)
                 self.elapsed_s = elapsed0 + time.perf_counter() - t_start
-                if budget > 0 and run_steps == PROBE_STEPS:
-                    self._fit_budget(step_time_sum / run_steps)
-                    bar.total = self.total_steps
-                end_of_epoch = self.step % self.spe == 0
-                if self.step % self.val_interval == 0 or end_of_epoch:
+                validate_now = self.step % self.val_interval == 0
+                if validate_now or self.step % self.spe == 0:
                     self._flush(window)
-                if self.step % self.val_interval == 0:
+                if validate_now:
                     bar.set_postfix_str("stage=validate")
                     self._validate()
-                    if budget > 0 and run_steps >= PROBE_STEPS:
-                        self._fit_budget(step_time_sum / run_steps)
-                        bar.total = self.total_steps
+                if budget > 0 and (run_steps == PROBE_STEPS or (validate_now and run_steps > PROBE_STEPS)):
+                    self._fit_budget(step_time / run_steps)
+                    bar.total = self.total_steps
                 if self.step % tc.checkpoint_every_steps == 0:
                     self._save("last.pt")
                 bar.update(1)
@@ -367,6 +361,7 @@ class Trainer:
                 bar.set_postfix_str(f"stage=train epoch={self.step / self.spe:.2f} "
                                     f"loss={stats.values.get('loss', float('nan')):.3f} fmr={fmr:.2f}")
                 if self._stop_requested:
+                    self._stop_requested = False
                     raise KeyboardInterrupt
             if stopped_by != "until_step" and self.last_val_step != self.step:
                 self._validate()
@@ -384,7 +379,7 @@ class Trainer:
         return TrainResult(
             steps=self.step, total_steps=self.total_steps, epochs=self.step / self.spe,
             stopped_by=stopped_by, elapsed_s=self.elapsed_s,
-            pairs_per_s=run_steps * tc.batch_size / max(step_time_sum, 1e-9),
+            pairs_per_s=run_steps * tc.batch_size / max(step_time, 1e-9),
             best_fmr=self.best_key[0] if self.best_key else None, best_step=self.best_step,
             last_validation=self.last_val, last_checkpoint=last,
             best_checkpoint=best if best.is_file() else None, timings=window.total_means())

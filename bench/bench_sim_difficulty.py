@@ -1,0 +1,156 @@
+"""How hard is the default simulated world? Reference registration figures on its test pairs.
+
+Simulates the default world and fleet, mines the default pairs (``data.mining``), and scores on
+a seeded sample of the *test* split:
+  - the GNSS prior alone (target: RR < 5 %),
+  - FPFH + RANSAC (the project's baseline; target: well under 50 %),
+  - an untrained network + RANSAC (random-init ResUNet through the Registrar; well under 50 %),
+  - an oracle: correspondences by the true scatterer identity of each detection (no descriptor
+    can do better), which shows how much consistent structure a trained network can find,
+  - optionally (--supervised MIN) a network trained with GT poses for MIN minutes.
+Per road kind (city / rural / highway) too, plus pair statistics.
+
+    python bench/bench_sim_difficulty.py [--quick] [--pairs N] [--supervised MIN]
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from direg_core.cloud import ScanPair  # noqa: E402
+from direg_core.config import DiregConfig, load_config, merge, parse_override  # noqa: E402
+from direg_core.evaluation.evaluate import evaluate, fpfh_method, prior_method  # noqa: E402
+from direg_core.evaluation.metrics import format_table  # noqa: E402
+from direg_core.io.pairs import format_pair_statistics, mine_pairs, pair_statistics  # noqa: E402
+from direg_core.sim.drives import SimDrive, simulate_fleet  # noqa: E402
+from direg_core.sim.radar import Detections  # noqa: E402
+from direg_core.sim.world import DRIVE_ID_BASE, World, simulate_world  # noqa: E402
+from direg_core.solvers import solve  # noqa: E402
+
+
+def road_kind(world: World, xy: np.ndarray) -> str:
+    """Kind of the road nearest to a map position."""
+    best, kind = np.inf, ""
+    for r in world.roads:
+        d = np.min(np.linalg.norm(r.centerline - xy, axis=1))
+        if d < best:
+            best, kind = d, r.kind
+    return kind
+
+
+def oracle_method(cfg: DiregConfig, labels: dict[int, Detections]):
+    """Correspondences by true static-scatterer id (others matched to a random target point)."""
+    rng = np.random.default_rng(0)
+    tau = cfg.ransac.inlier_threshold_voxels * cfg.voxel.voxel_size
+
+    def run(pair: ScanPair) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        ls, lt = labels[id(pair.source)], labels[id(pair.target)]
+        T = pair.T_prior
+        src = pair.source.points[:, :2] @ T[:2, :2].T + T[:2, 3]
+        tgt = pair.target.points[:, :2]
+        pos = {int(s): k for k, s in enumerate(lt.source) if 0 <= s < DRIVE_ID_BASE}
+        j = np.array([pos.get(int(s), -1) if 0 <= s < DRIVE_ID_BASE else -1 for s in ls.source])
+        miss = j < 0
+        j[miss] = rng.integers(len(tgt), size=int(miss.sum()))
+        res = solve(src, tgt[j], 2, tau, cfg.ransac)
+        return res.T @ T, src, tgt[j]
+    return run
+
+
+def untrained_method(cfg: DiregConfig, seed: int = 0):
+    """A randomly initialised network + RANSAC through the project's Registrar."""
+    import torch
+
+    from direg_core.evaluation.evaluate import learned_method
+    from direg_core.model.resunet import build_model
+    from direg_core.registrar import Registrar
+    torch.manual_seed(seed)
+    model = build_model(cfg).eval()
+    return learned_method(Registrar(cfg, model, "cpu"))
+
+
+def supervised_method(cfg: DiregConfig, train_pairs: list[ScanPair], val_pairs: list[ScanPair],
+                      minutes: float, out: Path):
+    """Train in supervised mode (GT poses) for ``minutes`` and return the trained model's method."""
+    from direg_core.evaluation.evaluate import learned_method
+    from direg_core.registrar import Registrar
+    from direg_core.training.trainer import Trainer
+    cfg.train.mode = "supervised"
+    cfg.train.time_budget_s = minutes * 60.0
+    cfg.train.epochs = 1000
+    from direg_core.training.checkpoint import load_model_for_inference
+    result = Trainer(cfg, train_pairs, val_pairs, out).fit(progress=False)
+    _, model = load_model_for_inference(result.best_checkpoint, "cpu")
+    return learned_method(Registrar(cfg, model, "cpu"))
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--quick", action="store_true", help="40 test pairs instead of 200")
+    ap.add_argument("--pairs", type=int, default=None, help="test pairs to score")
+    ap.add_argument("--config", type=Path, default=None)
+    ap.add_argument("--no-network", action="store_true", help="skip the untrained network")
+    ap.add_argument("--supervised", type=float, default=0.0, help="minutes of supervised training")
+    ap.add_argument("--out", type=Path, default=Path("runs/bench_sim_difficulty"))
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="config override, e.g. sim.radar.ground_clutter=30 (repeatable)")
+    args = ap.parse_args()
+    overrides: dict = {}
+    for text in args.set:
+        overrides = merge(overrides, parse_override(text))
+    cfg = load_config(args.config, overrides)
+    n_pairs = args.pairs or (40 if args.quick else 200)
+
+    t0 = time.perf_counter()
+    world = simulate_world(cfg.sim)
+    drives: list[SimDrive] = simulate_fleet(cfg.sim, world)
+    t_sim = time.perf_counter() - t0
+    scans = [s for d in drives for s in d.scans]
+    labels = {id(s): det for d in drives for s, det in zip(d.scans, d.detections)}
+    counts = np.array([len(s) for s in scans])
+    print(f"world: {world.length / 1000:.1f} km of road, {len(world.static)} static scatterers; "
+          f"{len(drives)} drives, {len(scans)} scans in {t_sim:.1f} s; detections per scan "
+          f"mean {counts.mean():.0f} (5-95 %: {np.percentile(counts, 5):.0f}-"
+          f"{np.percentile(counts, 95):.0f})")
+    splits = mine_pairs(scans, cfg.data.mining)
+    print(format_pair_statistics(pair_statistics(splits, overlap_radius=1.0)))
+
+    test = splits["test"]
+    rng = np.random.default_rng(0)
+    sample = [test[i] for i in sorted(rng.choice(len(test), size=min(n_pairs, len(test)),
+                                                 replace=False))]
+    kinds = [road_kind(world, p.source.T_map_from_sensor_gt[:2, 3]) for p in sample]
+    print(f"scoring {len(sample)} test pairs: " + ", ".join(
+        f"{k} {kinds.count(k)}" for k in ("city", "rural", "highway")))
+
+    methods = {"GNSS prior": prior_method(), "FPFH + RANSAC": fpfh_method(cfg)}
+    if not args.no_network:
+        methods["untrained net + RANSAC"] = untrained_method(cfg)
+    methods["oracle ids + RANSAC"] = oracle_method(cfg, labels)
+    if args.supervised > 0:
+        methods[f"supervised {args.supervised:g} min"] = supervised_method(
+            cfg, splits["train"], splits["val"], args.supervised, args.out / "supervised")
+    rows: dict[str, dict[str, float]] = {}
+    for name, method in methods.items():
+        t0 = time.perf_counter()
+        summary, records = evaluate(method, sample, cfg, label=name, progress=False)
+        rows[name] = summary
+        for kind in ("city", "rural", "highway"):
+            ok = [r for r, k in zip(records, kinds) if k == kind]
+            if ok:
+                from direg_core.evaluation.metrics import summarize
+                rows[f"  {name} / {kind}"] = summarize(ok, cfg.eval)
+        print(f"{name}: RR {summary['RR'] * 100:.1f} % ({time.perf_counter() - t0:.1f} s)",
+              flush=True)
+    print(format_table(rows))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,129 @@
+"""Training throughput (pairs/s) per mode, with the time split of a step, beside FPFH + RANSAC.
+
+Radar-like synthetic pairs (FINDINGS' setting: ~240 returns per scan along guardrails and posts,
+RCS per return, cross-lane pairs ~4 m apart, a GNSS-grade prior) and the real ResUNet at the
+radar config (batch 8, 2-D RANSAC 5k iterations). Per mode it runs a short ``Trainer.fit`` and
+reports the mean per step of: data (augment, voxelise, positives), teacher forward, NN matching,
+RANSAC, student forward + loss, backward + optimiser + EMA. SGP's labelling round (FPFH over all
+training pairs) is reported on its own. FPFH + RANSAC registration throughput on the same pairs
+closes the table.
+
+    .venv/bin/python bench/bench_training.py [--quick] [--steps N] [--threads T] [--modes ...]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from direg_core.cloud import Scan, ScanPair  # noqa: E402
+from direg_core.config import load_config  # noqa: E402
+from direg_core.evaluation.baselines import fpfh_register  # noqa: E402
+from direg_core.training.trainer import Trainer  # noqa: E402
+from direg_core.transforms import apply, invert, se2  # noqa: E402
+from direg_core.voxelize import voxelize_scan  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+MODES = ["direg", "shared", "teacher_aug", "supervised", "sgp"]
+STAGES = [("data", "data"), ("teacher_net", "teacher fwd"), ("teacher_nn", "NN"),
+          ("teacher_ransac", "RANSAC"), ("student_fwd_loss", "student fwd+loss"),
+          ("backward_ema", "backward+EMA")]
+
+
+def radar_like_pairs(n: int, seed: int = 0, points_per_scan: int = 240) -> list[ScanPair]:
+    """Cross-lane pairs along a straight road with guardrails at +-7 m and scattered posts."""
+    rng = np.random.default_rng(seed)
+    length = 4.0 * n + 60
+    x = rng.uniform(-30, length, int(12 * length))
+    rails = np.stack([x, np.where(rng.random(len(x)) < 0.5, -7.0, 7.0)], 1)
+    posts = np.stack([rng.uniform(-30, length, int(2 * length)), rng.uniform(-25, 25, int(2 * length))], 1)
+    world = np.vstack([rails, posts])
+    world = np.hstack([world, np.zeros((len(world), 1))])
+    rcs = rng.uniform(-5, 25, len(world))
+
+    def scan(T_map: np.ndarray) -> Scan:
+        near = np.flatnonzero(np.linalg.norm(world[:, :2] - T_map[:2, 3], axis=1) < 40)
+        idx = rng.choice(near, min(len(near), points_per_scan), replace=False)
+        noise = np.c_[rng.normal(0, 0.1, (len(idx), 2)), np.zeros(len(idx))]
+        feats = (rcs[idx] + rng.normal(0, 3, len(idx)))[:, None].astype(np.float32)
+        return Scan(points=apply(invert(T_map), world[idx]) + noise, features=feats, feature_names=("rcs",))
+
+    pairs = []
+    for k in range(n):
+        Ts = se2(4.0 * k, -2.0, rng.normal(0, 0.05))
+        Tt = se2(4.0 * k + rng.uniform(-4, 4), 2.0, rng.normal(0, 0.05))
+        T_gt = invert(Tt) @ Ts
+        prior = se2(rng.normal(0, 1), rng.normal(0, 1), np.radians(rng.normal(0, 3))) @ T_gt
+        pairs.append(ScanPair(scan(Ts), scan(Tt), prior, T_gt, f"bench{k}"))
+    return pairs
+
+
+def bench_mode(mode: str, train: list[ScanPair], val: list[ScanPair], steps: int, out: Path) -> dict:
+    cfg = load_config(REPO / "config" / "radar.yaml", {"train": {
+        "mode": mode, "max_steps": steps, "val_pairs": len(val), "val_every_steps": 10 ** 6,
+        "checkpoint_every_steps": 10 ** 6, "sgp_every_epochs": 1000}})
+    torch.manual_seed(0)
+    tr = Trainer(cfg, train, val, out / mode)
+    res = tr.fit(progress=False)
+    labels = [r for r in tr.log.read() if r["kind"] == "labels"]
+    t = res.timings
+    step_s = sum(t.get(k, 0.0) for k, _ in STAGES) + t.get("teacher", 0.0) - sum(
+        t.get(k, 0.0) for k in ("teacher_net", "teacher_nn", "teacher_ransac"))
+    return {"mode": mode, "pairs_per_s": res.pairs_per_s, "steps": res.steps,
+            "ms": {k: 1000 * t.get(k, 0.0) for k, _ in STAGES},
+            "teacher_other_ms": 1000 * (t.get("teacher", 0.0) - sum(
+                t.get(k, 0.0) for k in ("teacher_net", "teacher_nn", "teacher_ransac"))),
+            "step_ms": 1000 * step_s, "label_round_s": labels[0]["time_s"] if labels else None}
+
+
+def bench_fpfh(pairs: list[ScanPair]) -> float:
+    cfg = load_config(REPO / "config" / "radar.yaml")
+    t0 = time.perf_counter()
+    for p in pairs:
+        sv, tv = voxelize_scan(p.source, cfg.voxel, p.T_prior), voxelize_scan(p.target, cfg.voxel)
+        fpfh_register(sv.points, tv.points, 2, cfg.voxel.voxel_size, cfg.ransac, cfg.icp)
+    return len(pairs) / (time.perf_counter() - t0)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--quick", action="store_true", help="3 steps per mode, 16 training pairs")
+    ap.add_argument("--steps", type=int, default=20)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--modes", nargs="+", default=MODES, choices=MODES)
+    ap.add_argument("--json", type=Path, help="also write the figures here")
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    steps = 3 if args.quick else args.steps
+    train = radar_like_pairs(8 * steps if not args.quick else 24, seed=0)
+    val = radar_like_pairs(4, seed=1)
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for mode in args.modes:
+            rows.append(bench_mode(mode, train, val, steps, Path(tmp)))
+    fpfh = bench_fpfh(train[:16])
+    vox = [len(voxelize_scan(p.source, load_config(REPO / "config" / "radar.yaml").voxel)) for p in train]
+    print(f"device cpu, torch threads {args.threads}, batch 8, {steps} steps/mode, "
+          f"{np.mean(vox):.0f} voxels/scan (0.5 m), per-step means in ms")
+    head = f"{'mode':<12}{'pairs/s':>8}" + "".join(f"{name:>17}" for _, name in STAGES) + \
+        f"{'teacher other':>15}{'step':>9}"
+    print(head)
+    for r in rows:
+        print(f"{r['mode']:<12}{r['pairs_per_s']:>8.2f}" + "".join(f"{r['ms'][k]:>17.1f}" for k, _ in STAGES)
+              + f"{r['teacher_other_ms']:>15.1f}{r['step_ms']:>9.1f}"
+              + (f"   (+ FPFH label round {r['label_round_s']:.2f} s)" if r["label_round_s"] else ""))
+    print(f"{'FPFH+RANSAC':<12}{fpfh:>8.2f}  registrations/s on the same pairs (no training)")
+    if args.json:
+        args.json.write_text(json.dumps({"rows": rows, "fpfh_pairs_per_s": fpfh}, indent=2))
+
+
+if __name__ == "__main__":
+    main()

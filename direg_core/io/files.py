@@ -1,0 +1,449 @@
+"""Clouds and poses on disk: .npy / .pcd / .ply clouds, pairs CSV files, 4x4 matrix text files.
+
+``load_cloud`` returns a ``Scan`` whatever the format; files with named fields (PCD, PLY,
+structured .npy) give features by name with the same aliases as PointCloud2 (asking for 'rcs'
+reads an 'intensity' field), plain .npy arrays by column position. Every error names the file and
+says what was expected.
+"""
+from __future__ import annotations
+
+import csv
+import os
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+from typing import NamedTuple
+
+import numpy as np
+
+from direg_core.cloud import Scan, ScanPair
+from direg_core.errors import DiregInputError
+from direg_core.io.pointcloud2 import alias_group, resolve_feature_field
+from direg_core.transforms import is_rigid
+
+CLOUD_SUFFIXES = (".npy", ".pcd", ".ply")
+
+
+# ---------------------------------------------------------------------------------------------
+# Clouds
+# ---------------------------------------------------------------------------------------------
+def load_cloud(path: str | Path, feature_names: Sequence[str] = (), *, dim: int = 3,
+               expected_by: str = "the model") -> Scan:
+    """Read a cloud file into a ``Scan`` (``frame_id`` = the file's stem).
+
+    ``feature_names``: the per-point channels wanted, by name. A plain N x K ``.npy`` array is read
+    by position: x, y[, z] (``dim`` = 2 or 3 coordinates; with dim 2 a z column is also accepted)
+    then one column per feature. Points with a non-finite value in any used column are dropped.
+    ``expected_by`` names the consumer in errors ("the checkpoint expects ...").
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise DiregInputError(f"cloud file {p} not found")
+    suffix = p.suffix.lower()
+    if suffix == ".npy":
+        try:
+            arr = np.load(p, allow_pickle=False)
+        except (ValueError, OSError, EOFError) as e:
+            raise DiregInputError(f"{p} is not a readable .npy array: {e}") from None
+        if arr.dtype.names is not None:
+            fields = {n: arr[n].reshape(len(arr), -1) for n in arr.dtype.names}
+            return _scan_from_fields(p, fields, feature_names)
+        return _scan_from_matrix(p, arr, feature_names, dim, expected_by)
+    if suffix == ".pcd":
+        return _scan_from_fields(p, read_pcd(p), feature_names)
+    if suffix == ".ply":
+        return _scan_from_fields(p, read_ply(p), feature_names)
+    raise DiregInputError(f"{p}: unsupported cloud format '{p.suffix}' (supported: "
+                          f"{', '.join(CLOUD_SUFFIXES)})")
+
+
+def _layouts(dim: int, feats: Sequence[str]) -> list[tuple[str, ...]]:
+    coords = [("x", "y", "z")] if dim == 3 else [("x", "y"), ("x", "y", "z")]
+    return [c + tuple(feats) for c in coords]
+
+
+def _scan_from_matrix(p: Path, arr: np.ndarray, feats: Sequence[str], dim: int,
+                      expected_by: str) -> Scan:
+    if dim not in (2, 3):
+        raise DiregInputError(f"dim must be 2 or 3, got {dim}")
+    if arr.ndim != 2 or arr.dtype.kind not in "iuf":
+        raise DiregInputError(f"{p.name} holds a {arr.dtype} array of shape {arr.shape}; expected "
+                              f"an N x K numeric array")
+    layouts = _layouts(dim, feats)
+    layout = next((lay for lay in layouts if len(lay) == arr.shape[1]), None)
+    if layout is None:
+        want = " or ".join(f"{len(lay)} ({', '.join(lay)})" for lay in layouts)
+        raise DiregInputError(f"{p.name} has {arr.shape[1]} columns; {expected_by} expects {want}")
+    fields = {name: arr[:, k:k + 1] for k, name in enumerate(layout)}
+    return _scan_from_fields(p, fields, feats)
+
+
+def _scan_from_fields(p: Path, fields: dict[str, np.ndarray], feats: Sequence[str]) -> Scan:
+    """Scan from named (N, count) columns: x, y required, z optional, features by alias."""
+    names = list(fields)
+    for c in ("x", "y"):
+        if c not in fields:
+            raise DiregInputError(f"{p.name} has no '{c}' field (fields: {', '.join(names)})")
+    n = len(fields["x"])
+    pts = np.zeros((n, 3))
+    for k, c in enumerate("xyz"):
+        if c in fields:
+            pts[:, k] = fields[c][:, 0]
+    cols = []
+    for f in feats:
+        src = resolve_feature_field(f, names)
+        if src is None:
+            raise DiregInputError(f"{p.name} has no field for feature '{f}' (looked for "
+                                  f"{', '.join(alias_group(f))}; fields: {', '.join(names)})")
+        cols.append(fields[src][:, 0].astype(np.float32))
+    feat = np.stack(cols, axis=1) if cols else np.zeros((n, 0), np.float32)
+    keep = np.isfinite(pts).all(axis=1) & np.isfinite(feat).all(axis=1)
+    return Scan(points=pts[keep], features=feat[keep], feature_names=tuple(feats),
+                frame_id=p.stem)
+
+
+# -- PCD ------------------------------------------------------------------------------------
+_PCD_TYPES = {("F", 4): "f4", ("F", 8): "f8", ("I", 1): "i1", ("I", 2): "i2", ("I", 4): "i4",
+              ("I", 8): "i8", ("U", 1): "u1", ("U", 2): "u2", ("U", 4): "u4", ("U", 8): "u8"}
+
+
+def read_pcd(path: str | Path) -> dict[str, np.ndarray]:
+    """Fields of a PCD v0.5-0.7 file (``DATA ascii | binary | binary_compressed``) as
+    {name: (N, count) array}; '_' padding fields are skipped."""
+    p = Path(path)
+    raw = p.read_bytes()
+    header: dict[str, list[str]] = {}
+    pos = 0
+    while True:
+        end = raw.find(b"\n", pos)
+        if end < 0:
+            raise DiregInputError(f"{p.name}: PCD header has no DATA line")
+        line = raw[pos:end].decode("ascii", errors="replace").strip()
+        pos = end + 1
+        if not line or line.startswith("#"):
+            continue
+        key, *vals = line.split()
+        header[key.upper()] = vals
+        if key.upper() == "DATA":
+            break
+    try:
+        names = header["FIELDS"]
+        sizes = [int(s) for s in header["SIZE"]]
+        types = [t.upper() for t in header["TYPE"]]
+        counts = [int(c) for c in header.get("COUNT", ["1"] * len(names))]
+        n = int(header.get("POINTS", [0])[0]) or int(header["WIDTH"][0]) * int(
+            header.get("HEIGHT", ["1"])[0])
+        mode = header["DATA"][0].lower()
+    except (KeyError, ValueError, IndexError) as e:
+        raise DiregInputError(f"{p.name}: malformed PCD header ({e}); expected FIELDS, SIZE, "
+                              f"TYPE, [COUNT], WIDTH, [HEIGHT], POINTS, DATA") from None
+    if not len(names) == len(sizes) == len(types) == len(counts):
+        raise DiregInputError(f"{p.name}: FIELDS, SIZE, TYPE and COUNT have different lengths")
+    fmts = []
+    for name, s, t in zip(names, sizes, types):
+        if (t, s) not in _PCD_TYPES:
+            raise DiregInputError(f"{p.name}: field '{name}' has unsupported TYPE {t} SIZE {s}")
+        fmts.append(np.dtype("<" + _PCD_TYPES[(t, s)]))
+    if mode == "ascii":
+        text = raw[pos:].decode("ascii", errors="replace").split()
+        width = sum(counts)
+        if len(text) < n * width:
+            raise DiregInputError(f"{p.name}: {len(text)} values in DATA ascii, expected "
+                                  f"{n} points x {width}")
+        vals = np.array(text[: n * width], dtype=np.float64).reshape(n, width)
+        out, col = {}, 0
+        for name, fmt, c in zip(names, fmts, counts):
+            if name != "_":
+                out[name] = vals[:, col:col + c].astype(fmt)
+            col += c
+        return out
+    if mode == "binary":
+        dtype = np.dtype([(f"f{k}", fmt, (c,)) for k, (fmt, c) in enumerate(zip(fmts, counts))])
+        if len(raw) - pos < n * dtype.itemsize:
+            raise DiregInputError(f"{p.name}: DATA binary holds {len(raw) - pos} bytes, expected "
+                                  f"{n} points x {dtype.itemsize} bytes")
+        arr = np.frombuffer(raw, dtype, count=n, offset=pos)
+        return {name: arr[f"f{k}"].reshape(n, -1) for k, name in enumerate(names) if name != "_"}
+    if mode == "binary_compressed":
+        if len(raw) - pos < 8:
+            raise DiregInputError(f"{p.name}: DATA binary_compressed has no size words")
+        csize, usize = np.frombuffer(raw, "<u4", count=2, offset=pos)
+        data = lzf_decompress(raw[pos + 8: pos + 8 + int(csize)], int(usize))
+        out, off = {}, 0
+        for name, fmt, c in zip(names, fmts, counts):  # column-major: one block per field
+            nbytes = n * c * fmt.itemsize
+            if off + nbytes > len(data):
+                raise DiregInputError(f"{p.name}: compressed data too short for field '{name}'")
+            if name != "_":
+                out[name] = np.frombuffer(data, fmt, count=n * c, offset=off).reshape(n, c)
+            off += nbytes
+        return out
+    raise DiregInputError(f"{p.name}: unknown PCD DATA mode '{mode}' (ascii, binary, "
+                          f"binary_compressed)")
+
+
+def lzf_decompress(src: bytes, size: int) -> bytes:
+    """LZF (liblzf) decompression, as PCL's binary_compressed uses; pure Python."""
+    out = bytearray()
+    i, n = 0, len(src)
+    try:
+        while i < n:
+            ctrl = src[i]
+            i += 1
+            if ctrl < 32:  # literal run of ctrl + 1 bytes
+                out += src[i:i + ctrl + 1]
+                i += ctrl + 1
+            else:  # back reference: length (3 bits, extended), distance (13 bits)
+                length = ctrl >> 5
+                if length == 7:
+                    length += src[i]
+                    i += 1
+                ref = len(out) - ((ctrl & 0x1F) << 8) - src[i] - 1
+                i += 1
+                if ref < 0:
+                    raise IndexError("reference before start")
+                for k in range(length + 2):  # may overlap itself: byte by byte
+                    out.append(out[ref + k])
+    except IndexError:
+        raise DiregInputError("corrupt LZF data in PCD binary_compressed") from None
+    if len(out) != size:
+        raise DiregInputError(f"LZF data decompressed to {len(out)} bytes, expected {size}")
+    return bytes(out)
+
+
+# -- PLY ------------------------------------------------------------------------------------
+_PLY_TYPES = {"char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2",
+              "int16": "i2", "ushort": "u2", "uint16": "u2", "int": "i4", "int32": "i4",
+              "uint": "u4", "uint32": "u4", "float": "f4", "float32": "f4", "double": "f8",
+              "float64": "f8"}
+
+
+def read_ply(path: str | Path) -> dict[str, np.ndarray]:
+    """Scalar properties of a PLY file's ``vertex`` element as {name: (N, 1) array}.
+
+    ascii and binary (little / big endian); elements before ``vertex`` must have scalar
+    properties only in binary files (their size is fixed then), as in clouds written by
+    Open3D, PCL and CloudCompare.
+    """
+    p = Path(path)
+    raw = p.read_bytes()
+    end = raw.find(b"end_header")
+    if not raw.startswith(b"ply") or end < 0:
+        raise DiregInputError(f"{p.name} is not a PLY file (no 'ply' ... 'end_header')")
+    body = raw.find(b"\n", end) + 1
+    fmt = ""
+    elements: list[tuple[str, int, list[tuple[str, str | None]]]] = []
+    for line in raw[:end].decode("ascii", errors="replace").splitlines()[1:]:
+        parts = line.split()
+        if not parts or parts[0] in ("comment", "obj_info"):
+            continue
+        if parts[0] == "format":
+            fmt = parts[1]
+        elif parts[0] == "element":
+            elements.append((parts[1], int(parts[2]), []))
+        elif parts[0] == "property" and elements:
+            if parts[1] == "list":
+                elements[-1][2].append((parts[-1], None))
+            elif parts[1] in _PLY_TYPES:
+                elements[-1][2].append((parts[2], _PLY_TYPES[parts[1]]))
+            else:
+                raise DiregInputError(f"{p.name}: unknown PLY property type '{parts[1]}'")
+    order = {"binary_little_endian": "<", "binary_big_endian": ">", "ascii": "="}.get(fmt)
+    if order is None:
+        raise DiregInputError(f"{p.name}: unsupported PLY format '{fmt}'")
+    names = [e[0] for e in elements]
+    if "vertex" not in names:
+        raise DiregInputError(f"{p.name}: PLY has no 'vertex' element (elements: {names})")
+    offset, line_skip = body, 0
+    for name, count, props in elements:
+        lists = [pn for pn, t in props if t is None]
+        if name == "vertex":
+            if lists:
+                raise DiregInputError(f"{p.name}: vertex list properties {lists} are not supported")
+            if order == "=":
+                lines = raw[body:].decode("ascii", errors="replace").splitlines()
+                rows = [ln.split() for ln in lines[line_skip:line_skip + count]]
+                try:
+                    vals = np.array(rows, dtype=np.float64).reshape(count, len(props))
+                except ValueError:
+                    raise DiregInputError(f"{p.name}: vertex rows do not hold {len(props)} "
+                                          f"numbers each") from None
+                return {pn: vals[:, k:k + 1].astype(str(t)) for k, (pn, t) in enumerate(props)}
+            dtype = np.dtype([(pn, order + str(t)) for pn, t in props])
+            if len(raw) - offset < count * dtype.itemsize:
+                raise DiregInputError(f"{p.name}: vertex data truncated ({len(raw) - offset} "
+                                      f"bytes, expected {count * dtype.itemsize})")
+            arr = np.frombuffer(raw, dtype, count=count, offset=offset)
+            return {pn: arr[pn].astype(arr[pn].dtype.newbyteorder("=")).reshape(-1, 1)
+                    for pn, _ in props}
+        # An element stored before the vertices: skip its lines (ascii) or bytes (binary, which
+        # needs a fixed size, i.e. no list properties).
+        if lists and order != "=":
+            raise DiregInputError(f"{p.name}: element '{name}' with list properties precedes the "
+                                  f"vertices in a binary PLY; not supported")
+        line_skip += count
+        if order != "=":
+            offset += count * np.dtype([(pn, "<" + str(t)) for pn, t in props]).itemsize
+    raise AssertionError("unreachable")
+
+
+def save_cloud(path: str | Path, scan: Scan, *, binary: bool = True) -> Path:
+    """Write a scan as .npy (N x (3 + C) float64), .pcd or .ply (float32 x, y, z + features)."""
+    p = Path(path)
+    suffix = p.suffix.lower()
+    cols = np.hstack([scan.points, scan.features.astype(np.float64)])
+    names = ["x", "y", "z", *scan.feature_names]
+    if suffix == ".npy":
+        np.save(p, cols)
+        return p
+    data = cols.astype("<f4")
+    if suffix == ".pcd":
+        head = (f"# .PCD v0.7 - Point Cloud Data file format\nVERSION 0.7\nFIELDS {' '.join(names)}\n"
+                f"SIZE {' '.join(['4'] * len(names))}\nTYPE {' '.join(['F'] * len(names))}\n"
+                f"COUNT {' '.join(['1'] * len(names))}\nWIDTH {len(data)}\nHEIGHT 1\n"
+                f"VIEWPOINT 0 0 0 1 0 0 0\nPOINTS {len(data)}\nDATA {'binary' if binary else 'ascii'}\n")
+        body = data.tobytes() if binary else "".join(
+            " ".join(repr(float(v)) for v in row) + "\n" for row in data).encode()
+    elif suffix == ".ply":
+        fmt = "binary_little_endian" if binary else "ascii"
+        head = (f"ply\nformat {fmt} 1.0\nelement vertex {len(data)}\n"
+                + "".join(f"property float {n}\n" for n in names) + "end_header\n")
+        body = data.tobytes() if binary else "".join(
+            " ".join(repr(float(v)) for v in row) + "\n" for row in data).encode()
+    else:
+        raise DiregInputError(f"{p}: cannot write '{p.suffix}' (supported: "
+                              f"{', '.join(CLOUD_SUFFIXES)})")
+    p.write_bytes(head.encode() + body)
+    return p
+
+
+# ---------------------------------------------------------------------------------------------
+# Matrices and pairs CSV
+# ---------------------------------------------------------------------------------------------
+def matrix_from_numbers(values: Sequence[float], where: str) -> np.ndarray:
+    """4x4 from 16 numbers (row-major), 12 (3x4) or 9 (a 3x3 SE(2) matrix, embedded)."""
+    v = np.asarray(values, dtype=np.float64).reshape(-1)
+    if v.size == 16:
+        T = v.reshape(4, 4)
+    elif v.size == 12:
+        T = np.vstack([v.reshape(3, 4), [0, 0, 0, 1]])
+    elif v.size == 9:
+        M = v.reshape(3, 3)
+        if not np.allclose(M[2], [0, 0, 1], atol=1e-6):
+            raise DiregInputError(f"{where}: a 3x3 matrix must be SE(2) with last row 0 0 1, got "
+                                  f"{M[2].tolist()}")
+        T = np.eye(4)
+        T[:2, :2], T[:2, 3] = M[:2, :2], M[:2, 2]
+    else:
+        raise DiregInputError(f"{where}: expected 16 numbers (4x4), 12 (3x4) or 9 (3x3 SE(2)), "
+                              f"got {v.size}")
+    if not is_rigid(T, atol=1e-3):
+        raise DiregInputError(f"{where}: not a rigid transform (rotation not orthonormal, or last "
+                              f"row not 0 0 0 1): {T.tolist()}")
+    return T
+
+
+def load_matrix_txt(path: str | Path) -> np.ndarray:
+    """A 4x4 rigid transform from a whitespace-separated text file (4x4, 3x4 or 3x3 SE(2))."""
+    p = Path(path)
+    if not p.is_file():
+        raise DiregInputError(f"matrix file {p} not found")
+    try:
+        vals = np.loadtxt(p, comments="#", ndmin=1)
+    except ValueError as e:
+        raise DiregInputError(f"{p}: not a matrix of numbers: {e}") from None
+    return matrix_from_numbers(vals, str(p))
+
+
+def save_matrix_txt(path: str | Path, T: np.ndarray) -> Path:
+    """Write a 4x4 matrix as text, full precision."""
+    np.savetxt(path, np.asarray(T, dtype=np.float64).reshape(4, 4), fmt="%.17g")
+    return Path(path)
+
+
+class PairEntry(NamedTuple):
+    """One row of a pairs CSV: cloud paths (absolute) and transforms (None where empty)."""
+
+    source: Path
+    target: Path
+    T_target_from_source: np.ndarray | None
+    prior: np.ndarray | None
+
+
+PAIRS_HEADER = ("source", "target", "T_target_from_source", "prior")
+
+
+def read_pairs_csv(path: str | Path) -> list[PairEntry]:
+    """Rows of ``source,target,T_target_from_source[,prior]`` (16 numbers row-major, space-separated;
+    an empty cell is None). Cloud paths are relative to the CSV's folder unless absolute."""
+    p = Path(path)
+    if not p.is_file():
+        raise DiregInputError(f"pairs file {p} not found")
+    with p.open(newline="") as fh:
+        rows = list(csv.reader(fh))
+    if not rows:
+        raise DiregInputError(f"{p} is empty; expected a header {','.join(PAIRS_HEADER[:3])}[,prior]")
+    head = tuple(c.strip() for c in rows[0])
+    if head not in (PAIRS_HEADER[:3], PAIRS_HEADER):
+        raise DiregInputError(f"{p}: header is {','.join(head)}; expected "
+                              f"{','.join(PAIRS_HEADER[:3])}[,prior]")
+    out = []
+    for k, row in enumerate(rows[1:], start=2):
+        if not any(c.strip() for c in row):
+            continue
+        if len(row) < 2 or len(row) > len(head):
+            raise DiregInputError(f"{p}:{k}: expected {len(head)} columns, got {len(row)}")
+        row = row + [""] * (len(head) - len(row))
+
+        def matrix(cell: str, col: str, line: int = k) -> np.ndarray | None:
+            if not cell.strip():
+                return None
+            try:
+                nums = [float(v) for v in cell.split()]
+            except ValueError:
+                raise DiregInputError(f"{p}:{line}: {col} is not a list of numbers: "
+                                      f"{cell!r}") from None
+            return matrix_from_numbers(nums, f"{p}:{line} {col}")
+        out.append(PairEntry(p.parent / row[0].strip(), p.parent / row[1].strip(),
+                             matrix(row[2], "T_target_from_source"),
+                             matrix(row[3], "prior") if len(head) == 4 else None))
+    return out
+
+
+def write_pairs_csv(path: str | Path, entries: Iterable[PairEntry | tuple]) -> Path:
+    """Write pairs as CSV (paths relative to the CSV's folder where possible)."""
+    p = Path(path)
+    rows = [PairEntry(*e) for e in entries]
+    with_prior = any(e.prior is not None for e in rows)
+
+    def rel(q: Path) -> str:
+        try:
+            return os.path.relpath(Path(q).resolve(), p.parent.resolve())
+        except ValueError:  # another drive (Windows)
+            return str(Path(q).resolve())
+
+    def cell(T: np.ndarray | None) -> str:
+        return "" if T is None else " ".join(f"{v:.17g}" for v in np.asarray(T).reshape(-1))
+    with p.open("w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(PAIRS_HEADER if with_prior else PAIRS_HEADER[:3])
+        for e in rows:
+            w.writerow([rel(e.source), rel(e.target), cell(e.T_target_from_source)]
+                       + ([cell(e.prior)] if with_prior else []))
+    return p
+
+
+def load_pairs_csv(path: str | Path, feature_names: Sequence[str] = (), *, dim: int = 3,
+                   expected_by: str = "the model") -> list[ScanPair]:
+    """The pairs of a pairs CSV with their clouds loaded (``load_cloud``; a cloud named by several
+    rows is read once and shared): ``T_gt`` from the T column, ``T_prior`` from the prior column
+    (identity where empty)."""
+    cache: dict[Path, Scan] = {}
+
+    def cloud(q: Path) -> Scan:
+        if q not in cache:
+            cache[q] = load_cloud(q, feature_names, dim=dim, expected_by=expected_by)
+        return cache[q]
+    return [ScanPair(source=cloud(e.source), target=cloud(e.target),
+                     T_prior=np.eye(4) if e.prior is None else e.prior,
+                     T_gt=e.T_target_from_source, name=f"{e.source.name}->{e.target.name}")
+            for e in read_pairs_csv(path)]

@@ -1,0 +1,154 @@
+"""The FCGF ResUNet on the pure-torch sparse conv: shapes, row alignment, batching, training."""
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+import pytest
+import torch
+
+from direg_core.config import DiregConfig, ModelConfig
+from direg_core.model import ResUNet, build_model, extract_features
+from direg_core.sparse import batch_voxels
+from direg_core.voxelize import Voxels, voxelize_points
+
+SMALL = ModelConfig(encoder_channels=[8, 12, 16, 16], decoder_channels=[8, 8, 12, 16],
+                    conv1_kernel_size=3, out_channels=16)
+
+
+def _cloud(dim: int, n: int, seed: int, channels: int = 1) -> Voxels:
+    """A few hundred voxels of clustered points (structure at every stride of the UNet)."""
+    rng = np.random.default_rng(seed)
+    centres = rng.uniform(-20, 20, (8, dim))
+    pts = centres[rng.integers(0, 8, n)] + rng.normal(scale=3.0, size=(n, dim))
+    feats = rng.normal(size=(n, channels)).astype(np.float32)
+    return voxelize_points(pts, feats, 1.0)
+
+
+def _model(dim: int, cfg: ModelConfig = SMALL, channels: int = 1, seed: int = 0) -> ResUNet:
+    torch.manual_seed(seed)
+    return ResUNet(channels, dim, cfg)
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_output_rows_unit_norm_any_rotation(dim):
+    model = _model(dim).eval()
+    base = _cloud(dim, 600, seed=dim)
+    for angle in (0.0, 0.7, 2.1):
+        c, s = np.cos(angle), np.sin(angle)
+        R = np.eye(dim)
+        R[:2, :2] = [[c, -s], [s, c]]
+        v = voxelize_points(base.points @ R.T, base.features, 1.0)
+        (out,) = extract_features(model, [v], "cpu")
+        assert out.shape == (len(v), SMALL.out_channels)
+        assert not out.requires_grad
+        torch.testing.assert_close(out.norm(dim=1), torch.ones(len(v)), rtol=0, atol=1e-5)
+
+
+def test_default_fcgf_layout_2d():
+    """The paper's ResUNetBN2C: 32-64-128-256 encoder, 64-64-64-128 decoder, 32-D output."""
+    model = build_model(DiregConfig()).eval()
+    assert model.enc1.conv.weight.shape == (25, 1, 32)  # conv1 kernel 5, 2-D, rcs channel
+    assert model.enc4.conv.weight.shape == (9, 128, 256)
+    assert model.dec4.conv.weight.shape == (9, 256, 128) and model.dec4.conv.transposed
+    assert model.dec3.conv.weight.shape == (9, 128 + 128, 64)
+    assert model.dec2.conv.weight.shape == (9, 64 + 64, 64)
+    assert model.conv1_tr.weight.shape == (1, 64 + 32, 64)
+    assert model.final.weight.shape == (1, 64, 32) and model.final.bias is not None
+    (out,) = extract_features(model, [_cloud(2, 400, seed=5)], "cpu")
+    assert out.shape[1] == 32
+
+
+def test_build_model_reads_voxel_config():
+    cfg = DiregConfig()
+    cfg.voxel.dim = 3
+    cfg.voxel.feature_fields, cfg.voxel.feature_offset, cfg.voxel.feature_scale = [], [], []
+    cfg.model = SMALL
+    model = build_model(cfg)
+    assert model.dim == 3 and model.in_channels == 1
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_rows_follow_input_order(dim):
+    """Permuting the input voxels permutes the output rows the same way (eval mode)."""
+    model = _model(dim).eval()
+    v = _cloud(dim, 500, seed=10 + dim)
+    perm = np.random.default_rng(0).permutation(len(v))
+    vp = Voxels(v.coords[perm], v.points[perm], v.features[perm], v.kept[perm],
+                v.point_to_voxel, v.voxel_size)
+    (a,) = extract_features(model, [v], "cpu")
+    (b,) = extract_features(model, [vp], "cpu")
+    torch.testing.assert_close(b, a[perm], rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_eval_output_independent_of_batch(dim):
+    model = _model(dim).eval()
+    clouds = [_cloud(dim, 400, seed=s) for s in (1, 2, 3)]
+    # The clouds overlap in space: only the batch index keeps them apart.
+    alone = extract_features(model, clouds[:1], "cpu")[0]
+    batched = extract_features(model, [clouds[2], clouds[0], clouds[1]], "cpu")
+    assert [len(b) for b in batched] == [len(clouds[2]), len(clouds[0]), len(clouds[1])]
+    torch.testing.assert_close(batched[1], alone, rtol=1e-5, atol=1e-5)
+
+
+def test_backward_step_changes_weights_deterministically():
+    def one_step() -> dict[str, torch.Tensor]:
+        model = _model(2, seed=3).train()
+        opt = torch.optim.SGD(model.parameters(), lr=0.1)
+        before = copy.deepcopy(model.state_dict())
+        feats = extract_features(model, [_cloud(2, 300, seed=7), _cloud(2, 300, seed=8)], "cpu",
+                                 grad=True)
+        # Pull the two clouds' mean descriptors apart: every layer feeds the output.
+        loss = (feats[0].mean(0) * feats[1].mean(0)).sum() + feats[0].std(0).sum()
+        opt.zero_grad()
+        loss.backward()
+        for name, p in model.named_parameters():
+            assert p.grad is not None and torch.isfinite(p.grad).all(), name
+        opt.step()
+        after = model.state_dict()
+        for name, p in model.named_parameters():
+            assert not torch.equal(before[name], after[name]), f"{name} did not change"
+        # BatchNorm running statistics moved too (train mode).
+        assert not torch.equal(before["enc1.norm.bn.running_mean"], after["enc1.norm.bn.running_mean"])
+        return {k: v.clone() for k, v in after.items()}
+
+    a, b = one_step(), one_step()
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], rtol=0, atol=0)
+
+
+def test_gradcheck_tiny_network():
+    """Finite differences through the whole UNet (every conv kind, BN, skip links), float64."""
+    cfg = ModelConfig(encoder_channels=[2, 2, 3, 3], decoder_channels=[2, 2, 2, 3],
+                      conv1_kernel_size=3, out_channels=3, normalize_feature=True)
+    model = _model(2, cfg).double().eval()
+    v = _cloud(2, 60, seed=4)
+    x = batch_voxels([v])
+    feats = x.feats.double().requires_grad_(True)
+
+    def f(inp: torch.Tensor) -> torch.Tensor:
+        from direg_core.sparse import SparseTensor
+        return model(SparseTensor(x.coords, inp, 1, x.cache))
+
+    assert torch.autograd.gradcheck(f, (feats,), eps=1e-6, atol=1e-5)
+
+
+def test_single_voxel_cloud_trains():
+    """A one-voxel cloud reaches a one-voxel coarse level; BatchNorm must not raise."""
+    model = _model(2).train()
+    v = voxelize_points(np.zeros((1, 2)), np.ones((1, 1), np.float32), 1.0)
+    (out,) = extract_features(model, [v], "cpu", grad=True)
+    assert out.shape == (1, SMALL.out_channels)
+    out.sum().backward()
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
+def test_cuda_matches_cpu():
+    model = _model(3).eval()
+    clouds = [_cloud(3, 500, seed=s) for s in (1, 2)]
+    cpu = extract_features(model, clouds, "cpu")
+    gpu = extract_features(model.cuda(), clouds, "cuda")
+    for a, b in zip(cpu, gpu):
+        assert b.device.type == "cuda"
+        torch.testing.assert_close(b.cpu(), a, rtol=1e-4, atol=1e-4)

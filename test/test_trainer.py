@@ -1,0 +1,222 @@
+"""The trainer: every mode learns on tiny synthetic pairs, no GT outside `supervised`, resume and
+Ctrl-C continue bit-identically, logs / checkpoints / budget behave."""
+from __future__ import annotations
+
+import os
+import signal
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from direg_core.cloud import Scan, ScanPair
+from direg_core.config import DiregConfig
+from direg_core.errors import CheckpointError, DiregInputError
+from direg_core.training.checkpoint import load_checkpoint, load_model_for_inference
+from direg_core.training.logging import StepStats
+from direg_core.training.trainer import Trainer
+from direg_core.transforms import apply, invert, se2
+
+
+class TinyNet(nn.Module):
+    """Stand-in descriptor: a per-voxel MLP with BatchNorm (fast; EMA has buffers to average)."""
+
+    def __init__(self, c_in: int = 1, out: int = 16) -> None:
+        super().__init__()
+        self.lin1, self.bn, self.lin2 = nn.Linear(c_in, 16), nn.BatchNorm1d(16), nn.Linear(16, out)
+
+    def forward(self, x) -> torch.Tensor:
+        return F.normalize(self.lin2(torch.relu(self.bn(self.lin1(x.feats)))), dim=1)
+
+
+class NoPeekPair(ScanPair):
+    """A pair whose ground truth must never be read."""
+
+    @property
+    def T_gt(self):  # type: ignore[override]
+        raise AssertionError("T_gt was read outside the supervised baseline")
+
+    @T_gt.setter
+    def T_gt(self, value) -> None:
+        pass
+
+
+def _world(seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    x = rng.uniform(-10, 60, 500)
+    walls = np.stack([x, np.where(rng.random(500) < 0.5, -6.0, 7.0) + rng.normal(0, 0.05, 500)], 1)
+    posts = rng.uniform([-10, -15], [60, 15], (150, 2))
+    pts = np.vstack([walls, posts])
+    return np.hstack([pts, np.zeros((len(pts), 1))]), rng.uniform(0, 30, len(pts))
+
+
+def _pairs(n: int, seed: int, cls: type = ScanPair) -> list[ScanPair]:
+    world, rcs = _world()
+    rng = np.random.default_rng(seed)
+
+    def scan(T_map: np.ndarray) -> Scan:
+        near = np.flatnonzero(np.linalg.norm(world[:, :2] - T_map[:2, 3], axis=1) < 22)
+        idx = rng.choice(near, min(len(near), 160), replace=False)
+        pts = apply(invert(T_map), world[idx]) + np.c_[rng.normal(0, 0.03, (len(idx), 2)), np.zeros(len(idx))]
+        return Scan(points=pts, features=(rcs[idx] + rng.normal(0, 1, len(idx)))[:, None].astype(np.float32),
+                    feature_names=("rcs",))
+
+    out = []
+    for k in range(n):
+        Ts = se2(4.0 * k, 0.0, rng.normal(0, 0.1))
+        Tt = se2(4.0 * k + rng.uniform(-3, 3), 2.0, rng.normal(0, 0.1))
+        T_gt = invert(Tt) @ Ts
+        out.append(cls(scan(Ts), scan(Tt), se2(0.4, -0.3, 0.04) @ T_gt, T_gt, f"p{k}"))
+    return out
+
+
+def _cfg(mode: str = "direg", **train) -> DiregConfig:
+    cfg = DiregConfig()
+    cfg.ransac.iterations = 200
+    t = cfg.train
+    t.mode, t.batch_size, t.max_steps, t.val_pairs = mode, 2, 4, 2
+    t.val_every_steps, t.checkpoint_every_steps, t.num_pos, t.num_neg = 2, 2, 64, 32
+    t.sgp_every_epochs, t.sgp_min_fitness = 1, 0.0
+    for k, v in train.items():
+        setattr(t, k, v)
+    return cfg
+
+
+def _trainer(cfg: DiregConfig, out: Path, pairs=None, val=None, **kw) -> Trainer:
+    torch.manual_seed(0)
+    return Trainer(cfg, pairs if pairs is not None else _pairs(6, 1),
+                   val if val is not None else _pairs(2, 2), out, model=TinyNet(), **kw)
+
+
+def _state(m: nn.Module) -> dict[str, torch.Tensor]:
+    return {k: v.clone() for k, v in m.state_dict().items()}
+
+
+@pytest.mark.parametrize("mode", ["direg", "shared", "teacher_aug", "sgp"])
+def test_unsupervised_modes_learn_without_reading_gt(mode: str, tmp_path: Path) -> None:
+    tr = _trainer(_cfg(mode, max_steps=2), tmp_path, _pairs(4, 1, NoPeekPair), _pairs(2, 2, NoPeekPair))
+    s0, t0 = _state(tr.student), _state(tr.teacher)
+    res = tr.fit(progress=False)
+    assert res.steps == 2 and res.stopped_by == "steps"
+    s1, t1 = _state(tr.student), _state(tr.teacher)
+    assert any(not torch.equal(s0[k], s1[k]) for k in s0)
+    if mode in ("direg", "teacher_aug"):
+        # EMA teacher: moved, but only part of the way.
+        assert tr.teacher is not tr.student
+        assert any(not torch.equal(t0[k], t1[k]) for k in t0)
+        assert any(not torch.equal(s1[k], t1[k]) for k in t0 if t1[k].is_floating_point())
+    else:
+        assert tr.teacher is tr.student
+    kinds = {r["kind"] for r in tr.log.read()}
+    assert {"train", "val"} <= kinds and (mode != "sgp" or "labels" in kinds)
+
+
+def test_supervised_uses_gt_and_demands_it(tmp_path: Path) -> None:
+    pairs = _pairs(4, 1)
+    tr = _trainer(_cfg("supervised", max_steps=2), tmp_path, pairs)
+    idx = np.array([0, 3])
+    labels = tr._labels(idx, [tr.train_data.student_pair(i, np.random.default_rng(0)) for i in idx],
+                        StepStats())
+    for lab, i in zip(labels, idx):
+        np.testing.assert_array_equal(lab.T_target_from_source, pairs[i].T_gt)
+    s0 = _state(tr.student)
+    tr.fit(progress=False)
+    assert any(not torch.equal(s0[k], v) for k, v in tr.student.state_dict().items())
+    no_gt = _pairs(4, 1)
+    no_gt[2].T_gt = None
+    with pytest.raises(DiregInputError, match="supervised needs T_gt.*p2"):
+        _trainer(_cfg("supervised"), tmp_path / "x", no_gt)
+    _trainer(_cfg("direg"), tmp_path / "y", no_gt).fit(progress=False, until_step=1)
+
+
+@pytest.fixture(scope="module")
+def straight(tmp_path_factory) -> dict[str, dict[str, torch.Tensor]]:
+    """Four direg steps in one go (6 pairs, batch 2: an epoch boundary and a validation inside)."""
+    tr = _trainer(_cfg(), tmp_path_factory.mktemp("straight"))
+    res = tr.fit(progress=False)
+    assert res.steps == 4
+    return {"student": _state(tr.student), "teacher": _state(tr.teacher),
+            "momentum": {str(k): v["momentum_buffer"].clone() for k, v in tr.optimizer.state.items()}}
+
+
+def _assert_same_run(tr: Trainer, straight: dict) -> None:
+    for part, m in (("student", tr.student), ("teacher", tr.teacher)):
+        for k, v in m.state_dict().items():
+            assert torch.equal(v, straight[part][k]), f"{part}.{k} differs"
+    for k, v in tr.optimizer.state.items():
+        assert torch.equal(v["momentum_buffer"], straight["momentum"][str(k)])
+
+
+def test_resume_continues_bit_identically(straight, tmp_path: Path) -> None:
+    first = _trainer(_cfg(), tmp_path)
+    assert first.fit(progress=False, until_step=2).stopped_by == "until_step"
+    second = _trainer(_cfg(), tmp_path, resume_from=tmp_path / "last.pt")
+    assert second.step == 2
+    assert second.fit(progress=False).steps == 4
+    _assert_same_run(second, straight)
+    steps = [r["step"] for r in second.log.read() if r["kind"] == "val"]
+    assert steps == sorted(steps) and len(steps) == len(set(steps))  # one run's log, no repeats
+
+
+def test_ctrl_c_checkpoints_the_finished_step_and_resumes_identically(straight, tmp_path: Path) -> None:
+    tr = _trainer(_cfg(), tmp_path)
+    real_step = tr._train_step
+
+    def step_then_ctrl_c():
+        if tr.step == 1:
+            os.kill(os.getpid(), signal.SIGINT)  # arrives mid-step; the step still finishes
+        return real_step()
+
+    tr._train_step = step_then_ctrl_c
+    with pytest.raises(KeyboardInterrupt):
+        tr.fit(progress=False)
+    ck = load_checkpoint(tmp_path / "last.pt")
+    assert ck.step == 2 and ck.trainer_state["mid_step"] is False
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    resumed = _trainer(_cfg(), tmp_path, resume_from=tmp_path / "last.pt")
+    resumed.fit(progress=False)
+    _assert_same_run(resumed, straight)
+
+
+def test_outputs_checkpoints_and_inference_model(tmp_path: Path) -> None:
+    tr = _trainer(_cfg(), tmp_path)
+    res = tr.fit(progress=False)
+    assert (tmp_path / "metrics.jsonl").is_file() and (tmp_path / "curves.png").stat().st_size > 1000
+    assert res.best_checkpoint == tmp_path / "best.pt" and res.last_checkpoint == tmp_path / "last.pt"
+    assert res.best_fmr is not None and res.last_validation is not None
+    assert set(res.timings) >= {"data", "teacher", "student_fwd_loss", "backward_ema"}
+    cfg, model = load_model_for_inference(res.last_checkpoint, "cpu", builder=lambda c: TinyNet())
+    for k, v in model.state_dict().items():
+        assert torch.equal(v, tr.teacher.state_dict()[k])
+
+
+def test_label_gate_skips_updates(tmp_path: Path) -> None:
+    tr = _trainer(_cfg(max_steps=2, min_label_inlier_ratio=1.01), tmp_path)
+    s0 = _state(tr.student)
+    tr.fit(progress=False)
+    for k, v in tr.student.state_dict().items():
+        assert torch.equal(v, s0[k])
+    rec = [r for r in tr.log.read() if r["kind"] == "train"][-1]
+    assert rec["usable_labels"] == 0.0 and rec["labelled_pairs"] == 0.0
+
+
+def test_time_budget_fits_the_schedule_and_stops(tmp_path: Path) -> None:
+    tr = _trainer(_cfg(max_steps=0, epochs=1000, time_budget_s=2.0, val_every_steps=0), tmp_path)
+    assert tr.total_steps == 3000
+    res = tr.fit(progress=False)
+    assert res.total_steps < 3000 and res.elapsed_s < 6.0
+    assert res.stopped_by in ("steps", "time_budget")
+
+
+def test_request_stop_and_incompatible_resume(tmp_path: Path) -> None:
+    tr = _trainer(_cfg(), tmp_path)
+    tr.request_stop()  # e.g. from trainer_node's service thread
+    with pytest.raises(KeyboardInterrupt):
+        tr.fit(progress=False)
+    assert load_checkpoint(tmp_path / "last.pt").step == 1
+    assert _trainer(_cfg(), tmp_path, resume_from=True).step == 1
+    with pytest.raises(CheckpointError, match="last.pt.*train.mode='direg'"):
+        _trainer(_cfg("shared"), tmp_path, resume_from=True)
