@@ -104,7 +104,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     if args.data:
         cfg.data.source, cfg.data.paths = "bags", [str(p) for p in args.data]
     splits = training_pairs(cfg)
-    trainer = Trainer(cfg, splits["train"], splits["val"], Path(args.out), resume=args.resume)
+    trainer = Trainer(cfg, splits["train"], splits["val"], Path(args.out),
+                      resume_from=True if args.resume else None)
     result = trainer.fit(progress=True)
     print(f"best checkpoint: {result.best_checkpoint}")
     return 0

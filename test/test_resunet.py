@@ -9,7 +9,7 @@ import torch
 
 from direg_core.config import DiregConfig, ModelConfig
 from direg_core.model import ResUNet, build_model, extract_features
-from direg_core.sparse import batch_voxels
+from direg_core.sparse import SparseTensor, batch_voxels
 from direg_core.voxelize import Voxels, voxelize_points
 
 SMALL = ModelConfig(encoder_channels=[8, 12, 16, 16], decoder_channels=[8, 8, 12, 16],
@@ -128,7 +128,6 @@ def test_gradcheck_tiny_network():
     feats = x.feats.double().requires_grad_(True)
 
     def f(inp: torch.Tensor) -> torch.Tensor:
-        from direg_core.sparse import SparseTensor
         return model(SparseTensor(x.coords, inp, 1, x.cache))
 
     assert torch.autograd.gradcheck(f, (feats,), eps=1e-6, atol=1e-5)

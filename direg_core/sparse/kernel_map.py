@@ -2,8 +2,11 @@
 
 A kernel map lists, for each kernel offset ``k``, the pairs (in_row, out_row) with
 ``coord_in = coord_out + offset_k * step``: the rows that one dense-conv tap connects. Coordinates
-(batch included) are packed into one int64 key; the input keys are sorted once and every
-(output, offset) query is a ``searchsorted`` -- no Python hash tables, and it runs on any device.
+(batch included) are packed into one integer key, linear in the coordinates, so every
+(output, offset) query is ``key(out) + key(offset)``, looked up in a dense cell table when the
+cloud's box is small and in a vectorised open-addressing hash table otherwise: whole-array torch
+ops only, no Python dicts, and it runs on any device. The lookup structure of each coordinate set
+is cached beside the maps, so the maps of one stride share it.
 
 Semantics follow MinkowskiEngine (hypercube kernels, cross-correlation like ``torch.conv*d``):
 - submanifold (stride 1): output set = input set, ``step = tensor_stride * dilation``;

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 from collections import OrderedDict
 from dataclasses import dataclass
-from typing import Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 
@@ -69,11 +69,14 @@ class PairData:
     small, but 3DMatch fragments are ~30k voxels each.
     """
 
-    def __init__(self, pairs: Sequence[ScanPair], cfg: DiregConfig, max_cached_pairs: int = 4096):
+    def __init__(self, pairs: Sequence[ScanPair], cfg: DiregConfig, max_cached_pairs: int = 4096,
+                 voxelize_pair: Callable[[ScanPair], tuple[Voxels, Voxels]] | None = None):
         self.pairs = list(pairs)
         self.cfg = cfg
         self.dim = cfg.voxel.dim
         self.max_cached_pairs = max_cached_pairs
+        # The trainer passes Registrar.voxelize_pair, so the cache holds exactly its voxels.
+        self._voxelize_pair = voxelize_pair or self._prior_frame_voxels
         self._teacher: OrderedDict[int, tuple[Voxels, Voxels]] = OrderedDict()
         self._features: dict[int, np.ndarray] = {}
 
@@ -88,14 +91,16 @@ class PairData:
             f = self._features[key] = input_features(scan, self.cfg.voxel)
         return f
 
+    def _prior_frame_voxels(self, p: ScanPair) -> tuple[Voxels, Voxels]:
+        return voxelize_scan(p.source, self.cfg.voxel, p.T_prior), voxelize_scan(p.target, self.cfg.voxel)
+
     def teacher_voxels(self, idx: int) -> tuple[Voxels, Voxels]:
         """Source voxelised after ``T_prior`` and target as is (``Registrar.voxelize_pair``'s)."""
         hit = self._teacher.get(idx)
         if hit is not None:
             self._teacher.move_to_end(idx)
             return hit
-        p = self.pairs[idx]
-        vox = (voxelize_scan(p.source, self.cfg.voxel, p.T_prior), voxelize_scan(p.target, self.cfg.voxel))
+        vox = self._voxelize_pair(self.pairs[idx])
         self._teacher[idx] = vox
         if len(self._teacher) > self.max_cached_pairs:
             self._teacher.popitem(last=False)

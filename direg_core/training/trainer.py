@@ -144,7 +144,9 @@ class Trainer:
         # One Registrar holds the teacher (the student in shared / supervised / sgp modes): its
         # poses label training pairs and score validation pairs, as register_node would.
         self.registrar = registrar_factory(cfg, self.teacher, self.device)
-        self.train_data, self.val_data = PairData(train_pairs, cfg), PairData(val_pairs, cfg)
+        vox = getattr(self.registrar, "voxelize_pair", None)
+        self.train_data = PairData(train_pairs, cfg, voxelize_pair=vox)
+        self.val_data = PairData(val_pairs, cfg, voxelize_pair=vox)
         self.spe = steps_per_epoch(len(train_pairs), tc.batch_size)
         self.planned_steps = tc.max_steps if tc.max_steps > 0 else tc.epochs * self.spe
         self.val_interval = tc.val_every_steps if tc.val_every_steps > 0 else self.spe
