@@ -4,7 +4,8 @@
 
 Clouds: a real 3DMatch fragment (../shared/data, redkitchen cloud_bin_21) cropped to the 20k
 voxels nearest its centre at 2.5 cm, and a real Oxford radar scan voxelised to ~500 2-D voxels;
-synthetic stand-ins where the data folder is absent. Prints the median (and min) of N runs in ms.
+synthetic stand-ins where the data folder is absent. Prints the median and min wall time and the
+min process CPU time of N runs, in ms (the CPU time of a 1-thread run discounts other tenants).
 """
 from __future__ import annotations
 
@@ -67,23 +68,28 @@ def cloud_2d(target: int = 500) -> tuple[Voxels, str]:
     return v, src
 
 
-def timed(fn: Callable[[], object], reps: int, device: str) -> tuple[float, float]:
-    """(median, min) wall ms over reps runs after one warm-up."""
+def timed(fn: Callable[[], object], reps: int, device: str) -> tuple[float, float, float]:
+    """(median wall, min wall, min process CPU) ms over reps runs after one warm-up.
+
+    The CPU time of a one-thread run is what it costs without the other tenants of a shared
+    machine (their time slices do not count); wall time is what a user waits.
+    """
     fn()
-    ts = []
+    wall, cpu = [], []
     for _ in range(reps):
         if device == "cuda":
             torch.cuda.synchronize()
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         fn()
         if device == "cuda":
             torch.cuda.synchronize()
-        ts.append((time.perf_counter() - t) * 1e3)
-    return statistics.median(ts), min(ts)
+        wall.append((time.perf_counter() - t) * 1e3)
+        cpu.append((time.process_time() - c) * 1e3)
+    return statistics.median(wall), min(wall), min(cpu)
 
 
-def fmt(name: str, t: tuple[float, float]) -> str:
-    return f"{name:58s} {t[0]:8.1f} ms (min {t[1]:.1f})"
+def fmt(name: str, t: tuple[float, ...]) -> str:
+    return f"{name:58s} {t[0]:8.1f} ms wall (min {t[1]:.1f}, cpu {t[2]:.1f})"
 
 
 def bench_conv(v: Voxels, reps: int, device: str, method: str) -> None:
@@ -114,9 +120,9 @@ def bench_conv(v: Voxels, reps: int, device: str, method: str) -> None:
     t_f, t_fb = timed(fwd, reps, device), timed(fwd_bwd, reps, device)
     print(f"conv 32->64 3^3, {len(base)} voxels, {kmap.num_pairs / len(base):.1f} neighbours/voxel, "
           f"method={method}")
-    print(fmt("  kernel map build (hash, 3^3)", timed(map_build, reps, device)))
+    print(fmt("  kernel map build (3^3, fresh cache)", timed(map_build, reps, device)))
     print(fmt("  forward (cached map)", t_f))
-    print(fmt("  backward (fwd+bwd minus fwd)", (t_fb[0] - t_f[0], t_fb[1] - t_f[1])))
+    print(fmt("  backward (fwd+bwd minus fwd)", tuple(b - f for b, f in zip(t_fb, t_f))))
 
 
 def bench_resunet(v: Voxels, dim: int, reps: int, device: str, train: bool, batch: int = 1) -> str:
@@ -148,7 +154,9 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     reps = 3 if args.quick else 7
-    print(f"torch {torch.__version__}, device {args.device}, threads {torch.get_num_threads()}")
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    print(f"torch {torch.__version__}, device {args.device}, threads {torch.get_num_threads()}, "
+          f"load average {load:.1f} on {os.cpu_count()} cores")
     v3, src3 = cloud_3d()
     v2, src2 = cloud_2d()
     print(f"3-D cloud: {src3}, {len(v3)} voxels; 2-D cloud: {src2}, {len(v2)} voxels")

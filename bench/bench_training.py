@@ -38,23 +38,31 @@ STAGES = [("data", "data"), ("teacher_net", "teacher fwd"), ("teacher_nn", "NN")
           ("backward_ema", "backward+EMA")]
 
 
-def radar_like_pairs(n: int, seed: int = 0, points_per_scan: int = 240) -> list[ScanPair]:
-    """Cross-lane pairs along a straight road with guardrails at +-7 m and scattered posts."""
+def radar_like_pairs(n: int, seed: int = 0, detect_prob: float = 0.8) -> list[ScanPair]:
+    """Cross-lane pairs along a straight road: guardrail posts every 2 m at +-7 m, poles and
+    trees scattered beside it, each reflector seen with ``detect_prob`` (so two scans of a place
+    share most returns, as real radar re-detects strong reflectors), 0.1 m range noise, RCS fixed
+    per reflector plus 3 dB scan-to-scan fluctuation (FINDINGS), 10 % clutter. ~240 returns/scan."""
     rng = np.random.default_rng(seed)
-    length = 4.0 * n + 60
-    x = rng.uniform(-30, length, int(12 * length))
-    rails = np.stack([x, np.where(rng.random(len(x)) < 0.5, -7.0, 7.0)], 1)
-    posts = np.stack([rng.uniform(-30, length, int(2 * length)), rng.uniform(-25, 25, int(2 * length))], 1)
-    world = np.vstack([rails, posts])
+    length = 4.0 * n + 80
+    posts = np.arange(-40, length, 2.0)
+    rails = np.concatenate([np.stack([posts, np.full_like(posts, -7.0)], 1),
+                            np.stack([posts + 1.0, np.full_like(posts, 7.0)], 1)])
+    m = int(0.05 * length * 50)
+    objects = np.stack([rng.uniform(-40, length, m), rng.choice([-1, 1], m) * rng.uniform(9, 25, m)], 1)
+    world = np.vstack([rails, objects])
     world = np.hstack([world, np.zeros((len(world), 1))])
-    rcs = rng.uniform(-5, 25, len(world))
+    rcs = np.r_[rng.uniform(5, 15, len(rails)), rng.uniform(-5, 25, len(objects))]
 
     def scan(T_map: np.ndarray) -> Scan:
-        near = np.flatnonzero(np.linalg.norm(world[:, :2] - T_map[:2, 3], axis=1) < 40)
-        idx = rng.choice(near, min(len(near), points_per_scan), replace=False)
-        noise = np.c_[rng.normal(0, 0.1, (len(idx), 2)), np.zeros(len(idx))]
-        feats = (rcs[idx] + rng.normal(0, 3, len(idx)))[:, None].astype(np.float32)
-        return Scan(points=apply(invert(T_map), world[idx]) + noise, features=feats, feature_names=("rcs",))
+        near = np.flatnonzero((np.linalg.norm(world[:, :2] - T_map[:2, 3], axis=1) < 40)
+                              & (rng.random(len(world)) < detect_prob))
+        pts = apply(invert(T_map), world[near]) + np.c_[rng.normal(0, 0.1, (len(near), 2)), np.zeros(len(near))]
+        k = len(near) // 10
+        clutter = np.c_[rng.uniform(-40, 40, (k, 2)), np.zeros(k)]
+        feats = np.r_[rcs[near] + rng.normal(0, 3, len(near)), rng.uniform(-10, 10, k)]
+        return Scan(points=np.vstack([pts, clutter]), features=feats[:, None].astype(np.float32),
+                    feature_names=("rcs",))
 
     pairs = []
     for k in range(n):

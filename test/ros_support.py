@@ -210,3 +210,27 @@ def write_untrained_checkpoint(path: Path, step: int, seed: int = 0, cfg: Any = 
     model = build_model(cfg)
     state = {k: v.detach().clone() for k, v in model.state_dict().items()}
     return save_checkpoint(path, Checkpoint(config=cfg, model=state, teacher=state, step=step))
+
+
+def write_synthetic_drive_bags(out_dir: Path, drives: int = 2, scans: int = 12, spacing: float = 2.0,
+                               rate_hz: float = 10.0, seed: int = 0) -> list[Path]:
+    """Small rosbag2 drives through one landmark world: the same road, lanes 3 m apart, with a
+    GNSS-like coarse pose (0.3 m, 1 deg noise) and the GT pose, written by direg_core.io.bags."""
+    from direg_core.io.bags import write_drive_bag
+    from direg_core.transforms import se2
+    world = landmark_world(seed=seed)
+    rng = np.random.default_rng(seed + 1)
+    paths = []
+    for d in range(drives):
+        t0 = int((1_700_000_000 + 1000 * d) * 1e9)
+        out = []
+        for k in range(scans):
+            T_gt = se2(spacing * k, 3.0 * d, 0.002 * k)
+            s = synthetic_scan(world, T_gt, t0 + int(k * 1e9 / rate_hz), seed=100 * d + k)
+            s.T_map_from_sensor_gt = T_gt
+            s.T_map_from_sensor_coarse = T_gt @ se2(rng.normal(0, 0.3), rng.normal(0, 0.3),
+                                                    np.radians(rng.normal(0, 1.0)))
+            s.drive, s.index = f"drive_{d}", k
+            out.append(s)
+        paths.append(write_drive_bag(out_dir / f"drive_{d}", out))
+    return paths

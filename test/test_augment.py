@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from direg_core.config import AugmentConfig
-from direg_core.training.augment import augment_points, augment_scan, transformed_scan
+from direg_core.training.augment import augment_points, transformed_scan
 from direg_core.cloud import Scan
 from direg_core.transforms import is_rigid, yaw_of
 
@@ -60,9 +60,10 @@ def test_no_rotation_no_centring_is_identity() -> None:
     np.testing.assert_array_equal(aug, pts)
 
 
-def test_augment_scan_keeps_features_and_rebuild_is_exact() -> None:
+def test_transformed_scan_rebuilds_the_augmented_points_exactly() -> None:
     pts = _cloud(2, 50)
     scan = Scan(points=pts, features=np.arange(50, dtype=np.float32)[:, None], feature_names=("rcs",))
-    aug, T = augment_scan(scan, 2, AugmentConfig(), np.random.default_rng(4))
-    np.testing.assert_array_equal(aug.features, scan.features)
-    np.testing.assert_array_equal(transformed_scan(scan, T).points, aug.points)
+    aug, T = augment_points(pts, 2, AugmentConfig(), np.random.default_rng(4))
+    moved = transformed_scan(scan, T)
+    np.testing.assert_array_equal(moved.points, aug)
+    np.testing.assert_array_equal(moved.features, scan.features)

@@ -61,13 +61,11 @@ def test_hot_reload_mid_stream_drops_no_scan(ros: RosHarness, tmp_path: Path) ->
         got = [p.header.stamp.sec * 10**9 + p.header.stamp.nanosec for p in poses]
         assert got == stamps[1:], "with reliable QoS every scan after the first gives one pose"
         seen = [v for _, v, _ in versions]
-        va = next(v for v in seen if "a.pt" in v)
-        vb = next(v for v in seen if "b.pt" in v)
-        assert va != vb
-        # A, then B (from the topic, mid-stream), then A again (from ~/reload)
         order = [v for i, v in enumerate(seen) if i == 0 or v != seen[i - 1]]
-        assert order == [va, vb, va], order
-        first_b = next(i for i, v, _ in versions if v == vb)
+        # A, then B (from the topic, mid-stream), then A again (from ~/reload)
+        assert len(order) == 3 and "a.pt" in order[0] and "b.pt" in order[1] and \
+            order[2] == order[0], f"model versions seen on /diagnostics: {order}"
+        first_b = next(i for i, v, _ in versions if v == order[1])
         assert 0 < first_b < n - 1, "the swap happened while scans were streaming"
         assert versions[-1][2] == "1", "the corrupt checkpoint was counted as a failed reload"
         assert "corrupt" in node.text() and node.alive()

@@ -19,7 +19,7 @@ def read_jsonl(path: Path) -> list[dict]:
     return [json.loads(line) for line in Path(path).read_text().splitlines() if line.strip()]
 
 
-def plot_curves(logs: Mapping[str, Path], key: str, out_png: Path, title: str,
+def plot_run_comparison(logs: Mapping[str, Path], key: str, out_png: Path, title: str,
                 ylabel: str | None = None) -> Path:
     """One line per run of ``key`` against training step, from each run's metrics.jsonl."""
     fig, ax = plt.subplots(figsize=(6.4, 4.0))

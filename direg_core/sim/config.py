@@ -24,6 +24,9 @@ class WorldConfig:
     # regularly, which aliases along the road).
     city_pole_spacing: float = 30.0
     city_pole_jitter: float = 1.0
+    # Mean spacing (per street side) of signs and of street furniture at random places.
+    city_sign_spacing: float = 30.0
+    city_furniture_spacing: float = 12.0
     # Highway lighting / guardrail posts are exactly periodic (the hardest aliasing).
     highway_pole_spacing: float = 50.0
     guardrail_post_spacing: float = 2.0

@@ -211,7 +211,7 @@ def simulate_scan(scene: Scene, t: float, pose: np.ndarray, v_sensor: np.ndarray
                      widx, cfg, rng)
     if ghosts is not None:
         parts.append(ghosts)
-    parts.append(_clutter(occ, wall_free=True, cfg=cfg, bin_w=bin_w, rng=rng))
+    parts.append(_clutter(occ, cfg, bin_w, rng))
     d = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
 
     # one detection per range / azimuth cell (angular cells widen off boresight as 1/cos)
@@ -294,8 +294,7 @@ def _ghosts(origin: np.ndarray, R: np.ndarray, r: np.ndarray, az: np.ndarray, sn
                 vel=np.zeros((m, 2)), random_doppler=np.zeros(m, bool))
 
 
-def _clutter(occ: tuple, wall_free: bool, cfg: RadarConfig, bin_w: float,
-             rng: np.random.Generator) -> dict:
+def _clutter(occ: tuple, cfg: RadarConfig, bin_w: float, rng: np.random.Generator) -> dict:
     """Ground clutter (static, random places, mostly near) and thermal false alarms.
 
     Both sit just above the detection threshold; their RCS follows from their range. False
@@ -307,9 +306,8 @@ def _clutter(occ: tuple, wall_free: bool, cfg: RadarConfig, bin_w: float,
     rf = rng.uniform(1.0, cfg.max_range, nf)
     r = np.concatenate([rg, rf])
     az = rng.uniform(-half_fov, half_fov, ng + nf)
-    ok = r < cfg.max_range
-    if wall_free:  # clutter comes from the ground in front of the first wall
-        ok &= _visible(r, az, np.full(len(r), -1), occ, bin_w)
+    # clutter comes from the ground in front of the first wall
+    ok = (r < cfg.max_range) & _visible(r, az, np.full(len(r), -1), occ, bin_w)
     snr = cfg.detection_threshold_db + rng.exponential(2.0, ng + nf)
     rcs = snr - cfg.snr_at_1m_db + 40.0 * np.log10(r)
     cls = np.concatenate([np.full(ng, int(Cls.GROUND_CLUTTER)), np.full(nf, int(Cls.FALSE_ALARM))])

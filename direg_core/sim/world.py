@@ -385,11 +385,17 @@ def _city_street(b: _Builder, road: Road, cfg: WorldConfig, parking: list[np.nda
             st = _line(b, road, s0 + 3, s1 - 3, side * (kerb + 1.6), 9.0, Cls.TRUNK, jitter=0.8)
             for c in road.at(st, side * (kerb + 1.6)):
                 _vegetation(b, c, 2.5, int(rng.integers(6, 14)), cfg)
-        ns = rng.poisson((s1 - s0) / 60.0)
+        ns = rng.poisson((s1 - s0) / cfg.city_sign_spacing)
         ss = rng.uniform(s0, s1, ns)
         if ns:
             _, tan, _ = road.frame_at(ss)
             b.points(road.at(ss, side * (kerb + 0.4)), Cls.SIGN, normal=tan)
+        # street furniture at random places (sign posts, bollards, hydrants, bike stands): weak
+        # but stable point targets that make a street recognisable between the regular lamps
+        nf = rng.poisson((s1 - s0) / cfg.city_furniture_spacing)
+        if nf:
+            b.points(road.at(rng.uniform(s0, s1, nf), side * (kerb + rng.uniform(0.3, 1.5, nf))),
+                     Cls.POLE, rcs_shift=-6.0)
         if rng.uniform() < 0.75:
             sp = _regular(s0 + 3, s1 - 3, cfg.parking_slot, 0.0, rng)
             _, tan, _ = road.frame_at(sp)
@@ -454,7 +460,8 @@ def _highway(b: _Builder, road: Road, cfg: WorldConfig) -> None:
     rng = b.rng
     L = road.length
     outer = road.median + road.lanes_per_direction * road.lane_width + 2.5
-    gaps = sorted(rng.uniform(100, L - 100, 2))
+    g0 = rng.uniform(100, 0.5 * L - 20)
+    gaps = [g0, rng.uniform(max(g0 + 40, 0.5 * L), L - 100)]
     bounds = [0.0, gaps[0], gaps[0] + 20, gaps[1], gaps[1] + 20, L]
     for i in range(0, len(bounds), 2):  # outer rails with two 20 m gaps (emergency exits)
         for side in (-1.0, 1.0):

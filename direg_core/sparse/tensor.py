@@ -106,6 +106,8 @@ def batch_voxels(voxels: Sequence[Voxels], device: torch.device | str = "cpu") -
         raise DiregInputError(f"clouds in one batch must share D and C; got D {sorted(dims)}, "
                               f"C {sorted(chans)}")
     sizes = tuple(len(v) for v in voxels)
+    if 0 in sizes:
+        raise DiregInputError(f"cloud {sizes.index(0)} of the batch has no voxels")
     batch = np.repeat(np.arange(len(voxels), dtype=np.int64), sizes)
     coords = np.concatenate([batch[:, None], np.concatenate([v.coords for v in voxels])], axis=1)
     feats = np.concatenate([v.features for v in voxels]).astype(np.float32, copy=False)

@@ -45,19 +45,10 @@ def augment_points(points: np.ndarray, dim: int, cfg: AugmentConfig,
     return points @ T[:3, :3].T + T[:3, 3], T
 
 
-def augment_scan(scan: Scan, dim: int, cfg: AugmentConfig,
-                 rng: np.random.Generator) -> tuple[Scan, np.ndarray]:
-    """A copy of ``scan`` with augmented points (features unchanged) and ``T_aug_from_orig``.
-
-    Used where a whole ``Scan`` is needed (the ``teacher_aug`` teacher registers these copies).
-    """
-    T = augmentation_transform(scan.points, dim, cfg, rng)
-    return transformed_scan(scan, T), T
-
-
 def transformed_scan(scan: Scan, T: np.ndarray) -> Scan:
     """A copy of ``scan`` moved by the 4x4 ``T`` (the arithmetic of :func:`augment_points`, so a
-    scan rebuilt from a stored ``T_aug_from_orig`` has exactly the augmented points)."""
+    scan rebuilt from a stored ``T_aug_from_orig`` has exactly the augmented points: the
+    ``teacher_aug`` teacher registers these copies)."""
     return Scan(points=scan.points @ T[:3, :3].T + T[:3, 3], features=scan.features,
                 feature_names=scan.feature_names, stamp_ns=scan.stamp_ns, frame_id=scan.frame_id,
                 drive=scan.drive, index=scan.index)

@@ -1,0 +1,237 @@
+"""`direg demo`: unlabeled simulated drives in, a registration model out, and a report of it.
+
+Stages (each resumable; a finished stage is not redone, an interrupted training resumes from its
+``last.pt``): simulate -> mine pairs -> baselines -> train direg / supervised / teacher_aug on the
+same budget -> evaluate on the test tiles -> report.md and figures.
+"""
+from __future__ import annotations
+
+import json
+import platform
+import shutil
+import time
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from direg_core import __version__
+from direg_core.cloud import Scan, ScanPair
+from direg_core.config import DiregConfig, to_dict
+from direg_core.evaluation.evaluate import evaluate, fpfh_method, learned_method, prior_method
+from direg_core.evaluation.metrics import format_table
+from direg_core.evaluation.plots import plot_example_pairs, plot_run_comparison, plot_tracks
+from direg_core.registrar import Registrar
+from direg_core.transforms import invert
+
+TRAINED = ("direg", "supervised", "teacher_aug")
+QUICK = dict(budget_min=0.75, test_pairs=40, val_pairs=16)
+
+
+def _say(msg: str) -> None:
+    print(f"[demo {time.strftime('%H:%M:%S')}] {msg}", flush=True)
+
+
+def _load_json(path: Path) -> Any:
+    return json.loads(path.read_text()) if path.is_file() else None
+
+
+def _write_json(path: Path, obj: Any) -> None:
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(obj, indent=2, default=float))
+    tmp.replace(path)
+
+
+def _test_subset(pairs: list[ScanPair], n: int, seed: int) -> list[ScanPair]:
+    if len(pairs) <= n:
+        return list(pairs)
+    idx = np.random.default_rng(seed).choice(len(pairs), n, replace=False)
+    return [pairs[i] for i in sorted(idx)]
+
+
+def _simulate(cfg: DiregConfig, data_dir: Path) -> list[Scan]:
+    from direg_core.io.bags import BagReader
+    from direg_core.sim.record import simulate
+    if not (data_dir / "sim_meta.json").is_file():
+        _say("stage 1/5: simulating the world and the fleet's drives (ROS 2 bags)")
+        print(simulate(cfg, data_dir), flush=True)
+    else:
+        _say(f"stage 1/5: drives already simulated in {data_dir}")
+    bags = [data_dir / b for b in _load_json(data_dir / "sim_meta.json")["bags"]]
+    # The unlabeled recordings are read back through the same reader a real fleet's bags use.
+    return list(BagReader.from_config(cfg.data, paths=bags))
+
+
+def _train(cfg: DiregConfig, mode: str, splits: dict[str, list[ScanPair]], run_dir: Path,
+           budget_min: float, val_pairs: int) -> Path:
+    from direg_core.training.trainer import Trainer
+    done = run_dir / "done.json"
+    if done.is_file():
+        _say(f"  {mode}: already trained")
+        return Path(_load_json(done)["checkpoint"])
+    tcfg = replace(cfg, train=replace(cfg.train, mode=mode, time_budget_s=budget_min * 60.0,
+                                      epochs=10_000, val_pairs=val_pairs))
+    resume = run_dir / "last.pt"
+    trainer = Trainer(tcfg, splits["train"], splits["val"], run_dir,
+                      resume_from=resume if resume.is_file() else None)
+    _say(f"  {mode}: training {budget_min:g} min" + (" (resumed)" if resume.is_file() else ""))
+    result = trainer.fit(progress=True)
+    ckpt = result.best_checkpoint or result.last_checkpoint
+    _write_json(done, {"checkpoint": str(ckpt), "steps": result.steps, "elapsed_s": result.elapsed_s,
+                       "pairs_per_s": result.pairs_per_s, "best_fmr": result.best_fmr,
+                       "best_step": result.best_step})
+    return ckpt
+
+
+def _chain_track(registrar: Registrar, scans: list[Scan]) -> np.ndarray:
+    """Odometry by chaining direg relative poses, anchored at the first coarse (GNSS) fix."""
+    T_map = scans[0].T_map_from_sensor_coarse.copy()
+    xy = [T_map[:2, 3].copy()]
+    for prev, cur in zip(scans, scans[1:]):
+        # prior of T_prev_from_cur from the coarse poses, like register_node's initial guess
+        prior = invert(prev.T_map_from_sensor_coarse) @ cur.T_map_from_sensor_coarse
+        reg = registrar.register(cur, prev, prior)
+        T_rel = reg.T_target_from_source if reg.ok else prior
+        T_map = T_map @ T_rel
+        xy.append(T_map[:2, 3].copy())
+    return np.asarray(xy)
+
+
+def _track_figure(registrar: Registrar, scans: list[Scan], test_pairs: list[ScanPair],
+                  png: Path, max_keyframes: int = 120, spacing_m: float = 4.0) -> Path:
+    test_ids = {(p.source.drive, p.source.index) for p in test_pairs}
+    by_drive: dict[str, list[Scan]] = {}
+    for s in scans:
+        if (s.drive, s.index) in test_ids and s.T_map_from_sensor_gt is not None:
+            by_drive.setdefault(s.drive, []).append(s)
+    tracks = {}
+    for drive, ss in sorted(by_drive.items(), key=lambda kv: -len(kv[1]))[:2]:
+        ss.sort(key=lambda s: s.index)
+        # keyframes every ~spacing_m of coarse motion, along the first contiguous stretch
+        keys = [ss[0]]
+        for s in ss[1:]:
+            if s.index - keys[-1].index > 40:
+                break
+            if np.linalg.norm(s.T_map_from_sensor_coarse[:2, 3] - keys[-1].T_map_from_sensor_coarse[:2, 3]) >= spacing_m:
+                keys.append(s)
+            if len(keys) >= max_keyframes:
+                break
+        if len(keys) < 3:
+            continue
+        tracks[drive] = {"GT": np.array([s.T_map_from_sensor_gt[:2, 3] for s in keys]),
+                         "GNSS": np.array([s.T_map_from_sensor_coarse[:2, 3] for s in keys]),
+                         "direg": _chain_track(registrar, keys)}
+    return plot_tracks(tracks, png, "test drives: GT, GNSS and direg odometry (anchored at the "
+                                    "first GNSS fix)")
+
+
+def _examples_figure(registrar: Registrar, pairs: list[ScanPair], png: Path) -> Path:
+    examples = []
+    for p in pairs[:3]:
+        reg = registrar.register(p.source, p.target, p.T_prior)
+        if reg.source_voxels is None:
+            continue
+        c = reg.correspondences[reg.inliers]
+        examples.append(dict(source=reg.source_voxels.points[:, :2], target=reg.target_voxels.points[:, :2],
+                             T=reg.T_correction, src_inl=reg.source_voxels.points[c[:, 0], :2],
+                             tgt_inl=reg.target_voxels.points[c[:, 1], :2],
+                             title=f"{p.name} (inlier ratio {reg.inlier_ratio:.2f})"))
+    return plot_example_pairs(examples, png)
+
+
+def _report(out: Path, cfg: DiregConfig, rows: dict[str, dict], trained: dict[str, dict],
+            splits: dict[str, list[ScanPair]], n_test: int, budget_min: float, wall_s: float) -> Path:
+    lines = [
+        "# direg demo report", "",
+        f"Unsupervised `direg` trained from random initialisation on the simulator's unlabeled drives "
+        f"(GNSS prior only), {budget_min:g} min of training per trained method on "
+        f"{torch.get_num_threads()} CPU thread(s); evaluated on {n_test} cross-drive pairs of the "
+        f"held-out test tiles against ground truth.", "",
+        format_table(rows), "",
+        f"Success: RTE < {cfg.eval.rte_threshold} m and RRE < {cfg.eval.rre_threshold_deg} deg; RTE/RRE "
+        f"are means over successful pairs. IR: inlier ratio of the method's correspondences under GT at "
+        f"{cfg.eval.fmr_inlier_distance} m; FMR: pairs with IR > {cfg.eval.fmr_inlier_ratio:.0%}. "
+        f"Time: per pair, voxelisation to pose.", "",
+        "## Training", "",
+        "| method | steps | pairs/s | best unsupervised val FMR | at step |", "|---|---|---|---|---|"]
+    for m, t in trained.items():
+        fmr = t.get("best_fmr")
+        lines.append(f"| {m} | {t['steps']} | {t['pairs_per_s']:.1f} | "
+                     f"{'-' if fmr is None else f'{100 * fmr:.1f} %'} | {t.get('best_step')} |")
+    lines += ["", "Pairs per split: " + ", ".join(f"{k} {len(v)}" for k, v in splits.items()), "",
+              "## Figures", "", "![val FMR](fmr_bootstrap.png)", "", "![tracks](tracks.png)", "",
+              "![examples](examples.png)", "", "![world](data/world.png)", "",
+              "## Run", "",
+              f"- direg {__version__}, torch {torch.__version__}, numpy {np.__version__}, "
+              f"python {platform.python_version()}",
+              f"- machine: {platform.machine()}, {platform.system()} {platform.release()}, "
+              f"{torch.get_num_threads()} torch thread(s)",
+              f"- seeds: sim {cfg.sim.seed}, mining {cfg.data.mining.seed}, train {cfg.train.seed}, "
+              f"ransac {cfg.ransac.seed}",
+              f"- wall time: {wall_s / 60:.1f} min", "",
+              "## Config", "", "```json", json.dumps(to_dict(cfg), indent=1, default=str), "```"]
+    path = out / "report.md"
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def run_demo(cfg: DiregConfig, out: Path, budget_min: float = 15.0, quick: bool = False,
+             ros: bool = False, test_pairs: int = 200, val_pairs: int = 48) -> Path:
+    """Run the whole demo into ``out``; returns the report path."""
+    from direg_core.io.pairs import mine_pairs
+    from direg_core.model import build_model
+    from direg_core.training.checkpoint import load_model_for_inference
+    t_start = time.perf_counter()
+    if quick:
+        budget_min, test_pairs, val_pairs = QUICK["budget_min"], QUICK["test_pairs"], QUICK["val_pairs"]
+    out.mkdir(parents=True, exist_ok=True)
+    scans = _simulate(cfg, out / "data")
+    _say("stage 2/5: mining cross-drive pairs by coarse position, split by map tiles")
+    splits = mine_pairs(scans, cfg.data.mining)
+    splits["test"] = _test_subset(splits["test"], test_pairs, cfg.data.mining.seed)
+    _say("  " + ", ".join(f"{k}: {len(v)} pairs" for k, v in splits.items()))
+
+    results_path = out / "results.json"
+    rows: dict[str, dict] = _load_json(results_path) or {}
+    _say("stage 3/5: baselines on the test pairs")
+    torch.manual_seed(cfg.train.seed)
+    baselines = {"GNSS prior": lambda: prior_method(), "FPFH + RANSAC": lambda: fpfh_method(cfg),
+                 "untrained net + RANSAC": lambda: learned_method(Registrar(cfg, build_model(cfg).eval()))}
+    for name, make in baselines.items():
+        if name not in rows:
+            rows[name], _ = evaluate(make(), splits["test"], cfg, name)
+            _write_json(results_path, rows)
+
+    _say(f"stage 4/5: training {', '.join(TRAINED)} ({budget_min:g} min each)")
+    ckpts, trained = {}, {}
+    for mode in TRAINED:
+        ckpts[mode] = _train(cfg, mode, splits, out / "runs" / mode, budget_min, val_pairs)
+        trained[mode] = _load_json(out / "runs" / mode / "done.json")
+
+    _say("stage 5/5: evaluating on the test tiles, figures, report")
+    for mode in TRAINED:
+        if mode not in rows:
+            c, model = load_model_for_inference(ckpts[mode])
+            rows[mode], _ = evaluate(learned_method(Registrar(c, model)), splits["test"], c, mode)
+            _write_json(results_path, rows)
+    order = list(TRAINED) + [k for k in baselines]
+    rows = {k: rows[k] for k in order if k in rows}
+    shutil.copyfile(ckpts["direg"], out / "direg_model.pt")
+    c, model = load_model_for_inference(out / "direg_model.pt")
+    registrar = Registrar(c, model)
+    plot_run_comparison({m: out / "runs" / m / "metrics.jsonl" for m in ("direg", "teacher_aug")},
+                        "val_fmr", out / "fmr_bootstrap.png",
+                        "unsupervised validation FMR during training (no GT)", "val FMR")
+    _track_figure(registrar, scans, splits["test"], out / "tracks.png")
+    _examples_figure(registrar, splits["test"], out / "examples.png")
+    if ros:
+        from direg_ros.evaluation import evaluate_through_ros
+        rows["direg (through ROS 2)"] = evaluate_through_ros(out / "direg_model.pt", out / "data", cfg)
+        _write_json(results_path, rows)
+    report = _report(out, cfg, rows, trained, splits, len(splits["test"]), budget_min,
+                     time.perf_counter() - t_start)
+    print(format_table(rows))
+    _say(f"report: {report}; model: {out / 'direg_model.pt'}")
+    return report

@@ -1,0 +1,91 @@
+"""trainer_node over real DDS: offline training on bags writes step-numbered checkpoints and
+publishes them on ~/checkpoint (transient local), resumes after a crash from the newest, and
+answers pause / save_now / resume."""
+from __future__ import annotations
+
+import signal
+import time
+from pathlib import Path
+
+import pytest
+from ros_support import (NodeProcess, RosHarness, ros, ros_domain,  # noqa: F401
+                         wait_until, write_synthetic_drive_bags)
+
+pytestmark = pytest.mark.ros
+NODE = "/trainer_node"
+# Tiny run: a small network and batch so that a step takes well under a second on 2 cores.
+OVERRIDES = ["train.batch_size=2", "train.val_pairs=4", "train.num_pos=64", "train.num_neg=32",
+             "model.encoder_channels=[8,16,16,16]", "model.decoder_channels=[16,16,16,16]",
+             "model.out_channels=16", "ransac.iterations=200", "data.mining.within_drive_gaps=[1]",
+             "data.mining.tile_size=10000", "data.mining.split_fractions=[1,1,0]",
+             "train.num_threads=1"]
+
+
+def _params(bags: list[Path], out: Path, max_steps: int) -> dict:
+    return {"mode": "offline", "bags": [str(b) for b in bags], "out_dir": str(out),
+            "checkpoint_every_steps": 2, "max_steps": max_steps, "overrides": OVERRIDES,
+            "diagnostics_period_s": 0.2}
+
+
+def test_checkpoints_published_resumed_and_controlled(ros: RosHarness, tmp_path: Path) -> None:
+    from diagnostic_msgs.msg import DiagnosticArray
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+    from std_msgs.msg import String
+    from std_srvs.srv import Trigger
+
+    from direg_core.training.checkpoint import load_checkpoint
+    from direg_ros.messages import diagnostic_values
+    bags = write_synthetic_drive_bags(tmp_path / "bags", drives=2, scans=10)
+    out = tmp_path / "run"
+    latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
+    ckpts = ros.collect(String, f"{NODE}/checkpoint", latched, transform=lambda m: m.data)
+    diags = ros.collect(DiagnosticArray, "/diagnostics",
+                        transform=lambda m: diagnostic_values(m) if m.status and
+                        "training" in m.status[0].name else None)
+
+    # Run 1: crash (SIGKILL) right after the first published checkpoint.
+    node = NodeProcess("direg_ros.trainer_node", _params(bags, out, 8), tmp_path / "run1.log")
+    try:
+        wait_until(lambda: len(ckpts) >= 1, 90, "the first checkpoint on ~/checkpoint")
+        assert Path(ckpts[0]).name == "step_00000002.pt" and Path(ckpts[0]).is_file()
+        assert load_checkpoint(ckpts[0]).step == 2
+        node.proc.send_signal(signal.SIGKILL)
+        node.proc.wait(10)
+    finally:
+        node.stop()
+    step_at_crash = load_checkpoint(out / "last.pt").step
+    assert step_at_crash >= 2
+
+    # Run 2: resumes from the newest checkpoint, loses at most one chunk; pause / save / resume.
+    ckpts.clear()
+    node = NodeProcess("direg_ros.trainer_node", _params(bags, out, 8), tmp_path / "run2.log")
+    try:
+        wait_until(lambda: "resumed from" in node.text(), 60, "the resume log line")
+        assert f"at step {step_at_crash}" in node.text()
+        reply = ros.call(Trigger, f"{NODE}/pause")
+        assert reply.success
+        wait_until(lambda: any(d and d.get("state") == "paused" for d in diags[-5:]), 60,
+                   "diagnostics saying paused")
+        paused_step = int([d for d in diags if d][-1]["step"])
+        saved = ros.call(Trigger, f"{NODE}/save_now")
+        assert saved.success and Path(saved.message).is_file(), saved.message
+        assert load_checkpoint(saved.message).step == paused_step
+        time.sleep(1.0)
+        assert int([d for d in diags if d][-1]["step"]) == paused_step, "paused means no steps"
+        assert ros.call(Trigger, f"{NODE}/resume").success
+        wait_until(lambda: any(d and d.get("state") == "done" for d in diags[-5:]), 120,
+                   "training done")
+        assert int([d for d in diags if d][-1]["step"]) == 8
+        assert Path(ckpts[-1]).name == "best.pt"
+        numbered = sorted(p.name for p in out.glob("step_*.pt"))
+        assert numbered[-1] == "step_00000008.pt" and len(numbered) <= 3
+        # A late joiner still gets the newest checkpoint (transient local).
+        late: list[str] = []
+        ros.node.create_subscription(String, f"{NODE}/checkpoint", lambda m: late.append(m.data),
+                                     latched)
+        wait_until(lambda: len(late) == 1, 20, "the latched checkpoint for a late joiner")
+        assert late == [ckpts[-1]]
+        assert node.alive()
+    finally:
+        node.stop()
