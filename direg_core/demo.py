@@ -64,8 +64,10 @@ def _simulate(cfg: DiregConfig, data_dir: Path) -> list[Scan]:
     return list(BagReader.from_config(cfg.data, paths=bags))
 
 
-def _train(cfg: DiregConfig, mode: str, splits: dict[str, list[ScanPair]], run_dir: Path,
+def train_or_resume(cfg: DiregConfig, mode: str, splits: dict[str, list[ScanPair]], run_dir: Path,
            budget_min: float, val_pairs: int) -> Path:
+    """Train ``mode`` for ``budget_min`` into ``run_dir`` (resuming an interrupted run; a finished
+    one is not redone) and return its selected checkpoint (best unsupervised val FMR)."""
     from direg_core.training.trainer import Trainer
     done = run_dir / "done.json"
     if done.is_file():
@@ -207,7 +209,7 @@ def run_demo(cfg: DiregConfig, out: Path, budget_min: float = 15.0, quick: bool 
     _say(f"stage 4/5: training {', '.join(TRAINED)} ({budget_min:g} min each)")
     ckpts, trained = {}, {}
     for mode in TRAINED:
-        ckpts[mode] = _train(cfg, mode, splits, out / "runs" / mode, budget_min, val_pairs)
+        ckpts[mode] = train_or_resume(cfg, mode, splits, out / "runs" / mode, budget_min, val_pairs)
         trained[mode] = _load_json(out / "runs" / mode / "done.json")
 
     _say("stage 5/5: evaluating on the test tiles, figures, report")

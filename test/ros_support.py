@@ -3,6 +3,7 @@ synthetic radar scans and small checkpoints. Real rclpy and DDS; nothing is mock
 """
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -159,8 +160,9 @@ class NodeProcess:
 def _ros_value(v: Any) -> str:
     if isinstance(v, bool):
         return "true" if v else "false"
-    if isinstance(v, (list, tuple)):
-        return "[" + ",".join(_ros_value(x) for x in v) + "]"
+    if isinstance(v, (list, tuple)):  # YAML flow list; strings quoted (they may hold brackets)
+        return "[" + ",".join(json.dumps(x) if isinstance(x, str) else _ros_value(x)
+                              for x in v) + "]"
     if isinstance(v, str):
         return v if v else "''"
     return repr(v)

@@ -1,0 +1,146 @@
+"""The core comparison on the simulator's default world (issue: direg_core pipeline, item 1).
+
+Trains direg, supervised, teacher_aug and shared from random initialisation on the same wall-time
+budget, scores them beside an untrained network, FPFH + RANSAC and the GNSS prior on the test
+tiles (as given, and with the source of each pair rotated at random about z), then trains direg
+with the prior's error at 0, the default, 3x the default and random heading.
+
+    python bench/bench_core_table.py --budget 30          # the issue's budget (long)
+    python bench/bench_core_table.py --budget 5 --no-sweep
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from direg_core.cloud import Scan, ScanPair
+from direg_core.config import DiregConfig, load_config
+from direg_core.demo import train_or_resume
+from direg_core.evaluation.evaluate import evaluate, fpfh_method, learned_method, prior_method
+from direg_core.evaluation.metrics import format_table
+from direg_core.io.pairs import mine_pairs
+from direg_core.model import build_model
+from direg_core.registrar import Registrar
+from direg_core.sources import simulated_scans
+from direg_core.training.checkpoint import load_model_for_inference
+from direg_core.transforms import invert, se2
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def rotated_copy(pairs: list[ScanPair], seed: int) -> list[ScanPair]:
+    """The same pairs with each source rotated by a random yaw about its sensor origin.
+
+    The prior is left as it was, so it no longer explains the rotation: the network must be
+    rotation invariant (what the student's augmentation trains) for RANSAC to find the pose.
+    """
+    rng = np.random.default_rng(seed)
+    out = []
+    for p in pairs:
+        R = se2(0.0, 0.0, rng.uniform(-np.pi, np.pi))
+        src = replace(p.source, points=p.source.points @ R[:3, :3].T)
+        out.append(ScanPair(src, p.target, p.T_prior, p.T_gt @ invert(R), p.name + "/rot"))
+    return out
+
+
+def with_prior(pairs: list[ScanPair], kind: str, seed: int) -> list[ScanPair]:
+    """Training pairs whose prior is exact ("zero") or off by a random heading ("random")."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for p in pairs:
+        if kind == "zero":
+            prior = p.T_gt.copy()
+        else:  # random heading about the source origin, position error of the default prior kept
+            prior = p.T_prior @ se2(0.0, 0.0, rng.uniform(-np.pi, np.pi))
+        out.append(ScanPair(p.source, p.target, prior, p.T_gt, p.name))
+    return out
+
+
+def scaled_gnss(cfg: DiregConfig, k: float) -> DiregConfig:
+    g = cfg.sim.gnss
+    gnss = replace(g, position_bias=k * g.position_bias, position_sigma=k * g.position_sigma,
+                   heading_bias_deg=k * g.heading_bias_deg, heading_sigma_deg=k * g.heading_sigma_deg)
+    return replace(cfg, sim=replace(cfg.sim, gnss=gnss))
+
+
+def score(ckpt: Path, test: list[ScanPair], test_rot: list[ScanPair]) -> dict:
+    c, m = load_model_for_inference(ckpt)
+    reg = Registrar(c, m)
+    s, _ = evaluate(learned_method(reg), test, c, "test", progress=False)
+    r, _ = evaluate(learned_method(reg), test_rot, c, "rotated", progress=False)
+    return {**s, "RR rotated": r["RR"]}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--config", type=Path, default=REPO / "config" / "radar.yaml")
+    ap.add_argument("--budget", type=float, default=30.0, help="training minutes per model")
+    ap.add_argument("--test-pairs", type=int, default=200)
+    ap.add_argument("--val-pairs", type=int, default=48)
+    ap.add_argument("--modes", nargs="+", default=["direg", "supervised", "teacher_aug", "shared"])
+    ap.add_argument("--no-sweep", action="store_true", help="skip the prior-error sweep")
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--out", type=Path, default=Path("runs/bench_core"))
+    ap.add_argument("--quick", action="store_true", help="1-minute budgets, 30 test pairs")
+    args = ap.parse_args()
+    if args.quick:
+        args.budget, args.test_pairs, args.val_pairs = 1.0, 30, 8
+    torch.set_num_threads(args.threads)
+    t0 = time.perf_counter()
+    cfg = load_config(args.config)
+    splits = mine_pairs(simulated_scans(cfg), cfg.data.mining)
+    rng = np.random.default_rng(0)
+    test = [splits["test"][i] for i in sorted(rng.choice(len(splits["test"]),
+                                                          min(args.test_pairs, len(splits["test"])), replace=False))]
+    test_rot = rotated_copy(test, seed=1)
+    print(f"pairs: train {len(splits['train'])}, val {len(splits['val'])}, test {len(test)} "
+          f"(of {len(splits['test'])}); {args.threads} thread(s); budget {args.budget:g} min/model", flush=True)
+    rows: dict[str, dict] = {}
+    for name, method in [("GNSS prior", prior_method()), ("FPFH + RANSAC", fpfh_method(cfg)),
+                         ("untrained net", learned_method(Registrar(cfg, build_model(cfg).eval())))]:
+        s, _ = evaluate(method, test, cfg, name, progress=False)
+        r, _ = evaluate(method, test_rot, cfg, name, progress=False)
+        rows[name] = {**s, "RR rotated": r["RR"]}
+        print(f"{name}: RR {s['RR']:.3f}, rotated {r['RR']:.3f}", flush=True)
+    info = {}
+    for mode in args.modes:
+        run = args.out / mode
+        ckpt = train_or_resume(cfg, mode, splits, run, args.budget, args.val_pairs)
+        info[mode] = json.loads((run / "done.json").read_text())
+        rows[mode] = {**score(ckpt, test, test_rot), "steps": info[mode]["steps"]}
+        print(f"{mode}: RR {rows[mode]['RR']:.3f}, rotated {rows[mode]['RR rotated']:.3f}, "
+              f"steps {info[mode]['steps']}", flush=True)
+    print("\n## Methods (test tiles of the default world)\n")
+    print(format_table(rows))
+    if not args.no_sweep:
+        sweep: dict[str, dict] = {}
+        variants = {"GNSS error 0": ("zero", cfg), "GNSS default": (None, cfg),
+                    "GNSS 3x default": (None, scaled_gnss(cfg, 3.0)),
+                    "random heading": ("random", cfg)}
+        for label, (kind, vcfg) in variants.items():
+            if label == "GNSS default" and "direg" in rows:
+                sweep[label] = {k: rows["direg"][k] for k in ("RR", "RR rotated", "RTE", "RRE", "FMR")}
+                continue
+            vs = splits if vcfg is cfg else mine_pairs(simulated_scans(vcfg), vcfg.data.mining)
+            train = with_prior(vs["train"], kind, seed=2) if kind else vs["train"]
+            val = with_prior(vs["val"], kind, seed=3) if kind else vs["val"]
+            slug = label.replace(" ", "_")
+            ckpt = train_or_resume(vcfg, "direg", {"train": train, "val": val}, args.out / f"sweep_{slug}",
+                                   args.budget, args.val_pairs)
+            s = score(ckpt, test, test_rot)
+            sweep[label] = {k: s[k] for k in ("RR", "RR rotated", "RTE", "RRE", "FMR")}
+            print(f"{label}: RR {s['RR']:.3f}", flush=True)
+        print("\n## direg by the training prior's error (same test pairs)\n")
+        print(format_table(sweep))
+    (args.out / "table.json").write_text(json.dumps(rows, indent=2, default=float))
+    print(f"\nwall time {(time.perf_counter() - t0) / 60:.1f} min")
+
+
+if __name__ == "__main__":
+    main()
