@@ -5,6 +5,8 @@ a seeded sample of the *test* split:
   - the GNSS prior alone (target: RR < 5 %),
   - FPFH + RANSAC (the project's baseline; target: well under 50 %),
   - an untrained network + RANSAC (random-init ResUNet through the Registrar; well under 50 %),
+  - a hand-made context descriptor (RCS-weighted occupancy around each point) + RANSAC: a
+    learnability proxy, a function of the observable input that a network could learn,
   - an oracle: correspondences by the true scatterer identity of each detection (no descriptor
     can do better), which shows how much consistent structure a trained network can find,
   - optionally (--supervised MIN) a network trained with GT poses for MIN minutes.
@@ -60,6 +62,43 @@ def oracle_method(cfg: DiregConfig, labels: dict[int, Detections]):
         j[miss] = rng.integers(len(tgt), size=int(miss.sum()))
         res = solve(src, tgt[j], 2, tau, cfg.ransac)
         return res.T @ T, src, tgt[j]
+    return run
+
+
+def context_descriptors(xy: np.ndarray, rcs: np.ndarray, half: float = 12.0, cell: float = 2.0
+                        ) -> np.ndarray:
+    """Hand-made context descriptor: RCS-weighted occupancy of a (2 half)^2 m window, L2-normed.
+
+    Weights rise from 0 at -10 dBsm to 1 at +10 dBsm, so weak clutter (vegetation, ground, kerbs)
+    barely counts and strong stable targets (poles, signs, corners, posts) dominate: the kind of
+    function a trained network can represent and an untrained one does not pick.
+    """
+    from scipy.spatial import cKDTree
+    n = int(2 * half / cell)
+    w = np.clip((rcs + 10.0) / 20.0, 0.0, 1.0)
+    out = np.zeros((len(xy), n * n))
+    for i, nb in enumerate(cKDTree(xy).query_ball_point(xy, half * 1.415)):
+        nb = np.asarray(nb)
+        off = np.floor((xy[nb] - xy[i] + half) / cell).astype(int)
+        ok = np.all((off >= 0) & (off < n), axis=1)
+        np.add.at(out[i], off[ok, 0] * n + off[ok, 1], w[nb[ok]])
+    return out / np.maximum(np.linalg.norm(out, axis=1, keepdims=True), 1e-9)
+
+
+def context_method(cfg: DiregConfig):
+    """Learnability proxy: the hand-made context descriptor + the project's RANSAC."""
+    from direg_core.voxelize import voxelize_scan
+    tau = cfg.ransac.inlier_threshold_voxels * cfg.voxel.voxel_size
+
+    def run(pair: ScanPair) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        sv = voxelize_scan(pair.source, cfg.voxel, pair.T_prior)
+        tv = voxelize_scan(pair.target, cfg.voxel)
+        rs = pair.source.feature("rcs")[sv.kept]
+        rt = pair.target.feature("rcs")[tv.kept]
+        fs, ft = context_descriptors(sv.points, rs), context_descriptors(tv.points, rt)
+        j = np.argmax(fs @ ft.T, axis=1)
+        res = solve(sv.points, tv.points[j], 2, tau, cfg.ransac)
+        return res.T @ pair.T_prior, sv.points, tv.points[j]
     return run
 
 
@@ -132,6 +171,7 @@ def main() -> int:
     methods = {"GNSS prior": prior_method(), "FPFH + RANSAC": fpfh_method(cfg)}
     if not args.no_network:
         methods["untrained net + RANSAC"] = untrained_method(cfg)
+    methods["context descriptor + RANSAC"] = context_method(cfg)
     methods["oracle ids + RANSAC"] = oracle_method(cfg, labels)
     if args.supervised > 0:
         methods[f"supervised {args.supervised:g} min"] = supervised_method(

@@ -77,18 +77,21 @@ def radar_like_pairs(n: int, seed: int = 0, detect_prob: float = 0.8) -> list[Sc
 def bench_mode(mode: str, train: list[ScanPair], val: list[ScanPair], steps: int, out: Path) -> dict:
     cfg = load_config(REPO / "config" / "radar.yaml", {"train": {
         "mode": mode, "max_steps": steps, "val_pairs": len(val), "val_every_steps": 10 ** 6,
-        "checkpoint_every_steps": 10 ** 6, "sgp_every_epochs": 1000}})
+        "checkpoint_every_steps": 10 ** 6, "sgp_every_epochs": 1000,
+        # Throughput, not accuracy: let every SGP label through the verifier so steps train.
+        "sgp_min_fitness": 0.0}})
     torch.manual_seed(0)
     tr = Trainer(cfg, train, val, out / mode)
     res = tr.fit(progress=False)
     labels = [r for r in tr.log.read() if r["kind"] == "labels"]
     t = res.timings
-    step_s = sum(t.get(k, 0.0) for k, _ in STAGES) + t.get("teacher", 0.0) - sum(
-        t.get(k, 0.0) for k in ("teacher_net", "teacher_nn", "teacher_ransac"))
+    teacher_parts = sum(t.get(k, 0.0) for k in ("teacher_net", "teacher_nn", "teacher_ransac"))
+    step_s = sum(t.get(k, 0.0) for k in ("data", "teacher", "student_fwd_loss", "backward_ema"))
+    usable = [r["usable_labels"] for r in tr.log.read() if r["kind"] == "train"]
     return {"mode": mode, "pairs_per_s": res.pairs_per_s, "steps": res.steps,
+            "usable_labels": float(np.mean(usable)) if usable else float("nan"),
             "ms": {k: 1000 * t.get(k, 0.0) for k, _ in STAGES},
-            "teacher_other_ms": 1000 * (t.get("teacher", 0.0) - sum(
-                t.get(k, 0.0) for k in ("teacher_net", "teacher_nn", "teacher_ransac"))),
+            "teacher_other_ms": 1000 * (t.get("teacher", 0.0) - teacher_parts),
             "step_ms": 1000 * step_s, "label_round_s": labels[0]["time_s"] if labels else None}
 
 
@@ -121,12 +124,11 @@ def main() -> None:
     vox = [len(voxelize_scan(p.source, load_config(REPO / "config" / "radar.yaml").voxel)) for p in train]
     print(f"device cpu, torch threads {args.threads}, batch 8, {steps} steps/mode, "
           f"{np.mean(vox):.0f} voxels/scan (0.5 m), per-step means in ms")
-    head = f"{'mode':<12}{'pairs/s':>8}" + "".join(f"{name:>17}" for _, name in STAGES) + \
-        f"{'teacher other':>15}{'step':>9}"
-    print(head)
+    print(f"{'mode':<12}{'pairs/s':>8}" + "".join(f"{name:>17}" for _, name in STAGES)
+          + f"{'teacher other':>15}{'step':>9}{'labels ok':>11}")
     for r in rows:
         print(f"{r['mode']:<12}{r['pairs_per_s']:>8.2f}" + "".join(f"{r['ms'][k]:>17.1f}" for k, _ in STAGES)
-              + f"{r['teacher_other_ms']:>15.1f}{r['step_ms']:>9.1f}"
+              + f"{r['teacher_other_ms']:>15.1f}{r['step_ms']:>9.1f}{r['usable_labels']:>11.2f}"
               + (f"   (+ FPFH label round {r['label_round_s']:.2f} s)" if r["label_round_s"] else ""))
     print(f"{'FPFH+RANSAC':<12}{fpfh:>8.2f}  registrations/s on the same pairs (no training)")
     if args.json:

@@ -94,27 +94,37 @@ def parse_remaps(remaps: Sequence[str]) -> dict[str, str]:
 def _bag_messages(paths: Sequence[Path], topics: Sequence[str] | None
                   ) -> Iterator[tuple[str, str, int, bytes]]:
     """(topic, msgtype, log time ns, CDR bytes) in stamp order over ``paths``, read together."""
-    from rosbags.highlevel import AnyReader
-    missing = [p for p in paths if not p.exists()]
-    if missing:
-        raise DiregInputError(f"bag(s) not found: {', '.join(map(str, missing))}")
+    reader = _open(paths)
     try:
-        reader = AnyReader(list(paths))
-        reader.open()
-    except Exception as e:  # rosbags raises its own error types per storage
-        raise DiregInputError(f"cannot open {', '.join(map(str, paths))}: {e}") from None
-    with reader:
         conns = [c for c in reader.connections if topics is None or c.topic in topics]
         for conn, t_ns, raw in reader.messages(connections=conns):
             data = raw if reader.is2 else reader.typestore.ros1_to_cdr(raw, conn.msgtype)
             yield conn.topic, conn.msgtype, int(t_ns), bytes(data)
+    finally:
+        reader.close()
+
+
+def _open(paths: Sequence[Path]) -> Any:
+    """An open rosbags ``AnyReader``; missing or unreadable bags raise ``DiregInputError``."""
+    from rosbags.highlevel import AnyReader
+    missing = [p for p in paths if not Path(p).exists()]
+    if missing:
+        raise DiregInputError(f"bag(s) not found: {', '.join(map(str, missing))}")
+    try:
+        reader = AnyReader([Path(p) for p in paths])
+        reader.open()
+    except Exception as e:  # rosbags raises its own error types per storage
+        raise DiregInputError(f"cannot open {', '.join(map(str, paths))}: {e}") from None
+    return reader
 
 
 def bag_topics(paths: Sequence[Path]) -> dict[str, str]:
     """``{topic: msgtype}`` of some bags."""
-    from rosbags.highlevel import AnyReader
-    with AnyReader(list(paths)) as reader:
+    reader = _open(paths)
+    try:
         return {c.topic: c.msgtype for c in reader.connections}
+    finally:
+        reader.close()
 
 
 class BagPlayer:
@@ -248,7 +258,7 @@ def run_play(args: argparse.Namespace) -> int:
     import rclpy
     if args.rate < 0:
         raise DiregInputError(f"--rate must be >= 0, got {args.rate}")
-    rclpy.init()
+    rclpy.init(args=["direg_play"])  # not sys.argv: `--remap a:=b` is ours, not an rcl rule
     try:
         node = rclpy.create_node("direg_play")
         player = BagPlayer(node, args)

@@ -269,7 +269,7 @@ class TrainerNode(Node):
                 self.last_checkpoint = str(best)
                 self.pub_ckpt.publish(String(data=str(best)))
             self.state = "done"
-            self.get_logger().info(f"training done at step {self.trainer.step}; best model "
+            self.get_logger().info(f"training done at step {self.trainer.step}; published "
                                    f"{self.last_checkpoint}")
 
     def _publish_checkpoint(self, step: int) -> None:

@@ -17,7 +17,7 @@ NODE = "/trainer_node"
 OVERRIDES = ["train.batch_size=2", "train.val_pairs=4", "train.num_pos=64", "train.num_neg=32",
              "model.encoder_channels=[8,16,16,16]", "model.decoder_channels=[16,16,16,16]",
              "model.out_channels=16", "ransac.iterations=200", "data.mining.within_drive_gaps=[1]",
-             "data.mining.tile_size=10000", "data.mining.split_fractions=[1,1,0]",
+             "data.mining.tile_size=10000", "data.mining.split_fractions=[1,0,0]",
              "train.num_threads=1"]
 
 
@@ -77,7 +77,8 @@ def test_checkpoints_published_resumed_and_controlled(ros: RosHarness, tmp_path:
         wait_until(lambda: any(d and d.get("state") == "done" for d in diags[-5:]), 120,
                    "training done")
         assert int([d for d in diags if d][-1]["step"]) == 8
-        assert Path(ckpts[-1]).name == "best.pt"
+        # No val split in this tiny run, so no best.pt: the last step checkpoint is the newest.
+        assert Path(ckpts[-1]).name == "step_00000008.pt"
         numbered = sorted(p.name for p in out.glob("step_*.pt"))
         assert numbered[-1] == "step_00000008.pt" and len(numbered) <= 3
         # A late joiner still gets the newest checkpoint (transient local).

@@ -14,6 +14,7 @@ FMR (``validation.py``), so no mode but ``supervised`` ever sees ``T_gt``.
 """
 from __future__ import annotations
 
+import dataclasses
 import signal
 import threading
 import time
@@ -259,7 +260,8 @@ class Trainer:
                               "best_key": list(self.best_key) if self.best_key else None,
                               "best_step": self.best_step, "last_val_step": self.last_val_step,
                               "mode": self.mode, "mid_step": self._in_step,
-                              "sgp_round_epoch": self.sgp_round_epoch}
+                              "sgp_round_epoch": self.sgp_round_epoch,
+                              "last_val": dataclasses.asdict(self.last_val) if self.last_val else None}
         if self.sgp_labels is not None:
             ts["sgp_labels"] = pl.labels_to_state(self.sgp_labels)
         return ckpt_io.Checkpoint(
@@ -286,6 +288,7 @@ class Trainer:
         self.best_key = tuple(ts["best_key"]) if ts.get("best_key") else None
         self.best_step, self.last_val_step = ts.get("best_step"), int(ts.get("last_val_step", -1))
         self.sgp_round_epoch = int(ts.get("sgp_round_epoch", -1))
+        self.last_val = ValidationResult(**ts["last_val"]) if ts.get("last_val") else None
         if "sgp_labels" in ts:
             self.sgp_labels = pl.labels_from_state(ts["sgp_labels"])
         self.log.truncate_after(self.step)

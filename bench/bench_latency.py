@@ -1,0 +1,178 @@
+"""Registration latency and training throughput on CPU, each beside FPFH + RANSAC in the same run.
+
+Pairs: the radar simulator's default world through ``direg_core.sources.training_pairs`` with the
+default config (config/radar.yaml; simulating takes ~30 s): scans of up to 500 detections
+(``sim.radar.max_detections``), pairs with the GNSS-grade prior.
+
+1. Latency of one pair (test split): the ``Registrar`` with a freshly built (untrained) network,
+   5k-iteration 2-D RANSAC, no ICP, split into network (voxelisation + sparse-conv forward of both
+   clouds), matching (feature NN, faiss) and solver (RANSAC + refit + inlier count); beside
+   FPFH + RANSAC on the same pairs, split into descriptor (voxelisation + FPFH of both clouds),
+   matching (the same NN) and solver (the same RANSAC), plus the end-to-end ``fpfh_register``.
+   Median and p95 over the pairs after a warm-up. Latency does not depend on the weights (same
+   layers, same voxels; RANSAC runs its fixed iteration count unless the confidence stop hits).
+2. Training throughput: a short ``direg`` run (default 20 steps of batch 8) from random
+   initialisation on the training split, pairs/s over the steps (validation excluded) and the
+   per-step split; beside FPFH + RANSAC registrations/s and the network's batched inference
+   (``register_many``, 8 pairs per forward) pairs/s on the same training pairs.
+
+    .venv/bin/python bench/bench_latency.py [--quick] [--pairs 40] [--steps 20] [--threads 1]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from direg_core.cloud import ScanPair  # noqa: E402
+from direg_core.config import DiregConfig, load_config  # noqa: E402
+from direg_core.evaluation.baselines import fpfh_features, fpfh_register  # noqa: E402
+from direg_core.matching import feature_correspondences  # noqa: E402
+from direg_core.model import build_model  # noqa: E402
+from direg_core.registrar import Registrar  # noqa: E402
+from direg_core.solvers import solve  # noqa: E402
+from direg_core.sources import training_pairs  # noqa: E402
+from direg_core.training.trainer import Trainer  # noqa: E402
+from direg_core.voxelize import voxelize_points, voxelize_scan  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+WARMUP = 2
+STAGES = [("data", "data"), ("teacher_net", "teacher fwd"), ("teacher_nn", "NN"),
+          ("teacher_ransac", "RANSAC"), ("student_fwd_loss", "student fwd+loss"),
+          ("backward_ema", "backward+EMA")]
+
+
+def fpfh_split(pair: ScanPair, cfg: DiregConfig) -> dict[str, float]:
+    """FPFH + RANSAC in the stages of ``fpfh_register`` (prior applied, voxelised, FPFH, NN, RANSAC)."""
+    dim, vs = cfg.voxel.dim, cfg.voxel.voxel_size
+    t0 = time.perf_counter()
+    Tp = pair.T_prior
+    S = pair.source.points[:, :dim] @ Tp[:dim, :dim].T + Tp[:dim, 3]
+    Sv = voxelize_points(S, np.zeros((len(S), 0), np.float32), vs).points
+    Tv = voxelize_points(pair.target.points[:, :dim], np.zeros((len(pair.target), 0), np.float32), vs).points
+    fs = fpfh_features(Sv, vs, dim, viewpoint=Tp[:3, 3].copy())
+    ft = fpfh_features(Tv, vs, dim)
+    t1 = time.perf_counter()
+    corr = feature_correspondences(fs, ft)
+    t2 = time.perf_counter()
+    solve(Sv[corr[:, 0]], Tv[corr[:, 1]], dim, cfg.ransac.inlier_threshold_voxels * vs, cfg.ransac)
+    t3 = time.perf_counter()
+    return {"network": t1 - t0, "matching": t2 - t1, "solver": t3 - t2, "total": t3 - t0}
+
+
+def stats(rows: list[dict[str, float]]) -> dict[str, tuple[float, float]]:
+    return {k: (float(np.median([r[k] for r in rows])), float(np.percentile([r[k] for r in rows], 95)))
+            for k in rows[0]}
+
+
+def latency(cfg: DiregConfig, pairs: list[ScanPair]) -> dict[str, dict[str, tuple[float, float]]]:
+    torch.manual_seed(0)
+    reg = Registrar(cfg, build_model(cfg).eval(), "cpu")
+    net, fpfh, e2e = [], [], []
+    for k, p in enumerate(pairs):
+        t0 = time.perf_counter()
+        r = reg.register(p.source, p.target, p.T_prior)
+        total = time.perf_counter() - t0
+        row_f = fpfh_split(p, cfg)
+        t1 = time.perf_counter()
+        fpfh_register(p.source.points, p.target.points, cfg.voxel.dim, cfg.voxel.voxel_size,
+                      cfg.ransac, cfg.icp, T_prior=p.T_prior)
+        t_e2e = time.perf_counter() - t1
+        if k < WARMUP:
+            continue
+        net.append({**r.timings, "total": total})
+        fpfh.append(row_f)
+        e2e.append({"total": t_e2e})
+    return {"network + RANSAC (fresh model)": stats(net), "FPFH + RANSAC": stats(fpfh),
+            "FPFH + RANSAC (fpfh_register)": stats(e2e)}
+
+
+def throughput(cfg: DiregConfig, train: list[ScanPair], val: list[ScanPair], steps: int,
+               n_baseline: int) -> dict:
+    tcfg = load_config(REPO / "config" / "radar.yaml", {"train": {
+        "mode": "direg", "max_steps": steps, "val_pairs": len(val), "val_every_steps": 10 ** 6,
+        "checkpoint_every_steps": 10 ** 6, "num_threads": torch.get_num_threads()}})
+    with tempfile.TemporaryDirectory() as tmp:
+        torch.manual_seed(0)
+        res = Trainer(tcfg, train, val, tmp).fit(progress=False)
+    t = res.timings
+    ms = {k: 1000 * t.get(k, 0.0) for k, _ in STAGES}
+    ms["teacher other"] = 1000 * (t.get("teacher", 0.0) - sum(
+        t.get(k, 0.0) for k in ("teacher_net", "teacher_nn", "teacher_ransac")))
+    base = train[:n_baseline]
+    t0 = time.perf_counter()
+    for p in base:
+        fpfh_register(p.source.points, p.target.points, cfg.voxel.dim, cfg.voxel.voxel_size,
+                      cfg.ransac, cfg.icp, T_prior=p.T_prior)
+    fpfh_pps = len(base) / (time.perf_counter() - t0)
+    torch.manual_seed(0)
+    reg = Registrar(cfg, build_model(cfg).eval(), "cpu")
+    reg.register_many(base[:2])  # warm-up
+    t0 = time.perf_counter()
+    for s in range(0, len(base), 8):
+        reg.register_many(base[s:s + 8])
+    inf_pps = len(base) / (time.perf_counter() - t0)
+    return {"train_pairs_per_s": res.pairs_per_s, "steps": res.steps, "ms": ms,
+            "step_ms": sum(ms.values()), "fpfh_pairs_per_s": fpfh_pps, "inference_pairs_per_s": inf_pps,
+            "n_baseline": len(base)}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--quick", action="store_true", help="10 latency pairs, 3 training steps")
+    ap.add_argument("--pairs", type=int, default=40, help="latency pairs (the first WARMUP not counted)")
+    ap.add_argument("--steps", type=int, default=20, help="training steps (batch 8)")
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--json", type=Path, help="also write the figures here")
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    n_lat, steps = (10, 3) if args.quick else (args.pairs, args.steps)
+    cfg = load_config(REPO / "config" / "radar.yaml")
+    t_all = time.perf_counter()
+    t0 = time.perf_counter()
+    splits = training_pairs(cfg)
+    t_sim = time.perf_counter() - t0
+    test, train, val = splits["test"][:n_lat], splits["train"], splits["val"][:8]
+    npts = [len(s) for p in test for s in (p.source, p.target)]
+    nvox = [len(voxelize_scan(s, cfg.voxel)) for p in test for s in (p.source, p.target)]
+    print(f"simulated default world in {t_sim:.0f} s: {len(train)} train / {len(splits['val'])} val / "
+          f"{len(splits['test'])} test pairs; latency pairs: {len(test)} test pairs ({WARMUP} warm-up), "
+          f"{np.mean(npts):.0f} points/scan (range {min(npts)}-{max(npts)}), {np.mean(nvox):.0f} "
+          f"voxels/scan at {cfg.voxel.voxel_size} m; CPU, torch threads {args.threads}, "
+          f"RANSAC {cfg.ransac.iterations} iterations", flush=True)
+
+    lat = latency(cfg, test)
+    print("\nregistration latency per pair, ms: median / p95")
+    print("| method | network or descriptor | matching | solver | total |\n|---|---|---|---|---|")
+    for name, s in lat.items():
+        cells = [f"{1000 * s[k][0]:.1f} / {1000 * s[k][1]:.1f}" if k in s else "-"
+                 for k in ("network", "matching", "solver", "total")]
+        print(f"| {name} | " + " | ".join(cells) + " |")
+
+    thr = throughput(cfg, train, val, steps, n_baseline=min(len(train), 16 if args.quick else 40))
+    print(f"\nthroughput, pairs/s (training: {thr['steps']} direg steps of batch "
+          f"{cfg.train.batch_size} from random init; baselines on the first {thr['n_baseline']} "
+          f"training pairs)")
+    print("| what | pairs/s |\n|---|---|")
+    print(f"| direg training (teacher registration + student step) | {thr['train_pairs_per_s']:.2f} |")
+    print(f"| network + RANSAC inference (register_many, batch 8) | {thr['inference_pairs_per_s']:.2f} |")
+    print(f"| FPFH + RANSAC registration (fpfh_register) | {thr['fpfh_pairs_per_s']:.2f} |")
+    print("\ndireg training step split, ms per step (batch 8):")
+    print("| " + " | ".join(n for _, n in STAGES) + " | teacher other | step |\n|" + "---|" * (len(STAGES) + 2))
+    print("| " + " | ".join(f"{thr['ms'][k]:.0f}" for k, _ in STAGES)
+          + f" | {thr['ms']['teacher other']:.0f} | {thr['step_ms']:.0f} |")
+    print(f"wall time {time.perf_counter() - t_all:.0f} s (simulation {t_sim:.0f} s)")
+    if args.json:
+        args.json.write_text(json.dumps({"latency_s": lat, "throughput": thr, "sim_s": t_sim}, indent=2))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,197 @@
+"""Benchmark register_node over real DDS: scans in at 13 Hz, poses out.
+
+    python bench/bench_register_node.py [--duration 120 | --quick] [--checkpoint CKPT]
+        [--bag BAG] [--reliable] [--json OUT.json]
+
+Starts ``register_node`` as its own process (as ``ros2 run`` would), publishes PointCloud2 scans at
+``--rate`` Hz (from ``--bag``, looped, or a synthetic ~300-point radar scan stream) and reports the
+median and p95 latency from publish to ``~/relative_pose`` received, the node's CPU use, its memory
+(RSS) at start and end, and scans dropped (published, but neither a pose nor a counted failure).
+Without ``--checkpoint`` an untrained model of the default config is used: same network, same cost.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+os.environ.setdefault("AMENT_PREFIX_PATH", str(REPO / ".venv"))
+os.environ.setdefault("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp")
+os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+os.environ.setdefault("ROS_DOMAIN_ID", str(os.getpid() % 200 + 20))
+
+
+def proc_cpu_s(pid: int) -> float:
+    """User + system CPU seconds of a process (Linux /proc)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def proc_rss_mb(pid: int) -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+def synthetic_stream(n: int, seed: int = 0):
+    """Scans of a straight road lined with ~2000 scatterers, a car at 15 m/s, ~13 Hz."""
+    from direg_core.cloud import Scan
+    from direg_core.transforms import apply, invert, se2
+    rng = np.random.default_rng(seed)
+    length = 15.0 / 13.0 * n + 200
+    xy = np.stack([rng.uniform(-50, length, 4000), rng.choice([-1, 1], 4000) * rng.uniform(4, 30, 4000)], 1)
+    rcs = rng.uniform(-5, 25, len(xy)).astype(np.float32)
+    for k in range(n):
+        T = se2(15.0 / 13.0 * k, 0.0, 0.0)
+        local = apply(invert(T), np.hstack([xy, np.zeros((len(xy), 1))]))
+        r, az = np.hypot(local[:, 0], local[:, 1]), np.arctan2(local[:, 1], local[:, 0])
+        keep = (r < 100) & (np.abs(az) < np.radians(60)) & (rng.random(len(xy)) < 0.5)
+        yield Scan(points=local[keep] + np.hstack([rng.normal(0, 0.1, (keep.sum(), 2)),
+                                                   np.zeros((keep.sum(), 1))]),
+                   features=np.stack([rcs[keep], np.zeros(keep.sum(), np.float32)], 1),
+                   feature_names=("rcs", "v_r"), frame_id="radar")
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--duration", type=float, default=120.0, help="seconds of scans (default 120)")
+    ap.add_argument("--quick", action="store_true", help="20 s instead")
+    ap.add_argument("--rate", type=float, default=13.0, help="scans per second (default 13)")
+    ap.add_argument("--checkpoint", type=Path, default=None)
+    ap.add_argument("--bag", type=Path, default=None, help="take the scans from this bag")
+    ap.add_argument("--reliable", action="store_true", help="reliable QoS (default sensor data)")
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--json", type=Path, default=None, help="write the figures here too")
+    args = ap.parse_args(argv)
+    duration = 20.0 if args.quick else args.duration
+    n = int(duration * args.rate)
+
+    import rclpy
+    from diagnostic_msgs.msg import DiagnosticArray
+    from geometry_msgs.msg import PoseWithCovarianceStamped
+    from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+    from sensor_msgs.msg import PointCloud2
+
+    from direg_core.io.pointcloud2 import scan_to_pointcloud2
+    from direg_ros.messages import diagnostic_values
+
+    tmp = Path(tempfile.mkdtemp(prefix="bench_register_node_"))
+    ckpt = args.checkpoint
+    if ckpt is None:
+        import torch
+
+        from direg_core.config import DiregConfig
+        from direg_core.model import build_model
+        from direg_core.training.checkpoint import Checkpoint, save_checkpoint
+        torch.manual_seed(0)
+        state = build_model(DiregConfig()).state_dict()
+        ckpt = save_checkpoint(tmp / "untrained.pt", Checkpoint(DiregConfig(), state, state, step=0))
+    if args.bag is not None:
+        from direg_core.io.bags import read_scans
+        base = read_scans(args.bag)
+        scans = [base[k % len(base)] for k in range(n)]
+    else:
+        scans = list(synthetic_stream(n))
+    msgs = []
+    for k, s in enumerate(scans):
+        s.stamp_ns = int(1e18) + int(k * 1e9 / args.rate)  # unique, increasing stamps
+        msgs.append(scan_to_pointcloud2(s, msg_cls="rclpy"))
+    print(f"{n} scans, {np.mean([len(s) for s in scans]):.0f} points each on average", flush=True)
+
+    qos_name = "reliable" if args.reliable else "sensor_data"
+    log = open(tmp / "node.log", "w")
+    node_proc = subprocess.Popen(
+        [sys.executable, "-m", "direg_ros.register_node", "--ros-args", "-p",
+         f"checkpoint:={ckpt}", "-p", f"qos_reliability:={qos_name}", "-p", f"device:={args.device}",
+         "-p", "keyframe_distance_m:=0.0"],
+        stdout=log, stderr=subprocess.STDOUT, cwd=REPO, env=dict(os.environ, PYTHONUNBUFFERED="1"))
+    rclpy.init()
+    node = rclpy.create_node("bench_register_node")
+    sent: dict[int, float] = {}
+    latency: list[float] = []
+    diag: dict[str, str] = {}
+
+    def on_pose(m: PoseWithCovarianceStamped) -> None:
+        t = time.perf_counter()
+        st = m.header.stamp.sec * 10**9 + m.header.stamp.nanosec
+        if st in sent:
+            latency.append(t - sent[st])
+
+    def on_diag(m: DiagnosticArray) -> None:
+        if m.status and "registration" in m.status[0].name:
+            diag.update(diagnostic_values(m))
+
+    node.create_subscription(PoseWithCovarianceStamped, "/register_node/relative_pose", on_pose,
+                             QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE))
+    node.create_subscription(DiagnosticArray, "/diagnostics", on_diag, 100)
+    pub_qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE if args.reliable
+                         else qos_profile_sensor_data.reliability)
+    pub = node.create_publisher(PointCloud2, "/points", pub_qos)
+    stop = threading.Event()
+    spinner = threading.Thread(target=lambda: [rclpy.spin_once(node, timeout_sec=0.05)
+                                               for _ in iter(stop.is_set, True)], daemon=True)
+    spinner.start()
+    try:
+        deadline = time.monotonic() + 60
+        while pub.get_subscription_count() == 0 or not diag:
+            if time.monotonic() > deadline or node_proc.poll() is not None:
+                raise SystemExit(f"register_node did not come up; log: {tmp / 'node.log'}")
+            time.sleep(0.1)
+        time.sleep(1.0)
+        cpu0, rss0, wall0 = proc_cpu_s(node_proc.pid), proc_rss_mb(node_proc.pid), time.monotonic()
+        period = 1.0 / args.rate
+        t_next = time.perf_counter()
+        for k, m in enumerate(msgs):
+            t_next += period
+            sent[scans[k].stamp_ns] = time.perf_counter()
+            pub.publish(m)
+            time.sleep(max(0.0, t_next - time.perf_counter()))
+        time.sleep(3.0)  # the last poses
+        cpu1, rss1, wall1 = proc_cpu_s(node_proc.pid), proc_rss_mb(node_proc.pid), time.monotonic()
+        time.sleep(1.2)  # one more diagnostics period
+    finally:
+        stop.set()
+        spinner.join(timeout=5)
+        node_proc.send_signal(signal.SIGINT)
+        try:
+            node_proc.wait(15)
+        except subprocess.TimeoutExpired:
+            node_proc.kill()
+        node.destroy_node()
+        rclpy.shutdown()
+    failed = int(diag.get("registrations_failed", 0))
+    received = int(diag.get("scans_received", 0))
+    poses = len(latency)
+    lat = np.array(latency) * 1e3 if latency else np.array([np.nan])
+    result = {
+        "scans_published": n, "rate_hz": args.rate, "duration_s": duration, "qos": qos_name,
+        "scans_received_by_node": received, "poses": poses, "registrations_failed": failed,
+        # the first scan is the first keyframe: no pose for it by design
+        "scans_dropped": n - 1 - poses - failed,
+        "latency_ms_median": float(np.median(lat)), "latency_ms_p95": float(np.percentile(lat, 95)),
+        "latency_ms_max": float(lat.max()),
+        "node_registration_runtime_ms_p50": float(diag.get("runtime_p50_s", "nan")) * 1e3,
+        "node_cpu_percent": 100.0 * (cpu1 - cpu0) / (wall1 - wall0),
+        "node_rss_mb_start": rss0, "node_rss_mb_end": rss1,
+        "model_version": diag.get("model_version", ""), "cpu_count": os.cpu_count(),
+    }
+    print(json.dumps(result, indent=2))
+    if args.json:
+        args.json.write_text(json.dumps(result, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
