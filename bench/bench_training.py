@@ -57,7 +57,8 @@ def radar_like_pairs(n: int, seed: int = 0, detect_prob: float = 0.8) -> list[Sc
     def scan(T_map: np.ndarray) -> Scan:
         near = np.flatnonzero((np.linalg.norm(world[:, :2] - T_map[:2, 3], axis=1) < 40)
                               & (rng.random(len(world)) < detect_prob))
-        pts = apply(invert(T_map), world[near]) + np.c_[rng.normal(0, 0.1, (len(near), 2)), np.zeros(len(near))]
+        noise = np.c_[rng.normal(0, 0.1, (len(near), 2)), np.zeros(len(near))]
+        pts = apply(invert(T_map), world[near]) + noise
         k = len(near) // 10
         clutter = np.c_[rng.uniform(-40, 40, (k, 2)), np.zeros(k)]
         feats = np.r_[rcs[near] + rng.normal(0, 3, len(near)), rng.uniform(-10, 10, k)]

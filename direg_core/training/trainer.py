@@ -14,11 +14,10 @@ FMR (``validation.py``), so no mode but ``supervised`` ever sees ``T_gt``.
 """
 from __future__ import annotations
 
-import dataclasses
 import signal
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
@@ -158,11 +157,9 @@ class Trainer:
         self.best_key: tuple[float, float] | None = None
         self.best_step: int | None = None
         self.last_val: ValidationResult | None = None
-        self.last_val_step = -1
         self.sgp_labels: list[pl.PoseLabel] | None = None
-        self.sgp_round_epoch = -1
-        self._stop_requested = False
-        self._in_step = False
+        self.last_val_step = self.sgp_round_epoch = -1
+        self._stop_requested = self._in_step = False
         if resume_from is True:
             resume_from = self.out_dir / "last.pt"
         if resume_from not in (None, False):
@@ -261,7 +258,7 @@ class Trainer:
                               "best_step": self.best_step, "last_val_step": self.last_val_step,
                               "mode": self.mode, "mid_step": self._in_step,
                               "sgp_round_epoch": self.sgp_round_epoch,
-                              "last_val": dataclasses.asdict(self.last_val) if self.last_val else None}
+                              "last_val": asdict(self.last_val) if self.last_val else None}
         if self.sgp_labels is not None:
             ts["sgp_labels"] = pl.labels_to_state(self.sgp_labels)
         return ckpt_io.Checkpoint(
@@ -283,8 +280,7 @@ class Trainer:
         self.optimizer.load_state_dict(ck.optimizer)
         self.scheduler.load_state_dict(ck.scheduler)
         ckpt_io.set_rng_states(ck.rng)
-        self.step, self.total_steps = ck.step, int(ts["total_steps"])
-        self.elapsed_s = float(ts.get("elapsed_s", 0.0))
+        self.step, self.total_steps, self.elapsed_s = ck.step, int(ts["total_steps"]), ts["elapsed_s"]
         self.best_key = tuple(ts["best_key"]) if ts.get("best_key") else None
         self.best_step, self.last_val_step = ts.get("best_step"), int(ts.get("last_val_step", -1))
         self.sgp_round_epoch = int(ts.get("sgp_round_epoch", -1))

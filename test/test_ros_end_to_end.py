@@ -1,0 +1,117 @@
+"""End to end over real DDS: a simulated drive, a model trained without ground truth in this test
+session, the drive replayed by `direg play` into register_node, relative poses scored against GT.
+
+RR (0.5 m, 1 deg) over consecutive scans is printed and asserted >= 80 %. The run is long: the
+training budget is ``DIREG_E2E_TRAIN_S`` seconds (default 600); ``DIREG_E2E_CHECKPOINT`` names an
+already trained checkpoint to skip training.
+"""
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from ros_support import REPO, NodeProcess, RosHarness, ros, ros_domain, wait_until  # noqa: F401
+
+pytestmark = [pytest.mark.ros, pytest.mark.slow]
+RR_MIN = 0.80
+
+
+def _small_world_config():
+    from direg_core.config import DiregConfig
+    cfg = DiregConfig()
+    w, f = cfg.sim.world, cfg.sim.fleet
+    w.city_grid, w.rural_length, w.highway_length = 2, 400.0, 600.0  # the simulator's minimum
+    f.num_drives, f.num_cars = 3, 2
+    return cfg
+
+
+def _train(cfg, bags: list[Path], out: Path, budget_s: float) -> Path:
+    """Unsupervised DiReg training on the drives (no GT read), within a time budget."""
+    from direg_core.io.bags import read_scans
+    from direg_core.io.pairs import mine_pairs
+    from direg_core.training.trainer import Trainer
+    cfg.train.time_budget_s = budget_s
+    cfg.train.batch_size = 4
+    cfg.train.val_every_steps, cfg.train.val_pairs = 50, 16
+    cfg.data.mining.within_drive_gaps = [1, 2]
+    cfg.data.mining.split_fractions = [1.0, 0.2, 0.0]
+    splits = mine_pairs(read_scans(bags, cfg.data), cfg.data.mining)
+    res = Trainer(cfg, splits["train"], splits["val"], out).fit(progress=False)
+    print(f"trained {res.steps} steps in {res.elapsed_s:.0f} s, best val FMR {res.best_fmr}")
+    return res.best_checkpoint or res.last_checkpoint
+
+
+def _mount(bag: Path) -> list[float]:
+    """x y z roll pitch yaw of base_link <- radar from the bag's /tf_static."""
+    from rosbags.highlevel import AnyReader
+    from scipy.spatial.transform import Rotation
+    with AnyReader([bag]) as r:
+        conns = [c for c in r.connections if c.topic == "/tf_static"]
+        for c, _, raw in r.messages(connections=conns):
+            for tf in r.deserialize(raw, c.msgtype).transforms:
+                t, q = tf.transform.translation, tf.transform.rotation
+                rpy = Rotation.from_quat([q.x, q.y, q.z, q.w]).as_euler("xyz")
+                return [t.x, t.y, t.z, *map(float, rpy)]
+    return [0.0] * 6
+
+
+def test_replayed_drive_registration_recall(ros: RosHarness, tmp_path: Path) -> None:
+    from geometry_msgs.msg import PoseWithCovarianceStamped
+
+    from direg_core.io.bags import read_scans
+    from direg_core.sim.record import simulate
+    from direg_core.transforms import invert, rotation_error_deg, translation_error
+    from direg_ros.messages import matrix_from_pose
+    cfg = _small_world_config()
+    simulate(cfg, tmp_path / "sim")
+    bags = sorted(p.parent for p in (tmp_path / "sim").glob("*/metadata.yaml"))
+    ckpt = os.environ.get("DIREG_E2E_CHECKPOINT")
+    if not ckpt:
+        ckpt = str(_train(cfg, bags, tmp_path / "run", float(os.environ.get("DIREG_E2E_TRAIN_S",
+                                                                              "600"))))
+    drive = bags[0]
+    scans = read_scans([drive])  # GT for scoring only
+    node = NodeProcess("direg_ros.register_node", {
+        "checkpoint": ckpt, "qos_reliability": "reliable", "qos_depth": 1000,
+        "use_initial_guess": True, "keyframe_distance_m": 0.0, "keyframe_angle_deg": 0.0,
+        "keyframe_reset_after_failures": 1, "base_from_sensor": _mount(drive)},
+        tmp_path / "node.log", remaps=["points:=/radar/points", "initial_guess:=/gnss/odom"])
+    try:
+        poses = ros.collect(PoseWithCovarianceStamped, "/register_node/relative_pose")
+        ros.wait_publishers("/register_node/relative_pose", timeout=60)
+        t0 = time.monotonic()
+        play = subprocess.run(
+            [sys.executable, "-m", "direg_core.cli", "play", str(drive), "--rate", "2",
+             "--wait-for", "/radar/points", "/gnss/odom"],
+            cwd=REPO, capture_output=True, text=True, timeout=900)
+        assert play.returncode == 0, play.stdout + play.stderr
+        wait_until(lambda: len(poses) >= len(scans) - 1 or not node.alive(), 300,
+                   "poses for the replayed scans", poll=0.5)
+        time.sleep(2.0)
+        wall = time.monotonic() - t0
+    finally:
+        node.stop()
+    by_stamp = {p.header.stamp.sec * 10**9 + p.header.stamp.nanosec: matrix_from_pose(p.pose.pose)
+                for p in poses}
+    # keyframe every scan, reset after every failure: each pose is relative to the scan before
+    hits, rte, rre = 0, [], []
+    for prev, cur in zip(scans[:-1], scans[1:]):
+        T = by_stamp.get(cur.stamp_ns)
+        if T is None:
+            continue
+        T_gt = invert(prev.T_map_from_sensor_gt) @ cur.T_map_from_sensor_gt
+        e_t, e_r = translation_error(T, T_gt), rotation_error_deg(T, T_gt)
+        rte.append(e_t)
+        rre.append(e_r)
+        hits += e_t < cfg.eval.rte_threshold and e_r < cfg.eval.rre_threshold_deg
+    n = len(scans) - 1
+    rr = hits / n
+    print(f"\nend to end over DDS: {drive.name}, {n} consecutive pairs, {len(poses)} poses in "
+          f"{wall:.0f} s: RR(0.5 m, 1 deg) = {rr:.3f}, median RTE {np.median(rte):.3f} m, "
+          f"median RRE {np.median(rre):.3f} deg")
+    assert rr >= RR_MIN, f"RR {rr:.3f} < {RR_MIN}"
