@@ -112,7 +112,8 @@ def main() -> None:
     methods: dict[str, Method] = {"FPFH + RANSAC + ICP": fpfh_method(cfg),
                                   "untrained net + RANSAC + ICP": network_method(cfg, untrained)}
     if res.best_checkpoint is not None:
-        methods[f"DiReg smoke, best (step {res.best_step})"] = network_method(
+        init = " = the untrained init" if res.best_step == 0 else ""
+        methods[f"DiReg smoke, best (step {res.best_step}{init})"] = network_method(
             cfg, load_model_for_inference(res.best_checkpoint)[1])
     if res.best_step != res.steps:
         methods[f"DiReg smoke, last (step {res.steps})"] = network_method(

@@ -1,19 +1,21 @@
 """Registration latency and training throughput on CPU, each beside FPFH + RANSAC in the same run.
 
-Pairs: the radar simulator's default world through ``direg_core.sources.training_pairs`` with the
-default config (config/radar.yaml; simulating takes ~30 s): scans of up to 500 detections
-(``sim.radar.max_detections``), pairs with the GNSS-grade prior.
-
-1. Latency of one pair (test split): the ``Registrar`` with a freshly built (untrained) network,
-   5k-iteration 2-D RANSAC, no ICP, split into network (voxelisation + sparse-conv forward of both
-   clouds), matching (feature NN, faiss) and solver (RANSAC + refit + inlier count); beside
-   FPFH + RANSAC on the same pairs, split into descriptor (voxelisation + FPFH of both clouds),
-   matching (the same NN) and solver (the same RANSAC), plus the end-to-end ``fpfh_register``.
-   Median and p95 over the pairs after a warm-up. Latency does not depend on the weights (same
-   layers, same voxels; RANSAC runs its fixed iteration count unless the confidence stop hits).
+1. Latency of one pair with the ``Registrar`` and a freshly built (untrained) network, 5k-iteration
+   2-D RANSAC, no ICP, split into network (voxelisation + sparse-conv forward of both clouds),
+   matching (feature NN, faiss) and solver (RANSAC + refit + inlier count); beside FPFH + RANSAC
+   on the same pairs, split into descriptor (voxelisation + FPFH of both clouds), matching (the
+   same NN) and solver (the same RANSAC), plus the end-to-end ``fpfh_register``. Median and p95
+   over the pairs after a warm-up. Latency does not depend on the weights (same layers, same
+   voxels; RANSAC runs its fixed iteration count unless the confidence stop hits). Two pair sets:
+   - ~500-point radar pairs: the 27 real Oxford Radar RobotCar pairs (gaps 1..3, identity prior,
+     config/oxford.yaml), each scan thinned to 500 random points (seeded) of its ~4.8k, each pair
+     registered ``--reps`` times (skipped where ../shared/data is absent);
+   - the radar simulator's default-world test pairs (config/radar.yaml, GNSS-grade prior), whose
+     scans hold ~100 detections after the simulator's detection model.
 2. Training throughput: a short ``direg`` run (default 20 steps of batch 8) from random
-   initialisation on the training split, pairs/s over the steps (validation excluded) and the
-   per-step split; beside FPFH + RANSAC registrations/s and the network's batched inference
+   initialisation on the simulator's training split (``direg_core.sources.training_pairs`` with
+   the default config; simulating takes 30-80 s), pairs/s over the steps (validation excluded) and
+   the per-step split; beside FPFH + RANSAC registrations/s and the network's batched inference
    (``register_many``, 8 pairs per forward) pairs/s on the same training pairs.
 
     .venv/bin/python bench/bench_latency.py [--quick] [--pairs 40] [--steps 20] [--threads 1]
@@ -73,11 +75,11 @@ def stats(rows: list[dict[str, float]]) -> dict[str, tuple[float, float]]:
             for k in rows[0]}
 
 
-def latency(cfg: DiregConfig, pairs: list[ScanPair]) -> dict[str, dict[str, tuple[float, float]]]:
+def latency(cfg: DiregConfig, pairs: list[ScanPair], reps: int = 1) -> dict[str, dict[str, tuple[float, float]]]:
     torch.manual_seed(0)
     reg = Registrar(cfg, build_model(cfg).eval(), "cpu")
     net, fpfh, e2e = [], [], []
-    for k, p in enumerate(pairs):
+    for k, p in enumerate([p for p in pairs for _ in range(reps)]):
         t0 = time.perf_counter()
         r = reg.register(p.source, p.target, p.T_prior)
         total = time.perf_counter() - t0
@@ -92,7 +94,24 @@ def latency(cfg: DiregConfig, pairs: list[ScanPair]) -> dict[str, dict[str, tupl
         fpfh.append(row_f)
         e2e.append({"total": t_e2e})
     return {"network + RANSAC (fresh model)": stats(net), "FPFH + RANSAC": stats(fpfh),
-            "FPFH + RANSAC (fpfh_register)": stats(e2e)}
+            "FPFH + RANSAC (fpfh_register)": stats(e2e), "n": len(net)}
+
+
+def oxford_500(data: Path, seed: int = 0) -> list[ScanPair] | None:
+    """The 27 Oxford pairs with every scan thinned to 500 random points, or None without the data."""
+    if not data.is_dir():
+        return None
+    from direg_core.io.datasets.oxford import load_oxford_scans, oxford_pairs, sparsify_scan
+    scans = [sparsify_scan(s, method="random", num_points=500, seed=seed + k)
+             for k, s in enumerate(load_oxford_scans(data))]
+    return oxford_pairs(scans, max_gap=3)
+
+
+def describe(pairs: list[ScanPair], cfg: DiregConfig) -> str:
+    npts = [len(s) for p in pairs for s in (p.source, p.target)]
+    nvox = [len(voxelize_scan(s, cfg.voxel)) for p in pairs for s in (p.source, p.target)]
+    return (f"{len(pairs)} pairs, {np.mean(npts):.0f} points/scan ({min(npts)}-{max(npts)}), "
+            f"{np.mean(nvox):.0f} voxels/scan at {cfg.voxel.voxel_size} m")
 
 
 def throughput(cfg: DiregConfig, train: list[ScanPair], val: list[ScanPair], steps: int,
@@ -128,34 +147,48 @@ def throughput(cfg: DiregConfig, train: list[ScanPair], val: list[ScanPair], ste
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="10 latency pairs, 3 training steps")
-    ap.add_argument("--pairs", type=int, default=40, help="latency pairs (the first WARMUP not counted)")
+    ap.add_argument("--pairs", type=int, default=40, help="simulated latency pairs (the first WARMUP not counted)")
     ap.add_argument("--steps", type=int, default=20, help="training steps (batch 8)")
+    ap.add_argument("--reps", type=int, default=2, help="registrations per Oxford pair")
+    ap.add_argument("--oxford", type=Path, default=REPO.parent / "shared" / "data" / "oxford_radar_robotcar_tiny")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--json", type=Path, help="also write the figures here")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     n_lat, steps = (10, 3) if args.quick else (args.pairs, args.steps)
+    reps = 1 if args.quick else args.reps
     cfg = load_config(REPO / "config" / "radar.yaml")
     t_all = time.perf_counter()
+    print(f"CPU, torch threads {args.threads}, RANSAC {cfg.ransac.iterations} iterations, "
+          f"{WARMUP} warm-up registrations per set not counted", flush=True)
+    sets = []
+    ox = oxford_500(args.oxford)
+    if ox is not None:
+        ox_cfg = load_config(REPO / "config" / "oxford.yaml")
+        ox = ox[:n_lat] if args.quick else ox
+        print(f"Oxford, 500 points: {describe(ox, ox_cfg)}, x{reps} repetitions", flush=True)
+        sets.append(("Oxford 500 pts", ox_cfg, ox, reps))
+    else:
+        print(f"(no Oxford data at {args.oxford}: the ~500-point set is skipped)")
     t0 = time.perf_counter()
     splits = training_pairs(cfg)
     t_sim = time.perf_counter() - t0
     test, train, val = splits["test"][:n_lat], splits["train"], splits["val"][:8]
-    npts = [len(s) for p in test for s in (p.source, p.target)]
-    nvox = [len(voxelize_scan(s, cfg.voxel)) for p in test for s in (p.source, p.target)]
     print(f"simulated default world in {t_sim:.0f} s: {len(train)} train / {len(splits['val'])} val / "
-          f"{len(splits['test'])} test pairs; latency pairs: {len(test)} test pairs ({WARMUP} warm-up), "
-          f"{np.mean(npts):.0f} points/scan (range {min(npts)}-{max(npts)}), {np.mean(nvox):.0f} "
-          f"voxels/scan at {cfg.voxel.voxel_size} m; CPU, torch threads {args.threads}, "
-          f"RANSAC {cfg.ransac.iterations} iterations", flush=True)
+          f"{len(splits['test'])} test pairs; latency on the first {describe(test, cfg)}", flush=True)
+    sets.append(("sim", cfg, test, 1))
 
-    lat = latency(cfg, test)
+    lat = {}
     print("\nregistration latency per pair, ms: median / p95")
-    print("| method | network or descriptor | matching | solver | total |\n|---|---|---|---|---|")
-    for name, s in lat.items():
-        cells = [f"{1000 * s[k][0]:.1f} / {1000 * s[k][1]:.1f}" if k in s else "-"
-                 for k in ("network", "matching", "solver", "total")]
-        print(f"| {name} | " + " | ".join(cells) + " |")
+    print("| pairs | method | network or descriptor | matching | solver | total |\n|---|---|---|---|---|---|")
+    for label, c, ps, r in sets:
+        lat[label] = latency(c, ps, r)
+        for name, s in lat[label].items():
+            if name == "n":
+                continue
+            cells = [f"{1000 * s[k][0]:.1f} / {1000 * s[k][1]:.1f}" if k in s else "-"
+                     for k in ("network", "matching", "solver", "total")]
+            print(f"| {label} (n={lat[label]['n']}) | {name} | " + " | ".join(cells) + " |", flush=True)
 
     thr = throughput(cfg, train, val, steps, n_baseline=min(len(train), 16 if args.quick else 40))
     print(f"\nthroughput, pairs/s (training: {thr['steps']} direg steps of batch "

@@ -72,6 +72,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--checkpoint", type=Path, default=None)
     ap.add_argument("--bag", type=Path, default=None, help="take the scans from this bag")
     ap.add_argument("--reliable", action="store_true", help="reliable QoS (default sensor data)")
+    ap.add_argument("--depth", type=int, default=None,
+                    help="register_node qos_depth (default: the node's default)")
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--json", type=Path, default=None, help="write the figures here too")
     args = ap.parse_args(argv)
@@ -115,7 +117,8 @@ def main(argv: list[str] | None = None) -> int:
     node_proc = subprocess.Popen(
         [sys.executable, "-m", "direg_ros.register_node", "--ros-args", "-p",
          f"checkpoint:={ckpt}", "-p", f"qos_reliability:={qos_name}", "-p", f"device:={args.device}",
-         "-p", "keyframe_distance_m:=0.0"],
+         "-p", "keyframe_distance_m:=0.0",
+         *(["-p", f"qos_depth:={args.depth}"] if args.depth else [])],
         stdout=log, stderr=subprocess.STDOUT, cwd=REPO, env=dict(os.environ, PYTHONUNBUFFERED="1"))
     rclpy.init()
     node = rclpy.create_node("bench_register_node")
@@ -177,6 +180,7 @@ def main(argv: list[str] | None = None) -> int:
     lat = np.array(latency) * 1e3 if latency else np.array([np.nan])
     result = {
         "scans_published": n, "rate_hz": args.rate, "duration_s": duration, "qos": qos_name,
+        "qos_depth": args.depth or "default",
         "scans_received_by_node": received, "poses": poses, "registrations_failed": failed,
         # the first scan is the first keyframe: no pose for it by design
         "scans_dropped": n - 1 - poses - failed,

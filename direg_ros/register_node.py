@@ -54,9 +54,19 @@ try:  # tf2_ros is part of a full ROS install, not of the PyPI wheels
 except ImportError:  # pragma: no cover - depends on the install
     TfBuffer = TransformBroadcaster = TransformListener = None
 
-SUMMARY = ("register_node: registers each radar scan against a keyframe (or a synced pair) with a "
-           "DiReg checkpoint and publishes relative poses, odometry, correspondences and "
-           "diagnostics.")
+SUMMARY = """register_node: registers each radar scan against a keyframe (or a synced pair) with a
+DiReg checkpoint and publishes relative poses, odometry, correspondences and diagnostics.
+
+topics (relative names: remap them, e.g. -r points:=/radar/points):
+  in   points                      sensor_msgs/PointCloud2   pairing consecutive
+  in   points_source, points_target sensor_msgs/PointCloud2  pairing synced
+  in   initial_guess               nav_msgs/Odometry          use_initial_guess
+  in   ~/checkpoint                std_msgs/String            transient local: hot reload
+  out  ~/relative_pose             geometry_msgs/PoseWithCovarianceStamped
+  out  ~/odometry                  nav_msgs/Odometry          consecutive
+  out  ~/correspondences           visualization_msgs/MarkerArray (+ /scan, /reference clouds)
+  out  /diagnostics                diagnostic_msgs/DiagnosticArray
+  srv  ~/reload                    std_srvs/Trigger"""
 
 
 # ---------------------------------------------------------------------------------------------

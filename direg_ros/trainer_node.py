@@ -29,7 +29,6 @@ from collections import deque
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
-import numpy as np
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from nav_msgs.msg import Odometry
@@ -49,8 +48,15 @@ from direg_ros.qos import input_qos, latched_qos, output_qos
 from direg_ros.register_node import resolve_device
 from direg_ros.sync import PoseBuffer
 
-SUMMARY = ("trainer_node: trains a DiReg model without ground truth, offline on bags or live on "
-           "arriving scans, and publishes its checkpoints on ~/checkpoint.")
+SUMMARY = """trainer_node: trains a DiReg model without ground truth, offline on bags or live on
+arriving scans, and publishes its checkpoints on ~/checkpoint.
+
+topics and services:
+  in   points          sensor_msgs/PointCloud2       mode live
+  in   initial_guess   nav_msgs/Odometry             mode live (the coarse poses)
+  out  ~/checkpoint    std_msgs/String               transient local, every checkpoint_every_steps
+  out  /diagnostics    diagnostic_msgs/DiagnosticArray
+  srv  ~/save_now, ~/pause, ~/resume                 std_srvs/Trigger"""
 LIVE_UNBOUNDED_STEPS = 1_000_000_000  # live runs have no planned end: the EMA stays at its start
 NEW_DRIVE_GAP_NS = 5_000_000_000  # live: a stamp gap this long (or backwards) starts a new drive
 LIVE_VAL_EVERY = 10  # live: every n-th mined pair is held out for model selection

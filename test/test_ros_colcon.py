@@ -93,3 +93,16 @@ def test_package_xml_lists_runtime_dependencies() -> None:
             "python3-numpy"}
     assert need <= deps, f"package.xml lacks exec_depend {sorted(need - deps)}"
     assert root.find("export/build_type").text == "ament_python"
+
+
+def test_launch_file_compiles_and_builds_where_launch_ros_exists() -> None:
+    import importlib.util
+    import py_compile
+    path = REPO / "launch" / "direg_replay.launch.py"
+    py_compile.compile(str(path), doraise=True)
+    if importlib.util.find_spec("launch_ros") is None:
+        pytest.skip("launch_ros is not installed here (a full ROS install has it)")
+    spec = importlib.util.spec_from_file_location("direg_replay_launch", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    assert mod.generate_launch_description().entities

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from ros_support import REPO, NodeProcess, RosHarness, ros, ros_domain, wait_until  # noqa: F401
+from ros_support import REPO, NodeProcess, RosHarness, ros, wait_until  # noqa: F401
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 RR_MIN = 0.80

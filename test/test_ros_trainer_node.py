@@ -8,7 +8,7 @@ import time
 from pathlib import Path
 
 import pytest
-from ros_support import (NodeProcess, RosHarness, ros, ros_domain,  # noqa: F401
+from ros_support import (NodeProcess, RosHarness, ros,  # noqa: F401
                          wait_until, write_synthetic_drive_bags)
 
 pytestmark = pytest.mark.ros

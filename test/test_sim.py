@@ -165,7 +165,8 @@ def test_bad_world_parameters_are_named() -> None:
 
 
 def test_sim_options_load_from_yaml_overrides() -> None:
-    cfg = load_config(overrides={"sim": {"radar": {"max_range": 100.0}, "fleet": {"num_drives": 8}}})
+    cfg = load_config(overrides={"sim": {"radar": {"max_range": 100.0},
+                                         "fleet": {"num_drives": 8}}})
     assert cfg.sim.radar.max_range == 100.0 and cfg.sim.fleet.num_drives == 8
     with pytest.raises(ConfigError, match="sim.radar"):
         load_config(overrides={"sim": {"radar": {"range_max": 1}}})

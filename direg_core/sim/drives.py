@@ -63,8 +63,8 @@ class SimDrive:
 def _no_uturn_path(world: World, start: int, prev_edge: int | None, goal: int,
                    weight: np.ndarray) -> list[tuple[int, bool]]:
     """Cheapest (edge, forward) sequence from start to goal that never turns back on an edge."""
-    heap: list[tuple[float, int, int, tuple]] = [(0.0, start, -1 if prev_edge is None else prev_edge,
-                                                  ())]
+    first = -1 if prev_edge is None else prev_edge
+    heap: list[tuple[float, int, int, tuple]] = [(0.0, start, first, ())]
     seen: set[tuple[int, int]] = set()
     while heap:
         cost, node, prev, path = heapq.heappop(heap)
@@ -134,8 +134,8 @@ def build_path(world: World, route: list[tuple[int, bool]], fcfg: FleetConfig,
         lane = int(rng.integers(road.lanes_per_direction))
         lanes = np.full(n, lane)
         if road.lanes_per_direction > 1:
-            for sc in np.sort(rng.uniform(0, road.length,
-                                          rng.poisson(fcfg.lane_changes_per_km * road.length / 1e3))):
+            n_changes = rng.poisson(fcfg.lane_changes_per_km * road.length / 1e3)
+            for sc in np.sort(rng.uniform(0, road.length, n_changes)):
                 lane = int(rng.choice([k for k in range(road.lanes_per_direction) if k != lane]))
                 lanes[u >= sc] = lane
         pts.append(seg if not pts else seg[1:])

@@ -8,7 +8,6 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
 
 from direg_core.sim.drives import SimDrive  # noqa: E402
 from direg_core.sim.world import Cls, World  # noqa: E402

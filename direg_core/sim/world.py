@@ -71,7 +71,6 @@ class Road:
     lanes_per_direction: int
     lane_width: float
     median: float  # distance from the centreline to the innermost lane edge
-    speed: float = 0.0
     s: np.ndarray = field(init=False)
     tangent: np.ndarray = field(init=False)
 

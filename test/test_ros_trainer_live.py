@@ -1,0 +1,61 @@
+"""trainer_node live mode over real DDS: scans and coarse poses arrive on topics, are buffered
+(bounded), mined into pairs and trained on a worker thread; checkpoints come out on ~/checkpoint."""
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import pytest
+from ros_support import (NodeProcess, RosHarness, landmark_world, ros,  # noqa: F401
+                         scan_msg, synthetic_scan, wait_until)
+from test_ros_trainer_node import OVERRIDES
+
+from direg_core.transforms import se2
+
+pytestmark = pytest.mark.ros
+NODE = "/trainer_node"
+
+
+def test_live_training_from_topics(ros: RosHarness, tmp_path: Path) -> None:
+    from diagnostic_msgs.msg import DiagnosticArray
+    from nav_msgs.msg import Odometry
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import PointCloud2
+    from std_msgs.msg import String
+
+    from direg_core.training.checkpoint import load_checkpoint
+    from direg_ros.messages import diagnostic_values, odometry_msg
+    latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
+    ckpts = ros.collect(String, f"{NODE}/checkpoint", latched, transform=lambda m: m.data)
+    diags = ros.collect(DiagnosticArray, "/diagnostics",
+                        transform=lambda m: diagnostic_values(m) if m.status and
+                        "training" in m.status[0].name else None)
+    node = NodeProcess("direg_ros.trainer_node", {
+        "mode": "live", "out_dir": str(tmp_path / "live"), "checkpoint_every_steps": 2,
+        "max_steps": 2, "buffer_size": 15, "min_pairs": 4, "live_gaps": [1, 2],
+        "qos_reliability": "reliable", "overrides": OVERRIDES, "diagnostics_period_s": 0.2},
+        tmp_path / "live.log")
+    try:
+        pub = ros.publisher(PointCloud2, "/points")
+        odom = ros.publisher(Odometry, "/initial_guess")
+        wait_until(lambda: pub.get_subscription_count() > 0 and odom.get_subscription_count() > 0,
+                   40, "trainer_node subscribing")
+        world = landmark_world()
+        for k in range(20):
+            stamp = int((500 + 0.1 * k) * 1e9)
+            T = se2(1.5 * k, 0.0, 0.0)
+            odom.publish(odometry_msg(T, [0.0] * 6, [0.0] * 36, [0.0] * 36, stamp, "map", "radar"))
+            time.sleep(0.02)
+            pub.publish(scan_msg(synthetic_scan(world, T, stamp, seed=k)))
+            time.sleep(0.05)
+        wait_until(lambda: any(d and int(d.get("scans_received", 0)) == 20 for d in diags), 20,
+                   "20 scans received")
+        d = [d for d in diags if d][-1]
+        assert int(d["buffer_scans"]) == 15, "the buffer keeps the newest buffer_size scans"
+        wait_until(lambda: len(ckpts) >= 1, 120, "a checkpoint from live training")
+        assert load_checkpoint(ckpts[0]).step == 2
+        wait_until(lambda: any(d and d.get("state") == "done" for d in diags[-5:]), 30, "done")
+        assert node.alive()
+    finally:
+        node.stop()
