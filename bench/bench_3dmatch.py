@@ -33,12 +33,11 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
-import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from direg_core.cloud import Scan, ScanPair  # noqa: E402
+from direg_core.cloud import Scan  # noqa: E402
 from direg_core.config import DiregConfig, load_config  # noqa: E402
 from direg_core.evaluation.evaluate import Method, evaluate, fpfh_method, learned_method  # noqa: E402
 from direg_core.evaluation.metrics import format_table, rre_deg, rte  # noqa: E402

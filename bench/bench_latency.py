@@ -5,8 +5,9 @@
    matching (feature NN, faiss) and solver (RANSAC + refit + inlier count); beside FPFH + RANSAC
    on the same pairs, split into descriptor (voxelisation + FPFH of both clouds), matching (the
    same NN) and solver (the same RANSAC), plus the end-to-end ``fpfh_register``. Median and p95
-   over the pairs after a warm-up. Latency does not depend on the weights (same layers, same
-   voxels; RANSAC runs its fixed iteration count unless the confidence stop hits). Two pair sets:
+   over the pairs after a warm-up. The network's cost does not depend on its weights (same layers,
+   same voxels); RANSAC draws up to 5k samples but stops at the 0.999-confidence bound of its best
+   inlier fraction, so its cost does (the samples drawn are shown, median / p95). Two pair sets:
    - ~500-point radar pairs: the 27 real Oxford Radar RobotCar pairs (gaps 1..3, identity prior,
      config/oxford.yaml), each scan thinned to 500 random points (seeded) of its ~4.8k, each pair
      registered ``--reps`` times (skipped where ../shared/data is absent);
@@ -65,9 +66,18 @@ def fpfh_split(pair: ScanPair, cfg: DiregConfig) -> dict[str, float]:
     t1 = time.perf_counter()
     corr = feature_correspondences(fs, ft)
     t2 = time.perf_counter()
-    solve(Sv[corr[:, 0]], Tv[corr[:, 1]], dim, cfg.ransac.inlier_threshold_voxels * vs, cfg.ransac)
+    res = solve(Sv[corr[:, 0]], Tv[corr[:, 1]], dim, cfg.ransac.inlier_threshold_voxels * vs, cfg.ransac)
     t3 = time.perf_counter()
-    return {"network": t1 - t0, "matching": t2 - t1, "solver": t3 - t2, "total": t3 - t0}
+    return {"network": t1 - t0, "matching": t2 - t1, "solver": t3 - t2, "total": t3 - t0,
+            "iterations": float(res.iterations)}
+
+
+def ransac_iterations(reg, cfg: DiregConfig) -> float:
+    """Samples the Registrar's RANSAC drew (re-run, untimed, on its correspondences: same seed)."""
+    c = reg.correspondences
+    res = solve(reg.source_voxels.points[c[:, 0]], reg.target_voxels.points[c[:, 1]], cfg.voxel.dim,
+                cfg.ransac.inlier_threshold_voxels * cfg.voxel.voxel_size, cfg.ransac)
+    return float(res.iterations)
 
 
 def stats(rows: list[dict[str, float]]) -> dict[str, tuple[float, float]]:
@@ -75,7 +85,7 @@ def stats(rows: list[dict[str, float]]) -> dict[str, tuple[float, float]]:
             for k in rows[0]}
 
 
-def latency(cfg: DiregConfig, pairs: list[ScanPair], reps: int = 1) -> dict[str, dict[str, tuple[float, float]]]:
+def latency(cfg: DiregConfig, pairs: list[ScanPair], reps: int = 1) -> dict:
     torch.manual_seed(0)
     reg = Registrar(cfg, build_model(cfg).eval(), "cpu")
     net, fpfh, e2e = [], [], []
@@ -90,7 +100,7 @@ def latency(cfg: DiregConfig, pairs: list[ScanPair], reps: int = 1) -> dict[str,
         t_e2e = time.perf_counter() - t1
         if k < WARMUP:
             continue
-        net.append({**r.timings, "total": total})
+        net.append({**r.timings, "total": total, "iterations": ransac_iterations(r, cfg)})
         fpfh.append(row_f)
         e2e.append({"total": t_e2e})
     return {"network + RANSAC (fresh model)": stats(net), "FPFH + RANSAC": stats(fpfh),
@@ -147,10 +157,12 @@ def throughput(cfg: DiregConfig, train: list[ScanPair], val: list[ScanPair], ste
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="10 latency pairs, 3 training steps")
-    ap.add_argument("--pairs", type=int, default=40, help="simulated latency pairs (the first WARMUP not counted)")
+    ap.add_argument("--pairs", type=int, default=40,
+                    help="simulated latency pairs (the first WARMUP not counted)")
     ap.add_argument("--steps", type=int, default=20, help="training steps (batch 8)")
     ap.add_argument("--reps", type=int, default=2, help="registrations per Oxford pair")
-    ap.add_argument("--oxford", type=Path, default=REPO.parent / "shared" / "data" / "oxford_radar_robotcar_tiny")
+    ap.add_argument("--oxford", type=Path,
+                    default=REPO.parent / "shared" / "data" / "oxford_radar_robotcar_tiny")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--json", type=Path, help="also write the figures here")
     args = ap.parse_args()
@@ -159,7 +171,8 @@ def main() -> None:
     reps = 1 if args.quick else args.reps
     cfg = load_config(REPO / "config" / "radar.yaml")
     t_all = time.perf_counter()
-    print(f"CPU, torch threads {args.threads}, RANSAC {cfg.ransac.iterations} iterations, "
+    print(f"CPU, torch threads {args.threads}, RANSAC up to {cfg.ransac.iterations} samples "
+          f"(confidence stop {cfg.ransac.confidence}), "
           f"{WARMUP} warm-up registrations per set not counted", flush=True)
     sets = []
     ox = oxford_500(args.oxford)
@@ -180,7 +193,8 @@ def main() -> None:
 
     lat = {}
     print("\nregistration latency per pair, ms: median / p95")
-    print("| pairs | method | network or descriptor | matching | solver | total |\n|---|---|---|---|---|---|")
+    print("| pairs | method | network or descriptor | matching | solver | total | RANSAC samples |\n"
+          "|---|---|---|---|---|---|---|")
     for label, c, ps, r in sets:
         lat[label] = latency(c, ps, r)
         for name, s in lat[label].items():
@@ -188,7 +202,9 @@ def main() -> None:
                 continue
             cells = [f"{1000 * s[k][0]:.1f} / {1000 * s[k][1]:.1f}" if k in s else "-"
                      for k in ("network", "matching", "solver", "total")]
-            print(f"| {label} (n={lat[label]['n']}) | {name} | " + " | ".join(cells) + " |", flush=True)
+            it = f"{s['iterations'][0]:.0f} / {s['iterations'][1]:.0f}" if "iterations" in s else "-"
+            print(f"| {label} (n={lat[label]['n']}) | {name} | " + " | ".join(cells) + f" | {it} |",
+                  flush=True)
 
     thr = throughput(cfg, train, val, steps, n_baseline=min(len(train), 16 if args.quick else 40))
     print(f"\nthroughput, pairs/s (training: {thr['steps']} direg steps of batch "
@@ -199,7 +215,8 @@ def main() -> None:
     print(f"| network + RANSAC inference (register_many, batch 8) | {thr['inference_pairs_per_s']:.2f} |")
     print(f"| FPFH + RANSAC registration (fpfh_register) | {thr['fpfh_pairs_per_s']:.2f} |")
     print("\ndireg training step split, ms per step (batch 8):")
-    print("| " + " | ".join(n for _, n in STAGES) + " | teacher other | step |\n|" + "---|" * (len(STAGES) + 2))
+    print("| " + " | ".join(n for _, n in STAGES) + " | teacher other | step |\n|"
+          + "---|" * (len(STAGES) + 2))
     print("| " + " | ".join(f"{thr['ms'][k]:.0f}" for k, _ in STAGES)
           + f" | {thr['ms']['teacher other']:.0f} | {thr['step_ms']:.0f} |")
     print(f"wall time {time.perf_counter() - t_all:.0f} s (simulation {t_sim:.0f} s)")
