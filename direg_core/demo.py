@@ -21,7 +21,7 @@ from direg_core import __version__
 from direg_core.cloud import Scan, ScanPair
 from direg_core.config import DiregConfig, to_dict
 from direg_core.evaluation.evaluate import evaluate, fpfh_method, learned_method, prior_method
-from direg_core.evaluation.metrics import format_table
+from direg_core.evaluation.metrics import format_table, rre_deg, rte
 from direg_core.evaluation.plots import plot_example_pairs, plot_run_comparison, plot_tracks
 from direg_core.registrar import Registrar
 from direg_core.transforms import invert
@@ -87,7 +87,7 @@ def train_or_resume(cfg: DiregConfig, mode: str, splits: dict[str, list[ScanPair
     return ckpt
 
 
-def _chain_track(registrar: Registrar, scans: list[Scan]) -> np.ndarray:
+def _chain_track(registrar: Registrar, scans: list[Scan], min_inlier_ratio: float = 0.05) -> np.ndarray:
     """Odometry by chaining direg relative poses, anchored at the first coarse (GNSS) fix."""
     T_map = scans[0].T_map_from_sensor_coarse.copy()
     xy = [T_map[:2, 3].copy()]
@@ -95,7 +95,8 @@ def _chain_track(registrar: Registrar, scans: list[Scan]) -> np.ndarray:
         # prior of T_prev_from_cur from the coarse poses, like register_node's initial guess
         prior = invert(prev.T_map_from_sensor_coarse) @ cur.T_map_from_sensor_coarse
         reg = registrar.register(cur, prev, prior)
-        T_rel = reg.T_target_from_source if reg.ok else prior
+        # register_node's acceptance gate: an untrusted pose falls back to the coarse motion
+        T_rel = reg.T_target_from_source if reg.ok and reg.inlier_ratio >= min_inlier_ratio else prior
         T_map = T_map @ T_rel
         xy.append(T_map[:2, 3].copy())
     return np.asarray(xy)
@@ -136,10 +137,12 @@ def _examples_figure(registrar: Registrar, pairs: list[ScanPair], png: Path) -> 
         if reg.source_voxels is None:
             continue
         c = reg.correspondences[reg.inliers]
+        err = (f"RTE {rte(reg.T_target_from_source, p.T_gt):.2f} m, "
+               f"RRE {rre_deg(reg.T_target_from_source, p.T_gt):.2f} deg") if p.T_gt is not None else ""
         examples.append(dict(source=reg.source_voxels.points[:, :2], target=reg.target_voxels.points[:, :2],
                              T=reg.T_correction, src_inl=reg.source_voxels.points[c[:, 0], :2],
                              tgt_inl=reg.target_voxels.points[c[:, 1], :2],
-                             title=f"{p.name} (inlier ratio {reg.inlier_ratio:.2f})"))
+                             title=f"{p.name}: IR {reg.inlier_ratio:.2f}, {err}"))
     return plot_example_pairs(examples, png)
 
 

@@ -39,22 +39,21 @@ def plot_run_comparison(logs: Mapping[str, Path], key: str, out_png: Path, title
 
 
 def plot_tracks(tracks: Mapping[str, Mapping[str, np.ndarray]], out_png: Path, title: str) -> Path:
-    """Tracks per drive: ``{drive: {"GT": (N,2), "GNSS": (N,2), "direg": (N,2)}}``."""
-    styles = {"GT": dict(color="k", lw=1.6), "GNSS": dict(color="tab:orange", lw=1.0, ls="--"),
-              "direg": dict(color="tab:blue", lw=1.2)}
-    fig, ax = plt.subplots(figsize=(7.5, 6.0))
-    for d, (drive, kinds) in enumerate(tracks.items()):
+    """One panel per drive: ``{drive: {"GT": (N,2), "GNSS": (N,2), "direg": (N,2)}}``."""
+    styles = {"GT": dict(color="k", lw=1.8), "GNSS": dict(color="tab:orange", lw=1.0, ls="--"),
+              "direg": dict(color="tab:blue", lw=1.2, marker=".", ms=3)}
+    n = max(1, len(tracks))
+    fig, axes = plt.subplots(1, n, figsize=(5.5 * n, 5.0), squeeze=False)
+    for ax, (drive, kinds) in zip(axes[0], tracks.items()):
         for kind, xy in kinds.items():
-            st = styles.get(kind, {})
-            ax.plot(xy[:, 0], xy[:, 1], label=f"{kind}" if d == 0 else None, **st)
-        first = next(iter(kinds.values()))
-        ax.annotate(drive, first[0], fontsize=7)
-    ax.set_aspect("equal")
-    ax.set_xlabel("x [m]")
-    ax.set_ylabel("y [m]")
-    ax.set_title(title)
-    ax.legend()
-    ax.grid(alpha=0.3)
+            ax.plot(xy[:, 0], xy[:, 1], label=kind, **styles.get(kind, {}))
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.set_title(drive, fontsize=9)
+        ax.set_xlabel("x [m]")
+        ax.set_ylabel("y [m]")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     fig.savefig(out_png, dpi=120)
     plt.close(fig)
