@@ -46,12 +46,13 @@ def proc_rss_mb(pid: int) -> float:
 
 
 def synthetic_stream(n: int, seed: int = 0):
-    """Scans of a straight road lined with ~2000 scatterers, a car at 15 m/s, ~13 Hz."""
+    """Scans of a straight road lined with scatterers, a car at 15 m/s, ~13 Hz."""
     from direg_core.cloud import Scan
     from direg_core.transforms import apply, invert, se2
     rng = np.random.default_rng(seed)
     length = 15.0 / 13.0 * n + 200
-    xy = np.stack([rng.uniform(-50, length, 4000), rng.choice([-1, 1], 4000) * rng.uniform(4, 30, 4000)], 1)
+    m = int(8 * length)  # 8 scatterers per metre of road: ~300 detections per scan
+    xy = np.stack([rng.uniform(-50, length, m), rng.choice([-1, 1], m) * rng.uniform(4, 30, m)], 1)
     rcs = rng.uniform(-5, 25, len(xy)).astype(np.float32)
     for k in range(n):
         T = se2(15.0 / 13.0 * k, 0.0, 0.0)
@@ -106,10 +107,9 @@ def main(argv: list[str] | None = None) -> int:
         scans = [base[k % len(base)] for k in range(n)]
     else:
         scans = list(synthetic_stream(n))
-    msgs = []
-    for k, s in enumerate(scans):
-        s.stamp_ns = int(1e18) + int(k * 1e9 / args.rate)  # unique, increasing stamps
-        msgs.append(scan_to_pointcloud2(s, msg_cls="rclpy"))
+    # unique, increasing stamps (a looped bag reuses its scans: the stamp lives in the message)
+    stamps = [int(1e18) + int(k * 1e9 / args.rate) for k in range(n)]
+    msgs = [scan_to_pointcloud2(s, msg_cls="rclpy", stamp_ns=t) for s, t in zip(scans, stamps)]
     print(f"{n} scans, {np.mean([len(s) for s in scans]):.0f} points each on average", flush=True)
 
     qos_name = "reliable" if args.reliable else "sensor_data"
@@ -134,7 +134,7 @@ def main(argv: list[str] | None = None) -> int:
 
     def on_diag(m: DiagnosticArray) -> None:
         if m.status and "registration" in m.status[0].name:
-            diag.update(diagnostic_values(m))
+            diag.update(diagnostic_values(m), message=m.status[0].message)
 
     node.create_subscription(PoseWithCovarianceStamped, "/register_node/relative_pose", on_pose,
                              QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE))
@@ -158,7 +158,7 @@ def main(argv: list[str] | None = None) -> int:
         t_next = time.perf_counter()
         for k, m in enumerate(msgs):
             t_next += period
-            sent[scans[k].stamp_ns] = time.perf_counter()
+            sent[stamps[k]] = time.perf_counter()
             pub.publish(m)
             time.sleep(max(0.0, t_next - time.perf_counter()))
         time.sleep(3.0)  # the last poses
@@ -181,9 +181,12 @@ def main(argv: list[str] | None = None) -> int:
     result = {
         "scans_published": n, "rate_hz": args.rate, "duration_s": duration, "qos": qos_name,
         "qos_depth": args.depth or "default",
-        "scans_received_by_node": received, "poses": poses, "registrations_failed": failed,
+        "scans_received_by_node": received, "poses": poses,
+        "registrations_ok": int(diag.get("registrations_ok", 0)), "registrations_failed": failed,
+        "inputs_rejected": int(diag.get("inputs_rejected", 0)),
+        "last_diagnostic": diag.get("message", ""),
         # the first scan is the first keyframe: no pose for it by design
-        "scans_dropped": n - 1 - poses - failed,
+        "scans_dropped": n - 1 - poses - failed - int(diag.get("inputs_rejected", 0)),
         "latency_ms_median": float(np.median(lat)), "latency_ms_p95": float(np.percentile(lat, 95)),
         "latency_ms_max": float(lat.max()),
         "node_registration_runtime_ms_p50": float(diag.get("runtime_p50_s", "nan")) * 1e3,

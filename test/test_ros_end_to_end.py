@@ -1,9 +1,9 @@
 """End to end over real DDS: a simulated drive, a model trained without ground truth in this test
 session, the drive replayed by `direg play` into register_node, relative poses scored against GT.
 
-RR (0.5 m, 1 deg) over consecutive scans is printed and asserted >= 80 %. The run is long: the
-training budget is ``DIREG_E2E_TRAIN_S`` seconds (default 600); ``DIREG_E2E_CHECKPOINT`` names an
-already trained checkpoint to skip training.
+RR (0.5 m, 1 deg) over consecutive scans is printed and asserted >= 80 %. The run is long (the
+simulation, ``DIREG_E2E_TRAIN_S`` seconds of training, default 600, and the replay), so it runs
+only when asked: ``DIREG_E2E=1``, or ``DIREG_E2E_CHECKPOINT=CKPT`` to skip the training.
 """
 from __future__ import annotations
 
@@ -17,8 +17,11 @@ import numpy as np
 import pytest
 from ros_support import REPO, NodeProcess, RosHarness, ros, wait_until  # noqa: F401
 
-pytestmark = [pytest.mark.ros, pytest.mark.slow]
+pytestmark = [pytest.mark.ros, pytest.mark.slow, pytest.mark.timeout(3600)]
 RR_MIN = 0.80
+if not (os.environ.get("DIREG_E2E") or os.environ.get("DIREG_E2E_CHECKPOINT")):
+    pytestmark.append(pytest.mark.skip(reason="long end-to-end run: set DIREG_E2E=1 (or "
+                                              "DIREG_E2E_CHECKPOINT=CKPT)"))
 
 
 def _small_world_config():
@@ -61,12 +64,13 @@ def _mount(bag: Path) -> list[float]:
 
 
 def test_replayed_drive_registration_recall(ros: RosHarness, tmp_path: Path) -> None:
+    from diagnostic_msgs.msg import DiagnosticArray
     from geometry_msgs.msg import PoseWithCovarianceStamped
 
     from direg_core.io.bags import read_scans
     from direg_core.sim.record import simulate
     from direg_core.transforms import invert, rotation_error_deg, translation_error
-    from direg_ros.messages import matrix_from_pose
+    from direg_ros.messages import diagnostic_values, matrix_from_pose
     cfg = _small_world_config()
     simulate(cfg, tmp_path / "sim")
     bags = sorted(p.parent for p in (tmp_path / "sim").glob("*/metadata.yaml"))
@@ -83,6 +87,9 @@ def test_replayed_drive_registration_recall(ros: RosHarness, tmp_path: Path) -> 
         tmp_path / "node.log", remaps=["points:=/radar/points", "initial_guess:=/gnss/odom"])
     try:
         poses = ros.collect(PoseWithCovarianceStamped, "/register_node/relative_pose")
+        diags = ros.collect(DiagnosticArray, "/diagnostics",
+                            transform=lambda m: diagnostic_values(m) if m.status and
+                            "registration" in m.status[0].name else None)
         ros.wait_publishers("/register_node/relative_pose", timeout=60)
         t0 = time.monotonic()
         play = subprocess.run(
@@ -90,8 +97,11 @@ def test_replayed_drive_registration_recall(ros: RosHarness, tmp_path: Path) -> 
              "--wait-for", "/radar/points", "/gnss/odom"],
             cwd=REPO, capture_output=True, text=True, timeout=900)
         assert play.returncode == 0, play.stdout + play.stderr
-        wait_until(lambda: len(poses) >= len(scans) - 1 or not node.alive(), 300,
-                   "poses for the replayed scans", poll=0.5)
+        def processed() -> int:
+            d = next((d for d in reversed(diags) if d), {})
+            return int(d.get("registrations_ok", 0)) + int(d.get("registrations_failed", 0))
+        wait_until(lambda: processed() >= len(scans) - 1 or not node.alive(), 300,
+                   "every replayed scan registered or failed", poll=0.5)
         time.sleep(2.0)
         wall = time.monotonic() - t0
     finally:
