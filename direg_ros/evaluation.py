@@ -1,0 +1,113 @@
+"""Evaluation through the ROS 2 graph: `direg play` a recorded drive into register_node (both as
+their own processes, over real DDS) and score the relative poses it publishes against GT.
+
+Used by ``direg demo --ros``; the same numbers as ``direg eval`` but through the node's pairing,
+gating and message conversion.
+"""
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from direg_core.config import DiregConfig
+from direg_core.evaluation.metrics import rre_deg, rte
+from direg_core.io.bags import BagReader, read_scans
+from direg_core.transforms import invert, yaw_of
+
+
+def _mount_xyzrpy(T: np.ndarray) -> list[float]:
+    return [float(T[0, 3]), float(T[1, 3]), float(T[2, 3]), 0.0, 0.0, yaw_of(T)]
+
+
+def evaluate_through_ros(checkpoint: Path, data_dir: Path, cfg: DiregConfig, drive: str | None = None,
+                         rate: float = 2.0, timeout_s: float = 900.0) -> dict[str, float]:
+    """RR / RTE / RRE of register_node (consecutive scans, GNSS initial guess) on one drive."""
+    import rclpy
+    from geometry_msgs.msg import PoseWithCovarianceStamped
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+
+    from direg_ros.messages import matrix_from_pose
+
+    bags = sorted(p.parent for p in Path(data_dir).glob("*/metadata.yaml"))
+    bag = next((b for b in bags if b.name == drive), bags[-1]) if drive else bags[-1]
+    scans = read_scans([bag], cfg.data)
+    static = BagReader.from_config(cfg.data, paths=[bag]).read_poses(bag).static
+    mount = static.lookup("base_link", scans[0].frame_id or "radar")
+    mount = np.eye(4) if mount is None else mount
+    domain = os.getpid() % 100 + 120
+    env = dict(os.environ, ROS_DOMAIN_ID=str(domain), PYTHONUNBUFFERED="1")
+    params = {"checkpoint": str(checkpoint), "qos_reliability": "reliable", "qos_depth": "1000",
+              "use_initial_guess": "true", "keyframe_distance_m": "0.0", "keyframe_angle_deg": "0.0",
+              "keyframe_reset_after_failures": "1",
+              "base_from_sensor": "[" + ",".join(f"{v:.9f}" for v in _mount_xyzrpy(mount)) + "]"}
+    args = [sys.executable, "-m", "direg_ros.register_node", "--ros-args",
+            "-r", "points:=/radar/points", "-r", "initial_guess:=/gnss/odom"]
+    for k, v in params.items():
+        args += ["-p", f"{k}:={v}"]
+    log = open(Path(data_dir).parent / "register_node.log", "w")
+    node = subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT, env=env)
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx, domain_id=domain)
+    listener = rclpy.create_node("direg_demo_listener", context=ctx)
+    poses: dict[int, np.ndarray] = {}
+    listener.create_subscription(
+        PoseWithCovarianceStamped, "/register_node/relative_pose",
+        lambda m: poses.__setitem__(m.header.stamp.sec * 10**9 + m.header.stamp.nanosec,
+                                    matrix_from_pose(m.pose.pose)),
+        QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE))
+    from rclpy.executors import SingleThreadedExecutor
+    executor = SingleThreadedExecutor(context=ctx)
+    executor.add_node(listener)
+    stop = threading.Event()
+
+    def _spin() -> None:
+        while not stop.is_set():
+            executor.spin_once(timeout_sec=0.05)
+    spin = threading.Thread(target=_spin, daemon=True)
+    spin.start()
+    t0 = time.monotonic()
+    try:
+        subprocess.run([sys.executable, "-m", "direg_core.cli", "play", str(bag), "--rate", str(rate),
+                        "--wait-for", "/radar/points", "/gnss/odom"], env=env, check=True,
+                       timeout=timeout_s)
+        # the node may still be working through its queue
+        last, idle = len(poses), time.monotonic()
+        while time.monotonic() - idle < 10.0 and node.poll() is None:
+            time.sleep(0.5)
+            if len(poses) != last:
+                last, idle = len(poses), time.monotonic()
+    finally:
+        stop.set()
+        spin.join(timeout=5)
+        node.send_signal(signal.SIGINT)
+        try:
+            node.wait(10)
+        except subprocess.TimeoutExpired:
+            node.kill()
+        log.close()
+        listener.destroy_node()
+        rclpy.shutdown(context=ctx)
+    hits, errs_t, errs_r = 0, [], []
+    for prev, cur in zip(scans[:-1], scans[1:]):
+        T = poses.get(cur.stamp_ns)
+        if T is None:
+            continue
+        T_gt = invert(prev.T_map_from_sensor_gt) @ cur.T_map_from_sensor_gt
+        e_t, e_r = rte(T, T_gt), rre_deg(T, T_gt)
+        ok = e_t < cfg.eval.rte_threshold and e_r < cfg.eval.rre_threshold_deg
+        hits += ok
+        if ok:
+            errs_t.append(e_t)
+            errs_r.append(e_r)
+    n = max(1, len(scans) - 1)
+    return {"RR": hits / n, "RTE": float(np.mean(errs_t)) if errs_t else float("nan"),
+            "RRE": float(np.mean(errs_r)) if errs_r else float("nan"), "n": float(n),
+            "poses": float(len(poses)), "wall_s": time.monotonic() - t0}
