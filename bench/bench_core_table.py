@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from direg_core.cloud import Scan, ScanPair
+from direg_core.cloud import ScanPair
 from direg_core.config import DiregConfig, load_config
 from direg_core.demo import train_or_resume
 from direg_core.evaluation.evaluate import evaluate, fpfh_method, learned_method, prior_method

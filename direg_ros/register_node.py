@@ -32,7 +32,6 @@ from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseWithCovarianceStamped
 from nav_msgs.msg import Odometry
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
-from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.node import Node
 from sensor_msgs.msg import PointCloud2
 from std_msgs.msg import String
@@ -44,7 +43,8 @@ from direg_core.errors import DiregError, DiregInputError
 from direg_core.transforms import apply, invert
 from direg_ros import messages
 from direg_ros.keyframes import KeyframeTracker
-from direg_ros.params import RegisterNodeParams, declare_parameters, help_text
+from direg_ros.entry import node_main, spin_node
+from direg_ros.params import RegisterNodeParams, declare_parameters
 from direg_ros.qos import input_qos, latched_qos, output_qos
 from direg_ros.sync import PoseBuffer, StampSynchroniser
 
@@ -575,32 +575,13 @@ def _pad3(points: np.ndarray) -> np.ndarray:
 
 
 def run(args: Sequence[str] | None = None, node_name: str = "register_node") -> int:
-    """Start rclpy, spin a ``RegisterNode`` until shutdown."""
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = RegisterNode(node_name)
-        executor = MultiThreadedExecutor(num_threads=3)
-        executor.add_node(node)
-        executor.spin()
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if node is not None:
-            node.destroy_node()
-        if rclpy.ok():
-            rclpy.shutdown()
-    return 0
+    """Start rclpy and spin a ``RegisterNode`` until shutdown."""
+    return spin_node(RegisterNode, node_name, 3, args)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point (``ros2 run direg_ros register_node``); ``--help`` prints the parameters."""
-    args = list(sys.argv[1:] if argv is None else argv)
-    user_args = args[:args.index("--ros-args")] if "--ros-args" in args else args
-    if "-h" in user_args or "--help" in user_args:
-        print(help_text(RegisterNodeParams, "register_node", SUMMARY))
-        return 0
-    return run(["register_node", *args])
+    return node_main(argv, RegisterNodeParams, "register_node", SUMMARY, run)
 
 
 if __name__ == "__main__":

@@ -29,11 +29,9 @@ from collections import deque
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
-import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from nav_msgs.msg import Odometry
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
-from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.node import Node
 from sensor_msgs.msg import PointCloud2
 from std_msgs.msg import String
@@ -43,7 +41,8 @@ from direg_core.cloud import Scan, ScanPair
 from direg_core.config import DiregConfig, load_config, merge, parse_override
 from direg_core.errors import DiregError, DiregInputError
 from direg_ros import messages
-from direg_ros.params import TrainerNodeParams, declare_parameters, help_text
+from direg_ros.entry import node_main, spin_node
+from direg_ros.params import TrainerNodeParams, declare_parameters
 from direg_ros.qos import input_qos, latched_qos, output_qos
 from direg_ros.register_node import resolve_device
 from direg_ros.sync import PoseBuffer
@@ -253,7 +252,7 @@ class TrainerNode(Node):
             interrupted = False
             with self._lock:
                 self._fit_running = True
-                _clear_stop(tr)
+                tr.clear_stop()
             try:
                 tr.fit(progress=False, until_step=target)
             except KeyboardInterrupt:  # our own stop request: save / pause / shutdown
@@ -304,7 +303,7 @@ class TrainerNode(Node):
         """Ask a running ``fit`` to stop after its current step (it then saves last.pt)."""
         with self._lock:
             if self._fit_running and self.trainer is not None:
-                _request_stop(self.trainer)
+                self.trainer.request_stop()
                 return True
         return False
 
@@ -358,43 +357,14 @@ class TrainerNode(Node):
         super().destroy_node()
 
 
-# The trainer's stop flag is what its own Ctrl-C handler sets: fit() finishes the step, saves
-# last.pt and raises KeyboardInterrupt. No public hook exists yet (asked for: Trainer.request_stop).
-def _request_stop(trainer: Any) -> None:
-    trainer._stop_requested = True
-
-
-def _clear_stop(trainer: Any) -> None:
-    trainer._stop_requested = False
-
-
 def run(args: Sequence[str] | None = None, node_name: str = "trainer_node") -> int:
     """Start rclpy and spin a ``TrainerNode`` until shutdown."""
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = TrainerNode(node_name)
-        executor = MultiThreadedExecutor(num_threads=2)
-        executor.add_node(node)
-        executor.spin()
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if node is not None:
-            node.destroy_node()
-        if rclpy.ok():
-            rclpy.shutdown()
-    return 0
+    return spin_node(TrainerNode, node_name, 2, args)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point (``ros2 run direg_ros trainer_node``); ``--help`` prints the parameters."""
-    args = list(sys.argv[1:] if argv is None else argv)
-    user_args = args[:args.index("--ros-args")] if "--ros-args" in args else args
-    if "-h" in user_args or "--help" in user_args:
-        print(help_text(TrainerNodeParams, "trainer_node", SUMMARY))
-        return 0
-    return run(["trainer_node", *args])
+    return node_main(argv, TrainerNodeParams, "trainer_node", SUMMARY, run)
 
 
 if __name__ == "__main__":

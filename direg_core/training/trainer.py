@@ -307,6 +307,10 @@ class Trainer:
         it writes ``last.pt`` and raises ``KeyboardInterrupt``. Safe from any thread."""
         self._stop_requested = True
 
+    def clear_stop(self) -> None:
+        """Withdraw a stop request that no ``fit`` has acted on yet."""
+        self._stop_requested = False
+
     def _stop_reason(self, until_step: int | None) -> str | None:
         if self.step >= self.total_steps:
             return "steps"
