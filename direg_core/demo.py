@@ -130,19 +130,26 @@ def _track_figure(registrar: Registrar, scans: list[Scan], test_pairs: list[Scan
                                     "first GNSS fix)")
 
 
-def _examples_figure(registrar: Registrar, pairs: list[ScanPair], png: Path) -> Path:
-    examples = []
-    for p in pairs[:3]:
+def _examples_figure(registrar: Registrar, pairs: list[ScanPair], png: Path, cfg: DiregConfig) -> Path:
+    """Two successes and one failure (by GT) among the first test pairs, before / after."""
+    wanted, examples = {True: 2, False: 1}, []
+    for p in pairs[:60]:
         reg = registrar.register(p.source, p.target, p.T_prior)
-        if reg.source_voxels is None:
+        if reg.source_voxels is None or p.T_gt is None:
             continue
+        e_t, e_r = rte(reg.T_target_from_source, p.T_gt), rre_deg(reg.T_target_from_source, p.T_gt)
+        ok = e_t < cfg.eval.rte_threshold and e_r < cfg.eval.rre_threshold_deg
+        if wanted[ok] == 0:
+            continue
+        wanted[ok] -= 1
         c = reg.correspondences[reg.inliers]
-        err = (f"RTE {rte(reg.T_target_from_source, p.T_gt):.2f} m, "
-               f"RRE {rre_deg(reg.T_target_from_source, p.T_gt):.2f} deg") if p.T_gt is not None else ""
         examples.append(dict(source=reg.source_voxels.points[:, :2], target=reg.target_voxels.points[:, :2],
                              T=reg.T_correction, src_inl=reg.source_voxels.points[c[:, 0], :2],
                              tgt_inl=reg.target_voxels.points[c[:, 1], :2],
-                             title=f"{p.name}: IR {reg.inlier_ratio:.2f}, {err}"))
+                             title=f"{p.name} ({'success' if ok else 'failure'}): IR {reg.inlier_ratio:.2f}, "
+                                   f"RTE {e_t:.2f} m, RRE {e_r:.2f} deg"))
+        if not any(wanted.values()):
+            break
     return plot_example_pairs(examples, png)
 
 
@@ -230,10 +237,11 @@ def run_demo(cfg: DiregConfig, out: Path, budget_min: float = 15.0, quick: bool 
                         "val_fmr", out / "fmr_bootstrap.png",
                         "unsupervised validation FMR during training (no GT)", "val FMR")
     _track_figure(registrar, scans, splits["test"], out / "tracks.png")
-    _examples_figure(registrar, splits["test"], out / "examples.png")
+    _examples_figure(registrar, splits["test"], out / "examples.png", cfg)
     if ros:
         from direg_ros.evaluation import evaluate_through_ros
-        rows["direg (through ROS 2)"] = evaluate_through_ros(out / "direg_model.pt", out / "data", cfg)
+        label = "direg via register_node (ROS 2; consecutive scans of one drive)"
+        rows[label] = evaluate_through_ros(out / "direg_model.pt", out / "data", cfg)
         _write_json(results_path, rows)
     report = _report(out, cfg, rows, trained, splits, len(splits["test"]), budget_min,
                      time.perf_counter() - t_start)

@@ -40,8 +40,9 @@ def plot_run_comparison(logs: Mapping[str, Path], key: str, out_png: Path, title
 
 def plot_tracks(tracks: Mapping[str, Mapping[str, np.ndarray]], out_png: Path, title: str) -> Path:
     """One panel per drive: ``{drive: {"GT": (N,2), "GNSS": (N,2), "direg": (N,2)}}``."""
-    styles = {"GT": dict(color="k", lw=1.8), "GNSS": dict(color="tab:orange", lw=1.0, ls="--"),
-              "direg": dict(color="tab:blue", lw=1.2, marker=".", ms=3)}
+    # GNSS drawn last (dashed, on top): where direg falls back to the coarse motion they coincide
+    styles = {"GT": dict(color="k", lw=1.8, zorder=1), "direg": dict(color="tab:blue", lw=1.4,
+              marker=".", ms=3, zorder=2), "GNSS": dict(color="tab:orange", lw=1.0, ls="--", zorder=3)}
     n = max(1, len(tracks))
     fig, axes = plt.subplots(1, n, figsize=(5.5 * n, 5.0), squeeze=False)
     for ax, (drive, kinds) in zip(axes[0], tracks.items()):
@@ -75,12 +76,13 @@ def plot_example_pairs(examples: Sequence[dict], out_png: Path) -> Path:
             ax.scatter(ex["target"][:, 0], ex["target"][:, 1], s=3, c="tab:gray", label="target")
             ax.scatter(src[:, 0], src[:, 1], s=3, c="tab:red", label="source")
             ax.set_aspect("equal")
-            ax.set_title(f"{ex['title']} — {label}", fontsize=9)
+            ax.set_title(f"{ex['title']}\n{label}", fontsize=8)
         si = ex["src_inl"] @ T[:2, :2].T + T[:2, 3]
         segs = np.stack([si, ex["tgt_inl"]], axis=1)
         for s in segs[:200]:
             row[1].plot(s[:, 0], s[:, 1], c="tab:green", lw=0.6)
-        row[1].plot([], [], c="tab:green", label=f"inliers ({len(segs)})")
+        row[1].scatter(ex["tgt_inl"][:, 0], ex["tgt_inl"][:, 1], s=40, facecolors="none",
+                       edgecolors="tab:green", label=f"inliers ({len(segs)})")
         row[1].legend(fontsize=7, loc="upper right")
     fig.tight_layout()
     fig.savefig(out_png, dpi=110)
