@@ -23,7 +23,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from direg_core.cloud import Scan  # noqa: E402
-from direg_core.io.bags import BagReader, write_drive_bag  # noqa: E402
+from direg_core.io.bag_writer import write_drive_bag  # noqa: E402
+from direg_core.io.bags import BagReader  # noqa: E402
 from direg_core.io.pointcloud2 import pointcloud2_to_scan, scan_to_pointcloud2  # noqa: E402
 from direg_core.transforms import se2  # noqa: E402
 

@@ -218,7 +218,7 @@ def write_synthetic_drive_bags(out_dir: Path, drives: int = 2, scans: int = 12, 
                                rate_hz: float = 10.0, seed: int = 0) -> list[Path]:
     """Small rosbag2 drives through one landmark world: the same road, lanes 3 m apart, with a
     GNSS-like coarse pose (0.3 m, 1 deg noise) and the GT pose, written by direg_core.io.bags."""
-    from direg_core.io.bags import write_drive_bag
+    from direg_core.io.bag_writer import write_drive_bag
     from direg_core.transforms import se2
     world = landmark_world(seed=seed)
     rng = np.random.default_rng(seed + 1)

@@ -9,15 +9,9 @@ import pytest
 from scipy.spatial.transform import Rotation, Slerp
 
 from direg_core.cloud import Scan
-from direg_core.io.bags import (
-    BagError,
-    BagReader,
-    PoseTrack,
-    find_bags,
-    read_bag_metadata,
-    read_scans,
-    write_drive_bag,
-)
+from direg_core.io.bag_writer import read_bag_metadata, write_drive_bag
+from direg_core.io.bags import BagError, BagReader, find_bags, read_scans
+from direg_core.io.poses import PoseTrack
 from direg_core.transforms import se2
 
 T0 = 1_700_000_000 * 10**9

@@ -2,7 +2,7 @@
 
 Bags hold /radar/points (PointCloud2 x, y, z, rcs, v_r in frame 'radar'), /gnss/odom (the coarse
 pose), /ground_truth/odom (evaluation only) and the radar mount on /tf_static; they are written
-by the project's one bag writer (``direg_core.io.bags.write_drive_bag``).
+by the project's one bag writer (``direg_core.io.bag_writer.write_drive_bag``).
 """
 from __future__ import annotations
 
@@ -59,7 +59,7 @@ class SimSummary:
 def write_drive(path: Path, drive: SimDrive, metadata: dict[str, Any],
                 storage: Literal["mcap", "sqlite3"]) -> Path:
     """One drive as a bag, through the io module's writer (the project's only bag writer)."""
-    from direg_core.io.bags import write_drive_bag
+    from direg_core.io.bag_writer import write_drive_bag
     return write_drive_bag(path, drive.scans, T_base_from_radar=drive.T_base_from_radar,
                            storage=storage, metadata=metadata, overwrite=True)
 
