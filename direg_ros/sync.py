@@ -13,7 +13,8 @@ from dataclasses import dataclass
 from typing import Any, Generic, TypeVar
 
 import numpy as np
-from scipy.spatial.transform import Rotation, Slerp
+
+from direg_core.io.poses import interpolate_pose
 
 T = TypeVar("T")
 ROLES = ("source", "target")
@@ -136,15 +137,6 @@ class PoseBuffer:
         if abs(stamps[j] - stamp_ns) <= self.max_gap_ns:
             return self._poses[j].copy()
         return None
-
-
-def interpolate_pose(T0: np.ndarray, T1: np.ndarray, w: float) -> np.ndarray:
-    """Pose a fraction ``w`` of the way from ``T0`` to ``T1`` (linear translation, slerp)."""
-    rots = Rotation.from_matrix(np.stack([T0[:3, :3], T1[:3, :3]]))
-    T = np.eye(4)
-    T[:3, :3] = Slerp([0.0, 1.0], rots)([float(w)]).as_matrix()[0]
-    T[:3, 3] = (1 - w) * T0[:3, 3] + w * T1[:3, 3]
-    return T
 
 
 def stamp_ns(stamp: Any) -> int:

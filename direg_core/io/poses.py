@@ -94,6 +94,15 @@ class PoseTrack:
         return T
 
 
+def interpolate_pose(T0: np.ndarray, T1: np.ndarray, w: float) -> np.ndarray:
+    """Pose a fraction ``w`` of the way from ``T0`` to ``T1`` (linear translation, slerp)."""
+    T = np.eye(4)
+    q = slerp(quaternion_from_matrix(T0[:3, :3]), quaternion_from_matrix(T1[:3, :3]), float(w))
+    T[:3, :3] = matrix_from_quaternion(q)
+    T[:3, 3] = (1 - w) * T0[:3, 3] + w * T1[:3, 3]
+    return T
+
+
 def _stamp_ns(header: Any, fallback: int) -> int:
     stamp_ns = int(header.stamp.sec) * 1_000_000_000 + int(header.stamp.nanosec)
     return stamp_ns if stamp_ns > 0 else fallback  # unset driver clocks: use the bag's time
