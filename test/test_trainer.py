@@ -171,11 +171,13 @@ def test_ctrl_c_checkpoints_the_finished_step_and_resumes_identically(straight, 
         return real_step()
 
     tr._train_step = step_then_ctrl_c
+    # whatever SIGINT did before (default, or ignored under nohup / a background CI job) comes back
+    before = signal.getsignal(signal.SIGINT)
     with pytest.raises(KeyboardInterrupt):
         tr.fit(progress=False)
     ck = load_checkpoint(tmp_path / "last.pt")
     assert ck.step == 2 and ck.trainer_state["mid_step"] is False
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    assert signal.getsignal(signal.SIGINT) is before
     resumed = _trainer(_cfg(), tmp_path, resume_from=tmp_path / "last.pt")
     resumed.fit(progress=False)
     _assert_same_run(resumed, straight)
