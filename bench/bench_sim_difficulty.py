@@ -32,7 +32,8 @@ from direg_core.evaluation.metrics import format_table  # noqa: E402
 from direg_core.io.pairs import format_pair_statistics, mine_pairs, pair_statistics  # noqa: E402
 from direg_core.sim.drives import SimDrive, simulate_fleet  # noqa: E402
 from direg_core.sim.radar import Detections  # noqa: E402
-from direg_core.sim.world import DRIVE_ID_BASE, World, simulate_world  # noqa: E402
+from direg_core.sim.scene import DRIVE_ID_BASE, World  # noqa: E402
+from direg_core.sim.world import simulate_world  # noqa: E402
 from direg_core.solvers import solve  # noqa: E402
 
 

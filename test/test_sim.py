@@ -15,7 +15,8 @@ from direg_core.sim.config import SimConfig
 from direg_core.sim.drives import FEATURE_NAMES, SimDrive, simulate_drive, simulate_fleet
 from direg_core.sim.gnss import expected_error_std, gauss_markov, gnss_errors
 from direg_core.sim.radar import _occlusion, _visible
-from direg_core.sim.world import DRIVE_ID_BASE, Cls, simulate_world
+from direg_core.sim.scene import DRIVE_ID_BASE, Cls
+from direg_core.sim.world import simulate_world
 from direg_core.transforms import apply, invert, is_rigid
 
 

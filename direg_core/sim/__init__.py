@@ -5,6 +5,7 @@
 """
 from direg_core.sim.config import SimConfig
 from direg_core.sim.drives import SimDrive, simulate_drives, simulate_fleet
-from direg_core.sim.world import World, simulate_world
+from direg_core.sim.scene import World
+from direg_core.sim.world import simulate_world
 
 __all__ = ["SimConfig", "SimDrive", "World", "simulate_drives", "simulate_fleet", "simulate_world"]

@@ -17,7 +17,8 @@ from direg_core.cloud import Scan
 from direg_core.sim.config import FleetConfig, SimConfig
 from direg_core.sim.gnss import gnss_errors
 from direg_core.sim.radar import Detections, simulate_scan
-from direg_core.sim.world import World, drive_scene
+from direg_core.sim.scene import World
+from direg_core.sim.world import drive_scene
 from direg_core.transforms import se2
 
 FEATURE_NAMES = ("rcs", "v_r")

@@ -10,7 +10,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
 from direg_core.sim.drives import SimDrive  # noqa: E402
-from direg_core.sim.world import Cls, World  # noqa: E402
+from direg_core.sim.scene import Cls, World  # noqa: E402
 
 _COLOURS = {
     Cls.POLE: "red", Cls.SIGN: "magenta", Cls.GUARDRAIL: "0.55", Cls.GUARDRAIL_POST: "0.3",

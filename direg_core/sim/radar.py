@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from direg_core.sim.config import RadarConfig
-from direg_core.sim.world import DRIVE_ID_BASE, RCS_TABLE, Cls, Scene
+from direg_core.sim.scene import DRIVE_ID_BASE, RCS_TABLE, Cls, Scene
 
 # Scattering centres on a moving vehicle, in its frame, as fractions of (length/2, width/2).
 _VEHICLE_POINTS = np.array([[-1, 1], [-1, -1], [-1, 0], [1, 1], [1, -1], [0, 1], [0, -1]], float)

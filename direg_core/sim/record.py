@@ -20,7 +20,8 @@ from direg_core.errors import DiregInputError
 from direg_core.sim.config import SimConfig
 from direg_core.sim.drives import SimDrive, simulate_fleet
 from direg_core.sim.plot import plot_world
-from direg_core.sim.world import World, simulate_world
+from direg_core.sim.scene import World
+from direg_core.sim.world import simulate_world
 
 META_FILE = "sim_meta.json"
 WORLD_PNG = "world.png"
