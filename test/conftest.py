@@ -22,6 +22,15 @@ def shared_data() -> Path:
     return SHARED_DATA
 
 
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """ROS tests go over real DDS between processes on a loaded 2-core machine; discovery and
+    process start-up timing there is not under the test's control, so each gets two reruns
+    (shown as R in the report) rather than failing CI on a late discovery."""
+    for item in items:
+        if item.get_closest_marker("ros") is not None and item.get_closest_marker("slow") is None:
+            item.add_marker(pytest.mark.flaky(reruns=2, reruns_delay=2))
+
+
 def pytest_configure(config: pytest.Config) -> None:
     config.addinivalue_line("markers", "slow: end-to-end checks (still run by CI)")
     config.addinivalue_line("markers", "ros: needs rclpy and a DDS middleware")

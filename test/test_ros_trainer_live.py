@@ -49,12 +49,14 @@ def test_live_training_from_topics(ros: RosHarness, tmp_path: Path) -> None:
             time.sleep(0.02)
             pub.publish(scan_msg(synthetic_scan(world, T, stamp, seed=k)))
             time.sleep(0.05)
+        # diagnostics arrive periodically: wait for one that reports all 20 scans, then check that
+        # very report (a later one may already show the buffer re-mined or training started)
         wait_until(lambda: any(d and int(d.get("scans_received", 0)) == 20 for d in diags), 20,
                    "20 scans received")
-        d = [d for d in diags if d][-1]
-        assert int(d["buffer_scans"]) == 15, "the buffer keeps the newest buffer_size scans"
+        d = next(d for d in diags if d and int(d.get("scans_received", 0)) == 20)
+        assert int(d["buffer_scans"]) == 15, f"the buffer keeps the newest buffer_size scans: {d}"
         wait_until(lambda: len(ckpts) >= 1, 120, "a checkpoint from live training")
-        assert load_checkpoint(ckpts[0]).step == 2
+        assert load_checkpoint(ckpts[0]).step == 2, ckpts
         wait_until(lambda: any(d and d.get("state") == "done" for d in diags[-5:]), 30, "done")
         assert node.alive()
     finally:
