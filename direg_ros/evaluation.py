@@ -13,11 +13,13 @@ import sys
 import threading
 import time
 from pathlib import Path
+from typing import Sequence
 
 
 import numpy as np
 
-from direg_core.config import DiregConfig
+from direg_core.cloud import Scan
+from direg_core.config import DiregConfig, EvalConfig
 from direg_core.evaluation.metrics import rre_deg, rte
 from direg_core.io.bags import BagReader, read_scans
 from direg_core.transforms import invert, yaw_of
@@ -95,19 +97,30 @@ def evaluate_through_ros(checkpoint: Path, data_dir: Path, cfg: DiregConfig, dri
         log.close()
         listener.destroy_node()
         rclpy.shutdown(context=ctx)
-    hits, errs_t, errs_r = 0, [], []
+    return {**score_consecutive(scans, poses, cfg.eval), "poses": float(len(poses)),
+            "wall_s": time.monotonic() - t0}
+
+
+def score_consecutive(scans: Sequence[Scan], poses_by_stamp: dict[int, np.ndarray],
+                      cfg: EvalConfig) -> dict[str, float]:
+    """RR over consecutive scans (a missing pose counts as a failure), mean RTE / RRE over the
+    successes, medians over every pose received; each pose is ``T_previous_from_scan`` stamped
+    with the scan's stamp, as register_node publishes it with a keyframe every scan."""
+    hits, ok_t, ok_r, all_t, all_r = 0, [], [], [], []
     for prev, cur in zip(scans[:-1], scans[1:]):
-        T = poses.get(cur.stamp_ns)
+        T = poses_by_stamp.get(cur.stamp_ns)
         if T is None:
             continue
         T_gt = invert(prev.T_map_from_sensor_gt) @ cur.T_map_from_sensor_gt
         e_t, e_r = rte(T, T_gt), rre_deg(T, T_gt)
-        ok = e_t < cfg.eval.rte_threshold and e_r < cfg.eval.rre_threshold_deg
-        hits += ok
-        if ok:
-            errs_t.append(e_t)
-            errs_r.append(e_r)
-    n = max(1, len(scans) - 1)
-    return {"RR": hits / n, "RTE": float(np.mean(errs_t)) if errs_t else float("nan"),
-            "RRE": float(np.mean(errs_r)) if errs_r else float("nan"), "n": float(n),
-            "poses": float(len(poses)), "wall_s": time.monotonic() - t0}
+        all_t.append(e_t)
+        all_r.append(e_r)
+        if e_t < cfg.rte_threshold and e_r < cfg.rre_threshold_deg:
+            hits += 1
+            ok_t.append(e_t)
+            ok_r.append(e_r)
+    nan = float("nan")
+    return {"RR": hits / max(1, len(scans) - 1), "RTE": float(np.mean(ok_t)) if ok_t else nan,
+            "RRE": float(np.mean(ok_r)) if ok_r else nan,
+            "RTE_median": float(np.median(all_t)) if all_t else nan,
+            "RRE_median": float(np.median(all_r)) if all_r else nan, "n": float(len(scans) - 1)}

@@ -17,13 +17,8 @@ pose in the source frame of the issue's wording.
 from __future__ import annotations
 
 import concurrent.futures
-import copy
-import hashlib
 import sys
 import threading
-import time
-from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
@@ -43,8 +38,10 @@ from direg_core.errors import DiregError, DiregInputError
 from direg_core.transforms import apply, invert
 from direg_ros import messages
 from direg_ros.keyframes import KeyframeTracker
+from direg_ros.model_loading import LoadedModel, load_registrar, resolve_device
 from direg_ros.entry import node_main, spin_node
 from direg_ros.params import RegisterNodeParams, declare_parameters
+from direg_ros.register_stats import RegisterStats
 from direg_ros.qos import input_qos, latched_qos, output_qos
 from direg_ros.sync import PoseBuffer, StampSynchroniser
 
@@ -67,104 +64,6 @@ topics (relative names: remap them, e.g. -r points:=/radar/points):
   out  ~/correspondences           visualization_msgs/MarkerArray (+ /scan, /reference clouds)
   out  /diagnostics                diagnostic_msgs/DiagnosticArray
   srv  ~/reload                    std_srvs/Trigger"""
-
-
-# ---------------------------------------------------------------------------------------------
-# Model loading (worker thread) and validation
-# ---------------------------------------------------------------------------------------------
-@dataclass
-class LoadedModel:
-    """A validated registrar ready to be swapped in."""
-
-    registrar: Any
-    version: str
-    path: str
-    load_s: float
-
-
-def resolve_device(requested: str, warn: Any = None) -> str:
-    """``cuda`` where CUDA is there, else ``cpu`` (with a warning through ``warn``)."""
-    import torch
-    if requested.startswith("cuda") and not torch.cuda.is_available():
-        if warn is not None:
-            warn(f"device '{requested}' requested but CUDA is not available: falling back to cpu")
-        return "cpu"
-    return requested
-
-
-def probe_scan(feature_names: Sequence[str], n: int = 200, seed: int = 0) -> Scan:
-    """A synthetic planar scan for the dry-run forward pass when no real scan has arrived yet."""
-    rng = np.random.default_rng(seed)
-    r, a = rng.uniform(5, 60, n), rng.uniform(-1.0, 1.0, n)
-    pts = np.stack([r * np.cos(a), r * np.sin(a), np.zeros(n)], axis=1)
-    return Scan(points=pts, features=rng.normal(size=(n, len(feature_names))).astype(np.float32),
-                feature_names=tuple(feature_names), frame_id="probe")
-
-
-def load_registrar(path: str, device: str, gates: RegisterNodeParams,
-                   probe: Scan | None = None) -> LoadedModel:
-    """Load a checkpoint's teacher, build a ``Registrar`` with the node's gates and dry-run it.
-
-    The dry run registers ``probe`` (the newest real scan where one exists, so a checkpoint whose
-    config wants fields the stream lacks is refused) against itself and checks that the forward
-    pass and solver return a finite pose. Any problem raises ``DiregError`` naming the file.
-    """
-    from direg_core.model import build_model
-    from direg_core.registrar import Registrar
-    from direg_core.training.checkpoint import load_checkpoint, load_state
-    t0 = time.perf_counter()
-    if not path:
-        raise DiregInputError("no checkpoint path (set the 'checkpoint' parameter or publish one "
-                              "on ~/checkpoint)")
-    ckpt = load_checkpoint(path)  # one read: weights and version come from the same file
-    cfg = copy.deepcopy(ckpt.config)
-    cfg.registrar.min_points = gates.min_points
-    cfg.registrar.min_inliers = gates.min_inliers
-    cfg.registrar.min_inlier_ratio = gates.min_inlier_ratio
-    model = build_model(cfg)
-    # The teacher is the deployed model, as in direg_core.training.checkpoint.load_model_for_inference.
-    load_state(model, ckpt.teacher, path, "teacher")
-    model = model.to(device).eval()
-    registrar = Registrar(cfg, model, device)
-    scan = probe if probe is not None else probe_scan(cfg.voxel.feature_fields)
-    try:
-        reg = registrar.register(scan, scan)
-    except DiregError as e:
-        raise DiregInputError(f"checkpoint {path}: dry run on a {len(scan)}-point scan failed: {e}") \
-            from None
-    except Exception as e:  # a model that crashes on real input must never be swapped in
-        raise DiregInputError(f"checkpoint {path}: dry run raised {type(e).__name__}: {e}") from None
-    if not np.all(np.isfinite(reg.T_target_from_source)):
-        raise DiregInputError(f"checkpoint {path}: dry run gave a non-finite pose")
-    version = f"{ckpt.model_version}/step-{ckpt.step}/{Path(path).name}"
-    digest = hashlib.sha1(f"{Path(path).resolve()}:{ckpt.step}:{ckpt.epoch}".encode()).hexdigest()
-    return LoadedModel(registrar, f"{version}#{digest[:8]}", str(path), time.perf_counter() - t0)
-
-
-# ---------------------------------------------------------------------------------------------
-# Counters reported on /diagnostics
-# ---------------------------------------------------------------------------------------------
-@dataclass
-class RegisterStats:
-    """What /diagnostics reports."""
-
-    scans_received: int = 0
-    inputs_rejected: int = 0
-    registrations_ok: int = 0
-    registrations_failed: int = 0
-    consecutive_failures: int = 0
-    keyframes: int = 0
-    keyframe_resets: int = 0
-    reloads_ok: int = 0
-    reloads_failed: int = 0
-    sync_dropped: int = 0
-    last_inlier_ratio: float = 0.0
-    last_num_inliers: int = 0
-    last_runtime_s: float = 0.0
-    runtimes_s: list[float] = field(default_factory=list)
-
-    def runtime_p50(self) -> float:
-        return float(np.median(self.runtimes_s[-200:])) if self.runtimes_s else 0.0
 
 
 
@@ -420,7 +319,6 @@ class RegisterNode(Node):
         cov = self._covariance(reg)
         T_odom, cov_odom, _ = self.tracker.accept(scan, reg.T_target_from_source,
                                                   scan.T_map_from_sensor_coarse, cov)
-        self.stats.keyframes = self.tracker.keyframes
         self._publish_result(scan, kf.scan, reg, cov)
         self._publish_odometry(scan.stamp_ns, T_odom, cov_odom)
 
@@ -463,7 +361,6 @@ class RegisterNode(Node):
             return None
         self.stats.last_runtime_s = reg.runtime_s
         self.stats.runtimes_s.append(reg.runtime_s)
-        del self.stats.runtimes_s[:-1000]
         self.stats.last_inlier_ratio = reg.inlier_ratio
         self.stats.last_num_inliers = reg.num_inliers
         if not np.all(np.isfinite(reg.T_target_from_source)):
@@ -542,19 +439,10 @@ class RegisterNode(Node):
         self._publish_diagnostics()
 
     def _publish_diagnostics(self) -> None:
-        s = self.stats
         values = {"model_version": self.model.version if self.model else "none",
                   "model_path": self.model.path if self.model else "",
                   "device": self.device, "pairing": self.p.pairing,
-                  "scans_received": s.scans_received, "inputs_rejected": s.inputs_rejected,
-                  "registrations_ok": s.registrations_ok,
-                  "registrations_failed": s.registrations_failed,
-                  "consecutive_failures": s.consecutive_failures,
-                  "keyframes": self.tracker.keyframes, "keyframe_resets": s.keyframe_resets,
-                  "inlier_ratio": s.last_inlier_ratio, "num_inliers": s.last_num_inliers,
-                  "runtime_s": s.last_runtime_s, "runtime_p50_s": s.runtime_p50(),
-                  "reloads_ok": s.reloads_ok, "reloads_failed": s.reloads_failed,
-                  "sync_dropped": s.sync_dropped}
+                  "keyframes": self.tracker.keyframes, **self.stats.as_values()}
         now = self.get_clock().now().nanoseconds
         self.pub_diag.publish(messages.diagnostic_array(
             f"{self.get_name()}: registration", self._stream_frame or "radar", self._level,

@@ -44,7 +44,7 @@ from direg_ros import messages
 from direg_ros.entry import node_main, spin_node
 from direg_ros.params import TrainerNodeParams, declare_parameters
 from direg_ros.qos import input_qos, latched_qos, output_qos
-from direg_ros.register_node import resolve_device
+from direg_ros.model_loading import resolve_device
 from direg_ros.sync import PoseBuffer
 
 SUMMARY = """trainer_node: trains a DiReg model without ground truth, offline on bags or live on

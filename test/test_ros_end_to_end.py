@@ -13,7 +13,6 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 import pytest
 from ros_support import REPO, NodeProcess, RosHarness, ros, wait_until  # noqa: F401
 
@@ -69,7 +68,7 @@ def test_replayed_drive_registration_recall(ros: RosHarness, tmp_path: Path) -> 
 
     from direg_core.io.bags import read_scans
     from direg_core.sim.record import simulate
-    from direg_core.transforms import invert, rotation_error_deg, translation_error
+    from direg_ros.evaluation import score_consecutive
     from direg_ros.messages import diagnostic_values, matrix_from_pose
     cfg = _small_world_config()
     simulate(cfg, tmp_path / "sim")
@@ -109,19 +108,9 @@ def test_replayed_drive_registration_recall(ros: RosHarness, tmp_path: Path) -> 
     by_stamp = {p.header.stamp.sec * 10**9 + p.header.stamp.nanosec: matrix_from_pose(p.pose.pose)
                 for p in poses}
     # keyframe every scan, reset after every failure: each pose is relative to the scan before
-    hits, rte, rre = 0, [], []
-    for prev, cur in zip(scans[:-1], scans[1:]):
-        T = by_stamp.get(cur.stamp_ns)
-        if T is None:
-            continue
-        T_gt = invert(prev.T_map_from_sensor_gt) @ cur.T_map_from_sensor_gt
-        e_t, e_r = translation_error(T, T_gt), rotation_error_deg(T, T_gt)
-        rte.append(e_t)
-        rre.append(e_r)
-        hits += e_t < cfg.eval.rte_threshold and e_r < cfg.eval.rre_threshold_deg
-    n = len(scans) - 1
-    rr = hits / n
+    score = score_consecutive(scans, by_stamp, cfg.eval)
+    n, rr = int(score["n"]), score["RR"]
     print(f"\nend to end over DDS: {drive.name}, {n} consecutive pairs, {len(poses)} poses in "
-          f"{wall:.0f} s: RR(0.5 m, 1 deg) = {rr:.3f}, median RTE {np.median(rte):.3f} m, "
-          f"median RRE {np.median(rre):.3f} deg")
+          f"{wall:.0f} s: RR(0.5 m, 1 deg) = {rr:.3f}, median RTE {score['RTE_median']:.3f} m, "
+          f"median RRE {score['RRE_median']:.3f} deg")
     assert rr >= RR_MIN, f"RR {rr:.3f} < {RR_MIN}"

@@ -54,3 +54,18 @@ def test_markers_and_diagnostics() -> None:
     assert arr.markers[0].color.g > arr.markers[0].color.r  # inliers green
     d = m.diagnostic_array("n: registration", "radar", "WARN", "why", {"x": 0.5, "k": 3}, 10)
     assert d.status[0].level == b"\x01" and m.diagnostic_values(d) == {"x": "0.5", "k": "3"}
+
+
+def test_score_consecutive_counts_missing_and_wrong_poses() -> None:
+    """The end-to-end scorer: exact poses succeed, a 1 m error fails, a missing pose fails."""
+    from direg_core.cloud import Scan
+    from direg_core.config import EvalConfig
+    from direg_core.transforms import invert, se2
+    from direg_ros.evaluation import score_consecutive
+    poses = [se2(2.0 * k, 0.1 * k, 0.01 * k) for k in range(5)]
+    scans = [Scan(points=np.zeros((1, 3)), stamp_ns=k, T_map_from_sensor_gt=T) for k, T in enumerate(poses)]
+    rel = {k: invert(poses[k - 1]) @ poses[k] for k in range(1, 5)}
+    rel[2] = rel[2] @ se2(1.0, 0.0, 0.0)  # 1 m off: a failure
+    del rel[4]  # never published: a failure too
+    s = score_consecutive(scans, rel, EvalConfig())
+    assert s["n"] == 4 and s["RR"] == 0.5 and s["RTE"] < 1e-9
