@@ -85,6 +85,8 @@ def main() -> None:
     ap.add_argument("--val-pairs", type=int, default=48)
     ap.add_argument("--modes", nargs="+", default=["direg", "supervised", "teacher_aug", "shared"])
     ap.add_argument("--no-sweep", action="store_true", help="skip the prior-error sweep")
+    ap.add_argument("--sweep-budget", type=float, default=None,
+                    help="training minutes per sweep model (default: --budget)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--out", type=Path, default=Path("runs/bench_core"))
     ap.add_argument("--quick", action="store_true", help="1-minute budgets, 30 test pairs")
@@ -113,7 +115,8 @@ def main() -> None:
         run = args.out / mode
         ckpt = train_or_resume(cfg, mode, splits, run, args.budget, args.val_pairs)
         info[mode] = json.loads((run / "done.json").read_text())
-        rows[mode] = {**score(ckpt, test, test_rot), "steps": info[mode]["steps"]}
+        rows[mode] = {**score(ckpt, test, test_rot), "steps": info[mode]["steps"],
+                      "budget (min)": info[mode].get("budget_min", "-")}
         print(f"{mode}: RR {rows[mode]['RR']:.3f}, rotated {rows[mode]['RR rotated']:.3f}, "
               f"steps {info[mode]['steps']}", flush=True)
     print("\n## Methods (test tiles of the default world)\n")
@@ -125,16 +128,20 @@ def main() -> None:
                     "random heading": ("random", cfg)}
         for label, (kind, vcfg) in variants.items():
             if label == "GNSS default" and "direg" in rows:
-                sweep[label] = {k: rows["direg"][k] for k in ("RR", "RR rotated", "RTE", "RRE", "FMR")}
+                sweep[label] = {k: rows["direg"][k]
+                                for k in ("RR", "RR rotated", "RTE", "RRE", "FMR", "steps", "budget (min)")}
                 continue
             vs = splits if vcfg is cfg else mine_pairs(simulated_scans(vcfg), vcfg.data.mining)
             train = with_prior(vs["train"], kind, seed=2) if kind else vs["train"]
             val = with_prior(vs["val"], kind, seed=3) if kind else vs["val"]
             slug = label.replace(" ", "_")
-            ckpt = train_or_resume(vcfg, "direg", {"train": train, "val": val}, args.out / f"sweep_{slug}",
-                                   args.budget, args.val_pairs)
+            run = args.out / f"sweep_{slug}"
+            ckpt = train_or_resume(vcfg, "direg", {"train": train, "val": val}, run,
+                                   args.sweep_budget or args.budget, args.val_pairs)
+            done = json.loads((run / "done.json").read_text())
             s = score(ckpt, test, test_rot)
-            sweep[label] = {k: s[k] for k in ("RR", "RR rotated", "RTE", "RRE", "FMR")}
+            sweep[label] = {**{k: s[k] for k in ("RR", "RR rotated", "RTE", "RRE", "FMR")},
+                            "steps": done["steps"], "budget (min)": done.get("budget_min", "-")}
             print(f"{label}: RR {s['RR']:.3f}", flush=True)
         print("\n## direg by the training prior's error (same test pairs)\n")
         print(format_table(sweep))

@@ -124,8 +124,11 @@ class TrainConfig:
     positive_threshold_voxels: float = 2.0
     # Many-to-many cap: a voxel keeps at most this many positives, its nearest (0: all; FINDINGS 2)
     max_positives_per_voxel: int = 4
-    num_pos: int = 1024
-    num_neg: int = 256
+    # Sampled per *batch*, as FCGF's code does (num_pos_per_batch, num_hn_samples_per_batch): a
+    # radar batch of 8 scans holds ~1,500 voxels, so per-pair counts would mine every voxel of the
+    # batch as a hardest-negative candidate (measured: test IR 2.3 % vs 3.0 % after 800 steps).
+    num_pos_per_batch: int = 1024
+    num_neg_per_batch: int = 256
     pos_margin: float = 0.1
     neg_margin: float = 1.4
     # Negatives closer than this (voxels) to a positive's match are not mined (FINDINGS pitfall 2)

@@ -81,7 +81,8 @@ def train_or_resume(cfg: DiregConfig, mode: str, splits: dict[str, list[ScanPair
     _say(f"  {mode}: training {budget_min:g} min" + (" (resumed)" if resume.is_file() else ""))
     result = trainer.fit(progress=True)
     ckpt = result.best_checkpoint or result.last_checkpoint
-    _write_json(done, {"checkpoint": str(ckpt), "steps": result.steps, "elapsed_s": result.elapsed_s,
+    _write_json(done, {"checkpoint": str(ckpt), "budget_min": budget_min, "steps": result.steps,
+                       "elapsed_s": result.elapsed_s,
                        "pairs_per_s": result.pairs_per_s, "best_fmr": result.best_fmr,
                        "best_step": result.best_step})
     return ckpt

@@ -78,7 +78,7 @@ def _cfg(mode: str = "direg", **train) -> DiregConfig:
     cfg.ransac.iterations = 200
     t = cfg.train
     t.mode, t.batch_size, t.max_steps, t.val_pairs = mode, 2, 4, 2
-    t.val_every_steps, t.checkpoint_every_steps, t.num_pos, t.num_neg = 2, 2, 64, 32
+    t.val_every_steps, t.checkpoint_every_steps, t.num_pos_per_batch, t.num_neg_per_batch = 2, 2, 128, 64
     t.sgp_every_epochs, t.sgp_min_fitness = 1, 0.0
     for k, v in train.items():
         setattr(t, k, v)

@@ -130,6 +130,7 @@ _COLUMNS: dict[str, tuple[str, str]] = {
     "FMR": ("FMR (%)", "pct"),
     "runtime_s": ("time (ms)", "ms"),
     "n": ("n", "{:.0f}"),
+    "RR rotated": ("RR rotated (%)", "pct"),
 }
 
 

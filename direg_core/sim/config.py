@@ -4,10 +4,12 @@ The defaults are calibrated (bench/bench_sim_difficulty.py) so that the default 
 hard the way crowdsourced radar is hard: the GNSS prior alone registers almost none of them and
 hand-crafted or untrained descriptors + RANSAC register well under half, while the world keeps
 enough consistent structure (poles, signs, corners, trunks) for a trained network to learn.
-Measured on 200 default test pairs (seed 0), RR(0.5 m, 1 deg): GNSS prior 0 %, FPFH + RANSAC 4 %,
-untrained ResUNet + RANSAC 22.5 %, a hand-made RCS-weighted context descriptor 60.5 %, true
-scatterer-id correspondences 98 %. The strongest knob is ``radar.ground_clutter`` (60 per scan:
-untrained 5 %; 30: 14.5 %; 15: 22.5 %), then ``world.vegetation_p_point``.
+Measured on 200 default test pairs (seed 0; 238 detections per scan, 5-95 %: 80-417),
+RR(0.5 m, 1 deg): GNSS prior 0 %, FPFH + RANSAC 9.5 %, untrained ResUNet + RANSAC 29.5 %, a
+hand-made RCS-weighted context descriptor 78.5 %, true scatterer-id correspondences 99.5 %. The
+strongest knob is ``radar.ground_clutter``, then ``world.vegetation_p_point``; the previous, sparser
+default (92 dB, posts every 2 m, fewer signs and street furniture: 176 detections per scan) gave
+22.5 / 60.5 / 98 % and taught no model anything within 30 min of CPU.
 """
 from __future__ import annotations
 
@@ -29,11 +31,11 @@ class WorldConfig:
     city_pole_spacing: float = 30.0
     city_pole_jitter: float = 1.0
     # Mean spacing (per street side) of signs and of street furniture at random places.
-    city_sign_spacing: float = 30.0
-    city_furniture_spacing: float = 12.0
+    city_sign_spacing: float = 10.0
+    city_furniture_spacing: float = 5.0
     # Highway lighting / guardrail posts are exactly periodic (the hardest aliasing).
     highway_pole_spacing: float = 50.0
-    guardrail_post_spacing: float = 2.0
+    guardrail_post_spacing: float = 4.0
     # Facades: periodic window/balcony reflectors every window_period (per building, +-20 %).
     window_period: float = 3.5
     parking_slot: float = 6.0
@@ -79,9 +81,9 @@ class RadarConfig:
     fov_deg: float = 120.0  # +-60 deg
     max_range: float = 150.0
     min_range: float = 0.5
-    # Radar equation: SNR_dB = rcs_dBsm + snr_at_1m - 40 log10(r). With 92 dB a 0 dBsm target
-    # reaches the detection threshold at ~100 m, a 10 dBsm pole at ~180 m.
-    snr_at_1m_db: float = 92.0
+    # Radar equation: SNR_dB = rcs_dBsm + snr_at_1m - 40 log10(r). With 100 dB a 0 dBsm target
+    # reaches the detection threshold at ~160 m, a -12 dBsm bush at ~80 m.
+    snr_at_1m_db: float = 100.0
     detection_threshold_db: float = 12.0
     detection_softness_db: float = 2.0  # logistic width of Pd around the threshold
     rcs_fluctuation_db: float = 3.0  # scan-to-scan RCS fluctuation (1 sigma)
