@@ -14,7 +14,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import signal
 import subprocess
 import sys
 import tempfile
@@ -30,6 +29,8 @@ os.environ.setdefault("AMENT_PREFIX_PATH", str(REPO / ".venv"))
 os.environ.setdefault("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp")
 os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 os.environ.setdefault("ROS_DOMAIN_ID", str(os.getpid() % 200 + 20))
+
+from direg_ros.evaluation import stop_process  # noqa: E402
 
 
 def proc_cpu_s(pid: int) -> float:
@@ -167,11 +168,7 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         stop.set()
         spinner.join(timeout=5)
-        node_proc.send_signal(signal.SIGINT)
-        try:
-            node_proc.wait(15)
-        except subprocess.TimeoutExpired:
-            node_proc.kill()
+        stop_process(node_proc, 15.0)
         node.destroy_node()
         rclpy.shutdown()
     failed = int(diag.get("registrations_failed", 0))

@@ -15,6 +15,8 @@ register_node:
     min_points: 10
     min_inliers: 5
     min_inlier_ratio: 0.05
+    max_correction_m: 0.0
+    max_correction_deg: 0.0
     qos_reliability: "sensor_data"
     qos_depth: 5
     sensor_frame: ""

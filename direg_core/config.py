@@ -63,6 +63,11 @@ class RansacConfig:
     # 2-D: reject samples whose two points are closer than this (m) (FINDINGS pitfall 1)
     min_sample_distance: float = 1.0
     refine: bool = True
+    # 2-D: hypotheses whose correction of the prior exceeds these are dropped before scoring
+    # (0: off, a global search as in the paper). A gate at the prior's uncertainty keeps RANSAC
+    # from preferring a slide along a guardrail over the true pose.
+    max_correction_m: float = 0.0
+    max_correction_deg: float = 0.0
     seed: int = 0
 
 

@@ -25,6 +25,18 @@ from direg_core.io.bags import BagReader, read_scans
 from direg_core.transforms import invert, yaw_of
 
 
+def stop_process(proc: subprocess.Popen, timeout: float = 10.0) -> int | None:
+    """Stop a node process as ``ros2 launch`` does: SIGINT, then SIGKILL after ``timeout`` s."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(5)
+    return proc.returncode
+
+
 def _mount_xyzrpy(T: np.ndarray) -> list[float]:
     return [float(T[0, 3]), float(T[1, 3]), float(T[2, 3]), 0.0, 0.0, yaw_of(T)]
 
@@ -49,6 +61,9 @@ def evaluate_through_ros(checkpoint: Path, data_dir: Path, cfg: DiregConfig, dri
     params = {"checkpoint": str(checkpoint), "qos_reliability": "reliable", "qos_depth": "1000",
               "use_initial_guess": "true", "keyframe_distance_m": "0.0", "keyframe_angle_deg": "0.0",
               "keyframe_reset_after_failures": "1",
+              # consecutive scans with a GNSS guess: its relative error over one scan interval is
+              # ~0.4 m / 0.5 deg (sim GnssConfig), so RANSAC searches within 2 m / 3 deg of it
+              "max_correction_m": "2.0", "max_correction_deg": "3.0",
               "base_from_sensor": "[" + ",".join(f"{v:.9f}" for v in _mount_xyzrpy(mount)) + "]"}
     args = [sys.executable, "-m", "direg_ros.register_node", "--ros-args",
             "-r", "points:=/radar/points", "-r", "initial_guess:=/gnss/odom"]
@@ -89,11 +104,7 @@ def evaluate_through_ros(checkpoint: Path, data_dir: Path, cfg: DiregConfig, dri
     finally:
         stop.set()
         spin.join(timeout=5)
-        node.send_signal(signal.SIGINT)
-        try:
-            node.wait(10)
-        except subprocess.TimeoutExpired:
-            node.kill()
+        stop_process(node, 10.0)
         log.close()
         listener.destroy_node()
         rclpy.shutdown(context=ctx)

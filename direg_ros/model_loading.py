@@ -65,6 +65,8 @@ def load_registrar(path: str, device: str, gates: RegisterNodeParams,
     cfg.registrar.min_points = gates.min_points
     cfg.registrar.min_inliers = gates.min_inliers
     cfg.registrar.min_inlier_ratio = gates.min_inlier_ratio
+    cfg.ransac.max_correction_m = gates.max_correction_m
+    cfg.ransac.max_correction_deg = gates.max_correction_deg
     model = build_model(cfg)
     # The teacher is the deployed model, as in direg_core.training.checkpoint.load_model_for_inference.
     load_state(model, ckpt.teacher, path, "teacher")

@@ -63,6 +63,11 @@ class RegisterNodeParams:
                               low=0, high=1000000)
     min_inlier_ratio: float = _param(0.05, "lowest inlier ratio to accept a registration",
                                      low=0.0, high=1.0)
+    max_correction_m: float = _param(0.0, "2-D RANSAC keeps only poses within this distance of "
+                                          "the prior (m; 0: global search); set it to the "
+                                          "prior's uncertainty", low=0.0, high=1000.0)
+    max_correction_deg: float = _param(0.0, "2-D RANSAC keeps only poses within this angle of "
+                                            "the prior (deg; 0: any)", low=0.0, high=180.0)
     qos_reliability: str = _param("sensor_data", "input QoS: sensor_data (best effort) or "
                                                  "reliable (bag replay without drops)",
                                   choices=("sensor_data", "reliable"), read_only=True)

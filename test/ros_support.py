@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import os
-import signal
 import subprocess
 import sys
 import threading
@@ -27,6 +26,8 @@ os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 # One DDS domain per test process keeps concurrent test runs on this machine apart.
 DOMAIN_ID = os.getpid() % 200 + 20
 os.environ["ROS_DOMAIN_ID"] = str(DOMAIN_ID)
+
+from direg_ros.evaluation import stop_process  # noqa: E402
 
 
 @pytest.fixture
@@ -146,15 +147,9 @@ class NodeProcess:
         return self.log.read_text()
 
     def stop(self, timeout: float = 10.0) -> int:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGINT)
-            try:
-                self.proc.wait(timeout)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(5)
+        code = stop_process(self.proc, timeout)
         self._log_file.close()
-        return self.proc.returncode
+        return code
 
 
 def _ros_value(v: Any) -> str:

@@ -212,3 +212,28 @@ def test_rigid_fit_bad_input():
         rigid_fit(np.zeros((1, 3)), np.zeros((1, 3)))
     with pytest.raises(DiregInputError, match="weights"):
         rigid_fit(np.zeros((3, 3)), np.zeros((3, 3)), weights=[1, -1, 1])
+
+
+def test_2d_prior_gate_prefers_the_true_pose_over_a_larger_aliased_consensus():
+    """A 40-point group agrees on a pose 8 m / 20 deg off the prior, 25 true matches sit near it:
+    the global search takes the aliased group, a gate at the prior's uncertainty takes the truth."""
+    rng = np.random.default_rng(3)
+    T_true, T_alias = se2(0.3, -0.2, np.radians(1.0)), se2(8.0, 0.0, np.radians(20.0))
+    P = rng.uniform(-40, 40, (140, 2))
+    Q = rng.uniform(-48, 48, (140, 2))
+    Q[:25] = P[:25] @ T_true[:2, :2].T + T_true[:2, 3]
+    Q[25:65] = P[25:65] @ T_alias[:2, :2].T + T_alias[:2, 3]
+    free = ransac_2d(P, Q, 1.0, RansacConfig(iterations=5000))
+    assert translation_error(free.T, T_alias) < 0.1
+    gated = ransac_2d(P, Q, 1.0, RansacConfig(iterations=5000, max_correction_m=2.0,
+                                              max_correction_deg=5.0))
+    assert gated.ok and translation_error(gated.T, T_true) < 0.1
+    assert rotation_error_deg(gated.T, T_true) < 0.1
+
+
+def test_2d_gate_that_excludes_every_hypothesis_fails_cleanly_naming_the_option():
+    rng = np.random.default_rng(4)
+    T = se2(20.0, 0.0, 0.0)
+    P = rng.uniform(-30, 30, (60, 2))
+    res = ransac_2d(P, P + T[:2, 3], 1.0, RansacConfig(iterations=500, max_correction_m=1.0))
+    assert not res.ok and "max_correction_m" in res.reason

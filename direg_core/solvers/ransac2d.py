@@ -69,6 +69,7 @@ def ransac_2d(src: np.ndarray, tgt: np.ndarray, threshold: float, cfg: RansacCon
     tau2 = np.float32(tau * tau)
     min_d = float(cfg.min_sample_distance)
     max_len_diff = 2.0 * tau
+    gate_t, gate_r = float(cfg.max_correction_m), math.radians(cfg.max_correction_deg)
 
     rng = np.random.default_rng(cfg.seed)
     batch_cap = max(1, min(MAX_BATCH, MAX_BATCH_ELEMENTS // K))
@@ -95,6 +96,18 @@ def ransac_2d(src: np.ndarray, tgt: np.ndarray, threshold: float, cfg: RansacCon
         mq = 0.5 * (Qc[i] + Qc[j])
         tx = mq[:, 0] - (c * mp[:, 0] - s * mp[:, 1])
         ty = mq[:, 1] - (s * mp[:, 0] + c * mp[:, 1])
+        if gate_t > 0 or gate_r > 0:
+            # the hypothesis's translation in the input frame: t_c + cq - R cp
+            keep = np.ones(len(ang), bool)
+            if gate_r > 0:
+                keep &= np.abs(ang) <= gate_r
+            if gate_t > 0:
+                keep &= np.hypot(tx + cq[0] - (c * cp[0] - s * cp[1]),
+                                 ty + cq[1] - (s * cp[0] + c * cp[1])) <= gate_t
+            if not keep.any():
+                continue
+            valid_total -= int((~keep).sum())
+            ang, c, s, tx, ty = ang[keep], c[keep], s[keep], tx[keep], ty[keep]
         c32, s32 = c.astype(np.float32)[:, None], s.astype(np.float32)[:, None]
         ex = c32 * px - s32 * py + tx.astype(np.float32)[:, None] - qx
         ey = s32 * px + c32 * py + ty.astype(np.float32)[:, None] - qy
@@ -112,7 +125,8 @@ def ransac_2d(src: np.ndarray, tgt: np.ndarray, threshold: float, cfg: RansacCon
     if best is None:
         return failed_result(K, f"ransac_2d: no valid 2-point sample in {drawn} draws (all "
                                 f"pairs closer than ransac.min_sample_distance={min_d} m or with "
-                                f"segment lengths differing by > 2*threshold)", drawn)
+                                f"segment lengths differing by > 2*threshold, or correcting the prior by more "
+                                f"than ransac.max_correction_m / max_correction_deg)", drawn)
     c, s, tx, ty = best
     Tc = se2(float(tx), float(ty), float(np.arctan2(s, c)))
     # Back to the input frame: q = R (p - cp) + t_c + cq.
