@@ -70,11 +70,18 @@ def scaled_gnss(cfg: DiregConfig, k: float) -> DiregConfig:
 
 
 def score(ckpt: Path, test: list[ScanPair], test_rot: list[ScanPair]) -> dict:
+    """RR etc. of a checkpoint on the test pairs and their rotated copies (cached beside it)."""
+    cached = ckpt.parent / f"score_{ckpt.stem}_{len(test)}.json"
+    stamp = ckpt.stat().st_mtime_ns  # a rewritten checkpoint is scored again
+    if cached.is_file() and json.loads(cached.read_text()).get("checkpoint_mtime_ns") == stamp:
+        return {k: v for k, v in json.loads(cached.read_text()).items() if k != "checkpoint_mtime_ns"}
     c, m = load_model_for_inference(ckpt)
     reg = Registrar(c, m)
     s, _ = evaluate(learned_method(reg), test, c, "test", progress=False)
     r, _ = evaluate(learned_method(reg), test_rot, c, "rotated", progress=False)
-    return {**s, "RR rotated": r["RR"]}
+    out = {**s, "RR rotated": r["RR"]}
+    cached.write_text(json.dumps({**out, "checkpoint_mtime_ns": stamp}, indent=2, default=float))
+    return out
 
 
 def main() -> None:
@@ -90,6 +97,8 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--out", type=Path, default=Path("runs/bench_core"))
     ap.add_argument("--quick", action="store_true", help="1-minute budgets, 30 test pairs")
+    ap.add_argument("--score-last", action="store_true",
+                    help="also score each run's last checkpoint where selection kept another")
     args = ap.parse_args()
     if args.quick:
         args.budget, args.test_pairs, args.val_pairs = 1.0, 30, 8
@@ -103,13 +112,21 @@ def main() -> None:
     test_rot = rotated_copy(test, seed=1)
     print(f"pairs: train {len(splits['train'])}, val {len(splits['val'])}, test {len(test)} "
           f"(of {len(splits['test'])}); {args.threads} thread(s); budget {args.budget:g} min/model", flush=True)
-    rows: dict[str, dict] = {}
-    for name, method in [("GNSS prior", prior_method()), ("FPFH + RANSAC", fpfh_method(cfg)),
-                         ("untrained net", learned_method(Registrar(cfg, build_model(cfg).eval())))]:
-        s, _ = evaluate(method, test, cfg, name, progress=False)
-        r, _ = evaluate(method, test_rot, cfg, name, progress=False)
-        rows[name] = {**s, "RR rotated": r["RR"]}
-        print(f"{name}: RR {s['RR']:.3f}, rotated {r['RR']:.3f}", flush=True)
+    # The untrained rows are scored once per output folder and test set (runs of single modes
+    # into one folder, as on a 2-core machine, would otherwise rescore them every time).
+    cached = args.out / f"baselines_{len(test)}.json"
+    rows: dict[str, dict] = json.loads(cached.read_text()) if cached.is_file() else {}
+    if not rows:
+        torch.manual_seed(cfg.train.seed)  # the untrained network is the trainers' step 0
+        for name, method in [("GNSS prior", prior_method()), ("FPFH + RANSAC", fpfh_method(cfg)),
+                             ("untrained net", learned_method(Registrar(cfg, build_model(cfg).eval())))]:
+            s, _ = evaluate(method, test, cfg, name, progress=False)
+            r, _ = evaluate(method, test_rot, cfg, name, progress=False)
+            rows[name] = {**s, "RR rotated": r["RR"]}
+        args.out.mkdir(parents=True, exist_ok=True)
+        cached.write_text(json.dumps(rows, indent=2, default=float))
+    for name, row in rows.items():
+        print(f"{name}: RR {row['RR']:.3f}, rotated {row['RR rotated']:.3f}", flush=True)
     info = {}
     for mode in args.modes:
         run = args.out / mode
@@ -119,6 +136,11 @@ def main() -> None:
                       "budget (min)": info[mode].get("budget_min", "-")}
         print(f"{mode}: RR {rows[mode]['RR']:.3f}, rotated {rows[mode]['RR rotated']:.3f}, "
               f"steps {info[mode]['steps']}", flush=True)
+        last = run / "last.pt"
+        if args.score_last and last.is_file() and Path(ckpt).resolve() != last.resolve():
+            rows[f"{mode} (last.pt; selection kept step {info[mode].get('best_step')})"] = {
+                **score(last, test, test_rot), "steps": info[mode]["steps"],
+                "budget (min)": info[mode].get("budget_min", "-")}
     print("\n## Methods (test tiles of the default world)\n")
     print(format_table(rows))
     if not args.no_sweep:

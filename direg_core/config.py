@@ -314,6 +314,12 @@ def validate(cfg: DiregConfig) -> None:
         raise ConfigError("voxel.feature_scale entries must be non-zero")
     if cfg.ransac.iterations < 1:
         raise ConfigError("ransac.iterations must be >= 1")
+    r = cfg.ransac
+    if r.max_correction_m < 0 or r.max_correction_deg < 0:
+        raise ConfigError("ransac.max_correction_m / max_correction_deg must be >= 0 (0: off)")
+    if v.dim == 3 and (r.max_correction_m > 0 or r.max_correction_deg > 0):
+        raise ConfigError("ransac.max_correction_m / max_correction_deg gate the 2-D RANSAC only; "
+                          "set them to 0 with voxel.dim=3")
     if cfg.train.batch_size < 1:
         raise ConfigError("train.batch_size must be >= 1")
     if not 0 <= cfg.train.ema_start <= cfg.train.ema_end <= 1:

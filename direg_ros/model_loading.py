@@ -65,6 +65,9 @@ def load_registrar(path: str, device: str, gates: RegisterNodeParams,
     cfg.registrar.min_points = gates.min_points
     cfg.registrar.min_inliers = gates.min_inliers
     cfg.registrar.min_inlier_ratio = gates.min_inlier_ratio
+    if cfg.voxel.dim == 3 and (gates.max_correction_m > 0 or gates.max_correction_deg > 0):
+        raise DiregInputError(f"checkpoint {path} is 3-D: parameters max_correction_m / "
+                              "max_correction_deg gate the 2-D RANSAC only; set them to 0")
     cfg.ransac.max_correction_m = gates.max_correction_m
     cfg.ransac.max_correction_deg = gates.max_correction_deg
     model = build_model(cfg)

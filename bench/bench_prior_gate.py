@@ -1,0 +1,67 @@
+"""What the 2-D RANSAC prior gate (``ransac.max_correction_m`` / ``max_correction_deg``) buys.
+
+On the default simulated world's test tiles, scores an untrained network + RANSAC (the gate acts on
+RANSAC alone, so any model shows it) on consecutive scans of one drive (the register_node case,
+prior = relative GNSS pose) and on cross-drive pairs (the training case), with the gate off (the
+paper's global search) and at two widths.
+
+    python bench/bench_prior_gate.py [--pairs 120] [--threads 1]
+"""
+from __future__ import annotations
+
+import argparse
+import copy
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from direg_core.config import load_config  # noqa: E402
+from direg_core.evaluation.evaluate import evaluate, learned_method, prior_method  # noqa: E402
+from direg_core.evaluation.metrics import format_table  # noqa: E402
+from direg_core.io.pairs import mine_pairs  # noqa: E402
+from direg_core.model import build_model  # noqa: E402
+from direg_core.registrar import Registrar  # noqa: E402
+from direg_core.sources import simulated_scans  # noqa: E402
+
+GATES = {"consecutive": [(0.0, 0.0), (2.0, 3.0), (1.0, 2.0)],
+         "cross-drive": [(0.0, 0.0), (15.0, 15.0), (10.0, 10.0)]}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--pairs", type=int, default=120, help="pairs per kind")
+    ap.add_argument("--threads", type=int, default=1)
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    cfg = load_config(REPO / "config" / "radar.yaml")
+    splits = mine_pairs(simulated_scans(cfg), replace(cfg.data.mining, within_drive_gaps=[1]))
+    rng = np.random.default_rng(0)
+    kinds = {"consecutive": [p for p in splits["test"] if p.source.drive == p.target.drive],
+             "cross-drive": [p for p in splits["test"] if p.source.drive != p.target.drive]}
+    kinds = {k: [v[i] for i in rng.choice(len(v), min(args.pairs, len(v)), replace=False)]
+             for k, v in kinds.items()}
+    torch.manual_seed(cfg.train.seed)
+    net = build_model(cfg).eval()
+    rows: dict[str, dict] = {}
+    for kind, pairs in kinds.items():
+        s, _ = evaluate(prior_method(), pairs, cfg, kind, progress=False)
+        rows[f"{kind}: GNSS prior alone"] = s
+        for gate_m, gate_deg in GATES[kind]:
+            c = copy.deepcopy(cfg)
+            c.ransac.max_correction_m, c.ransac.max_correction_deg = gate_m, gate_deg
+            s, _ = evaluate(learned_method(Registrar(c, net)), pairs, c, kind, progress=False)
+            label = "off" if gate_m == 0 else f"{gate_m:g} m / {gate_deg:g} deg"
+            rows[f"{kind}: untrained net, gate {label}"] = s
+            print(f"{kind} gate {label}: RR {s['RR']:.3f}", flush=True)
+    print()
+    print(format_table(rows))
+
+
+if __name__ == "__main__":
+    main()

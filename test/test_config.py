@@ -1,0 +1,77 @@
+"""Typed YAML configuration: the shipped files load, bad keys / types / combinations are refused
+with a message naming the option."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from direg_core.config import DiregConfig, from_dict, load_config, parse_override, to_dict
+from direg_core.errors import ConfigError
+
+CONFIG = Path(__file__).resolve().parents[1] / "config"
+
+
+@pytest.mark.parametrize("name", ["radar.yaml", "3dmatch.yaml", "oxford.yaml"])
+def test_shipped_configs_load(name):
+    cfg = load_config(CONFIG / name)
+    assert cfg.voxel.dim in (2, 3)
+
+
+def test_shipped_configs_hold_the_paper_settings():
+    radar, match = load_config(CONFIG / "radar.yaml"), load_config(CONFIG / "3dmatch.yaml")
+    assert (radar.voxel.dim, radar.voxel.voxel_size, radar.ransac.iterations) == (2, 0.5, 5000)
+    assert not radar.icp.enabled
+    assert (match.voxel.dim, match.voxel.voxel_size, match.ransac.iterations) == (3, 0.05, 10000)
+    assert match.icp.enabled and match.icp.max_correspondence_distance == pytest.approx(0.07)
+    t = DiregConfig().train
+    assert (t.lr, t.momentum, t.weight_decay, t.lr_decay, t.batch_size) == (0.1, 0.8, 1e-4, 0.99, 8)
+    assert (t.num_pos_per_batch, t.num_neg_per_batch, t.pos_margin, t.neg_margin) == (1024, 256, 0.1, 1.4)
+
+
+def test_defaults_round_trip_through_a_dict():
+    cfg = DiregConfig()
+    assert from_dict(DiregConfig, to_dict(cfg)) == cfg
+
+
+def test_unknown_key_is_named_with_its_path():
+    with pytest.raises(ConfigError, match=r"train\.learning_rate"):
+        load_config(overrides={"train": {"learning_rate": 0.1}})
+
+
+def test_wrong_type_is_named_with_its_path():
+    with pytest.raises(ConfigError, match=r"train\.lr"):
+        load_config(overrides={"train": {"lr": "fast"}})
+    with pytest.raises(ConfigError, match=r"train\.mode"):
+        load_config(overrides={"train": {"mode": "magic"}})
+
+
+def test_override_syntax():
+    assert parse_override("train.lr=0.05") == {"train": {"lr": 0.05}}
+    assert load_config(CONFIG / "radar.yaml", parse_override("ransac.iterations=100")).ransac.iterations == 100
+    with pytest.raises(ConfigError, match="key.path=value"):
+        parse_override("train.lr")
+
+
+def test_missing_and_malformed_files_are_named(tmp_path):
+    with pytest.raises(ConfigError, match="not found"):
+        load_config(tmp_path / "nope.yaml")
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("voxel: [1, 2\n")
+    with pytest.raises(ConfigError, match="bad.yaml"):
+        load_config(bad)
+
+
+@pytest.mark.parametrize("override, match", [
+    ({"voxel": {"voxel_size": 0.0}}, "voxel.voxel_size"),
+    ({"voxel": {"feature_scale": [0.0]}}, "feature_scale"),
+    ({"voxel": {"feature_fields": ["rcs", "v_r"]}}, "feature_offset"),
+    ({"ransac": {"iterations": 0}}, "ransac.iterations"),
+    ({"train": {"batch_size": 0}}, "train.batch_size"),
+    ({"train": {"ema_start": 0.99, "ema_end": 0.9}}, "ema_start"),
+    ({"ransac": {"max_correction_m": -1.0}}, "max_correction_m"),
+    ({"voxel": {"dim": 3}, "ransac": {"max_correction_deg": 5.0}}, "2-D RANSAC only"),
+])
+def test_cross_field_checks_name_the_option(override, match):
+    with pytest.raises(ConfigError, match=match):
+        load_config(overrides=override)
