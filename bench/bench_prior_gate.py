@@ -5,7 +5,9 @@ RANSAC alone, so any model shows it) on consecutive scans of one drive (the regi
 prior = relative GNSS pose) and on cross-drive pairs (the training case), with the gate off (the
 paper's global search) and at two widths.
 
-    python bench/bench_prior_gate.py [--pairs 120] [--threads 1]
+    python bench/bench_prior_gate.py [--pairs 120] [--threads 1] [--checkpoint CKPT]
+
+With ``--checkpoint`` a trained model is scored beside the untrained one.
 """
 from __future__ import annotations
 
@@ -28,6 +30,7 @@ from direg_core.io.pairs import mine_pairs  # noqa: E402
 from direg_core.model import build_model  # noqa: E402
 from direg_core.registrar import Registrar  # noqa: E402
 from direg_core.sources import simulated_scans  # noqa: E402
+from direg_core.training.checkpoint import load_model_for_inference  # noqa: E402
 
 GATES = {"consecutive": [(0.0, 0.0), (2.0, 3.0), (1.0, 2.0)],
          "cross-drive": [(0.0, 0.0), (15.0, 15.0), (10.0, 10.0)]}
@@ -37,6 +40,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--pairs", type=int, default=120, help="pairs per kind")
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--checkpoint", type=Path, help="also score this trained model")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     cfg = load_config(REPO / "config" / "radar.yaml")
@@ -47,18 +51,21 @@ def main() -> None:
     kinds = {k: [v[i] for i in rng.choice(len(v), min(args.pairs, len(v)), replace=False)]
              for k, v in kinds.items()}
     torch.manual_seed(cfg.train.seed)
-    net = build_model(cfg).eval()
+    models = {"untrained net": (cfg, build_model(cfg).eval())}
+    if args.checkpoint:
+        models[f"trained ({args.checkpoint.parent.name})"] = load_model_for_inference(args.checkpoint)
     rows: dict[str, dict] = {}
     for kind, pairs in kinds.items():
         s, _ = evaluate(prior_method(), pairs, cfg, kind, progress=False)
         rows[f"{kind}: GNSS prior alone"] = s
-        for gate_m, gate_deg in GATES[kind]:
-            c = copy.deepcopy(cfg)
-            c.ransac.max_correction_m, c.ransac.max_correction_deg = gate_m, gate_deg
-            s, _ = evaluate(learned_method(Registrar(c, net)), pairs, c, kind, progress=False)
-            label = "off" if gate_m == 0 else f"{gate_m:g} m / {gate_deg:g} deg"
-            rows[f"{kind}: untrained net, gate {label}"] = s
-            print(f"{kind} gate {label}: RR {s['RR']:.3f}", flush=True)
+        for name, (mcfg, net) in models.items():
+            for gate_m, gate_deg in GATES[kind]:
+                c = copy.deepcopy(mcfg)
+                c.ransac.max_correction_m, c.ransac.max_correction_deg = gate_m, gate_deg
+                s, _ = evaluate(learned_method(Registrar(c, net)), pairs, c, kind, progress=False)
+                label = "off" if gate_m == 0 else f"{gate_m:g} m / {gate_deg:g} deg"
+                rows[f"{kind}: {name}, gate {label}"] = s
+                print(f"{kind} {name} gate {label}: RR {s['RR']:.3f}", flush=True)
     print()
     print(format_table(rows))
 

@@ -82,7 +82,9 @@ def test_replayed_drive_registration_recall(ros: RosHarness, tmp_path: Path) -> 
     node = NodeProcess("direg_ros.register_node", {
         "checkpoint": ckpt, "qos_reliability": "reliable", "qos_depth": 1000,
         "use_initial_guess": True, "keyframe_distance_m": 0.0, "keyframe_angle_deg": 0.0,
-        "keyframe_reset_after_failures": 1, "base_from_sensor": _mount(drive)},
+        "keyframe_reset_after_failures": 1, "base_from_sensor": _mount(drive),
+        # the GNSS guess between consecutive scans is good to ~0.4 m / 0.5 deg (GnssConfig)
+        "max_correction_m": 2.0, "max_correction_deg": 3.0},
         tmp_path / "node.log", remaps=["points:=/radar/points", "initial_guess:=/gnss/odom"])
     try:
         poses = ros.collect(PoseWithCovarianceStamped, "/register_node/relative_pose")
