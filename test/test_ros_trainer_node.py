@@ -14,7 +14,7 @@ from ros_support import (NodeProcess, RosHarness, ros,  # noqa: F401
 pytestmark = pytest.mark.ros
 NODE = "/trainer_node"
 # Tiny run: a small network and batch so that a step takes well under a second on 2 cores.
-OVERRIDES = ["train.batch_size=2", "train.val_pairs=4", "train.num_pos=64", "train.num_neg=32",
+OVERRIDES = ["train.batch_size=2", "train.val_pairs=4", "train.num_pos_per_batch=128", "train.num_neg_per_batch=64",
              "model.encoder_channels=[8,16,16,16]", "model.decoder_channels=[16,16,16,16]",
              "model.out_channels=16", "ransac.iterations=200", "data.mining.within_drive_gaps=[1]",
              "data.mining.tile_size=10000", "data.mining.split_fractions=[1,0,0]",
