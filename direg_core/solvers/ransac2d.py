@@ -75,7 +75,6 @@ def ransac_2d(src: np.ndarray, tgt: np.ndarray, threshold: float, cfg: RansacCon
     batch_cap = max(1, min(MAX_BATCH, MAX_BATCH_ELEMENTS // K))
     best_count, best = -1, None  # best = (c, s, tx, ty) in centred coordinates
     drawn = 0
-    valid_total = 0
     while drawn < cfg.iterations:
         B = min(batch_cap, cfg.iterations - drawn)
         drawn += B
@@ -88,7 +87,6 @@ def ransac_2d(src: np.ndarray, tgt: np.ndarray, threshold: float, cfg: RansacCon
         if not ok.any():
             continue
         i, j, ds, dt = i[ok], j[ok], ds[ok], dt[ok]
-        valid_total += len(i)
         # Least-squares SE(2) of two points: rotate ds onto dt, then match the midpoints.
         ang = np.arctan2(ds[:, 0] * dt[:, 1] - ds[:, 1] * dt[:, 0], (ds * dt).sum(1))
         c, s = np.cos(ang), np.sin(ang)
@@ -106,7 +104,6 @@ def ransac_2d(src: np.ndarray, tgt: np.ndarray, threshold: float, cfg: RansacCon
                                  ty + cq[1] - (s * cp[0] + c * cp[1])) <= gate_t
             if not keep.any():
                 continue
-            valid_total -= int((~keep).sum())
             ang, c, s, tx, ty = ang[keep], c[keep], s[keep], tx[keep], ty[keep]
         c32, s32 = c.astype(np.float32)[:, None], s.astype(np.float32)[:, None]
         ex = c32 * px - s32 * py + tx.astype(np.float32)[:, None] - qx
