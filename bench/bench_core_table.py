@@ -73,8 +73,10 @@ def score(ckpt: Path, test: list[ScanPair], test_rot: list[ScanPair]) -> dict:
     """RR etc. of a checkpoint on the test pairs and their rotated copies (cached beside it)."""
     cached = ckpt.parent / f"score_{ckpt.stem}_{len(test)}.json"
     stamp = ckpt.stat().st_mtime_ns  # a rewritten checkpoint is scored again
-    if cached.is_file() and json.loads(cached.read_text()).get("checkpoint_mtime_ns") == stamp:
-        return {k: v for k, v in json.loads(cached.read_text()).items() if k != "checkpoint_mtime_ns"}
+    if cached.is_file():
+        old = json.loads(cached.read_text())
+        if old.pop("checkpoint_mtime_ns", None) == stamp:
+            return old
     c, m = load_model_for_inference(ckpt)
     reg = Registrar(c, m)
     s, _ = evaluate(learned_method(reg), test, c, "test", progress=False)

@@ -8,7 +8,7 @@ GNSS) so the network sees both scans in one coarse frame; RANSAC then finds the 
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Sequence
 
 import numpy as np
@@ -66,14 +66,18 @@ class Registrar:
         self.device = device
         self.model = model
         self.inlier_threshold = cfg.ransac.inlier_threshold_voxels * cfg.voxel.voxel_size
+        # Without a prior there is nothing for the RANSAC prior gate to bound.
+        self._ransac_no_prior = replace(cfg.ransac, max_correction_m=0.0, max_correction_deg=0.0)
 
     def set_model(self, model: torch.nn.Module) -> None:
         """Swap the network (hot reload); the caller makes sure no registration is running."""
         self.model = model
 
     def register(self, source: Scan, target: Scan, T_prior: np.ndarray | None = None) -> Registration:
-        """Register ``source`` to ``target``; ``T_prior`` guesses ``T_target_from_source``."""
-        return self.register_many([ScanPair(source, target, np.eye(4) if T_prior is None else T_prior)])[0]
+        """Register ``source`` to ``target``; ``T_prior`` guesses ``T_target_from_source`` (None:
+        no guess, identity and a global RANSAC search whatever ``ransac.max_correction_*`` say)."""
+        pair = ScanPair(source, target, np.eye(4) if T_prior is None else T_prior)
+        return self.register_many([pair], prior_known=T_prior is not None)[0]
 
     def voxelize_pair(self, pair: ScanPair) -> tuple[Voxels, Voxels]:
         """Source voxelised in the prior frame, target in its own frame."""
@@ -81,8 +85,10 @@ class Registrar:
                 voxelize_scan(pair.target, self.cfg.voxel))
 
     def register_many(self, pairs: Sequence[ScanPair],
-                      voxels: Sequence[tuple[Voxels, Voxels]] | None = None) -> list[Registration]:
-        """Register several pairs with one batched network forward; failures are marked, not raised."""
+                      voxels: Sequence[tuple[Voxels, Voxels]] | None = None,
+                      prior_known: bool = True) -> list[Registration]:
+        """Register several pairs with one batched network forward; failures are marked, not raised.
+        ``prior_known=False``: the pairs' ``T_prior`` are placeholders, so the prior gate is off."""
         t0 = time.perf_counter()
         if voxels is None:
             voxels = [self.voxelize_pair(p) for p in pairs]
@@ -100,17 +106,18 @@ class Registrar:
                     pair.T_prior, f"too few voxels (source {len(sv)}, target {len(tv)}; "
                     f"need registrar.min_points={min_pts})", t_net))
                 continue
-            out.append(self._solve(pair, sv, tv, *feat_of[i], t_net))
+            out.append(self._solve(pair, sv, tv, *feat_of[i], t_net, prior_known))
         return out
 
     def _solve(self, pair: ScanPair, sv: Voxels, tv: Voxels, fs: torch.Tensor, ft: torch.Tensor,
-               t_net: float) -> Registration:
+               t_net: float, prior_known: bool) -> Registration:
         t0 = time.perf_counter()
         dim = self.cfg.voxel.dim
         corr = feature_correspondences(fs, ft, self.cfg.matching.backend)
         t_nn = time.perf_counter() - t0
         src_c, tgt_c = sv.points[corr[:, 0]], tv.points[corr[:, 1]]
-        res = solve(src_c, tgt_c, dim, self.inlier_threshold, self.cfg.ransac)
+        res = solve(src_c, tgt_c, dim, self.inlier_threshold,
+                    self.cfg.ransac if prior_known else self._ransac_no_prior)
         T_corr = res.T
         if self.cfg.icp.enabled:
             T_corr = icp(sv.points, tv.points, T_corr, self.cfg.icp, dim)

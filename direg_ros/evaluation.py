@@ -6,6 +6,7 @@ gating and message conversion.
 """
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -13,13 +14,12 @@ import sys
 import threading
 import time
 from pathlib import Path
-from typing import Sequence
-
+from typing import Any, Sequence
 
 import numpy as np
 
 from direg_core.cloud import Scan
-from direg_core.config import DiregConfig, EvalConfig
+from direg_core.config import DataConfig, DiregConfig, EvalConfig
 from direg_core.evaluation.metrics import rre_deg, rte
 from direg_core.io.bags import BagReader, read_scans
 from direg_core.transforms import invert, yaw_of
@@ -37,8 +37,42 @@ def stop_process(proc: subprocess.Popen, timeout: float = 10.0) -> int | None:
     return proc.returncode
 
 
-def _mount_xyzrpy(T: np.ndarray) -> list[float]:
-    return [float(T[0, 3]), float(T[1, 3]), float(T[2, 3]), 0.0, 0.0, yaw_of(T)]
+def ros_param_args(params: dict[str, Any]) -> list[str]:
+    """``--ros-args`` ``-p name:=value`` pairs for Python values (bools, numbers, strings, lists)."""
+    out: list[str] = []
+    for k, v in params.items():
+        out += ["-p", f"{k}:={_ros_value(v)}"]
+    return out
+
+
+def _ros_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (list, tuple)):  # YAML flow list; strings quoted (they may hold brackets)
+        return "[" + ",".join(json.dumps(x) if isinstance(x, str) else _ros_value(x)
+                              for x in v) + "]"
+    if isinstance(v, str):
+        return v if v else "''"
+    return repr(v)
+
+
+def replay_node_params(checkpoint: str | Path, bag: Path, data: DataConfig,
+                       sensor_frame: str = "radar") -> dict[str, Any]:
+    """register_node parameters for scoring a replayed drive on consecutive scans: a keyframe every
+    scan (each pose is relative to the scan before), the bag's GNSS as the initial guess with the
+    RANSAC prior gate, the radar mount (base_link <- sensor_frame) from the bag's /tf_static,
+    reliable QoS for a replay."""
+    static = BagReader.from_config(data, paths=[bag]).read_poses(bag).static
+    mount = static.lookup("base_link", sensor_frame)
+    mount = np.eye(4) if mount is None else mount
+    return {"checkpoint": str(checkpoint), "qos_reliability": "reliable", "qos_depth": 1000,
+            "use_initial_guess": True, "keyframe_distance_m": 0.0, "keyframe_angle_deg": 0.0,
+            "keyframe_reset_after_failures": 1,
+            # the GNSS guess between consecutive scans is good to ~0.4 m / 0.5 deg (sim
+            # GnssConfig), so RANSAC searches within 2 m / 3 deg of it
+            "max_correction_m": 2.0, "max_correction_deg": 3.0,
+            "base_from_sensor": [float(mount[0, 3]), float(mount[1, 3]), float(mount[2, 3]),
+                                 0.0, 0.0, yaw_of(mount)]}
 
 
 def evaluate_through_ros(checkpoint: Path, data_dir: Path, cfg: DiregConfig, drive: str | None = None,
@@ -53,22 +87,12 @@ def evaluate_through_ros(checkpoint: Path, data_dir: Path, cfg: DiregConfig, dri
     bags = sorted(p.parent for p in Path(data_dir).glob("*/metadata.yaml"))
     bag = next((b for b in bags if b.name == drive), bags[-1]) if drive else bags[-1]
     scans = read_scans([bag], cfg.data)
-    static = BagReader.from_config(cfg.data, paths=[bag]).read_poses(bag).static
-    mount = static.lookup("base_link", scans[0].frame_id or "radar")
-    mount = np.eye(4) if mount is None else mount
     domain = os.getpid() % 100 + 120
     env = dict(os.environ, ROS_DOMAIN_ID=str(domain), PYTHONUNBUFFERED="1")
-    params = {"checkpoint": str(checkpoint), "qos_reliability": "reliable", "qos_depth": "1000",
-              "use_initial_guess": "true", "keyframe_distance_m": "0.0", "keyframe_angle_deg": "0.0",
-              "keyframe_reset_after_failures": "1",
-              # consecutive scans with a GNSS guess: its relative error over one scan interval is
-              # ~0.4 m / 0.5 deg (sim GnssConfig), so RANSAC searches within 2 m / 3 deg of it
-              "max_correction_m": "2.0", "max_correction_deg": "3.0",
-              "base_from_sensor": "[" + ",".join(f"{v:.9f}" for v in _mount_xyzrpy(mount)) + "]"}
     args = [sys.executable, "-m", "direg_ros.register_node", "--ros-args",
-            "-r", "points:=/radar/points", "-r", "initial_guess:=/gnss/odom"]
-    for k, v in params.items():
-        args += ["-p", f"{k}:={v}"]
+            "-r", "points:=/radar/points", "-r", "initial_guess:=/gnss/odom",
+            *ros_param_args(replay_node_params(checkpoint, bag, cfg.data,
+                                               scans[0].frame_id or "radar"))]
     log = open(Path(data_dir).parent / "register_node.log", "w")
     node = subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT, env=env)
     ctx = rclpy.Context()

@@ -59,12 +59,17 @@ class KeyframeTracker:
         self.T_odom_from_sensor_last = np.eye(4)
         self.covariance_last = np.zeros((6, 6))
 
-    def prior(self, T_map_from_scan_coarse: np.ndarray | None) -> np.ndarray:
-        """Guess of ``T_keyframe_from_scan``: from the coarse poses where both exist, else I."""
+    def guess(self, T_map_from_scan_coarse: np.ndarray | None) -> np.ndarray | None:
+        """``T_keyframe_from_scan`` from the coarse poses where both exist, else None."""
         kf = self.keyframe
         if kf is None or kf.T_map_from_sensor_coarse is None or T_map_from_scan_coarse is None:
-            return np.eye(4)
+            return None
         return invert(kf.T_map_from_sensor_coarse) @ T_map_from_scan_coarse
+
+    def prior(self, T_map_from_scan_coarse: np.ndarray | None) -> np.ndarray:
+        """``guess``, or the identity where there is none."""
+        T = self.guess(T_map_from_scan_coarse)
+        return np.eye(4) if T is None else T
 
     def start(self, scan: Scan, T_map_from_scan_coarse: np.ndarray | None,
               T_odom_from_sensor: np.ndarray | None = None) -> None:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import copy
 import hashlib
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -12,7 +13,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from direg_core.cloud import Scan
-from direg_core.errors import DiregError, DiregInputError
+from direg_core.errors import ConfigError, DiregError, DiregInputError
 from direg_ros.params import RegisterNodeParams
 
 
@@ -53,6 +54,7 @@ def load_registrar(path: str, device: str, gates: RegisterNodeParams,
     config wants fields the stream lacks is refused) against itself and checks that the forward
     pass and solver return a finite pose. Any problem raises ``DiregError`` naming the file.
     """
+    from direg_core.config import validate
     from direg_core.model import build_model
     from direg_core.registrar import Registrar
     from direg_core.training.checkpoint import load_checkpoint, load_state
@@ -65,11 +67,12 @@ def load_registrar(path: str, device: str, gates: RegisterNodeParams,
     cfg.registrar.min_points = gates.min_points
     cfg.registrar.min_inliers = gates.min_inliers
     cfg.registrar.min_inlier_ratio = gates.min_inlier_ratio
-    if cfg.voxel.dim == 3 and (gates.max_correction_m > 0 or gates.max_correction_deg > 0):
-        raise DiregInputError(f"checkpoint {path} is 3-D: parameters max_correction_m / "
-                              "max_correction_deg gate the 2-D RANSAC only; set them to 0")
     cfg.ransac.max_correction_m = gates.max_correction_m
     cfg.ransac.max_correction_deg = gates.max_correction_deg
+    try:
+        validate(cfg)  # the node's gates against the checkpoint's config (e.g. a 3-D model)
+    except ConfigError as e:
+        raise DiregInputError(f"checkpoint {path} with this node's parameters: {e}") from None
     model = build_model(cfg)
     # The teacher is the deployed model, as in direg_core.training.checkpoint.load_model_for_inference.
     load_state(model, ckpt.teacher, path, "teacher")
@@ -88,4 +91,29 @@ def load_registrar(path: str, device: str, gates: RegisterNodeParams,
     version = f"{ckpt.model_version}/step-{ckpt.step}/{Path(path).name}"
     digest = hashlib.sha1(f"{Path(path).resolve()}:{ckpt.step}:{ckpt.epoch}".encode()).hexdigest()
     return LoadedModel(registrar, f"{version}#{digest[:8]}", str(path), time.perf_counter() - t0)
+
+
+class ModelHandoff:
+    """A model loaded on the worker thread (or the errors of failed loads), waiting for the node's
+    scan callbacks to take it: the active model is only ever swapped between two scans."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._loaded: LoadedModel | None = None
+        self._errors: list[str] = []
+
+    def offer(self, loaded: LoadedModel) -> None:
+        with self._lock:
+            self._loaded = loaded
+
+    def fail(self, message: str) -> None:
+        with self._lock:
+            self._errors.append(message)
+
+    def take(self) -> tuple[LoadedModel | None, list[str]]:
+        """The newest loaded model (None: none since the last take) and the errors since then."""
+        with self._lock:
+            loaded, self._loaded = self._loaded, None
+            errors, self._errors = self._errors, []
+        return loaded, errors
 

@@ -35,13 +35,14 @@ from visualization_msgs.msg import MarkerArray
 
 from direg_core.cloud import Scan
 from direg_core.errors import DiregError, DiregInputError
-from direg_core.transforms import apply, invert
+from direg_core.transforms import invert
 from direg_ros import messages
 from direg_ros.keyframes import KeyframeTracker
-from direg_ros.model_loading import LoadedModel, load_registrar, resolve_device
+from direg_ros.model_loading import LoadedModel, ModelHandoff, load_registrar, resolve_device
 from direg_ros.entry import node_main, spin_node
 from direg_ros.params import RegisterNodeParams, declare_parameters
 from direg_ros.register_stats import RegisterStats
+from direg_ros.registration_outputs import correspondence_views, registration_covariance
 from direg_ros.qos import input_qos, latched_qos, output_qos
 from direg_ros.sync import PoseBuffer, StampSynchroniser
 
@@ -66,10 +67,6 @@ topics (relative names: remap them, e.g. -r points:=/radar/points):
   srv  ~/reload                    std_srvs/Trigger"""
 
 
-
-# ---------------------------------------------------------------------------------------------
-# The node
-# ---------------------------------------------------------------------------------------------
 class RegisterNode(Node):
     """rclpy shell around ``Registrar``: decode, pair, register, publish; never dies on input."""
 
@@ -91,11 +88,9 @@ class RegisterNode(Node):
         self._last_odom: tuple[int, np.ndarray] | None = None
         self._last_scan: Scan | None = None
         # Model: the active one is touched only by callbacks of the scan group; a loaded one waits
-        # in _pending until the next of those callbacks swaps it in.
+        # in the handoff until the next of those callbacks swaps it in.
         self.model: LoadedModel | None = None
-        self._pending: LoadedModel | None = None
-        self._pending_errors: list[str] = []
-        self._pending_lock = threading.Lock()
+        self._handoff = ModelHandoff()
         self._loader = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="direg_reload")
         self._last_checkpoint_topic = ""
         self._level, self._message = "OK", "waiting for scans"
@@ -176,18 +171,14 @@ class RegisterNode(Node):
                 msg = f"reload of {path!r} failed, keeping " \
                       f"{self.model.version if self.model else 'no model'}: {e}"
                 self.get_logger().error(msg)
-                with self._pending_lock:
-                    self._pending_errors.append(msg)
+                self._handoff.fail(msg)
                 return False, msg
-            with self._pending_lock:
-                self._pending = loaded
+            self._handoff.offer(loaded)
             return True, f"loaded {loaded.version}; active from the next scan"
         return self._loader.submit(work)
 
     def _swap_pending_model(self) -> None:
-        with self._pending_lock:
-            loaded, self._pending = self._pending, None
-            errors, self._pending_errors = self._pending_errors, []
+        loaded, errors = self._handoff.take()
         for msg in errors:
             self.stats.reloads_failed += 1
             self._set_state("WARN", msg)
@@ -310,7 +301,8 @@ class RegisterNode(Node):
             self.stats.keyframe_resets += 1
             self._reject(why)
             return
-        reg = self._register(scan, kf.scan, self.tracker.prior(scan.T_map_from_sensor_coarse))
+        # no coarse pose on a side: no prior (a global search, the prior gate off)
+        reg = self._register(scan, kf.scan, self.tracker.guess(scan.T_map_from_sensor_coarse))
         if reg is None or not reg.ok:
             if self.tracker.reject(scan, scan.T_map_from_sensor_coarse):
                 self.stats.keyframe_resets += 1
@@ -338,7 +330,7 @@ class RegisterNode(Node):
         if pair is None:
             return
         reference, scan = pair.source, pair.target
-        prior = np.eye(4)
+        prior = None
         if reference.T_map_from_sensor_coarse is not None and scan.T_map_from_sensor_coarse is not None:
             prior = invert(reference.T_map_from_sensor_coarse) @ scan.T_map_from_sensor_coarse
         reg = self._register(scan, reference, prior)
@@ -346,8 +338,9 @@ class RegisterNode(Node):
             self._publish_result(scan, reference, reg, self._covariance(reg))
 
     # -- registration and outputs --------------------------------------------------------------
-    def _register(self, scan: Scan, reference: Scan, prior: np.ndarray) -> Any:
-        """``Registrar.register(scan -> reference)``; None or a failed result is reported."""
+    def _register(self, scan: Scan, reference: Scan, prior: np.ndarray | None) -> Any:
+        """``Registrar.register(scan -> reference)`` (``prior`` None: none known); None or a
+        failed result is reported."""
         if self.model is None:
             self._fail("no model loaded: set 'checkpoint', publish on ~/checkpoint or call ~/reload")
             return None
@@ -382,33 +375,19 @@ class RegisterNode(Node):
         self._warn_throttled(why)
 
     def _covariance(self, reg: Any) -> np.ndarray:
-        """Covariance of ``T_reference_from_scan`` from the inlier correspondences."""
-        corr = reg.correspondences[reg.inliers]
-        moved = apply(reg.T_correction, reg.source_voxels.points[corr[:, 0]])
-        return messages.covariance_from_inliers(moved, reg.target_voxels.points[corr[:, 1]],
-                                                self.model.registrar.cfg.voxel.dim,
-                                                self.model.registrar.cfg.voxel.voxel_size)
+        return registration_covariance(reg, self.model.registrar.cfg.voxel)
 
     def _publish_result(self, scan: Scan, reference: Scan, reg: Any, cov: np.ndarray) -> None:
         self.pub_pose.publish(messages.relative_pose_msg(reg.T_target_from_source, cov,
                                                          scan.stamp_ns, reference.frame_id))
-        want_markers = self.pub_markers.get_subscription_count() > 0
-        want_clouds = (self.pub_cloud_scan.get_subscription_count() > 0
-                       or self.pub_cloud_ref.get_subscription_count() > 0)
-        if not (want_markers or want_clouds):
-            return  # nobody looks: build nothing
-        src = _pad3(apply(reg.T_correction, reg.source_voxels.points))  # in the reference frame
-        ref = _pad3(reg.target_voxels.points)
-        if want_markers:
-            c = reg.correspondences
-            self.pub_markers.publish(messages.correspondence_markers(
-                src[c[:, 0]], ref[c[:, 1]], reg.inliers, scan.stamp_ns, reference.frame_id))
-        if want_clouds:
-            from direg_core.io.pointcloud2 import scan_to_pointcloud2
-            for pub, pts in ((self.pub_cloud_scan, src), (self.pub_cloud_ref, ref)):
-                pub.publish(scan_to_pointcloud2(
-                    Scan(points=pts), msg_cls="rclpy",
-                    frame_id=reference.frame_id, stamp_ns=scan.stamp_ns))
+        views = correspondence_views(
+            reg, scan.stamp_ns, reference.frame_id,
+            markers=self.pub_markers.get_subscription_count() > 0,
+            clouds=(self.pub_cloud_scan.get_subscription_count() > 0
+                    or self.pub_cloud_ref.get_subscription_count() > 0))
+        for pub, msg in zip((self.pub_markers, self.pub_cloud_scan, self.pub_cloud_ref), views):
+            if msg is not None:
+                pub.publish(msg)
 
     def _publish_odometry(self, stamp_ns: int, T_odom_from_sensor: np.ndarray,
                           cov: np.ndarray) -> None:
@@ -455,11 +434,6 @@ class RegisterNode(Node):
     def destroy_node(self) -> None:
         self._loader.shutdown(wait=False, cancel_futures=True)
         super().destroy_node()
-
-
-def _pad3(points: np.ndarray) -> np.ndarray:
-    """(N, D) -> (N, 3) with z = 0 for planar points."""
-    return points if points.shape[1] == 3 else np.hstack([points, np.zeros((len(points), 1))])
 
 
 def run(args: Sequence[str] | None = None, node_name: str = "register_node") -> int:

@@ -3,7 +3,6 @@ synthetic radar scans and small checkpoints. Real rclpy and DDS; nothing is mock
 """
 from __future__ import annotations
 
-import json
 import os
 import subprocess
 import sys
@@ -27,7 +26,7 @@ os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 DOMAIN_ID = os.getpid() % 200 + 20
 os.environ["ROS_DOMAIN_ID"] = str(DOMAIN_ID)
 
-from direg_ros.evaluation import stop_process  # noqa: E402
+from direg_ros.evaluation import ros_param_args, stop_process  # noqa: E402
 
 
 @pytest.fixture
@@ -125,9 +124,7 @@ class NodeProcess:
 
     def __init__(self, module: str, params: dict[str, Any], log: Path,
                  remaps: Sequence[str] = (), name: str | None = None) -> None:
-        args = [sys.executable, "-m", module, "--ros-args"]
-        for k, v in params.items():
-            args += ["-p", f"{k}:={_ros_value(v)}"]
+        args = [sys.executable, "-m", module, "--ros-args", *ros_param_args(params)]
         for r in remaps:
             args += ["-r", r]
         if name:
@@ -150,17 +147,6 @@ class NodeProcess:
         code = stop_process(self.proc, timeout)
         self._log_file.close()
         return code
-
-
-def _ros_value(v: Any) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, (list, tuple)):  # YAML flow list; strings quoted (they may hold brackets)
-        return "[" + ",".join(json.dumps(x) if isinstance(x, str) else _ros_value(x)
-                              for x in v) + "]"
-    if isinstance(v, str):
-        return v if v else "''"
-    return repr(v)
 
 
 # ---------------------------------------------------------------------------------------------

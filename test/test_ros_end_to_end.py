@@ -48,27 +48,13 @@ def _train(cfg, bags: list[Path], out: Path, budget_s: float) -> Path:
     return res.best_checkpoint or res.last_checkpoint
 
 
-def _mount(bag: Path) -> list[float]:
-    """x y z roll pitch yaw of base_link <- radar from the bag's /tf_static."""
-    from rosbags.highlevel import AnyReader
-    from scipy.spatial.transform import Rotation
-    with AnyReader([bag]) as r:
-        conns = [c for c in r.connections if c.topic == "/tf_static"]
-        for c, _, raw in r.messages(connections=conns):
-            for tf in r.deserialize(raw, c.msgtype).transforms:
-                t, q = tf.transform.translation, tf.transform.rotation
-                rpy = Rotation.from_quat([q.x, q.y, q.z, q.w]).as_euler("xyz")
-                return [t.x, t.y, t.z, *map(float, rpy)]
-    return [0.0] * 6
-
-
 def test_replayed_drive_registration_recall(ros: RosHarness, tmp_path: Path) -> None:
     from diagnostic_msgs.msg import DiagnosticArray
     from geometry_msgs.msg import PoseWithCovarianceStamped
 
     from direg_core.io.bags import read_scans
     from direg_core.sim.record import simulate
-    from direg_ros.evaluation import score_consecutive
+    from direg_ros.evaluation import replay_node_params, score_consecutive
     from direg_ros.messages import diagnostic_values, matrix_from_pose
     cfg = _small_world_config()
     simulate(cfg, tmp_path / "sim")
@@ -79,13 +65,9 @@ def test_replayed_drive_registration_recall(ros: RosHarness, tmp_path: Path) -> 
                                                                               "600"))))
     drive = bags[0]
     scans = read_scans([drive])  # GT for scoring only
-    node = NodeProcess("direg_ros.register_node", {
-        "checkpoint": ckpt, "qos_reliability": "reliable", "qos_depth": 1000,
-        "use_initial_guess": True, "keyframe_distance_m": 0.0, "keyframe_angle_deg": 0.0,
-        "keyframe_reset_after_failures": 1, "base_from_sensor": _mount(drive),
-        # the GNSS guess between consecutive scans is good to ~0.4 m / 0.5 deg (GnssConfig)
-        "max_correction_m": 2.0, "max_correction_deg": 3.0},
-        tmp_path / "node.log", remaps=["points:=/radar/points", "initial_guess:=/gnss/odom"])
+    node = NodeProcess("direg_ros.register_node",
+                       replay_node_params(ckpt, drive, cfg.data, scans[0].frame_id or "radar"),
+                       tmp_path / "node.log", remaps=["points:=/radar/points", "initial_guess:=/gnss/odom"])
     try:
         poses = ros.collect(PoseWithCovarianceStamped, "/register_node/relative_pose")
         diags = ros.collect(DiagnosticArray, "/diagnostics",

@@ -119,3 +119,9 @@ def test_keyframe_reset_after_failures_dead_reckons_on_coarse() -> None:
     assert tr.resets == 1 and tr.consecutive_failures == 0
     assert tr.keyframe.scan.stamp_ns == int(2e9)
     assert np.allclose(tr.keyframe.T_odom_from_sensor, se2(2, 0, 0))
+
+
+def test_keyframe_guess_is_none_without_coarse_poses():
+    tr = KeyframeTracker(2.0, 10.0, 3)
+    tr.start(Scan(points=np.zeros((1, 3))), None)
+    assert tr.guess(se2(3, 0, 0)) is None and np.allclose(tr.prior(se2(3, 0, 0)), np.eye(4))
