@@ -22,8 +22,9 @@ import torch
 from direg_core.cloud import ScanPair
 from direg_core.config import DiregConfig, load_config
 from direg_core.demo import train_or_resume
-from direg_core.evaluation.evaluate import evaluate, fpfh_method, learned_method, prior_method
-from direg_core.evaluation.metrics import format_table
+from direg_core.evaluation.evaluate import (evaluate, fpfh_method, icp_refined, icp_stages,
+                                            learned_method, prior_icp_method, prior_method)
+from direg_core.evaluation.metrics import ICP_COLUMN, format_table
 from direg_core.io.pairs import mine_pairs
 from direg_core.model import build_model
 from direg_core.registrar import Registrar
@@ -75,13 +76,15 @@ def score(ckpt: Path, test: list[ScanPair], test_rot: list[ScanPair]) -> dict:
     stamp = ckpt.stat().st_mtime_ns  # a rewritten checkpoint is scored again
     if cached.is_file():
         old = json.loads(cached.read_text())
-        if old.pop("checkpoint_mtime_ns", None) == stamp:
+        if old.pop("checkpoint_mtime_ns", None) == stamp and ICP_COLUMN in old:
             return old
     c, m = load_model_for_inference(ckpt)
     reg = Registrar(c, m)
     s, _ = evaluate(learned_method(reg), test, c, "test", progress=False)
     r, _ = evaluate(learned_method(reg), test_rot, c, "rotated", progress=False)
-    out = {**s, "RR rotated": r["RR"]}
+    ci = icp_refined(c)
+    s_icp, _ = evaluate(learned_method(Registrar(ci, m)), test, ci, "test + ICP", progress=False)
+    out = {**s, "RR rotated": r["RR"], ICP_COLUMN: s_icp["RR"]}
     cached.write_text(json.dumps({**out, "checkpoint_mtime_ns": stamp}, indent=2, default=float))
     return out
 
@@ -116,15 +119,24 @@ def main() -> None:
           f"(of {len(splits['test'])}); {args.threads} thread(s); budget {args.budget:g} min/model", flush=True)
     # The untrained rows are scored once per output folder and test set (runs of single modes
     # into one folder, as on a 2-core machine, would otherwise rescore them every time).
-    cached = args.out / f"baselines_{len(test)}.json"
+    cached = args.out / f"baselines_v2_{len(test)}.json"
     rows: dict[str, dict] = json.loads(cached.read_text()) if cached.is_file() else {}
     if not rows:
         torch.manual_seed(cfg.train.seed)  # the untrained network is the trainers' step 0
-        for name, method in [("GNSS prior", prior_method()), ("FPFH + RANSAC", fpfh_method(cfg)),
-                             ("untrained net", learned_method(Registrar(cfg, build_model(cfg).eval())))]:
+        untrained = build_model(cfg).eval()
+        ci, stages = icp_refined(cfg), icp_stages(cfg)
+        for name, method, method_icp in [
+                ("GNSS prior", prior_method(), None),
+                (f"GNSS prior + ICP ({'-'.join(f'{d:g}' for d in stages)} m)",
+                 prior_icp_method(stages), None),
+                ("FPFH + RANSAC", fpfh_method(cfg), fpfh_method(ci)),
+                ("untrained net", learned_method(Registrar(cfg, untrained)),
+                 learned_method(Registrar(ci, untrained)))]:
             s, _ = evaluate(method, test, cfg, name, progress=False)
             r, _ = evaluate(method, test_rot, cfg, name, progress=False)
             rows[name] = {**s, "RR rotated": r["RR"]}
+            if method_icp is not None:
+                rows[name][ICP_COLUMN] = evaluate(method_icp, test, ci, name, progress=False)[0]["RR"]
         args.out.mkdir(parents=True, exist_ok=True)
         cached.write_text(json.dumps(rows, indent=2, default=float))
     for name, row in rows.items():
@@ -152,8 +164,8 @@ def main() -> None:
                     "random heading": ("random", cfg)}
         for label, (kind, vcfg) in variants.items():
             if label == "GNSS default" and "direg" in rows:
-                sweep[label] = {k: rows["direg"][k]
-                                for k in ("RR", "RR rotated", "RTE", "RRE", "FMR", "steps", "budget (min)")}
+                sweep[label] = {k: rows["direg"][k] for k in ("RR", "RR rotated", ICP_COLUMN, "RTE",
+                                                              "RRE", "FMR", "steps", "budget (min)")}
                 continue
             vs = splits if vcfg is cfg else mine_pairs(simulated_scans(vcfg), vcfg.data.mining)
             train = with_prior(vs["train"], kind, seed=2) if kind else vs["train"]
@@ -164,7 +176,7 @@ def main() -> None:
                                    args.sweep_budget or args.budget, args.val_pairs)
             done = json.loads((run / "done.json").read_text())
             s = score(ckpt, test, test_rot)
-            sweep[label] = {**{k: s[k] for k in ("RR", "RR rotated", "RTE", "RRE", "FMR")},
+            sweep[label] = {**{k: s[k] for k in ("RR", "RR rotated", ICP_COLUMN, "RTE", "RRE", "FMR")},
                             "steps": done["steps"], "budget (min)": done.get("budget_min", "-")}
             print(f"{label}: RR {s['RR']:.3f}", flush=True)
         print("\n## direg by the training prior's error (same test pairs)\n")

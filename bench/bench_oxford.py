@@ -37,14 +37,13 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from direg_core.cloud import Scan, ScanPair  # noqa: E402
-from direg_core.config import DiregConfig, IcpConfig, load_config  # noqa: E402
+from direg_core.config import DiregConfig, load_config  # noqa: E402
 from direg_core.evaluation.evaluate import (Method, evaluate, fpfh_method, learned_method,  # noqa: E402
-                                            prior_method)
+                                            prior_icp_method, prior_method)
 from direg_core.evaluation.metrics import format_table  # noqa: E402
 from direg_core.io.datasets.oxford import load_oxford_scans, oxford_pairs, sparsify_scan  # noqa: E402
 from direg_core.model import build_model  # noqa: E402
 from direg_core.registrar import Registrar  # noqa: E402
-from direg_core.solvers.icp import icp  # noqa: E402
 from direg_core.training.augment import transformed_scan  # noqa: E402
 from direg_core.training.checkpoint import load_model_for_inference  # noqa: E402
 from direg_core.training.trainer import Trainer  # noqa: E402
@@ -73,17 +72,6 @@ def rotated_pairs(pairs: list[ScanPair], seed: int = 0) -> list[ScanPair]:
         out.append(ScanPair(transformed_scan(p.source, R), p.target, np.eye(4),
                             None if p.T_gt is None else p.T_gt @ invert(R), p.name + ":rot"))
     return out
-
-
-def icp_method(stages: list[float]) -> Method:
-    """2-D point-to-point ICP on the raw points from the prior (identity), coarse to fine."""
-    def run(pair: ScanPair):
-        T = pair.T_prior.copy()
-        for d in stages:
-            T = icp(pair.source.points, pair.target.points, T,
-                    IcpConfig(enabled=True, max_correspondence_distance=d, iterations=ICP_ITERATIONS), 2)
-        return T, np.zeros((0, 2)), np.zeros((0, 2))
-    return run
 
 
 def network_method(cfg: DiregConfig, model: torch.nn.Module) -> Method:
@@ -162,7 +150,7 @@ def main() -> None:
     rows: dict[str, dict] = {}
     rows["identity prior"] = score(prior_method(), pairs, rot, cfg, "identity prior")
     for name, stages in ICP_SCHEDULES.items():
-        rows[name] = score(icp_method(stages), pairs, rot, cfg, name)
+        rows[name] = score(prior_icp_method(stages, ICP_ITERATIONS), pairs, rot, cfg, name)
     rows["FPFH + RANSAC"] = score(fpfh_method(cfg), pairs, rot, cfg, "FPFH + RANSAC")
     rows["untrained net + RANSAC"] = score(network_method(cfg, untrained), pairs, rot, cfg, "untrained")
     ckpts = {f"DiReg best (step {res.best_step})": res.best_checkpoint,

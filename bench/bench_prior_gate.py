@@ -1,9 +1,10 @@
-"""What the 2-D RANSAC prior gate (``ransac.max_correction_m`` / ``max_correction_deg``) buys.
+"""What the 2-D RANSAC prior gate (``ransac.max_correction_m`` / ``max_correction_deg``) and ICP
+refinement after RANSAC (``icp``, at tau_1 = 1 m; register_node's ``icp_max_distance_m``) buy.
 
 On the default simulated world's test tiles, scores an untrained network + RANSAC (the gate acts on
 RANSAC alone, so any model shows it) on consecutive scans of one drive (the register_node case,
 prior = relative GNSS pose) and on cross-drive pairs (the training case), with the gate off (the
-paper's global search) and at two widths.
+paper's global search) and at two widths, each without ICP (the paper's radar setting) and with it.
 
     python bench/bench_prior_gate.py [--pairs 120] [--threads 1] [--checkpoint CKPT]
 
@@ -13,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import copy
+import itertools
 import sys
 from dataclasses import replace
 from pathlib import Path
@@ -54,16 +56,21 @@ def main() -> None:
     models = {"untrained net": (cfg, build_model(cfg).eval())}
     if args.checkpoint:
         models[f"trained ({args.checkpoint.parent.name})"] = load_model_for_inference(args.checkpoint)
+    tau = cfg.ransac.inlier_threshold_voxels * cfg.voxel.voxel_size
     rows: dict[str, dict] = {}
     for kind, pairs in kinds.items():
         s, _ = evaluate(prior_method(), pairs, cfg, kind, progress=False)
         rows[f"{kind}: GNSS prior alone"] = s
         for name, (mcfg, net) in models.items():
-            for gate_m, gate_deg in GATES[kind]:
+            for (gate_m, gate_deg), icp_m in itertools.product(GATES[kind], (0.0, tau)):
                 c = copy.deepcopy(mcfg)
                 c.ransac.max_correction_m, c.ransac.max_correction_deg = gate_m, gate_deg
+                c.icp.enabled = icp_m > 0
+                if icp_m:
+                    c.icp.max_correspondence_distance = icp_m
                 s, _ = evaluate(learned_method(Registrar(c, net)), pairs, c, kind, progress=False)
                 label = "off" if gate_m == 0 else f"{gate_m:g} m / {gate_deg:g} deg"
+                label += f", ICP {icp_m:g} m" if icp_m else ", no ICP"
                 rows[f"{kind}: {name}, gate {label}"] = s
                 print(f"{kind} {name} gate {label}: RR {s['RR']:.3f}", flush=True)
     print()

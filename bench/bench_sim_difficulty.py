@@ -2,7 +2,8 @@
 
 Simulates the default world and fleet, mines the default pairs (``data.mining``), and scores on
 a seeded sample of the *test* split:
-  - the GNSS prior alone (target: RR < 5 %),
+  - the GNSS prior alone (target: RR < 5 %), and ICP from it (coarse to fine, 4-2-1 m: what a
+    prior invites before any features),
   - FPFH + RANSAC (the project's baseline; target: well under 50 %),
   - an untrained network + RANSAC (random-init ResUNet through the Registrar; well under 50 %),
   - a hand-made context descriptor (RCS-weighted occupancy around each point) + RANSAC: a
@@ -27,7 +28,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from direg_core.cloud import ScanPair  # noqa: E402
 from direg_core.config import DiregConfig, load_config, merge, parse_override  # noqa: E402
-from direg_core.evaluation.evaluate import evaluate, fpfh_method, prior_method  # noqa: E402
+from direg_core.evaluation.evaluate import (evaluate, fpfh_method, icp_stages,  # noqa: E402
+                                            prior_icp_method, prior_method)
 from direg_core.evaluation.metrics import format_table  # noqa: E402
 from direg_core.io.pairs import format_pair_statistics, mine_pairs, pair_statistics  # noqa: E402
 from direg_core.sim.drives import SimDrive, simulate_fleet  # noqa: E402
@@ -169,7 +171,9 @@ def main() -> int:
     print(f"scoring {len(sample)} test pairs: " + ", ".join(
         f"{k} {kinds.count(k)}" for k in ("city", "rural", "highway")))
 
-    methods = {"GNSS prior": prior_method(), "FPFH + RANSAC": fpfh_method(cfg)}
+    methods = {"GNSS prior": prior_method(),
+               "GNSS prior + ICP (4-2-1 m)": prior_icp_method(icp_stages(cfg)),
+               "FPFH + RANSAC": fpfh_method(cfg)}
     if not args.no_network:
         methods["untrained net + RANSAC"] = untrained_method(cfg)
     methods["context descriptor + RANSAC"] = context_method(cfg)

@@ -12,7 +12,7 @@ import shutil
 import time
 from dataclasses import replace
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 import torch
@@ -20,8 +20,9 @@ import torch
 from direg_core import __version__
 from direg_core.cloud import Scan, ScanPair
 from direg_core.config import DiregConfig, to_dict
-from direg_core.evaluation.evaluate import evaluate, fpfh_method, learned_method, prior_method
-from direg_core.evaluation.metrics import format_table, rre_deg, rte
+from direg_core.evaluation.evaluate import (Method, evaluate, fpfh_method, icp_refined, icp_stages,
+                                            learned_method, prior_icp_method, prior_method)
+from direg_core.evaluation.metrics import ICP_COLUMN, format_table, rre_deg, rte
 from direg_core.evaluation.plots import plot_example_pairs, plot_run_comparison, plot_tracks
 from direg_core.registrar import Registrar
 from direg_core.transforms import invert
@@ -154,6 +155,16 @@ def _examples_figure(registrar: Registrar, pairs: list[ScanPair], png: Path, cfg
     return plot_example_pairs(examples, png)
 
 
+def _score(make: Callable[[DiregConfig], Method], cfg: DiregConfig, pairs: list[ScanPair],
+           name: str, refinable: bool) -> dict[str, float]:
+    """A method's row on the test pairs; with ``refinable`` also its RR with ICP after RANSAC."""
+    row, _ = evaluate(make(cfg), pairs, cfg, name)
+    if refinable:
+        ci = icp_refined(cfg)
+        row[ICP_COLUMN] = evaluate(make(ci), pairs, ci, name + " + ICP")[0]["RR"]
+    return row
+
+
 def _report(out: Path, cfg: DiregConfig, rows: dict[str, dict], trained: dict[str, dict],
             splits: dict[str, list[ScanPair]], n_test: int, budget_min: float, wall_s: float) -> Path:
     lines = [
@@ -166,7 +177,9 @@ def _report(out: Path, cfg: DiregConfig, rows: dict[str, dict], trained: dict[st
         f"Success: RTE < {cfg.eval.rte_threshold} m and RRE < {cfg.eval.rre_threshold_deg} deg; RTE/RRE "
         f"are means over successful pairs. IR: inlier ratio of the method's correspondences under GT at "
         f"{cfg.eval.fmr_inlier_distance} m; FMR: pairs with IR > {cfg.eval.fmr_inlier_ratio:.0%}. "
-        f"Time: per pair, voxelisation to pose.", "",
+        f"Time: per pair, voxelisation to pose. RR +ICP: the same method with point-to-point ICP "
+        f"at tau_1 after RANSAC (the paper's radar setting has none; register_node's "
+        f"icp_max_distance_m); the GNSS + ICP row is ICP alone from the prior, coarse to fine.", "",
         "## Training", "",
         "| method | steps | pairs/s | best unsupervised val FMR | at step |", "|---|---|---|---|---|"]
     for m, t in trained.items():
@@ -210,11 +223,18 @@ def run_demo(cfg: DiregConfig, out: Path, budget_min: float = 15.0, quick: bool 
     rows: dict[str, dict] = _load_json(results_path) or {}
     _say("stage 3/5: baselines on the test pairs")
     torch.manual_seed(cfg.train.seed)
-    baselines = {"GNSS prior": lambda: prior_method(), "FPFH + RANSAC": lambda: fpfh_method(cfg),
-                 "untrained net + RANSAC": lambda: learned_method(Registrar(cfg, build_model(cfg).eval()))}
-    for name, make in baselines.items():
-        if name not in rows:
-            rows[name], _ = evaluate(make(), splits["test"], cfg, name)
+    untrained = build_model(cfg).eval()
+    stages = icp_stages(cfg)
+    # name -> (method for a config, whether ICP after its RANSAC applies: a "RR +ICP" cell)
+    baselines: dict[str, tuple[Callable[[DiregConfig], Method], bool]] = {
+        "GNSS prior": (lambda c: prior_method(), False),
+        f"GNSS prior + ICP ({'-'.join(f'{d:g}' for d in stages)} m)":
+            (lambda c: prior_icp_method(stages), False),
+        "FPFH + RANSAC": (fpfh_method, True),
+        "untrained net + RANSAC": (lambda c: learned_method(Registrar(c, untrained)), True)}
+    for name, (make, refinable) in baselines.items():
+        if name not in rows or (refinable and ICP_COLUMN not in rows[name]):
+            rows[name] = _score(make, cfg, splits["test"], name, refinable)
             _write_json(results_path, rows)
 
     _say(f"stage 4/5: training {', '.join(TRAINED)} ({budget_min:g} min each)")
@@ -225,9 +245,10 @@ def run_demo(cfg: DiregConfig, out: Path, budget_min: float = 15.0, quick: bool 
 
     _say("stage 5/5: evaluating on the test tiles, figures, report")
     for mode in TRAINED:
-        if mode not in rows:
+        if mode not in rows or ICP_COLUMN not in rows[mode]:
             c, model = load_model_for_inference(ckpts[mode])
-            rows[mode], _ = evaluate(learned_method(Registrar(c, model)), splits["test"], c, mode)
+            rows[mode] = _score(lambda cc: learned_method(Registrar(cc, model)), c, splits["test"],
+                                mode, True)
             _write_json(results_path, rows)
     order = list(TRAINED) + [k for k in baselines]
     rows = {k: rows[k] for k in order if k in rows}

@@ -2,16 +2,18 @@
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 from typing import Callable, Sequence
 
 import numpy as np
 from tqdm import tqdm
 
 from direg_core.cloud import ScanPair
-from direg_core.config import DiregConfig
+from direg_core.config import DiregConfig, IcpConfig
 from direg_core.evaluation.baselines import fpfh_register
 from direg_core.evaluation.metrics import PairRecord, summarize
 from direg_core.registrar import Registrar
+from direg_core.solvers.icp import icp
 from direg_core.transforms import invert
 
 # A method maps a pair to (T_target_from_source, source corr points, target corr points) where the
@@ -58,6 +60,31 @@ def prior_method() -> Method:
     """The coarse prior (e.g. GNSS) alone."""
     def run(pair: ScanPair) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         return pair.T_prior.copy(), np.zeros((0, 3)), np.zeros((0, 3))
+    return run
+
+
+def icp_refined(cfg: DiregConfig) -> DiregConfig:
+    """``cfg`` with point-to-point ICP after RANSAC at tau_1 (radar: 1 m). The paper's radar setting
+    has no ICP; scored both ways, the tables show how many of RANSAC's misses are near misses."""
+    tau = cfg.ransac.inlier_threshold_voxels * cfg.voxel.voxel_size
+    return replace(cfg, icp=replace(cfg.icp, enabled=True, max_correspondence_distance=tau))
+
+
+def icp_stages(cfg: DiregConfig) -> list[float]:
+    """Coarse-to-fine ICP distances from the prior: 4, 2, 1 x tau_1 (radar: 4-2-1 m)."""
+    tau = cfg.ransac.inlier_threshold_voxels * cfg.voxel.voxel_size
+    return [4 * tau, 2 * tau, tau]
+
+
+def prior_icp_method(stages: Sequence[float], iterations: int = 30, dim: int = 2) -> Method:
+    """Point-to-point ICP on the raw points from the prior, coarse to fine (``stages``: the
+    correspondence distances, m): the classical baseline a prior invites before any features."""
+    def run(pair: ScanPair) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        T = pair.T_prior.copy()
+        for d in stages:
+            T = icp(pair.source.points, pair.target.points, T,
+                    IcpConfig(enabled=True, max_correspondence_distance=d, iterations=iterations), dim)
+        return T, np.zeros((0, dim)), np.zeros((0, dim))
     return run
 
 

@@ -119,6 +119,9 @@ def summarize(records: Sequence[PairRecord], cfg: EvalConfig) -> dict[str, float
     }
 
 
+# RR with ICP at tau_1 after RANSAC (evaluate.icp_refined): a column of the benchmark and demo tables.
+ICP_COLUMN = "RR +ICP"
+
 # Column label and formatter of the known metrics, in display order; others follow, generic.
 _COLUMNS: dict[str, tuple[str, str]] = {
     "RR": ("RR (%)", "pct"),
@@ -131,6 +134,7 @@ _COLUMNS: dict[str, tuple[str, str]] = {
     "runtime_s": ("time (ms)", "ms"),
     "n": ("n", "{:.0f}"),
     "RR rotated": ("RR rotated (%)", "pct"),
+    ICP_COLUMN: ("RR +ICP (%)", "pct"),
 }
 
 
