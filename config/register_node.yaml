@@ -17,6 +17,7 @@ register_node:
     min_inlier_ratio: 0.05
     max_correction_m: 0.0
     max_correction_deg: 0.0
+    icp_max_distance_m: 0.0
     qos_reliability: "sensor_data"
     qos_depth: 5
     sensor_frame: ""

@@ -126,10 +126,11 @@ class Registrar:
         inliers = np.linalg.norm(moved - tgt_c, axis=1) < self.inlier_threshold
         ratio = float(inliers.mean()) if len(inliers) else 0.0
         gate = self.cfg.registrar
-        ok = ratio >= gate.min_inlier_ratio and int(inliers.sum()) >= gate.min_inliers
-        reason = "" if ok else (f"inlier ratio {ratio:.3f} < registrar.min_inlier_ratio "
-                                f"{gate.min_inlier_ratio} or inliers {int(inliers.sum())} < "
-                                f"registrar.min_inliers {gate.min_inliers}")
+        refused = [f"inlier ratio {ratio:.3f} < registrar.min_inlier_ratio {gate.min_inlier_ratio}"
+                   ] if ratio < gate.min_inlier_ratio else []
+        if int(inliers.sum()) < gate.min_inliers:
+            refused.append(f"inliers {int(inliers.sum())} < registrar.min_inliers {gate.min_inliers}")
+        ok, reason = not refused, "; ".join(refused)
         t_solve = time.perf_counter() - t0 - t_nn
         return Registration(T_target_from_source=T_corr @ pair.T_prior, T_correction=T_corr,
                             inlier_ratio=ratio, num_correspondences=len(corr), correspondences=corr,

@@ -60,7 +60,7 @@ def replay_node_params(checkpoint: str | Path, bag: Path, data: DataConfig,
                        sensor_frame: str = "radar") -> dict[str, Any]:
     """register_node parameters for scoring a replayed drive on consecutive scans: a keyframe every
     scan (each pose is relative to the scan before), the bag's GNSS as the initial guess with the
-    RANSAC prior gate, the radar mount (base_link <- sensor_frame) from the bag's /tf_static,
+    RANSAC prior gate, ICP after RANSAC, the radar mount (base_link <- sensor_frame) from the bag's /tf_static,
     reliable QoS for a replay."""
     static = BagReader.from_config(data, paths=[bag]).read_poses(bag).static
     mount = static.lookup("base_link", sensor_frame)
@@ -71,6 +71,13 @@ def replay_node_params(checkpoint: str | Path, bag: Path, data: DataConfig,
             # the GNSS guess between consecutive scans is good to ~0.4 m / 0.5 deg (sim
             # GnssConfig), so RANSAC searches within 2 m / 3 deg of it
             "max_correction_m": 2.0, "max_correction_deg": 3.0,
+            # RANSAC's consecutive-scan failures are near misses (0.5-1.5 m, 1-2 deg); ICP within
+            # tau_1 (1 m) closes them: 80.0 % -> 98.3 % offline (bench/bench_prior_gate.py)
+            "icp_max_distance_m": 1.0,
+            # in this bounded search the feature inlier ratio no longer tells right from wrong
+            # poses (default world, 200 consecutive test pairs, 30-min model: min_inlier_ratio
+            # 0.05 refused 55 right poses and no wrong one), so poses are accepted on their count
+            "min_inlier_ratio": 0.0, "min_inliers": 5,
             "base_from_sensor": [float(mount[0, 3]), float(mount[1, 3]), float(mount[2, 3]),
                                  0.0, 0.0, yaw_of(mount)]}
 

@@ -69,6 +69,9 @@ def load_registrar(path: str, device: str, gates: RegisterNodeParams,
     cfg.registrar.min_inlier_ratio = gates.min_inlier_ratio
     cfg.ransac.max_correction_m = gates.max_correction_m
     cfg.ransac.max_correction_deg = gates.max_correction_deg
+    if gates.icp_max_distance_m > 0:
+        cfg.icp.enabled = True
+        cfg.icp.max_correspondence_distance = gates.icp_max_distance_m
     try:
         validate(cfg)  # the node's gates against the checkpoint's config (e.g. a 3-D model)
     except ConfigError as e:

@@ -68,6 +68,11 @@ class RegisterNodeParams:
                                           "prior's uncertainty", low=0.0, high=1000.0)
     max_correction_deg: float = _param(0.0, "2-D RANSAC keeps only poses within this angle of "
                                             "the prior (deg; 0: any)", low=0.0, high=180.0)
+    icp_max_distance_m: float = _param(0.0, "point-to-point ICP after RANSAC, pairing nearest "
+                                            "points within this distance (m; radar: 1.0 = tau_1 "
+                                            "closes RANSAC's near misses); 0: as the "
+                                            "checkpoint's config (radar: off, 3DMatch: 0.07 m)",
+                                       low=0.0, high=100.0)
     qos_reliability: str = _param("sensor_data", "input QoS: sensor_data (best effort) or "
                                                  "reliable (bag replay without drops)",
                                   choices=("sensor_data", "reliable"), read_only=True)

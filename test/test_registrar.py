@@ -42,3 +42,12 @@ def test_a_given_prior_is_bounded_by_the_gate():
     assert np.allclose(free.T_target_from_source[:2, 3], [10.0, 0.0], atol=0.05)
     gated = _registrar(gate_m=1.0).register(source, target, np.eye(4))
     assert np.linalg.norm(gated.T_target_from_source[:2, 3]) < 2.0  # stays near the prior
+
+
+def test_a_refused_registration_names_only_the_gate_it_failed():
+    source, target = _pair_10m_apart()
+    registrar = _registrar(gate_m=0.0)
+    registrar.cfg.registrar.min_inliers = 10**6  # unreachable; the ratio gate stays at 0
+    reg = registrar.register(source, target, np.eye(4))
+    assert not reg.ok
+    assert "registrar.min_inliers" in reg.reason and "min_inlier_ratio" not in reg.reason

@@ -1,9 +1,10 @@
 """End to end over real DDS: a simulated drive, a model trained without ground truth in this test
 session, the drive replayed by `direg play` into register_node, relative poses scored against GT.
 
-RR (0.5 m, 1 deg) over consecutive scans is printed and asserted >= 80 %. The run is long (the
-simulation, ``DIREG_E2E_TRAIN_S`` seconds of training, default 600, and the replay), so it runs
-only when asked: ``DIREG_E2E=1``, or ``DIREG_E2E_CHECKPOINT=CKPT`` to skip the training.
+RR (0.5 m, 1 deg) over consecutive scans is printed and asserted >= 80 %, and above the RR of the
+same replay with an untrained network. The run is long (~13 min on 2 cores: the simulation,
+``DIREG_E2E_TRAIN_S`` seconds of training, default 600, and two replays); CI runs it with the rest.
+``DIREG_E2E=0`` skips it (a quick local loop); ``DIREG_E2E_CHECKPOINT=CKPT`` skips the training.
 """
 from __future__ import annotations
 
@@ -14,18 +15,18 @@ import time
 from pathlib import Path
 
 import pytest
-from ros_support import REPO, NodeProcess, RosHarness, ros, wait_until  # noqa: F401
+from ros_support import (REPO, NodeProcess, RosHarness, ros, wait_until,  # noqa: F401
+                         write_untrained_checkpoint)
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow, pytest.mark.timeout(3600)]
 RR_MIN = 0.80
-if not (os.environ.get("DIREG_E2E") or os.environ.get("DIREG_E2E_CHECKPOINT")):
-    pytestmark.append(pytest.mark.skip(reason="long end-to-end run: set DIREG_E2E=1 (or "
-                                              "DIREG_E2E_CHECKPOINT=CKPT)"))
+if os.environ.get("DIREG_E2E") == "0":
+    pytestmark.append(pytest.mark.skip(reason="DIREG_E2E=0: the ~13-min end-to-end run is skipped"))
 
 
 def _small_world_config():
-    from direg_core.config import DiregConfig
-    cfg = DiregConfig()
+    from direg_core.config import load_config
+    cfg = load_config(REPO / "config" / "radar.yaml")  # the radar setting the package ships
     w, f = cfg.sim.world, cfg.sim.fleet
     w.city_grid, w.rural_length, w.highway_length = 2, 400.0, 600.0  # the simulator's minimum
     f.num_drives, f.num_cars = 3, 2
@@ -48,26 +49,16 @@ def _train(cfg, bags: list[Path], out: Path, budget_s: float) -> Path:
     return res.best_checkpoint or res.last_checkpoint
 
 
-def test_replayed_drive_registration_recall(ros: RosHarness, tmp_path: Path) -> None:
+def _replay_score(ros: RosHarness, ckpt: str, drive: Path, scans: list, cfg, log: Path) -> dict:
+    """Replay ``drive`` into a register_node running ``ckpt``; score its poses on consecutive scans."""
     from diagnostic_msgs.msg import DiagnosticArray
     from geometry_msgs.msg import PoseWithCovarianceStamped
 
-    from direg_core.io.bags import read_scans
-    from direg_core.sim.record import simulate
     from direg_ros.evaluation import replay_node_params, score_consecutive
     from direg_ros.messages import diagnostic_values, matrix_from_pose
-    cfg = _small_world_config()
-    simulate(cfg, tmp_path / "sim")
-    bags = sorted(p.parent for p in (tmp_path / "sim").glob("*/metadata.yaml"))
-    ckpt = os.environ.get("DIREG_E2E_CHECKPOINT")
-    if not ckpt:
-        ckpt = str(_train(cfg, bags, tmp_path / "run", float(os.environ.get("DIREG_E2E_TRAIN_S",
-                                                                              "600"))))
-    drive = bags[0]
-    scans = read_scans([drive])  # GT for scoring only
     node = NodeProcess("direg_ros.register_node",
                        replay_node_params(ckpt, drive, cfg.data, scans[0].frame_id or "radar"),
-                       tmp_path / "node.log", remaps=["points:=/radar/points", "initial_guess:=/gnss/odom"])
+                       log, remaps=["points:=/radar/points", "initial_guess:=/gnss/odom"])
     try:
         poses = ros.collect(PoseWithCovarianceStamped, "/register_node/relative_pose")
         diags = ros.collect(DiagnosticArray, "/diagnostics",
@@ -80,6 +71,7 @@ def test_replayed_drive_registration_recall(ros: RosHarness, tmp_path: Path) -> 
              "--wait-for", "/radar/points", "/gnss/odom"],
             cwd=REPO, capture_output=True, text=True, timeout=900)
         assert play.returncode == 0, play.stdout + play.stderr
+
         def processed() -> int:
             d = next((d for d in reversed(diags) if d), {})
             return int(d.get("registrations_ok", 0)) + int(d.get("registrations_failed", 0))
@@ -92,9 +84,31 @@ def test_replayed_drive_registration_recall(ros: RosHarness, tmp_path: Path) -> 
     by_stamp = {p.header.stamp.sec * 10**9 + p.header.stamp.nanosec: matrix_from_pose(p.pose.pose)
                 for p in poses}
     # keyframe every scan, reset after every failure: each pose is relative to the scan before
-    score = score_consecutive(scans, by_stamp, cfg.eval)
-    n, rr = int(score["n"]), score["RR"]
-    print(f"\nend to end over DDS: {drive.name}, {n} consecutive pairs, {len(poses)} poses in "
-          f"{wall:.0f} s: RR(0.5 m, 1 deg) = {rr:.3f}, median RTE {score['RTE_median']:.3f} m, "
-          f"median RRE {score['RRE_median']:.3f} deg")
-    assert rr >= RR_MIN, f"RR {rr:.3f} < {RR_MIN}"
+    return {**score_consecutive(scans, by_stamp, cfg.eval), "poses": len(poses), "wall_s": wall}
+
+
+def test_replayed_drive_registration_recall(ros: RosHarness, tmp_path: Path) -> None:
+    from direg_core.io.bags import read_scans
+    from direg_core.sim.record import simulate
+    cfg = _small_world_config()
+    simulate(cfg, tmp_path / "sim")
+    bags = sorted(p.parent for p in (tmp_path / "sim").glob("*/metadata.yaml"))
+    ckpt = os.environ.get("DIREG_E2E_CHECKPOINT")
+    if not ckpt:
+        ckpt = str(_train(cfg, bags, tmp_path / "run", float(os.environ.get("DIREG_E2E_TRAIN_S",
+                                                                              "600"))))
+    drive = bags[0]
+    scans = read_scans([drive])  # GT for scoring only
+    trained = _replay_score(ros, ckpt, drive, scans, cfg, tmp_path / "node.log")
+    # The same replay with an untrained network (random initialisation, the trainer's seed): what
+    # the training added over the gate and ICP alone.
+    untrained_ckpt = write_untrained_checkpoint(tmp_path / "untrained.pt", 0, seed=cfg.train.seed,
+                                                cfg=cfg)
+    untrained = _replay_score(ros, str(untrained_ckpt), drive, scans, cfg,
+                              tmp_path / "node_untrained.log")
+    for name, s in (("trained", trained), ("untrained", untrained)):
+        print(f"\nend to end over DDS, {name} model: {drive.name}, {int(s['n'])} consecutive pairs, "
+              f"{s['poses']} poses in {s['wall_s']:.0f} s: RR(0.5 m, 1 deg) = {s['RR']:.3f}, median "
+              f"RTE {s['RTE_median']:.3f} m, median RRE {s['RRE_median']:.3f} deg")
+    assert trained["RR"] >= RR_MIN, f"RR {trained['RR']:.3f} < {RR_MIN}"
+    assert trained["RR"] > untrained["RR"], "training did not improve on the untrained network"
