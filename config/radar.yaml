@@ -14,7 +14,10 @@ icp:
 train:
   mode: direg
   batch_size: 8
-  lr: 0.1
+  # FCGF's 0.1 is for 3DMatch. Radar batches hold ~1,500 voxels; 10 min of direg each (1.3-1.7k
+  # steps), picked by the unsupervised val FMR (no GT): lr 0.03 4.2 %, 0.1 16.7 %, 0.3 25.0 %,
+  # 0.6 25.0 %, 1.0 22.9 %; of the tied two the one nearer FCGF's value.
+  lr: 0.3
   momentum: 0.8
   weight_decay: 1.0e-4
   lr_decay: 0.99
