@@ -21,7 +21,8 @@ from direg_core import __version__
 from direg_core.cloud import Scan, ScanPair
 from direg_core.config import DiregConfig, to_dict
 from direg_core.evaluation.evaluate import (Method, evaluate, fpfh_method, icp_refined, icp_stages,
-                                            learned_method, prior_icp_method, prior_method)
+                                            learned_method, odometry_config, prior_icp_method,
+                                            prior_method)
 from direg_core.evaluation.metrics import ICP_COLUMN, format_table, rre_deg, rte
 from direg_core.evaluation.plots import plot_example_pairs, plot_run_comparison, plot_tracks
 from direg_core.registrar import Registrar
@@ -89,16 +90,17 @@ def train_or_resume(cfg: DiregConfig, mode: str, splits: dict[str, list[ScanPair
     return ckpt
 
 
-def _chain_track(registrar: Registrar, scans: list[Scan], min_inlier_ratio: float = 0.05) -> np.ndarray:
-    """Odometry by chaining direg relative poses, anchored at the first coarse (GNSS) fix."""
+def _chain_track(registrar: Registrar, scans: list[Scan]) -> np.ndarray:
+    """Odometry by chaining direg relative poses, anchored at the first coarse (GNSS) fix; the
+    registrar should carry ``odometry_config`` (what register_node runs on a replay)."""
     T_map = scans[0].T_map_from_sensor_coarse.copy()
     xy = [T_map[:2, 3].copy()]
     for prev, cur in zip(scans, scans[1:]):
         # prior of T_prev_from_cur from the coarse poses, like register_node's initial guess
         prior = invert(prev.T_map_from_sensor_coarse) @ cur.T_map_from_sensor_coarse
         reg = registrar.register(cur, prev, prior)
-        # register_node's acceptance gate: an untrusted pose falls back to the coarse motion
-        T_rel = reg.T_target_from_source if reg.ok and reg.inlier_ratio >= min_inlier_ratio else prior
+        # a refused pose (register_node publishes none) falls back to the coarse motion
+        T_rel = reg.T_target_from_source if reg.ok else prior
         T_map = T_map @ T_rel
         xy.append(T_map[:2, 3].copy())
     return np.asarray(xy)
@@ -128,8 +130,8 @@ def _track_figure(registrar: Registrar, scans: list[Scan], test_pairs: list[Scan
         tracks[drive] = {"GT": np.array([s.T_map_from_sensor_gt[:2, 3] for s in keys]),
                          "GNSS": np.array([s.T_map_from_sensor_coarse[:2, 3] for s in keys]),
                          "direg": _chain_track(registrar, keys)}
-    return plot_tracks(tracks, png, "test drives: GT, GNSS and direg odometry (anchored at the "
-                                    "first GNSS fix)")
+    return plot_tracks(tracks, png, "test drives: GT, GNSS and direg odometry (register_node's "
+                                    "replay recipe: prior gate + ICP; anchored at the first GNSS fix)")
 
 
 def _examples_figure(registrar: Registrar, pairs: list[ScanPair], png: Path, cfg: DiregConfig) -> Path:
@@ -258,7 +260,7 @@ def run_demo(cfg: DiregConfig, out: Path, budget_min: float = 15.0, quick: bool 
     plot_run_comparison({m: out / "runs" / m / "metrics.jsonl" for m in ("direg", "teacher_aug")},
                         "val_fmr", out / "fmr_bootstrap.png",
                         "unsupervised validation FMR during training (no GT)", "val FMR")
-    _track_figure(registrar, scans, splits["test"], out / "tracks.png")
+    _track_figure(Registrar(odometry_config(c), model), scans, splits["test"], out / "tracks.png")
     _examples_figure(registrar, splits["test"], out / "examples.png", cfg)
     if ros:
         from direg_ros.evaluation import evaluate_through_ros

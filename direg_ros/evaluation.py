@@ -20,6 +20,7 @@ import numpy as np
 
 from direg_core.cloud import Scan
 from direg_core.config import DataConfig, DiregConfig, EvalConfig
+from direg_core.evaluation.evaluate import odometry_config
 from direg_core.evaluation.metrics import rre_deg, rte
 from direg_core.io.bags import BagReader, read_scans
 from direg_core.transforms import invert, yaw_of
@@ -65,19 +66,18 @@ def replay_node_params(checkpoint: str | Path, bag: Path, data: DataConfig,
     static = BagReader.from_config(data, paths=[bag]).read_poses(bag).static
     mount = static.lookup("base_link", sensor_frame)
     mount = np.eye(4) if mount is None else mount
+    odo = odometry_config(DiregConfig())  # radar: tau_1 = 1 m
     return {"checkpoint": str(checkpoint), "qos_reliability": "reliable", "qos_depth": 1000,
             "use_initial_guess": True, "keyframe_distance_m": 0.0, "keyframe_angle_deg": 0.0,
             "keyframe_reset_after_failures": 1,
             # the GNSS guess between consecutive scans is good to ~0.4 m / 0.5 deg (sim
             # GnssConfig), so RANSAC searches within 2 m / 3 deg of it
-            "max_correction_m": 2.0, "max_correction_deg": 3.0,
-            # RANSAC's consecutive-scan failures are near misses (0.5-1.5 m, 1-2 deg); ICP within
-            # tau_1 (1 m) closes them: 80.0 % -> 98.3 % offline (bench/bench_prior_gate.py)
-            "icp_max_distance_m": 1.0,
-            # in this bounded search the feature inlier ratio no longer tells right from wrong
-            # poses (default world, 200 consecutive test pairs, 30-min model: min_inlier_ratio
-            # 0.05 refused 55 right poses and no wrong one), so poses are accepted on their count
-            "min_inlier_ratio": 0.0, "min_inliers": 5,
+            # the recipe of direg_core.evaluation.evaluate.odometry_config (why: its docstring)
+            "max_correction_m": odo.ransac.max_correction_m,
+            "max_correction_deg": odo.ransac.max_correction_deg,
+            "icp_max_distance_m": odo.icp.max_correspondence_distance,
+            "min_inlier_ratio": odo.registrar.min_inlier_ratio,
+            "min_inliers": odo.registrar.min_inliers,
             "base_from_sensor": [float(mount[0, 3]), float(mount[1, 3]), float(mount[2, 3]),
                                  0.0, 0.0, yaw_of(mount)]}
 

@@ -70,6 +70,19 @@ def icp_refined(cfg: DiregConfig) -> DiregConfig:
     return replace(cfg, icp=replace(cfg.icp, enabled=True, max_correspondence_distance=tau))
 
 
+def odometry_config(cfg: DiregConfig) -> DiregConfig:
+    """The consecutive-scan recipe with a GNSS guess (register_node replays, the demo's tracks).
+
+    RANSAC bounded to 2 m / 3 deg around the guess (the relative GNSS error over one scan interval
+    is ~0.4 m / 0.5 deg), ICP at tau_1 after it, and poses accepted on >= 5 inliers: in this bounded
+    search the feature inlier ratio no longer tells right from wrong poses (default world, 200
+    consecutive test pairs, 30-min model: min_inlier_ratio 0.05 refused 55 right poses, no wrong one).
+    """
+    c = icp_refined(cfg)
+    return replace(c, ransac=replace(c.ransac, max_correction_m=2.0, max_correction_deg=3.0),
+                   registrar=replace(c.registrar, min_inlier_ratio=0.0, min_inliers=5))
+
+
 def icp_stages(cfg: DiregConfig) -> list[float]:
     """Coarse-to-fine ICP distances from the prior: 4, 2, 1 x tau_1 (radar: 4-2-1 m)."""
     tau = cfg.ransac.inlier_threshold_voxels * cfg.voxel.voxel_size
