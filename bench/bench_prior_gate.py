@@ -26,7 +26,8 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from direg_core.config import load_config  # noqa: E402
-from direg_core.evaluation.evaluate import evaluate, learned_method, prior_method  # noqa: E402
+from direg_core.evaluation.evaluate import (evaluate, icp_refined, learned_method,  # noqa: E402
+                                            prior_method)
 from direg_core.evaluation.metrics import format_table  # noqa: E402
 from direg_core.io.pairs import mine_pairs  # noqa: E402
 from direg_core.model import build_model  # noqa: E402
@@ -56,21 +57,17 @@ def main() -> None:
     models = {"untrained net": (cfg, build_model(cfg).eval())}
     if args.checkpoint:
         models[f"trained ({args.checkpoint.parent.name})"] = load_model_for_inference(args.checkpoint)
-    tau = cfg.ransac.inlier_threshold_voxels * cfg.voxel.voxel_size
     rows: dict[str, dict] = {}
     for kind, pairs in kinds.items():
         s, _ = evaluate(prior_method(), pairs, cfg, kind, progress=False)
         rows[f"{kind}: GNSS prior alone"] = s
         for name, (mcfg, net) in models.items():
-            for (gate_m, gate_deg), icp_m in itertools.product(GATES[kind], (0.0, tau)):
-                c = copy.deepcopy(mcfg)
+            for (gate_m, gate_deg), with_icp in itertools.product(GATES[kind], (False, True)):
+                c = copy.deepcopy(icp_refined(mcfg) if with_icp else mcfg)  # icp_refined is shallow
                 c.ransac.max_correction_m, c.ransac.max_correction_deg = gate_m, gate_deg
-                c.icp.enabled = icp_m > 0
-                if icp_m:
-                    c.icp.max_correspondence_distance = icp_m
                 s, _ = evaluate(learned_method(Registrar(c, net)), pairs, c, kind, progress=False)
                 label = "off" if gate_m == 0 else f"{gate_m:g} m / {gate_deg:g} deg"
-                label += f", ICP {icp_m:g} m" if icp_m else ", no ICP"
+                label += f", ICP {c.icp.max_correspondence_distance:g} m" if with_icp else ", no ICP"
                 rows[f"{kind}: {name}, gate {label}"] = s
                 print(f"{kind} {name} gate {label}: RR {s['RR']:.3f}", flush=True)
     print()
