@@ -22,8 +22,8 @@ import torch
 from direg_core.cloud import ScanPair
 from direg_core.config import DiregConfig, load_config
 from direg_core.demo import train_or_resume
-from direg_core.evaluation.evaluate import (evaluate, fpfh_method, icp_refined, icp_stages,
-                                            learned_method, prior_icp_method, prior_method)
+from direg_core.evaluation.evaluate import (evaluate, fpfh_method, icp_refined, learned_method,
+                                            prior_icp_baseline, prior_method)
 from direg_core.evaluation.metrics import ICP_COLUMN, format_table
 from direg_core.io.pairs import mine_pairs
 from direg_core.model import build_model
@@ -124,11 +124,10 @@ def main() -> None:
     if not rows:
         torch.manual_seed(cfg.train.seed)  # the untrained network is the trainers' step 0
         untrained = build_model(cfg).eval()
-        ci, stages = icp_refined(cfg), icp_stages(cfg)
+        ci = icp_refined(cfg)
         for name, method, method_icp in [
                 ("GNSS prior", prior_method(), None),
-                (f"GNSS prior + ICP ({'-'.join(f'{d:g}' for d in stages)} m)",
-                 prior_icp_method(stages), None),
+                (*prior_icp_baseline(cfg), None),
                 ("FPFH + RANSAC", fpfh_method(cfg), fpfh_method(ci)),
                 ("untrained net", learned_method(Registrar(cfg, untrained)),
                  learned_method(Registrar(ci, untrained)))]:

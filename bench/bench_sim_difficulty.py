@@ -27,9 +27,10 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from direg_core.cloud import ScanPair  # noqa: E402
-from direg_core.config import DiregConfig, load_config, merge, parse_override  # noqa: E402
-from direg_core.evaluation.evaluate import (evaluate, fpfh_method, icp_stages,  # noqa: E402
-                                            prior_icp_method, prior_method)
+from direg_core.config import (DiregConfig, inlier_threshold, load_config, merge,  # noqa: E402
+                               parse_override)
+from direg_core.evaluation.evaluate import (evaluate, fpfh_method,  # noqa: E402
+                                            prior_icp_baseline, prior_method)
 from direg_core.evaluation.metrics import format_table  # noqa: E402
 from direg_core.io.pairs import format_pair_statistics, mine_pairs, pair_statistics  # noqa: E402
 from direg_core.sim.drives import SimDrive, simulate_fleet  # noqa: E402
@@ -52,7 +53,7 @@ def road_kind(world: World, xy: np.ndarray) -> str:
 def oracle_method(cfg: DiregConfig, labels: dict[int, Detections]):
     """Correspondences by true static-scatterer id (others matched to a random target point)."""
     rng = np.random.default_rng(0)
-    tau = cfg.ransac.inlier_threshold_voxels * cfg.voxel.voxel_size
+    tau = inlier_threshold(cfg)
 
     def run(pair: ScanPair) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         ls, lt = labels[id(pair.source)], labels[id(pair.target)]
@@ -91,7 +92,7 @@ def context_descriptors(xy: np.ndarray, rcs: np.ndarray, half: float = 12.0, cel
 def context_method(cfg: DiregConfig):
     """Learnability proxy: the hand-made context descriptor + the project's RANSAC."""
     from direg_core.voxelize import voxelize_scan
-    tau = cfg.ransac.inlier_threshold_voxels * cfg.voxel.voxel_size
+    tau = inlier_threshold(cfg)
 
     def run(pair: ScanPair) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         sv = voxelize_scan(pair.source, cfg.voxel, pair.T_prior)
@@ -171,9 +172,8 @@ def main() -> int:
     print(f"scoring {len(sample)} test pairs: " + ", ".join(
         f"{k} {kinds.count(k)}" for k in ("city", "rural", "highway")))
 
-    methods = {"GNSS prior": prior_method(),
-               "GNSS prior + ICP (4-2-1 m)": prior_icp_method(icp_stages(cfg)),
-               "FPFH + RANSAC": fpfh_method(cfg)}
+    icp_name, icp_baseline = prior_icp_baseline(cfg)
+    methods = {"GNSS prior": prior_method(), icp_name: icp_baseline, "FPFH + RANSAC": fpfh_method(cfg)}
     if not args.no_network:
         methods["untrained net + RANSAC"] = untrained_method(cfg)
     methods["context descriptor + RANSAC"] = context_method(cfg)

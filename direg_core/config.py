@@ -301,6 +301,11 @@ def parse_override(text: str) -> dict[str, Any]:
     return out
 
 
+def inlier_threshold(cfg: DiregConfig) -> float:
+    """tau_1 in metres: ``ransac.inlier_threshold_voxels * voxel.voxel_size`` (radar: 1 m)."""
+    return cfg.ransac.inlier_threshold_voxels * cfg.voxel.voxel_size
+
+
 def validate(cfg: DiregConfig) -> None:
     """Cross-field checks that a schema alone cannot express."""
     v = cfg.voxel

@@ -20,8 +20,8 @@ import torch
 from direg_core import __version__
 from direg_core.cloud import Scan, ScanPair
 from direg_core.config import DiregConfig, to_dict
-from direg_core.evaluation.evaluate import (Method, evaluate, fpfh_method, icp_refined, icp_stages,
-                                            learned_method, odometry_config, prior_icp_method,
+from direg_core.evaluation.evaluate import (Method, evaluate, fpfh_method, icp_refined,
+                                            learned_method, odometry_config, prior_icp_baseline,
                                             prior_method)
 from direg_core.evaluation.metrics import ICP_COLUMN, format_table, rre_deg, rte
 from direg_core.evaluation.plots import plot_example_pairs, plot_run_comparison, plot_tracks
@@ -226,12 +226,11 @@ def run_demo(cfg: DiregConfig, out: Path, budget_min: float = 15.0, quick: bool 
     _say("stage 3/5: baselines on the test pairs")
     torch.manual_seed(cfg.train.seed)
     untrained = build_model(cfg).eval()
-    stages = icp_stages(cfg)
+    icp_name, icp_baseline = prior_icp_baseline(cfg)
     # name -> (method for a config, whether ICP after its RANSAC applies: a "RR +ICP" cell)
     baselines: dict[str, tuple[Callable[[DiregConfig], Method], bool]] = {
         "GNSS prior": (lambda c: prior_method(), False),
-        f"GNSS prior + ICP ({'-'.join(f'{d:g}' for d in stages)} m)":
-            (lambda c: prior_icp_method(stages), False),
+        icp_name: (lambda c: icp_baseline, False),
         "FPFH + RANSAC": (fpfh_method, True),
         "untrained net + RANSAC": (lambda c: learned_method(Registrar(c, untrained)), True)}
     for name, (make, refinable) in baselines.items():

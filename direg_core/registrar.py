@@ -15,7 +15,7 @@ import numpy as np
 import torch
 
 from direg_core.cloud import Scan, ScanPair
-from direg_core.config import DiregConfig
+from direg_core.config import DiregConfig, inlier_threshold
 from direg_core.matching import feature_correspondences
 from direg_core.model.features import extract_features
 from direg_core.solvers import solve
@@ -65,7 +65,7 @@ class Registrar:
         self.cfg = cfg
         self.device = device
         self.model = model
-        self.inlier_threshold = cfg.ransac.inlier_threshold_voxels * cfg.voxel.voxel_size
+        self.inlier_threshold = inlier_threshold(cfg)
         # Without a prior there is nothing for the RANSAC prior gate to bound.
         self._ransac_no_prior = replace(cfg.ransac, max_correction_m=0.0, max_correction_deg=0.0)
 

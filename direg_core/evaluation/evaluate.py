@@ -9,7 +9,7 @@ import numpy as np
 from tqdm import tqdm
 
 from direg_core.cloud import ScanPair
-from direg_core.config import DiregConfig, IcpConfig
+from direg_core.config import DiregConfig, IcpConfig, inlier_threshold
 from direg_core.evaluation.baselines import fpfh_register
 from direg_core.evaluation.metrics import PairRecord, summarize
 from direg_core.registrar import Registrar
@@ -66,8 +66,8 @@ def prior_method() -> Method:
 def icp_refined(cfg: DiregConfig) -> DiregConfig:
     """``cfg`` with point-to-point ICP after RANSAC at tau_1 (radar: 1 m). The paper's radar setting
     has no ICP; scored both ways, the tables show how many of RANSAC's misses are near misses."""
-    tau = cfg.ransac.inlier_threshold_voxels * cfg.voxel.voxel_size
-    return replace(cfg, icp=replace(cfg.icp, enabled=True, max_correspondence_distance=tau))
+    return replace(cfg, icp=replace(cfg.icp, enabled=True,
+                                    max_correspondence_distance=inlier_threshold(cfg)))
 
 
 def odometry_config(cfg: DiregConfig) -> DiregConfig:
@@ -85,8 +85,15 @@ def odometry_config(cfg: DiregConfig) -> DiregConfig:
 
 def icp_stages(cfg: DiregConfig) -> list[float]:
     """Coarse-to-fine ICP distances from the prior: 4, 2, 1 x tau_1 (radar: 4-2-1 m)."""
-    tau = cfg.ransac.inlier_threshold_voxels * cfg.voxel.voxel_size
+    tau = inlier_threshold(cfg)
     return [4 * tau, 2 * tau, tau]
+
+
+def prior_icp_baseline(cfg: DiregConfig) -> tuple[str, Method]:
+    """The GNSS / prior + coarse-to-fine ICP baseline row: its table name and its method."""
+    stages = icp_stages(cfg)
+    return (f"GNSS prior + ICP ({'-'.join(f'{d:g}' for d in stages)} m)",
+            prior_icp_method(stages, dim=cfg.voxel.dim))
 
 
 def prior_icp_method(stages: Sequence[float], iterations: int = 30, dim: int = 2) -> Method:
