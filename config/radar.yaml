@@ -18,6 +18,15 @@ train:
   # steps), picked by the unsupervised val FMR (no GT): lr 0.03 4.2 %, 0.1 16.7 %, 0.3 25.0 %,
   # 0.6 25.0 %, 1.0 22.9 %; of the tied two the one nearer FCGF's value.
   lr: 0.3
+  # The teacher also registers each pair target -> source and a pair whose two poses disagree by
+  # more than 1 m / 2 deg gets no positives; it labels up to 3 batches of candidates per step to
+  # fill one (FINDINGS pitfall 3; the paper uses every label). On 200 training pairs a 30-min
+  # teacher's labels were 48 % wrong, 10 % of those passing this gate (bench/bench_label_quality.py).
+  # 30 min of direg (bench_core_table, 200 test pairs): RR 36.5 % without, 45.0 and 47.5 % in two
+  # runs with it; picked, as 2 m / 3 deg with a pool of 2, by the unsupervised val FMR (73 vs 44 %).
+  label_max_cycle_m: 1.0
+  label_max_cycle_deg: 2.0
+  label_pool: 3
   momentum: 0.8
   weight_decay: 1.0e-4
   lr_decay: 0.99

@@ -140,6 +140,16 @@ class TrainConfig:
     neg_exclusion_voxels: float = 2.0
     # Optional gate on pseudo-labels: skip a pair whose teacher inlier ratio is below this
     min_label_inlier_ratio: float = 0.0
+    # Optional forward-backward gate (FINDINGS pitfall 3): the teacher also registers target ->
+    # source and a pair whose two poses disagree by more than this gets no positives (0: off, as
+    # the paper). Both limits apply when set.
+    label_max_cycle_m: float = 0.0
+    label_max_cycle_deg: float = 0.0
+    # With a gate, batches shrink to the pairs that pass. label_pool > 1: the teacher labels
+    # label_pool x batch_size candidates per step and the first batch_size usable ones train the
+    # student (an epoch is every pair offered to the teacher once; supervised ignores it). 1: one
+    # batch, as the paper.
+    label_pool: int = 1
     sgp_every_epochs: int = 2
     sgp_min_fitness: float = 0.3
     augment: AugmentConfig = field(default_factory=AugmentConfig)
@@ -327,6 +337,10 @@ def validate(cfg: DiregConfig) -> None:
                           "set them to 0 with voxel.dim=3")
     if cfg.train.batch_size < 1:
         raise ConfigError("train.batch_size must be >= 1")
+    if cfg.train.label_pool < 1:
+        raise ConfigError(f"train.label_pool must be >= 1 (1: no pool), got {cfg.train.label_pool}")
+    if cfg.train.label_max_cycle_m < 0 or cfg.train.label_max_cycle_deg < 0:
+        raise ConfigError("train.label_max_cycle_m / label_max_cycle_deg must be >= 0 (0: off)")
     if not 0 <= cfg.train.ema_start <= cfg.train.ema_end <= 1:
         raise ConfigError("train.ema_start <= train.ema_end must both lie in [0, 1]")
 

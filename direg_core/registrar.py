@@ -20,6 +20,7 @@ from direg_core.matching import feature_correspondences
 from direg_core.model.features import extract_features
 from direg_core.solvers import solve
 from direg_core.solvers.icp import icp
+from direg_core.transforms import rotation_error_deg, translation_error
 from direg_core.voxelize import Voxels, voxelize_scan
 
 
@@ -44,6 +45,10 @@ class Registration:
     ok: bool
     reason: str = ""
     timings: dict[str, float] = field(default_factory=dict)
+    # Forward-backward check (``register_many(check_cycle=True)``): how far the forward correction
+    # composed with the target->source one is from identity; NaN when not checked.
+    cycle_error_m: float = float("nan")
+    cycle_error_deg: float = float("nan")
 
     @property
     def num_inliers(self) -> int:
@@ -86,9 +91,11 @@ class Registrar:
 
     def register_many(self, pairs: Sequence[ScanPair],
                       voxels: Sequence[tuple[Voxels, Voxels]] | None = None,
-                      prior_known: bool = True) -> list[Registration]:
+                      prior_known: bool = True, check_cycle: bool = False) -> list[Registration]:
         """Register several pairs with one batched network forward; failures are marked, not raised.
-        ``prior_known=False``: the pairs' ``T_prior`` are placeholders, so the prior gate is off."""
+        ``prior_known=False``: the pairs' ``T_prior`` are placeholders, so the prior gate is off.
+        ``check_cycle``: also register target -> source (same features, matched the other way)
+        and store the disagreement in ``cycle_error_m`` / ``cycle_error_deg``."""
         t0 = time.perf_counter()
         if voxels is None:
             voxels = [self.voxelize_pair(p) for p in pairs]
@@ -106,21 +113,37 @@ class Registrar:
                     pair.T_prior, f"too few voxels (source {len(sv)}, target {len(tv)}; "
                     f"need registrar.min_points={min_pts})", t_net))
                 continue
-            out.append(self._solve(pair, sv, tv, *feat_of[i], t_net, prior_known))
+            out.append(self._solve(pair, sv, tv, *feat_of[i], t_net, prior_known, check_cycle))
         return out
 
-    def _solve(self, pair: ScanPair, sv: Voxels, tv: Voxels, fs: torch.Tensor, ft: torch.Tensor,
-               t_net: float, prior_known: bool) -> Registration:
-        t0 = time.perf_counter()
+    def _correction(self, sv: Voxels, tv: Voxels, fs: torch.Tensor, ft: torch.Tensor,
+                    prior_known: bool) -> tuple[np.ndarray, np.ndarray, float]:
+        """(correction aligning ``sv`` to ``tv``, the source->target feature correspondences,
+        the matching's seconds)."""
         dim = self.cfg.voxel.dim
+        t0 = time.perf_counter()
         corr = feature_correspondences(fs, ft, self.cfg.matching.backend)
         t_nn = time.perf_counter() - t0
-        src_c, tgt_c = sv.points[corr[:, 0]], tv.points[corr[:, 1]]
-        res = solve(src_c, tgt_c, dim, self.inlier_threshold,
+        res = solve(sv.points[corr[:, 0]], tv.points[corr[:, 1]], dim, self.inlier_threshold,
                     self.cfg.ransac if prior_known else self._ransac_no_prior)
         T_corr = res.T
         if self.cfg.icp.enabled:
             T_corr = icp(sv.points, tv.points, T_corr, self.cfg.icp, dim)
+        return T_corr, corr, t_nn
+
+    def _solve(self, pair: ScanPair, sv: Voxels, tv: Voxels, fs: torch.Tensor, ft: torch.Tensor,
+               t_net: float, prior_known: bool, check_cycle: bool = False) -> Registration:
+        t0 = time.perf_counter()
+        dim = self.cfg.voxel.dim
+        T_corr, corr, t_nn = self._correction(sv, tv, fs, ft, prior_known)
+        cycle_m = cycle_deg = float("nan")
+        if check_cycle:
+            # Wrong poses (aliasing along periodic structure) rarely come out the same both ways.
+            T_back, _, t_back_nn = self._correction(tv, sv, ft, fs, prior_known)
+            t_nn += t_back_nn
+            cycle_m = translation_error(T_corr @ T_back, np.eye(4))
+            cycle_deg = rotation_error_deg(T_corr @ T_back, np.eye(4))
+        src_c, tgt_c = sv.points[corr[:, 0]], tv.points[corr[:, 1]]
         # Unsupervised inlier ratio (the paper's): correspondences within tau_1 under the estimate.
         moved = src_c @ T_corr[:dim, :dim].T + T_corr[:dim, 3]
         inliers = np.linalg.norm(moved - tgt_c, axis=1) < self.inlier_threshold
@@ -136,4 +159,5 @@ class Registrar:
                             inlier_ratio=ratio, num_correspondences=len(corr), correspondences=corr,
                             inliers=inliers, source_voxels=sv, target_voxels=tv,
                             runtime_s=t_net + t_nn + t_solve, ok=ok, reason=reason,
-                            timings={"network": t_net, "matching": t_nn, "solver": t_solve})
+                            timings={"network": t_net, "matching": t_nn, "solver": t_solve},
+                            cycle_error_m=cycle_m, cycle_error_deg=cycle_deg)

@@ -27,6 +27,8 @@ def test_shipped_configs_hold_the_paper_settings():
     t = DiregConfig().train
     assert (t.lr, t.momentum, t.weight_decay, t.lr_decay, t.batch_size) == (0.1, 0.8, 1e-4, 0.99, 8)
     assert (t.num_pos_per_batch, t.num_neg_per_batch, t.pos_margin, t.neg_margin) == (1024, 256, 0.1, 1.4)
+    # the paper's teacher: every label used, one batch per step
+    assert (t.min_label_inlier_ratio, t.label_max_cycle_m, t.label_max_cycle_deg, t.label_pool) == (0, 0, 0, 1)
 
 
 def test_defaults_round_trip_through_a_dict():
@@ -71,6 +73,8 @@ def test_missing_and_malformed_files_are_named(tmp_path):
     ({"train": {"ema_start": 0.99, "ema_end": 0.9}}, "ema_start"),
     ({"ransac": {"max_correction_m": -1.0}}, "max_correction_m"),
     ({"voxel": {"dim": 3}, "ransac": {"max_correction_deg": 5.0}}, "2-D RANSAC only"),
+    ({"train": {"label_pool": 0}}, "train.label_pool"),
+    ({"train": {"label_max_cycle_deg": -1.0}}, "label_max_cycle"),
 ])
 def test_cross_field_checks_name_the_option(override, match):
     with pytest.raises(ConfigError, match=match):

@@ -99,3 +99,17 @@ def test_gate_and_state_roundtrip() -> None:
     back = labels_from_state(labels_to_state([lab, gated]))
     np.testing.assert_array_equal(back[0].T_target_from_source, lab.T_target_from_source)
     assert [b.usable for b in back] == [True, False]
+
+
+def test_cycle_gate() -> None:
+    lab = PoseLabel(se2(1, 2, 0.3), 0.2, cycle_error_m=0.8, cycle_error_deg=1.5)
+    assert gate_label(lab, 0.0, 0.0, 0.0).usable  # both limits off
+    assert gate_label(lab, 0.0, 1.0, 2.0).usable
+    too_far = gate_label(lab, 0.0, 0.5, 2.0)
+    assert not too_far.usable and "0.80 m" in too_far.reason and "deg" not in too_far.reason
+    assert not gate_label(lab, 0.0, 1.0, 1.0).usable  # the angle alone fails it
+    both = gate_label(lab, 0.5, 0.5, 1.0)
+    assert both.reason.count(";") == 2  # ratio, metres and degrees all named
+    unchecked = PoseLabel(se2(0, 0, 0), 0.2)  # the cycle was never computed
+    assert gate_label(unchecked, 0.0).usable and not gate_label(unchecked, 0.0, 1.0).usable
+    assert gate_label(gate_label(lab, 0.0, 0.5), 0.0).usable is False  # unusable stays unusable

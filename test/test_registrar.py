@@ -1,10 +1,11 @@
-"""Registrar: one pair in, pose out; the RANSAC prior gate bounds a known prior only."""
+"""Registrar: one pair in, pose out; the RANSAC prior gate bounds a known prior only; the
+forward-backward check."""
 from __future__ import annotations
 
 import numpy as np
 import torch
 
-from direg_core.cloud import Scan
+from direg_core.cloud import Scan, ScanPair
 from direg_core.config import DiregConfig
 from direg_core.model import build_model
 from direg_core.registrar import Registrar
@@ -51,3 +52,25 @@ def test_a_refused_registration_names_only_the_gate_it_failed():
     reg = registrar.register(source, target, np.eye(4))
     assert not reg.ok
     assert "registrar.min_inliers" in reg.reason and "min_inlier_ratio" not in reg.reason
+
+
+def test_the_cycle_check_agrees_on_a_clean_pair_and_is_off_by_default():
+    source, target = _pair_10m_apart()
+    registrar = _registrar(gate_m=0.0)
+    plain = registrar.register_many([ScanPair(source, target, np.eye(4))])[0]
+    assert np.isnan(plain.cycle_error_m) and np.isnan(plain.cycle_error_deg)
+    checked = registrar.register_many([ScanPair(source, target, np.eye(4))], check_cycle=True)[0]
+    assert checked.cycle_error_m < 0.05 and checked.cycle_error_deg < 0.1
+    np.testing.assert_allclose(checked.T_target_from_source, plain.T_target_from_source, atol=1e-9)
+    assert set(checked.timings) == {"network", "matching", "solver"}
+
+
+def test_the_cycle_check_flags_poses_the_two_directions_disagree_on():
+    source, target = _pair_10m_apart()
+    rng = np.random.default_rng(1)
+    # Unrelated clouds: any pose RANSAC finds is chance, and chance rarely repeats both ways.
+    noise = Scan(points=np.column_stack([rng.uniform(-30, 30, (300, 2)), np.zeros(300)]),
+                 features=source.features, feature_names=("rcs",))
+    checked = _registrar(gate_m=0.0).register_many([ScanPair(noise, target, np.eye(4))],
+                                                   check_cycle=True)[0]
+    assert checked.cycle_error_m > 1.0 or checked.cycle_error_deg > 2.0

@@ -205,6 +205,68 @@ def test_label_gate_skips_updates(tmp_path: Path) -> None:
     assert rec["usable_labels"] == 0.0 and rec["labelled_pairs"] == 0.0
 
 
+@pytest.mark.parametrize("mode", ["direg", "teacher_aug"])
+def test_cycle_gate_asks_the_teacher_both_ways_and_drops_disagreeing_pairs(mode: str,
+                                                                            tmp_path: Path) -> None:
+    from direg_core.registrar import Registrar
+    asked: list[bool] = []
+
+    class Disagreeing(Registrar):
+        def register_many(self, pairs, voxels=None, prior_known=True, check_cycle=False):
+            asked.append(check_cycle)
+            regs = super().register_many(pairs, voxels, prior_known, check_cycle)
+            for r in regs:
+                r.cycle_error_m = 99.0  # every pose disagrees with its reverse
+            return regs
+
+    tr = _trainer(_cfg(mode, max_steps=2, label_max_cycle_m=1.0), tmp_path,
+                  registrar_factory=Disagreeing)
+    s0 = _state(tr.student)
+    tr.fit(progress=False)
+    assert True in asked  # the training labels were checked (validation needs no check)
+    for k, v in tr.student.state_dict().items():
+        assert torch.equal(v, s0[k])
+    rec = [r for r in tr.log.read() if r["kind"] == "train"][-1]
+    assert rec["usable_labels"] == 0.0
+
+
+def test_a_loose_cycle_gate_keeps_training(tmp_path: Path) -> None:
+    tr = _trainer(_cfg(max_steps=2, label_max_cycle_m=1e6, label_max_cycle_deg=360.0), tmp_path)
+    s0 = _state(tr.student)
+    tr.fit(progress=False)
+    assert any(not torch.equal(v, s0[k]) for k, v in tr.student.state_dict().items())
+
+
+def test_a_label_pool_fills_the_batch_with_pairs_that_pass(tmp_path: Path) -> None:
+    from direg_core.registrar import Registrar
+
+    refuse_every_other, label_calls = True, []
+
+    class Labeller(Registrar):
+        def register_many(self, pairs, voxels=None, prior_known=True, check_cycle=False):
+            regs = super().register_many(pairs, voxels, prior_known, check_cycle)
+            label_calls.append(check_cycle)  # validation needs no cycle check: False
+            for k, (p, r) in enumerate(zip(pairs, regs)):
+                r.T_target_from_source, r.ok = p.T_gt, True  # a right pose: positives exist
+                r.cycle_error_m = 99.0 if refuse_every_other and k % 2 else 0.0
+                r.cycle_error_deg = 0.0
+            return regs
+
+    cfg = _cfg(max_steps=2, batch_size=2, label_pool=3, label_max_cycle_m=1.0, val_every_steps=0)
+    tr = _trainer(cfg, tmp_path, pairs=_pairs(12, 1), registrar_factory=Labeller)
+    assert tr.spe == 2  # an epoch offers every pair to the teacher once: 12 / (2 x 3)
+    tr.fit(progress=False)
+    rec = [r for r in tr.log.read() if r["kind"] == "train"][-1]
+    assert rec["usable_labels"] == 0.5  # of the candidates labelled
+    assert rec["labelled_pairs"] == 2.0  # the batch is full all the same
+    assert label_calls.count(True) == 4  # two batches of the pool per step, not three
+    refuse_every_other, label_calls[:] = False, []
+    _trainer(cfg, tmp_path / "all", pairs=_pairs(12, 1), registrar_factory=Labeller).fit(progress=False)
+    assert label_calls.count(True) == 2  # the first batch filled it: the rest is not labelled
+    sup = _trainer(_cfg("supervised", batch_size=2, label_pool=2), tmp_path / "sup", pairs=_pairs(8, 1))
+    assert sup.spe == 4  # ground truth refuses nothing: no pool
+
+
 def test_time_budget_fits_the_schedule_and_stops(tmp_path: Path) -> None:
     tr = _trainer(_cfg(max_steps=0, epochs=1000, time_budget_s=2.0, val_every_steps=0), tmp_path)
     assert tr.total_steps == 3000

@@ -109,11 +109,14 @@ class StepStats:
             self.times[stage] = self.times.get(stage, 0.0) + sum(
                 getattr(r, "timings", {}).get(key, 0.0) for r in regs)
 
-    def record_labels(self, labels: Sequence[Any], positives: Sequence[Any]) -> None:
-        """Label statistics: usable fraction, the label source's inlier ratio, positives per pair."""
-        self.values["usable_labels"] = float(np.mean([lab.usable for lab in labels]))
-        self.values["label_inlier_ratio"] = float(np.mean([lab.inlier_ratio for lab in labels]))
-        self.values["positives_per_pair"] = float(np.mean([len(p) for p in positives]))
+    def record_labels(self, candidates: Sequence[Any], labels: Sequence[Any],
+                      positives: Sequence[Any]) -> None:
+        """Label statistics: the usable fraction of the ``candidates`` the label source labelled;
+        the inlier ratio and positives per pair of the ``labels`` kept for the student."""
+        self.values["usable_labels"] = float(np.mean([lab.usable for lab in candidates]))
+        if labels:
+            self.values["label_inlier_ratio"] = float(np.mean([lab.inlier_ratio for lab in labels]))
+            self.values["positives_per_pair"] = float(np.mean([len(p) for p in positives]))
 
 
 class Window:

@@ -12,7 +12,7 @@ optional cap keeps, for every voxel on either side, only its ``max_per_voxel`` n
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, Sequence
 
 import numpy as np
@@ -30,20 +30,37 @@ class PoseLabel:
 
     ``T_target_from_source`` maps the source's original (sensor) frame into the target's;
     ``inlier_ratio`` is the source's own confidence (the teacher's unsupervised inlier ratio);
-    ``usable`` false means the pair gets no positives this time, with ``reason`` saying why.
+    ``usable`` false means the pair gets no positives this time, with ``reason`` saying why;
+    ``cycle_error_m`` / ``_deg`` the teacher's forward-backward disagreement (NaN: not checked).
     """
 
     T_target_from_source: np.ndarray
     inlier_ratio: float = 1.0
     usable: bool = True
     reason: str = ""
+    cycle_error_m: float = float("nan")
+    cycle_error_deg: float = float("nan")
 
 
-def gate_label(label: PoseLabel, min_inlier_ratio: float) -> PoseLabel:
-    """Mark a label unusable when its inlier ratio is below the gate (0 disables the gate)."""
-    if label.usable and min_inlier_ratio > 0 and label.inlier_ratio < min_inlier_ratio:
-        return PoseLabel(label.T_target_from_source, label.inlier_ratio, False,
-                         f"inlier ratio {label.inlier_ratio:.3f} < gate {min_inlier_ratio}")
+def gate_label(label: PoseLabel, min_inlier_ratio: float, max_cycle_m: float = 0.0,
+               max_cycle_deg: float = 0.0) -> PoseLabel:
+    """Mark a label unusable when its inlier ratio is below ``min_inlier_ratio`` or its
+    forward-backward disagreement above ``max_cycle_m`` / ``max_cycle_deg`` (0 disables each).
+
+    A label whose cycle was not checked (NaN) fails an enabled cycle gate: the caller asked for
+    the check, so a missing one must not pass silently.
+    """
+    if not label.usable:
+        return label
+    why = []
+    if min_inlier_ratio > 0 and label.inlier_ratio < min_inlier_ratio:
+        why.append(f"inlier ratio {label.inlier_ratio:.3f} < gate {min_inlier_ratio}")
+    for value, limit, unit in ((label.cycle_error_m, max_cycle_m, "m"),
+                               (label.cycle_error_deg, max_cycle_deg, "deg")):
+        if limit > 0 and not value <= limit:  # NaN fails
+            why.append(f"forward-backward disagreement {value:.2f} {unit} > gate {limit}")
+    if why:
+        return replace(label, usable=False, reason="; ".join(why))
     return label
 
 
@@ -109,7 +126,9 @@ def map_pose_from_augmented(T_augt_from_augs: np.ndarray, T_aug_src: np.ndarray,
 
 def registration_labels(regs: Sequence[Any]) -> list[PoseLabel]:
     """Labels from ``Registrar`` results (the teacher): its pose, its unsupervised inlier ratio."""
-    return [PoseLabel(r.T_target_from_source, float(r.inlier_ratio), bool(r.ok), r.reason)
+    return [PoseLabel(r.T_target_from_source, float(r.inlier_ratio), bool(r.ok), r.reason,
+                      float(getattr(r, "cycle_error_m", np.nan)),
+                      float(getattr(r, "cycle_error_deg", np.nan)))
             for r in regs]
 
 

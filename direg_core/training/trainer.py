@@ -147,7 +147,10 @@ class Trainer:
         vox = getattr(self.registrar, "voxelize_pair", None)
         self.train_data = PairData(train_pairs, cfg, voxelize_pair=vox)
         self.val_data = PairData(val_pairs, cfg, voxelize_pair=vox)
-        self.spe = steps_per_epoch(len(train_pairs), tc.batch_size)
+        # Candidates labelled per step; ground truth refuses no label, so supervised needs no pool.
+        self.pool = 1 if tc.mode == "supervised" else tc.label_pool
+        self.draw = tc.batch_size * self.pool
+        self.spe = steps_per_epoch(len(train_pairs), self.draw)
         self.planned_steps = tc.max_steps if tc.max_steps > 0 else tc.epochs * self.spe
         self.val_interval = tc.val_every_steps if tc.val_every_steps > 0 else self.spe
         self.tau2 = tc.positive_threshold_voxels * cfg.voxel.voxel_size
@@ -176,22 +179,26 @@ class Trainer:
             assert self.sgp_labels is not None
             return [self.sgp_labels[i] for i in idx]
         self.teacher.eval()
+        tc = self.cfg.train
+        cycle = tc.label_max_cycle_m > 0 or tc.label_max_cycle_deg > 0
         with stats.timer("teacher"):
             if self.mode == "teacher_aug":
                 aug = [ScanPair(transformed_scan(p.source, s.T_aug_source),
                                 transformed_scan(p.target, s.T_aug_target), np.eye(4))
                        for p, s in zip(pairs, students)]
-                regs = self.registrar.register_many(aug, voxels=[(s.source, s.target) for s in students])
+                regs = self.registrar.register_many(aug, voxels=[(s.source, s.target) for s in students],
+                                                    check_cycle=cycle)
                 labels = pl.registration_labels(regs)
                 for lab, s in zip(labels, students):
                     lab.T_target_from_source = pl.map_pose_from_augmented(
                         lab.T_target_from_source, s.T_aug_source, s.T_aug_target)
             else:
                 regs = self.registrar.register_many(
-                    pairs, voxels=[self.train_data.teacher_voxels(i) for i in idx])
+                    pairs, voxels=[self.train_data.teacher_voxels(i) for i in idx], check_cycle=cycle)
                 labels = pl.registration_labels(regs)
         stats.add_registrations(regs)
-        return [pl.gate_label(lab, self.cfg.train.min_label_inlier_ratio) for lab in labels]
+        return [pl.gate_label(lab, tc.min_label_inlier_ratio, tc.label_max_cycle_m,
+                              tc.label_max_cycle_deg) for lab in labels]
 
     def _sgp_round(self, epoch: int) -> None:
         """Relabel every training pair (FPFH first, then the current model) behind a verifier."""
@@ -218,17 +225,31 @@ class Trainer:
     def _train_step(self) -> StepStats:
         tc = self.cfg.train
         stats = StepStats()
-        idx = batch_indices(self.step, len(self.train_data), tc.batch_size, tc.seed)
+        idx = batch_indices(self.step, len(self.train_data), self.draw, tc.seed)
         rng = step_rng(tc.seed, self.step)
-        with stats.timer("data"):
-            students = [self.train_data.student_pair(int(i), rng) for i in idx]
-        labels = self._labels(idx, students, stats)
+        students: list[StudentPair] = []
+        labels: list[pl.PoseLabel] = []
+        candidates: list[pl.PoseLabel] = []
+        # The pool is labelled a batch at a time and stops once the batch is full: the same pairs
+        # as labelling all of it and keeping the first usable ones, for less teacher time.
+        for start in range(0, len(idx), tc.batch_size):
+            chunk = idx[start:start + tc.batch_size]
+            with stats.timer("data"):
+                chunk_students = [self.train_data.student_pair(int(i), rng) for i in chunk]
+            chunk_labels = self._labels(chunk, chunk_students, stats)
+            candidates += chunk_labels
+            for s, lab in zip(chunk_students, chunk_labels):
+                if (lab.usable or self.pool == 1) and len(labels) < tc.batch_size:
+                    students.append(s)
+                    labels.append(lab)
+            if len(labels) == tc.batch_size:
+                break
         with stats.timer("data"):
             positives = [pl.positive_pairs(s.source_orig, s.target_orig, lab.T_target_from_source,
                                            self.tau2, tc.max_positives_per_voxel)
                          if lab.usable else np.zeros((0, 2), np.int64)
                          for s, lab in zip(students, labels)]
-        stats.record_labels(labels, positives)
+        stats.record_labels(candidates, labels, positives)
         alpha = ema_momentum(self.step, self.total_steps, tc.ema_start, tc.ema_end)
         teacher = self.teacher if self.mode in EMA_MODES else None
         student_step(self.student, teacher, self.optimizer, students, positives, rng, self.cfg,

@@ -1,0 +1,112 @@
+"""How good are the teacher's pseudo-labels, and what does each label gate keep?
+
+Registers training pairs of the default simulated world the way the trainer's teacher does
+(un-augmented, source in the GNSS frame, global RANSAC) and scores the pseudo-poses against the
+simulator's ground truth -- a diagnostic only: training never reads it. A label is *right* within
+the RR thresholds (0.5 m, 1 deg), a *near miss* within 1.5 m / 3 deg, else *wrong*; the positive
+precision is the fraction of its positives (pairs within tau_2 under the pseudo-pose) that are
+within tau_2 under the true pose too. Then, for each gate (none, the inlier-ratio gate
+``train.min_label_inlier_ratio``, the forward-backward gate ``train.label_max_cycle_m/_deg``),
+the fraction of labels it keeps and their quality.
+
+    python bench/bench_label_quality.py [--pairs 200] [--threads 1] [--checkpoint CKPT ...]
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from direg_core.config import load_config  # noqa: E402
+from direg_core.evaluation.metrics import format_table, rre_deg, rte  # noqa: E402
+from direg_core.io.pairs import mine_pairs  # noqa: E402
+from direg_core.model import build_model  # noqa: E402
+from direg_core.registrar import Registrar  # noqa: E402
+from direg_core.sources import simulated_scans  # noqa: E402
+from direg_core.training.checkpoint import load_model_for_inference  # noqa: E402
+from direg_core.training.pseudo_labels import positive_pairs  # noqa: E402
+from direg_core.transforms import apply, invert  # noqa: E402
+
+# (name, min inlier ratio, max cycle m, max cycle deg)
+GATES = [("none", 0.0, 0.0, 0.0), ("inlier ratio >= 0.05", 0.05, 0.0, 0.0),
+         ("forward-backward 2 m / 3 deg", 0.0, 2.0, 3.0),
+         ("forward-backward 1 m / 2 deg", 0.0, 1.0, 2.0)]
+
+
+def label_records(registrar: Registrar, pairs: list, batch: int, tau2: float) -> np.ndarray:
+    """Per pair: (RTE, RRE, inlier ratio, cycle m, cycle deg, positive precision)."""
+    rows = []
+    for s in tqdm(range(0, len(pairs), batch), desc="labels", leave=False):
+        chunk = pairs[s:s + batch]
+        for p, r in zip(chunk, registrar.register_many(chunk, check_cycle=True)):
+            T = r.T_target_from_source
+            prec = np.nan
+            if r.source_voxels is not None:
+                sv, tv = r.source_voxels.points, r.target_voxels.points
+                pos = positive_pairs(sv, tv, r.T_correction, tau2)
+                if len(pos):
+                    T_gt_corr = p.T_gt @ invert(p.T_prior)
+                    d = np.linalg.norm(apply(T_gt_corr, sv[pos[:, 0]]) - tv[pos[:, 1]], axis=1)
+                    prec = float(np.mean(d < tau2))
+            rows.append((rte(T, p.T_gt), rre_deg(T, p.T_gt), r.inlier_ratio, r.cycle_error_m,
+                         r.cycle_error_deg, prec))
+    return np.array(rows, float)
+
+
+def gate_rows(model: str, a: np.ndarray, rte_thr: float, rre_thr: float) -> dict[str, dict]:
+    right = (a[:, 0] < rte_thr) & (a[:, 1] < rre_thr)
+    near = (a[:, 0] < 3 * rte_thr) & (a[:, 1] < 3 * rre_thr) & ~right
+    out = {}
+    for name, ratio, cyc_m, cyc_deg in GATES:
+        keep = np.ones(len(a), bool)
+        if ratio > 0:
+            keep &= a[:, 2] >= ratio
+        if cyc_m > 0:
+            keep &= (a[:, 3] <= cyc_m) & (a[:, 4] <= cyc_deg)
+        k = max(int(keep.sum()), 1)
+        out[f"{model}, gate {name}"] = {
+            "kept (%)": 100 * keep.mean(), "right (%)": 100 * right[keep].sum() / k,
+            "near miss (%)": 100 * near[keep].sum() / k,
+            "wrong (%)": 100 * (keep & ~right & ~near).sum() / k,
+            "positive precision (%)": 100 * float(np.nanmean(a[keep, 5])) if keep.any() else np.nan,
+            "n": int(keep.sum())}
+        out[f"{model}, gate {name}"] = {key: round(v, 1) if isinstance(v, float) else v
+                                        for key, v in out[f"{model}, gate {name}"].items()}
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--pairs", type=int, default=200, help="training pairs to label")
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--checkpoint", type=Path, nargs="*", default=[], help="trained teachers to score")
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    cfg = load_config(REPO / "config" / "radar.yaml")
+    train = mine_pairs(simulated_scans(cfg), cfg.data.mining)["train"]
+    rng = np.random.default_rng(1)
+    pairs = [train[i] for i in sorted(rng.choice(len(train), min(args.pairs, len(train)), replace=False))]
+    torch.manual_seed(cfg.train.seed)
+    models = {"untrained": (cfg, build_model(cfg).eval())}
+    for ck in args.checkpoint:
+        models[f"{ck.parent.name}/{ck.name}"] = load_model_for_inference(ck)
+    rows: dict[str, dict] = {}
+    for name, (c, net) in models.items():
+        a = label_records(Registrar(c, net), pairs, c.train.batch_size,
+                          c.train.positive_threshold_voxels * c.voxel.voxel_size)
+        rows.update(gate_rows(name, a, c.eval.rte_threshold, c.eval.rre_threshold_deg))
+    print(f"Teacher pseudo-labels on {len(pairs)} training pairs of the default world "
+          f"(right: RTE < {cfg.eval.rte_threshold} m and RRE < {cfg.eval.rre_threshold_deg} deg; "
+          f"near miss: within 3x those)")
+    print(format_table(rows))
+
+
+if __name__ == "__main__":
+    main()
