@@ -96,7 +96,7 @@ def main() -> None:
     torch.manual_seed(cfg.train.seed)
     models = {"untrained": (cfg, build_model(cfg).eval())}
     for ck in args.checkpoint:
-        models[f"{ck.parent.name}/{ck.name}"] = load_model_for_inference(ck)
+        models[str(ck)] = load_model_for_inference(ck)  # the path: run folders share names
     rows: dict[str, dict] = {}
     for name, (c, net) in models.items():
         a = label_records(Registrar(c, net), pairs, c.train.batch_size,

@@ -21,7 +21,8 @@ train:
   # The teacher also registers each pair target -> source and a pair whose two poses disagree by
   # more than 1 m / 2 deg gets no positives; it labels up to 3 batches of candidates per step to
   # fill one (FINDINGS pitfall 3; the paper uses every label). On 200 training pairs a 30-min
-  # teacher's labels were 48 % wrong, 10 % of those passing this gate (bench/bench_label_quality.py).
+  # teacher without it labelled 48 % of pairs wrong; of the labels this gate keeps (52 %), 21 %
+  # (bench/bench_label_quality.py; positives right 44 -> 66 %).
   # 30 min of direg (bench_core_table, 200 test pairs): RR 36.5 % without, 45.0 and 47.5 % in two
   # runs with it; picked, as 2 m / 3 deg with a pool of 2, by the unsupervised val FMR (73 vs 44 %).
   label_max_cycle_m: 1.0
