@@ -71,14 +71,12 @@ def gate_rows(model: str, a: np.ndarray, rte_thr: float, rre_thr: float) -> dict
         if cyc_m > 0:
             keep &= (a[:, 3] <= cyc_m) & (a[:, 4] <= cyc_deg)
         k = max(int(keep.sum()), 1)
-        out[f"{model}, gate {name}"] = {
-            "kept (%)": 100 * keep.mean(), "right (%)": 100 * right[keep].sum() / k,
-            "near miss (%)": 100 * near[keep].sum() / k,
-            "wrong (%)": 100 * (keep & ~right & ~near).sum() / k,
-            "positive precision (%)": 100 * float(np.nanmean(a[keep, 5])) if keep.any() else np.nan,
-            "n": int(keep.sum())}
-        out[f"{model}, gate {name}"] = {key: round(v, 1) if isinstance(v, float) else v
-                                        for key, v in out[f"{model}, gate {name}"].items()}
+        row = {"kept (%)": 100 * keep.mean(), "right (%)": 100 * right[keep].sum() / k,
+               "near miss (%)": 100 * near[keep].sum() / k,
+               "wrong (%)": 100 * (keep & ~right & ~near).sum() / k,
+               "positive precision (%)": 100 * np.nanmean(a[keep, 5]) if keep.any() else np.nan}
+        out[f"{model}, gate {name}"] = {**{key: round(float(v), 1) for key, v in row.items()},
+                                        "n": int(keep.sum())}
     return out
 
 

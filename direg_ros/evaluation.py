@@ -70,8 +70,6 @@ def replay_node_params(checkpoint: str | Path, bag: Path, data: DataConfig,
     return {"checkpoint": str(checkpoint), "qos_reliability": "reliable", "qos_depth": 1000,
             "use_initial_guess": True, "keyframe_distance_m": 0.0, "keyframe_angle_deg": 0.0,
             "keyframe_reset_after_failures": 1,
-            # the GNSS guess between consecutive scans is good to ~0.4 m / 0.5 deg (sim
-            # GnssConfig), so RANSAC searches within 2 m / 3 deg of it
             # the recipe of direg_core.evaluation.evaluate.odometry_config (why: its docstring)
             "max_correction_m": odo.ransac.max_correction_m,
             "max_correction_deg": odo.ransac.max_correction_deg,

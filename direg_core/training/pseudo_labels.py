@@ -127,8 +127,7 @@ def map_pose_from_augmented(T_augt_from_augs: np.ndarray, T_aug_src: np.ndarray,
 def registration_labels(regs: Sequence[Any]) -> list[PoseLabel]:
     """Labels from ``Registrar`` results (the teacher): its pose, its unsupervised inlier ratio."""
     return [PoseLabel(r.T_target_from_source, float(r.inlier_ratio), bool(r.ok), r.reason,
-                      float(getattr(r, "cycle_error_m", np.nan)),
-                      float(getattr(r, "cycle_error_deg", np.nan)))
+                      float(r.cycle_error_m), float(r.cycle_error_deg))
             for r in regs]
 
 
