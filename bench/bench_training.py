@@ -5,10 +5,12 @@ RCS per return, cross-lane pairs ~4 m apart, a GNSS-grade prior) and the real Re
 radar config (batch 8, 2-D RANSAC 5k iterations). Per mode it runs a short ``Trainer.fit`` and
 reports the mean per step of: data (augment, voxelise, positives), teacher forward, NN matching,
 RANSAC, student forward + loss, backward + optimiser + EMA. SGP's labelling round (FPFH over all
-training pairs) is reported on its own. FPFH + RANSAC registration throughput on the same pairs
-closes the table.
+training pairs) is reported on its own. ``--overlap`` adds the EMA modes with
+``train.overlap_teacher`` (the next step labelled on a second thread; its stage times overlap, so
+compare the wall step and pairs/s; run it with ``--threads 1`` on a 2-core machine). FPFH + RANSAC
+registration throughput on the same pairs closes the table.
 
-    .venv/bin/python bench/bench_training.py [--quick] [--steps N] [--threads T] [--modes ...]
+    .venv/bin/python bench/bench_training.py [--quick] [--steps N] [--threads T] [--modes ...] [--overlap]
 """
 from __future__ import annotations
 
@@ -75,21 +77,25 @@ def radar_like_pairs(n: int, seed: int = 0, detect_prob: float = 0.8) -> list[Sc
     return pairs
 
 
-def bench_mode(mode: str, train: list[ScanPair], val: list[ScanPair], steps: int, out: Path) -> dict:
+def bench_mode(mode: str, train: list[ScanPair], val: list[ScanPair], steps: int, out: Path,
+               overlap: bool = False) -> dict:
     cfg = load_config(REPO / "config" / "radar.yaml", {"train": {
-        "mode": mode, "max_steps": steps, "val_pairs": len(val), "val_every_steps": 10 ** 6,
+        "mode": mode, "max_steps": steps, "overlap_teacher": overlap, "val_pairs": len(val), "val_every_steps": 10 ** 6,
         "checkpoint_every_steps": 10 ** 6, "sgp_every_epochs": 1000,
         # Throughput, not accuracy: let every SGP label through the verifier so steps train.
         "sgp_min_fitness": 0.0}})
     torch.manual_seed(0)
-    tr = Trainer(cfg, train, val, out / mode)
+    name = f"{mode}+overlap" if overlap else mode
+    tr = Trainer(cfg, train, val, out / name)
     res = tr.fit(progress=False)
     labels = [r for r in tr.log.read() if r["kind"] == "labels"]
     t = res.timings
     teacher_parts = sum(t.get(k, 0.0) for k in ("teacher_net", "teacher_nn", "teacher_ransac"))
     step_s = sum(t.get(k, 0.0) for k in ("data", "teacher", "student_fwd_loss", "backward_ema"))
     usable = [r["usable_labels"] for r in tr.log.read() if r["kind"] == "train"]
-    return {"mode": mode, "pairs_per_s": res.pairs_per_s, "steps": res.steps,
+    return {"mode": name, "pairs_per_s": res.pairs_per_s, "steps": res.steps,
+            "wall_step_ms": 1000 * cfg.train.batch_size / res.pairs_per_s,
+            "label_wait_ms": 1000 * t.get("label_wait", 0.0),
             "usable_labels": float(np.mean(usable)) if usable else float("nan"),
             "ms": {k: 1000 * t.get(k, 0.0) for k, _ in STAGES},
             "teacher_other_ms": 1000 * (t.get("teacher", 0.0) - teacher_parts),
@@ -111,6 +117,8 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=20)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--modes", nargs="+", default=MODES, choices=MODES)
+    ap.add_argument("--overlap", action="store_true",
+                    help="also run direg and teacher_aug with train.overlap_teacher")
     ap.add_argument("--json", type=Path, help="also write the figures here")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -121,17 +129,20 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         for mode in args.modes:
             rows.append(bench_mode(mode, train, val, steps, Path(tmp)))
+            if args.overlap and mode in ("direg", "teacher_aug"):
+                rows.append(bench_mode(mode, train, val, steps, Path(tmp), overlap=True))
     fpfh = bench_fpfh(train[:16])
     vox = [len(voxelize_scan(p.source, load_config(REPO / "config" / "radar.yaml").voxel)) for p in train]
     print(f"device cpu, torch threads {args.threads}, batch 8, {steps} steps/mode, "
           f"{np.mean(vox):.0f} voxels/scan (0.5 m), per-step means in ms")
-    print(f"{'mode':<12}{'pairs/s':>8}" + "".join(f"{name:>17}" for _, name in STAGES)
-          + f"{'teacher other':>15}{'step':>9}{'labels ok':>11}")
+    print(f"{'mode':<20}{'pairs/s':>8}" + "".join(f"{name:>17}" for _, name in STAGES)
+          + f"{'teacher other':>15}{'stages':>9}{'label wait':>12}{'wall step':>11}{'labels ok':>11}")
     for r in rows:
-        print(f"{r['mode']:<12}{r['pairs_per_s']:>8.2f}" + "".join(f"{r['ms'][k]:>17.1f}" for k, _ in STAGES)
-              + f"{r['teacher_other_ms']:>15.1f}{r['step_ms']:>9.1f}{r['usable_labels']:>11.2f}"
+        print(f"{r['mode']:<20}{r['pairs_per_s']:>8.2f}" + "".join(f"{r['ms'][k]:>17.1f}" for k, _ in STAGES)
+              + f"{r['teacher_other_ms']:>15.1f}{r['step_ms']:>9.1f}{r['label_wait_ms']:>12.1f}"
+              + f"{r['wall_step_ms']:>11.1f}{r['usable_labels']:>11.2f}"
               + (f"   (+ FPFH label round {r['label_round_s']:.2f} s)" if r["label_round_s"] else ""))
-    print(f"{'FPFH+RANSAC':<12}{fpfh:>8.2f}  registrations/s on the same pairs (no training)")
+    print(f"{'FPFH+RANSAC':<20}{fpfh:>8.2f}  registrations/s on the same pairs (no training)")
     if args.json:
         args.json.write_text(json.dumps({"rows": rows, "fpfh_pairs_per_s": fpfh}, indent=2))
 

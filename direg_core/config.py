@@ -150,6 +150,10 @@ class TrainConfig:
     # student (an epoch is every pair offered to the teacher once; supervised ignores it). 1: one
     # batch, as the paper.
     label_pool: int = 1
+    # Label step t + 1 on a second thread (core) while the student trains on step t: its teacher
+    # is one EMA update older than the sequential trainer's (direg, teacher_aug; see
+    # training/overlap.py). False: the paper's order.
+    overlap_teacher: bool = False
     sgp_every_epochs: int = 2
     sgp_min_fitness: float = 0.3
     augment: AugmentConfig = field(default_factory=AugmentConfig)

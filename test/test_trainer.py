@@ -119,7 +119,7 @@ def test_supervised_uses_gt_and_demands_it(tmp_path: Path) -> None:
     tr = _trainer(_cfg("supervised", max_steps=2), tmp_path, pairs)
     idx = np.array([0, 3])
     labels = tr._labels(idx, [tr.train_data.student_pair(i, np.random.default_rng(0)) for i in idx],
-                        StepStats())
+                        StepStats(), tr.registrar)
     for lab, i in zip(labels, idx):
         np.testing.assert_array_equal(lab.T_target_from_source, pairs[i].T_gt)
     s0 = _state(tr.student)
@@ -165,10 +165,10 @@ def test_ctrl_c_checkpoints_the_finished_step_and_resumes_identically(straight, 
     tr = _trainer(_cfg(), tmp_path)
     real_step = tr._train_step
 
-    def step_then_ctrl_c():
+    def step_then_ctrl_c(**kw):
         if tr.step == 1:
             os.kill(os.getpid(), signal.SIGINT)  # arrives mid-step; the step still finishes
-        return real_step()
+        return real_step(**kw)
 
     tr._train_step = step_then_ctrl_c
     # whatever SIGINT did before (default, or ignored under nohup / a background CI job) comes back

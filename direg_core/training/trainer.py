@@ -33,9 +33,10 @@ from direg_core.training import checkpoint as ckpt_io
 from direg_core.training import pseudo_labels as pl
 from direg_core.training.augment import transformed_scan
 from direg_core.training.data import PairData, StudentPair, batch_indices, step_rng, steps_per_epoch
-from direg_core.training.ema import ema_momentum, make_teacher, update_teacher
-from direg_core.training.hardest_contrastive import NegativeExclusion, hardest_contrastive_loss
+from direg_core.training.ema import ema_momentum, make_teacher
 from direg_core.training.logging import MetricsLog, StepStats, Window, plot_curves
+from direg_core.training.overlap import OverlappedLabeller
+from direg_core.training.student import student_step
 from direg_core.training.validation import ValidationResult, validate
 
 EMA_MODES = ("direg", "teacher_aug")
@@ -61,47 +62,14 @@ class TrainResult:
     timings: dict[str, float] = field(default_factory=dict)
 
 
-def student_step(student: nn.Module, teacher: nn.Module | None, optimizer: torch.optim.Optimizer,
-                 students: Sequence[StudentPair], positives: Sequence[np.ndarray],
-                 rng: np.random.Generator, cfg: DiregConfig, device: str, alpha: float,
-                 stats: StepStats) -> None:
-    """Student forward on the labelled pairs, hardest-contrastive loss, SGD step, EMA update.
+@dataclass
+class LabelledBatch:
+    """The teacher's half of a step, handed to the student's half."""
 
-    Sources and targets go through two forwards, as FCGF's trainer does (BatchNorm statistics
-    per side); their rows are concatenated and positives offset, so negatives come from the whole
-    batch. A batch without a single positive skips the update (and the EMA step).
-    """
-    from direg_core.model.features import extract_features  # late: the model package is heavy
-
-    tc = cfg.train
-    keep = [k for k, p in enumerate(positives) if len(p)]
-    stats.values["labelled_pairs"] = float(len(keep))
-    if not keep:
-        return
-    sp = [students[k] for k in keep]
-    with stats.timer("data"):
-        n0, n1 = [len(s.source) for s in sp], [len(s.target) for s in sp]
-        o0, o1 = np.cumsum([0] + n0[:-1]), np.cumsum([0] + n1[:-1])
-        pos = np.concatenate([positives[k] + [a, b] for k, a, b in zip(keep, o0, o1)])
-        excl = NegativeExclusion(
-            points0=np.concatenate([s.source.points for s in sp]),
-            points1=np.concatenate([s.target.points for s in sp]),
-            cloud0=np.repeat(np.arange(len(sp)), n0), cloud1=np.repeat(np.arange(len(sp)), n1),
-            radius=tc.neg_exclusion_voxels * cfg.voxel.voxel_size)
-    with stats.timer("student_fwd_loss"):
-        student.train()
-        f0 = torch.cat(extract_features(student, [s.source for s in sp], device, grad=True))
-        f1 = torch.cat(extract_features(student, [s.target for s in sp], device, grad=True))
-        out = hardest_contrastive_loss(f0, f1, pos, rng, tc.num_pos_per_batch, tc.num_neg_per_batch,
-                                       tc.pos_margin, tc.neg_margin, excl)
-    with stats.timer("backward_ema"):
-        optimizer.zero_grad(set_to_none=True)
-        out.loss.backward()
-        optimizer.step()
-        if teacher is not None:
-            update_teacher(teacher, student, alpha)
-    stats.values.update(loss=out.loss.item(), pos_loss=out.pos_loss.item(),
-                        neg_loss=out.neg_loss.item(), sampled_positives=float(out.num_pos))
+    students: list[StudentPair]
+    positives: list[np.ndarray]
+    rng: np.random.Generator  # the step's generator, part-used by augmentation; the loss goes on
+    stats: StepStats
 
 
 class Trainer:
@@ -150,6 +118,11 @@ class Trainer:
         # Candidates labelled per step; ground truth refuses no label, so supervised needs no pool.
         self.pool = 1 if tc.mode == "supervised" else tc.label_pool
         self.draw = tc.batch_size * self.pool
+        # Only an EMA teacher can lag a step; shared keeps theta_t = theta_s exactly.
+        self.labeller: OverlappedLabeller[LabelledBatch] | None = None
+        if tc.overlap_teacher and self.mode in EMA_MODES:
+            self.labeller = OverlappedLabeller(
+                self.teacher, lambda m: registrar_factory(cfg, m, self.device), self._label_step)
         self.spe = steps_per_epoch(len(train_pairs), self.draw)
         self.planned_steps = tc.max_steps if tc.max_steps > 0 else tc.epochs * self.spe
         self.val_interval = tc.val_every_steps if tc.val_every_steps > 0 else self.spe
@@ -170,7 +143,8 @@ class Trainer:
         else:
             self.log.path.unlink(missing_ok=True)
 
-    def _labels(self, idx: np.ndarray, students: list[StudentPair], stats: StepStats) -> list[pl.PoseLabel]:
+    def _labels(self, idx: np.ndarray, students: list[StudentPair], stats: StepStats,
+                registrar: Any) -> list[pl.PoseLabel]:
         """Pseudo-poses (original frames) of the batch's pairs, from this mode's label source."""
         pairs = [self.train_data.pairs[i] for i in idx]
         if self.mode == "supervised":
@@ -178,7 +152,8 @@ class Trainer:
         if self.mode == "sgp":
             assert self.sgp_labels is not None
             return [self.sgp_labels[i] for i in idx]
-        self.teacher.eval()
+        if registrar is self.registrar:
+            self.teacher.eval()  # shared mode: the teacher is the student, left in train mode
         tc = self.cfg.train
         cycle = tc.label_max_cycle_m > 0 or tc.label_max_cycle_deg > 0
         with stats.timer("teacher"):
@@ -186,14 +161,14 @@ class Trainer:
                 aug = [ScanPair(transformed_scan(p.source, s.T_aug_source),
                                 transformed_scan(p.target, s.T_aug_target), np.eye(4))
                        for p, s in zip(pairs, students)]
-                regs = self.registrar.register_many(aug, voxels=[(s.source, s.target) for s in students],
-                                                    check_cycle=cycle)
+                regs = registrar.register_many(aug, voxels=[(s.source, s.target) for s in students],
+                                               check_cycle=cycle)
                 labels = pl.registration_labels(regs)
                 for lab, s in zip(labels, students):
                     lab.T_target_from_source = pl.map_pose_from_augmented(
                         lab.T_target_from_source, s.T_aug_source, s.T_aug_target)
             else:
-                regs = self.registrar.register_many(
+                regs = registrar.register_many(
                     pairs, voxels=[self.train_data.teacher_voxels(i) for i in idx], check_cycle=cycle)
                 labels = pl.registration_labels(regs)
         stats.add_registrations(regs)
@@ -222,11 +197,12 @@ class Trainer:
                         "mean_fitness": float(np.mean([lab.inlier_ratio for lab in labels])),
                         "time_s": time.perf_counter() - t0})
 
-    def _train_step(self) -> StepStats:
+    def _label_step(self, step: int, registrar: Any) -> LabelledBatch:
+        """The teacher's half of ``step``: draw the pairs, augment them, label, find positives."""
         tc = self.cfg.train
         stats = StepStats()
-        idx = batch_indices(self.step, len(self.train_data), self.draw, tc.seed)
-        rng = step_rng(tc.seed, self.step)
+        idx = batch_indices(step, len(self.train_data), self.draw, tc.seed)
+        rng = step_rng(tc.seed, step)
         students: list[StudentPair] = []
         labels: list[pl.PoseLabel] = []
         candidates: list[pl.PoseLabel] = []
@@ -236,7 +212,7 @@ class Trainer:
             chunk = idx[start:start + tc.batch_size]
             with stats.timer("data"):
                 chunk_students = [self.train_data.student_pair(int(i), rng) for i in chunk]
-            chunk_labels = self._labels(chunk, chunk_students, stats)
+            chunk_labels = self._labels(chunk, chunk_students, stats, registrar)
             candidates += chunk_labels
             for s, lab in zip(chunk_students, chunk_labels):
                 if (lab.usable or self.pool == 1) and len(labels) < tc.batch_size:
@@ -250,10 +226,22 @@ class Trainer:
                          if lab.usable else np.zeros((0, 2), np.int64)
                          for s, lab in zip(students, labels)]
         stats.record_labels(candidates, labels, positives)
+        return LabelledBatch(students, positives, rng, stats)
+
+    def _train_step(self, prefetch: bool = False) -> StepStats:
+        """One step; with the overlapped labeller, ``prefetch`` starts labelling the next one."""
+        if self.labeller is None:
+            batch = self._label_step(self.step, self.registrar)
+        else:
+            t0 = time.perf_counter()
+            batch, prefetched = self.labeller.take(self.step, prefetch)
+            if prefetched:  # the student's wait for the worker; else the teacher time is all of it
+                batch.stats.times["label_wait"] = time.perf_counter() - t0
+        tc, stats = self.cfg.train, batch.stats
         alpha = ema_momentum(self.step, self.total_steps, tc.ema_start, tc.ema_end)
         teacher = self.teacher if self.mode in EMA_MODES else None
-        student_step(self.student, teacher, self.optimizer, students, positives, rng, self.cfg,
-                     self.device, alpha, stats)
+        student_step(self.student, teacher, self.optimizer, batch.students, batch.positives,
+                     batch.rng, self.cfg, self.device, alpha, stats)
         stats.values["alpha"] = alpha
         stats.values["lr"] = self.optimizer.param_groups[0]["lr"]
         return stats
@@ -282,6 +270,8 @@ class Trainer:
                               "last_val": asdict(self.last_val) if self.last_val else None}
         if self.sgp_labels is not None:
             ts["sgp_labels"] = pl.labels_to_state(self.sgp_labels)
+        if self.labeller is not None:
+            ts["label_teacher"] = self.labeller.state_dict()
         return ckpt_io.Checkpoint(
             config=self.cfg, model=self.student.state_dict(), teacher=self.teacher.state_dict(),
             optimizer=self.optimizer.state_dict(), scheduler=self.scheduler.state_dict(),
@@ -308,6 +298,10 @@ class Trainer:
         self.last_val = ValidationResult(**ts["last_val"]) if ts.get("last_val") else None
         if "sgp_labels" in ts:
             self.sgp_labels = pl.labels_from_state(ts["sgp_labels"])
+        if self.labeller is not None:
+            # A checkpoint of a run without the overlap: its teacher labels the next step.
+            state = ts.get("label_teacher") or ck.teacher
+            ckpt_io.load_state(self.labeller.model, state, path, "label teacher")
         self.log.truncate_after(self.step)
 
     def _fit_budget(self, step_time: float) -> None:
@@ -363,7 +357,7 @@ class Trainer:
                     self._sgp_round(epoch)
                 t0 = time.perf_counter()
                 self._in_step = True
-                stats = self._train_step()
+                stats = self._train_step(prefetch=self.step + 1 < self.total_steps)
                 self.step += 1
                 if self.step % self.spe == 0:
                     self.scheduler.step()  # ExponentialLR per epoch, as FCGF and DiReg
@@ -397,6 +391,8 @@ class Trainer:
             self._finish(window, elapsed0, t_start)
             raise
         finally:
+            if self.labeller is not None:
+                self.labeller.close()  # no worker outlives fit; a resumed fit relabels that step
             bar.close()
             if old_handler is not None:
                 signal.signal(signal.SIGINT, old_handler)

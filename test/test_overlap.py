@@ -1,0 +1,115 @@
+"""The overlapped labeller (``train.overlap_teacher``): step t + 1 is labelled on a worker thread
+by the teacher as it was before step t's update, deterministically, resumably, and only where an
+EMA teacher exists."""
+from __future__ import annotations
+
+import threading
+from pathlib import Path
+
+import pytest
+import torch
+
+from direg_core.registrar import Registrar
+from direg_core.training.checkpoint import load_checkpoint
+from test_trainer import _cfg, _pairs, _state, _trainer
+
+
+def _checksum(m: torch.nn.Module) -> float:
+    return float(sum(p.detach().double().sum() for p in m.parameters()))
+
+
+def _recording(log: list[tuple[str, float, str]]):
+    """A registrar factory whose instances log (which model, its checksum, the thread) per call."""
+
+    class Recording(Registrar):
+        def register_many(self, pairs, voxels=None, prior_known=True, check_cycle=False):
+            log.append((self.role, _checksum(self.model), threading.current_thread().name))
+            return super().register_many(pairs, voxels, prior_known, check_cycle)
+
+    def make(cfg, model, device):
+        reg = Recording(cfg, model, device)
+        reg.role = "main" if not make.made else "labeller"
+        make.made += 1
+        return reg
+
+    make.made = 0
+    return make
+
+
+def _run(tmp_path: Path, steps: int = 5, **train) -> tuple[object, list, list[float]]:
+    """An overlapped direg run; the teacher's checksum after each update, the initial one first."""
+    log: list = []
+    tr = _trainer(_cfg(max_steps=steps, val_every_steps=0, overlap_teacher=True, **train), tmp_path,
+                  registrar_factory=_recording(log))
+    teacher_sums = [_checksum(tr.teacher)]
+    real = tr._train_step
+
+    def step(**kw):
+        out = real(**kw)
+        teacher_sums.append(_checksum(tr.teacher))
+        return out
+
+    tr._train_step = step
+    tr.fit(progress=False)
+    return tr, log, teacher_sums
+
+
+def test_the_next_step_is_labelled_on_a_worker_by_the_teacher_one_update_back(tmp_path: Path) -> None:
+    tr, log, teacher = _run(tmp_path)
+    labels = [(s, th) for role, s, th in log if role == "labeller"]
+    assert len(labels) == 5  # one labelling per step, validation on the main registrar
+    assert labels[0][1] == threading.main_thread().name  # nothing to overlap with yet
+    assert all(th.startswith("direg-labeller") for _, th in labels[1:])
+    # step t was labelled by the teacher after update t - 2 (the initial one for t = 0, 1)
+    expected = [teacher[0], teacher[0]] + teacher[1:4]
+    assert [s for s, _ in labels] == expected
+    assert teacher[4] != teacher[3]  # the schedule moves the teacher: the lag is real
+    assert not any(t.name.startswith("direg-labeller") for t in threading.enumerate())
+    assert [r for r in tr.log.read() if r["kind"] == "train"][-1]["t_label_wait"] >= 0.0
+
+
+def test_an_overlapped_run_resumes_bit_identically(tmp_path: Path) -> None:
+    cfg = _cfg(max_steps=4, overlap_teacher=True)
+    straight = _trainer(cfg, tmp_path / "a")
+    straight.fit(progress=False)
+    first = _trainer(cfg, tmp_path / "b")
+    first.fit(progress=False, until_step=2)
+    ck = load_checkpoint(tmp_path / "b" / "last.pt")
+    assert "label_teacher" in ck.trainer_state  # the weights that label step 2
+    second = _trainer(cfg, tmp_path / "b", resume_from=True)
+    second.fit(progress=False)
+    for part in ("student", "teacher"):
+        a, b = _state(getattr(straight, part)), _state(getattr(second, part))
+        for k in a:
+            assert torch.equal(a[k], b[k]), f"{part}.{k} differs"
+
+
+def test_overlap_changes_the_run_only_by_the_teacher_lag(tmp_path: Path) -> None:
+    # With the EMA frozen at alpha = 1 the lagged teacher is the same teacher: identical runs.
+    runs = [_trainer(_cfg(max_steps=3, ema_start=1.0, ema_end=1.0, overlap_teacher=o), tmp_path / str(o))
+            for o in (False, True)]
+    for tr in runs:
+        tr.fit(progress=False)
+    a, b = _state(runs[0].student), _state(runs[1].student)
+    assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+@pytest.mark.parametrize("mode", ["shared", "supervised", "sgp"])
+def test_modes_without_an_ema_teacher_do_not_overlap(mode: str, tmp_path: Path) -> None:
+    tr = _trainer(_cfg(mode, max_steps=2, overlap_teacher=True), tmp_path)
+    assert tr.labeller is None
+    tr.fit(progress=False)
+
+
+def test_a_worker_error_reaches_the_caller(tmp_path: Path) -> None:
+    class Failing(Registrar):
+        def register_many(self, pairs, voxels=None, prior_known=True, check_cycle=False):
+            if threading.current_thread().name.startswith("direg-labeller"):
+                raise ValueError("labeller broke")
+            return super().register_many(pairs, voxels, prior_known, check_cycle)
+
+    tr = _trainer(_cfg(max_steps=4, overlap_teacher=True), tmp_path, registrar_factory=Failing)
+    with pytest.raises(ValueError, match="labeller broke"):
+        tr.fit(progress=False)
+    assert not any(t.name.startswith("direg-labeller") for t in threading.enumerate())
+    assert tr.step == 1  # step 0 trained; step 1's labels failed on the worker
