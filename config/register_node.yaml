@@ -12,6 +12,7 @@ register_node:
     sync_queue_size: 10
     use_initial_guess: false
     initial_guess_max_gap_s: 0.5
+    initial_guess_wait_s: 0.2
     min_points: 10
     min_inliers: 5
     min_inlier_ratio: 0.05

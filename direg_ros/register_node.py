@@ -5,9 +5,8 @@ Inputs (relative names; remap them): ``points`` (pairing ``consecutive``) or ``p
 (nav_msgs/Odometry, optional); ``~/checkpoint`` (std_msgs/String, transient local).
 Outputs: ``~/relative_pose`` (PoseWithCovarianceStamped: the scan's pose in the reference scan's
 frame, stamped with the scan's stamp), ``~/odometry`` (consecutive only), ``~/correspondences``
-(MarkerArray) with ``~/correspondences/scan`` and ``~/correspondences/reference`` (PointCloud2), built
-only while subscribed, ``/diagnostics``, TF ``odom -> base_frame`` where tf2_ros is installed.
-Service ``~/reload`` (std_srvs/Trigger). Registration itself is ``direg_core.registrar.Registrar``.
+(MarkerArray) + ``~/correspondences/{scan,reference}`` (PointCloud2) while subscribed,
+``/diagnostics``, TF ``odom -> base_frame`` where tf2_ros is installed; service ``~/reload``.
 
 Roles: the *reference* is the keyframe (consecutive) or the ``points_source`` cloud (synced); the
 *scan* is the newest cloud (consecutive) or the ``points_target`` cloud (synced). The registrar gets
@@ -80,7 +79,7 @@ class RegisterNode(Node):
         self.sync: StampSynchroniser[Scan] = StampSynchroniser(
             int(self.p.sync_slop_s * 1e9), self.p.sync_queue_size)
         self.poses = PoseBuffer(int(self.p.initial_guess_max_gap_s * 1e9))
-        self._poses_lock = threading.Lock()
+        self._poses_lock = threading.Condition()  # notified by each initial guess
         self._guess_child_frame = ""
         self._stream_frame = self.p.sensor_frame
         self._T_base_from_sensor = messages.matrix_from_xyz_rpy(list(self.p.base_from_sensor))
@@ -218,6 +217,7 @@ class RegisterNode(Node):
         with self._poses_lock:
             self.poses.add(stamp, T)
             self._guess_child_frame = msg.child_frame_id
+            self._poses_lock.notify_all()
 
     def _decode(self, msg: PointCloud2, role: str = "points") -> Scan | None:
         """Decode and validate a cloud; None (counted, reported) when it is unusable."""
@@ -255,12 +255,13 @@ class RegisterNode(Node):
         """Attach ``T_map_from_sensor_coarse`` from the initial guess, where one is close enough."""
         if not self.p.use_initial_guess:
             return scan
-        with self._poses_lock:
-            T_map_from_child = self.poses.pose_at(scan.stamp_ns)
-            child = self._guess_child_frame
+        with self._poses_lock:  # guesses come in their own callback group: waiting is safe
+            self._poses_lock.wait_for(lambda: self.poses.covers(scan.stamp_ns),
+                                      self.p.initial_guess_wait_s)
+            T_map_from_child, child = self.poses.pose_at(scan.stamp_ns), self._guess_child_frame
         if T_map_from_child is None:
-            self._warn_throttled(f"no initial_guess within {self.p.initial_guess_max_gap_s} s of "
-                                 f"scan stamp {scan.stamp_ns * 1e-9:.3f}: registering without prior")
+            self._warn_throttled(f"no initial_guess near scan stamp {scan.stamp_ns * 1e-9:.3f}: "
+                                 "registering without prior (initial_guess_max_gap_s)")
             return scan
         T_child_from_sensor = np.eye(4) if child == scan.frame_id else self._base_from_sensor(scan)
         scan.T_map_from_sensor_coarse = T_map_from_child @ T_child_from_sensor
@@ -380,11 +381,10 @@ class RegisterNode(Node):
     def _publish_result(self, scan: Scan, reference: Scan, reg: Any, cov: np.ndarray) -> None:
         self.pub_pose.publish(messages.relative_pose_msg(reg.T_target_from_source, cov,
                                                          scan.stamp_ns, reference.frame_id))
-        views = correspondence_views(
-            reg, scan.stamp_ns, reference.frame_id,
-            markers=self.pub_markers.get_subscription_count() > 0,
-            clouds=(self.pub_cloud_scan.get_subscription_count() > 0
-                    or self.pub_cloud_ref.get_subscription_count() > 0))
+        views = correspondence_views(reg, scan.stamp_ns, reference.frame_id,
+                                     markers=self.pub_markers.get_subscription_count() > 0,
+                                     clouds=(self.pub_cloud_scan.get_subscription_count() > 0
+                                             or self.pub_cloud_ref.get_subscription_count() > 0))
         for pub, msg in zip((self.pub_markers, self.pub_cloud_scan, self.pub_cloud_ref), views):
             if msg is not None:
                 pub.publish(msg)

@@ -121,6 +121,11 @@ class PoseBuffer:
         self._stamps.append(int(stamp_ns))
         self._poses.append(np.asarray(T_map_from_child, float))
 
+    def covers(self, stamp_ns: int) -> bool:
+        """Whether a pose at or after ``stamp_ns`` is in (so ``pose_at`` can interpolate, not
+        hold the last pose)."""
+        return bool(self._stamps) and self._stamps[-1] >= stamp_ns
+
     def pose_at(self, stamp_ns: int) -> np.ndarray | None:
         """The pose at ``stamp_ns``, or None when no pose lies close enough in time."""
         if not self._stamps:

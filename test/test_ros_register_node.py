@@ -171,3 +171,38 @@ def test_synced_pairs_by_stamp(ros: RosHarness, tmp_path: Path, checkpoint: Path
         assert len(poses) == 3
     finally:
         proc.stop()
+
+
+def test_a_scan_waits_for_the_initial_guess_at_its_stamp(ros: RosHarness, tmp_path: Path,
+                                                          checkpoint: Path) -> None:
+    """Each guess comes 0.3 s after its scan, as two topics of one recording may race: the scan
+    waits for it (``initial_guess_wait_s``) instead of taking the guess one scan period stale."""
+    import time
+
+    from nav_msgs.msg import Odometry
+
+    from direg_ros.messages import matrix_from_pose, odometry_msg
+    proc = _start(tmp_path, checkpoint, use_initial_guess=True, initial_guess_wait_s=1.0,
+                  # a correction of at most 0.5 m: only the guess at the scan's own stamp (the
+                  # truth here) leads to a pose within 0.5 m; the one before is 2 m off
+                  max_correction_m=0.5, max_correction_deg=2.0, keyframe_distance_m=0.0,
+                  keyframe_angle_deg=0.0, sensor_frame="radar")
+    try:
+        pub, poses, _ = _io(ros)
+        odom = ros.publisher(Odometry, "/initial_guess")
+        wait_until(lambda: odom.get_subscription_count() > 0, 20, "initial_guess subscription")
+        world = landmark_world()
+        truth = [se2(2.0 * k, 0.0, 0.0) for k in range(4)]
+        stamps = [int((60 + 0.1 * k) * 1e9) for k in range(4)]
+        for T, t in zip(truth, stamps):
+            pub.publish(scan_msg(synthetic_scan(world, T, t, seed=t % 97)))
+            time.sleep(0.3)  # the node is idle when each scan comes: it would not wait by chance
+            odom.publish(odometry_msg(T, np.zeros(6), np.eye(6), np.eye(6), t, "map", "radar"))
+            time.sleep(1.0)
+        wait_until(lambda: len(poses) >= 3, 30, "3 poses")
+        for p in poses:
+            T = matrix_from_pose(p.pose.pose)
+            assert abs(T[0, 3] - 2.0) < 0.5, f"pose x {T[0, 3]:.2f} m: the stale guess was used"
+        assert "registering without prior" not in proc.text()
+    finally:
+        proc.stop()
