@@ -80,8 +80,8 @@ def radar_like_pairs(n: int, seed: int = 0, detect_prob: float = 0.8) -> list[Sc
 def bench_mode(mode: str, train: list[ScanPair], val: list[ScanPair], steps: int, out: Path,
                overlap: bool = False) -> dict:
     cfg = load_config(REPO / "config" / "radar.yaml", {"train": {
-        "mode": mode, "max_steps": steps, "overlap_teacher": overlap, "val_pairs": len(val), "val_every_steps": 10 ** 6,
-        "checkpoint_every_steps": 10 ** 6, "sgp_every_epochs": 1000,
+        "mode": mode, "max_steps": steps, "overlap_teacher": overlap, "val_pairs": len(val),
+        "val_every_steps": 10 ** 6, "checkpoint_every_steps": 10 ** 6, "sgp_every_epochs": 1000,
         # Throughput, not accuracy: let every SGP label through the verifier so steps train.
         "sgp_min_fitness": 0.0}})
     torch.manual_seed(0)

@@ -27,8 +27,9 @@ class OverlappedLabeller(Generic[T]):
     """Runs ``label(step, registrar)`` for the next step on a worker thread.
 
     ``teacher``: the EMA teacher (read at each sync, never written here); ``make_registrar``
-    builds the registrar around the labelling copy. Only the worker thread touches the copy
-    while a step is pending, and only the caller's thread between steps.
+    builds the registrar around the labelling copy. The copy is written only between steps (by
+    ``take``, in the caller's thread); while a step is pending the worker reads it (and so may a
+    checkpoint's ``state_dict``).
     """
 
     def __init__(self, teacher: nn.Module, make_registrar: Callable[[nn.Module], Any],
