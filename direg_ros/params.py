@@ -58,9 +58,10 @@ class RegisterNodeParams:
                                                  "the initial_guess messages used for it",
                                             low=0.0, high=60.0)
     initial_guess_wait_s: float = _param(0.2, "how long a scan newer than every initial_guess "
-                                              "waits for one at or after its stamp (the two topics "
-                                              "race; else it takes the last guess, one period "
-                                              "stale); 0: no wait", low=0.0, high=5.0)
+                                              "(the newest within initial_guess_max_gap_s) waits "
+                                              "for one at or after its stamp (the two topics race; "
+                                              "else it takes the last guess, one period stale); "
+                                              "0: no wait", low=0.0, high=5.0)
     min_points: int = _param(10, "fewest voxels in each cloud to try a registration",
                              low=1, high=1000000)
     min_inliers: int = _param(5, "fewest inlier correspondences to accept a registration",

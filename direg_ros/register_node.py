@@ -79,7 +79,7 @@ class RegisterNode(Node):
         self.sync: StampSynchroniser[Scan] = StampSynchroniser(
             int(self.p.sync_slop_s * 1e9), self.p.sync_queue_size)
         self.poses = PoseBuffer(int(self.p.initial_guess_max_gap_s * 1e9))
-        self._poses_lock = threading.Condition()  # notified by each initial guess
+        self._poses_cond = threading.Condition()  # guards poses; notified by each initial guess
         self._guess_child_frame = ""
         self._stream_frame = self.p.sensor_frame
         self._T_base_from_sensor = messages.matrix_from_xyz_rpy(list(self.p.base_from_sensor))
@@ -214,10 +214,10 @@ class RegisterNode(Node):
         except ValueError as e:
             self._warn_throttled(f"initial_guess message ignored: {e}")
             return
-        with self._poses_lock:
+        with self._poses_cond:
             self.poses.add(stamp, T)
             self._guess_child_frame = msg.child_frame_id
-            self._poses_lock.notify_all()
+            self._poses_cond.notify_all()
 
     def _decode(self, msg: PointCloud2, role: str = "points") -> Scan | None:
         """Decode and validate a cloud; None (counted, reported) when it is unusable."""
@@ -255,8 +255,8 @@ class RegisterNode(Node):
         """Attach ``T_map_from_sensor_coarse`` from the initial guess, where one is close enough."""
         if not self.p.use_initial_guess:
             return scan
-        with self._poses_lock:  # guesses come in their own callback group: waiting is safe
-            self._poses_lock.wait_for(lambda: self.poses.covers(scan.stamp_ns),
+        with self._poses_cond:  # guesses come in their own callback group: waiting is safe
+            self._poses_cond.wait_for(lambda: not self.poses.awaits(scan.stamp_ns),
                                       self.p.initial_guess_wait_s)
             T_map_from_child, child = self.poses.pose_at(scan.stamp_ns), self._guess_child_frame
         if T_map_from_child is None:

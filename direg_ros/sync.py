@@ -121,10 +121,11 @@ class PoseBuffer:
         self._stamps.append(int(stamp_ns))
         self._poses.append(np.asarray(T_map_from_child, float))
 
-    def covers(self, stamp_ns: int) -> bool:
-        """Whether a pose at or after ``stamp_ns`` is in (so ``pose_at`` can interpolate, not
-        hold the last pose)."""
-        return bool(self._stamps) and self._stamps[-1] >= stamp_ns
+    def awaits(self, stamp_ns: int) -> bool:
+        """Whether a pose at or after ``stamp_ns`` may still come: the newest is before it but
+        within ``max_gap_ns`` (a live stream). An empty buffer or a stream that stopped awaits
+        nothing, so a caller waiting on this does not stall every scan through an outage."""
+        return bool(self._stamps) and 0 < stamp_ns - self._stamps[-1] <= self.max_gap_ns
 
     def pose_at(self, stamp_ns: int) -> np.ndarray | None:
         """The pose at ``stamp_ns``, or None when no pose lies close enough in time."""

@@ -184,7 +184,8 @@ def test_a_scan_waits_for_the_initial_guess_at_its_stamp(ros: RosHarness, tmp_pa
     from direg_ros.messages import matrix_from_pose, odometry_msg
     proc = _start(tmp_path, checkpoint, use_initial_guess=True, initial_guess_wait_s=1.0,
                   # a correction of at most 0.5 m: only the guess at the scan's own stamp (the
-                  # truth here) leads to a pose within 0.5 m; the one before is 2 m off
+                  # truth here) leads to a pose within 0.5 m; with the guesses one scan stale the
+                  # prior is the step before's motion, 1.5-2 m off (the steps vary)
                   max_correction_m=0.5, max_correction_deg=2.0, keyframe_distance_m=0.0,
                   keyframe_angle_deg=0.0, sensor_frame="radar")
     try:
@@ -192,17 +193,27 @@ def test_a_scan_waits_for_the_initial_guess_at_its_stamp(ros: RosHarness, tmp_pa
         odom = ros.publisher(Odometry, "/initial_guess")
         wait_until(lambda: odom.get_subscription_count() > 0, 20, "initial_guess subscription")
         world = landmark_world()
-        truth = [se2(2.0 * k, 0.0, 0.0) for k in range(4)]
-        stamps = [int((60 + 0.1 * k) * 1e9) for k in range(4)]
-        for T, t in zip(truth, stamps):
-            pub.publish(scan_msg(synthetic_scan(world, T, t, seed=t % 97)))
+        xs = [0.0, 2.0, 2.5, 5.0]
+        stamps = [int((60 + 0.1 * k) * 1e9) for k in range(len(xs))]
+        # the guess stream runs before the first scan, as a GNSS receiver's does (an empty
+        # buffer awaits nothing); several messages, as a fresh DDS match may miss the first
+        for k in range(5, 0, -1):
+            odom.publish(odometry_msg(se2(-2.0 * k, 0.0, 0.0), np.zeros(6), np.eye(6), np.eye(6),
+                                      stamps[0] - k * 10**8, "map", "radar"))
+            time.sleep(0.1)
+        time.sleep(0.3)
+        for x, t in zip(xs, stamps):
+            pub.publish(scan_msg(synthetic_scan(world, se2(x, 0.0, 0.0), t, seed=t % 97)))
             time.sleep(0.3)  # the node is idle when each scan comes: it would not wait by chance
-            odom.publish(odometry_msg(T, np.zeros(6), np.eye(6), np.eye(6), t, "map", "radar"))
+            odom.publish(odometry_msg(se2(x, 0.0, 0.0), np.zeros(6), np.eye(6), np.eye(6), t,
+                                      "map", "radar"))
             time.sleep(1.0)
         wait_until(lambda: len(poses) >= 3, 30, "3 poses")
+        step = {t: x1 - x0 for x0, x1, t in zip(xs, xs[1:], stamps[1:])}
         for p in poses:
-            T = matrix_from_pose(p.pose.pose)
-            assert abs(T[0, 3] - 2.0) < 0.5, f"pose x {T[0, 3]:.2f} m: the stale guess was used"
+            stamp = p.header.stamp.sec * 10**9 + p.header.stamp.nanosec
+            dx = matrix_from_pose(p.pose.pose)[0, 3] - step[stamp]
+            assert abs(dx) < 0.5, f"pose x {dx:+.2f} m off the truth: a stale guess was used"
         assert "registering without prior" not in proc.text()
     finally:
         proc.stop()

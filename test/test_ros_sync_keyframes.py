@@ -63,10 +63,11 @@ def test_pose_buffer_interpolates_and_limits_gap() -> None:
     assert np.allclose(b.pose_at(100 * MS), se2(1, 0, np.radians(10)))
     assert np.allclose(b.pose_at(150 * MS), se2(1, 0, np.radians(10)))  # nearest, within gap
     assert b.pose_at(300 * MS) is None
-    assert b.covers(100 * MS) and not b.covers(101 * MS)  # a later guess may still come
+    assert not b.awaits(100 * MS) and b.awaits(101 * MS)  # a later guess may still come
+    assert not b.awaits(201 * MS)  # beyond the gap: the stream stopped, nothing to wait for
     b.add(50 * MS, se2(5, 5, 0))  # backwards: the buffer restarts
     assert len(b) == 1
-    assert not PoseBuffer(max_gap_ns=1).covers(0)
+    assert not PoseBuffer(max_gap_ns=1).awaits(0)
 
 
 def test_interpolate_pose_endpoints() -> None:
