@@ -6,11 +6,13 @@ radar config (batch 8, 2-D RANSAC 5k iterations). Per mode it runs a short ``Tra
 reports the mean per step of: data (augment, voxelise, positives), teacher forward, NN matching,
 RANSAC, student forward + loss, backward + optimiser + EMA. SGP's labelling round (FPFH over all
 training pairs) is reported on its own. ``--overlap`` adds the EMA modes with
-``train.overlap_teacher`` (the next step labelled on a second thread; its stage times overlap, so
-compare the wall step and pairs/s; run it with ``--threads 1`` on a 2-core machine). FPFH + RANSAC
+``train.overlap_teacher`` (the next step labelled on a second thread or process; its stage times
+overlap, so compare the wall step and pairs/s, both measured after the first two steps, while a
+labeller process starts; run it with ``--threads 1`` on a 2-core machine). FPFH + RANSAC
 registration throughput on the same pairs closes the table.
 
-    .venv/bin/python bench/bench_training.py [--quick] [--steps N] [--threads T] [--modes ...] [--overlap]
+    .venv/bin/python bench/bench_training.py [--quick] [--steps N] [--threads T] [--modes ...]
+        [--overlap [thread] [process]]
 """
 from __future__ import annotations
 
@@ -78,23 +80,37 @@ def radar_like_pairs(n: int, seed: int = 0, detect_prob: float = 0.8) -> list[Sc
 
 
 def bench_mode(mode: str, train: list[ScanPair], val: list[ScanPair], steps: int, out: Path,
-               overlap: bool = False) -> dict:
+               overlap: str | None = None) -> dict:
+    """One short fit; ``overlap``: the overlapped teacher's worker ("thread" / "process")."""
     cfg = load_config(REPO / "config" / "radar.yaml", {"train": {
-        "mode": mode, "max_steps": steps, "overlap_teacher": overlap, "val_pairs": len(val),
+        "mode": mode, "max_steps": steps, "overlap_teacher": overlap is not None,
+        "overlap_worker": overlap or "process", "val_pairs": len(val),
         "val_every_steps": 10 ** 6, "checkpoint_every_steps": 10 ** 6, "sgp_every_epochs": 1000,
         # Throughput, not accuracy: let every SGP label through the verifier so steps train.
         "sgp_min_fitness": 0.0}})
     torch.manual_seed(0)
-    name = f"{mode}+overlap" if overlap else mode
+    name = f"{mode}+overlap({overlap})" if overlap else mode
     tr = Trainer(cfg, train, val, out / name)
+    # Wall time per step after the first two (a labeller process starts during those).
+    walls: list[float] = []
+    real_step = tr._train_step
+
+    def timed_step(**kw):
+        t0 = time.perf_counter()
+        out = real_step(**kw)
+        walls.append(time.perf_counter() - t0)
+        return out
+
+    tr._train_step = timed_step
     res = tr.fit(progress=False)
     labels = [r for r in tr.log.read() if r["kind"] == "labels"]
     t = res.timings
     teacher_parts = sum(t.get(k, 0.0) for k in ("teacher_net", "teacher_nn", "teacher_ransac"))
     step_s = sum(t.get(k, 0.0) for k in ("data", "teacher", "student_fwd_loss", "backward_ema"))
     usable = [r["usable_labels"] for r in tr.log.read() if r["kind"] == "train"]
-    return {"mode": name, "pairs_per_s": res.pairs_per_s, "steps": res.steps,
-            "wall_step_ms": 1000 * cfg.train.batch_size / res.pairs_per_s,
+    steady = float(np.mean(walls[2:])) if len(walls) > 2 else float(np.mean(walls))
+    return {"mode": name, "pairs_per_s": cfg.train.batch_size / steady, "steps": res.steps,
+            "pairs_per_s_with_startup": res.pairs_per_s, "wall_step_ms": 1000 * steady,
             "label_wait_ms": 1000 * t.get("label_wait", 0.0),
             "usable_labels": float(np.mean(usable)) if usable else float("nan"),
             "ms": {k: 1000 * t.get(k, 0.0) for k, _ in STAGES},
@@ -117,8 +133,9 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=20)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--modes", nargs="+", default=MODES, choices=MODES)
-    ap.add_argument("--overlap", action="store_true",
-                    help="also run direg and teacher_aug with train.overlap_teacher")
+    ap.add_argument("--overlap", nargs="*", choices=["thread", "process"], default=None,
+                    help="also run direg and teacher_aug with train.overlap_teacher on these "
+                         "workers (no value: both)")
     ap.add_argument("--json", type=Path, help="also write the figures here")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -129,20 +146,21 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         for mode in args.modes:
             rows.append(bench_mode(mode, train, val, steps, Path(tmp)))
-            if args.overlap and mode in ("direg", "teacher_aug"):
-                rows.append(bench_mode(mode, train, val, steps, Path(tmp), overlap=True))
+            if args.overlap is not None and mode in ("direg", "teacher_aug"):
+                for worker in args.overlap or ["thread", "process"]:
+                    rows.append(bench_mode(mode, train, val, steps, Path(tmp), overlap=worker))
     fpfh = bench_fpfh(train[:16])
     vox = [len(voxelize_scan(p.source, load_config(REPO / "config" / "radar.yaml").voxel)) for p in train]
     print(f"device cpu, torch threads {args.threads}, batch 8, {steps} steps/mode, "
           f"{np.mean(vox):.0f} voxels/scan (0.5 m), per-step means in ms")
-    print(f"{'mode':<20}{'pairs/s':>8}" + "".join(f"{name:>17}" for _, name in STAGES)
+    print(f"{'mode':<26}{'pairs/s':>8}" + "".join(f"{name:>17}" for _, name in STAGES)
           + f"{'teacher other':>15}{'stages':>9}{'label wait':>12}{'wall step':>11}{'labels ok':>11}")
     for r in rows:
-        print(f"{r['mode']:<20}{r['pairs_per_s']:>8.2f}" + "".join(f"{r['ms'][k]:>17.1f}" for k, _ in STAGES)
+        print(f"{r['mode']:<26}{r['pairs_per_s']:>8.2f}" + "".join(f"{r['ms'][k]:>17.1f}" for k, _ in STAGES)
               + f"{r['teacher_other_ms']:>15.1f}{r['step_ms']:>9.1f}{r['label_wait_ms']:>12.1f}"
               + f"{r['wall_step_ms']:>11.1f}{r['usable_labels']:>11.2f}"
               + (f"   (+ FPFH label round {r['label_round_s']:.2f} s)" if r["label_round_s"] else ""))
-    print(f"{'FPFH+RANSAC':<20}{fpfh:>8.2f}  registrations/s on the same pairs (no training)")
+    print(f"{'FPFH+RANSAC':<26}{fpfh:>8.2f}  registrations/s on the same pairs (no training)")
     if args.json:
         args.json.write_text(json.dumps({"rows": rows, "fpfh_pairs_per_s": fpfh}, indent=2))
 

@@ -154,6 +154,10 @@ class TrainConfig:
     # is one EMA update older than the sequential trainer's (direg, teacher_aug; see
     # training/overlap.py). False: the paper's order.
     overlap_teacher: bool = False
+    # Where the overlapped teacher runs: "process" (its own core, no shared GIL) or "thread"
+    # (no start-up, nothing pickled). CUDA tensors stay in the training process: on a GPU
+    # device "process" runs as "thread".
+    overlap_worker: str = "process"
     sgp_every_epochs: int = 2
     sgp_min_fitness: float = 0.3
     augment: AugmentConfig = field(default_factory=AugmentConfig)
@@ -341,6 +345,9 @@ def validate(cfg: DiregConfig) -> None:
                           "set them to 0 with voxel.dim=3")
     if cfg.train.batch_size < 1:
         raise ConfigError("train.batch_size must be >= 1")
+    if cfg.train.overlap_worker not in ("process", "thread"):
+        raise ConfigError(f"train.overlap_worker must be 'process' or 'thread', got "
+                          f"{cfg.train.overlap_worker!r}")
     if cfg.train.label_pool < 1:
         raise ConfigError(f"train.label_pool must be >= 1 (1: no pool), got {cfg.train.label_pool}")
     if cfg.train.label_max_cycle_m < 0 or cfg.train.label_max_cycle_deg < 0:

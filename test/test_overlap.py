@@ -1,14 +1,17 @@
 """The overlapped labeller (``train.overlap_teacher``): step t + 1 is labelled on a worker thread
-by the teacher as it was before step t's update, deterministically, resumably, and only where an
-EMA teacher exists."""
+or process by the teacher as it was before step t's update, deterministically, resumably, and
+only where an EMA teacher exists."""
 from __future__ import annotations
 
+import multiprocessing
+import os
 import threading
 from pathlib import Path
 
 import pytest
 import torch
 
+from direg_core.errors import DiregInputError
 from direg_core.registrar import Registrar
 from direg_core.training.checkpoint import load_checkpoint
 from test_trainer import _cfg, _pairs, _state, _trainer
@@ -39,8 +42,9 @@ def _recording(log: list[tuple[str, float, str]]):
 def _run(tmp_path: Path, steps: int = 5, **train) -> tuple[object, list, list[float]]:
     """An overlapped direg run; the teacher's checksum after each update, the initial one first."""
     log: list = []
-    tr = _trainer(_cfg(max_steps=steps, val_every_steps=0, overlap_teacher=True, **train), tmp_path,
-                  registrar_factory=_recording(log))
+    cfg = _cfg(max_steps=steps, val_every_steps=0, overlap_teacher=True, overlap_worker="thread",
+               **train)
+    tr = _trainer(cfg, tmp_path, registrar_factory=_recording(log))
     teacher_sums = [_checksum(tr.teacher)]
     real = tr._train_step
 
@@ -69,7 +73,7 @@ def test_the_next_step_is_labelled_on_a_worker_by_the_teacher_one_update_back(tm
 
 
 def test_an_overlapped_run_resumes_bit_identically(tmp_path: Path) -> None:
-    cfg = _cfg(max_steps=4, overlap_teacher=True)
+    cfg = _cfg(max_steps=4, overlap_teacher=True, overlap_worker="thread")
     straight = _trainer(cfg, tmp_path / "a")
     straight.fit(progress=False)
     first = _trainer(cfg, tmp_path / "b")
@@ -86,8 +90,8 @@ def test_an_overlapped_run_resumes_bit_identically(tmp_path: Path) -> None:
 
 def test_overlap_changes_the_run_only_by_the_teacher_lag(tmp_path: Path) -> None:
     # With the EMA frozen at alpha = 1 the lagged teacher is the same teacher: identical runs.
-    runs = [_trainer(_cfg(max_steps=3, ema_start=1.0, ema_end=1.0, overlap_teacher=o), tmp_path / str(o))
-            for o in (False, True)]
+    runs = [_trainer(_cfg(max_steps=3, ema_start=1.0, ema_end=1.0, overlap_teacher=o,
+                          overlap_worker="thread"), tmp_path / str(o)) for o in (False, True)]
     for tr in runs:
         tr.fit(progress=False)
     a, b = _state(runs[0].student), _state(runs[1].student)
@@ -96,7 +100,7 @@ def test_overlap_changes_the_run_only_by_the_teacher_lag(tmp_path: Path) -> None
 
 @pytest.mark.parametrize("mode", ["shared", "supervised", "sgp"])
 def test_modes_without_an_ema_teacher_do_not_overlap(mode: str, tmp_path: Path) -> None:
-    tr = _trainer(_cfg(mode, max_steps=2, overlap_teacher=True), tmp_path)
+    tr = _trainer(_cfg(mode, max_steps=2, overlap_teacher=True, overlap_worker="thread"), tmp_path)
     assert tr.labeller is None
     tr.fit(progress=False)
 
@@ -108,8 +112,78 @@ def test_a_worker_error_reaches_the_caller(tmp_path: Path) -> None:
                 raise ValueError("labeller broke")
             return super().register_many(pairs, voxels, prior_known, check_cycle)
 
-    tr = _trainer(_cfg(max_steps=4, overlap_teacher=True), tmp_path, registrar_factory=Failing)
+    tr = _trainer(_cfg(max_steps=4, overlap_teacher=True, overlap_worker="thread"), tmp_path,
+                  registrar_factory=Failing)
     with pytest.raises(ValueError, match="labeller broke"):
         tr.fit(progress=False)
     assert not any(t.name.startswith("direg-labeller") for t in threading.enumerate())
     assert tr.step == 1  # step 0 trained; step 1's labels failed on the worker
+
+
+class _FailsInTheLabeller(Registrar):
+    """Raises in a labelling process only (top level: the process unpickles it by name)."""
+
+    def register_many(self, pairs, voxels=None, prior_known=True, check_cycle=False):
+        if multiprocessing.parent_process() is not None:
+            raise ValueError("labeller broke")
+        return super().register_many(pairs, voxels, prior_known, check_cycle)
+
+
+class _DiesInTheLabeller(Registrar):
+    def register_many(self, pairs, voxels=None, prior_known=True, check_cycle=False):
+        if multiprocessing.parent_process() is not None:
+            os._exit(3)
+        return super().register_many(pairs, voxels, prior_known, check_cycle)
+
+
+def test_a_labeller_process_labels_exactly_as_a_thread(tmp_path: Path) -> None:
+    # The EMA moves the teacher every step, so equal weights mean equal labels at every step.
+    runs = {w: _trainer(_cfg(max_steps=4, overlap_teacher=True, overlap_worker=w), tmp_path / w)
+            for w in ("thread", "process")}
+    for tr in runs.values():
+        tr.fit(progress=False)
+        assert tr.labeller is not None and tr.labeller.prefetched_steps == 3
+    assert runs["process"].labeller._spec is not None and runs["thread"].labeller._spec is None
+    for part in ("student", "teacher"):
+        a, b = _state(getattr(runs["thread"], part)), _state(getattr(runs["process"], part))
+        assert all(torch.equal(a[k], b[k]) for k in a), part
+    assert not multiprocessing.active_children()  # no worker outlives fit
+
+
+def test_a_labeller_process_resumes_bit_identically(tmp_path: Path) -> None:
+    cfg = _cfg(max_steps=4, overlap_teacher=True, overlap_worker="process")
+    straight = _trainer(cfg, tmp_path / "a")
+    straight.fit(progress=False)
+    _trainer(cfg, tmp_path / "b").fit(progress=False, until_step=2)
+    second = _trainer(cfg, tmp_path / "b", resume_from=True)
+    second.fit(progress=False)
+    a, b = _state(straight.student), _state(second.student)
+    assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_a_labeller_process_error_reaches_the_caller(tmp_path: Path) -> None:
+    tr = _trainer(_cfg(max_steps=4, overlap_teacher=True, overlap_worker="process"), tmp_path,
+                  registrar_factory=_FailsInTheLabeller)
+    with pytest.raises(ValueError, match="labeller broke") as err:
+        tr.fit(progress=False)
+    assert any("labeller process" in n for n in getattr(err.value, "__notes__", []))
+    assert tr.step == 1 and not multiprocessing.active_children()
+
+
+def test_a_dead_labeller_process_is_a_clear_error(tmp_path: Path) -> None:
+    tr = _trainer(_cfg(max_steps=4, overlap_teacher=True, overlap_worker="process"), tmp_path,
+                  registrar_factory=_DiesInTheLabeller)
+    with pytest.raises(RuntimeError, match="labeller process .* exited with code 3"):
+        tr.fit(progress=False)
+    assert not multiprocessing.active_children()
+
+
+def test_an_unpicklable_registrar_factory_names_the_thread_worker(tmp_path: Path) -> None:
+    class Local(Registrar):
+        pass
+
+    tr = _trainer(_cfg(max_steps=2, overlap_teacher=True, overlap_worker="process"), tmp_path,
+                  registrar_factory=Local)
+    with pytest.raises(DiregInputError, match="overlap_worker=thread"):
+        tr.fit(progress=False)
+    assert not multiprocessing.active_children()

@@ -118,8 +118,8 @@ def test_supervised_uses_gt_and_demands_it(tmp_path: Path) -> None:
     pairs = _pairs(4, 1)
     tr = _trainer(_cfg("supervised", max_steps=2), tmp_path, pairs)
     idx = np.array([0, 3])
-    labels = tr._labels(idx, [tr.train_data.student_pair(i, np.random.default_rng(0)) for i in idx],
-                        StepStats(), tr.registrar)
+    students = [tr.train_data.student_pair(i, np.random.default_rng(0)) for i in idx]
+    labels = tr.labelling.labels(idx, students, StepStats(), tr.registrar)
     for lab, i in zip(labels, idx):
         np.testing.assert_array_equal(lab.T_target_from_source, pairs[i].T_gt)
     s0 = _state(tr.student)

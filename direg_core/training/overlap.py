@@ -9,39 +9,45 @@ sequential trainer's (the EMA moves it by at most ``1 - alpha`` <= 10 % of the w
 
 The labelling teacher is a copy synced from the EMA teacher at fixed points of the step, so what
 a step's labels are is a function of the run, not of thread timing: a run resumed from a
-checkpoint (which stores the copy) continues bit-identically.
+checkpoint (which stores the copy) continues bit-identically, and a worker process (the default
+on CPU: it escapes the GIL) labels exactly as a worker thread would.
 """
 from __future__ import annotations
 
 import copy
-from concurrent.futures import Future, ThreadPoolExecutor
 from typing import Any, Callable, Generic, TypeVar
 
 import torch
 from torch import nn
 
+from direg_core.training.label_worker import ProcessWorker, ThreadWorker
+from direg_core.training.labelling import LabellerSpec
+
 T = TypeVar("T")
 
 
 class OverlappedLabeller(Generic[T]):
-    """Runs ``label(step, registrar)`` for the next step on a worker thread.
+    """Runs ``label(step, registrar)`` for the next step on a worker (``label_worker.py``).
 
     ``teacher``: the EMA teacher (read at each sync, never written here); ``make_registrar``
-    builds the registrar around the labelling copy. The copy is written only between steps (by
-    ``take``, in the caller's thread); while a step is pending the worker reads it (and so may a
-    checkpoint's ``state_dict``).
+    builds the registrar around the labelling copy. ``spec``: run the worker in a process of its
+    own, which rebuilds the labeller from it (None: a thread of this process). The copy is written
+    only between steps (by ``take``, in the caller's thread); while a step is pending the worker
+    reads it (and so may a checkpoint's ``state_dict``).
     """
 
     def __init__(self, teacher: nn.Module, make_registrar: Callable[[nn.Module], Any],
-                 label: Callable[[int, Any], T]) -> None:
+                 label: Callable[[int, Any], T], spec: LabellerSpec | None = None) -> None:
         self.teacher = teacher
         self.model = copy.deepcopy(teacher).eval()
         for p in self.model.parameters():
             p.requires_grad_(False)
         self.registrar = make_registrar(self.model)
         self._label = label
-        self._pool: ThreadPoolExecutor | None = None
-        self._pending: tuple[int, Future] | None = None
+        self._spec = spec
+        self._worker: ThreadWorker | ProcessWorker | None = None
+        self._pending: int | None = None
+        self.prefetched_steps = 0  # steps whose labels came ready-made from the worker
 
     def take(self, step: int, prefetch: bool) -> tuple[T, bool]:
         """The labels of ``step`` and whether they were ready-made on the worker.
@@ -49,39 +55,39 @@ class OverlappedLabeller(Generic[T]):
         Then the copy takes the teacher's current weights (the teacher before ``step``'s update)
         and, with ``prefetch``, the worker starts on ``step + 1``.
         """
-        if self._pending is not None and self._pending[0] == step:
-            out, prefetched = self._pending[1].result(), True
+        if self._pending == step:
+            assert self._worker is not None
             self._pending = None
+            out, prefetched = self._worker.result(), True
+            self.prefetched_steps += 1
         else:
             self.discard()
             out, prefetched = self._label(step, self.registrar), False
         self._sync()
         if prefetch:
-            if self._pool is None:
-                # Same intra-op thread count as the caller: the point is one more core, not more
-                # threads per op.
-                self._pool = ThreadPoolExecutor(1, thread_name_prefix="direg-labeller",
-                                                initializer=torch.set_num_threads,
-                                                initargs=(torch.get_num_threads(),))
-            self._pending = (step + 1, self._pool.submit(self._label, step + 1, self.registrar))
+            if self._worker is None:
+                self._worker = (ThreadWorker(self._label, self.registrar) if self._spec is None
+                                else ProcessWorker(self._spec, self.model))
+            self._worker.submit(step + 1)
+            self._pending = step + 1
         return out, prefetched
 
     def discard(self) -> None:
         """Wait for a pending step and drop it (a later ``take`` recomputes it identically)."""
         if self._pending is not None:
-            _, fut = self._pending
+            assert self._worker is not None
             self._pending = None
             try:
-                fut.result()
+                self._worker.result()
             except Exception:  # noqa: BLE001 - recomputed by the next take, which raises it there
                 pass
 
     def close(self) -> None:
-        """Drop any pending step and stop the worker thread."""
+        """Drop any pending step and stop the worker."""
         self.discard()
-        if self._pool is not None:
-            self._pool.shutdown(wait=True)
-            self._pool = None
+        if self._worker is not None:
+            self._worker.shutdown()
+            self._worker = None
 
     def _sync(self) -> None:
         with torch.no_grad():

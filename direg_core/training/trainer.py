@@ -19,7 +19,7 @@ import threading
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any, Sequence
 
 import numpy as np
 import torch
@@ -31,9 +31,9 @@ from direg_core.config import DiregConfig
 from direg_core.errors import DiregInputError
 from direg_core.training import checkpoint as ckpt_io
 from direg_core.training import pseudo_labels as pl
-from direg_core.training.augment import transformed_scan
-from direg_core.training.data import PairData, StudentPair, batch_indices, step_rng, steps_per_epoch
+from direg_core.training.data import PairData, steps_per_epoch
 from direg_core.training.ema import ema_momentum, make_teacher
+from direg_core.training.labelling import LabelledBatch, LabellerSpec, RegistrarFactory, StepLabeller
 from direg_core.training.logging import MetricsLog, StepStats, Window, plot_curves
 from direg_core.training.overlap import OverlappedLabeller
 from direg_core.training.student import student_step
@@ -41,7 +41,6 @@ from direg_core.training.validation import ValidationResult, validate
 
 EMA_MODES = ("direg", "teacher_aug")
 PROBE_STEPS = 5  # steps timed before the step count is fitted to a time budget
-RegistrarFactory = Callable[[DiregConfig, nn.Module, str], Any]
 
 
 @dataclass
@@ -60,16 +59,6 @@ class TrainResult:
     last_checkpoint: Path
     best_checkpoint: Path | None
     timings: dict[str, float] = field(default_factory=dict)
-
-
-@dataclass
-class LabelledBatch:
-    """The teacher's half of a step, handed to the student's half."""
-
-    students: list[StudentPair]
-    positives: list[np.ndarray]
-    rng: np.random.Generator  # the step's generator, part-used by augmentation; the loss goes on
-    stats: StepStats
 
 
 class Trainer:
@@ -116,24 +105,27 @@ class Trainer:
         self.train_data = PairData(train_pairs, cfg, voxelize_pair=vox)
         self.val_data = PairData(val_pairs, cfg, voxelize_pair=vox)
         # Candidates labelled per step; ground truth refuses no label, so supervised needs no pool.
-        self.pool = 1 if tc.mode == "supervised" else tc.label_pool
-        self.draw = tc.batch_size * self.pool
+        pool = 1 if tc.mode == "supervised" else tc.label_pool
+        self.labelling = StepLabeller(cfg, self.mode, self.train_data, pool)
+        self.draw = self.labelling.draw
         # Only an EMA teacher can lag a step; shared keeps theta_t = theta_s exactly.
         self.labeller: OverlappedLabeller[LabelledBatch] | None = None
         if tc.overlap_teacher and self.mode in EMA_MODES:
+            spec = None
+            if tc.overlap_worker == "process" and torch.device(self.device).type == "cpu":
+                spec = LabellerSpec(cfg, self.mode, list(train_pairs), pool, registrar_factory,
+                                    self.device)
             self.labeller = OverlappedLabeller(
-                self.teacher, lambda m: registrar_factory(cfg, m, self.device), self._label_step)
+                self.teacher, lambda m: registrar_factory(cfg, m, self.device), self.labelling, spec)
         self.spe = steps_per_epoch(len(train_pairs), self.draw)
         self.planned_steps = tc.max_steps if tc.max_steps > 0 else tc.epochs * self.spe
         self.val_interval = tc.val_every_steps if tc.val_every_steps > 0 else self.spe
-        self.tau2 = tc.positive_threshold_voxels * cfg.voxel.voxel_size
         self.log = MetricsLog(self.out_dir / "metrics.jsonl")
         # Run state (all of it checkpointed).
         self.step, self.total_steps, self.elapsed_s = 0, self.planned_steps, 0.0
         self.best_key: tuple[float, float] | None = None
         self.best_step: int | None = None
         self.last_val: ValidationResult | None = None
-        self.sgp_labels: list[pl.PoseLabel] | None = None
         self.last_val_step = self.sgp_round_epoch = -1
         self._stop_requested = self._in_step = False
         if resume_from is True:
@@ -142,38 +134,6 @@ class Trainer:
             self._restore(Path(resume_from))
         else:
             self.log.path.unlink(missing_ok=True)
-
-    def _labels(self, idx: np.ndarray, students: list[StudentPair], stats: StepStats,
-                registrar: Any) -> list[pl.PoseLabel]:
-        """Pseudo-poses (original frames) of the batch's pairs, from this mode's label source."""
-        pairs = [self.train_data.pairs[i] for i in idx]
-        if self.mode == "supervised":
-            return [pl.PoseLabel(p.T_gt) for p in pairs]
-        if self.mode == "sgp":
-            assert self.sgp_labels is not None
-            return [self.sgp_labels[i] for i in idx]
-        if registrar is self.registrar:
-            self.teacher.eval()  # shared mode: the teacher is the student, left in train mode
-        tc = self.cfg.train
-        cycle = tc.label_max_cycle_m > 0 or tc.label_max_cycle_deg > 0
-        with stats.timer("teacher"):
-            if self.mode == "teacher_aug":
-                aug = [ScanPair(transformed_scan(p.source, s.T_aug_source),
-                                transformed_scan(p.target, s.T_aug_target), np.eye(4))
-                       for p, s in zip(pairs, students)]
-                regs = registrar.register_many(aug, voxels=[(s.source, s.target) for s in students],
-                                               check_cycle=cycle)
-                labels = pl.registration_labels(regs)
-                for lab, s in zip(labels, students):
-                    lab.T_target_from_source = pl.map_pose_from_augmented(
-                        lab.T_target_from_source, s.T_aug_source, s.T_aug_target)
-            else:
-                regs = registrar.register_many(
-                    pairs, voxels=[self.train_data.teacher_voxels(i) for i in idx], check_cycle=cycle)
-                labels = pl.registration_labels(regs)
-        stats.add_registrations(regs)
-        return [pl.gate_label(lab, tc.min_label_inlier_ratio, tc.label_max_cycle_m,
-                              tc.label_max_cycle_deg) for lab in labels]
 
     def _sgp_round(self, epoch: int) -> None:
         """Relabel every training pair (FPFH first, then the current model) behind a verifier."""
@@ -190,48 +150,17 @@ class Trainer:
                 labels += pl.registration_labels(self.registrar.register_many(
                     [data.pairs[i] for i in ids], voxels=[data.teacher_voxels(i) for i in ids]))
             source = "model"
-        self.sgp_labels = [pl.gate_label(lab, self.cfg.train.sgp_min_fitness) for lab in labels]
+        self.labelling.sgp_labels = [pl.gate_label(lab, self.cfg.train.sgp_min_fitness) for lab in labels]
         self.sgp_round_epoch = epoch
         self.log.write({"kind": "labels", "step": self.step, "epoch": epoch, "source": source,
-                        "usable": float(np.mean([lab.usable for lab in self.sgp_labels])),
+                        "usable": float(np.mean([lab.usable for lab in self.labelling.sgp_labels])),
                         "mean_fitness": float(np.mean([lab.inlier_ratio for lab in labels])),
                         "time_s": time.perf_counter() - t0})
-
-    def _label_step(self, step: int, registrar: Any) -> LabelledBatch:
-        """The teacher's half of ``step``: draw the pairs, augment them, label, find positives."""
-        tc = self.cfg.train
-        stats = StepStats()
-        idx = batch_indices(step, len(self.train_data), self.draw, tc.seed)
-        rng = step_rng(tc.seed, step)
-        students: list[StudentPair] = []
-        labels: list[pl.PoseLabel] = []
-        candidates: list[pl.PoseLabel] = []
-        # The pool is labelled a batch at a time and stops once the batch is full: the same pairs
-        # as labelling all of it and keeping the first usable ones, for less teacher time.
-        for start in range(0, len(idx), tc.batch_size):
-            chunk = idx[start:start + tc.batch_size]
-            with stats.timer("data"):
-                chunk_students = [self.train_data.student_pair(int(i), rng) for i in chunk]
-            chunk_labels = self._labels(chunk, chunk_students, stats, registrar)
-            candidates += chunk_labels
-            for s, lab in zip(chunk_students, chunk_labels):
-                if (lab.usable or self.pool == 1) and len(labels) < tc.batch_size:
-                    students.append(s)
-                    labels.append(lab)
-            if len(labels) == tc.batch_size:
-                break
-        with stats.timer("data"):
-            positives = [pl.positive_pairs(s.source_orig, s.target_orig, lab.T_target_from_source,
-                                           self.tau2, tc.max_positives_per_voxel)
-                         if lab.usable else np.zeros((0, 2), np.int64)
-                         for s, lab in zip(students, labels)]
-        stats.record_labels(candidates, labels, positives)
-        return LabelledBatch(students, positives, rng, stats)
 
     def _train_step(self, prefetch: bool = False) -> StepStats:
         """One step; with the overlapped labeller, ``prefetch`` starts labelling the next one."""
         if self.labeller is None:
-            batch = self._label_step(self.step, self.registrar)
+            batch = self.labelling(self.step, self.registrar)
         else:
             t0 = time.perf_counter()
             batch, prefetched = self.labeller.take(self.step, prefetch)
@@ -268,8 +197,8 @@ class Trainer:
                               "mode": self.mode, "mid_step": self._in_step,
                               "sgp_round_epoch": self.sgp_round_epoch,
                               "last_val": asdict(self.last_val) if self.last_val else None}
-        if self.sgp_labels is not None:
-            ts["sgp_labels"] = pl.labels_to_state(self.sgp_labels)
+        if self.labelling.sgp_labels is not None:
+            ts["sgp_labels"] = pl.labels_to_state(self.labelling.sgp_labels)
         if self.labeller is not None:
             ts["label_teacher"] = self.labeller.state_dict()
         return ckpt_io.Checkpoint(
@@ -297,7 +226,7 @@ class Trainer:
         self.sgp_round_epoch = int(ts.get("sgp_round_epoch", -1))
         self.last_val = ValidationResult(**ts["last_val"]) if ts.get("last_val") else None
         if "sgp_labels" in ts:
-            self.sgp_labels = pl.labels_from_state(ts["sgp_labels"])
+            self.labelling.sgp_labels = pl.labels_from_state(ts["sgp_labels"])
         if self.labeller is not None:
             # A checkpoint of a run without the overlap: its teacher labels the next step.
             state = ts.get("label_teacher") or ck.teacher

@@ -1,0 +1,136 @@
+"""Where the overlapped labeller runs the next step: a thread, or a process of its own.
+
+A thread is simple but shares Python's GIL with the student: the sparse convolutions are many
+small torch ops, so the two halves of a step slow each other down (bench_training: the student's
+half 0.32 -> 0.52 s beside the thread). A spawned process runs the teacher at full speed on the
+second core: it rebuilds the labeller from a ``LabellerSpec`` and reads the labelling copy of the
+teacher from shared memory, which the caller rewrites in place between steps. Batches come back
+pickled (a few hundred kB of numpy arrays per step).
+
+Both take one step at a time: ``submit(step)``, then ``result()`` before the next ``submit``.
+"""
+from __future__ import annotations
+
+import pickle
+import signal
+import traceback
+from concurrent.futures import Future, ThreadPoolExecutor
+from multiprocessing.connection import Connection
+from typing import Any, Callable
+
+import torch
+from torch import nn
+
+from direg_core.errors import DiregInputError
+from direg_core.training.labelling import LabellerSpec
+
+THREAD_NAME = "direg-labeller"
+JOIN_TIMEOUT_S = 10.0
+
+
+class ThreadWorker:
+    """Labels on one worker thread of this process with the caller's registrar."""
+
+    def __init__(self, label: Callable[[int, Any], Any], registrar: Any) -> None:
+        self._label, self._registrar = label, registrar
+        # Same intra-op thread count as the caller: the point is one more core, not more threads.
+        self._pool = ThreadPoolExecutor(1, thread_name_prefix=THREAD_NAME,
+                                        initializer=torch.set_num_threads,
+                                        initargs=(torch.get_num_threads(),))
+        self._future: Future | None = None
+
+    def submit(self, step: int) -> None:
+        self._future = self._pool.submit(self._label, step, self._registrar)
+
+    def result(self) -> Any:
+        assert self._future is not None, "result() without submit()"
+        fut, self._future = self._future, None
+        return fut.result()
+
+    def shutdown(self) -> None:
+        self._pool.shutdown(wait=True)
+
+
+class ProcessWorker:
+    """Labels in a spawned process around ``model``, whose tensors move to shared memory here.
+
+    The caller may rewrite ``model`` in place only while no step is submitted. A worker error is
+    raised by ``result()`` with the worker's traceback as a note; a dead worker is a RuntimeError.
+    """
+
+    def __init__(self, spec: LabellerSpec, model: nn.Module) -> None:
+        model.share_memory()
+        # spawn: fork would copy the caller's torch thread pools and locks mid-use; torch's
+        # context pickles the shared tensors as handles, not copies.
+        ctx = torch.multiprocessing.get_context("spawn")
+        self._conn, child = ctx.Pipe()
+        self._proc = ctx.Process(target=_serve, args=(child, spec, model, torch.get_num_threads()),
+                                 name=THREAD_NAME, daemon=True)
+        try:
+            self._proc.start()
+        except (pickle.PicklingError, AttributeError, TypeError) as e:
+            child.close()
+            self._conn.close()
+            raise DiregInputError(
+                f"train.overlap_worker=process pickles the labeller for its process and could not: "
+                f"{e}; use train.overlap_worker=thread (e.g. with a locally defined registrar "
+                f"factory)") from e
+        child.close()  # so a worker that dies shows as EOF here
+        self._submitted = False
+
+    @property
+    def pid(self) -> int | None:
+        return self._proc.pid
+
+    def submit(self, step: int) -> None:
+        self._conn.send(step)
+        self._submitted = True
+
+    def result(self) -> Any:
+        assert self._submitted, "result() without submit()"
+        self._submitted = False
+        try:
+            kind, payload, tb = self._conn.recv()
+        except (EOFError, ConnectionError) as e:
+            self._proc.join(JOIN_TIMEOUT_S)
+            raise RuntimeError(f"the labeller process (pid {self._proc.pid}) exited with code "
+                               f"{self._proc.exitcode} before returning its step") from e
+        if kind == "error":
+            payload.add_note(f"raised in the labeller process:\n{tb}")
+            raise payload
+        return payload
+
+    def shutdown(self) -> None:
+        try:
+            self._conn.send(None)
+        except (BrokenPipeError, ConnectionError, OSError):
+            pass  # already gone
+        self._proc.join(JOIN_TIMEOUT_S)
+        if self._proc.is_alive():
+            self._proc.terminate()
+            self._proc.join(JOIN_TIMEOUT_S)
+        self._conn.close()
+
+
+def _serve(conn: Connection, spec: LabellerSpec, model: nn.Module, threads: int) -> None:
+    """The labelling process: one step per request until ``None`` or the caller is gone."""
+    # Ctrl-C goes to the whole process group; the trainer finishes its step and stops us.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    torch.set_num_threads(threads)
+    labeller, registrar = spec.build(model)
+    while True:
+        try:
+            step = conn.recv()
+        except (EOFError, ConnectionError):
+            return
+        if step is None:
+            return
+        try:
+            reply: tuple = ("ok", labeller(step, registrar), "")
+        except Exception as e:  # noqa: BLE001 - every error goes back to the trainer
+            try:
+                pickle.dumps(e)
+            except Exception:  # noqa: BLE001 - an unpicklable error is sent by its text
+                e = RuntimeError(f"{type(e).__name__}: {e}")
+            reply = ("error", e, traceback.format_exc())
+        conn.send(reply)

@@ -1,0 +1,129 @@
+"""The teacher's half of a training step: draw the pairs, augment them, label them, find positives.
+
+A pure function of (step, the registrar's weights): everything random comes from
+``step_rng(seed, step)`` and the pair order from ``batch_indices``, so the same step labelled in
+another thread or process by a registrar holding the same weights gives the same batch. That is
+what lets ``overlap.py`` label the next step beside the student's half of this one.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Callable, Sequence
+
+import numpy as np
+from torch import nn
+
+from direg_core.cloud import ScanPair
+from direg_core.config import DiregConfig
+from direg_core.training import pseudo_labels as pl
+from direg_core.training.augment import transformed_scan
+from direg_core.training.data import PairData, StudentPair, batch_indices, step_rng
+from direg_core.training.logging import StepStats
+
+RegistrarFactory = Callable[[DiregConfig, nn.Module, str], Any]
+
+
+@dataclass
+class LabelledBatch:
+    """The teacher's half of a step, handed to the student's half."""
+
+    students: list[StudentPair]
+    positives: list[np.ndarray]
+    rng: np.random.Generator  # the step's generator, part-used by augmentation; the loss goes on
+    stats: StepStats
+
+
+class StepLabeller:
+    """``labeller(step, registrar)``: the labelled batch of ``step`` for ``cfg.train.mode``.
+
+    ``pool``: candidates per step in batches (``label_pool``; 1 for supervised, whose labels are
+    never refused). ``sgp_labels``: the current labelling round's poses (sgp mode, set by the
+    trainer).
+    """
+
+    def __init__(self, cfg: DiregConfig, mode: str, data: PairData, pool: int) -> None:
+        self.cfg, self.mode, self.data, self.pool = cfg, mode, data, pool
+        self.draw = cfg.train.batch_size * pool
+        self.tau2 = cfg.train.positive_threshold_voxels * cfg.voxel.voxel_size
+        self.sgp_labels: list[pl.PoseLabel] | None = None
+
+    def __call__(self, step: int, registrar: Any) -> LabelledBatch:
+        tc = self.cfg.train
+        stats = StepStats()
+        idx = batch_indices(step, len(self.data), self.draw, tc.seed)
+        rng = step_rng(tc.seed, step)
+        students: list[StudentPair] = []
+        labels: list[pl.PoseLabel] = []
+        candidates: list[pl.PoseLabel] = []
+        # The pool is labelled a batch at a time and stops once the batch is full: the same pairs
+        # as labelling all of it and keeping the first usable ones, for less teacher time.
+        for start in range(0, len(idx), tc.batch_size):
+            chunk = idx[start:start + tc.batch_size]
+            with stats.timer("data"):
+                chunk_students = [self.data.student_pair(int(i), rng) for i in chunk]
+            chunk_labels = self.labels(chunk, chunk_students, stats, registrar)
+            candidates += chunk_labels
+            for s, lab in zip(chunk_students, chunk_labels):
+                if (lab.usable or self.pool == 1) and len(labels) < tc.batch_size:
+                    students.append(s)
+                    labels.append(lab)
+            if len(labels) == tc.batch_size:
+                break
+        with stats.timer("data"):
+            positives = [pl.positive_pairs(s.source_orig, s.target_orig, lab.T_target_from_source,
+                                           self.tau2, tc.max_positives_per_voxel)
+                         if lab.usable else np.zeros((0, 2), np.int64)
+                         for s, lab in zip(students, labels)]
+        stats.record_labels(candidates, labels, positives)
+        return LabelledBatch(students, positives, rng, stats)
+
+    def labels(self, idx: np.ndarray, students: Sequence[StudentPair], stats: StepStats,
+               registrar: Any) -> list[pl.PoseLabel]:
+        """Pseudo-poses (original frames) of the pairs ``idx``, from this mode's label source."""
+        pairs = [self.data.pairs[i] for i in idx]
+        if self.mode == "supervised":
+            return [pl.PoseLabel(p.T_gt) for p in pairs]
+        if self.mode == "sgp":
+            assert self.sgp_labels is not None
+            return [self.sgp_labels[i] for i in idx]
+        # shared mode: the registrar's model is the student, left in train mode by its step
+        registrar.model.eval()
+        tc = self.cfg.train
+        cycle = tc.label_max_cycle_m > 0 or tc.label_max_cycle_deg > 0
+        with stats.timer("teacher"):
+            if self.mode == "teacher_aug":
+                aug = [ScanPair(transformed_scan(p.source, s.T_aug_source),
+                                transformed_scan(p.target, s.T_aug_target), np.eye(4))
+                       for p, s in zip(pairs, students)]
+                regs = registrar.register_many(aug, voxels=[(s.source, s.target) for s in students],
+                                               check_cycle=cycle)
+                labels = pl.registration_labels(regs)
+                for lab, s in zip(labels, students):
+                    lab.T_target_from_source = pl.map_pose_from_augmented(
+                        lab.T_target_from_source, s.T_aug_source, s.T_aug_target)
+            else:
+                regs = registrar.register_many(
+                    pairs, voxels=[self.data.teacher_voxels(i) for i in idx], check_cycle=cycle)
+                labels = pl.registration_labels(regs)
+        stats.add_registrations(regs)
+        return [pl.gate_label(lab, tc.min_label_inlier_ratio, tc.label_max_cycle_m,
+                              tc.label_max_cycle_deg) for lab in labels]
+
+
+@dataclass
+class LabellerSpec:
+    """What a labelling process needs to rebuild the trainer's ``StepLabeller`` and registrar
+    around its own copy of the teacher (picklable: the pairs, not the trainer's caches)."""
+
+    cfg: DiregConfig
+    mode: str
+    pairs: list[ScanPair]
+    pool: int
+    registrar_factory: RegistrarFactory
+    device: str
+
+    def build(self, model: nn.Module) -> tuple[StepLabeller, Any]:
+        """(labeller, registrar around ``model``), caching voxels as the trainer's do."""
+        registrar = self.registrar_factory(self.cfg, model, self.device)
+        data = PairData(self.pairs, self.cfg, voxelize_pair=getattr(registrar, "voxelize_pair", None))
+        return StepLabeller(self.cfg, self.mode, data, self.pool), registrar
