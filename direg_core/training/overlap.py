@@ -65,12 +65,18 @@ class OverlappedLabeller(Generic[T]):
             out, prefetched = self._label(step, self.registrar), False
         self._sync()
         if prefetch:
-            if self._worker is None:
-                self._worker = (ThreadWorker(self._label, self.registrar) if self._spec is None
-                                else ProcessWorker(self._spec, self.model))
+            self.start()
+            assert self._worker is not None
             self._worker.submit(step + 1)
             self._pending = step + 1
         return out, prefetched
+
+    def start(self) -> None:
+        """Start the worker now (a process takes seconds to import torch: the trainer starts it
+        before its first validation, which hides that); ``take`` starts it otherwise."""
+        if self._worker is None:
+            self._worker = (ThreadWorker(self._label, self.registrar) if self._spec is None
+                            else ProcessWorker(self._spec, self.model))
 
     def discard(self) -> None:
         """Wait for a pending step and drop it (a later ``take`` recomputes it identically)."""

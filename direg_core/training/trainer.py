@@ -276,6 +276,8 @@ class Trainer:
         bar = tqdm(total=self.total_steps, initial=self.step, disable=not progress,
                    desc=f"train[{self.mode}]", dynamic_ncols=True)
         try:
+            if self.labeller is not None and self.step + 1 < self.total_steps:
+                self.labeller.start()
             if self.step == 0 and self.last_val_step < 0:
                 bar.set_postfix_str("stage=validate")
                 self._validate()
