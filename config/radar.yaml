@@ -29,9 +29,10 @@ train:
   label_max_cycle_deg: 2.0
   label_pool: 3
   # Label step t + 1 on the second core while the student trains on step t (the labelling teacher
-  # is one EMA update older). 30 min, 1 torch thread, gate as above: 2,005 / 2,670 steps in the
-  # two runs without (another run on the other core) -> 3,345 with it on both cores; RR 49.0 %
-  # (47.5 / 45.0), RR rotated 40.0 % (35.5 / 38.0), FMR 58.0 % (49.0 / 57.5).
+  # is one EMA update older), in a process of its own (train.overlap_worker, default "process"):
+  # 30 min, 1 torch thread, gate as above: 2,005 / 2,670 steps sequential (another run on the
+  # other core), 3,345 with a labelling thread (GIL-bound), 4,459 with the process; RR 47.5 / 45.0
+  # -> 49.0 -> 51.0 %, FMR 49.0 / 57.5 -> 58.0 -> 73.0 %, RR rotated 35.5 / 38.0 -> 40.0 -> 46.5 %.
   overlap_teacher: true
   momentum: 0.8
   weight_decay: 1.0e-4

@@ -133,4 +133,7 @@ def _serve(conn: Connection, spec: LabellerSpec, model: nn.Module, threads: int)
             except Exception:  # noqa: BLE001 - an unpicklable error is sent by its text
                 e = RuntimeError(f"{type(e).__name__}: {e}")
             reply = ("error", e, traceback.format_exc())
-        conn.send(reply)
+        try:
+            conn.send(reply)
+        except (BrokenPipeError, ConnectionError):
+            return  # the trainer is gone (killed): nobody to label for
