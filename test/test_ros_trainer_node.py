@@ -90,3 +90,49 @@ def test_checkpoints_published_resumed_and_controlled(ros: RosHarness, tmp_path:
         assert node.alive()
     finally:
         node.stop()
+
+
+def _spawned_children(pid: int) -> list[str]:
+    """Command lines of ``pid``'s children started by multiprocessing's spawn (a labeller; not its
+    resource tracker, which lives as long as the node)."""
+    out: list[str] = []
+    for task in Path(f"/proc/{pid}/task").glob("*"):
+        try:
+            kids = (task / "children").read_text().split()
+        except OSError:  # a thread that ended meanwhile
+            continue
+        for k in kids:
+            try:
+                cmd = Path(f"/proc/{k}/cmdline").read_bytes().decode(errors="replace")
+            except OSError:  # exited meanwhile
+                continue
+            if "spawn_main" in cmd:
+                out.append(cmd.replace("\0", " "))
+    return out
+
+
+def test_the_labeller_process_inside_the_node(ros: RosHarness, tmp_path: Path) -> None:
+    """The radar default (teacher overlapped in a spawned process) inside a node started with
+    ``python -m``: every chunk's fit starts and stops its labeller, none is left behind."""
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+    from std_msgs.msg import String
+
+    from direg_core.training.checkpoint import load_checkpoint
+    bags = write_synthetic_drive_bags(tmp_path / "bags", drives=2, scans=10)
+    latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
+    ckpts = ros.collect(String, f"{NODE}/checkpoint", latched, transform=lambda m: m.data)
+    params = _params(bags, tmp_path / "run", 6)
+    params["overrides"] = OVERRIDES + ["train.overlap_teacher=true", "train.overlap_worker=process"]
+    node = NodeProcess("direg_ros.trainer_node", params, tmp_path / "node.log")
+    try:
+        wait_until(lambda: bool(_spawned_children(node.proc.pid)), 90, "a labeller process")
+        wait_until(lambda: any(Path(c).name == "step_00000006.pt" for c in ckpts), 120,
+                   "the step-6 checkpoint (three chunks, three labeller processes)")
+        ck = load_checkpoint(tmp_path / "run" / "step_00000006.pt")
+        assert ck.step == 6 and "label_teacher" in ck.trainer_state  # the overlap was on
+        wait_until(lambda: not _spawned_children(node.proc.pid), 20, "no labeller process left")
+        assert node.alive(), node.text()
+    finally:
+        node.stop()
+    assert "Traceback" not in node.text(), node.text()

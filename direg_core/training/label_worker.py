@@ -47,6 +47,12 @@ class ThreadWorker:
         fut, self._future = self._future, None
         return fut.result()
 
+    def _dead(self) -> RuntimeError:
+        self._proc.join(JOIN_TIMEOUT_S)
+        return RuntimeError(f"the labeller process (pid {self._proc.pid}) exited with code "
+                            f"{self._proc.exitcode} before returning its step (a traceback of its "
+                            f"own, if any, is on stderr)")
+
     def shutdown(self) -> None:
         self._pool.shutdown(wait=True)
 
@@ -78,12 +84,11 @@ class ProcessWorker:
         child.close()  # so a worker that dies shows as EOF here
         self._submitted = False
 
-    @property
-    def pid(self) -> int | None:
-        return self._proc.pid
-
     def submit(self, step: int) -> None:
-        self._conn.send(step)
+        try:
+            self._conn.send(step)
+        except (BrokenPipeError, ConnectionError) as e:
+            raise self._dead() from e
         self._submitted = True
 
     def result(self) -> Any:
@@ -92,13 +97,17 @@ class ProcessWorker:
         try:
             kind, payload, tb = self._conn.recv()
         except (EOFError, ConnectionError) as e:
-            self._proc.join(JOIN_TIMEOUT_S)
-            raise RuntimeError(f"the labeller process (pid {self._proc.pid}) exited with code "
-                               f"{self._proc.exitcode} before returning its step") from e
+            raise self._dead() from e
         if kind == "error":
             payload.add_note(f"raised in the labeller process:\n{tb}")
             raise payload
         return payload
+
+    def _dead(self) -> RuntimeError:
+        self._proc.join(JOIN_TIMEOUT_S)
+        return RuntimeError(f"the labeller process (pid {self._proc.pid}) exited with code "
+                            f"{self._proc.exitcode} before returning its step (a traceback of its "
+                            f"own, if any, is on stderr)")
 
     def shutdown(self) -> None:
         try:
