@@ -47,12 +47,6 @@ class ThreadWorker:
         fut, self._future = self._future, None
         return fut.result()
 
-    def _dead(self) -> RuntimeError:
-        self._proc.join(JOIN_TIMEOUT_S)
-        return RuntimeError(f"the labeller process (pid {self._proc.pid}) exited with code "
-                            f"{self._proc.exitcode} before returning its step (a traceback of its "
-                            f"own, if any, is on stderr)")
-
     def shutdown(self) -> None:
         self._pool.shutdown(wait=True)
 

@@ -255,6 +255,9 @@ class Trainer:
         """Withdraw a stop request that no ``fit`` has acted on yet."""
         self._stop_requested = False
 
+    def _last_step(self, until_step: int | None) -> int:
+        return self.total_steps if until_step is None else min(self.total_steps, until_step)
+
     def _stop_reason(self, until_step: int | None) -> str | None:
         if self.step >= self.total_steps:
             return "steps"
@@ -276,7 +279,7 @@ class Trainer:
         bar = tqdm(total=self.total_steps, initial=self.step, disable=not progress,
                    desc=f"train[{self.mode}]", dynamic_ncols=True)
         try:
-            if self.labeller is not None and self.step + 1 < self.total_steps:
+            if self.labeller is not None and self.step + 1 < self._last_step(until_step):
                 self.labeller.start()
             if self.step == 0 and self.last_val_step < 0:
                 bar.set_postfix_str("stage=validate")
@@ -288,7 +291,8 @@ class Trainer:
                     self._sgp_round(epoch)
                 t0 = time.perf_counter()
                 self._in_step = True
-                stats = self._train_step(prefetch=self.step + 1 < self.total_steps)
+                # The next step is labelled ahead only if this fit will train it.
+                stats = self._train_step(prefetch=self.step + 1 < self._last_step(until_step))
                 self.step += 1
                 if self.step % self.spe == 0:
                     self.scheduler.step()  # ExponentialLR per epoch, as FCGF and DiReg
