@@ -113,7 +113,7 @@ class Trainer:
         if tc.overlap_teacher and self.mode in EMA_MODES:
             spec = None
             if tc.overlap_worker == "process" and torch.device(self.device).type == "cpu":
-                spec = LabellerSpec(cfg, self.mode, list(train_pairs), pool, registrar_factory,
+                spec = LabellerSpec(cfg, self.mode, self.train_data.pairs, pool, registrar_factory,
                                     self.device)
             self.labeller = OverlappedLabeller(
                 self.teacher, lambda m: registrar_factory(cfg, m, self.device), self.labelling, spec)
