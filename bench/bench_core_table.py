@@ -11,9 +11,10 @@ with the prior's error at 0, the default, 3x the default and random heading.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import time
-from dataclasses import replace
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import numpy as np
@@ -70,15 +71,28 @@ def scaled_gnss(cfg: DiregConfig, k: float) -> DiregConfig:
     return replace(cfg, sim=replace(cfg.sim, gnss=gnss))
 
 
-def score(ckpt: Path, test: list[ScanPair], test_rot: list[ScanPair]) -> dict:
-    """RR etc. of a checkpoint on the test pairs and their rotated copies (cached beside it)."""
-    cached = ckpt.parent / f"score_{ckpt.stem}_{len(test)}.json"
+def protocol_tag(cfg: DiregConfig) -> str:
+    """A short tag of the registration protocol every row of the table is scored with (the bench
+    config's matching, RANSAC, ICP, gates and thresholds), for the score caches."""
+    keys = ("matching", "ransac", "icp", "registrar", "eval")
+    tag = hashlib.sha1(json.dumps({k: asdict(getattr(cfg, k)) for k in keys},
+                                  sort_keys=True).encode()).hexdigest()[:8]
+    return tag
+
+
+def score(ckpt: Path, test: list[ScanPair], test_rot: list[ScanPair], cfg: DiregConfig) -> dict:
+    """RR etc. of a checkpoint on the test pairs and their rotated copies, registered with the
+    bench config's protocol, not the one the checkpoint was trained with (cached beside it)."""
+    tag = protocol_tag(cfg)
+    cached = ckpt.parent / f"score_{ckpt.stem}_{len(test)}_{tag}.json"
     stamp = ckpt.stat().st_mtime_ns  # a rewritten checkpoint is scored again
     if cached.is_file():
         old = json.loads(cached.read_text())
         if old.pop("checkpoint_mtime_ns", None) == stamp and ICP_COLUMN in old:
             return old
     c, m = load_model_for_inference(ckpt)
+    c = replace(c, matching=cfg.matching, ransac=cfg.ransac, icp=cfg.icp, registrar=cfg.registrar,
+                eval=cfg.eval)
     reg = Registrar(c, m)
     s, _ = evaluate(learned_method(reg), test, c, "test", progress=False)
     r, _ = evaluate(learned_method(reg), test_rot, c, "rotated", progress=False)
@@ -119,7 +133,7 @@ def main() -> None:
           f"(of {len(splits['test'])}); {args.threads} thread(s); budget {args.budget:g} min/model", flush=True)
     # The untrained rows are scored once per output folder and test set (runs of single modes
     # into one folder, as on a 2-core machine, would otherwise rescore them every time).
-    cached = args.out / f"baselines_v2_{len(test)}.json"
+    cached = args.out / f"baselines_{len(test)}_{protocol_tag(cfg)}.json"
     rows: dict[str, dict] = json.loads(cached.read_text()) if cached.is_file() else {}
     if not rows:
         torch.manual_seed(cfg.train.seed)  # the untrained network is the trainers' step 0
@@ -145,14 +159,14 @@ def main() -> None:
         run = args.out / mode
         ckpt = train_or_resume(cfg, mode, splits, run, args.budget, args.val_pairs)
         info[mode] = json.loads((run / "done.json").read_text())
-        rows[mode] = {**score(ckpt, test, test_rot), "steps": info[mode]["steps"],
+        rows[mode] = {**score(ckpt, test, test_rot, cfg), "steps": info[mode]["steps"],
                       "budget (min)": info[mode].get("budget_min", "-")}
         print(f"{mode}: RR {rows[mode]['RR']:.3f}, rotated {rows[mode]['RR rotated']:.3f}, "
               f"steps {info[mode]['steps']}", flush=True)
         last = run / "last.pt"
         if args.score_last and last.is_file() and Path(ckpt).resolve() != last.resolve():
             rows[f"{mode} (last.pt; selection kept step {info[mode].get('best_step')})"] = {
-                **score(last, test, test_rot), "steps": info[mode]["steps"],
+                **score(last, test, test_rot, cfg), "steps": info[mode]["steps"],
                 "budget (min)": info[mode].get("budget_min", "-")}
     print("\n## Methods (test tiles of the default world)\n")
     print(format_table(rows))
@@ -174,7 +188,7 @@ def main() -> None:
             ckpt = train_or_resume(vcfg, "direg", {"train": train, "val": val}, run,
                                    args.sweep_budget or args.budget, args.val_pairs)
             done = json.loads((run / "done.json").read_text())
-            s = score(ckpt, test, test_rot)
+            s = score(ckpt, test, test_rot, cfg)
             sweep[label] = {**{k: s[k] for k in ("RR", "RR rotated", ICP_COLUMN, "RTE", "RRE", "FMR")},
                             "steps": done["steps"], "budget (min)": done.get("budget_min", "-")}
             print(f"{label}: RR {s['RR']:.3f}", flush=True)

@@ -29,7 +29,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from direg_core.cloud import Scan, ScanPair  # noqa: E402
-from direg_core.config import load_config  # noqa: E402
+from direg_core.config import load_config, merge, parse_override  # noqa: E402
 from direg_core.evaluation.baselines import fpfh_register  # noqa: E402
 from direg_core.training.trainer import Trainer  # noqa: E402
 from direg_core.transforms import apply, invert, se2  # noqa: E402
@@ -80,14 +80,15 @@ def radar_like_pairs(n: int, seed: int = 0, detect_prob: float = 0.8) -> list[Sc
 
 
 def bench_mode(mode: str, train: list[ScanPair], val: list[ScanPair], steps: int, out: Path,
-               overlap: str | None = None) -> dict:
-    """One short fit; ``overlap``: the overlapped teacher's worker ("thread" / "process")."""
-    cfg = load_config(REPO / "config" / "radar.yaml", {"train": {
+               overlap: str | None = None, overrides: dict | None = None) -> dict:
+    """One short fit; ``overlap``: the overlapped teacher's worker ("thread" / "process");
+    ``overrides``: options over config/radar.yaml (``--set``)."""
+    cfg = load_config(REPO / "config" / "radar.yaml", merge(overrides or {}, {"train": {
         "mode": mode, "max_steps": steps, "overlap_teacher": overlap is not None,
         "overlap_worker": overlap or "process", "val_pairs": len(val),
         "val_every_steps": 10 ** 6, "checkpoint_every_steps": 10 ** 6, "sgp_every_epochs": 1000,
         # Throughput, not accuracy: let every SGP label through the verifier so steps train.
-        "sgp_min_fitness": 0.0}})
+        "sgp_min_fitness": 0.0}}))
     torch.manual_seed(0)
     name = f"{mode}+overlap({overlap})" if overlap else mode
     tr = Trainer(cfg, train, val, out / name)
@@ -136,8 +137,13 @@ def main() -> None:
     ap.add_argument("--overlap", nargs="*", choices=["thread", "process"], default=None,
                     help="also run direg and teacher_aug with train.overlap_teacher on these "
                          "workers (no value: both)")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="override an option of config/radar.yaml, e.g. --set matching.top_k=1")
     ap.add_argument("--json", type=Path, help="also write the figures here")
     args = ap.parse_args()
+    overrides: dict = {}
+    for text in args.set:
+        overrides = merge(overrides, parse_override(text))
     torch.set_num_threads(args.threads)
     steps = 3 if args.quick else args.steps
     train = radar_like_pairs(8 * steps if not args.quick else 24, seed=0)
@@ -145,13 +151,15 @@ def main() -> None:
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for mode in args.modes:
-            rows.append(bench_mode(mode, train, val, steps, Path(tmp)))
+            rows.append(bench_mode(mode, train, val, steps, Path(tmp), overrides=overrides))
             if args.overlap is not None and mode in ("direg", "teacher_aug"):
                 for worker in args.overlap or ["thread", "process"]:
-                    rows.append(bench_mode(mode, train, val, steps, Path(tmp), overlap=worker))
+                    rows.append(bench_mode(mode, train, val, steps, Path(tmp), overlap=worker,
+                                           overrides=overrides))
     fpfh = bench_fpfh(train[:16])
     vox = [len(voxelize_scan(p.source, load_config(REPO / "config" / "radar.yaml").voxel)) for p in train]
     print(f"device cpu, torch threads {args.threads}, batch 8, {steps} steps/mode, "
+          f"{' '.join(args.set) or 'config/radar.yaml'}, "
           f"{np.mean(vox):.0f} voxels/scan (0.5 m), per-step means in ms")
     print(f"{'mode':<26}{'pairs/s':>8}" + "".join(f"{name:>17}" for _, name in STAGES)
           + f"{'teacher other':>15}{'stages':>9}{'label wait':>12}{'wall step':>11}{'labels ok':>11}")

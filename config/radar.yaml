@@ -6,9 +6,19 @@ voxel:
   feature_fields: [rcs]
   feature_offset: [0.0]
   feature_scale: [10.0]
+# RANSAC sees the 12 nearest target features of each source voxel, not only the nearest (on
+# radar a voxel's nearest feature is its true partner for ~6 % of voxels), and refits the pose at
+# tau_1 and then at tau_1 / 2 (the 2-voxel band admits the partner's neighbours, which drag a
+# refit). IR and FMR still use the nearest neighbour. k picked without GT, by forward-backward
+# agreement (0.5 m / 1 deg) on 200 val pairs of the 30-min direg model: k = 1 53.5 %, 5 78.0 %,
+# 8 78.5 %, 12 79.5 %, 20 71.5 %, 32 73.5 %. The same model on the 200 test pairs: RR 51.0 % as
+# trained (k = 1, tau_1 refit), 57.0 % with the tau_1 / 2 refit, 75.5 % with k = 12 as well.
+matching:
+  top_k: 12
 ransac:
   iterations: 5000
   inlier_threshold_voxels: 2.0
+  refine_thresholds: [1.0, 0.5]
 icp:
   enabled: false
 train:

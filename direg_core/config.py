@@ -48,6 +48,9 @@ class MatchingConfig:
     """Feature nearest neighbours, source -> target (not mutual), as DiReg does."""
 
     backend: Literal["auto", "faiss", "torch"] = "auto"
+    # Candidates per source voxel handed to RANSAC, nearest first (1: the paper's nearest
+    # neighbour). IR and FMR always use the nearest one.
+    top_k: int = 1
 
 
 @dataclass
@@ -63,6 +66,10 @@ class RansacConfig:
     # 2-D: reject samples whose two points are closer than this (m) (FINDINGS pitfall 1)
     min_sample_distance: float = 1.0
     refine: bool = True
+    # Refit rounds (refit on the inliers -> recompute them) at each of these multiples of tau_1 in
+    # turn (the paper: tau_1 only). A tighter last stage drops the matches that a 2-voxel band
+    # admits on either side of the true partner (local optimisation, still correspondences only).
+    refine_thresholds: list[float] = field(default_factory=lambda: [1.0])
     # 2-D: hypotheses whose correction of the prior exceeds these are dropped before scoring
     # (0: off, a global search as in the paper). A gate at the prior's uncertainty keeps RANSAC
     # from preferring a slide along a guardrail over the true pose.
@@ -338,6 +345,12 @@ def validate(cfg: DiregConfig) -> None:
     if cfg.ransac.iterations < 1:
         raise ConfigError("ransac.iterations must be >= 1")
     r = cfg.ransac
+    if not r.refine_thresholds or any(not 0 < f <= 1 for f in r.refine_thresholds):
+        raise ConfigError(f"ransac.refine_thresholds must be one or more multiples of tau_1 in "
+                          f"(0, 1], got {r.refine_thresholds}")
+    if cfg.matching.top_k < 1:
+        raise ConfigError(f"matching.top_k must be >= 1 (1: nearest neighbour), got "
+                          f"{cfg.matching.top_k}")
     if r.max_correction_m < 0 or r.max_correction_deg < 0:
         raise ConfigError("ransac.max_correction_m / max_correction_deg must be >= 0 (0: off)")
     if v.dim == 3 and (r.max_correction_m > 0 or r.max_correction_deg > 0):

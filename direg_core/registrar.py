@@ -16,7 +16,7 @@ import torch
 
 from direg_core.cloud import Scan, ScanPair
 from direg_core.config import DiregConfig, inlier_threshold
-from direg_core.matching import feature_correspondences
+from direg_core.matching import feature_correspondences, nearest_only
 from direg_core.model.features import extract_features
 from direg_core.solvers import solve
 from direg_core.solvers.icp import icp
@@ -118,13 +118,14 @@ class Registrar:
 
     def _correction(self, sv: Voxels, tv: Voxels, fs: torch.Tensor, ft: torch.Tensor,
                     prior_known: bool) -> tuple[np.ndarray, np.ndarray, float]:
-        """(correction aligning ``sv`` to ``tv``, the source->target feature correspondences,
-        the matching's seconds)."""
+        """(correction aligning ``sv`` to ``tv``, the source->target nearest-neighbour
+        correspondences, the matching's seconds); RANSAC sees ``matching.top_k`` per voxel."""
         dim = self.cfg.voxel.dim
         t0 = time.perf_counter()
-        corr = feature_correspondences(fs, ft, self.cfg.matching.backend)
+        cand = feature_correspondences(fs, ft, self.cfg.matching.backend, self.cfg.matching.top_k)
+        corr = nearest_only(cand)
         t_nn = time.perf_counter() - t0
-        res = solve(sv.points[corr[:, 0]], tv.points[corr[:, 1]], dim, self.inlier_threshold,
+        res = solve(sv.points[cand[:, 0]], tv.points[cand[:, 1]], dim, self.inlier_threshold,
                     self.cfg.ransac if prior_known else self._ransac_no_prior)
         T_corr = res.T
         if self.cfg.icp.enabled:

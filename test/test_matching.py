@@ -7,7 +7,7 @@ import torch
 
 import direg_core.matching as matching
 from direg_core.errors import DiregInputError
-from direg_core.matching import faiss_available, feature_correspondences
+from direg_core.matching import faiss_available, feature_correspondences, nearest_only
 
 BACKENDS = ["torch"] + (["faiss"] if faiss_available() else [])
 
@@ -64,7 +64,7 @@ def test_auto_prefers_faiss_on_cpu(monkeypatch):
         pytest.skip("faiss not installed")
     called = []
     real = matching._nn_faiss
-    monkeypatch.setattr(matching, "_nn_faiss", lambda a, b: called.append(1) or real(a, b))
+    monkeypatch.setattr(matching, "_nn_faiss", lambda a, b, k: called.append(1) or real(a, b, k))
     rng = np.random.default_rng(3)
     feature_correspondences(features(rng, 5), features(rng, 5))
     assert called
@@ -95,3 +95,25 @@ def test_bad_input_raises(fs, ft, match):
 def test_unknown_backend_raises():
     with pytest.raises(DiregInputError, match="backend"):
         feature_correspondences(np.zeros((2, 3)), np.zeros((2, 3)), "annoy")
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_top_k_lists_the_k_nearest_nearest_first(backend):
+    rng = np.random.default_rng(7)
+    fs, ft = features(rng, 40), features(rng, 60)
+    corr = feature_correspondences(fs, ft, backend, k=4)
+    d = ((fs[:, None] - ft[None]) ** 2).sum(-1)
+    assert corr.shape == (160, 2)
+    np.testing.assert_array_equal(corr[:, 0], np.repeat(np.arange(40), 4))
+    np.testing.assert_array_equal(corr[:, 1].reshape(40, 4), np.argsort(d, 1)[:, :4])
+    # the nearest of each source is the k = 1 answer, which is what IR and FMR use
+    np.testing.assert_array_equal(nearest_only(corr), feature_correspondences(fs, ft, backend))
+
+
+def test_top_k_is_capped_by_the_target_and_checked():
+    rng = np.random.default_rng(8)
+    fs, ft = features(rng, 10), features(rng, 3)
+    assert feature_correspondences(fs, ft, k=12).shape == (30, 2)
+    for bad in (0, -1, 2.5, True):
+        with pytest.raises(DiregInputError, match="top_k"):
+            feature_correspondences(fs, ft, k=bad)

@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from direg_core.config import RansacConfig
+from direg_core.config import ConfigError, DiregConfig, RansacConfig, validate
 from direg_core.errors import DiregInputError
 from direg_core.solvers import SolverResult, ransac_2d, ransac_3d, rigid_fit, solve
 from direg_core.transforms import (from_rt, is_rigid, rotation_about_axis, rotation_error_deg,
@@ -108,6 +108,37 @@ def test_refinement_improves_noisy_pose():
             errs[refine].append(rotation_error_deg(res.T, T))
     assert np.mean(errs[True]) < np.mean(errs[False])
     assert max(errs[True]) < 0.5
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_staged_refinement_drops_the_band_of_near_matches(dim):
+    # A correspondence that lands on the true partner's neighbour voxel is within tau_1 of the
+    # true pose but off by ~a voxel; when such near matches lean one way (here +0.8 m in x) the
+    # tau_1 refit is dragged by them and a refit at tau_1 / 2 is not.
+    rng = np.random.default_rng(5)
+    T = se2(1.0, -2.0, np.radians(4.0)) if dim == 2 else random_pose(rng, 3)
+    P = rng.uniform(-30, 30, (400, dim))
+    Q = P @ T[:dim, :dim].T + T[:dim, 3] + rng.normal(0, 0.03, (400, dim))
+    Q[:120, 0] += 0.8  # near matches, inside tau_1 = 1 m
+    Q[300:] = rng.uniform(-30, 30, (100, dim))  # gross outliers
+    one = solve(P, Q, dim, 1.0, RansacConfig(iterations=2000))
+    staged = solve(P, Q, dim, 1.0, RansacConfig(iterations=2000, refine_thresholds=[1.0, 0.5]))
+    assert translation_error(one.T, T) > 0.15
+    assert translation_error(staged.T, T) < 0.05
+    # the inlier mask and ratio stay defined at tau_1: the near matches still count
+    assert staged.inliers[:120].mean() > 0.9 and staged.inliers[300:].mean() < 0.1
+    assert staged.inlier_ratio == pytest.approx(staged.inliers.mean())
+
+
+def test_refine_thresholds_are_checked():
+    cfg = DiregConfig()
+    cfg.ransac.refine_thresholds = [1.0, 0.0]
+    with pytest.raises(ConfigError, match="refine_thresholds"):
+        validate(cfg)
+    cfg.ransac.refine_thresholds = [1.0]
+    cfg.matching.top_k = 0
+    with pytest.raises(ConfigError, match="top_k"):
+        validate(cfg)
 
 
 def test_2d_sample_checks_reject_short_and_inconsistent_pairs():

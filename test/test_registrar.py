@@ -1,5 +1,5 @@
 """Registrar: one pair in, pose out; the RANSAC prior gate bounds a known prior only; the
-forward-backward check."""
+forward-backward check; RANSAC on the top-k feature candidates."""
 from __future__ import annotations
 
 import numpy as np
@@ -9,6 +9,8 @@ from direg_core.cloud import Scan, ScanPair
 from direg_core.config import DiregConfig
 from direg_core.model import build_model
 from direg_core.registrar import Registrar
+from direg_core.transforms import rotation_error_deg, se2, translation_error
+from direg_core.voxelize import Voxels
 
 
 def _pair_10m_apart() -> tuple[Scan, Scan]:
@@ -74,3 +76,40 @@ def test_the_cycle_check_flags_poses_the_two_directions_disagree_on():
     checked = _registrar(gate_m=0.0).register_many([ScanPair(noise, target, np.eye(4))],
                                                    check_cycle=True)[0]
     assert checked.cycle_error_m > 1.0 or checked.cycle_error_deg > 2.0
+
+
+def _voxels(points: np.ndarray) -> Voxels:
+    n = len(points)
+    return Voxels(coords=np.floor(points / 0.5).astype(np.int64), points=points,
+                  features=np.ones((n, 1), np.float32), kept=np.arange(n),
+                  point_to_voxel=np.arange(n), voxel_size=0.5)
+
+
+def test_top_k_candidates_find_the_pose_when_the_nearest_feature_is_a_decoy():
+    # Three decoys per source point carry features nearer than its true partner's: the nearest
+    # neighbour is wrong everywhere, the true partner is among the first four.
+    rng = np.random.default_rng(3)
+    n = 200
+    P = rng.uniform(-30, 30, (n, 2))
+    T = se2(3.0, -1.0, np.radians(5.0))
+    f = rng.normal(size=(n, 16))
+    f /= np.linalg.norm(f, axis=1, keepdims=True)
+
+    def near(scale: float) -> np.ndarray:
+        g = f + scale * rng.normal(size=f.shape) / 4.0
+        return g / np.linalg.norm(g, axis=1, keepdims=True)
+
+    Q = np.vstack([P @ T[:2, :2].T + T[:2, 3], rng.uniform(-30, 30, (3 * n, 2))])
+    fs = torch.from_numpy(f.astype(np.float32))
+    ft = torch.from_numpy(np.vstack([near(0.6), near(0.1), near(0.1), near(0.1)]).astype(np.float32))
+    sv, tv = _voxels(P), _voxels(Q)
+    poses, corr = {}, {}
+    for k in (1, 8):
+        registrar = _registrar(gate_m=0.0)
+        registrar.cfg.matching.top_k = k
+        poses[k], corr[k], _ = registrar._correction(sv, tv, fs, ft, prior_known=True)
+    assert translation_error(poses[1], T) > 1.0
+    assert translation_error(poses[8], T) < 0.1 and rotation_error_deg(poses[8], T) < 0.1
+    # what the metrics see is the nearest neighbour of each source voxel, whatever k is
+    assert corr[1].shape == corr[8].shape == (n, 2)
+    np.testing.assert_array_equal(corr[1], corr[8])

@@ -11,7 +11,7 @@ from scipy.spatial import cKDTree
 
 from direg_core.config import IcpConfig, RansacConfig
 from direg_core.errors import DiregInputError
-from direg_core.matching import feature_correspondences
+from direg_core.matching import feature_correspondences, nearest_only
 from direg_core.solvers import solve
 from direg_core.solvers.icp import icp
 from direg_core.solvers.result import (SolverResult, as_points, check_threshold, failed_result,
@@ -98,9 +98,12 @@ def fpfh_features(points: np.ndarray, voxel_size: float, dim: int,
 
 def fpfh_register(source_pts: np.ndarray, target_pts: np.ndarray, dim: int, voxel_size: float,
                   ransac_cfg: RansacConfig, icp_cfg: IcpConfig, T_prior: np.ndarray | None = None,
-                  return_correspondences: bool = False
+                  return_correspondences: bool = False, top_k: int = 1
                   ) -> SolverResult | tuple[SolverResult, np.ndarray, np.ndarray]:
     """Classical baseline: FPFH -> feature NN (source -> target) -> RANSAC (+ ICP if enabled).
+
+    RANSAC sees the ``top_k`` nearest FPFH features of each source voxel (``matching.top_k``,
+    as the learned methods); the returned correspondences are the nearest ones.
 
     ``source_pts`` (N, dim) in the source frame, ``target_pts`` (M, dim) in the target frame
     (dim = 2 accepts (N, 3) with z ignored). With ``T_prior`` (guess of T_target_from_source) the
@@ -137,10 +140,11 @@ def fpfh_register(source_pts: np.ndarray, target_pts: np.ndarray, dim: int, voxe
     # The source sensor sits at the prior's translation once the source is moved into the prior frame.
     fs = fpfh_features(Sv, vs, dim, viewpoint=Tp[:3, 3].copy())
     ft = fpfh_features(Tv, vs, dim)
-    corr = feature_correspondences(fs, ft)
+    cand = feature_correspondences(fs, ft, k=top_k)
+    corr = nearest_only(cand)
     src_c, tgt_c = Sv[corr[:, 0]], Tv[corr[:, 1]]
     tau = ransac_cfg.inlier_threshold_voxels * vs
-    res = solve(src_c, tgt_c, dim, tau, ransac_cfg)
+    res = solve(Sv[cand[:, 0]], Tv[cand[:, 1]], dim, tau, ransac_cfg)
     T_corr = res.T
     if icp_cfg.enabled and res.ok:
         T_corr = icp(Sv, Tv, T_corr, icp_cfg, dim)

@@ -51,7 +51,8 @@ def fpfh_method(cfg: DiregConfig) -> Method:
     def run(pair: ScanPair) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         res, src_c, tgt_c = fpfh_register(pair.source.points, pair.target.points, cfg.voxel.dim,
                                           cfg.voxel.voxel_size, cfg.ransac, cfg.icp,
-                                          T_prior=pair.T_prior, return_correspondences=True)
+                                          T_prior=pair.T_prior, return_correspondences=True,
+                                          top_k=cfg.matching.top_k)
         return res.T, src_c, tgt_c
     return run
 

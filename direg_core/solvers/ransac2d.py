@@ -13,14 +13,30 @@ import numpy as np
 from direg_core.config import RansacConfig
 from direg_core.solvers.result import (SolverResult, check_pair, check_threshold, failed_result,
                                        is_degenerate, residual_inliers)
-from direg_core.solvers.rigid_fit import rigid_fit
+from direg_core.solvers.refine import refine_staged
 from direg_core.transforms import se2
 
 # Hypotheses scored at once; the residual arrays are (batch, K), so the batch shrinks with K to keep
 # each temporary near 4 M float32 (16 MB): 5000 hypotheses for K <= 800, 800 for K = 5000.
 MAX_BATCH = 5000
 MAX_BATCH_ELEMENTS = 1 << 22
-REFINE_ROUNDS = 3
+# Preemptive scoring for large K (top-k candidates: K = k x voxels): every hypothesis of a batch is
+# scored on a fixed random subset of this many correspondences and only the best PREEMPT_KEEP of
+# them on all K. K up to the subset size (nearest-neighbour matching of a radar scan) scores all.
+PREEMPT_SUBSET = 512
+PREEMPT_KEEP = 0.05
+
+
+def _inlier_counts(hyp: tuple[np.ndarray, ...], px: np.ndarray, py: np.ndarray, qx: np.ndarray,
+                   qy: np.ndarray, tau2: np.float32) -> np.ndarray:
+    """Correspondences within tau of each hypothesis ``(cos, sin, tx, ty)`` (float32, (B,))."""
+    c, s, tx, ty = (h[:, None] for h in hyp)
+    ex = c * px - s * py + tx - qx
+    ey = s * px + c * py + ty - qy
+    ex *= ex
+    ey *= ey
+    ex += ey
+    return np.count_nonzero(ex < tau2, axis=1)
 
 
 def _required_iterations(inlier_fraction: float, confidence: float, sample_size: int = 2) -> float:
@@ -45,8 +61,10 @@ def ransac_2d(src: np.ndarray, tgt: np.ndarray, threshold: float, cfg: RansacCon
     points are closer than ``cfg.min_sample_distance`` (a short baseline makes the angle
     ill-conditioned) or when the source and target segment lengths differ by more than
     ``2 * threshold`` (two true inliers cannot, by the triangle inequality); see FINDINGS pitfall 1.
-    Hypotheses are scored by inlier count; the best is refit by least squares on its inliers a few
-    times (refit -> recompute inliers) when ``cfg.refine``. Stops early once the draws reach the
+    Hypotheses are scored by inlier count (for K > ``PREEMPT_SUBSET``, preemptively: on a random
+    subset first, the best ``PREEMPT_KEEP`` of each batch on all K); the best is refit by least squares on its inliers a few
+    times (refit -> recompute inliers) when ``cfg.refine``, at each ``cfg.refine_thresholds``
+    multiple of ``threshold`` in turn (``refine_staged``). Stops early once the draws reach the
     ``cfg.confidence`` bound for the best inlier fraction so far. Too few correspondences,
     coincident points or no valid sample give ``ok=False`` with the identity, never an exception;
     malformed arrays or a non-positive threshold raise ``DiregInputError``.
@@ -72,7 +90,8 @@ def ransac_2d(src: np.ndarray, tgt: np.ndarray, threshold: float, cfg: RansacCon
     gate_t, gate_r = float(cfg.max_correction_m), math.radians(cfg.max_correction_deg)
 
     rng = np.random.default_rng(cfg.seed)
-    batch_cap = max(1, min(MAX_BATCH, MAX_BATCH_ELEMENTS // K))
+    sub = np.sort(rng.choice(K, PREEMPT_SUBSET, replace=False)) if K > PREEMPT_SUBSET else None
+    batch_cap = max(1, min(MAX_BATCH, MAX_BATCH_ELEMENTS // (K if sub is None else len(sub))))
     best_count, best = -1, None  # best = (c, s, tx, ty) in centred coordinates
     drawn = 0
     while drawn < cfg.iterations:
@@ -105,16 +124,21 @@ def ransac_2d(src: np.ndarray, tgt: np.ndarray, threshold: float, cfg: RansacCon
             if not keep.any():
                 continue
             ang, c, s, tx, ty = ang[keep], c[keep], s[keep], tx[keep], ty[keep]
-        c32, s32 = c.astype(np.float32)[:, None], s.astype(np.float32)[:, None]
-        ex = c32 * px - s32 * py + tx.astype(np.float32)[:, None] - qx
-        ey = s32 * px + c32 * py + ty.astype(np.float32)[:, None] - qy
-        ex *= ex
-        ey *= ey
-        ex += ey
-        counts = np.count_nonzero(ex < tau2, axis=1)
-        k = int(np.argmax(counts))  # first maximum: deterministic tie-break
-        if counts[k] > best_count:
-            best_count = int(counts[k])
+        hyp = (c.astype(np.float32), s.astype(np.float32), tx.astype(np.float32),
+               ty.astype(np.float32))
+        if sub is None:
+            counts = _inlier_counts(hyp, px, py, qx, qy, tau2)
+            k = int(np.argmax(counts))  # first maximum: deterministic tie-break
+            count = int(counts[k])
+        else:
+            pre = _inlier_counts(hyp, px[sub], py[sub], qx[sub], qy[sub], tau2)
+            n_keep = min(len(pre), max(1, math.ceil(PREEMPT_KEEP * len(pre))))
+            top = np.sort(np.argpartition(-pre, n_keep - 1)[:n_keep])
+            counts = _inlier_counts(tuple(h[top] for h in hyp), px, py, qx, qy, tau2)
+            k = int(top[np.argmax(counts)])
+            count = int(counts.max())
+        if count > best_count:
+            best_count = count
             best = (c[k], s[k], tx[k], ty[k])
         if drawn >= _required_iterations(best_count / K, cfg.confidence):
             break
@@ -129,32 +153,7 @@ def ransac_2d(src: np.ndarray, tgt: np.ndarray, threshold: float, cfg: RansacCon
     # Back to the input frame: q = R (p - cp) + t_c + cq.
     T = Tc.copy()
     T[:2, 3] = Tc[:2, 3] + cq - Tc[:2, :2] @ cp
-    inl = residual_inliers(P, Q, T, tau)
-    if cfg.refine:
-        T, inl = refine(P, Q, T, inl, tau)
+    T, inl = refine_staged(P, Q, T, tau, cfg)
     n = int(inl.sum())
     return SolverResult(T=T, inliers=inl, inlier_ratio=n / K, num_inliers=n, iterations=drawn,
                         ok=n >= 2, reason="" if n >= 2 else "fewer than 2 inliers")
-
-
-def refine(P: np.ndarray, Q: np.ndarray, T: np.ndarray, inliers: np.ndarray, tau: float,
-           rounds: int = REFINE_ROUNDS) -> tuple[np.ndarray, np.ndarray]:
-    """Least-squares refit on the inliers, then recompute them; repeated up to ``rounds`` times.
-
-    A minimal sample's pose carries the noise of 2-3 points; the refit averages it over all
-    inliers, which is what brings RRE under 1 deg (FINDINGS pitfall 1). A refit that loses more
-    than half of the inliers (a fit dragged by a structured outlier group) is not taken.
-    """
-    for _ in range(rounds):
-        n = int(inliers.sum())
-        if n < P.shape[1]:
-            break
-        T_new = rigid_fit(P[inliers], Q[inliers])
-        inl_new = residual_inliers(P, Q, T_new, tau)
-        if inl_new.sum() < max(P.shape[1], n // 2):
-            break
-        same = np.array_equal(inl_new, inliers)
-        T, inliers = T_new, inl_new
-        if same:
-            break
-    return T, inliers

@@ -5,9 +5,9 @@ import numpy as np
 import open3d as o3d
 
 from direg_core.config import RansacConfig
-from direg_core.solvers.ransac2d import refine
+from direg_core.solvers.refine import refine_staged
 from direg_core.solvers.result import (SolverResult, check_pair, check_threshold, failed_result,
-                                       is_degenerate, residual_inliers)
+                                       is_degenerate)
 
 _reg = o3d.pipelines.registration
 
@@ -28,8 +28,8 @@ def ransac_3d(src: np.ndarray, tgt: np.ndarray, threshold: float, cfg: RansacCon
     run is repeatable. The inlier mask is recomputed here over the correspondences
     (``||T p - q|| < tau_1``) because open3d's reported ``fitness`` counts any target point
     within tau_1, not the correspondence's own partner. With ``cfg.refine`` the pose is refit by
-    least squares on those inliers (refit -> recompute, a few rounds). Too few correspondences or
-    coincident points give ``ok=False`` with the identity.
+    least squares on those inliers (``refine_staged``). Too few correspondences or coincident
+    points give ``ok=False`` with the identity.
     """
     P, Q = check_pair(src, tgt, 3, "src", "tgt")
     tau = check_threshold(threshold)
@@ -53,9 +53,7 @@ def ransac_3d(src: np.ndarray, tgt: np.ndarray, threshold: float, cfg: RansacCon
     Tc = np.asarray(res.transformation, dtype=np.float64)
     T = Tc.copy()
     T[:3, 3] = Tc[:3, 3] + cq - Tc[:3, :3] @ cp
-    inl = residual_inliers(P, Q, T, tau)
-    if cfg.refine:
-        T, inl = refine(P, Q, T, inl, tau)
+    T, inl = refine_staged(P, Q, T, tau, cfg)
     n = int(inl.sum())
     if n < 3:
         return failed_result(K, f"ransac_3d found no pose with >= 3 inliers within {tau} m",

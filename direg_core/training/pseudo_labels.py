@@ -141,5 +141,5 @@ def fpfh_label(T_prior: np.ndarray, source_voxels: Voxels, target_voxels: Voxels
     from direg_core.evaluation.baselines import fpfh_register  # late: pulls in open3d
 
     res = fpfh_register(source_voxels.points, target_voxels.points, cfg.voxel.dim,
-                        cfg.voxel.voxel_size, cfg.ransac, cfg.icp)
+                        cfg.voxel.voxel_size, cfg.ransac, cfg.icp, top_k=cfg.matching.top_k)
     return PoseLabel(res.T @ T_prior, float(res.inlier_ratio), bool(res.ok), res.reason)
