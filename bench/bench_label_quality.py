@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -24,7 +25,7 @@ from tqdm import tqdm
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from direg_core.config import load_config  # noqa: E402
+from direg_core.config import load_config, merge, parse_override  # noqa: E402
 from direg_core.evaluation.metrics import format_table, rre_deg, rte  # noqa: E402
 from direg_core.io.pairs import mine_pairs  # noqa: E402
 from direg_core.model import build_model  # noqa: E402
@@ -85,22 +86,31 @@ def main() -> None:
     ap.add_argument("--pairs", type=int, default=200, help="training pairs to label")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--checkpoint", type=Path, nargs="*", default=[], help="trained teachers to score")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="override an option of config/radar.yaml, e.g. --set matching.top_k=1; "
+                         "every teacher registers with its matching and RANSAC options")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
-    cfg = load_config(REPO / "config" / "radar.yaml")
+    overrides: dict = {}
+    for text in args.set:
+        overrides = merge(overrides, parse_override(text))
+    cfg = load_config(REPO / "config" / "radar.yaml", overrides)
     train = mine_pairs(simulated_scans(cfg), cfg.data.mining)["train"]
     rng = np.random.default_rng(1)
     pairs = [train[i] for i in sorted(rng.choice(len(train), min(args.pairs, len(train)), replace=False))]
     torch.manual_seed(cfg.train.seed)
     models = {"untrained": (cfg, build_model(cfg).eval())}
     for ck in args.checkpoint:
-        models[str(ck)] = load_model_for_inference(ck)  # the path: run folders share names
+        c, net = load_model_for_inference(ck)
+        models[str(ck)] = (replace(c, matching=cfg.matching, ransac=cfg.ransac), net)  # the path: run folders share names
     rows: dict[str, dict] = {}
     for name, (c, net) in models.items():
         a = label_records(Registrar(c, net), pairs, c.train.batch_size,
                           c.train.positive_threshold_voxels * c.voxel.voxel_size)
         rows.update(gate_rows(name, a, c.eval.rte_threshold, c.eval.rre_threshold_deg))
-    print(f"Teacher pseudo-labels on {len(pairs)} training pairs of the default world "
+    print(f"Teacher pseudo-labels on {len(pairs)} training pairs of the default world, "
+          f"matching.top_k {cfg.matching.top_k}, ransac.refine_thresholds "
+          f"{cfg.ransac.refine_thresholds} "
           f"(right: RTE < {cfg.eval.rte_threshold} m and RRE < {cfg.eval.rre_threshold_deg} deg; "
           f"near miss: within 3x those)")
     print(format_table(rows))

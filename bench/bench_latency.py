@@ -64,20 +64,12 @@ def fpfh_split(pair: ScanPair, cfg: DiregConfig) -> dict[str, float]:
     fs = fpfh_features(Sv, vs, dim, viewpoint=Tp[:3, 3].copy())
     ft = fpfh_features(Tv, vs, dim)
     t1 = time.perf_counter()
-    corr = feature_correspondences(fs, ft)
+    corr = feature_correspondences(fs, ft, k=cfg.matching.top_k)
     t2 = time.perf_counter()
     res = solve(Sv[corr[:, 0]], Tv[corr[:, 1]], dim, cfg.ransac.inlier_threshold_voxels * vs, cfg.ransac)
     t3 = time.perf_counter()
     return {"network": t1 - t0, "matching": t2 - t1, "solver": t3 - t2, "total": t3 - t0,
             "iterations": float(res.iterations)}
-
-
-def ransac_iterations(reg, cfg: DiregConfig) -> float:
-    """Samples the Registrar's RANSAC drew (re-run, untimed, on its correspondences: same seed)."""
-    c = reg.correspondences
-    res = solve(reg.source_voxels.points[c[:, 0]], reg.target_voxels.points[c[:, 1]], cfg.voxel.dim,
-                cfg.ransac.inlier_threshold_voxels * cfg.voxel.voxel_size, cfg.ransac)
-    return float(res.iterations)
 
 
 def stats(rows: list[dict[str, float]]) -> dict[str, tuple[float, float]]:
@@ -100,7 +92,7 @@ def latency(cfg: DiregConfig, pairs: list[ScanPair], reps: int = 1) -> dict:
         t_e2e = time.perf_counter() - t1
         if k < WARMUP:
             continue
-        net.append({**r.timings, "total": total, "iterations": ransac_iterations(r, cfg)})
+        net.append({**r.timings, "total": total, "iterations": float(r.ransac_iterations)})
         fpfh.append(row_f)
         e2e.append({"total": t_e2e})
     return {"network + RANSAC (fresh model)": stats(net), "FPFH + RANSAC": stats(fpfh),

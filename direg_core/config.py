@@ -8,7 +8,7 @@ from __future__ import annotations
 import dataclasses
 import types
 import typing
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal
 
@@ -157,6 +157,11 @@ class TrainConfig:
     # student (an epoch is every pair offered to the teacher once; supervised ignores it). 1: one
     # batch, as the paper.
     label_pool: int = 1
+    # The teacher's matching and refit (its labels and the unsupervised validation): the paper's
+    # nearest neighbour and tau_1 refit by default, whatever matching.top_k and
+    # ransac.refine_thresholds say for inference (measured in config/radar.yaml).
+    teacher_top_k: int = 1
+    teacher_refine_thresholds: list[float] = field(default_factory=lambda: [1.0])
     # Label step t + 1 on a second thread (core) while the student trains on step t: its teacher
     # is one EMA update older than the sequential trainer's (direg, teacher_aug; see
     # training/overlap.py). False: the paper's order.
@@ -331,6 +336,14 @@ def inlier_threshold(cfg: DiregConfig) -> float:
     return cfg.ransac.inlier_threshold_voxels * cfg.voxel.voxel_size
 
 
+def teacher_config(cfg: DiregConfig) -> DiregConfig:
+    """The config the teacher registers with: ``cfg`` with ``matching.top_k`` and
+    ``ransac.refine_thresholds`` taken from ``train.teacher_top_k`` / ``teacher_refine_thresholds``."""
+    return replace(cfg, matching=replace(cfg.matching, top_k=cfg.train.teacher_top_k),
+                   ransac=replace(cfg.ransac,
+                                  refine_thresholds=list(cfg.train.teacher_refine_thresholds)))
+
+
 def validate(cfg: DiregConfig) -> None:
     """Cross-field checks that a schema alone cannot express."""
     v = cfg.voxel
@@ -345,12 +358,14 @@ def validate(cfg: DiregConfig) -> None:
     if cfg.ransac.iterations < 1:
         raise ConfigError("ransac.iterations must be >= 1")
     r = cfg.ransac
-    if not r.refine_thresholds or any(not 0 < f <= 1 for f in r.refine_thresholds):
-        raise ConfigError(f"ransac.refine_thresholds must be one or more multiples of tau_1 in "
-                          f"(0, 1], got {r.refine_thresholds}")
-    if cfg.matching.top_k < 1:
-        raise ConfigError(f"matching.top_k must be >= 1 (1: nearest neighbour), got "
-                          f"{cfg.matching.top_k}")
+    for key, k, fr in [("", cfg.matching.top_k, r.refine_thresholds),
+                       ("train.teacher_", cfg.train.teacher_top_k, cfg.train.teacher_refine_thresholds)]:
+        if k < 1:
+            raise ConfigError(f"{key or 'matching.'}top_k must be >= 1 (1: nearest neighbour), "
+                              f"got {k}")
+        if not fr or any(not 0 < f <= 1 for f in fr):
+            raise ConfigError(f"{key or 'ransac.'}refine_thresholds must be one or more multiples "
+                              f"of tau_1 in (0, 1], got {fr}")
     if r.max_correction_m < 0 or r.max_correction_deg < 0:
         raise ConfigError("ransac.max_correction_m / max_correction_deg must be >= 0 (0: off)")
     if v.dim == 3 and (r.max_correction_m > 0 or r.max_correction_deg > 0):

@@ -49,6 +49,7 @@ class Registration:
     # composed with the target->source one is from identity; NaN when not checked.
     cycle_error_m: float = float("nan")
     cycle_error_deg: float = float("nan")
+    ransac_iterations: int = 0  # samples RANSAC drew for the forward pose
 
     @property
     def num_inliers(self) -> int:
@@ -117,9 +118,10 @@ class Registrar:
         return out
 
     def _correction(self, sv: Voxels, tv: Voxels, fs: torch.Tensor, ft: torch.Tensor,
-                    prior_known: bool) -> tuple[np.ndarray, np.ndarray, float]:
+                    prior_known: bool) -> tuple[np.ndarray, np.ndarray, float, int]:
         """(correction aligning ``sv`` to ``tv``, the source->target nearest-neighbour
-        correspondences, the matching's seconds); RANSAC sees ``matching.top_k`` per voxel."""
+        correspondences, the matching's seconds, RANSAC's samples); RANSAC sees
+        ``matching.top_k`` candidates per voxel."""
         dim = self.cfg.voxel.dim
         t0 = time.perf_counter()
         cand = feature_correspondences(fs, ft, self.cfg.matching.backend, self.cfg.matching.top_k)
@@ -130,17 +132,17 @@ class Registrar:
         T_corr = res.T
         if self.cfg.icp.enabled:
             T_corr = icp(sv.points, tv.points, T_corr, self.cfg.icp, dim)
-        return T_corr, corr, t_nn
+        return T_corr, corr, t_nn, res.iterations
 
     def _solve(self, pair: ScanPair, sv: Voxels, tv: Voxels, fs: torch.Tensor, ft: torch.Tensor,
                t_net: float, prior_known: bool, check_cycle: bool = False) -> Registration:
         t0 = time.perf_counter()
         dim = self.cfg.voxel.dim
-        T_corr, corr, t_nn = self._correction(sv, tv, fs, ft, prior_known)
+        T_corr, corr, t_nn, iterations = self._correction(sv, tv, fs, ft, prior_known)
         cycle_m = cycle_deg = float("nan")
         if check_cycle:
             # Wrong poses (aliasing along periodic structure) rarely come out the same both ways.
-            T_back, _, t_back_nn = self._correction(tv, sv, ft, fs, prior_known)
+            T_back, _, t_back_nn, _ = self._correction(tv, sv, ft, fs, prior_known)
             t_nn += t_back_nn
             cycle_m = translation_error(T_corr @ T_back, np.eye(4))
             cycle_deg = rotation_error_deg(T_corr @ T_back, np.eye(4))
@@ -161,4 +163,5 @@ class Registrar:
                             inliers=inliers, source_voxels=sv, target_voxels=tv,
                             runtime_s=t_net + t_nn + t_solve, ok=ok, reason=reason,
                             timings={"network": t_net, "matching": t_nn, "solver": t_solve},
-                            cycle_error_m=cycle_m, cycle_error_deg=cycle_deg)
+                            cycle_error_m=cycle_m, cycle_error_deg=cycle_deg,
+                            ransac_iterations=iterations)

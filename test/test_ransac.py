@@ -130,6 +130,19 @@ def test_staged_refinement_drops_the_band_of_near_matches(dim):
     assert staged.inlier_ratio == pytest.approx(staged.inliers.mean())
 
 
+def test_large_correspondence_sets_are_scored_preemptively_and_still_recovered():
+    # top-k matching hands RANSAC k x voxels candidates; above PREEMPT_SUBSET every hypothesis is
+    # scored on a subset first. It must still find the pose among 90 % outliers, repeatably.
+    from direg_core.solvers import ransac2d
+    rng = np.random.default_rng(21)
+    K = 6 * ransac2d.PREEMPT_SUBSET
+    P, Q, T, inl = correspondences(rng, 2, K, 0.9, 50.0, 0.05)
+    res = ransac_2d(P, Q, 1.0, RansacConfig())
+    assert translation_error(res.T, T) < 0.05 and rotation_error_deg(res.T, T) < 0.1
+    assert (res.inliers & inl).sum() >= 0.95 * inl.sum()
+    assert ransac_2d(P, Q, 1.0, RansacConfig()).T.tobytes() == res.T.tobytes()
+
+
 def test_refine_thresholds_are_checked():
     cfg = DiregConfig()
     cfg.ransac.refine_thresholds = [1.0, 0.0]

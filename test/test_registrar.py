@@ -107,7 +107,7 @@ def test_top_k_candidates_find_the_pose_when_the_nearest_feature_is_a_decoy():
     for k in (1, 8):
         registrar = _registrar(gate_m=0.0)
         registrar.cfg.matching.top_k = k
-        poses[k], corr[k], _ = registrar._correction(sv, tv, fs, ft, prior_known=True)
+        poses[k], corr[k], _, _ = registrar._correction(sv, tv, fs, ft, prior_known=True)
     assert translation_error(poses[1], T) > 1.0
     assert translation_error(poses[8], T) < 0.1 and rotation_error_deg(poses[8], T) < 0.1
     # what the metrics see is the nearest neighbour of each source voxel, whatever k is

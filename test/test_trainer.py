@@ -284,3 +284,27 @@ def test_request_stop_and_incompatible_resume(tmp_path: Path) -> None:
     assert _trainer(_cfg(), tmp_path, resume_from=True).step == 1
     with pytest.raises(CheckpointError, match="last.pt.*train.mode='direg'"):
         _trainer(_cfg("shared"), tmp_path, resume_from=True)
+
+
+@pytest.mark.parametrize("overlap", [False, True])
+def test_the_teacher_registers_with_its_own_matching(overlap: bool, tmp_path: Path) -> None:
+    # Inference draws RANSAC candidates from the 12 nearest features; the teacher (labels and the
+    # unsupervised validation) keeps train.teacher_top_k / teacher_refine_thresholds.
+    from direg_core.registrar import Registrar
+    seen: list[tuple[int, list[float]]] = []
+
+    class Recording(Registrar):
+        def register_many(self, *a, **kw):
+            seen.append((self.cfg.matching.top_k, list(self.cfg.ransac.refine_thresholds)))
+            return super().register_many(*a, **kw)
+
+    cfg = _cfg(max_steps=2, overlap_teacher=overlap, overlap_worker="thread")
+    cfg.matching.top_k, cfg.ransac.refine_thresholds = 12, [1.0, 0.5]
+    tr = _trainer(cfg, tmp_path, registrar_factory=Recording)
+    tr.fit(progress=False)
+    assert seen and set(map(tuple, (s[1] for s in seen))) == {(1.0,)}
+    assert {s[0] for s in seen} == {1}
+    # the checkpoint keeps the inference protocol for register_node / direg register
+    c = load_checkpoint(tmp_path / "last.pt").config
+    assert c.matching.top_k == 12 and c.ransac.refine_thresholds == [1.0, 0.5]
+    assert c.train.teacher_top_k == 1

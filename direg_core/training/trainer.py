@@ -27,7 +27,7 @@ from torch import nn
 from tqdm import tqdm
 
 from direg_core.cloud import ScanPair
-from direg_core.config import DiregConfig
+from direg_core.config import DiregConfig, teacher_config
 from direg_core.errors import DiregInputError
 from direg_core.training import checkpoint as ckpt_io
 from direg_core.training import pseudo_labels as pl
@@ -99,8 +99,9 @@ class Trainer:
             from direg_core.registrar import Registrar  # late: pulls in matching, solvers, open3d
             registrar_factory = Registrar
         # One Registrar holds the teacher (the student in shared / supervised / sgp modes): its
-        # poses label training pairs and score validation pairs, as register_node would.
-        self.registrar = registrar_factory(cfg, self.teacher, self.device)
+        # poses label training pairs and score validation pairs, with the teacher's matching.
+        tcfg = teacher_config(cfg)
+        self.registrar = registrar_factory(tcfg, self.teacher, self.device)
         vox = getattr(self.registrar, "voxelize_pair", None)
         self.train_data = PairData(train_pairs, cfg, voxelize_pair=vox)
         self.val_data = PairData(val_pairs, cfg, voxelize_pair=vox)
@@ -113,10 +114,10 @@ class Trainer:
         if tc.overlap_teacher and self.mode in EMA_MODES:
             spec = None
             if tc.overlap_worker == "process" and torch.device(self.device).type == "cpu":
-                spec = LabellerSpec(cfg, self.mode, self.train_data.pairs, pool, registrar_factory,
+                spec = LabellerSpec(tcfg, self.mode, self.train_data.pairs, pool, registrar_factory,
                                     self.device)
             self.labeller = OverlappedLabeller(
-                self.teacher, lambda m: registrar_factory(cfg, m, self.device), self.labelling, spec)
+                self.teacher, lambda m: registrar_factory(tcfg, m, self.device), self.labelling, spec)
         self.spe = steps_per_epoch(len(train_pairs), self.draw)
         self.planned_steps = tc.max_steps if tc.max_steps > 0 else tc.epochs * self.spe
         self.val_interval = tc.val_every_steps if tc.val_every_steps > 0 else self.spe
