@@ -75,9 +75,8 @@ def protocol_tag(cfg: DiregConfig) -> str:
     """A short tag of the registration protocol every row of the table is scored with (the bench
     config's matching, RANSAC, ICP, gates and thresholds), for the score caches."""
     keys = ("matching", "ransac", "icp", "registrar", "eval")
-    tag = hashlib.sha1(json.dumps({k: asdict(getattr(cfg, k)) for k in keys},
-                                  sort_keys=True).encode()).hexdigest()[:8]
-    return tag
+    return hashlib.sha1(json.dumps({k: asdict(getattr(cfg, k)) for k in keys},
+                                   sort_keys=True).encode()).hexdigest()[:8]
 
 
 def score(ckpt: Path, test: list[ScanPair], test_rot: list[ScanPair], cfg: DiregConfig) -> dict:

@@ -25,7 +25,7 @@ from tqdm import tqdm
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from direg_core.config import load_config, merge, parse_override  # noqa: E402
+from direg_core.config import load_config, parse_overrides, teacher_config  # noqa: E402
 from direg_core.evaluation.metrics import format_table, rre_deg, rte  # noqa: E402
 from direg_core.io.pairs import mine_pairs  # noqa: E402
 from direg_core.model import build_model  # noqa: E402
@@ -87,30 +87,27 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--checkpoint", type=Path, nargs="*", default=[], help="trained teachers to score")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                    help="override an option of config/radar.yaml, e.g. --set matching.top_k=1; "
-                         "every teacher registers with its matching and RANSAC options")
+                    help="override an option of config/radar.yaml, e.g. --set train.teacher_top_k=12;"
+                         " every teacher registers as the trainer's does (train.teacher_*)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
-    overrides: dict = {}
-    for text in args.set:
-        overrides = merge(overrides, parse_override(text))
-    cfg = load_config(REPO / "config" / "radar.yaml", overrides)
+    overrides = parse_overrides(args.set)
+    cfg = teacher_config(load_config(REPO / "config" / "radar.yaml", overrides))
     train = mine_pairs(simulated_scans(cfg), cfg.data.mining)["train"]
     rng = np.random.default_rng(1)
     pairs = [train[i] for i in sorted(rng.choice(len(train), min(args.pairs, len(train)), replace=False))]
     torch.manual_seed(cfg.train.seed)
     models = {"untrained": (cfg, build_model(cfg).eval())}
     for ck in args.checkpoint:
-        c, net = load_model_for_inference(ck)
-        models[str(ck)] = (replace(c, matching=cfg.matching, ransac=cfg.ransac), net)  # the path: run folders share names
+        c, net = load_model_for_inference(ck)  # keyed by the path: run folders share names
+        models[str(ck)] = (replace(c, matching=cfg.matching, ransac=cfg.ransac), net)
     rows: dict[str, dict] = {}
     for name, (c, net) in models.items():
         a = label_records(Registrar(c, net), pairs, c.train.batch_size,
                           c.train.positive_threshold_voxels * c.voxel.voxel_size)
         rows.update(gate_rows(name, a, c.eval.rte_threshold, c.eval.rre_threshold_deg))
     print(f"Teacher pseudo-labels on {len(pairs)} training pairs of the default world, "
-          f"matching.top_k {cfg.matching.top_k}, ransac.refine_thresholds "
-          f"{cfg.ransac.refine_thresholds} "
+          f"teacher top_k {cfg.matching.top_k}, refine_thresholds {cfg.ransac.refine_thresholds} "
           f"(right: RTE < {cfg.eval.rte_threshold} m and RRE < {cfg.eval.rre_threshold_deg} deg; "
           f"near miss: within 3x those)")
     print(format_table(rows))

@@ -29,7 +29,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from direg_core.cloud import Scan, ScanPair  # noqa: E402
-from direg_core.config import load_config, merge, parse_override  # noqa: E402
+from direg_core.config import load_config, merge, parse_overrides  # noqa: E402
 from direg_core.evaluation.baselines import fpfh_register  # noqa: E402
 from direg_core.training.trainer import Trainer  # noqa: E402
 from direg_core.transforms import apply, invert, se2  # noqa: E402
@@ -141,9 +141,7 @@ def main() -> None:
                     help="override an option of config/radar.yaml, e.g. --set matching.top_k=1")
     ap.add_argument("--json", type=Path, help="also write the figures here")
     args = ap.parse_args()
-    overrides: dict = {}
-    for text in args.set:
-        overrides = merge(overrides, parse_override(text))
+    overrides = parse_overrides(args.set)
     torch.set_num_threads(args.threads)
     steps = 3 if args.quick else args.steps
     train = radar_like_pairs(8 * steps if not args.quick else 24, seed=0)

@@ -12,7 +12,11 @@ voxel:
 # refit). IR and FMR still use the nearest neighbour. k picked without GT, by forward-backward
 # agreement (0.5 m / 1 deg) on 200 val pairs of the 30-min direg model: k = 1 53.5 %, 5 78.0 %,
 # 8 78.5 %, 12 79.5 %, 20 71.5 %, 32 73.5 %. The same model on the 200 test pairs: RR 51.0 % as
-# trained (k = 1, tau_1 refit), 57.0 % with the tau_1 / 2 refit, 75.5 % with k = 12 as well.
+# trained (k = 1, tau_1 refit), 57.0 % with the tau_1 / 2 refit, 75.5 % with k = 12 as well
+# (74.0 % with the preemptive scoring RANSAC uses above 512 candidates). The teacher keeps k = 1
+# and the tau_1 refit (train.teacher_top_k / teacher_refine_thresholds, the defaults): a 30-min
+# direg run with the teacher on the 12 nearest as well scored 67.5 % on the same protocol, one
+# with the nearest-neighbour teacher refitting at tau_1 / 2 too 70.5 %.
 matching:
   top_k: 12
 ransac:

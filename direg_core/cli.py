@@ -15,10 +15,8 @@ REPO_CONFIG = Path(__file__).resolve().parents[1] / "config"
 
 
 def _config(args: argparse.Namespace) -> Any:
-    from direg_core.config import load_config, merge, parse_override
-    overrides: dict[str, Any] = {}
-    for o in getattr(args, "set", None) or []:
-        overrides = merge(overrides, parse_override(o))
+    from direg_core.config import load_config, parse_overrides
+    overrides = parse_overrides(getattr(args, "set", None))
     path = args.config
     if path is None:
         default = REPO_CONFIG / "radar.yaml"

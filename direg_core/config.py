@@ -331,6 +331,14 @@ def parse_override(text: str) -> dict[str, Any]:
     return out
 
 
+def parse_overrides(texts: list[str] | None) -> dict[str, Any]:
+    """Several ``key.path=value`` overrides (``--set``, repeatable) merged into one mapping."""
+    out: dict[str, Any] = {}
+    for text in texts or []:
+        out = merge(out, parse_override(text))
+    return out
+
+
 def inlier_threshold(cfg: DiregConfig) -> float:
     """tau_1 in metres: ``ransac.inlier_threshold_voxels * voxel.voxel_size`` (radar: 1 m)."""
     return cfg.ransac.inlier_threshold_voxels * cfg.voxel.voxel_size

@@ -12,7 +12,7 @@ import numpy as np
 
 from direg_core.config import RansacConfig
 from direg_core.solvers.result import (SolverResult, check_pair, check_threshold, failed_result,
-                                       is_degenerate, residual_inliers)
+                                       is_degenerate)
 from direg_core.solvers.refine import refine_staged
 from direg_core.transforms import se2
 
@@ -62,9 +62,9 @@ def ransac_2d(src: np.ndarray, tgt: np.ndarray, threshold: float, cfg: RansacCon
     ill-conditioned) or when the source and target segment lengths differ by more than
     ``2 * threshold`` (two true inliers cannot, by the triangle inequality); see FINDINGS pitfall 1.
     Hypotheses are scored by inlier count (for K > ``PREEMPT_SUBSET``, preemptively: on a random
-    subset first, the best ``PREEMPT_KEEP`` of each batch on all K); the best is refit by least squares on its inliers a few
-    times (refit -> recompute inliers) when ``cfg.refine``, at each ``cfg.refine_thresholds``
-    multiple of ``threshold`` in turn (``refine_staged``). Stops early once the draws reach the
+    subset first, the best ``PREEMPT_KEEP`` of each batch on all K); the best is refit by least
+    squares on its inliers a few times (refit -> recompute inliers) when ``cfg.refine``, at each
+    ``cfg.refine_thresholds`` multiple of ``threshold`` in turn (``refine_staged``). Stops early once the draws reach the
     ``cfg.confidence`` bound for the best inlier fraction so far. Too few correspondences,
     coincident points or no valid sample give ``ok=False`` with the identity, never an exception;
     malformed arrays or a non-positive threshold raise ``DiregInputError``.
