@@ -150,7 +150,14 @@ def test_refine_thresholds_are_checked():
         validate(cfg)
     cfg.ransac.refine_thresholds = [1.0]
     cfg.matching.top_k = 0
-    with pytest.raises(ConfigError, match="top_k"):
+    with pytest.raises(ConfigError, match="matching.top_k"):
+        validate(cfg)
+    cfg.matching.top_k = 12
+    cfg.train.teacher_top_k = 0
+    with pytest.raises(ConfigError, match="train.teacher_top_k"):
+        validate(cfg)
+    cfg.train.teacher_top_k, cfg.train.teacher_refine_thresholds = 1, [1.5]
+    with pytest.raises(ConfigError, match="train.teacher_refine_thresholds"):
         validate(cfg)
 
 
