@@ -71,11 +71,14 @@ def scaled_gnss(cfg: DiregConfig, k: float) -> DiregConfig:
     return replace(cfg, sim=replace(cfg.sim, gnss=gnss))
 
 
+# The registration protocol every row of the table is scored with: the bench config's matching,
+# RANSAC, ICP, gates and thresholds, whatever a checkpoint was trained with.
+PROTOCOL = ("matching", "ransac", "icp", "registrar", "eval")
+
+
 def protocol_tag(cfg: DiregConfig) -> str:
-    """A short tag of the registration protocol every row of the table is scored with (the bench
-    config's matching, RANSAC, ICP, gates and thresholds), for the score caches."""
-    keys = ("matching", "ransac", "icp", "registrar", "eval")
-    return hashlib.sha1(json.dumps({k: asdict(getattr(cfg, k)) for k in keys},
+    """A short tag of ``cfg``'s ``PROTOCOL`` sections, for the score caches."""
+    return hashlib.sha1(json.dumps({k: asdict(getattr(cfg, k)) for k in PROTOCOL},
                                    sort_keys=True).encode()).hexdigest()[:8]
 
 
@@ -90,8 +93,7 @@ def score(ckpt: Path, test: list[ScanPair], test_rot: list[ScanPair], cfg: Direg
         if old.pop("checkpoint_mtime_ns", None) == stamp and ICP_COLUMN in old:
             return old
     c, m = load_model_for_inference(ckpt)
-    c = replace(c, matching=cfg.matching, ransac=cfg.ransac, icp=cfg.icp, registrar=cfg.registrar,
-                eval=cfg.eval)
+    c = replace(c, **{k: getattr(cfg, k) for k in PROTOCOL})
     reg = Registrar(c, m)
     s, _ = evaluate(learned_method(reg), test, c, "test", progress=False)
     r, _ = evaluate(learned_method(reg), test_rot, c, "rotated", progress=False)

@@ -366,14 +366,16 @@ def validate(cfg: DiregConfig) -> None:
     if cfg.ransac.iterations < 1:
         raise ConfigError("ransac.iterations must be >= 1")
     r = cfg.ransac
-    for key, k, fr in [("", cfg.matching.top_k, r.refine_thresholds),
-                       ("train.teacher_", cfg.train.teacher_top_k, cfg.train.teacher_refine_thresholds)]:
+    t = cfg.train
+    for k_name, k, f_name, fr in [
+            ("matching.top_k", cfg.matching.top_k, "ransac.refine_thresholds", r.refine_thresholds),
+            ("train.teacher_top_k", t.teacher_top_k, "train.teacher_refine_thresholds",
+             t.teacher_refine_thresholds)]:
         if k < 1:
-            raise ConfigError(f"{key or 'matching.'}top_k must be >= 1 (1: nearest neighbour), "
-                              f"got {k}")
+            raise ConfigError(f"{k_name} must be >= 1 (1: nearest neighbour), got {k}")
         if not fr or any(not 0 < f <= 1 for f in fr):
-            raise ConfigError(f"{key or 'ransac.'}refine_thresholds must be one or more multiples "
-                              f"of tau_1 in (0, 1], got {fr}")
+            raise ConfigError(f"{f_name} must be one or more multiples of tau_1 in (0, 1], "
+                              f"got {fr}")
     if r.max_correction_m < 0 or r.max_correction_deg < 0:
         raise ConfigError("ransac.max_correction_m / max_correction_deg must be >= 0 (0: off)")
     if v.dim == 3 and (r.max_correction_m > 0 or r.max_correction_deg > 0):
