@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import multiprocessing
 import os
+import signal
 import threading
 from pathlib import Path
 
@@ -25,9 +26,9 @@ def _recording(log: list[tuple[str, float, str]]):
     """A registrar factory whose instances log (which model, its checksum, the thread) per call."""
 
     class Recording(Registrar):
-        def register_many(self, pairs, voxels=None, prior_known=True, check_cycle=False):
+        def register_many(self, pairs, voxels=None, prior_known=True, check_cycle=False, **kw):
             log.append((self.role, _checksum(self.model), threading.current_thread().name))
-            return super().register_many(pairs, voxels, prior_known, check_cycle)
+            return super().register_many(pairs, voxels, prior_known, check_cycle, **kw)
 
     def make(cfg, model, device):
         reg = Recording(cfg, model, device)
@@ -107,10 +108,10 @@ def test_modes_without_an_ema_teacher_do_not_overlap(mode: str, tmp_path: Path) 
 
 def test_a_worker_error_reaches_the_caller(tmp_path: Path) -> None:
     class Failing(Registrar):
-        def register_many(self, pairs, voxels=None, prior_known=True, check_cycle=False):
+        def register_many(self, pairs, voxels=None, prior_known=True, check_cycle=False, **kw):
             if threading.current_thread().name.startswith("direg-labeller"):
                 raise ValueError("labeller broke")
-            return super().register_many(pairs, voxels, prior_known, check_cycle)
+            return super().register_many(pairs, voxels, prior_known, check_cycle, **kw)
 
     tr = _trainer(_cfg(max_steps=4, overlap_teacher=True, overlap_worker="thread"), tmp_path,
                   registrar_factory=Failing)
@@ -123,17 +124,17 @@ def test_a_worker_error_reaches_the_caller(tmp_path: Path) -> None:
 class _FailsInTheLabeller(Registrar):
     """Raises in a labelling process only (top level: the process unpickles it by name)."""
 
-    def register_many(self, pairs, voxels=None, prior_known=True, check_cycle=False):
+    def register_many(self, pairs, voxels=None, prior_known=True, check_cycle=False, **kw):
         if multiprocessing.parent_process() is not None:
             raise ValueError("labeller broke")
-        return super().register_many(pairs, voxels, prior_known, check_cycle)
+        return super().register_many(pairs, voxels, prior_known, check_cycle, **kw)
 
 
 class _DiesInTheLabeller(Registrar):
-    def register_many(self, pairs, voxels=None, prior_known=True, check_cycle=False):
+    def register_many(self, pairs, voxels=None, prior_known=True, check_cycle=False, **kw):
         if multiprocessing.parent_process() is not None:
             os._exit(3)
-        return super().register_many(pairs, voxels, prior_known, check_cycle)
+        return super().register_many(pairs, voxels, prior_known, check_cycle, **kw)
 
 
 def test_a_labeller_process_labels_exactly_as_a_thread(tmp_path: Path) -> None:
@@ -148,6 +149,25 @@ def test_a_labeller_process_labels_exactly_as_a_thread(tmp_path: Path) -> None:
         a, b = _state(getattr(runs["thread"], part)), _state(getattr(runs["process"], part))
         assert all(torch.equal(a[k], b[k]) for k in a), part
     assert not multiprocessing.active_children()  # no worker outlives fit
+
+
+def test_a_ctrl_c_while_the_labeller_process_starts_does_not_kill_it(tmp_path: Path) -> None:
+    """Ctrl-C reaches the whole process group; in its first seconds the spawned labeller is
+    still importing torch, before it can ignore SIGINT itself."""
+    from direg_core.training.label_worker import ProcessWorker
+    from direg_core.training.labelling import LabellerSpec
+    from direg_core.model import build_model
+    cfg = _cfg(max_steps=2)
+    worker = ProcessWorker(LabellerSpec(cfg, "direg", _pairs(4, 1), 1, Registrar, "cpu"),
+                           build_model(cfg).eval())
+    try:
+        os.kill(worker._proc.pid, signal.SIGINT)  # at once: the child is importing
+        worker.submit(0)
+        batch = worker.result()
+        assert len(batch.students) == cfg.train.batch_size and worker._proc.is_alive()
+    finally:
+        worker.shutdown()
+    assert not multiprocessing.active_children()
 
 
 def test_a_labeller_process_resumes_bit_identically(tmp_path: Path) -> None:

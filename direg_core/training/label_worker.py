@@ -13,10 +13,12 @@ from __future__ import annotations
 
 import pickle
 import signal
+import threading
 import traceback
 from concurrent.futures import Future, ThreadPoolExecutor
+from contextlib import contextmanager
 from multiprocessing.connection import Connection
-from typing import Any, Callable
+from typing import Any, Callable, Iterator
 
 import torch
 from torch import nn
@@ -67,7 +69,8 @@ class ProcessWorker:
         self._proc = ctx.Process(target=_serve, args=(child, spec, model, torch.get_num_threads()),
                                  name=THREAD_NAME, daemon=True)
         try:
-            self._proc.start()
+            with _sigint_ignored():
+                self._proc.start()
         except (pickle.PicklingError, AttributeError, TypeError) as e:
             child.close()
             self._conn.close()
@@ -115,9 +118,30 @@ class ProcessWorker:
         self._conn.close()
 
 
+@contextmanager
+def _sigint_ignored() -> Iterator[None]:
+    """SIGINT ignored in this process while a child is started, so the child starts ignoring it.
+
+    A spawned labeller imports torch for its first seconds before ``_serve`` can ignore SIGINT
+    itself, and Ctrl-C reaches the whole process group: without this it would die of it. An
+    ignored signal stays ignored across exec and Python keeps it so (a handler or a blocked mask
+    would not survive the spawn). Only the main thread can change handlers; elsewhere a no-op.
+    A Ctrl-C during the start itself (milliseconds) is dropped.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    old = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, old)
+
+
 def _serve(conn: Connection, spec: LabellerSpec, model: nn.Module, threads: int) -> None:
     """The labelling process: one step per request until ``None`` or the caller is gone."""
     # Ctrl-C goes to the whole process group; the trainer finishes its step and stops us.
+    # (Already ignored since the start where the parent's main thread started us: _sigint_ignored.)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     torch.set_num_threads(threads)
     labeller, registrar = spec.build(model)
