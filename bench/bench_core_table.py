@@ -36,6 +36,14 @@ from direg_core.transforms import invert, se2
 REPO = Path(__file__).resolve().parents[1]
 
 
+def test_pairs(cfg: DiregConfig, n: int) -> tuple[dict[str, list[ScanPair]], list[ScanPair]]:
+    """(the default world's splits, the ``n`` test pairs every table row is scored on)."""
+    splits = mine_pairs(simulated_scans(cfg), cfg.data.mining)
+    rng = np.random.default_rng(0)
+    pick = sorted(rng.choice(len(splits["test"]), min(n, len(splits["test"])), replace=False))
+    return splits, [splits["test"][i] for i in pick]
+
+
 def rotated_copy(pairs: list[ScanPair], seed: int) -> list[ScanPair]:
     """The same pairs with each source rotated by a random yaw about its sensor origin.
 
@@ -125,10 +133,7 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     t0 = time.perf_counter()
     cfg = load_config(args.config)
-    splits = mine_pairs(simulated_scans(cfg), cfg.data.mining)
-    rng = np.random.default_rng(0)
-    test = [splits["test"][i] for i in sorted(rng.choice(len(splits["test"]),
-                                                          min(args.test_pairs, len(splits["test"])), replace=False))]
+    splits, test = test_pairs(cfg, args.test_pairs)
     test_rot = rotated_copy(test, seed=1)
     print(f"pairs: train {len(splits['train'])}, val {len(splits['val'])}, test {len(test)} "
           f"(of {len(splits['test'])}); {args.threads} thread(s); budget {args.budget:g} min/model", flush=True)

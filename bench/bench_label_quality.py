@@ -6,7 +6,8 @@ simulator's ground truth -- a diagnostic only: training never reads it. A label 
 the RR thresholds (0.5 m, 1 deg), a *near miss* within 1.5 m / 3 deg, else *wrong*; the positive
 precision is the fraction of its positives (pairs within tau_2 under the pseudo-pose) that are
 within tau_2 under the true pose too. Then, for each gate (none, the inlier-ratio gate
-``train.min_label_inlier_ratio``, the forward-backward gate ``train.label_max_cycle_m/_deg``),
+``train.min_label_inlier_ratio``, the forward-backward gate ``train.label_max_cycle_m/_deg``,
+the ambiguity gate ``train.label_max_ambiguity`` alone and with the forward-backward one),
 the fraction of labels it keeps and their quality.
 
     python bench/bench_label_quality.py [--pairs 200] [--threads 1] [--checkpoint CKPT ...]
@@ -35,14 +36,17 @@ from direg_core.training.checkpoint import load_model_for_inference  # noqa: E40
 from direg_core.training.pseudo_labels import positive_pairs  # noqa: E402
 from direg_core.transforms import apply, invert  # noqa: E402
 
-# (name, min inlier ratio, max cycle m, max cycle deg)
-GATES = [("none", 0.0, 0.0, 0.0), ("inlier ratio >= 0.05", 0.05, 0.0, 0.0),
-         ("forward-backward 2 m / 3 deg", 0.0, 2.0, 3.0),
-         ("forward-backward 1 m / 2 deg", 0.0, 1.0, 2.0)]
+# (name, min inlier ratio, max cycle m, max cycle deg, max ambiguity)
+GATES = [("none", 0.0, 0.0, 0.0, 0.0), ("inlier ratio >= 0.05", 0.05, 0.0, 0.0, 0.0),
+         ("forward-backward 2 m / 3 deg", 0.0, 2.0, 3.0, 0.0),
+         ("forward-backward 1 m / 2 deg", 0.0, 1.0, 2.0, 0.0),
+         ("ambiguity < 0.8", 0.0, 0.0, 0.0, 0.8),
+         ("forward-backward 1 m / 2 deg + ambiguity < 0.8", 0.0, 1.0, 2.0, 0.8),
+         ("forward-backward 1 m / 2 deg + ambiguity < 0.7", 0.0, 1.0, 2.0, 0.7)]
 
 
 def label_records(registrar: Registrar, pairs: list, batch: int, tau2: float) -> np.ndarray:
-    """Per pair: (RTE, RRE, inlier ratio, cycle m, cycle deg, positive precision)."""
+    """Per pair: (RTE, RRE, inlier ratio, cycle m, cycle deg, positive precision, ambiguity)."""
     rows = []
     for s in tqdm(range(0, len(pairs), batch), desc="labels", leave=False):
         chunk = pairs[s:s + batch]
@@ -57,7 +61,7 @@ def label_records(registrar: Registrar, pairs: list, batch: int, tau2: float) ->
                     d = np.linalg.norm(apply(T_gt_corr, sv[pos[:, 0]]) - tv[pos[:, 1]], axis=1)
                     prec = float(np.mean(d < tau2))
             rows.append((rte(T, p.T_gt), rre_deg(T, p.T_gt), r.inlier_ratio, r.cycle_error_m,
-                         r.cycle_error_deg, prec))
+                         r.cycle_error_deg, prec, r.ambiguity))
     return np.array(rows, float)
 
 
@@ -65,12 +69,14 @@ def gate_rows(model: str, a: np.ndarray, rte_thr: float, rre_thr: float) -> dict
     right = (a[:, 0] < rte_thr) & (a[:, 1] < rre_thr)
     near = (a[:, 0] < 3 * rte_thr) & (a[:, 1] < 3 * rre_thr) & ~right
     out = {}
-    for name, ratio, cyc_m, cyc_deg in GATES:
+    for name, ratio, cyc_m, cyc_deg, amb in GATES:
         keep = np.ones(len(a), bool)
         if ratio > 0:
             keep &= a[:, 2] >= ratio
         if cyc_m > 0:
             keep &= (a[:, 3] <= cyc_m) & (a[:, 4] <= cyc_deg)
+        if amb > 0:
+            keep &= a[:, 6] < amb
         k = max(int(keep.sum()), 1)
         row = {"kept (%)": 100 * keep.mean(), "right (%)": 100 * right[keep].sum() / k,
                "near miss (%)": 100 * near[keep].sum() / k,

@@ -42,6 +42,11 @@ train:
   label_max_cycle_m: 1.0
   label_max_cycle_deg: 2.0
   label_pool: 3
+  # train.label_max_ambiguity (off here): slides along periodic posts pass the gate above (they
+  # agree both ways). Adding "ambiguity < 0.8" (bench_label_quality, trained teacher): kept 60.5
+  # -> 42.5 %, wrong 17.4 -> 11.8 %, positive precision 69.9 -> 74.2 %; yet 30 min of direg with
+  # it (and label_pool 4 to fill the batches) scored RR 72.0 % (4,767 steps) against 70.0 / 74.0 %
+  # without: the student learns no better from cleaner, fewer, easier pairs.
   # Label step t + 1 on the second core while the student trains on step t (the labelling teacher
   # is one EMA update older), in a process of its own (train.overlap_worker, default "process"):
   # 30 min, 1 torch thread, gate as above: 2,005 / 2,670 steps sequential (another run on the

@@ -16,6 +16,7 @@ register_node:
     min_points: 10
     min_inliers: 5
     min_inlier_ratio: 0.05
+    max_ambiguity: 0.0
     max_correction_m: 0.0
     max_correction_deg: 0.0
     icp_max_distance_m: 0.0

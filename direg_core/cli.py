@@ -47,7 +47,9 @@ def cmd_register(args: argparse.Namespace) -> int:
     reg = Registrar(cfg, model, args.device).register(source, target, prior)
     out = {"T_target_from_source": reg.T_target_from_source.tolist(), "inlier_ratio": reg.inlier_ratio,
            "num_correspondences": reg.num_correspondences, "num_inliers": reg.num_inliers,
-           "ok": reg.ok, "reason": reg.reason, "runtime_s": reg.runtime_s}
+           "ok": reg.ok, "reason": reg.reason, "runtime_s": reg.runtime_s,
+           # null where the solver cannot tell (3-D): strict JSON has no NaN
+           "ambiguity": None if np.isnan(reg.ambiguity) else reg.ambiguity}
     if args.json:
         print(json.dumps(out, indent=2))
     else:
@@ -55,6 +57,8 @@ def cmd_register(args: argparse.Namespace) -> int:
         print(_matrix_str(reg.T_target_from_source))
         print(f"inlier_ratio = {reg.inlier_ratio:.4f}")
         print(f"correspondences = {reg.num_correspondences} ({reg.num_inliers} inliers)")
+        if not np.isnan(reg.ambiguity):
+            print(f"ambiguity = {reg.ambiguity:.3f} (best rival pose's inliers / this pose's)")
         if not reg.ok:
             print(f"warning: registration not trusted: {reg.reason}", file=sys.stderr)
     return 0

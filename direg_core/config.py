@@ -75,6 +75,11 @@ class RansacConfig:
     # from preferring a slide along a guardrail over the true pose.
     max_correction_m: float = 0.0
     max_correction_deg: float = 0.0
+    # 2-D: a hypothesis at least this far (m, at the source centroid) or this much rotated from
+    # the chosen pose is a rival pose; the best rival's support over the chosen one's is the
+    # result's ``ambiguity``. Aliasing periods of radar scenes (guardrail posts, windows) are 3-4 m.
+    distinct_m: float = 2.0
+    distinct_deg: float = 3.0
     seed: int = 0
 
 
@@ -94,6 +99,9 @@ class RegistrarConfig:
     min_points: int = 10
     min_inlier_ratio: float = 0.0
     min_inliers: int = 3
+    # Refuse a pose whose RANSAC found a rival pose with at least this fraction of its inliers
+    # (``Registration.ambiguity``; 0: off; 2-D only): a slide along periodic structure.
+    max_ambiguity: float = 0.0
 
 
 @dataclass
@@ -152,6 +160,11 @@ class TrainConfig:
     # the paper). Both limits apply when set.
     label_max_cycle_m: float = 0.0
     label_max_cycle_deg: float = 0.0
+    # Optional ambiguity gate: a pair whose teacher RANSAC found a rival pose (``ransac.distinct_*``
+    # away) with at least this fraction of the chosen pose's inliers gets no positives (0: off,
+    # as the paper; 2-D only). Slides along periodic structure pass the forward-backward gate
+    # (they are consistent both ways) but not this one.
+    label_max_ambiguity: float = 0.0
     # With a gate, batches shrink to the pairs that pass. label_pool > 1: the teacher labels
     # label_pool x batch_size candidates per step and the first batch_size usable ones train the
     # student (an epoch is every pair offered to the teacher once; supervised ignores it). 1: one
@@ -381,6 +394,9 @@ def validate(cfg: DiregConfig) -> None:
     if v.dim == 3 and (r.max_correction_m > 0 or r.max_correction_deg > 0):
         raise ConfigError("ransac.max_correction_m / max_correction_deg gate the 2-D RANSAC only; "
                           "set them to 0 with voxel.dim=3")
+    if r.distinct_m <= 0 or r.distinct_deg <= 0:
+        raise ConfigError(f"ransac.distinct_m / distinct_deg must be > 0, got {r.distinct_m} / "
+                          f"{r.distinct_deg}")
     if cfg.train.batch_size < 1:
         raise ConfigError("train.batch_size must be >= 1")
     if cfg.train.overlap_worker not in ("process", "thread"):
@@ -390,6 +406,18 @@ def validate(cfg: DiregConfig) -> None:
         raise ConfigError(f"train.label_pool must be >= 1 (1: no pool), got {cfg.train.label_pool}")
     if cfg.train.label_max_cycle_m < 0 or cfg.train.label_max_cycle_deg < 0:
         raise ConfigError("train.label_max_cycle_m / label_max_cycle_deg must be >= 0 (0: off)")
+    if not 0 <= cfg.train.label_max_ambiguity <= 1:
+        raise ConfigError("train.label_max_ambiguity must be in [0, 1] (0: off), got "
+                          f"{cfg.train.label_max_ambiguity}")
+    if not 0 <= cfg.registrar.max_ambiguity <= 1:
+        raise ConfigError("registrar.max_ambiguity must be in [0, 1] (0: off), got "
+                          f"{cfg.registrar.max_ambiguity}")
+    if cfg.registrar.max_ambiguity > 0 and v.dim == 3:
+        raise ConfigError("registrar.max_ambiguity needs the 2-D RANSAC (voxel.dim 2): open3d's "
+                          "3-D RANSAC does not report its rival hypotheses")
+    if cfg.train.label_max_ambiguity > 0 and v.dim == 3:
+        raise ConfigError("train.label_max_ambiguity needs the 2-D RANSAC (voxel.dim 2): open3d's "
+                          "3-D RANSAC does not report its rival hypotheses")
     if not 0 <= cfg.train.ema_start <= cfg.train.ema_end <= 1:
         raise ConfigError("train.ema_start <= train.ema_end must both lie in [0, 1]")
 

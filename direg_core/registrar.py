@@ -18,7 +18,7 @@ from direg_core.cloud import Scan, ScanPair
 from direg_core.config import DiregConfig, inlier_threshold
 from direg_core.matching import feature_correspondences, nearest_only
 from direg_core.model.features import extract_features
-from direg_core.solvers import solve
+from direg_core.solvers import SolverResult, solve
 from direg_core.solvers.icp import icp
 from direg_core.transforms import rotation_error_deg, translation_error
 from direg_core.voxelize import Voxels, voxelize_scan
@@ -50,6 +50,9 @@ class Registration:
     cycle_error_m: float = float("nan")
     cycle_error_deg: float = float("nan")
     ransac_iterations: int = 0  # samples RANSAC drew for the forward pose
+    # The forward RANSAC's rival-pose support over the chosen pose's (``SolverResult.ambiguity``;
+    # NaN in 3-D).
+    ambiguity: float = float("nan")
 
     @property
     def num_inliers(self) -> int:
@@ -92,11 +95,14 @@ class Registrar:
 
     def register_many(self, pairs: Sequence[ScanPair],
                       voxels: Sequence[tuple[Voxels, Voxels]] | None = None,
-                      prior_known: bool = True, check_cycle: bool = False) -> list[Registration]:
+                      prior_known: bool = True, check_cycle: bool = False,
+                      ambiguity_cutoff: float = 0.0) -> list[Registration]:
         """Register several pairs with one batched network forward; failures are marked, not raised.
         ``prior_known=False``: the pairs' ``T_prior`` are placeholders, so the prior gate is off.
         ``check_cycle``: also register target -> source (same features, matched the other way)
-        and store the disagreement in ``cycle_error_m`` / ``cycle_error_deg``."""
+        and store the disagreement in ``cycle_error_m`` / ``cycle_error_deg``, except for poses
+        whose ``ambiguity`` is at or above ``ambiguity_cutoff`` (0: none), which an ambiguity gate
+        refuses anyway (their cycle error stays NaN)."""
         t0 = time.perf_counter()
         if voxels is None:
             voxels = [self.voxelize_pair(p) for p in pairs]
@@ -114,13 +120,14 @@ class Registrar:
                     pair.T_prior, f"too few voxels (source {len(sv)}, target {len(tv)}; "
                     f"need registrar.min_points={min_pts})", t_net))
                 continue
-            out.append(self._solve(pair, sv, tv, *feat_of[i], t_net, prior_known, check_cycle))
+            out.append(self._solve(pair, sv, tv, *feat_of[i], t_net, prior_known, check_cycle,
+                                   ambiguity_cutoff))
         return out
 
     def _correction(self, sv: Voxels, tv: Voxels, fs: torch.Tensor, ft: torch.Tensor,
-                    prior_known: bool) -> tuple[np.ndarray, np.ndarray, float, int]:
+                    prior_known: bool) -> tuple[np.ndarray, np.ndarray, float, SolverResult]:
         """(correction aligning ``sv`` to ``tv``, the source->target nearest-neighbour
-        correspondences, the matching's seconds, RANSAC's samples); RANSAC sees
+        correspondences, the matching's seconds, RANSAC's result); RANSAC sees
         ``matching.top_k`` candidates per voxel."""
         dim = self.cfg.voxel.dim
         t0 = time.perf_counter()
@@ -132,15 +139,16 @@ class Registrar:
         T_corr = res.T
         if self.cfg.icp.enabled:
             T_corr = icp(sv.points, tv.points, T_corr, self.cfg.icp, dim)
-        return T_corr, corr, t_nn, res.iterations
+        return T_corr, corr, t_nn, res
 
     def _solve(self, pair: ScanPair, sv: Voxels, tv: Voxels, fs: torch.Tensor, ft: torch.Tensor,
-               t_net: float, prior_known: bool, check_cycle: bool = False) -> Registration:
+               t_net: float, prior_known: bool, check_cycle: bool = False,
+               ambiguity_cutoff: float = 0.0) -> Registration:
         t0 = time.perf_counter()
         dim = self.cfg.voxel.dim
-        T_corr, corr, t_nn, iterations = self._correction(sv, tv, fs, ft, prior_known)
+        T_corr, corr, t_nn, res = self._correction(sv, tv, fs, ft, prior_known)
         cycle_m = cycle_deg = float("nan")
-        if check_cycle:
+        if check_cycle and not (ambiguity_cutoff > 0 and res.ambiguity >= ambiguity_cutoff):
             # Wrong poses (aliasing along periodic structure) rarely come out the same both ways.
             T_back, _, t_back_nn, _ = self._correction(tv, sv, ft, fs, prior_known)
             t_nn += t_back_nn
@@ -156,6 +164,9 @@ class Registrar:
                    ] if ratio < gate.min_inlier_ratio else []
         if int(inliers.sum()) < gate.min_inliers:
             refused.append(f"inliers {int(inliers.sum())} < registrar.min_inliers {gate.min_inliers}")
+        if gate.max_ambiguity > 0 and res.ambiguity >= gate.max_ambiguity:
+            refused.append(f"ambiguity {res.ambiguity:.2f} >= registrar.max_ambiguity "
+                           f"{gate.max_ambiguity} (a rival pose explains the matches nearly as well)")
         ok, reason = not refused, "; ".join(refused)
         t_solve = time.perf_counter() - t0 - t_nn
         return Registration(T_target_from_source=T_corr @ pair.T_prior, T_correction=T_corr,
@@ -164,4 +175,4 @@ class Registrar:
                             runtime_s=t_net + t_nn + t_solve, ok=ok, reason=reason,
                             timings={"network": t_net, "matching": t_nn, "solver": t_solve},
                             cycle_error_m=cycle_m, cycle_error_deg=cycle_deg,
-                            ransac_iterations=iterations)
+                            ransac_iterations=res.iterations, ambiguity=res.ambiguity)

@@ -67,6 +67,7 @@ def load_registrar(path: str, device: str, gates: RegisterNodeParams,
     cfg.registrar.min_points = gates.min_points
     cfg.registrar.min_inliers = gates.min_inliers
     cfg.registrar.min_inlier_ratio = gates.min_inlier_ratio
+    cfg.registrar.max_ambiguity = gates.max_ambiguity
     cfg.ransac.max_correction_m = gates.max_correction_m
     cfg.ransac.max_correction_deg = gates.max_correction_deg
     if gates.icp_max_distance_m > 0:

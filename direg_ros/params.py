@@ -68,6 +68,9 @@ class RegisterNodeParams:
                               low=0, high=1000000)
     min_inlier_ratio: float = _param(0.05, "lowest inlier ratio to accept a registration",
                                      low=0.0, high=1.0)
+    max_ambiguity: float = _param(0.0, "refuse a pose whose 2-D RANSAC found a rival pose with "
+                                       "at least this fraction of its inliers (a slide along "
+                                       "periodic structure); 0: off", low=0.0, high=1.0)
     max_correction_m: float = _param(0.0, "2-D RANSAC keeps only poses within this distance of "
                                           "the prior (m; 0: global search); set it to the "
                                           "prior's uncertainty", low=0.0, high=1000.0)

@@ -37,6 +37,7 @@ def test_register_prints_a_rigid_pose_and_json(pair_files, checkpoint, capsys) -
     T = np.asarray(out["T_target_from_source"])
     assert T.shape == (4, 4) and np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-6)
     assert out["num_correspondences"] > 0 and 0.0 <= out["inlier_ratio"] <= 1.0
+    assert out["ambiguity"] is None or 0.0 <= out["ambiguity"] <= 1.0
     assert main(["register", str(src), str(tgt), "--checkpoint", str(checkpoint)]) == 0
     assert "T_target_from_source =" in capsys.readouterr().out
 

@@ -29,6 +29,7 @@ def test_shipped_configs_hold_the_paper_settings():
     assert (t.num_pos_per_batch, t.num_neg_per_batch, t.pos_margin, t.neg_margin) == (1024, 256, 0.1, 1.4)
     # the paper's teacher: every label used, one batch per step
     assert (t.min_label_inlier_ratio, t.label_max_cycle_m, t.label_max_cycle_deg, t.label_pool) == (0, 0, 0, 1)
+    assert t.label_max_ambiguity == 0
 
 
 def test_defaults_round_trip_through_a_dict():
@@ -75,6 +76,11 @@ def test_missing_and_malformed_files_are_named(tmp_path):
     ({"voxel": {"dim": 3}, "ransac": {"max_correction_deg": 5.0}}, "2-D RANSAC only"),
     ({"train": {"label_pool": 0}}, "train.label_pool"),
     ({"train": {"label_max_cycle_deg": -1.0}}, "label_max_cycle"),
+    ({"train": {"label_max_ambiguity": 1.5}}, "train.label_max_ambiguity"),
+    ({"voxel": {"dim": 3}, "train": {"label_max_ambiguity": 0.8}}, "2-D RANSAC"),
+    ({"ransac": {"distinct_m": 0.0}}, "ransac.distinct_m"),
+    ({"registrar": {"max_ambiguity": -0.1}}, "registrar.max_ambiguity"),
+    ({"voxel": {"dim": 3}, "registrar": {"max_ambiguity": 0.8}}, "registrar.max_ambiguity"),
 ])
 def test_cross_field_checks_name_the_option(override, match):
     with pytest.raises(ConfigError, match=match):

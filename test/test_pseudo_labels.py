@@ -113,3 +113,13 @@ def test_cycle_gate() -> None:
     unchecked = PoseLabel(se2(0, 0, 0), 0.2)  # the cycle was never computed
     assert gate_label(unchecked, 0.0).usable and not gate_label(unchecked, 0.0, 1.0).usable
     assert gate_label(gate_label(lab, 0.0, 0.5), 0.0).usable is False  # unusable stays unusable
+
+
+def test_ambiguity_gate() -> None:
+    lab = PoseLabel(se2(1, 2, 0.3), 0.2, ambiguity=0.7)
+    assert gate_label(lab, 0.0).usable  # off by default
+    assert gate_label(lab, 0.0, max_ambiguity=0.8).usable
+    rival = gate_label(lab, 0.0, max_ambiguity=0.7)  # at the limit: refused
+    assert not rival.usable and "ambiguity 0.70" in rival.reason
+    unknown = PoseLabel(se2(0, 0, 0), 0.2)  # a solver that cannot tell (3-D), or never asked
+    assert gate_label(unknown, 0.0).usable and not gate_label(unknown, 0.0, max_ambiguity=0.8).usable

@@ -288,3 +288,47 @@ def test_2d_gate_that_excludes_every_hypothesis_fails_cleanly_naming_the_option(
     P = rng.uniform(-30, 30, (60, 2))
     res = ransac_2d(P, P + T[:2, 3], 1.0, RansacConfig(iterations=500, max_correction_m=1.0))
     assert not res.ok and "max_correction_m" in res.reason
+
+
+def _posts(rng: np.random.Generator, period: float = 4.0) -> np.ndarray:
+    """Guardrail posts every ``period`` m on both sides of a 60 m road: exactly periodic."""
+    x = np.arange(-30.0, 30.0 + 1e-9, period)
+    return np.concatenate([np.stack([x, np.full_like(x, -7.0)], 1), np.stack([x, np.full_like(x, 7.0)], 1)])
+
+
+def test_2d_ambiguity_is_high_for_a_slide_along_periodic_posts_and_low_for_a_unique_pose():
+    """Each post matched to itself and to the next post (descriptors that cannot tell posts
+    apart): the true pose and the one-period slide explain as many matches, a rival pose. With
+    only the true matches among outliers no other pose comes close."""
+    rng = np.random.default_rng(5)
+    T = se2(0.4, -0.3, np.radians(2.0))
+    posts = _posts(rng)
+    moved = posts @ T[:2, :2].T + T[:2, 3]
+    nxt = np.roll(moved, -1, axis=0)  # the neighbouring post one period along the road
+    P = np.concatenate([posts, posts])
+    Q = np.concatenate([moved, nxt])
+    aliased = ransac_2d(P, Q, 1.0, RansacConfig(iterations=5000))
+    assert aliased.ok and aliased.ambiguity > 0.8
+    # A rival must be another pose: with distinct_m beyond the period the slide is the same one.
+    same_mode = ransac_2d(P, Q, 1.0, RansacConfig(iterations=5000, distinct_m=10.0, distinct_deg=30.0))
+    assert same_mode.ambiguity < aliased.ambiguity
+    Pu = rng.uniform(-30, 30, (200, 2))
+    Qu = Pu @ T[:2, :2].T + T[:2, 3]
+    out = rng.random(200) < 0.6
+    Qu[out] = rng.uniform(-36, 36, (int(out.sum()), 2))
+    unique = ransac_2d(Pu, Qu, 1.0, RansacConfig(iterations=5000))
+    assert unique.ok and translation_error(unique.T, T) < 0.1
+    assert 0.0 <= unique.ambiguity < 0.3
+
+
+def test_ambiguity_is_reported_under_preemptive_scoring_and_unknown_in_3d():
+    rng = np.random.default_rng(6)
+    T = se2(1.0, 2.0, 0.1)
+    P = rng.uniform(-30, 30, (2000, 2))
+    Q = P @ T[:2, :2].T + T[:2, 3]
+    out = rng.random(2000) < 0.7
+    Q[out] = rng.uniform(-36, 36, (int(out.sum()), 2))
+    res = ransac_2d(P, Q, 1.0, RansacConfig(iterations=2000))  # K > 512: preemptive scoring
+    assert res.ok and 0.0 <= res.ambiguity < 0.3
+    P3, Q3, _, _ = correspondences(rng, 3, 300, 0.5, 2.0, 0.005)
+    assert np.isnan(ransac_3d(P3, Q3, 0.1, RansacConfig(iterations=1000)).ambiguity)

@@ -61,10 +61,45 @@ def test_the_cycle_check_agrees_on_a_clean_pair_and_is_off_by_default():
     registrar = _registrar(gate_m=0.0)
     plain = registrar.register_many([ScanPair(source, target, np.eye(4))])[0]
     assert np.isnan(plain.cycle_error_m) and np.isnan(plain.cycle_error_deg)
+    assert 0.0 <= plain.ambiguity <= 1.0  # the 2-D RANSAC reports its best rival pose
     checked = registrar.register_many([ScanPair(source, target, np.eye(4))], check_cycle=True)[0]
     assert checked.cycle_error_m < 0.05 and checked.cycle_error_deg < 0.1
     np.testing.assert_allclose(checked.T_target_from_source, plain.T_target_from_source, atol=1e-9)
     assert set(checked.timings) == {"network", "matching", "solver"}
+
+
+def test_the_cycle_check_is_skipped_for_poses_an_ambiguity_gate_refuses():
+    source, target = _pair_10m_apart()
+    rng = np.random.default_rng(1)
+    # Noisy returns: some nearest features are wrong, so hypotheses scatter around the pose.
+    source = Scan(points=source.points + np.c_[rng.normal(0, 0.3, (300, 2)), np.zeros(300)],
+                  features=source.features + rng.normal(0, 3, (300, 1)).astype(np.float32),
+                  feature_names=("rcs",))
+    registrar = _registrar(gate_m=0.0)
+    # Hypotheses a few cm from the chosen one count as rivals here, so the ambiguity is high.
+    registrar.cfg.ransac.distinct_m, registrar.cfg.ransac.distinct_deg = 0.02, 0.05
+    pair = ScanPair(source, target, np.eye(4))
+    a = registrar.register_many([pair])[0].ambiguity
+    assert a > 0.5
+    refused = registrar.register_many([pair], check_cycle=True, ambiguity_cutoff=a)[0]
+    assert np.isnan(refused.cycle_error_m) and refused.ambiguity == a
+    passed = registrar.register_many([pair], check_cycle=True, ambiguity_cutoff=a + 0.01)[0]
+    assert np.isfinite(passed.cycle_error_m)
+
+
+def test_the_ambiguity_gate_refuses_a_pose_with_a_rival_by_name():
+    source, target = _pair_10m_apart()
+    registrar = _registrar(gate_m=0.0)
+    pair = ScanPair(source, target, np.eye(4))
+    assert registrar.register_many([pair])[0].ok
+    registrar.cfg.ransac.distinct_m, registrar.cfg.ransac.distinct_deg = 0.02, 0.05
+    registrar.cfg.registrar.max_ambiguity = 0.5
+    rng = np.random.default_rng(1)
+    noisy = Scan(points=source.points + np.c_[rng.normal(0, 0.3, (300, 2)), np.zeros(300)],
+                 features=source.features + rng.normal(0, 3, (300, 1)).astype(np.float32),
+                 feature_names=("rcs",))
+    reg = registrar.register_many([ScanPair(noisy, target, np.eye(4))])[0]
+    assert reg.ambiguity >= 0.5 and not reg.ok and "registrar.max_ambiguity" in reg.reason
 
 
 def test_the_cycle_check_flags_poses_the_two_directions_disagree_on():

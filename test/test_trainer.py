@@ -212,9 +212,9 @@ def test_cycle_gate_asks_the_teacher_both_ways_and_drops_disagreeing_pairs(mode:
     asked: list[bool] = []
 
     class Disagreeing(Registrar):
-        def register_many(self, pairs, voxels=None, prior_known=True, check_cycle=False):
+        def register_many(self, pairs, voxels=None, prior_known=True, check_cycle=False, **kw):
             asked.append(check_cycle)
-            regs = super().register_many(pairs, voxels, prior_known, check_cycle)
+            regs = super().register_many(pairs, voxels, prior_known, check_cycle, **kw)
             for r in regs:
                 r.cycle_error_m = 99.0  # every pose disagrees with its reverse
             return regs
@@ -230,6 +230,30 @@ def test_cycle_gate_asks_the_teacher_both_ways_and_drops_disagreeing_pairs(mode:
     assert rec["usable_labels"] == 0.0
 
 
+def test_ambiguity_gate_drops_pairs_with_a_rival_pose(tmp_path: Path) -> None:
+    from direg_core.registrar import Registrar
+
+    class Aliased(Registrar):
+        def register_many(self, pairs, voxels=None, prior_known=True, check_cycle=False, **kw):
+            regs = super().register_many(pairs, voxels, prior_known, check_cycle, **kw)
+            for r in regs:
+                assert np.isfinite(r.ambiguity)  # the 2-D teacher reports it
+                r.ambiguity = 0.95  # every pose has a rival (a slide along periodic posts)
+            return regs
+
+    tr = _trainer(_cfg(max_steps=2, label_max_ambiguity=0.8), tmp_path, registrar_factory=Aliased)
+    s0 = _state(tr.student)
+    tr.fit(progress=False)
+    for k, v in tr.student.state_dict().items():
+        assert torch.equal(v, s0[k])
+    rec = [r for r in tr.log.read() if r["kind"] == "train"][-1]
+    assert rec["usable_labels"] == 0.0
+    loose = _trainer(_cfg(max_steps=2, label_max_ambiguity=1.0), tmp_path / "loose")
+    s0 = _state(loose.student)
+    loose.fit(progress=False)  # ambiguity < 1 for most of the toy pairs: training goes on
+    assert any(not torch.equal(v, s0[k]) for k, v in loose.student.state_dict().items())
+
+
 def test_a_loose_cycle_gate_keeps_training(tmp_path: Path) -> None:
     tr = _trainer(_cfg(max_steps=2, label_max_cycle_m=1e6, label_max_cycle_deg=360.0), tmp_path)
     s0 = _state(tr.student)
@@ -243,8 +267,8 @@ def test_a_label_pool_fills_the_batch_with_pairs_that_pass(tmp_path: Path) -> No
     refuse_every_other, label_calls = True, []
 
     class Labeller(Registrar):
-        def register_many(self, pairs, voxels=None, prior_known=True, check_cycle=False):
-            regs = super().register_many(pairs, voxels, prior_known, check_cycle)
+        def register_many(self, pairs, voxels=None, prior_known=True, check_cycle=False, **kw):
+            regs = super().register_many(pairs, voxels, prior_known, check_cycle, **kw)
             label_calls.append(check_cycle)  # validation needs no cycle check: False
             for k, (p, r) in enumerate(zip(pairs, regs)):
                 r.T_target_from_source, r.ok = p.T_gt, True  # a right pose: positives exist

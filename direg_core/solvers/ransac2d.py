@@ -64,7 +64,9 @@ def ransac_2d(src: np.ndarray, tgt: np.ndarray, threshold: float, cfg: RansacCon
     Hypotheses are scored by inlier count (for K > ``PREEMPT_SUBSET``, preemptively: on a random
     subset first, the best ``PREEMPT_KEEP`` of each batch on all K); the best is refit by least
     squares on its inliers a few times (refit -> recompute inliers) when ``cfg.refine``, at each
-    ``cfg.refine_thresholds`` multiple of ``threshold`` in turn (``refine_staged``). Stops early once the draws reach the
+    ``cfg.refine_thresholds`` multiple of ``threshold`` in turn (``refine_staged``); the result's
+    ``ambiguity`` compares it with the best rival pose among the scored hypotheses (see
+    ``SolverResult``). Stops early once the draws reach the
     ``cfg.confidence`` bound for the best inlier fraction so far. Too few correspondences,
     coincident points or no valid sample give ``ok=False`` with the identity, never an exception;
     malformed arrays or a non-positive threshold raise ``DiregInputError``.
@@ -93,6 +95,8 @@ def ransac_2d(src: np.ndarray, tgt: np.ndarray, threshold: float, cfg: RansacCon
     sub = np.sort(rng.choice(K, PREEMPT_SUBSET, replace=False)) if K > PREEMPT_SUBSET else None
     batch_cap = max(1, min(MAX_BATCH, MAX_BATCH_ELEMENTS // (K if sub is None else len(sub))))
     best_count, best = -1, None  # best = (c, s, tx, ty) in centred coordinates
+    # Every fully scored hypothesis, for the rival pose behind ``ambiguity`` (a few thousand rows).
+    scored: list[tuple[tuple[np.ndarray, ...], np.ndarray]] = []
     drawn = 0
     while drawn < cfg.iterations:
         B = min(batch_cap, cfg.iterations - drawn)
@@ -130,13 +134,16 @@ def ransac_2d(src: np.ndarray, tgt: np.ndarray, threshold: float, cfg: RansacCon
             counts = _inlier_counts(hyp, px, py, qx, qy, tau2)
             k = int(np.argmax(counts))  # first maximum: deterministic tie-break
             count = int(counts[k])
+            scored.append((hyp, counts))
         else:
             pre = _inlier_counts(hyp, px[sub], py[sub], qx[sub], qy[sub], tau2)
             n_keep = min(len(pre), max(1, math.ceil(PREEMPT_KEEP * len(pre))))
             top = np.sort(np.argpartition(-pre, n_keep - 1)[:n_keep])
-            counts = _inlier_counts(tuple(h[top] for h in hyp), px, py, qx, qy, tau2)
+            top_hyp = tuple(h[top] for h in hyp)
+            counts = _inlier_counts(top_hyp, px, py, qx, qy, tau2)
             k = int(top[np.argmax(counts)])
             count = int(counts.max())
+            scored.append((top_hyp, counts))
         if count > best_count:
             best_count = count
             best = (c[k], s[k], tx[k], ty[k])
@@ -149,6 +156,7 @@ def ransac_2d(src: np.ndarray, tgt: np.ndarray, threshold: float, cfg: RansacCon
                                 f"segment lengths differing by > 2*threshold, or correcting the prior by more "
                                 f"than ransac.max_correction_m / max_correction_deg)", drawn)
     c, s, tx, ty = best
+    ambiguity = _ambiguity(scored, best, best_count, cfg)
     Tc = se2(float(tx), float(ty), float(np.arctan2(s, c)))
     # Back to the input frame: q = R (p - cp) + t_c + cq.
     T = Tc.copy()
@@ -156,4 +164,26 @@ def ransac_2d(src: np.ndarray, tgt: np.ndarray, threshold: float, cfg: RansacCon
     T, inl = refine_staged(P, Q, T, tau, cfg)
     n = int(inl.sum())
     return SolverResult(T=T, inliers=inl, inlier_ratio=n / K, num_inliers=n, iterations=drawn,
-                        ok=n >= 2, reason="" if n >= 2 else "fewer than 2 inliers")
+                        ok=n >= 2, reason="" if n >= 2 else "fewer than 2 inliers",
+                        ambiguity=ambiguity)
+
+
+def _ambiguity(scored: list[tuple[tuple[np.ndarray, ...], np.ndarray]], best: tuple,
+               best_count: int, cfg: RansacConfig) -> float:
+    """Inliers of the best hypothesis that is another pose over the chosen one's (0: no rival).
+
+    Poses are compared in the centred frame, i.e. at the source centroid, where a rotation
+    moves no point: ``distinct_m`` apart there, or ``distinct_deg`` apart in heading.
+    """
+    if best_count <= 0:
+        return 0.0
+    c = np.concatenate([h[0] for h, _ in scored])
+    s = np.concatenate([h[1] for h, _ in scored])
+    tx = np.concatenate([h[2] for h, _ in scored])
+    ty = np.concatenate([h[3] for h, _ in scored])
+    counts = np.concatenate([n for _, n in scored])
+    bc, bs, btx, bty = best
+    # Heading difference via the relative rotation's (cos, sin): no angle wrapping to handle.
+    dang = np.degrees(np.abs(np.arctan2(s * bc - c * bs, c * bc + s * bs)))
+    rival = (np.hypot(tx - btx, ty - bty) >= cfg.distinct_m) | (dang >= cfg.distinct_deg)
+    return float(counts[rival].max()) / best_count if rival.any() else 0.0

@@ -19,6 +19,10 @@ class SolverResult:
     drawn (2-D) or the maximum allowed (3-D: open3d does not report how many it ran).
     ``ok`` is False when no pose could be estimated (too few correspondences, degenerate points,
     no valid sample); then ``T`` is the identity, i.e. "keep the prior", and ``reason`` says why.
+    ``ambiguity`` (2-D only, NaN where the solver cannot tell) is the inlier count of the best
+    hypothesis that is a *different* pose (``ransac.distinct_m`` / ``distinct_deg`` from the chosen
+    one) over the chosen hypothesis's count: near 1 when a rival pose explains the
+    correspondences as well (a slide along periodic structure), near 0 for a unique pose.
     Quality gates (minimum inliers / ratio) belong to the caller (``RegistrarConfig``).
     """
 
@@ -29,6 +33,7 @@ class SolverResult:
     iterations: int
     ok: bool = True
     reason: str = ""
+    ambiguity: float = float("nan")
 
 
 def failed_result(num_correspondences: int, reason: str, iterations: int = 0) -> SolverResult:

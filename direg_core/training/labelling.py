@@ -90,24 +90,26 @@ class StepLabeller:
         registrar.model.eval()
         tc = self.cfg.train
         cycle = tc.label_max_cycle_m > 0 or tc.label_max_cycle_deg > 0
+        amb = tc.label_max_ambiguity  # poses this gate refuses need no reverse registration
         with stats.timer("teacher"):
             if self.mode == "teacher_aug":
                 aug = [ScanPair(transformed_scan(p.source, s.T_aug_source),
                                 transformed_scan(p.target, s.T_aug_target), np.eye(4))
                        for p, s in zip(pairs, students)]
                 regs = registrar.register_many(aug, voxels=[(s.source, s.target) for s in students],
-                                               check_cycle=cycle)
+                                               check_cycle=cycle, ambiguity_cutoff=amb)
                 labels = pl.registration_labels(regs)
                 for lab, s in zip(labels, students):
                     lab.T_target_from_source = pl.map_pose_from_augmented(
                         lab.T_target_from_source, s.T_aug_source, s.T_aug_target)
             else:
                 regs = registrar.register_many(
-                    pairs, voxels=[self.data.teacher_voxels(i) for i in idx], check_cycle=cycle)
+                    pairs, voxels=[self.data.teacher_voxels(i) for i in idx], check_cycle=cycle,
+                    ambiguity_cutoff=amb)
                 labels = pl.registration_labels(regs)
         stats.add_registrations(regs)
         return [pl.gate_label(lab, tc.min_label_inlier_ratio, tc.label_max_cycle_m,
-                              tc.label_max_cycle_deg) for lab in labels]
+                              tc.label_max_cycle_deg, tc.label_max_ambiguity) for lab in labels]
 
 
 @dataclass

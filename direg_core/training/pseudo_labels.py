@@ -31,7 +31,8 @@ class PoseLabel:
     ``T_target_from_source`` maps the source's original (sensor) frame into the target's;
     ``inlier_ratio`` is the source's own confidence (the teacher's unsupervised inlier ratio);
     ``usable`` false means the pair gets no positives this time, with ``reason`` saying why;
-    ``cycle_error_m`` / ``_deg`` the teacher's forward-backward disagreement (NaN: not checked).
+    ``cycle_error_m`` / ``_deg`` the teacher's forward-backward disagreement (NaN: not checked);
+    ``ambiguity`` its RANSAC's rival-pose support (``SolverResult.ambiguity``; NaN: unknown).
     """
 
     T_target_from_source: np.ndarray
@@ -40,15 +41,17 @@ class PoseLabel:
     reason: str = ""
     cycle_error_m: float = float("nan")
     cycle_error_deg: float = float("nan")
+    ambiguity: float = float("nan")
 
 
 def gate_label(label: PoseLabel, min_inlier_ratio: float, max_cycle_m: float = 0.0,
-               max_cycle_deg: float = 0.0) -> PoseLabel:
-    """Mark a label unusable when its inlier ratio is below ``min_inlier_ratio`` or its
-    forward-backward disagreement above ``max_cycle_m`` / ``max_cycle_deg`` (0 disables each).
+               max_cycle_deg: float = 0.0, max_ambiguity: float = 0.0) -> PoseLabel:
+    """Mark a label unusable when its inlier ratio is below ``min_inlier_ratio``, its
+    forward-backward disagreement above ``max_cycle_m`` / ``max_cycle_deg`` or its ambiguity at
+    or above ``max_ambiguity`` (0 disables each).
 
-    A label whose cycle was not checked (NaN) fails an enabled cycle gate: the caller asked for
-    the check, so a missing one must not pass silently.
+    A label whose cycle or ambiguity is unknown (NaN) fails that gate when it is enabled: the
+    caller asked for the check, so a missing one must not pass silently.
     """
     if not label.usable:
         return label
@@ -59,6 +62,8 @@ def gate_label(label: PoseLabel, min_inlier_ratio: float, max_cycle_m: float = 0
                                (label.cycle_error_deg, max_cycle_deg, "deg")):
         if limit > 0 and not value <= limit:  # NaN fails
             why.append(f"forward-backward disagreement {value:.2f} {unit} > gate {limit}")
+    if max_ambiguity > 0 and not label.ambiguity < max_ambiguity:  # NaN fails
+        why.append(f"ambiguity {label.ambiguity:.2f} >= gate {max_ambiguity} (a rival pose)")
     if why:
         return replace(label, usable=False, reason="; ".join(why))
     return label
@@ -127,7 +132,7 @@ def map_pose_from_augmented(T_augt_from_augs: np.ndarray, T_aug_src: np.ndarray,
 def registration_labels(regs: Sequence[Any]) -> list[PoseLabel]:
     """Labels from ``Registrar`` results (the teacher): its pose, its unsupervised inlier ratio."""
     return [PoseLabel(r.T_target_from_source, float(r.inlier_ratio), bool(r.ok), r.reason,
-                      float(r.cycle_error_m), float(r.cycle_error_deg))
+                      float(r.cycle_error_m), float(r.cycle_error_deg), float(r.ambiguity))
             for r in regs]
 
 

@@ -1,0 +1,80 @@
+"""What the ambiguity gate (``registrar.max_ambiguity``, register_node's ``max_ambiguity``) trades.
+
+On the default world's test pairs (the ones ``bench_core_table.py`` scores), registers each pair
+once with ``config/radar.yaml``'s protocol and reads its ``ambiguity``: the inlier count of the
+best RANSAC hypothesis that is another pose (``ransac.distinct_m`` / ``distinct_deg`` away) over
+the chosen pose's. The gate only refuses poses, it never changes one, so that one registration
+serves every threshold. Per model and threshold: the share of pairs whose pose is published, how
+many of those are right (RTE / RRE under the config's RR thresholds) and how many wrong ones get
+through, against the GT -- what a mapping stack that trusts every published pose would see.
+
+    python bench/bench_ambiguity_gate.py [--pairs 200] [--threads 1] [--checkpoint CKPT ...]
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(REPO / "bench"))
+
+from bench_core_table import PROTOCOL, test_pairs  # noqa: E402
+from direg_core.config import load_config  # noqa: E402
+from direg_core.evaluation.metrics import format_table, rre_deg, rte  # noqa: E402
+from direg_core.model import build_model  # noqa: E402
+from direg_core.registrar import Registrar  # noqa: E402
+from direg_core.training.checkpoint import load_model_for_inference  # noqa: E402
+
+THRESHOLDS = [0.0, 0.95, 0.9, 0.8, 0.7, 0.6]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--pairs", type=int, default=200, help="test pairs")
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--checkpoint", type=Path, nargs="*", default=[], help="trained models to score")
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    cfg = load_config(REPO / "config" / "radar.yaml")
+    _, pairs = test_pairs(cfg, args.pairs)
+    torch.manual_seed(cfg.train.seed)
+    models = {"untrained": (cfg, build_model(cfg).eval())}
+    for ck in args.checkpoint:
+        c, net = load_model_for_inference(ck)
+        models[str(ck)] = (replace(c, **{k: getattr(cfg, k) for k in PROTOCOL}), net)
+    rows: dict[str, dict] = {}
+    for name, (c, net) in models.items():
+        reg = Registrar(c, net)
+        right, ok, amb = [], [], []
+        for p in tqdm(pairs, desc=name, leave=False):
+            r = reg.register_many([p])[0]
+            T = r.T_target_from_source
+            right.append(rte(T, p.T_gt) < c.eval.rte_threshold and rre_deg(T, p.T_gt) < c.eval.rre_threshold_deg)
+            ok.append(r.ok)
+            amb.append(r.ambiguity)
+        right_a, ok_a, amb_a = np.array(right), np.array(ok), np.array(amb)
+        for th in THRESHOLDS:
+            pub = ok_a & (amb_a < th) if th > 0 else ok_a
+            n = max(int(pub.sum()), 1)
+            rows[f"{name}, max_ambiguity {th:g}" + (" (off)" if th == 0 else "")] = {
+                "published (%)": round(100 * pub.mean(), 1),
+                "right of published (%)": round(100 * (pub & right_a).sum() / n, 1),
+                "RR (%)": round(100 * (pub & right_a).mean(), 1),
+                "wrong published": int((pub & ~right_a).sum()),
+                "right refused": int((~pub & right_a).sum()), "n": len(pairs)}
+    print(f"Ambiguity gate on {len(pairs)} test pairs of the default world, radar protocol "
+          f"(top_k {cfg.matching.top_k}, distinct {cfg.ransac.distinct_m} m / "
+          f"{cfg.ransac.distinct_deg} deg; right: RTE < {cfg.eval.rte_threshold} m and "
+          f"RRE < {cfg.eval.rre_threshold_deg} deg)")
+    print(format_table(rows))
+
+
+if __name__ == "__main__":
+    main()
