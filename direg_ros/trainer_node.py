@@ -198,6 +198,8 @@ class TrainerNode(Node):
             self.state, self.error = "failed", f"{type(e).__name__}: {e}"
             self.get_logger().error(f"training failed: {self.error}")
         finally:
+            if self.trainer is not None:
+                self.trainer.close()  # a labeller process kept between chunks ends with the work
             self._release_waiters()
 
     def _offline_pairs(self) -> tuple[list[ScanPair], list[ScanPair]]:
@@ -241,6 +243,8 @@ class TrainerNode(Node):
                 continue
             train, val = pairs
             if self.trainer is None or rebuild:
+                if self.trainer is not None:
+                    self.trainer.close()  # its labeller holds the previous chunk's pairs
                 self.trainer = self._make_trainer(train, val)
                 self.train_pairs, self.val_pairs = len(train), len(val)
             tr = self.trainer
@@ -254,7 +258,8 @@ class TrainerNode(Node):
                 self._fit_running = True
                 tr.clear_stop()
             try:
-                tr.fit(progress=False, until_step=target)
+                # Offline the pairs stay: the labeller process lives on to the next chunk.
+                tr.fit(progress=False, until_step=target, keep_labeller=not rebuild)
             except KeyboardInterrupt:  # our own stop request: save / pause / shutdown
                 interrupted = True
             finally:

@@ -170,6 +170,23 @@ def test_a_ctrl_c_while_the_labeller_process_starts_does_not_kill_it(tmp_path: P
     assert not multiprocessing.active_children()
 
 
+def test_a_kept_labeller_process_serves_the_next_fit_as_a_straight_run(tmp_path: Path) -> None:
+    """trainer_node trains in chunks (``until_step``); the process need not restart per chunk."""
+    cfg = _cfg(max_steps=4, overlap_teacher=True, overlap_worker="process")
+    straight = _trainer(cfg, tmp_path / "a")
+    straight.fit(progress=False)
+    chunked = _trainer(cfg, tmp_path / "b")
+    chunked.fit(progress=False, until_step=2, keep_labeller=True)
+    worker = chunked.labeller._worker
+    assert worker is not None and worker._proc.is_alive()
+    chunked.fit(progress=False, keep_labeller=True)
+    assert chunked.labeller._worker is worker and chunked.labeller.prefetched_steps == 2
+    chunked.close()
+    assert chunked.labeller._worker is None and not multiprocessing.active_children()
+    a, b = _state(straight.student), _state(chunked.student)
+    assert all(torch.equal(a[k], b[k]) for k in a)
+
+
 def test_a_labeller_process_resumes_bit_identically(tmp_path: Path) -> None:
     cfg = _cfg(max_steps=4, overlap_teacher=True, overlap_worker="process")
     straight = _trainer(cfg, tmp_path / "a")

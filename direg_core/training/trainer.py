@@ -247,6 +247,11 @@ class Trainer:
         self._stop_requested = True
         signal.signal(signal.SIGINT, signal.default_int_handler)
 
+    def close(self) -> None:
+        """Stop the overlapped labeller's worker, if one runs (``fit(keep_labeller=True)``)."""
+        if self.labeller is not None:
+            self.labeller.close()
+
     def request_stop(self) -> None:
         """Ask a running (or the next) ``fit`` to stop after its current step, as Ctrl-C does:
         it writes ``last.pt`` and raises ``KeyboardInterrupt``. Safe from any thread."""
@@ -267,10 +272,15 @@ class Trainer:
         budget = self.cfg.train.time_budget_s
         return "time_budget" if budget > 0 and self.elapsed_s >= budget else None
 
-    def fit(self, progress: bool = True, until_step: int | None = None) -> TrainResult:
+    def fit(self, progress: bool = True, until_step: int | None = None,
+            keep_labeller: bool = False) -> TrainResult:
         """Train until the planned steps, the time budget or ``until_step`` (which keeps the plan
         and so the EMA schedule: a later resume continues the same run). Ctrl-C finishes the
-        current step, writes ``last.pt`` and re-raises ``KeyboardInterrupt``."""
+        current step, writes ``last.pt`` and re-raises ``KeyboardInterrupt``.
+
+        ``keep_labeller``: a fit that returns normally leaves the overlapped labeller's worker
+        running for the next ``fit`` (training in chunks of ``until_step`` without restarting a
+        process each time); the caller then ends it with ``close()``. Any exception closes it."""
         tc, budget = self.cfg.train, self.cfg.train.time_budget_s
         old_handler = None
         if threading.current_thread() is threading.main_thread():
@@ -324,11 +334,15 @@ class Trainer:
         except KeyboardInterrupt:
             # A usable checkpoint of the steps done; consistent unless a second Ctrl-C (or one
             # outside the main thread) cut a step short, which ``mid_step`` records.
+            keep_labeller = False
             self._finish(window, elapsed0, t_start)
             raise
+        except BaseException:
+            keep_labeller = False
+            raise
         finally:
-            if self.labeller is not None:
-                self.labeller.close()  # no worker outlives fit; a resumed fit relabels that step
+            if not keep_labeller:
+                self.close()  # no worker outlives fit; a resumed fit relabels that step
             bar.close()
             if old_handler is not None:
                 signal.signal(signal.SIGINT, old_handler)
