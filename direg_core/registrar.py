@@ -166,7 +166,7 @@ class Registrar:
             refused.append(f"inliers {int(inliers.sum())} < registrar.min_inliers {gate.min_inliers}")
         if gate.max_ambiguity > 0 and res.ambiguity >= gate.max_ambiguity:
             refused.append(f"ambiguity {res.ambiguity:.2f} >= registrar.max_ambiguity "
-                           f"{gate.max_ambiguity} (a rival pose explains the matches nearly as well)")
+                           f"{gate.max_ambiguity} (a rival pose fits the matches nearly as well)")
         ok, reason = not refused, "; ".join(refused)
         t_solve = time.perf_counter() - t0 - t_nn
         return Registration(T_target_from_source=T_corr @ pair.T_prior, T_correction=T_corr,

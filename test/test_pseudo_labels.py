@@ -123,3 +123,6 @@ def test_ambiguity_gate() -> None:
     assert not rival.usable and "ambiguity 0.70" in rival.reason
     unknown = PoseLabel(se2(0, 0, 0), 0.2)  # a solver that cannot tell (3-D), or never asked
     assert gate_label(unknown, 0.0).usable and not gate_label(unknown, 0.0, max_ambiguity=0.8).usable
+    skipped = PoseLabel(se2(0, 0, 0), 0.2, ambiguity=0.9)  # the teacher skipped its cycle check
+    both = gate_label(skipped, 0.0, 1.0, 2.0, max_ambiguity=0.8)
+    assert not both.usable and "forward-backward" not in both.reason and "ambiguity" in both.reason

@@ -12,6 +12,8 @@ optional cap keeps, for every voxel on either side, only its ``max_per_voxel`` n
 """
 from __future__ import annotations
 
+import math
+
 from dataclasses import dataclass, replace
 from typing import Any, Sequence
 
@@ -58,11 +60,13 @@ def gate_label(label: PoseLabel, min_inlier_ratio: float, max_cycle_m: float = 0
     why = []
     if min_inlier_ratio > 0 and label.inlier_ratio < min_inlier_ratio:
         why.append(f"inlier ratio {label.inlier_ratio:.3f} < gate {min_inlier_ratio}")
+    rival = max_ambiguity > 0 and not label.ambiguity < max_ambiguity  # NaN fails
     for value, limit, unit in ((label.cycle_error_m, max_cycle_m, "m"),
                                (label.cycle_error_deg, max_cycle_deg, "deg")):
-        if limit > 0 and not value <= limit:  # NaN fails
+        # NaN fails, except where the teacher skipped the check because the pose has a rival
+        if limit > 0 and not value <= limit and not (rival and math.isnan(value)):
             why.append(f"forward-backward disagreement {value:.2f} {unit} > gate {limit}")
-    if max_ambiguity > 0 and not label.ambiguity < max_ambiguity:  # NaN fails
+    if rival:
         why.append(f"ambiguity {label.ambiguity:.2f} >= gate {max_ambiguity} (a rival pose)")
     if why:
         return replace(label, usable=False, reason="; ".join(why))
