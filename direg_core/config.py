@@ -165,6 +165,10 @@ class TrainConfig:
     # as the paper; 2-D only). Slides along periodic structure pass the forward-backward gate
     # (they are consistent both ways) but not this one.
     label_max_ambiguity: float = 0.0
+    # Rival negatives: the point pairs the teacher RANSAC's best rival pose would make positives
+    # (a slide along periodic posts pairs each post with its neighbour) become negatives of the
+    # loss, hinged at neg_margin like the mined ones (off: the paper; 2-D only).
+    rival_negatives: bool = False
     # With a gate, batches shrink to the pairs that pass. label_pool > 1: the teacher labels
     # label_pool x batch_size candidates per step and the first batch_size usable ones train the
     # student (an epoch is every pair offered to the teacher once; supervised ignores it). 1: one
@@ -414,6 +418,9 @@ def validate(cfg: DiregConfig) -> None:
                           f"{cfg.registrar.max_ambiguity}")
     if cfg.registrar.max_ambiguity > 0 and v.dim == 3:
         raise ConfigError("registrar.max_ambiguity needs the 2-D RANSAC (voxel.dim 2): open3d's "
+                          "3-D RANSAC does not report its rival hypotheses")
+    if cfg.train.rival_negatives and v.dim == 3:
+        raise ConfigError("train.rival_negatives needs the 2-D RANSAC (voxel.dim 2): open3d's "
                           "3-D RANSAC does not report its rival hypotheses")
     if cfg.train.label_max_ambiguity > 0 and v.dim == 3:
         raise ConfigError("train.label_max_ambiguity needs the 2-D RANSAC (voxel.dim 2): open3d's "

@@ -51,8 +51,9 @@ class Registration:
     cycle_error_deg: float = float("nan")
     ransac_iterations: int = 0  # samples RANSAC drew for the forward pose
     # The forward RANSAC's rival-pose support over the chosen pose's (``SolverResult.ambiguity``;
-    # NaN in 3-D).
+    # NaN in 3-D) and that rival as a full pose (prior included; None: no rival, 3-D).
     ambiguity: float = float("nan")
+    T_rival_target_from_source: np.ndarray | None = None
 
     @property
     def num_inliers(self) -> int:
@@ -175,4 +176,6 @@ class Registrar:
                             runtime_s=t_net + t_nn + t_solve, ok=ok, reason=reason,
                             timings={"network": t_net, "matching": t_nn, "solver": t_solve},
                             cycle_error_m=cycle_m, cycle_error_deg=cycle_deg,
-                            ransac_iterations=res.iterations, ambiguity=res.ambiguity)
+                            ransac_iterations=res.iterations, ambiguity=res.ambiguity,
+                            T_rival_target_from_source=(None if res.T_rival is None
+                                                        else res.T_rival @ pair.T_prior))

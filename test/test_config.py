@@ -79,6 +79,7 @@ def test_missing_and_malformed_files_are_named(tmp_path):
     ({"train": {"label_max_ambiguity": 1.5}}, "train.label_max_ambiguity"),
     ({"voxel": {"dim": 3}, "train": {"label_max_ambiguity": 0.8}}, "2-D RANSAC"),
     ({"ransac": {"distinct_m": 0.0}}, "ransac.distinct_m"),
+    ({"voxel": {"dim": 3}, "train": {"rival_negatives": True}}, "train.rival_negatives"),
     ({"registrar": {"max_ambiguity": -0.1}}, "registrar.max_ambiguity"),
     ({"voxel": {"dim": 3}, "registrar": {"max_ambiguity": 0.8}}, "registrar.max_ambiguity"),
 ])

@@ -119,3 +119,19 @@ def test_no_positives_gives_a_zero_loss_that_backpropagates() -> None:
     out = hardest_contrastive_loss(A, A, np.zeros((0, 2), np.int64), np.random.default_rng(0))
     out.loss.backward()
     assert out.loss.item() == 0.0 and out.num_pos == 0
+
+
+def test_rival_negatives_add_their_hinge_and_leave_the_rest_unchanged() -> None:
+    plain = _loss()
+    # (0, 1): ||f0_0 - f1_1|| = sqrt 2 > 1.4 -> 0; (2, 0): sqrt(0.08) -> (1.4 - sqrt 0.08)^2.
+    neg = np.array([[0, 1], [2, 0]])
+    out = hardest_contrastive_loss(F0, F1, POS, np.random.default_rng(0), num_pos=10, num_hn=10,
+                                   pos_margin=0.1, neg_margin=1.4, negatives=neg)
+    rival = (0.0 + _relu(1.4 - math.sqrt(0.08 + 1e-7)) ** 2) / 2
+    assert out.rival_loss.item() == pytest.approx(rival, rel=1e-6) and out.num_rival == 2
+    assert out.pos_loss.item() == plain.pos_loss.item() and out.neg_loss.item() == plain.neg_loss.item()
+    assert out.loss.item() == pytest.approx(plain.loss.item() + rival, rel=1e-6)
+    assert plain.rival_loss is None and plain.num_rival == 0
+    none = hardest_contrastive_loss(F0, F1, POS, np.random.default_rng(0), num_pos=10, num_hn=10,
+                                    negatives=np.zeros((0, 2), np.int64))
+    assert none.rival_loss.item() == 0.0 and none.loss.item() == pytest.approx(plain.loss.item())

@@ -9,7 +9,8 @@ from direg_core.config import DiregConfig
 from direg_core.training.data import PairData
 from direg_core.training.pseudo_labels import (PoseLabel, gate_label, labels_from_state,
                                                labels_to_state, map_pose_from_augmented,
-                                               map_pose_to_augmented, positive_pairs)
+                                               map_pose_to_augmented, positive_pairs,
+                                               rival_negatives)
 from direg_core.transforms import apply, from_rt, invert, rotation_about_axis, se2
 
 
@@ -126,3 +127,13 @@ def test_ambiguity_gate() -> None:
     skipped = PoseLabel(se2(0, 0, 0), 0.2, ambiguity=0.9)  # the teacher skipped its cycle check
     both = gate_label(skipped, 0.0, 1.0, 2.0, max_ambiguity=0.8)
     assert not both.usable and "forward-backward" not in both.reason and "ambiguity" in both.reason
+
+
+def test_rival_negatives_pair_each_post_with_its_neighbour() -> None:
+    x = np.arange(0.0, 40.0, 4.0)
+    posts = np.stack([x, np.zeros_like(x), np.zeros_like(x)], 1)  # a row of posts, 4 m apart
+    T, T_rival = se2(0.0, 0.0, 0.0), se2(4.0, 0.0, 0.0)  # the truth and a one-post slide
+    neg = rival_negatives(posts, posts, T, T_rival, radius=1.0, exclusion=1.0)
+    np.testing.assert_array_equal(neg, np.stack([np.arange(9), np.arange(1, 10)], 1))
+    # A rival that is the label's own pose (or within the exclusion of it) gives no negatives.
+    assert len(rival_negatives(posts, posts, T, se2(0.3, 0.0, 0.0), 1.0, 1.0)) == 0

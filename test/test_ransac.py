@@ -309,6 +309,9 @@ def test_2d_ambiguity_is_high_for_a_slide_along_periodic_posts_and_low_for_a_uni
     Q = np.concatenate([moved, nxt])
     aliased = ransac_2d(P, Q, 1.0, RansacConfig(iterations=5000))
     assert aliased.ok and aliased.ambiguity > 0.8
+    # The rival is the other explanation, one post spacing (4 m) along the road from the chosen one.
+    assert aliased.T_rival is not None
+    assert abs(translation_error(aliased.T_rival, aliased.T) - 4.0) < 0.5
     # A rival must be another pose: with distinct_m beyond the period the slide is the same one.
     same_mode = ransac_2d(P, Q, 1.0, RansacConfig(iterations=5000, distinct_m=10.0, distinct_deg=30.0))
     assert same_mode.ambiguity < aliased.ambiguity
@@ -319,6 +322,8 @@ def test_2d_ambiguity_is_high_for_a_slide_along_periodic_posts_and_low_for_a_uni
     unique = ransac_2d(Pu, Qu, 1.0, RansacConfig(iterations=5000))
     assert unique.ok and translation_error(unique.T, T) < 0.1
     assert 0.0 <= unique.ambiguity < 0.3
+    exact = ransac_2d(Pu, Pu @ T[:2, :2].T + T[:2, 3], 1.0, RansacConfig(iterations=500))
+    assert exact.ambiguity == 0.0 and exact.T_rival is None  # every sample gives the one pose
 
 
 def test_ambiguity_is_reported_under_preemptive_scoring_and_unknown_in_3d():
@@ -331,4 +336,5 @@ def test_ambiguity_is_reported_under_preemptive_scoring_and_unknown_in_3d():
     res = ransac_2d(P, Q, 1.0, RansacConfig(iterations=2000))  # K > 512: preemptive scoring
     assert res.ok and 0.0 <= res.ambiguity < 0.3
     P3, Q3, _, _ = correspondences(rng, 3, 300, 0.5, 2.0, 0.005)
-    assert np.isnan(ransac_3d(P3, Q3, 0.1, RansacConfig(iterations=1000)).ambiguity)
+    res3 = ransac_3d(P3, Q3, 0.1, RansacConfig(iterations=1000))
+    assert np.isnan(res3.ambiguity) and res3.T_rival is None

@@ -254,6 +254,18 @@ def test_ambiguity_gate_drops_pairs_with_a_rival_pose(tmp_path: Path) -> None:
     assert any(not torch.equal(v, s0[k]) for k, v in loose.student.state_dict().items())
 
 
+@pytest.mark.parametrize("mode", ["direg", "teacher_aug"])
+def test_rival_negatives_reach_the_loss(mode: str, tmp_path: Path) -> None:
+    tr = _trainer(_cfg(mode, max_steps=2, rival_negatives=True, val_every_steps=0), tmp_path)
+    tr.fit(progress=False)
+    rec = [r for r in tr.log.read() if r["kind"] == "train"][-1]
+    assert rec["rival_negatives"] > 0 and rec["rival_negatives_per_pair"] > 0
+    assert np.isfinite(rec["rival_loss"])
+    plain = _trainer(_cfg(mode, max_steps=2, val_every_steps=0), tmp_path / "plain")
+    plain.fit(progress=False)
+    assert "rival_loss" not in [r for r in plain.log.read() if r["kind"] == "train"][-1]
+
+
 def test_a_loose_cycle_gate_keeps_training(tmp_path: Path) -> None:
     tr = _trainer(_cfg(max_steps=2, label_max_cycle_m=1e6, label_max_cycle_deg=360.0), tmp_path)
     s0 = _state(tr.student)

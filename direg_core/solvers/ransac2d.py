@@ -155,28 +155,33 @@ def ransac_2d(src: np.ndarray, tgt: np.ndarray, threshold: float, cfg: RansacCon
                                 f"pairs closer than ransac.min_sample_distance={min_d} m or with "
                                 f"segment lengths differing by > 2*threshold, or correcting the prior by more "
                                 f"than ransac.max_correction_m / max_correction_deg)", drawn)
-    c, s, tx, ty = best
-    ambiguity = _ambiguity(scored, best, best_count, cfg)
-    Tc = se2(float(tx), float(ty), float(np.arctan2(s, c)))
-    # Back to the input frame: q = R (p - cp) + t_c + cq.
-    T = Tc.copy()
-    T[:2, 3] = Tc[:2, 3] + cq - Tc[:2, :2] @ cp
-    T, inl = refine_staged(P, Q, T, tau, cfg)
+    ambiguity, rival = _ambiguity(scored, best, best_count, cfg)
+    T, inl = refine_staged(P, Q, _input_frame(best, cp, cq), tau, cfg)
     n = int(inl.sum())
     return SolverResult(T=T, inliers=inl, inlier_ratio=n / K, num_inliers=n, iterations=drawn,
                         ok=n >= 2, reason="" if n >= 2 else "fewer than 2 inliers",
-                        ambiguity=ambiguity)
+                        ambiguity=ambiguity,
+                        T_rival=None if rival is None else _input_frame(rival, cp, cq))
+
+
+def _input_frame(hyp: tuple, cp: np.ndarray, cq: np.ndarray) -> np.ndarray:
+    """A centred-frame hypothesis ``(cos, sin, tx, ty)`` as a 4x4 pose of the input points."""
+    c, s, tx, ty = hyp
+    T = se2(float(tx), float(ty), float(np.arctan2(s, c)))
+    T[:2, 3] = T[:2, 3] + cq - T[:2, :2] @ cp  # q = R (p - cp) + t_c + cq
+    return T
 
 
 def _ambiguity(scored: list[tuple[tuple[np.ndarray, ...], np.ndarray]], best: tuple,
-               best_count: int, cfg: RansacConfig) -> float:
-    """Inliers of the best hypothesis that is another pose over the chosen one's (0: no rival).
+               best_count: int, cfg: RansacConfig) -> tuple[float, tuple | None]:
+    """(inliers of the best hypothesis that is another pose over the chosen one's, that
+    hypothesis); (0, None) without a rival.
 
     Poses are compared in the centred frame, i.e. at the source centroid, where a rotation
     moves no point: ``distinct_m`` apart there, or ``distinct_deg`` apart in heading.
     """
     if best_count <= 0:
-        return 0.0
+        return 0.0, None
     c = np.concatenate([h[0] for h, _ in scored])
     s = np.concatenate([h[1] for h, _ in scored])
     tx = np.concatenate([h[2] for h, _ in scored])
@@ -186,4 +191,7 @@ def _ambiguity(scored: list[tuple[tuple[np.ndarray, ...], np.ndarray]], best: tu
     # Heading difference via the relative rotation's (cos, sin): no angle wrapping to handle.
     dang = np.degrees(np.abs(np.arctan2(s * bc - c * bs, c * bc + s * bs)))
     rival = (np.hypot(tx - btx, ty - bty) >= cfg.distinct_m) | (dang >= cfg.distinct_deg)
-    return float(counts[rival].max()) / best_count if rival.any() else 0.0
+    if not rival.any():
+        return 0.0, None
+    k = np.flatnonzero(rival)[int(np.argmax(counts[rival]))]
+    return float(counts[k]) / best_count, (c[k], s[k], tx[k], ty[k])

@@ -34,6 +34,8 @@ class SolverResult:
     ok: bool = True
     reason: str = ""
     ambiguity: float = float("nan")
+    # That best rival hypothesis as a pose of the input points (unrefined; None: no rival, 3-D).
+    T_rival: np.ndarray | None = None
 
 
 def failed_result(num_correspondences: int, reason: str, iterations: int = 0) -> SolverResult:

@@ -14,6 +14,9 @@ Over a batch (features of all source clouds concatenated in ``F0``, of all targe
 4. ``pos = mean relu(||f0 - f1||^2 - m_pos)`` (squared distance, hinge not squared),
    ``neg = (mean relu(m_neg - D01min)^2 + mean relu(m_neg - D10min)^2) / 2``, loss = pos + neg.
 
+Optionally (DiReg's trainer has no such term) given negative pairs, up to ``num_pos`` of them
+sampled, add ``rival = mean relu(m_neg - ||f0 - f1||)^2`` over them (``train.rival_negatives``).
+
 The option FCGF lacks (FINDINGS pitfall 2): with ``exclusion_radius > 0`` candidates of the same
 cloud closer than that to the positive's matched point are removed *before* the minimum, so on a
 dense guardrail the hardest negative is not the positive's own neighbour. Distances are measured
@@ -46,6 +49,8 @@ class LossOutput:
     num_pos: int
     num_neg0: int
     num_neg1: int
+    rival_loss: Tensor | None = None
+    num_rival: int = 0
 
 
 @dataclass
@@ -114,11 +119,14 @@ def _mean_or_zero(x: Tensor, like: Tensor) -> Tensor:
 def hardest_contrastive_loss(F0: Tensor, F1: Tensor, positives: np.ndarray,
                              rng: np.random.Generator, num_pos: int = 1024, num_hn: int = 256,
                              pos_margin: float = 0.1, neg_margin: float = 1.4,
-                             exclusion: NegativeExclusion | None = None) -> LossOutput:
+                             exclusion: NegativeExclusion | None = None,
+                             negatives: np.ndarray | None = None) -> LossOutput:
     """FCGF's ``contrastive_hardest_negative_loss`` (pos + neg, neg weight 1).
 
     ``F0`` (N0, C) / ``F1`` (N1, C) features, ``positives`` (P, 2) int64 rows of (F0 row, F1 row),
-    ``rng`` drives all sampling (so a resumed run draws the same samples).
+    ``rng`` drives all sampling (so a resumed run draws the same samples). ``negatives`` (M, 2)
+    rows like ``positives``: explicit negative pairs, their hinge added to the loss (None: none,
+    and no draw from ``rng`` for them).
     """
     N0, N1 = len(F0), len(F1)
     positives = np.asarray(positives, np.int64).reshape(-1, 2)
@@ -156,5 +164,14 @@ def hardest_contrastive_loss(F0: Tensor, F1: Tensor, positives: np.ndarray,
     neg0 = F.relu(neg_margin - D01min[rows(mask0)]).pow(2)
     neg1 = F.relu(neg_margin - D10min[rows(mask1)]).pow(2)
     neg_loss = (_mean_or_zero(neg0, F0) + _mean_or_zero(neg1, F1)) / 2
-    return LossOutput(pos_loss + neg_loss, pos_loss, neg_loss, len(sampled),
-                      int(mask0.sum()), int(mask1.sum()))
+    loss = pos_loss + neg_loss
+    rival_loss, num_rival = None, 0
+    if negatives is not None:
+        negatives = np.asarray(negatives, np.int64).reshape(-1, 2)
+        if len(negatives) > num_pos:
+            negatives = negatives[rng.choice(len(negatives), num_pos, replace=False)]
+        d = feature_distances(F0[rows(negatives[:, 0])], F1[rows(negatives[:, 1])])
+        rival_loss, num_rival = _mean_or_zero(F.relu(neg_margin - d).pow(2), F0), len(negatives)
+        loss = loss + rival_loss
+    return LossOutput(loss, pos_loss, neg_loss, len(sampled), int(mask0.sum()), int(mask1.sum()),
+                      rival_loss, num_rival)

@@ -29,6 +29,8 @@ class LabelledBatch:
 
     students: list[StudentPair]
     positives: list[np.ndarray]
+    # Per pair, pairs a rival pose would make positives (``train.rival_negatives``; else empty).
+    negatives: list[np.ndarray]
     rng: np.random.Generator  # the step's generator, part-used by augmentation; the loss goes on
     stats: StepStats
 
@@ -45,6 +47,7 @@ class StepLabeller:
         self.cfg, self.mode, self.data, self.pool = cfg, mode, data, pool
         self.draw = cfg.train.batch_size * pool
         self.tau2 = cfg.train.positive_threshold_voxels * cfg.voxel.voxel_size
+        self.excl = cfg.train.neg_exclusion_voxels * cfg.voxel.voxel_size
         self.sgp_labels: list[pl.PoseLabel] | None = None
 
     def __call__(self, step: int, registrar: Any) -> LabelledBatch:
@@ -74,8 +77,15 @@ class StepLabeller:
                                            self.tau2, tc.max_positives_per_voxel)
                          if lab.usable else np.zeros((0, 2), np.int64)
                          for s, lab in zip(students, labels)]
+            negatives = [pl.rival_negatives(s.source_orig, s.target_orig, lab.T_target_from_source,
+                                            lab.T_rival, self.tau2, self.excl)
+                         if tc.rival_negatives and lab.usable and lab.T_rival is not None
+                         else np.zeros((0, 2), np.int64)
+                         for s, lab in zip(students, labels)]
         stats.record_labels(candidates, labels, positives)
-        return LabelledBatch(students, positives, rng, stats)
+        if tc.rival_negatives:
+            stats.values["rival_negatives_per_pair"] = float(np.mean([len(n) for n in negatives]))
+        return LabelledBatch(students, positives, negatives, rng, stats)
 
     def labels(self, idx: np.ndarray, students: Sequence[StudentPair], stats: StepStats,
                registrar: Any) -> list[pl.PoseLabel]:
@@ -102,6 +112,9 @@ class StepLabeller:
                 for lab, s in zip(labels, students):
                     lab.T_target_from_source = pl.map_pose_from_augmented(
                         lab.T_target_from_source, s.T_aug_source, s.T_aug_target)
+                    if lab.T_rival is not None:
+                        lab.T_rival = pl.map_pose_from_augmented(lab.T_rival, s.T_aug_source,
+                                                                 s.T_aug_target)
             else:
                 regs = registrar.register_many(
                     pairs, voxels=[self.data.teacher_voxels(i) for i in idx], check_cycle=cycle,

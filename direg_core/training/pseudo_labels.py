@@ -34,7 +34,8 @@ class PoseLabel:
     ``inlier_ratio`` is the source's own confidence (the teacher's unsupervised inlier ratio);
     ``usable`` false means the pair gets no positives this time, with ``reason`` saying why;
     ``cycle_error_m`` / ``_deg`` the teacher's forward-backward disagreement (NaN: not checked);
-    ``ambiguity`` its RANSAC's rival-pose support (``SolverResult.ambiguity``; NaN: unknown).
+    ``ambiguity`` its RANSAC's rival-pose support (``SolverResult.ambiguity``; NaN: unknown) and
+    ``T_rival`` that rival pose in the same frames (None: none known).
     """
 
     T_target_from_source: np.ndarray
@@ -44,6 +45,7 @@ class PoseLabel:
     cycle_error_m: float = float("nan")
     cycle_error_deg: float = float("nan")
     ambiguity: float = float("nan")
+    T_rival: np.ndarray | None = None
 
 
 def gate_label(label: PoseLabel, min_inlier_ratio: float, max_cycle_m: float = 0.0,
@@ -121,6 +123,23 @@ def positive_pairs(src_points: np.ndarray, tgt_points: np.ndarray, T_target_from
     return pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))]
 
 
+def rival_negatives(src_points: np.ndarray, tgt_points: np.ndarray, T_target_from_source: np.ndarray,
+                    T_rival: np.ndarray, radius: float, exclusion: float) -> np.ndarray:
+    """(M, 2) int64 ``[i_src, j_tgt]``: the pairs a rival pose would make positives, as negatives.
+
+    A slide along periodic posts pairs each post with its neighbour; under the label's pose those
+    are different places that the descriptors must tell apart. Pairs whose target point lies within
+    ``exclusion`` of the source point under the label's pose are dropped (the positive's own
+    neighbourhood, as the loss's negative exclusion).
+    """
+    pairs = positive_pairs(src_points, tgt_points, T_rival, radius)
+    if len(pairs) == 0:
+        return pairs
+    moved = apply(T_target_from_source, src_points[pairs[:, 0]])
+    far = np.linalg.norm(moved - tgt_points[pairs[:, 1]], axis=1) >= exclusion
+    return pairs[far]
+
+
 def map_pose_to_augmented(T_target_from_source: np.ndarray, T_aug_src: np.ndarray,
                           T_aug_tgt: np.ndarray) -> np.ndarray:
     """The same pose between the augmented frames: ``T_aug_tgt @ T @ inv(T_aug_src)``."""
@@ -136,7 +155,8 @@ def map_pose_from_augmented(T_augt_from_augs: np.ndarray, T_aug_src: np.ndarray,
 def registration_labels(regs: Sequence[Any]) -> list[PoseLabel]:
     """Labels from ``Registrar`` results (the teacher): its pose, its unsupervised inlier ratio."""
     return [PoseLabel(r.T_target_from_source, float(r.inlier_ratio), bool(r.ok), r.reason,
-                      float(r.cycle_error_m), float(r.cycle_error_deg), float(r.ambiguity))
+                      float(r.cycle_error_m), float(r.cycle_error_deg), float(r.ambiguity),
+                      r.T_rival_target_from_source)
             for r in regs]
 
 

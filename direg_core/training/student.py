@@ -17,7 +17,7 @@ from direg_core.training.logging import StepStats
 def student_step(student: nn.Module, teacher: nn.Module | None, optimizer: torch.optim.Optimizer,
                  students: Sequence[StudentPair], positives: Sequence[np.ndarray],
                  rng: np.random.Generator, cfg: DiregConfig, device: str, alpha: float,
-                 stats: StepStats) -> None:
+                 stats: StepStats, negatives: Sequence[np.ndarray] | None = None) -> None:
     """Student forward on the labelled pairs, hardest-contrastive loss, SGD step, EMA update.
 
     Sources and targets go through two forwards, as FCGF's trainer does (BatchNorm statistics
@@ -36,6 +36,9 @@ def student_step(student: nn.Module, teacher: nn.Module | None, optimizer: torch
         n0, n1 = [len(s.source) for s in sp], [len(s.target) for s in sp]
         o0, o1 = np.cumsum([0] + n0[:-1]), np.cumsum([0] + n1[:-1])
         pos = np.concatenate([positives[k] + [a, b] for k, a, b in zip(keep, o0, o1)])
+        # Rival negatives (train.rival_negatives) offset like the positives; None: the paper's loss.
+        neg = (np.concatenate([negatives[k] + [a, b] for k, a, b in zip(keep, o0, o1)])
+               if negatives is not None and cfg.train.rival_negatives else None)
         excl = NegativeExclusion(
             points0=np.concatenate([s.source.points for s in sp]),
             points1=np.concatenate([s.target.points for s in sp]),
@@ -46,7 +49,7 @@ def student_step(student: nn.Module, teacher: nn.Module | None, optimizer: torch
         f0 = torch.cat(extract_features(student, [s.source for s in sp], device, grad=True))
         f1 = torch.cat(extract_features(student, [s.target for s in sp], device, grad=True))
         out = hardest_contrastive_loss(f0, f1, pos, rng, tc.num_pos_per_batch, tc.num_neg_per_batch,
-                                       tc.pos_margin, tc.neg_margin, excl)
+                                       tc.pos_margin, tc.neg_margin, excl, neg)
     with stats.timer("backward_ema"):
         optimizer.zero_grad(set_to_none=True)
         out.loss.backward()
@@ -55,3 +58,5 @@ def student_step(student: nn.Module, teacher: nn.Module | None, optimizer: torch
             update_teacher(teacher, student, alpha)
     stats.values.update(loss=out.loss.item(), pos_loss=out.pos_loss.item(),
                         neg_loss=out.neg_loss.item(), sampled_positives=float(out.num_pos))
+    if out.rival_loss is not None:
+        stats.values.update(rival_loss=out.rival_loss.item(), rival_negatives=float(out.num_rival))

@@ -171,7 +171,7 @@ class Trainer:
         alpha = ema_momentum(self.step, self.total_steps, tc.ema_start, tc.ema_end)
         teacher = self.teacher if self.mode in EMA_MODES else None
         student_step(self.student, teacher, self.optimizer, batch.students, batch.positives,
-                     batch.rng, self.cfg, self.device, alpha, stats)
+                     batch.rng, self.cfg, self.device, alpha, stats, batch.negatives)
         stats.values["alpha"] = alpha
         stats.values["lr"] = self.optimizer.param_groups[0]["lr"]
         return stats
