@@ -42,6 +42,13 @@ train:
   label_max_cycle_m: 1.0
   label_max_cycle_deg: 2.0
   label_pool: 3
+  # Rival negatives (the paper has none): the pairs that the teacher RANSAC's best rival pose
+  # would make positives (a slide along periodic posts pairs each post with its neighbour) are
+  # negatives of the loss. Trained teacher, 120 training pairs: 202 per labelled pair, 12.8 % of
+  # them positives under GT (against 32.9 % of the positives wrong). 30 min of direg with it
+  # (bench_core_table, 200 test pairs): RR 83.5 % (rotated 80.0 %, FMR 74.5 %, 5,439 steps)
+  # against 70.0 / 74.0 % without, supervised 80.0 %; one run.
+  rival_negatives: true
   # train.label_max_ambiguity (off here): slides along periodic posts pass the gate above (they
   # agree both ways). Adding "ambiguity < 0.8" (bench_label_quality, trained teacher): kept 60.5
   # -> 42.5 %, wrong 17.4 -> 11.8 %, positive precision 69.9 -> 74.2 %; yet 30 min of direg with
