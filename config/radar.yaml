@@ -47,7 +47,7 @@ train:
   # negatives of the loss. Trained teacher, 120 training pairs: 202 per labelled pair, 12.8 % of
   # them positives under GT (against 32.9 % of the positives wrong). 30 min of direg with it
   # (bench_core_table, 200 test pairs): RR 83.5 % (rotated 80.0 %, FMR 74.5 %, 5,439 steps)
-  # against 70.0 / 74.0 % without, supervised 80.0 %; one run.
+  # against 70.0 / 74.0 % without, supervised 80.0 %; a second run, 25 min: 82.5 % (4,653 steps).
   rival_negatives: true
   # train.label_max_ambiguity (off here): slides along periodic posts pass the gate above (they
   # agree both ways). Adding "ambiguity < 0.8" (bench_label_quality, trained teacher): kept 60.5
