@@ -331,14 +331,12 @@ class Trainer:
                     raise KeyboardInterrupt
             if stopped_by != "until_step" and self.last_val_step != self.step:
                 self._validate()
-        except KeyboardInterrupt:
-            # A usable checkpoint of the steps done; consistent unless a second Ctrl-C (or one
-            # outside the main thread) cut a step short, which ``mid_step`` records.
-            keep_labeller = False
-            self._finish(window, elapsed0, t_start)
-            raise
-        except BaseException:
-            keep_labeller = False
+        except BaseException as e:
+            keep_labeller = False  # a failed or interrupted fit leaves no worker behind
+            if isinstance(e, KeyboardInterrupt):
+                # A usable checkpoint of the steps done; consistent unless a second Ctrl-C (or one
+                # outside the main thread) cut a step short, which ``mid_step`` records.
+                self._finish(window, elapsed0, t_start)
             raise
         finally:
             if not keep_labeller:
