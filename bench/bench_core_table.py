@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from direg_core.cloud import ScanPair
-from direg_core.config import DiregConfig, load_config
+from direg_core.config import DiregConfig, load_config, parse_overrides
 from direg_core.demo import train_or_resume
 from direg_core.evaluation.evaluate import (evaluate, fpfh_method, icp_refined, learned_method,
                                             prior_icp_baseline, prior_method)
@@ -82,12 +82,17 @@ def scaled_gnss(cfg: DiregConfig, k: float) -> DiregConfig:
 # The registration protocol every row of the table is scored with: the bench config's matching,
 # RANSAC, ICP, gates and thresholds, whatever a checkpoint was trained with.
 PROTOCOL = ("matching", "ransac", "icp", "registrar", "eval")
+# Options in those sections that change no score (how many rival poses RANSAC reports).
+NOT_SCORED = {"ransac": ("num_rivals",)}
 
 
 def protocol_tag(cfg: DiregConfig) -> str:
     """A short tag of ``cfg``'s ``PROTOCOL`` sections, for the score caches."""
-    return hashlib.sha1(json.dumps({k: asdict(getattr(cfg, k)) for k in PROTOCOL},
-                                   sort_keys=True).encode()).hexdigest()[:8]
+    sections = {k: asdict(getattr(cfg, k)) for k in PROTOCOL}
+    for k, names in NOT_SCORED.items():
+        for name in names:
+            sections[k].pop(name)
+    return hashlib.sha1(json.dumps(sections, sort_keys=True).encode()).hexdigest()[:8]
 
 
 def score(ckpt: Path, test: list[ScanPair], test_rot: list[ScanPair], cfg: DiregConfig) -> dict:
@@ -127,12 +132,15 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="1-minute budgets, 30 test pairs")
     ap.add_argument("--score-last", action="store_true",
                     help="also score each run's last checkpoint where selection kept another")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="override an option of --config for training and scoring, e.g. "
+                         "--set ransac.num_rivals=3")
     args = ap.parse_args()
     if args.quick:
         args.budget, args.test_pairs, args.val_pairs = 1.0, 30, 8
     torch.set_num_threads(args.threads)
     t0 = time.perf_counter()
-    cfg = load_config(args.config)
+    cfg = load_config(args.config, parse_overrides(args.set))
     splits, test = test_pairs(cfg, args.test_pairs)
     test_rot = rotated_copy(test, seed=1)
     print(f"pairs: train {len(splits['train'])}, val {len(splits['val'])}, test {len(test)} "

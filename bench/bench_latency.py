@@ -3,8 +3,9 @@
 1. Latency of one pair with the ``Registrar`` and a freshly built (untrained) network, 5k-iteration
    2-D RANSAC, no ICP, split into network (voxelisation + sparse-conv forward of both clouds),
    matching (feature NN, faiss) and solver (RANSAC + refit + inlier count); beside FPFH + RANSAC
-   on the same pairs, split into descriptor (voxelisation + FPFH of both clouds), matching (the
-   same NN) and solver (the same RANSAC), plus the end-to-end ``fpfh_register``. Median and p95
+   on the same pairs (``fpfh_register``, the baseline every table scores), split into descriptor
+   (voxelisation + FPFH of both clouds), matching (the same NN) and solver (the same RANSAC;
+   ``fpfh_register(timings=...)``), total including its input checks. Median and p95
    over the pairs after a warm-up. The network's cost does not depend on its weights (same layers,
    same voxels); RANSAC draws up to 5k samples but stops at the 0.999-confidence bound of its best
    inlier fraction, so its cost does (the samples drawn are shown, median / p95). Two pair sets:
@@ -37,39 +38,18 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from direg_core.cloud import ScanPair  # noqa: E402
 from direg_core.config import DiregConfig, load_config  # noqa: E402
-from direg_core.evaluation.baselines import fpfh_features, fpfh_register  # noqa: E402
-from direg_core.matching import feature_correspondences  # noqa: E402
+from direg_core.evaluation.baselines import fpfh_register  # noqa: E402
 from direg_core.model import build_model  # noqa: E402
 from direg_core.registrar import Registrar  # noqa: E402
-from direg_core.solvers import solve  # noqa: E402
 from direg_core.sources import training_pairs  # noqa: E402
 from direg_core.training.trainer import Trainer  # noqa: E402
-from direg_core.voxelize import voxelize_points, voxelize_scan  # noqa: E402
+from direg_core.voxelize import voxelize_scan  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 WARMUP = 2
 STAGES = [("data", "data"), ("teacher_net", "teacher fwd"), ("teacher_nn", "NN"),
           ("teacher_ransac", "RANSAC"), ("student_fwd_loss", "student fwd+loss"),
           ("backward_ema", "backward+EMA")]
-
-
-def fpfh_split(pair: ScanPair, cfg: DiregConfig) -> dict[str, float]:
-    """FPFH + RANSAC in the stages of ``fpfh_register`` (prior applied, voxelised, FPFH, NN, RANSAC)."""
-    dim, vs = cfg.voxel.dim, cfg.voxel.voxel_size
-    t0 = time.perf_counter()
-    Tp = pair.T_prior
-    S = pair.source.points[:, :dim] @ Tp[:dim, :dim].T + Tp[:dim, 3]
-    Sv = voxelize_points(S, np.zeros((len(S), 0), np.float32), vs).points
-    Tv = voxelize_points(pair.target.points[:, :dim], np.zeros((len(pair.target), 0), np.float32), vs).points
-    fs = fpfh_features(Sv, vs, dim, viewpoint=Tp[:3, 3].copy())
-    ft = fpfh_features(Tv, vs, dim)
-    t1 = time.perf_counter()
-    corr = feature_correspondences(fs, ft, k=cfg.matching.top_k)
-    t2 = time.perf_counter()
-    res = solve(Sv[corr[:, 0]], Tv[corr[:, 1]], dim, cfg.ransac.inlier_threshold_voxels * vs, cfg.ransac)
-    t3 = time.perf_counter()
-    return {"network": t1 - t0, "matching": t2 - t1, "solver": t3 - t2, "total": t3 - t0,
-            "iterations": float(res.iterations)}
 
 
 def stats(rows: list[dict[str, float]]) -> dict[str, tuple[float, float]]:
@@ -80,23 +60,22 @@ def stats(rows: list[dict[str, float]]) -> dict[str, tuple[float, float]]:
 def latency(cfg: DiregConfig, pairs: list[ScanPair], reps: int = 1) -> dict:
     torch.manual_seed(0)
     reg = Registrar(cfg, build_model(cfg).eval(), "cpu")
-    net, fpfh, e2e = [], [], []
+    net, fpfh = [], []
     for k, p in enumerate([p for p in pairs for _ in range(reps)]):
         t0 = time.perf_counter()
         r = reg.register(p.source, p.target, p.T_prior)
         total = time.perf_counter() - t0
-        row_f = fpfh_split(p, cfg)
+        split: dict[str, float] = {}
         t1 = time.perf_counter()
-        fpfh_register(p.source.points, p.target.points, cfg.voxel.dim, cfg.voxel.voxel_size,
-                      cfg.ransac, cfg.icp, T_prior=p.T_prior)
-        t_e2e = time.perf_counter() - t1
+        res = fpfh_register(p.source.points, p.target.points, cfg.voxel.dim, cfg.voxel.voxel_size,
+                            cfg.ransac, cfg.icp, T_prior=p.T_prior, top_k=cfg.matching.top_k,
+                            timings=split)
+        t_fpfh = time.perf_counter() - t1
         if k < WARMUP:
             continue
         net.append({**r.timings, "total": total, "iterations": float(r.ransac_iterations)})
-        fpfh.append(row_f)
-        e2e.append({"total": t_e2e})
-    return {"network + RANSAC (fresh model)": stats(net), "FPFH + RANSAC": stats(fpfh),
-            "FPFH + RANSAC (fpfh_register)": stats(e2e), "n": len(net)}
+        fpfh.append({**split, "total": t_fpfh, "iterations": float(res.iterations)})
+    return {"network + RANSAC (fresh model)": stats(net), "FPFH + RANSAC": stats(fpfh), "n": len(net)}
 
 
 def oxford_500(data: Path, seed: int = 0) -> list[ScanPair] | None:
@@ -132,7 +111,7 @@ def throughput(cfg: DiregConfig, train: list[ScanPair], val: list[ScanPair], ste
     t0 = time.perf_counter()
     for p in base:
         fpfh_register(p.source.points, p.target.points, cfg.voxel.dim, cfg.voxel.voxel_size,
-                      cfg.ransac, cfg.icp, T_prior=p.T_prior)
+                      cfg.ransac, cfg.icp, T_prior=p.T_prior, top_k=cfg.matching.top_k)
     fpfh_pps = len(base) / (time.perf_counter() - t0)
     torch.manual_seed(0)
     reg = Registrar(cfg, build_model(cfg).eval(), "cpu")

@@ -48,6 +48,7 @@ train:
   # them positives under GT (against 32.9 % of the positives wrong). 30 min of direg with it
   # (bench_core_table, 200 test pairs): RR 83.5 % (rotated 80.0 %, FMR 74.5 %, 5,439 steps)
   # against 70.0 / 74.0 % without, supervised 80.0 %; a second run, 25 min: 82.5 % (4,653 steps).
+  # Three rivals (ransac.num_rivals: 3, their pairs pooled): 82.0 % (last.pt 84.5 %): no gain.
   rival_negatives: true
   # train.label_max_ambiguity (off here): slides along periodic posts pass the gate above (they
   # agree both ways). Adding "ambiguity < 0.8" (bench_label_quality, trained teacher): kept 60.5

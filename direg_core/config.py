@@ -80,6 +80,10 @@ class RansacConfig:
     # result's ``ambiguity``. Aliasing periods of radar scenes (guardrail posts, windows) are 3-4 m.
     distinct_m: float = 2.0
     distinct_deg: float = 3.0
+    # 2-D: how many rival poses to report (best first, each distinct from the chosen pose and from
+    # the rivals before it: a slide by one post, then by two); ``ambiguity`` uses the first, rival
+    # negatives (``train.rival_negatives``) all. 0: none (ambiguity is still computed).
+    num_rivals: int = 1
     seed: int = 0
 
 
@@ -165,9 +169,9 @@ class TrainConfig:
     # as the paper; 2-D only). Slides along periodic structure pass the forward-backward gate
     # (they are consistent both ways) but not this one.
     label_max_ambiguity: float = 0.0
-    # Rival negatives: the point pairs the teacher RANSAC's best rival pose would make positives
-    # (a slide along periodic posts pairs each post with its neighbour) become negatives of the
-    # loss, hinged at neg_margin like the mined ones (off: the paper; 2-D only).
+    # Rival negatives: the point pairs the teacher RANSAC's rival poses (``ransac.num_rivals``)
+    # would make positives (a slide along periodic posts pairs each post with its neighbour)
+    # become negatives of the loss, hinged at neg_margin like the mined ones (off: the paper; 2-D).
     rival_negatives: bool = False
     # With a gate, batches shrink to the pairs that pass. label_pool > 1: the teacher labels
     # label_pool x batch_size candidates per step and the first batch_size usable ones train the
@@ -401,6 +405,11 @@ def validate(cfg: DiregConfig) -> None:
     if r.distinct_m <= 0 or r.distinct_deg <= 0:
         raise ConfigError(f"ransac.distinct_m / distinct_deg must be > 0, got {r.distinct_m} / "
                           f"{r.distinct_deg}")
+    if r.num_rivals < 0:
+        raise ConfigError(f"ransac.num_rivals must be >= 0 (0: none), got {r.num_rivals}")
+    if cfg.train.rival_negatives and r.num_rivals == 0:
+        raise ConfigError("train.rival_negatives needs ransac.num_rivals >= 1 (the rival poses "
+                          "whose pairs become negatives)")
     if cfg.train.batch_size < 1:
         raise ConfigError("train.batch_size must be >= 1")
     if cfg.train.overlap_worker not in ("process", "thread"):

@@ -51,9 +51,9 @@ class Registration:
     cycle_error_deg: float = float("nan")
     ransac_iterations: int = 0  # samples RANSAC drew for the forward pose
     # The forward RANSAC's rival-pose support over the chosen pose's (``SolverResult.ambiguity``;
-    # NaN in 3-D) and that rival as a full pose (prior included; None: no rival, 3-D).
+    # NaN in 3-D) and the rival poses as full poses (``SolverResult.T_rivals``, prior included).
     ambiguity: float = float("nan")
-    T_rival_target_from_source: np.ndarray | None = None
+    T_rivals_target_from_source: tuple[np.ndarray, ...] = ()
 
     @property
     def num_inliers(self) -> int:
@@ -177,5 +177,5 @@ class Registrar:
                             timings={"network": t_net, "matching": t_nn, "solver": t_solve},
                             cycle_error_m=cycle_m, cycle_error_deg=cycle_deg,
                             ransac_iterations=res.iterations, ambiguity=res.ambiguity,
-                            T_rival_target_from_source=(None if res.T_rival is None
-                                                        else res.T_rival @ pair.T_prior))
+                            T_rivals_target_from_source=tuple(T @ pair.T_prior
+                                                              for T in res.T_rivals))

@@ -1,6 +1,8 @@
 """FPFH features and the classical FPFH + RANSAC baseline, in 3-D and 2-D."""
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import pytest
 
@@ -137,6 +139,15 @@ def test_fpfh_register_with_prior_returns_the_full_pose():
     # The correspondence points are in the prior frame: the correction maps them.
     T_corr = res.T @ invert(T_prior)
     assert inlier_ratio(src_c, tgt_c, T_corr, 1.0) == pytest.approx(res.inlier_ratio)
+    # The stage times, as the Registrar reports them, for the latency bench; the pose is the same.
+    split: dict[str, float] = {}
+    t0 = time.perf_counter()
+    timed = fpfh_register(src, tgt, 2, 0.5, RansacConfig(), IcpConfig(), T_prior=T_prior,
+                          timings=split)
+    wall = time.perf_counter() - t0
+    assert set(split) == {"network", "matching", "solver"} and min(split.values()) > 0
+    assert sum(split.values()) <= wall
+    np.testing.assert_array_equal(timed.T, res.T)
 
 
 def test_fpfh_register_degenerate_and_bad_input():

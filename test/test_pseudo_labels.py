@@ -133,7 +133,13 @@ def test_rival_negatives_pair_each_post_with_its_neighbour() -> None:
     x = np.arange(0.0, 40.0, 4.0)
     posts = np.stack([x, np.zeros_like(x), np.zeros_like(x)], 1)  # a row of posts, 4 m apart
     T, T_rival = se2(0.0, 0.0, 0.0), se2(4.0, 0.0, 0.0)  # the truth and a one-post slide
-    neg = rival_negatives(posts, posts, T, T_rival, radius=1.0, exclusion=1.0)
+    neg = rival_negatives(posts, posts, T, [T_rival], radius=1.0, exclusion=1.0)
     np.testing.assert_array_equal(neg, np.stack([np.arange(9), np.arange(1, 10)], 1))
     # A rival that is the label's own pose (or within the exclusion of it) gives no negatives.
-    assert len(rival_negatives(posts, posts, T, se2(0.3, 0.0, 0.0), 1.0, 1.0)) == 0
+    assert len(rival_negatives(posts, posts, T, [se2(0.3, 0.0, 0.0)], 1.0, 1.0)) == 0
+    assert len(rival_negatives(posts, posts, T, [], 1.0, 1.0)) == 0
+    # Two rivals (one post and two posts along) pool their pairs, each pair once, sorted.
+    both = rival_negatives(posts, posts, T, [T_rival, se2(-8.0, 0.0, 0.0), T_rival], 1.0, 1.0)
+    expected = np.concatenate([np.stack([np.arange(9), np.arange(1, 10)], 1),
+                               np.stack([np.arange(2, 10), np.arange(8)], 1)])
+    np.testing.assert_array_equal(both, expected[np.lexsort((expected[:, 1], expected[:, 0]))])

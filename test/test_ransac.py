@@ -310,8 +310,8 @@ def test_2d_ambiguity_is_high_for_a_slide_along_periodic_posts_and_low_for_a_uni
     aliased = ransac_2d(P, Q, 1.0, RansacConfig(iterations=5000))
     assert aliased.ok and aliased.ambiguity > 0.8
     # The rival is the other explanation, one post spacing (4 m) along the road from the chosen one.
-    assert aliased.T_rival is not None
-    assert abs(translation_error(aliased.T_rival, aliased.T) - 4.0) < 0.5
+    assert len(aliased.T_rivals) == 1  # ransac.num_rivals, default 1
+    assert abs(translation_error(aliased.T_rivals[0], aliased.T) - 4.0) < 0.5
     # A rival must be another pose: with distinct_m beyond the period the slide is the same one.
     same_mode = ransac_2d(P, Q, 1.0, RansacConfig(iterations=5000, distinct_m=10.0, distinct_deg=30.0))
     assert same_mode.ambiguity < aliased.ambiguity
@@ -323,7 +323,30 @@ def test_2d_ambiguity_is_high_for_a_slide_along_periodic_posts_and_low_for_a_uni
     assert unique.ok and translation_error(unique.T, T) < 0.1
     assert 0.0 <= unique.ambiguity < 0.3
     exact = ransac_2d(Pu, Pu @ T[:2, :2].T + T[:2, 3], 1.0, RansacConfig(iterations=500))
-    assert exact.ambiguity == 0.0 and exact.T_rival is None  # every sample gives the one pose
+    assert exact.ambiguity == 0.0 and exact.T_rivals == ()  # every sample gives the one pose
+
+
+def test_2d_reports_several_rivals_each_a_different_slide():
+    """Each post matched to itself and to the next two posts: three slides explain as many
+    matches. ``num_rivals`` 2 reports the two that are not the chosen pose, not the first rival
+    twice; the ambiguity is the first rival's, whatever the count."""
+    rng = np.random.default_rng(5)
+    T = se2(0.4, -0.3, np.radians(2.0))
+    posts = _posts(rng)
+    moved = posts @ T[:2, :2].T + T[:2, 3]
+    P = np.concatenate([posts] * 3)
+    Q = np.concatenate([moved, np.roll(moved, -1, axis=0), np.roll(moved, -2, axis=0)])
+    slides = [T, se2(4.0, 0.0, 0.0) @ T, se2(8.0, 0.0, 0.0) @ T]  # the posts run along x
+    two = ransac_2d(P, Q, 1.0, RansacConfig(iterations=5000, num_rivals=2))
+    one = ransac_2d(P, Q, 1.0, RansacConfig(iterations=5000, num_rivals=1))
+    poses = [two.T, *two.T_rivals]
+    assert len(two.T_rivals) == 2
+    assert all(min(translation_error(X, S) for S in slides) < 0.5 for X in poses)
+    assert all(translation_error(a, b) > 3.5 for i, a in enumerate(poses) for b in poses[i + 1:])
+    assert two.ambiguity == one.ambiguity > 0.8
+    np.testing.assert_allclose(one.T_rivals[0], two.T_rivals[0])
+    none = ransac_2d(P, Q, 1.0, RansacConfig(iterations=5000, num_rivals=0))
+    assert none.T_rivals == () and none.ambiguity == one.ambiguity
 
 
 def test_ambiguity_is_reported_under_preemptive_scoring_and_unknown_in_3d():
@@ -337,4 +360,4 @@ def test_ambiguity_is_reported_under_preemptive_scoring_and_unknown_in_3d():
     assert res.ok and 0.0 <= res.ambiguity < 0.3
     P3, Q3, _, _ = correspondences(rng, 3, 300, 0.5, 2.0, 0.005)
     res3 = ransac_3d(P3, Q3, 0.1, RansacConfig(iterations=1000))
-    assert np.isnan(res3.ambiguity) and res3.T_rival is None
+    assert np.isnan(res3.ambiguity) and res3.T_rivals == ()

@@ -266,6 +266,19 @@ def test_rival_negatives_reach_the_loss(mode: str, tmp_path: Path) -> None:
     assert "rival_loss" not in [r for r in plain.log.read() if r["kind"] == "train"][-1]
 
 
+def test_more_rival_poses_give_more_rival_negatives(tmp_path: Path) -> None:
+    """The same first step (same teacher, same labels) with 3 rivals instead of 1: the pooled
+    pairs contain the first rival's, so there are at least as many, and here more."""
+    counts = {}
+    for n in (1, 3):
+        cfg = _cfg(max_steps=1, rival_negatives=True, val_every_steps=0)
+        cfg.ransac.num_rivals = n
+        tr = _trainer(cfg, tmp_path / str(n))
+        tr.fit(progress=False)
+        counts[n] = [r for r in tr.log.read() if r["kind"] == "train"][-1]["rival_negatives_per_pair"]
+    assert counts[3] > counts[1] > 0
+
+
 def test_a_loose_cycle_gate_keeps_training(tmp_path: Path) -> None:
     tr = _trainer(_cfg(max_steps=2, label_max_cycle_m=1e6, label_max_cycle_deg=360.0), tmp_path)
     s0 = _state(tr.student)

@@ -5,6 +5,8 @@ as the learned features, so the comparison isolates the descriptor.
 """
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import open3d as o3d
 from scipy.spatial import cKDTree
@@ -98,7 +100,8 @@ def fpfh_features(points: np.ndarray, voxel_size: float, dim: int,
 
 def fpfh_register(source_pts: np.ndarray, target_pts: np.ndarray, dim: int, voxel_size: float,
                   ransac_cfg: RansacConfig, icp_cfg: IcpConfig, T_prior: np.ndarray | None = None,
-                  return_correspondences: bool = False, top_k: int = 1
+                  return_correspondences: bool = False, top_k: int = 1,
+                  timings: dict[str, float] | None = None
                   ) -> SolverResult | tuple[SolverResult, np.ndarray, np.ndarray]:
     """Classical baseline: FPFH -> feature NN (source -> target) -> RANSAC (+ ICP if enabled).
 
@@ -112,8 +115,11 @@ def fpfh_register(source_pts: np.ndarray, target_pts: np.ndarray, dim: int, voxe
     ``tau_1 = ransac_cfg.inlier_threshold_voxels * voxel_size``. Returns a ``SolverResult`` whose
     ``T`` is the full ``T_target_from_source`` (correction @ prior) and whose inliers are over the
     correspondences under it; with ``return_correspondences`` also the (K, dim) correspondence
-    points, the source ones in the prior frame (the frame the solver saw).
+    points, the source ones in the prior frame (the frame the solver saw). ``timings``, when
+    given, receives seconds per stage as the ``Registrar``'s: ``network`` (prior applied, both
+    clouds voxelised, FPFH: the descriptor), ``matching`` and ``solver`` (RANSAC, ICP, inliers).
     """
+    t0 = time.perf_counter()
     S = as_points(source_pts, "source_pts", dim, allow_extra_z=True)
     Tt = as_points(target_pts, "target_pts", dim, allow_extra_z=True)
     vs = check_threshold(voxel_size, "voxel_size")
@@ -140,8 +146,10 @@ def fpfh_register(source_pts: np.ndarray, target_pts: np.ndarray, dim: int, voxe
     # The source sensor sits at the prior's translation once the source is moved into the prior frame.
     fs = fpfh_features(Sv, vs, dim, viewpoint=Tp[:3, 3].copy())
     ft = fpfh_features(Tv, vs, dim)
+    t1 = time.perf_counter()
     cand = feature_correspondences(fs, ft, k=top_k)
     corr = nearest_only(cand)
+    t2 = time.perf_counter()
     src_c, tgt_c = Sv[corr[:, 0]], Tv[corr[:, 1]]
     tau = ransac_cfg.inlier_threshold_voxels * vs
     res = solve(Sv[cand[:, 0]], Tv[cand[:, 1]], dim, tau, ransac_cfg)
@@ -152,6 +160,8 @@ def fpfh_register(source_pts: np.ndarray, target_pts: np.ndarray, dim: int, voxe
     n = int(inl.sum())
     full = SolverResult(T=T_corr @ Tp, inliers=inl, inlier_ratio=n / max(1, len(inl)), num_inliers=n,
                         iterations=res.iterations, ok=res.ok, reason=res.reason)
+    if timings is not None:
+        timings.update(network=t1 - t0, matching=t2 - t1, solver=time.perf_counter() - t2)
     return out(full, src_c, tgt_c)
 
 

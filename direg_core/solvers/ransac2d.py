@@ -95,7 +95,7 @@ def ransac_2d(src: np.ndarray, tgt: np.ndarray, threshold: float, cfg: RansacCon
     sub = np.sort(rng.choice(K, PREEMPT_SUBSET, replace=False)) if K > PREEMPT_SUBSET else None
     batch_cap = max(1, min(MAX_BATCH, MAX_BATCH_ELEMENTS // (K if sub is None else len(sub))))
     best_count, best = -1, None  # best = (c, s, tx, ty) in centred coordinates
-    # Every fully scored hypothesis, for the rival pose behind ``ambiguity`` (a few thousand rows).
+    # Every fully scored hypothesis, for the rival poses behind ``ambiguity`` (a few thousand rows).
     scored: list[tuple[tuple[np.ndarray, ...], np.ndarray]] = []
     drawn = 0
     while drawn < cfg.iterations:
@@ -155,13 +155,13 @@ def ransac_2d(src: np.ndarray, tgt: np.ndarray, threshold: float, cfg: RansacCon
                                 f"pairs closer than ransac.min_sample_distance={min_d} m or with "
                                 f"segment lengths differing by > 2*threshold, or correcting the prior by more "
                                 f"than ransac.max_correction_m / max_correction_deg)", drawn)
-    ambiguity, rival = _ambiguity(scored, best, best_count, cfg)
+    ambiguity, rivals = _rivals(scored, best, best_count, cfg)
     T, inl = refine_staged(P, Q, _input_frame(best, cp, cq), tau, cfg)
     n = int(inl.sum())
     return SolverResult(T=T, inliers=inl, inlier_ratio=n / K, num_inliers=n, iterations=drawn,
                         ok=n >= 2, reason="" if n >= 2 else "fewer than 2 inliers",
                         ambiguity=ambiguity,
-                        T_rival=None if rival is None else _input_frame(rival, cp, cq))
+                        T_rivals=tuple(_input_frame(r, cp, cq) for r in rivals))
 
 
 def _input_frame(hyp: tuple, cp: np.ndarray, cq: np.ndarray) -> np.ndarray:
@@ -172,26 +172,36 @@ def _input_frame(hyp: tuple, cp: np.ndarray, cq: np.ndarray) -> np.ndarray:
     return T
 
 
-def _ambiguity(scored: list[tuple[tuple[np.ndarray, ...], np.ndarray]], best: tuple,
-               best_count: int, cfg: RansacConfig) -> tuple[float, tuple | None]:
-    """(inliers of the best hypothesis that is another pose over the chosen one's, that
-    hypothesis); (0, None) without a rival.
+def _rivals(scored: list[tuple[tuple[np.ndarray, ...], np.ndarray]], best: tuple,
+            best_count: int, cfg: RansacConfig) -> tuple[float, list[tuple]]:
+    """(inliers of the best hypothesis that is another pose over the chosen one's, up to
+    ``cfg.num_rivals`` rival hypotheses, best first); (0, []) without a rival.
 
     Poses are compared in the centred frame, i.e. at the source centroid, where a rotation
-    moves no point: ``distinct_m`` apart there, or ``distinct_deg`` apart in heading.
+    moves no point: ``distinct_m`` apart there, or ``distinct_deg`` apart in heading. Each further
+    rival is distinct from the chosen pose and from every rival before it (a slide by two posts,
+    not the first slide again).
     """
     if best_count <= 0:
-        return 0.0, None
+        return 0.0, []
     c = np.concatenate([h[0] for h, _ in scored])
     s = np.concatenate([h[1] for h, _ in scored])
     tx = np.concatenate([h[2] for h, _ in scored])
     ty = np.concatenate([h[3] for h, _ in scored])
     counts = np.concatenate([n for _, n in scored])
-    bc, bs, btx, bty = best
-    # Heading difference via the relative rotation's (cos, sin): no angle wrapping to handle.
-    dang = np.degrees(np.abs(np.arctan2(s * bc - c * bs, c * bc + s * bs)))
-    rival = (np.hypot(tx - btx, ty - bty) >= cfg.distinct_m) | (dang >= cfg.distinct_deg)
-    if not rival.any():
-        return 0.0, None
-    k = np.flatnonzero(rival)[int(np.argmax(counts[rival]))]
-    return float(counts[k]) / best_count, (c[k], s[k], tx[k], ty[k])
+
+    def distinct(pose: tuple) -> np.ndarray:
+        pc, ps, ptx, pty = pose
+        # Heading difference via the relative rotation's (cos, sin): no angle wrapping to handle.
+        dang = np.degrees(np.abs(np.arctan2(s * pc - c * ps, c * pc + s * ps)))
+        return (np.hypot(tx - ptx, ty - pty) >= cfg.distinct_m) | (dang >= cfg.distinct_deg)
+
+    candidate = distinct(best)
+    rivals: list[tuple] = []
+    support = 0.0
+    while candidate.any() and len(rivals) < max(1, cfg.num_rivals):
+        k = np.flatnonzero(candidate)[int(np.argmax(counts[candidate]))]
+        support = support or float(counts[k]) / best_count
+        rivals.append((c[k], s[k], tx[k], ty[k]))
+        candidate &= distinct(rivals[-1])
+    return support, rivals[:cfg.num_rivals]

@@ -34,8 +34,9 @@ class SolverResult:
     ok: bool = True
     reason: str = ""
     ambiguity: float = float("nan")
-    # That best rival hypothesis as a pose of the input points (unrefined; None: no rival, 3-D).
-    T_rival: np.ndarray | None = None
+    # The best rival hypotheses (``ransac.num_rivals``, best first, each distinct from the chosen
+    # pose and from the ones before it) as poses of the input points (unrefined; empty: no rival, 3-D).
+    T_rivals: tuple[np.ndarray, ...] = ()
 
 
 def failed_result(num_correspondences: int, reason: str, iterations: int = 0) -> SolverResult:

@@ -78,8 +78,8 @@ class StepLabeller:
                          if lab.usable else np.zeros((0, 2), np.int64)
                          for s, lab in zip(students, labels)]
             negatives = [pl.rival_negatives(s.source_orig, s.target_orig, lab.T_target_from_source,
-                                            lab.T_rival, self.tau2, self.excl)
-                         if tc.rival_negatives and lab.usable and lab.T_rival is not None
+                                            lab.T_rivals, self.tau2, self.excl)
+                         if tc.rival_negatives and lab.usable and lab.T_rivals
                          else np.zeros((0, 2), np.int64)
                          for s, lab in zip(students, labels)]
         stats.record_labels(candidates, labels, positives)
@@ -112,9 +112,9 @@ class StepLabeller:
                 for lab, s in zip(labels, students):
                     lab.T_target_from_source = pl.map_pose_from_augmented(
                         lab.T_target_from_source, s.T_aug_source, s.T_aug_target)
-                    if lab.T_rival is not None:
-                        lab.T_rival = pl.map_pose_from_augmented(lab.T_rival, s.T_aug_source,
-                                                                 s.T_aug_target)
+                    lab.T_rivals = tuple(pl.map_pose_from_augmented(T, s.T_aug_source,
+                                                                    s.T_aug_target)
+                                         for T in lab.T_rivals)
             else:
                 regs = registrar.register_many(
                     pairs, voxels=[self.data.teacher_voxels(i) for i in idx], check_cycle=cycle,

@@ -35,7 +35,7 @@ class PoseLabel:
     ``usable`` false means the pair gets no positives this time, with ``reason`` saying why;
     ``cycle_error_m`` / ``_deg`` the teacher's forward-backward disagreement (NaN: not checked);
     ``ambiguity`` its RANSAC's rival-pose support (``SolverResult.ambiguity``; NaN: unknown) and
-    ``T_rival`` that rival pose in the same frames (None: none known).
+    ``T_rivals`` its rival poses in the same frames, best first (empty: none known).
     """
 
     T_target_from_source: np.ndarray
@@ -45,7 +45,7 @@ class PoseLabel:
     cycle_error_m: float = float("nan")
     cycle_error_deg: float = float("nan")
     ambiguity: float = float("nan")
-    T_rival: np.ndarray | None = None
+    T_rivals: tuple[np.ndarray, ...] = ()
 
 
 def gate_label(label: PoseLabel, min_inlier_ratio: float, max_cycle_m: float = 0.0,
@@ -124,15 +124,17 @@ def positive_pairs(src_points: np.ndarray, tgt_points: np.ndarray, T_target_from
 
 
 def rival_negatives(src_points: np.ndarray, tgt_points: np.ndarray, T_target_from_source: np.ndarray,
-                    T_rival: np.ndarray, radius: float, exclusion: float) -> np.ndarray:
-    """(M, 2) int64 ``[i_src, j_tgt]``: the pairs a rival pose would make positives, as negatives.
+                    T_rivals: Sequence[np.ndarray], radius: float, exclusion: float) -> np.ndarray:
+    """(M, 2) int64 ``[i_src, j_tgt]``: the pairs rival poses would make positives, as negatives.
 
     A slide along periodic posts pairs each post with its neighbour; under the label's pose those
-    are different places that the descriptors must tell apart. Pairs whose target point lies within
-    ``exclusion`` of the source point under the label's pose are dropped (the positive's own
-    neighbourhood, as the loss's negative exclusion).
+    are different places that the descriptors must tell apart. The rivals' pairs are pooled
+    (each pair once, sorted); pairs whose target point lies within ``exclusion`` of the source
+    point under the label's pose are dropped (the positive's own neighbourhood, as the loss's
+    negative exclusion).
     """
-    pairs = positive_pairs(src_points, tgt_points, T_rival, radius)
+    found = [positive_pairs(src_points, tgt_points, T, radius) for T in T_rivals]
+    pairs = np.unique(np.concatenate(found), axis=0) if found else np.zeros((0, 2), np.int64)
     if len(pairs) == 0:
         return pairs
     moved = apply(T_target_from_source, src_points[pairs[:, 0]])
@@ -156,7 +158,7 @@ def registration_labels(regs: Sequence[Any]) -> list[PoseLabel]:
     """Labels from ``Registrar`` results (the teacher): its pose, its unsupervised inlier ratio."""
     return [PoseLabel(r.T_target_from_source, float(r.inlier_ratio), bool(r.ok), r.reason,
                       float(r.cycle_error_m), float(r.cycle_error_deg), float(r.ambiguity),
-                      r.T_rival_target_from_source)
+                      r.T_rivals_target_from_source)
             for r in regs]
 
 
