@@ -173,6 +173,8 @@ class TrainConfig:
     # would make positives (a slide along periodic posts pairs each post with its neighbour)
     # become negatives of the loss, hinged at neg_margin like the mined ones (off: the paper; 2-D).
     rival_negatives: bool = False
+    # The rival term's weight in the loss (the FCGF terms weigh 1 each).
+    rival_weight: float = 1.0
     # With a gate, batches shrink to the pairs that pass. label_pool > 1: the teacher labels
     # label_pool x batch_size candidates per step and the first batch_size usable ones train the
     # student (an epoch is every pair offered to the teacher once; supervised ignores it). 1: one
@@ -407,6 +409,8 @@ def validate(cfg: DiregConfig) -> None:
                           f"{r.distinct_deg}")
     if r.num_rivals < 0:
         raise ConfigError(f"ransac.num_rivals must be >= 0 (0: none), got {r.num_rivals}")
+    if cfg.train.rival_weight < 0:
+        raise ConfigError(f"train.rival_weight must be >= 0, got {cfg.train.rival_weight}")
     if cfg.train.rival_negatives and r.num_rivals == 0:
         raise ConfigError("train.rival_negatives needs ransac.num_rivals >= 1 (the rival poses "
                           "whose pairs become negatives)")

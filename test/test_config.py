@@ -81,6 +81,7 @@ def test_missing_and_malformed_files_are_named(tmp_path):
     ({"ransac": {"distinct_m": 0.0}}, "ransac.distinct_m"),
     ({"voxel": {"dim": 3}, "train": {"rival_negatives": True}}, "train.rival_negatives"),
     ({"ransac": {"num_rivals": -1}}, "ransac.num_rivals"),
+    ({"train": {"rival_weight": -1.0}}, "train.rival_weight"),
     ({"ransac": {"num_rivals": 0}, "train": {"rival_negatives": True}}, "ransac.num_rivals"),
     ({"registrar": {"max_ambiguity": -0.1}}, "registrar.max_ambiguity"),
     ({"voxel": {"dim": 3}, "registrar": {"max_ambiguity": 0.8}}, "registrar.max_ambiguity"),

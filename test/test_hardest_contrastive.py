@@ -131,6 +131,10 @@ def test_rival_negatives_add_their_hinge_and_leave_the_rest_unchanged() -> None:
     assert out.rival_loss.item() == pytest.approx(rival, rel=1e-6) and out.num_rival == 2
     assert out.pos_loss.item() == plain.pos_loss.item() and out.neg_loss.item() == plain.neg_loss.item()
     assert out.loss.item() == pytest.approx(plain.loss.item() + rival, rel=1e-6)
+    heavy = hardest_contrastive_loss(F0, F1, POS, np.random.default_rng(0), num_pos=10, num_hn=10,
+                                     pos_margin=0.1, neg_margin=1.4, negatives=neg, rival_weight=3.0)
+    assert heavy.rival_loss.item() == pytest.approx(rival, rel=1e-6)  # reported unweighted
+    assert heavy.loss.item() == pytest.approx(plain.loss.item() + 3 * rival, rel=1e-6)
     assert plain.rival_loss is None and plain.num_rival == 0
     none = hardest_contrastive_loss(F0, F1, POS, np.random.default_rng(0), num_pos=10, num_hn=10,
                                     negatives=np.zeros((0, 2), np.int64))

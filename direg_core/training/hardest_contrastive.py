@@ -15,7 +15,8 @@ Over a batch (features of all source clouds concatenated in ``F0``, of all targe
    ``neg = (mean relu(m_neg - D01min)^2 + mean relu(m_neg - D10min)^2) / 2``, loss = pos + neg.
 
 Optionally (DiReg's trainer has no such term) given negative pairs, up to ``num_pos`` of them
-sampled, add ``rival = mean relu(m_neg - ||f0 - f1||)^2`` over them (``train.rival_negatives``).
+sampled, add ``w * rival``, ``rival = mean relu(m_neg - ||f0 - f1||)^2`` over them
+(``train.rival_negatives``, ``w = train.rival_weight``).
 
 The option FCGF lacks (FINDINGS pitfall 2): with ``exclusion_radius > 0`` candidates of the same
 cloud closer than that to the positive's matched point are removed *before* the minimum, so on a
@@ -120,13 +121,14 @@ def hardest_contrastive_loss(F0: Tensor, F1: Tensor, positives: np.ndarray,
                              rng: np.random.Generator, num_pos: int = 1024, num_hn: int = 256,
                              pos_margin: float = 0.1, neg_margin: float = 1.4,
                              exclusion: NegativeExclusion | None = None,
-                             negatives: np.ndarray | None = None) -> LossOutput:
+                             negatives: np.ndarray | None = None,
+                             rival_weight: float = 1.0) -> LossOutput:
     """FCGF's ``contrastive_hardest_negative_loss`` (pos + neg, neg weight 1).
 
     ``F0`` (N0, C) / ``F1`` (N1, C) features, ``positives`` (P, 2) int64 rows of (F0 row, F1 row),
     ``rng`` drives all sampling (so a resumed run draws the same samples). ``negatives`` (M, 2)
-    rows like ``positives``: explicit negative pairs, their hinge added to the loss (None: none,
-    and no draw from ``rng`` for them).
+    rows like ``positives``: explicit negative pairs, their hinge added to the loss times
+    ``rival_weight`` (None: none, and no draw from ``rng`` for them).
     """
     N0, N1 = len(F0), len(F1)
     positives = np.asarray(positives, np.int64).reshape(-1, 2)
@@ -172,6 +174,6 @@ def hardest_contrastive_loss(F0: Tensor, F1: Tensor, positives: np.ndarray,
             negatives = negatives[rng.choice(len(negatives), num_pos, replace=False)]
         d = feature_distances(F0[rows(negatives[:, 0])], F1[rows(negatives[:, 1])])
         rival_loss, num_rival = _mean_or_zero(F.relu(neg_margin - d).pow(2), F0), len(negatives)
-        loss = loss + rival_loss
+        loss = loss + rival_weight * rival_loss
     return LossOutput(loss, pos_loss, neg_loss, len(sampled), int(mask0.sum()), int(mask1.sum()),
                       rival_loss, num_rival)

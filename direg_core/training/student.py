@@ -49,7 +49,7 @@ def student_step(student: nn.Module, teacher: nn.Module | None, optimizer: torch
         f0 = torch.cat(extract_features(student, [s.source for s in sp], device, grad=True))
         f1 = torch.cat(extract_features(student, [s.target for s in sp], device, grad=True))
         out = hardest_contrastive_loss(f0, f1, pos, rng, tc.num_pos_per_batch, tc.num_neg_per_batch,
-                                       tc.pos_margin, tc.neg_margin, excl, neg)
+                                       tc.pos_margin, tc.neg_margin, excl, neg, tc.rival_weight)
     with stats.timer("backward_ema"):
         optimizer.zero_grad(set_to_none=True)
         out.loss.backward()
