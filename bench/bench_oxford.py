@@ -37,7 +37,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from direg_core.cloud import Scan, ScanPair  # noqa: E402
-from direg_core.config import DiregConfig, load_config  # noqa: E402
+from direg_core.config import DiregConfig, load_config, merge, parse_overrides  # noqa: E402
 from direg_core.evaluation.evaluate import (Method, evaluate, fpfh_method, learned_method,  # noqa: E402
                                             prior_icp_method, prior_method)
 from direg_core.evaluation.metrics import format_table  # noqa: E402
@@ -111,15 +111,18 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--progress", action="store_true", help="show the training progress bar")
     ap.add_argument("--json", type=Path, help="also write the figures here")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="override an option of config/oxford.yaml for training and scoring, "
+                         "e.g. --set matching.top_k=12")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     t_all = time.perf_counter()
     minutes = 0.5 if args.quick else args.minutes
-    cfg = load_config(REPO / "config" / "oxford.yaml", {
+    cfg = load_config(REPO / "config" / "oxford.yaml", merge(parse_overrides(args.set), {
         "data": {"paths": [str(args.data)]},
         "train": {"epochs": 10 ** 5, "time_budget_s": 60.0 * minutes, "seed": args.seed,
                   "val_every_steps": 4 if args.quick else 12, "checkpoint_every_steps": 10 ** 6,
-                  "num_threads": args.threads}})
+                  "num_threads": args.threads}}))
 
     scans = load_oxford_scans(args.data)
     if args.sparse > 0:
