@@ -199,6 +199,7 @@ def _rivals(scored: list[tuple[tuple[np.ndarray, ...], np.ndarray]], best: tuple
     candidate = distinct(best)
     rivals: list[tuple] = []
     support = 0.0
+    # At least one pass: the ambiguity needs the best rival even where none is to be reported.
     while candidate.any() and len(rivals) < max(1, cfg.num_rivals):
         k = np.flatnonzero(candidate)[int(np.argmax(counts[candidate]))]
         support = support or float(counts[k]) / best_count
