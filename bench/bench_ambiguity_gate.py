@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -25,19 +24,18 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "bench"))
 
-from bench_core_table import PROTOCOL, test_pairs  # noqa: E402
+from bench_core_table import TABLE_PAIRS, protocol_model, test_pairs  # noqa: E402
 from direg_core.config import load_config  # noqa: E402
 from direg_core.evaluation.metrics import format_table, rre_deg, rte  # noqa: E402
 from direg_core.model import build_model  # noqa: E402
 from direg_core.registrar import Registrar  # noqa: E402
-from direg_core.training.checkpoint import load_model_for_inference  # noqa: E402
 
 THRESHOLDS = [0.0, 0.95, 0.9, 0.8, 0.7, 0.6]
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--pairs", type=int, default=200, help="test pairs")
+    ap.add_argument("--pairs", type=int, default=TABLE_PAIRS, help="test pairs")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--checkpoint", type=Path, nargs="*", default=[], help="trained models to score")
     args = ap.parse_args()
@@ -47,8 +45,7 @@ def main() -> None:
     torch.manual_seed(cfg.train.seed)
     models = {"untrained": (cfg, build_model(cfg).eval())}
     for ck in args.checkpoint:
-        c, net = load_model_for_inference(ck)
-        models[str(ck)] = (replace(c, **{k: getattr(cfg, k) for k in PROTOCOL}), net)
+        models[str(ck)] = protocol_model(ck, cfg)
     rows: dict[str, dict] = {}
     for name, (c, net) in models.items():
         reg = Registrar(c, net)

@@ -36,12 +36,32 @@ from direg_core.transforms import invert, se2
 REPO = Path(__file__).resolve().parents[1]
 
 
-def test_pairs(cfg: DiregConfig, n: int) -> tuple[dict[str, list[ScanPair]], list[ScanPair]]:
-    """(the default world's splits, the ``n`` test pairs every table row is scored on)."""
+TABLE_PAIRS = 200  # the test pairs the table (and every option chosen on it) uses
+
+
+def test_pairs(cfg: DiregConfig, n: int, held_out: bool = False
+               ) -> tuple[dict[str, list[ScanPair]], list[ScanPair]]:
+    """(the default world's splits, the ``n`` test pairs every table row is scored on).
+
+    ``held_out``: ``n`` other test pairs instead, disjoint from the table's ``TABLE_PAIRS``, for
+    checking that an option chosen on the table holds on pairs nobody chose on.
+    """
     splits = mine_pairs(simulated_scans(cfg), cfg.data.mining)
-    rng = np.random.default_rng(0)
-    pick = sorted(rng.choice(len(splits["test"]), min(n, len(splits["test"])), replace=False))
+    N = len(splits["test"])
+    if held_out:
+        used = set(np.random.default_rng(0).choice(N, min(TABLE_PAIRS, N), replace=False).tolist())
+        rest = [i for i in range(N) if i not in used]
+        pick = sorted(np.random.default_rng(7).choice(rest, min(n, len(rest)), replace=False))
+    else:
+        pick = sorted(np.random.default_rng(0).choice(N, min(n, N), replace=False))
     return splits, [splits["test"][i] for i in pick]
+
+
+def protocol_model(ckpt: Path, cfg: DiregConfig) -> tuple[DiregConfig, torch.nn.Module]:
+    """A checkpoint's config with ``cfg``'s ``PROTOCOL`` sections, and its model: how every
+    trained row is registered, whatever protocol the checkpoint was trained with."""
+    c, m = load_model_for_inference(ckpt)
+    return replace(c, **{k: getattr(cfg, k) for k in PROTOCOL}), m
 
 
 def rotated_copy(pairs: list[ScanPair], seed: int) -> list[ScanPair]:
@@ -105,8 +125,7 @@ def score(ckpt: Path, test: list[ScanPair], test_rot: list[ScanPair], cfg: Direg
         old = json.loads(cached.read_text())
         if old.pop("checkpoint_mtime_ns", None) == stamp and ICP_COLUMN in old:
             return old
-    c, m = load_model_for_inference(ckpt)
-    c = replace(c, **{k: getattr(cfg, k) for k in PROTOCOL})
+    c, m = protocol_model(ckpt, cfg)
     reg = Registrar(c, m)
     s, _ = evaluate(learned_method(reg), test, c, "test", progress=False)
     r, _ = evaluate(learned_method(reg), test_rot, c, "rotated", progress=False)
@@ -121,7 +140,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--config", type=Path, default=REPO / "config" / "radar.yaml")
     ap.add_argument("--budget", type=float, default=30.0, help="training minutes per model")
-    ap.add_argument("--test-pairs", type=int, default=200)
+    ap.add_argument("--test-pairs", type=int, default=TABLE_PAIRS)
     ap.add_argument("--val-pairs", type=int, default=48)
     ap.add_argument("--modes", nargs="+", default=["direg", "supervised", "teacher_aug", "shared"])
     ap.add_argument("--no-sweep", action="store_true", help="skip the prior-error sweep")

@@ -52,7 +52,8 @@ train:
   rival_negatives: true
   # The rival term weighs 2 against the FCGF terms' 1: 30 min of direg (same bench, 200 test
   # pairs): weight 1 83.5 / 82.5 % (two runs), 2 88.0 % (last.pt 87.0 %, 5,250 steps), 3 82.5 %;
-  # on 500 other test pairs (chosen on none): weight 1 83.4 %, 2 88.8 %, supervised 80.4 %.
+  # on 500 other test pairs (chosen on none; bench/bench_held_out.py): weight 1 83.4 %, 2 88.8 %,
+  # 3 83.2 %, supervised 80.4 %.
   rival_weight: 2.0
   # train.label_max_ambiguity (off here): slides along periodic posts pass the gate above (they
   # agree both ways). Adding "ambiguity < 0.8" (bench_label_quality, trained teacher): kept 60.5
