@@ -16,7 +16,9 @@ voxel:
 # (74.0 % with the preemptive scoring RANSAC uses above 512 candidates). The teacher keeps k = 1
 # and the tau_1 refit (train.teacher_top_k / teacher_refine_thresholds, the defaults): a 30-min
 # direg run with the teacher on the 12 nearest as well scored 67.5 % on the same protocol, one
-# with the nearest-neighbour teacher refitting at tau_1 / 2 too 70.5 %.
+# with the nearest-neighbour teacher refitting at tau_1 / 2 too 70.5 %. Re-checked on the rival
+# weight 2 model (runs/s14_rw2): agreement k = 6 86.0 %, 8 87.0 %, 12 88.0 %, 16 84.5 % (test RR
+# 83.0 / 83.5 / 88.0 / 86.0 %): k stays 12.
 matching:
   top_k: 12
 ransac:
@@ -53,7 +55,9 @@ train:
   # The rival term weighs 2 against the FCGF terms' 1: 30 min of direg (same bench, 200 test
   # pairs): weight 1 83.5 / 82.5 % (two runs), 2 88.0 % (last.pt 87.0 %, 5,250 steps), 3 82.5 %;
   # on 500 other test pairs (chosen on none; bench/bench_held_out.py): weight 1 83.4 %, 2 88.8 %,
-  # 3 83.2 %, supervised 80.4 %.
+  # 3 83.2 %, supervised 80.4 %. A second seed of weight 2: 86.5 % (6,043 steps). Chosen without
+  # GT as well: the forward-backward agreement on 200 val pairs (bench/bench_selection.py) ranks
+  # the runs as their test RR does (weight 2 first), the val FMR does not.
   rival_weight: 2.0
   # train.label_max_ambiguity (off here): slides along periodic posts pass the gate above (they
   # agree both ways). Adding "ambiguity < 0.8" (bench_label_quality, trained teacher): kept 60.5
@@ -68,6 +72,7 @@ train:
   overlap_teacher: true
   momentum: 0.8
   weight_decay: 1.0e-4
+  # 0.95 (lr 0.3 -> 0.07 over 30 min, rival weight 2): RR 82.0 % against 88.0 / 86.5 %.
   lr_decay: 0.99
 eval:
   rte_threshold: 0.5
