@@ -58,7 +58,8 @@ def main() -> None:
     for ck in tqdm(args.checkpoint, desc="checkpoints"):
         c, net = protocol_model(ck, cfg)
         done = ck.parent / "done.json"
-        best_fmr = json.loads(done.read_text()).get("best_fmr", float("nan")) if done.is_file() else float("nan")
+        best_fmr = (json.loads(done.read_text()).get("best_fmr", float("nan")) if done.is_file()
+                    else float("nan"))
         rows[str(ck)] = {
             "val agreement (%)": 100 * forward_backward_agreement(Registrar(c, net), val, max_m, max_deg),
             "val FMR, teacher poses (%)": 100 * best_fmr,

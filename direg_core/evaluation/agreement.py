@@ -3,10 +3,10 @@
 Each pair is registered source -> target and target -> source (the same features, matched the
 other way: ``Registrar.register_many(check_cycle=True)``); a pair *agrees* when the two corrections
 compose to within ``max_m`` / ``max_deg`` of the identity. A wrong pose rarely comes out the same
-both ways, so the share of agreeing pairs on unlabeled validation pairs tracks the test RR. It
-chose ``matching.top_k`` for the radar protocol and ranks whole training runs (rival weights,
-schedules) as their test RR does, where the validation FMR under the teacher's own poses does not
-(measured in ``bench/bench_selection.py``).
+both ways, so the share of agreeing pairs on unlabeled validation pairs tracks the test RR. The
+same measure chose ``matching.top_k`` for the radar protocol, and it ranks whole training runs
+(rival weights, schedules) as their test RR does, where the validation FMR under the teacher's own
+poses does not (measured in ``bench/bench_selection.py``).
 """
 from __future__ import annotations
 
