@@ -58,8 +58,7 @@ train:
   # 3 83.2 %, supervised 80.4 %. A second seed of weight 2: 86.5 % (6,043 steps). Chosen without
   # GT as well: the forward-backward agreement on 200 val pairs (bench/bench_selection.py) ranks
   # ten runs (30 min, one 25) nearly as their test RR does (Spearman +0.93, weight 2 first), the
-  # val FMR does not
-  # (-0.44). Held-out 500 pairs: the two weight-2 runs 88.8 / 88.6 %.
+  # val FMR does not (-0.44). Held-out 500 pairs: the two weight-2 runs 88.8 / 88.6 %.
   rival_weight: 2.0
   # train.label_max_ambiguity (off here): slides along periodic posts pass the gate above (they
   # agree both ways). Adding "ambiguity < 0.8" (bench_label_quality, trained teacher): kept 60.5
