@@ -16,6 +16,7 @@ import json
 import time
 from dataclasses import asdict, replace
 from pathlib import Path
+from typing import TypeVar
 
 import numpy as np
 import torch
@@ -36,6 +37,7 @@ from direg_core.transforms import invert, se2
 REPO = Path(__file__).resolve().parents[1]
 
 
+T = TypeVar("T")
 TABLE_PAIRS = 200  # the test pairs the table (and every option chosen on it) uses
 
 
@@ -47,14 +49,18 @@ def test_pairs(cfg: DiregConfig, n: int, held_out: bool = False
     checking that an option chosen on the table holds on pairs nobody chose on.
     """
     splits = mine_pairs(simulated_scans(cfg), cfg.data.mining)
-    N = len(splits["test"])
-    if held_out:
-        used = set(np.random.default_rng(0).choice(N, min(TABLE_PAIRS, N), replace=False).tolist())
-        rest = [i for i in range(N) if i not in used]
-        pick = sorted(np.random.default_rng(7).choice(rest, min(n, len(rest)), replace=False))
-    else:
-        pick = sorted(np.random.default_rng(0).choice(N, min(n, N), replace=False))
-    return splits, [splits["test"][i] for i in pick]
+    test = splits["test"]
+    if not held_out:
+        return splits, sample_pairs(test, n, seed=0)
+    used = set(sample_pairs(list(range(len(test))), TABLE_PAIRS, seed=0))
+    return splits, sample_pairs([p for i, p in enumerate(test) if i not in used], n, seed=7)
+
+
+def sample_pairs(items: list[T], n: int, seed: int) -> list[T]:
+    """``min(n, len(items))`` of ``items``, drawn without replacement with ``seed``, in their order
+    (the table's test pairs, the held-out ones, the selection bench's val pairs)."""
+    pick = sorted(np.random.default_rng(seed).choice(len(items), min(n, len(items)), replace=False))
+    return [items[i] for i in pick]
 
 
 def protocol_model(ckpt: Path, cfg: DiregConfig) -> tuple[DiregConfig, torch.nn.Module]:

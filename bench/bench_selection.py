@@ -21,7 +21,6 @@ import json
 import sys
 from pathlib import Path
 
-import numpy as np
 import torch
 from scipy.stats import spearmanr
 from tqdm import tqdm
@@ -30,7 +29,8 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "bench"))
 
-from bench_core_table import TABLE_PAIRS, protocol_model, rotated_copy, score, test_pairs  # noqa: E402
+from bench_core_table import (TABLE_PAIRS, protocol_model, rotated_copy, sample_pairs, score,  # noqa: E402
+                              test_pairs)
 from direg_core.config import load_config  # noqa: E402
 from direg_core.evaluation.agreement import forward_backward_agreement  # noqa: E402
 from direg_core.evaluation.metrics import format_table  # noqa: E402
@@ -48,9 +48,7 @@ def main() -> None:
     cfg = load_config(REPO / "config" / "radar.yaml")
     splits, test = test_pairs(cfg, TABLE_PAIRS)
     test_rot = rotated_copy(test, seed=1)
-    val = splits["val"]
-    pick = np.random.default_rng(0).choice(len(val), min(args.val_pairs, len(val)), replace=False)
-    val = [val[i] for i in sorted(pick)]
+    val = sample_pairs(splits["val"], args.val_pairs, seed=0)
     max_m, max_deg = cfg.eval.rte_threshold, cfg.eval.rre_threshold_deg
     print(f"{len(val)} val pairs (agreement within {max_m:g} m / {max_deg:g} deg), "
           f"{len(test)} test pairs", flush=True)
