@@ -99,10 +99,13 @@ def with_prior(pairs: list[ScanPair], kind: str, seed: int) -> list[ScanPair]:
 
 
 def scaled_gnss(cfg: DiregConfig, k: float) -> DiregConfig:
+    """``cfg`` with the simulated GNSS error, and the RANSAC position prior's sigma that
+    describes it (a receiver reports its own covariance), ``k`` times larger."""
     g = cfg.sim.gnss
     gnss = replace(g, position_bias=k * g.position_bias, position_sigma=k * g.position_sigma,
                    heading_bias_deg=k * g.heading_bias_deg, heading_sigma_deg=k * g.heading_sigma_deg)
-    return replace(cfg, sim=replace(cfg.sim, gnss=gnss))
+    return replace(cfg, sim=replace(cfg.sim, gnss=gnss),
+                   ransac=replace(cfg.ransac, prior_sigma_m=k * cfg.ransac.prior_sigma_m))
 
 
 # The registration protocol every row of the table is scored with: the bench config's matching,

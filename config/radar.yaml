@@ -25,6 +25,11 @@ ransac:
   iterations: 5000
   inlier_threshold_voxels: 2.0
   refine_thresholds: [1.0, 0.5]
+  # The GNSS prior as a soft position prior in RANSAC's score (teacher and inference): the
+  # simulator's consumer GNSS errs by 1.5 m bias + 2.5 m walk per axis and car, so the relative
+  # prior of two cars by sqrt(2 * (1.5^2 + 2.5^2)) = 4.1 m per axis. Set it from the receiver's
+  # reported covariance on real drives; 0 scores inliers alone (the paper).
+  prior_sigma_m: 4.0
 icp:
   enabled: false
 train:

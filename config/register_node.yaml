@@ -19,6 +19,7 @@ register_node:
     max_ambiguity: 0.0
     max_correction_m: 0.0
     max_correction_deg: 0.0
+    prior_sigma_m: 0.0
     icp_max_distance_m: 0.0
     qos_reliability: "sensor_data"
     qos_depth: 5

@@ -43,7 +43,7 @@ def cmd_register(args: argparse.Namespace) -> int:
     fields = tuple(cfg.voxel.feature_fields)
     source = load_cloud(args.source, feature_names=fields, dim=cfg.voxel.dim)
     target = load_cloud(args.target, feature_names=fields, dim=cfg.voxel.dim)
-    prior = load_matrix_txt(args.prior) if args.prior else np.eye(4)
+    prior = load_matrix_txt(args.prior) if args.prior else None  # None: no prior to gate by
     reg = Registrar(cfg, model, args.device).register(source, target, prior)
     out = {"T_target_from_source": reg.T_target_from_source.tolist(), "inlier_ratio": reg.inlier_ratio,
            "num_correspondences": reg.num_correspondences, "num_inliers": reg.num_inliers,

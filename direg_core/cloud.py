@@ -58,6 +58,8 @@ class ScanPair:
 
     ``T_prior`` is the initial guess of ``T_target_from_source`` (identity, or from the coarse
     poses); ``T_gt`` the ground truth where known (evaluation and the supervised baseline only).
+    ``prior_known`` False: ``T_prior`` is a placeholder (a pairs CSV row without a prior), so
+    nothing may gate or score poses by it.
     """
 
     source: Scan
@@ -65,3 +67,4 @@ class ScanPair:
     T_prior: np.ndarray = field(default_factory=lambda: np.eye(4))
     T_gt: np.ndarray | None = None
     name: str = ""
+    prior_known: bool = True

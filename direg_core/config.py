@@ -75,6 +75,12 @@ class RansacConfig:
     # from preferring a slide along a guardrail over the true pose.
     max_correction_m: float = 0.0
     max_correction_deg: float = 0.0
+    # 2-D: a soft position prior instead of (or beside) the hard gate: each hypothesis scores its
+    # inlier count minus 0.5 (d / prior_sigma_m)^2, d how far it moves the source's sensor from
+    # where the prior put it (the prior's heading is not trusted, so a rotation about the sensor
+    # costs nothing). 0: off (the paper's count alone). A slide along a guardrail that fits a few
+    # more matches than the truth loses to it when it needs a larger correction of the prior.
+    prior_sigma_m: float = 0.0
     # 2-D: a hypothesis at least this far (m, at the source centroid) or this much rotated from
     # the chosen pose is a rival pose; the best rival's support over the chosen one's is the
     # result's ``ambiguity``. Aliasing periods of radar scenes (guardrail posts, windows) are 3-4 m.
@@ -367,6 +373,12 @@ def inlier_threshold(cfg: DiregConfig) -> float:
     return cfg.ransac.inlier_threshold_voxels * cfg.voxel.voxel_size
 
 
+def without_prior(r: RansacConfig) -> RansacConfig:
+    """``r`` with the prior gate and the position prior off: for pairs whose prior is a
+    placeholder (no guess known), where RANSAC must search globally on inliers alone."""
+    return replace(r, max_correction_m=0.0, max_correction_deg=0.0, prior_sigma_m=0.0)
+
+
 def teacher_config(cfg: DiregConfig) -> DiregConfig:
     """The config the teacher registers with: ``cfg`` with ``matching.top_k`` and
     ``ransac.refine_thresholds`` taken from ``train.teacher_top_k`` / ``teacher_refine_thresholds``."""
@@ -399,6 +411,11 @@ def validate(cfg: DiregConfig) -> None:
         if not fr or any(not 0 < f <= 1 for f in fr):
             raise ConfigError(f"{f_name} must be one or more multiples of tau_1 in (0, 1], "
                               f"got {fr}")
+    if r.prior_sigma_m < 0:
+        raise ConfigError("ransac.prior_sigma_m must be >= 0 (0: off)")
+    if v.dim == 3 and r.prior_sigma_m > 0:
+        raise ConfigError("ransac.prior_sigma_m scores the 2-D RANSAC only; set it to 0 with "
+                          "voxel.dim=3")
     if r.max_correction_m < 0 or r.max_correction_deg < 0:
         raise ConfigError("ransac.max_correction_m / max_correction_deg must be >= 0 (0: off)")
     if v.dim == 3 and (r.max_correction_m > 0 or r.max_correction_deg > 0):

@@ -8,14 +8,14 @@ GNSS) so the network sees both scans in one coarse frame; RANSAC then finds the 
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import Sequence
 
 import numpy as np
 import torch
 
 from direg_core.cloud import Scan, ScanPair
-from direg_core.config import DiregConfig, inlier_threshold
+from direg_core.config import DiregConfig, inlier_threshold, without_prior
 from direg_core.matching import feature_correspondences, nearest_only
 from direg_core.model.features import extract_features
 from direg_core.solvers import SolverResult, solve
@@ -77,7 +77,7 @@ class Registrar:
         self.model = model
         self.inlier_threshold = inlier_threshold(cfg)
         # Without a prior there is nothing for the RANSAC prior gate to bound.
-        self._ransac_no_prior = replace(cfg.ransac, max_correction_m=0.0, max_correction_deg=0.0)
+        self._ransac_no_prior = without_prior(cfg.ransac)
 
     def set_model(self, model: torch.nn.Module) -> None:
         """Swap the network (hot reload); the caller makes sure no registration is running."""
@@ -86,8 +86,9 @@ class Registrar:
     def register(self, source: Scan, target: Scan, T_prior: np.ndarray | None = None) -> Registration:
         """Register ``source`` to ``target``; ``T_prior`` guesses ``T_target_from_source`` (None:
         no guess, identity and a global RANSAC search whatever ``ransac.max_correction_*`` say)."""
-        pair = ScanPair(source, target, np.eye(4) if T_prior is None else T_prior)
-        return self.register_many([pair], prior_known=T_prior is not None)[0]
+        pair = ScanPair(source, target, np.eye(4) if T_prior is None else T_prior,
+                        prior_known=T_prior is not None)
+        return self.register_many([pair])[0]
 
     def voxelize_pair(self, pair: ScanPair) -> tuple[Voxels, Voxels]:
         """Source voxelised in the prior frame, target in its own frame."""
@@ -99,7 +100,8 @@ class Registrar:
                       prior_known: bool = True, check_cycle: bool = False,
                       ambiguity_cutoff: float = 0.0) -> list[Registration]:
         """Register several pairs with one batched network forward; failures are marked, not raised.
-        ``prior_known=False``: the pairs' ``T_prior`` are placeholders, so the prior gate is off.
+        ``prior_known=False`` (or a pair's ``prior_known`` False): the pairs' ``T_prior`` are
+        placeholders, so the prior gate and the position prior are off.
         ``check_cycle``: also register target -> source (same features, matched the other way)
         and store the disagreement in ``cycle_error_m`` / ``cycle_error_deg``, except for poses
         whose ``ambiguity`` is at or above ``ambiguity_cutoff`` (0: none), which an ambiguity gate
@@ -121,22 +123,24 @@ class Registrar:
                     pair.T_prior, f"too few voxels (source {len(sv)}, target {len(tv)}; "
                     f"need registrar.min_points={min_pts})", t_net))
                 continue
-            out.append(self._solve(pair, sv, tv, *feat_of[i], t_net, prior_known, check_cycle,
-                                   ambiguity_cutoff))
+            out.append(self._solve(pair, sv, tv, *feat_of[i], t_net,
+                                   prior_known and pair.prior_known, check_cycle, ambiguity_cutoff))
         return out
 
     def _correction(self, sv: Voxels, tv: Voxels, fs: torch.Tensor, ft: torch.Tensor,
-                    prior_known: bool) -> tuple[np.ndarray, np.ndarray, float, SolverResult]:
+                    prior_known: bool, anchor: np.ndarray
+                    ) -> tuple[np.ndarray, np.ndarray, float, SolverResult]:
         """(correction aligning ``sv`` to ``tv``, the source->target nearest-neighbour
         correspondences, the matching's seconds, RANSAC's result); RANSAC sees
-        ``matching.top_k`` candidates per voxel."""
+        ``matching.top_k`` candidates per voxel; ``anchor``: ``sv``'s sensor position in its
+        frame (``ransac.prior_sigma_m``)."""
         dim = self.cfg.voxel.dim
         t0 = time.perf_counter()
         cand = feature_correspondences(fs, ft, self.cfg.matching.backend, self.cfg.matching.top_k)
         corr = nearest_only(cand)
         t_nn = time.perf_counter() - t0
         res = solve(sv.points[cand[:, 0]], tv.points[cand[:, 1]], dim, self.inlier_threshold,
-                    self.cfg.ransac if prior_known else self._ransac_no_prior)
+                    self.cfg.ransac if prior_known else self._ransac_no_prior, anchor)
         T_corr = res.T
         if self.cfg.icp.enabled:
             T_corr = icp(sv.points, tv.points, T_corr, self.cfg.icp, dim)
@@ -147,11 +151,14 @@ class Registrar:
                ambiguity_cutoff: float = 0.0) -> Registration:
         t0 = time.perf_counter()
         dim = self.cfg.voxel.dim
-        T_corr, corr, t_nn, res = self._correction(sv, tv, fs, ft, prior_known)
+        # The source is voxelised in the prior frame, so its sensor sits at the prior's
+        # translation; the target's (the backward solve's moving cloud) at its own origin.
+        T_corr, corr, t_nn, res = self._correction(sv, tv, fs, ft, prior_known,
+                                                   pair.T_prior[:dim, 3])
         cycle_m = cycle_deg = float("nan")
         if check_cycle and not (ambiguity_cutoff > 0 and res.ambiguity >= ambiguity_cutoff):
             # Wrong poses (aliasing along periodic structure) rarely come out the same both ways.
-            T_back, _, t_back_nn, _ = self._correction(tv, sv, ft, fs, prior_known)
+            T_back, _, t_back_nn, _ = self._correction(tv, sv, ft, fs, prior_known, np.zeros(dim))
             t_nn += t_back_nn
             cycle_m = translation_error(T_corr @ T_back, np.eye(4))
             cycle_deg = rotation_error_deg(T_corr @ T_back, np.eye(4))

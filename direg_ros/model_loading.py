@@ -70,6 +70,7 @@ def load_registrar(path: str, device: str, gates: RegisterNodeParams,
     cfg.registrar.max_ambiguity = gates.max_ambiguity
     cfg.ransac.max_correction_m = gates.max_correction_m
     cfg.ransac.max_correction_deg = gates.max_correction_deg
+    cfg.ransac.prior_sigma_m = gates.prior_sigma_m
     if gates.icp_max_distance_m > 0:
         cfg.icp.enabled = True
         cfg.icp.max_correspondence_distance = gates.icp_max_distance_m

@@ -76,6 +76,11 @@ class RegisterNodeParams:
                                           "prior's uncertainty", low=0.0, high=1000.0)
     max_correction_deg: float = _param(0.0, "2-D RANSAC keeps only poses within this angle of "
                                             "the prior (deg; 0: any)", low=0.0, high=180.0)
+    prior_sigma_m: float = _param(0.0, "2-D RANSAC scores each pose by its inliers less "
+                                       "0.5 (d / sigma)^2, d how far it moves the sensor from "
+                                       "where the initial guess put it (m, 1 sigma per axis of "
+                                       "the guess's position; 0: inliers alone)",
+                                  low=0.0, high=1000.0)
     icp_max_distance_m: float = _param(0.0, "point-to-point ICP after RANSAC, pairing nearest "
                                             "points within this distance (m; radar: 1.0 = tau_1 "
                                             "closes RANSAC's near misses); 0: as the "

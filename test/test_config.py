@@ -74,6 +74,8 @@ def test_missing_and_malformed_files_are_named(tmp_path):
     ({"train": {"ema_start": 0.99, "ema_end": 0.9}}, "ema_start"),
     ({"ransac": {"max_correction_m": -1.0}}, "max_correction_m"),
     ({"voxel": {"dim": 3}, "ransac": {"max_correction_deg": 5.0}}, "2-D RANSAC only"),
+    ({"ransac": {"prior_sigma_m": -1.0}}, "ransac.prior_sigma_m"),
+    ({"voxel": {"dim": 3}, "ransac": {"prior_sigma_m": 4.0}}, "ransac.prior_sigma_m"),
     ({"train": {"label_pool": 0}}, "train.label_pool"),
     ({"train": {"label_max_cycle_deg": -1.0}}, "label_max_cycle"),
     ({"train": {"label_max_ambiguity": 1.5}}, "train.label_max_ambiguity"),

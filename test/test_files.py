@@ -126,6 +126,8 @@ def test_pairs_csv_round_trip(tmp_path: Path) -> None:
     assert pairs[0].source is pairs[2].source  # read once, shared
     np.testing.assert_array_equal(pairs[0].T_prior, se2(1.1, 2, 0.3))
     np.testing.assert_array_equal(pairs[1].T_prior, np.eye(4))
+    # an empty prior cell is a placeholder, not an identity guess to gate or score poses by
+    assert [p.prior_known for p in pairs] == [True, False, False]
     (tmp_path / "bad.csv").write_text("src,tgt,T\n")
     with pytest.raises(DiregInputError, match="header is src,tgt,T; expected source,target"):
         read_pairs_csv(tmp_path / "bad.csv")

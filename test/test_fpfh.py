@@ -148,6 +148,14 @@ def test_fpfh_register_with_prior_returns_the_full_pose():
     assert set(split) == {"network", "matching", "solver"} and min(split.values()) > 0
     assert sum(split.values()) <= wall
     np.testing.assert_array_equal(timed.T, res.T)
+    # The position prior measures the correction at the source sensor (the prior's translation):
+    # a guess 2.5 m off keeps the pose; without a guess it is off, whatever sigma says.
+    soft = fpfh_register(src, tgt, 2, 0.5, RansacConfig(prior_sigma_m=4.0), IcpConfig(),
+                         T_prior=T_prior)
+    assert translation_error(soft.T, T_gt) < 0.5 and rotation_error_deg(soft.T, T_gt) < 1.0
+    no_guess = fpfh_register(src, tgt, 2, 0.5, RansacConfig(prior_sigma_m=0.01), IcpConfig())
+    np.testing.assert_array_equal(
+        no_guess.T, fpfh_register(src, tgt, 2, 0.5, RansacConfig(), IcpConfig()).T)
 
 
 def test_fpfh_register_degenerate_and_bad_input():

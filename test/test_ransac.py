@@ -361,3 +361,62 @@ def test_ambiguity_is_reported_under_preemptive_scoring_and_unknown_in_3d():
     P3, Q3, _, _ = correspondences(rng, 3, 300, 0.5, 2.0, 0.005)
     res3 = ransac_3d(P3, Q3, 0.1, RansacConfig(iterations=1000))
     assert np.isnan(res3.ambiguity) and res3.T_rivals == ()
+
+
+def _aliased_posts(rng: np.random.Generator, T: np.ndarray, K_noise: int
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """Posts matched to themselves under ``T`` and, a few more of them, to the post two periods
+    along (an 8 m slide with more support than the truth), plus ``K_noise`` outliers."""
+    posts = _posts(rng)
+    moved = posts @ T[:2, :2].T + T[:2, 3]
+    slid = np.roll(moved, -2, axis=0)
+    P = np.concatenate([posts, posts, posts[:6], rng.uniform(-30, 30, (K_noise, 2))])
+    Q = np.concatenate([moved, slid, slid[:6], rng.uniform(-36, 36, (K_noise, 2))])
+    return P, Q
+
+
+@pytest.mark.parametrize("K_noise", [40, 1200])  # all scored, and preemptively (K > 512)
+def test_2d_position_prior_prefers_the_pose_near_the_prior_over_a_larger_slide(K_noise):
+    """The 8 m slide fits 6 more matches than the truth; the truth is where the prior put the
+    source sensor (anchor) up to 1 m. Inliers alone take the slide, the soft prior the truth."""
+    rng = np.random.default_rng(7)
+    T = se2(0.8, -0.4, np.radians(1.0))
+    P, Q = _aliased_posts(rng, T, K_noise)
+    anchor = np.array([0.0, -7.0])  # the source sensor, in the prior frame
+    free = ransac_2d(P, Q, 1.0, RansacConfig(iterations=5000), anchor)
+    assert translation_error(free.T, T) > 7.0  # prior_sigma_m 0 (default): the paper's count
+    soft = ransac_2d(P, Q, 1.0, RansacConfig(iterations=5000, prior_sigma_m=4.0), anchor)
+    assert soft.ok and translation_error(soft.T, T) < 0.1 and rotation_error_deg(soft.T, T) < 0.1
+    # the slide is still reported as the rival, and scores above the chosen pose on inliers
+    assert any(abs(translation_error(R, soft.T) - 8.0) < 0.5 for R in soft.T_rivals)
+    assert soft.ambiguity > 0.8
+    # without an anchor there is nothing to measure the correction at: the option does nothing
+    none = ransac_2d(P, Q, 1.0, RansacConfig(iterations=5000, prior_sigma_m=4.0))
+    np.testing.assert_array_equal(none.T, free.T)
+
+
+def test_2d_position_prior_does_not_penalise_a_rotation_about_the_sensor():
+    """A prior with the heading wrong by 90 deg but the position right: the true pose rotates
+    the cloud about the anchor, which it does not move, so it costs nothing and wins over a
+    smaller-rotation pose that moves the sensor by 12 m, even with a tight sigma."""
+    rng = np.random.default_rng(8)
+    anchor = np.array([5.0, 3.0])
+    R90 = se2(0.0, 0.0, np.radians(90.0))
+    T_true = se2(*anchor, 0.0) @ R90 @ se2(*(-anchor), 0.0)  # rotation about the anchor
+    T_far = se2(12.0, 0.0, 0.0)
+    P = rng.uniform(-30, 30, (150, 2))
+    Q = rng.uniform(-36, 36, (150, 2))
+    Q[:40] = P[:40] @ T_true[:2, :2].T + T_true[:2, 3]
+    Q[40:90] = P[40:90] @ T_far[:2, :2].T + T_far[:2, 3]  # 10 more matches
+    res = ransac_2d(P, Q, 1.0, RansacConfig(iterations=5000, prior_sigma_m=2.0), anchor)
+    assert translation_error(res.T, T_true) < 0.1 and rotation_error_deg(res.T, T_true) < 0.1
+    assert translation_error(ransac_2d(P, Q, 1.0, RansacConfig(iterations=5000)).T, T_far) < 0.1
+
+
+def test_2d_position_prior_off_reproduces_the_plain_search_exactly():
+    rng = np.random.default_rng(9)
+    P, Q = _aliased_posts(rng, se2(0.3, 0.2, 0.05), 200)
+    a = ransac_2d(P, Q, 1.0, RansacConfig(iterations=3000))
+    b = ransac_2d(P, Q, 1.0, RansacConfig(iterations=3000, prior_sigma_m=0.0), np.array([1.0, 2.0]))
+    np.testing.assert_array_equal(a.T, b.T)
+    assert a.ambiguity == b.ambiguity and a.iterations == b.iterations

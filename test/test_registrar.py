@@ -23,11 +23,12 @@ def _pair_10m_apart() -> tuple[Scan, Scan]:
     return source, target
 
 
-def _registrar(gate_m: float) -> Registrar:
+def _registrar(gate_m: float, prior_sigma_m: float = 0.0) -> Registrar:
     cfg = DiregConfig()
     cfg.model.encoder_channels, cfg.model.decoder_channels = [4, 8, 8, 8], [8, 8, 8, 8]
     cfg.model.out_channels = 8
     cfg.ransac.iterations, cfg.ransac.max_correction_m = 2000, gate_m
+    cfg.ransac.prior_sigma_m = prior_sigma_m
     torch.manual_seed(0)
     return Registrar(cfg, build_model(cfg).eval())
 
@@ -37,6 +38,13 @@ def test_without_a_prior_the_gate_is_off_and_the_search_global():
     reg = _registrar(gate_m=1.0).register(source, target)  # no prior known
     assert reg.ok
     assert np.allclose(reg.T_target_from_source[:2, 3], [10.0, 0.0], atol=0.05)
+    # so is the position prior, however tight, and for a pair that says its prior is unknown
+    tight = _registrar(gate_m=0.0, prior_sigma_m=0.2)
+    assert np.allclose(tight.register(source, target).T_target_from_source[:2, 3], [10.0, 0.0],
+                       atol=0.05)
+    unknown = ScanPair(source, target, np.eye(4), prior_known=False)
+    assert np.allclose(tight.register_many([unknown])[0].T_target_from_source[:2, 3], [10.0, 0.0],
+                       atol=0.05)
 
 
 def test_a_given_prior_is_bounded_by_the_gate():
@@ -142,9 +150,37 @@ def test_top_k_candidates_find_the_pose_when_the_nearest_feature_is_a_decoy():
     for k in (1, 8):
         registrar = _registrar(gate_m=0.0)
         registrar.cfg.matching.top_k = k
-        poses[k], corr[k], _, _ = registrar._correction(sv, tv, fs, ft, prior_known=True)
+        poses[k], corr[k], _, _ = registrar._correction(sv, tv, fs, ft, prior_known=True,
+                                                            anchor=np.zeros(2))
     assert translation_error(poses[1], T) > 1.0
     assert translation_error(poses[8], T) < 0.1 and rotation_error_deg(poses[8], T) < 0.1
     # what the metrics see is the nearest neighbour of each source voxel, whatever k is
     assert corr[1].shape == corr[8].shape == (n, 2)
     np.testing.assert_array_equal(corr[1], corr[8])
+
+
+def test_the_source_sensor_is_the_position_priors_anchor_and_no_prior_turns_it_off(monkeypatch):
+    """The source is voxelised in the prior frame, so RANSAC measures the prior's correction at
+    the prior's translation (forward) and at the target's origin (the backward solve); without a
+    prior the position prior is off like the gate."""
+    import direg_core.registrar as registrar_module
+    seen: list[tuple[float, np.ndarray]] = []
+    real = registrar_module.solve
+
+    def recording(src, tgt, dim, threshold, cfg, anchor=None):
+        seen.append((cfg.prior_sigma_m, np.asarray(anchor)))
+        return real(src, tgt, dim, threshold, cfg, anchor)
+
+    monkeypatch.setattr(registrar_module, "solve", recording)
+    source, target = _pair_10m_apart()
+    reg = _registrar(gate_m=0.0, prior_sigma_m=4.0)
+    prior = se2(9.0, 0.5, 0.02)
+    pair = ScanPair(source, target, prior)
+    reg.register_many([pair], check_cycle=True)
+    (s_fwd, a_fwd), (s_back, a_back) = seen
+    assert s_fwd == s_back == 4.0
+    np.testing.assert_allclose(a_fwd, prior[:2, 3])
+    np.testing.assert_allclose(a_back, [0.0, 0.0])
+    seen.clear()
+    reg.register(source, target)  # no prior known
+    assert seen[0][0] == 0.0

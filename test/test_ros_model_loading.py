@@ -23,10 +23,11 @@ def _radar_cfg() -> DiregConfig:
 def test_node_parameters_override_the_checkpoint_config(tmp_path: Path) -> None:
     ckpt = write_untrained_checkpoint(tmp_path / "m.pt", step=3, cfg=_radar_cfg())
     params = RegisterNodeParams(min_inliers=7, max_correction_m=2.0, max_correction_deg=3.0,
-                                icp_max_distance_m=1.0, max_ambiguity=0.8)
+                                icp_max_distance_m=1.0, max_ambiguity=0.8, prior_sigma_m=4.0)
     cfg = load_registrar(str(ckpt), "cpu", params).registrar.cfg
     assert cfg.registrar.min_inliers == 7 and cfg.registrar.max_ambiguity == 0.8
     assert (cfg.ransac.max_correction_m, cfg.ransac.max_correction_deg) == (2.0, 3.0)
+    assert cfg.ransac.prior_sigma_m == 4.0
     assert cfg.icp.enabled and cfg.icp.max_correspondence_distance == 1.0
 
 
@@ -45,3 +46,5 @@ def test_a_2d_gate_on_a_3d_checkpoint_is_refused_by_name(tmp_path: Path) -> None
         load_registrar(str(ckpt), "cpu", RegisterNodeParams(max_correction_m=1.0))
     with pytest.raises(DiregInputError, match="max_ambiguity"):
         load_registrar(str(ckpt), "cpu", RegisterNodeParams(max_ambiguity=0.8))
+    with pytest.raises(DiregInputError, match="prior_sigma_m"):
+        load_registrar(str(ckpt), "cpu", RegisterNodeParams(prior_sigma_m=4.0))

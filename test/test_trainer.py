@@ -335,6 +335,28 @@ def test_request_stop_and_incompatible_resume(tmp_path: Path) -> None:
         _trainer(_cfg("shared"), tmp_path, resume_from=True)
 
 
+@pytest.mark.parametrize("mode, prior_known", [("direg", True), ("teacher_aug", False)])
+def test_the_teacher_uses_the_prior_only_where_the_pair_has_one(mode: str, prior_known: bool,
+                                                                 tmp_path: Path) -> None:
+    # direg's teacher sees both scans in the map frame through the GNSS prior (the RANSAC prior
+    # gate and position prior apply); EYOC-style augmentation rotates and centres each cloud on
+    # its own, so its pairs have no prior to gate or score by.
+    from direg_core.registrar import Registrar
+    seen: dict[str, set[bool]] = {"labels": set(), "validation": set()}
+
+    class Recording(Registrar):
+        def register_many(self, pairs, voxels=None, prior_known=True, **kw):
+            # the labeller passes its ambiguity cutoff, the validation does not
+            seen["labels" if "ambiguity_cutoff" in kw else "validation"].add(prior_known)
+            return super().register_many(pairs, voxels, prior_known, **kw)
+
+    tr = _trainer(_cfg(mode, max_steps=2, val_every_steps=0), tmp_path,
+                  registrar_factory=Recording)
+    tr.fit(progress=False)
+    # the validation registers the un-augmented val pairs through their prior in every mode
+    assert seen == {"labels": {prior_known}, "validation": {True}}
+
+
 @pytest.mark.parametrize("overlap", [False, True])
 def test_the_teacher_registers_with_its_own_matching(overlap: bool, tmp_path: Path) -> None:
     # Inference draws RANSAC candidates from the 12 nearest features; the teacher (labels and the

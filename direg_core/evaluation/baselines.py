@@ -11,7 +11,7 @@ import numpy as np
 import open3d as o3d
 from scipy.spatial import cKDTree
 
-from direg_core.config import IcpConfig, RansacConfig
+from direg_core.config import IcpConfig, RansacConfig, without_prior
 from direg_core.errors import DiregInputError
 from direg_core.matching import feature_correspondences, nearest_only
 from direg_core.solvers import solve
@@ -152,7 +152,11 @@ def fpfh_register(source_pts: np.ndarray, target_pts: np.ndarray, dim: int, voxe
     t2 = time.perf_counter()
     src_c, tgt_c = Sv[corr[:, 0]], Tv[corr[:, 1]]
     tau = ransac_cfg.inlier_threshold_voxels * vs
-    res = solve(Sv[cand[:, 0]], Tv[cand[:, 1]], dim, tau, ransac_cfg)
+    # The prior gate and position prior (``ransac_cfg``) act only where a prior is given.
+    if T_prior is None:
+        res = solve(Sv[cand[:, 0]], Tv[cand[:, 1]], dim, tau, without_prior(ransac_cfg))
+    else:
+        res = solve(Sv[cand[:, 0]], Tv[cand[:, 1]], dim, tau, ransac_cfg, Tp[:dim, 3])
     T_corr = res.T
     if icp_cfg.enabled and res.ok:
         T_corr = icp(Sv, Tv, T_corr, icp_cfg, dim)

@@ -37,7 +37,8 @@ def gt_inlier_ratio(pair: ScanPair, src_c: np.ndarray, tgt_c: np.ndarray, thresh
 def learned_method(registrar: Registrar) -> Method:
     """The network + RANSAC (+ ICP) as an evaluation method."""
     def run(pair: ScanPair) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        reg = registrar.register(pair.source, pair.target, pair.T_prior)
+        reg = registrar.register(pair.source, pair.target,
+                                 pair.T_prior if pair.prior_known else None)
         if reg.source_voxels is None:
             return reg.T_target_from_source, np.zeros((0, 3)), np.zeros((0, 3))
         c = reg.correspondences
@@ -51,7 +52,8 @@ def fpfh_method(cfg: DiregConfig) -> Method:
     def run(pair: ScanPair) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         res, src_c, tgt_c = fpfh_register(pair.source.points, pair.target.points, cfg.voxel.dim,
                                           cfg.voxel.voxel_size, cfg.ransac, cfg.icp,
-                                          T_prior=pair.T_prior, return_correspondences=True,
+                                          T_prior=pair.T_prior if pair.prior_known else None,
+                                          return_correspondences=True,
                                           top_k=cfg.matching.top_k)
         return res.T, src_c, tgt_c
     return run

@@ -436,7 +436,7 @@ def load_pairs_csv(path: str | Path, feature_names: Sequence[str] = (), *, dim: 
                    expected_by: str = "the model") -> list[ScanPair]:
     """The pairs of a pairs CSV with their clouds loaded (``load_cloud``; a cloud named by several
     rows is read once and shared): ``T_gt`` from the T column, ``T_prior`` from the prior column
-    (identity where empty)."""
+    (identity and ``prior_known`` False where empty)."""
     cache: dict[Path, Scan] = {}
 
     def cloud(q: Path) -> Scan:
@@ -445,5 +445,6 @@ def load_pairs_csv(path: str | Path, feature_names: Sequence[str] = (), *, dim: 
         return cache[q]
     return [ScanPair(source=cloud(e.source), target=cloud(e.target),
                      T_prior=np.eye(4) if e.prior is None else e.prior,
-                     T_gt=e.T_target_from_source, name=f"{e.source.name}->{e.target.name}")
+                     T_gt=e.T_target_from_source, name=f"{e.source.name}->{e.target.name}",
+                     prior_known=e.prior is not None)
             for e in read_pairs_csv(path)]

@@ -15,14 +15,15 @@ __all__ = ["SolverResult", "icp", "ransac_2d", "ransac_3d", "rigid_fit", "solve"
 
 
 def solve(src_corr_pts: np.ndarray, tgt_corr_pts: np.ndarray, dim: int, threshold: float,
-          cfg: RansacConfig) -> SolverResult:
+          cfg: RansacConfig, anchor: np.ndarray | None = None) -> SolverResult:
     """RANSAC pose ``T_target_from_source`` of row-aligned correspondences, dispatching on ``dim``.
 
     dim = 2: ``ransac_2d`` (2-point SE(2), numpy); dim = 3: ``ransac_3d`` (open3d, 3-point).
-    ``threshold`` is tau_1 in metres (``cfg.inlier_threshold_voxels * voxel_size``).
+    ``threshold`` is tau_1 in metres (``cfg.inlier_threshold_voxels * voxel_size``); ``anchor``:
+    the source sensor's position in the input frame, for ``cfg.prior_sigma_m`` (2-D only).
     """
     if dim == 2:
-        return ransac_2d(src_corr_pts, tgt_corr_pts, threshold, cfg)
+        return ransac_2d(src_corr_pts, tgt_corr_pts, threshold, cfg, anchor)
     if dim == 3:
         return ransac_3d(src_corr_pts, tgt_corr_pts, threshold, cfg)
     raise DiregInputError(f"dim must be 2 or 3 (voxel.dim), got {dim!r}")

@@ -51,7 +51,19 @@ def _required_iterations(inlier_fraction: float, confidence: float, sample_size:
     return math.log(1.0 - confidence) / math.log(1.0 - p)
 
 
-def ransac_2d(src: np.ndarray, tgt: np.ndarray, threshold: float, cfg: RansacConfig) -> SolverResult:
+def _prior_cost(hyp: tuple[np.ndarray, ...], anchor: np.ndarray, cp: np.ndarray, cq: np.ndarray,
+                sigma: float) -> np.ndarray:
+    """0.5 (d / sigma)^2 per centred hypothesis (``cp``, ``cq``: the centroids), d how far it
+    moves the input-frame point ``anchor``: a -> R (a - cp) + t + cq."""
+    c, s, tx, ty = hyp
+    ax, ay = float(anchor[0] - cp[0]), float(anchor[1] - cp[1])
+    dx = c * ax - s * ay + tx + float(cq[0] - anchor[0])
+    dy = s * ax + c * ay + ty + float(cq[1] - anchor[1])
+    return (0.5 / (sigma * sigma)) * (dx * dx + dy * dy)
+
+
+def ransac_2d(src: np.ndarray, tgt: np.ndarray, threshold: float, cfg: RansacConfig,
+              anchor: np.ndarray | None = None) -> SolverResult:
     """Robust SE(2) pose from putative correspondences ``src[k] <-> tgt[k]``.
 
     ``src``, ``tgt``: (K, 2) (or (K, 3) with z ignored) row-aligned points; ``threshold``: inlier
@@ -62,7 +74,10 @@ def ransac_2d(src: np.ndarray, tgt: np.ndarray, threshold: float, cfg: RansacCon
     ill-conditioned) or when the source and target segment lengths differ by more than
     ``2 * threshold`` (two true inliers cannot, by the triangle inequality); see FINDINGS pitfall 1.
     Hypotheses are scored by inlier count (for K > ``PREEMPT_SUBSET``, preemptively: on a random
-    subset first, the best ``PREEMPT_KEEP`` of each batch on all K); the best is refit by least
+    subset first, the best ``PREEMPT_KEEP`` of each batch on all K), minus the soft position prior
+    ``0.5 (d / cfg.prior_sigma_m)^2`` where ``cfg.prior_sigma_m > 0`` and ``anchor`` (the moving
+    cloud's sensor position in the input frame, where the prior put it) is given, d how far the
+    hypothesis moves the anchor (the subset score pays the same share of it); the best is refit by least
     squares on its inliers a few times (refit -> recompute inliers) when ``cfg.refine``, at each
     ``cfg.refine_thresholds`` multiple of ``threshold`` in turn (``refine_staged``); the result's
     ``ambiguity`` compares it with the best rival pose among the scored hypotheses (see
@@ -90,11 +105,15 @@ def ransac_2d(src: np.ndarray, tgt: np.ndarray, threshold: float, cfg: RansacCon
     min_d = float(cfg.min_sample_distance)
     max_len_diff = 2.0 * tau
     gate_t, gate_r = float(cfg.max_correction_m), math.radians(cfg.max_correction_deg)
+    sigma = float(cfg.prior_sigma_m)
+    a_in = None if anchor is None or sigma <= 0 else np.asarray(anchor, float)[:2]
 
     rng = np.random.default_rng(cfg.seed)
     sub = np.sort(rng.choice(K, PREEMPT_SUBSET, replace=False)) if K > PREEMPT_SUBSET else None
     batch_cap = max(1, min(MAX_BATCH, MAX_BATCH_ELEMENTS // (K if sub is None else len(sub))))
-    best_count, best = -1, None  # best = (c, s, tx, ty) in centred coordinates
+    # best = (c, s, tx, ty) in centred coordinates; its score (count, less the prior's cost) and
+    # its inlier count, which the confidence bound needs
+    best_score, best_count, best = -math.inf, -1, None
     # Every fully scored hypothesis, for the rival poses behind ``ambiguity`` (a few thousand rows).
     scored: list[tuple[tuple[np.ndarray, ...], np.ndarray]] = []
     drawn = 0
@@ -130,22 +149,25 @@ def ransac_2d(src: np.ndarray, tgt: np.ndarray, threshold: float, cfg: RansacCon
             ang, c, s, tx, ty = ang[keep], c[keep], s[keep], tx[keep], ty[keep]
         hyp = (c.astype(np.float32), s.astype(np.float32), tx.astype(np.float32),
                ty.astype(np.float32))
+        cost = 0.0 if a_in is None else _prior_cost(hyp, a_in, cp, cq, sigma)
         if sub is None:
             counts = _inlier_counts(hyp, px, py, qx, qy, tau2)
-            k = int(np.argmax(counts))  # first maximum: deterministic tie-break
-            count = int(counts[k])
-            scored.append((hyp, counts))
+            scores = counts - cost
+            k = int(np.argmax(scores))  # first maximum: deterministic tie-break
+            kk = k
         else:
             pre = _inlier_counts(hyp, px[sub], py[sub], qx[sub], qy[sub], tau2)
+            pre = pre - cost * (len(sub) / K) if a_in is not None else pre
             n_keep = min(len(pre), max(1, math.ceil(PREEMPT_KEEP * len(pre))))
             top = np.sort(np.argpartition(-pre, n_keep - 1)[:n_keep])
-            top_hyp = tuple(h[top] for h in hyp)
-            counts = _inlier_counts(top_hyp, px, py, qx, qy, tau2)
-            k = int(top[np.argmax(counts)])
-            count = int(counts.max())
-            scored.append((top_hyp, counts))
-        if count > best_count:
-            best_count = count
+            hyp = tuple(h[top] for h in hyp)
+            counts = _inlier_counts(hyp, px, py, qx, qy, tau2)
+            scores = counts - (cost if a_in is None else cost[top])
+            kk = int(np.argmax(scores))
+            k = int(top[kk])
+        scored.append((hyp, scores))
+        if scores[kk] > best_score:
+            best_score, best_count = float(scores[kk]), int(counts[kk])
             best = (c[k], s[k], tx[k], ty[k])
         if drawn >= _required_iterations(best_count / K, cfg.confidence):
             break
@@ -155,7 +177,7 @@ def ransac_2d(src: np.ndarray, tgt: np.ndarray, threshold: float, cfg: RansacCon
                                 f"pairs closer than ransac.min_sample_distance={min_d} m or with "
                                 f"segment lengths differing by > 2*threshold, or correcting the prior by more "
                                 f"than ransac.max_correction_m / max_correction_deg)", drawn)
-    ambiguity, rivals = _rivals(scored, best, best_count, cfg)
+    ambiguity, rivals = _rivals(scored, best, best_score, cfg)
     T, inl = refine_staged(P, Q, _input_frame(best, cp, cq), tau, cfg)
     n = int(inl.sum())
     return SolverResult(T=T, inliers=inl, inlier_ratio=n / K, num_inliers=n, iterations=drawn,
@@ -173,8 +195,9 @@ def _input_frame(hyp: tuple, cp: np.ndarray, cq: np.ndarray) -> np.ndarray:
 
 
 def _rivals(scored: list[tuple[tuple[np.ndarray, ...], np.ndarray]], best: tuple,
-            best_count: int, cfg: RansacConfig) -> tuple[float, list[tuple]]:
-    """(inliers of the best hypothesis that is another pose over the chosen one's, up to
+            best_score: float, cfg: RansacConfig) -> tuple[float, list[tuple]]:
+    """(score (inliers, less any prior cost) of the best hypothesis that is another pose over
+    the chosen one's, up to
     ``cfg.num_rivals`` rival hypotheses, best first); (0, []) without a rival.
 
     Poses are compared in the centred frame, i.e. at the source centroid, where a rotation
@@ -182,7 +205,7 @@ def _rivals(scored: list[tuple[tuple[np.ndarray, ...], np.ndarray]], best: tuple
     rival is distinct from the chosen pose and from every rival before it (a slide by two posts,
     not the first slide again).
     """
-    if best_count <= 0:
+    if best_score <= 0:
         return 0.0, []
     c = np.concatenate([h[0] for h, _ in scored])
     s = np.concatenate([h[1] for h, _ in scored])
@@ -202,7 +225,7 @@ def _rivals(scored: list[tuple[tuple[np.ndarray, ...], np.ndarray]], best: tuple
     # At least one pass: the ambiguity needs the best rival even where none is to be reported.
     while candidate.any() and len(rivals) < max(1, cfg.num_rivals):
         k = np.flatnonzero(candidate)[int(np.argmax(counts[candidate]))]
-        support = support or float(counts[k]) / best_count
+        support = support or float(counts[k]) / best_score
         rivals.append((c[k], s[k], tx[k], ty[k]))
         candidate &= distinct(rivals[-1])
     return support, rivals[:cfg.num_rivals]

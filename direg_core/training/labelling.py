@@ -106,8 +106,10 @@ class StepLabeller:
                 aug = [ScanPair(transformed_scan(p.source, s.T_aug_source),
                                 transformed_scan(p.target, s.T_aug_target), np.eye(4))
                        for p, s in zip(pairs, students)]
+                # Each augmented cloud is rotated and centred on its own: no prior relates them.
                 regs = registrar.register_many(aug, voxels=[(s.source, s.target) for s in students],
-                                               check_cycle=cycle, ambiguity_cutoff=amb)
+                                               prior_known=False, check_cycle=cycle,
+                                               ambiguity_cutoff=amb)
                 labels = pl.registration_labels(regs)
                 for lab, s in zip(labels, students):
                     lab.T_target_from_source = pl.map_pose_from_augmented(
