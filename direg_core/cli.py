@@ -144,7 +144,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("source", type=Path, help="cloud .npy (N x D or N x (D + features)), .pcd or .ply")
     p.add_argument("target", type=Path)
     p.add_argument("--checkpoint", type=Path, required=True)
-    p.add_argument("--prior", type=Path, help="4x4 initial guess of T_target_from_source (text)")
+    p.add_argument("--prior", type=Path, help="4x4 initial guess of T_target_from_source (text); "
+                   "RANSAC weighs it by the checkpoint's ransac.prior_sigma_m (none: global search)")
     p.add_argument("--device", default="cpu")
     p.add_argument("--json", action="store_true", help="print JSON instead of text")
     p.set_defaults(func=cmd_register)

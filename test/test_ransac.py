@@ -411,6 +411,9 @@ def test_2d_position_prior_does_not_penalise_a_rotation_about_the_sensor():
     res = ransac_2d(P, Q, 1.0, RansacConfig(iterations=5000, prior_sigma_m=2.0), anchor)
     assert translation_error(res.T, T_true) < 0.1 and rotation_error_deg(res.T, T_true) < 0.1
     assert translation_error(ransac_2d(P, Q, 1.0, RansacConfig(iterations=5000)).T, T_far) < 0.1
+    # At sigma 1 m the 12 m pose costs 72 > its 50 inliers: no support, never a negative one.
+    tight = ransac_2d(P, Q, 1.0, RansacConfig(iterations=5000, prior_sigma_m=1.0), anchor)
+    assert translation_error(tight.T, T_true) < 0.1 and 0.0 <= tight.ambiguity < 0.2
 
 
 def test_2d_position_prior_off_reproduces_the_plain_search_exactly():

@@ -211,7 +211,7 @@ def _rivals(scored: list[tuple[tuple[np.ndarray, ...], np.ndarray]], best: tuple
     s = np.concatenate([h[1] for h, _ in scored])
     tx = np.concatenate([h[2] for h, _ in scored])
     ty = np.concatenate([h[3] for h, _ in scored])
-    counts = np.concatenate([n for _, n in scored])
+    scores = np.concatenate([n for _, n in scored])
 
     def distinct(pose: tuple) -> np.ndarray:
         pc, ps, ptx, pty = pose
@@ -224,8 +224,9 @@ def _rivals(scored: list[tuple[tuple[np.ndarray, ...], np.ndarray]], best: tuple
     support = 0.0
     # At least one pass: the ambiguity needs the best rival even where none is to be reported.
     while candidate.any() and len(rivals) < max(1, cfg.num_rivals):
-        k = np.flatnonzero(candidate)[int(np.argmax(counts[candidate]))]
-        support = support or float(counts[k]) / best_score
+        k = np.flatnonzero(candidate)[int(np.argmax(scores[candidate]))]
+        if not rivals:  # a rival the prior costs more than its inliers has no support
+            support = max(0.0, float(scores[k]) / best_score)
         rivals.append((c[k], s[k], tx[k], ty[k]))
         candidate &= distinct(rivals[-1])
     return support, rivals[:cfg.num_rivals]

@@ -21,7 +21,8 @@ class SolverResult:
     no valid sample); then ``T`` is the identity, i.e. "keep the prior", and ``reason`` says why.
     ``ambiguity`` (2-D only, NaN where the solver cannot tell) is the inlier count of the best
     hypothesis that is a *different* pose (``ransac.distinct_m`` / ``distinct_deg`` from the chosen
-    one) over the chosen hypothesis's count: near 1 when a rival pose explains the
+    one) over the chosen hypothesis's count (both less the position prior's cost where
+    ``ransac.prior_sigma_m`` scores one; floored at 0): near 1 when a rival pose explains the
     correspondences as well (a slide along periodic structure), near 0 for a unique pose.
     Quality gates (minimum inliers / ratio) belong to the caller (``RegistrarConfig``).
     """
