@@ -54,7 +54,7 @@ def load_registrar(path: str, device: str, gates: RegisterNodeParams,
     config wants fields the stream lacks is refused) against itself and checks that the forward
     pass and solver return a finite pose. Any problem raises ``DiregError`` naming the file.
     """
-    from direg_core.config import validate
+    from direg_core.config_checks import validate
     from direg_core.model import build_model
     from direg_core.registrar import Registrar
     from direg_core.training.checkpoint import load_checkpoint, load_state

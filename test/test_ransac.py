@@ -4,7 +4,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from direg_core.config import ConfigError, DiregConfig, RansacConfig, validate
+from direg_core.config import ConfigError, DiregConfig, RansacConfig
+from direg_core.config_checks import validate
 from direg_core.errors import DiregInputError
 from direg_core.solvers import SolverResult, ransac_2d, ransac_3d, rigid_fit, solve
 from direg_core.transforms import (from_rt, is_rigid, rotation_about_axis, rotation_error_deg,
