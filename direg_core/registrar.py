@@ -97,11 +97,11 @@ class Registrar:
 
     def register_many(self, pairs: Sequence[ScanPair],
                       voxels: Sequence[tuple[Voxels, Voxels]] | None = None,
-                      prior_known: bool = True, check_cycle: bool = False,
+                      check_cycle: bool = False,
                       ambiguity_cutoff: float = 0.0) -> list[Registration]:
         """Register several pairs with one batched network forward; failures are marked, not raised.
-        ``prior_known=False`` (or a pair's ``prior_known`` False): the pairs' ``T_prior`` are
-        placeholders, so the prior gate and the position prior are off.
+        A pair whose ``prior_known`` is False has a placeholder ``T_prior``: the prior gate and the
+        position prior are off for it.
         ``check_cycle``: also register target -> source (same features, matched the other way)
         and store the disagreement in ``cycle_error_m`` / ``cycle_error_deg``, except for poses
         whose ``ambiguity`` is at or above ``ambiguity_cutoff`` (0: none), which an ambiguity gate
@@ -123,8 +123,7 @@ class Registrar:
                     pair.T_prior, f"too few voxels (source {len(sv)}, target {len(tv)}; "
                     f"need registrar.min_points={min_pts})", t_net))
                 continue
-            out.append(self._solve(pair, sv, tv, *feat_of[i], t_net,
-                                   prior_known and pair.prior_known, check_cycle, ambiguity_cutoff))
+            out.append(self._solve(pair, sv, tv, *feat_of[i], t_net, check_cycle, ambiguity_cutoff))
         return out
 
     def _correction(self, sv: Voxels, tv: Voxels, fs: torch.Tensor, ft: torch.Tensor,
@@ -147,10 +146,11 @@ class Registrar:
         return T_corr, corr, t_nn, res
 
     def _solve(self, pair: ScanPair, sv: Voxels, tv: Voxels, fs: torch.Tensor, ft: torch.Tensor,
-               t_net: float, prior_known: bool, check_cycle: bool = False,
+               t_net: float, check_cycle: bool = False,
                ambiguity_cutoff: float = 0.0) -> Registration:
         t0 = time.perf_counter()
         dim = self.cfg.voxel.dim
+        prior_known = pair.prior_known
         # The source is voxelised in the prior frame, so its sensor sits at the prior's
         # translation; the target's (the backward solve's moving cloud) at its own origin.
         T_corr, corr, t_nn, res = self._correction(sv, tv, fs, ft, prior_known,

@@ -26,9 +26,9 @@ def _recording(log: list[tuple[str, float, str]]):
     """A registrar factory whose instances log (which model, its checksum, the thread) per call."""
 
     class Recording(Registrar):
-        def register_many(self, pairs, voxels=None, prior_known=True, check_cycle=False, **kw):
+        def register_many(self, pairs, voxels=None, check_cycle=False, **kw):
             log.append((self.role, _checksum(self.model), threading.current_thread().name))
-            return super().register_many(pairs, voxels, prior_known, check_cycle, **kw)
+            return super().register_many(pairs, voxels, check_cycle, **kw)
 
     def make(cfg, model, device):
         reg = Recording(cfg, model, device)
@@ -108,10 +108,10 @@ def test_modes_without_an_ema_teacher_do_not_overlap(mode: str, tmp_path: Path) 
 
 def test_a_worker_error_reaches_the_caller(tmp_path: Path) -> None:
     class Failing(Registrar):
-        def register_many(self, pairs, voxels=None, prior_known=True, check_cycle=False, **kw):
+        def register_many(self, pairs, voxels=None, check_cycle=False, **kw):
             if threading.current_thread().name.startswith("direg-labeller"):
                 raise ValueError("labeller broke")
-            return super().register_many(pairs, voxels, prior_known, check_cycle, **kw)
+            return super().register_many(pairs, voxels, check_cycle, **kw)
 
     tr = _trainer(_cfg(max_steps=4, overlap_teacher=True, overlap_worker="thread"), tmp_path,
                   registrar_factory=Failing)
@@ -124,17 +124,17 @@ def test_a_worker_error_reaches_the_caller(tmp_path: Path) -> None:
 class _FailsInTheLabeller(Registrar):
     """Raises in a labelling process only (top level: the process unpickles it by name)."""
 
-    def register_many(self, pairs, voxels=None, prior_known=True, check_cycle=False, **kw):
+    def register_many(self, pairs, voxels=None, check_cycle=False, **kw):
         if multiprocessing.parent_process() is not None:
             raise ValueError("labeller broke")
-        return super().register_many(pairs, voxels, prior_known, check_cycle, **kw)
+        return super().register_many(pairs, voxels, check_cycle, **kw)
 
 
 class _DiesInTheLabeller(Registrar):
-    def register_many(self, pairs, voxels=None, prior_known=True, check_cycle=False, **kw):
+    def register_many(self, pairs, voxels=None, check_cycle=False, **kw):
         if multiprocessing.parent_process() is not None:
             os._exit(3)
-        return super().register_many(pairs, voxels, prior_known, check_cycle, **kw)
+        return super().register_many(pairs, voxels, check_cycle, **kw)
 
 
 def test_a_labeller_process_labels_exactly_as_a_thread(tmp_path: Path) -> None:

@@ -212,9 +212,9 @@ def test_cycle_gate_asks_the_teacher_both_ways_and_drops_disagreeing_pairs(mode:
     asked: list[bool] = []
 
     class Disagreeing(Registrar):
-        def register_many(self, pairs, voxels=None, prior_known=True, check_cycle=False, **kw):
+        def register_many(self, pairs, voxels=None, check_cycle=False, **kw):
             asked.append(check_cycle)
-            regs = super().register_many(pairs, voxels, prior_known, check_cycle, **kw)
+            regs = super().register_many(pairs, voxels, check_cycle, **kw)
             for r in regs:
                 r.cycle_error_m = 99.0  # every pose disagrees with its reverse
             return regs
@@ -234,8 +234,8 @@ def test_ambiguity_gate_drops_pairs_with_a_rival_pose(tmp_path: Path) -> None:
     from direg_core.registrar import Registrar
 
     class Aliased(Registrar):
-        def register_many(self, pairs, voxels=None, prior_known=True, check_cycle=False, **kw):
-            regs = super().register_many(pairs, voxels, prior_known, check_cycle, **kw)
+        def register_many(self, pairs, voxels=None, check_cycle=False, **kw):
+            regs = super().register_many(pairs, voxels, check_cycle, **kw)
             for r in regs:
                 assert np.isfinite(r.ambiguity)  # the 2-D teacher reports it
                 r.ambiguity = 0.95  # every pose has a rival (a slide along periodic posts)
@@ -292,8 +292,8 @@ def test_a_label_pool_fills_the_batch_with_pairs_that_pass(tmp_path: Path) -> No
     refuse_every_other, label_calls = True, []
 
     class Labeller(Registrar):
-        def register_many(self, pairs, voxels=None, prior_known=True, check_cycle=False, **kw):
-            regs = super().register_many(pairs, voxels, prior_known, check_cycle, **kw)
+        def register_many(self, pairs, voxels=None, check_cycle=False, **kw):
+            regs = super().register_many(pairs, voxels, check_cycle, **kw)
             label_calls.append(check_cycle)  # validation needs no cycle check: False
             for k, (p, r) in enumerate(zip(pairs, regs)):
                 r.T_target_from_source, r.ok = p.T_gt, True  # a right pose: positives exist
@@ -345,10 +345,11 @@ def test_the_teacher_uses_the_prior_only_where_the_pair_has_one(mode: str, prior
     seen: dict[str, set[bool]] = {"labels": set(), "validation": set()}
 
     class Recording(Registrar):
-        def register_many(self, pairs, voxels=None, prior_known=True, **kw):
+        def register_many(self, pairs, voxels=None, **kw):
             # the labeller passes its ambiguity cutoff, the validation does not
-            seen["labels" if "ambiguity_cutoff" in kw else "validation"].add(prior_known)
-            return super().register_many(pairs, voxels, prior_known, **kw)
+            seen["labels" if "ambiguity_cutoff" in kw else "validation"].update(
+                p.prior_known for p in pairs)
+            return super().register_many(pairs, voxels, **kw)
 
     tr = _trainer(_cfg(mode, max_steps=2, val_every_steps=0), tmp_path,
                   registrar_factory=Recording)

@@ -37,8 +37,7 @@ def gt_inlier_ratio(pair: ScanPair, src_c: np.ndarray, tgt_c: np.ndarray, thresh
 def learned_method(registrar: Registrar) -> Method:
     """The network + RANSAC (+ ICP) as an evaluation method."""
     def run(pair: ScanPair) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        reg = registrar.register(pair.source, pair.target,
-                                 pair.T_prior if pair.prior_known else None)
+        reg = registrar.register_many([pair])[0]
         if reg.source_voxels is None:
             return reg.T_target_from_source, np.zeros((0, 3)), np.zeros((0, 3))
         c = reg.correspondences

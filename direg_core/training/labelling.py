@@ -103,13 +103,13 @@ class StepLabeller:
         amb = tc.label_max_ambiguity  # poses this gate refuses need no reverse registration
         with stats.timer("teacher"):
             if self.mode == "teacher_aug":
-                aug = [ScanPair(transformed_scan(p.source, s.T_aug_source),
-                                transformed_scan(p.target, s.T_aug_target), np.eye(4))
-                       for p, s in zip(pairs, students)]
                 # Each augmented cloud is rotated and centred on its own: no prior relates them.
+                aug = [ScanPair(transformed_scan(p.source, s.T_aug_source),
+                                transformed_scan(p.target, s.T_aug_target), np.eye(4),
+                                prior_known=False)
+                       for p, s in zip(pairs, students)]
                 regs = registrar.register_many(aug, voxels=[(s.source, s.target) for s in students],
-                                               prior_known=False, check_cycle=cycle,
-                                               ambiguity_cutoff=amb)
+                                               check_cycle=cycle, ambiguity_cutoff=amb)
                 labels = pl.registration_labels(regs)
                 for lab, s in zip(labels, students):
                     lab.T_target_from_source = pl.map_pose_from_augmented(
