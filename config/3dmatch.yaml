@@ -1,25 +1,32 @@
-# Indoor RGB-D fragments (3DMatch): 5 cm voxels, constant input features, RANSAC 10k + ICP.
+# 3DMatch indoor fragments (the paper's 3-D setting): 5 cm voxels, no input features, RANSAC 10k
+# with ICP after it, success at RTE < 0.3 m and RRE < 15 deg. The 2-D radar options (position prior,
+# rival negatives, top-k matching) have no 3-D counterpart and are set back to the paper's.
 voxel:
   dim: 3
   voxel_size: 0.05
-  feature_fields: []
+  feature_fields: []            # constant ones
   feature_offset: []
   feature_scale: []
+matching:
+  top_k: 1
 ransac:
   iterations: 10000
-  inlier_threshold_voxels: 2.0
-  edge_length_ratio: 0.8
+  refine_thresholds: [1.0]
+  prior_sigma_m: 0.0            # 2-D only
 icp:
   enabled: true
   max_correspondence_distance: 0.07
 train:
-  batch_size: 4
-  augment:
-    max_rotation_deg: 360.0
+  batch_size: 4                 # 3-D fragments hold ~20k voxels
+  lr: 0.1                       # FCGF's
+  label_max_cycle_m: 0.0
+  label_max_cycle_deg: 0.0
+  label_pool: 1
+  rival_negatives: false        # 2-D only
+  rival_weight: 1.0
 eval:
   rte_threshold: 0.3
   rre_threshold_deg: 15.0
   fmr_inlier_distance: 0.1
-  fmr_inlier_ratio: 0.05
 data:
   source: threedmatch

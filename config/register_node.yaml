@@ -1,5 +1,7 @@
 # Defaults of register_node; they mirror direg_ros/params.py (RegisterNodeParams), and a test checks that
-# they agree. Descriptions: `ros2 run direg_ros register_node --help`.
+# they agree. Descriptions: `ros2 run direg_ros register_node --help`. The registration settings
+# (ransac.*, registrar.*, icp.*, matching.top_k) are the checkpoint's unless set here or with -p,
+# by the config's own names; config/register_node_odometry.yaml is such a set.
 register_node:
   ros__parameters:
     checkpoint: ""
@@ -13,14 +15,7 @@ register_node:
     use_initial_guess: false
     initial_guess_max_gap_s: 0.5
     initial_guess_wait_s: 0.2
-    min_points: 10
-    min_inliers: 5
-    min_inlier_ratio: 0.05
-    max_ambiguity: 0.0
-    max_correction_m: 0.0
-    max_correction_deg: 0.0
-    prior_sigma_m: 0.0
-    icp_max_distance_m: 0.0
+    num_threads: 0
     qos_reliability: "sensor_data"
     qos_depth: 5
     sensor_frame: ""

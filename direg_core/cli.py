@@ -11,22 +11,16 @@ import numpy as np
 
 from direg_core.errors import DiregError
 
-REPO_CONFIG = Path(__file__).resolve().parents[1] / "config"
-
-
 def _config(args: argparse.Namespace) -> Any:
     from direg_core.config import load_config, parse_overrides
-    overrides = parse_overrides(getattr(args, "set", None))
-    path = args.config
-    if path is None:
-        default = REPO_CONFIG / "radar.yaml"
-        path = default if default.is_file() else None
-    return load_config(path, overrides)
+    return load_config(args.config, parse_overrides(getattr(args, "set", None)))
 
 
 def _add_config_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--config", type=Path, default=None,
-                   help="YAML config (default: config/radar.yaml)")
+    p.add_argument("--config", default=None, metavar="NAME_OR_FILE",
+                   help="a YAML file or a shipped preset: paper (the paper's radar setting), "
+                        "3dmatch, oxford (default: none, the built-in radar setting; "
+                        "`direg config` prints it)")
     p.add_argument("--set", action="append", metavar="KEY=VALUE",
                    help="override one option, e.g. --set train.lr=0.05 (repeatable)")
 
@@ -113,6 +107,16 @@ def cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_config(args: argparse.Namespace) -> int:
+    from direg_core.config import to_yaml
+    cfg = _config(args)
+    source = f"--config {args.config}" if args.config else "the built-in defaults"
+    sets = " ".join(f"--set {s}" for s in args.set or [])
+    print(f"# direg configuration: {source}{' ' + sets if sets else ''}")
+    print(to_yaml(cfg), end="")
+    return 0
+
+
 def cmd_simulate(args: argparse.Namespace) -> int:
     from direg_core.sim.record import simulate
     cfg = _config(args)
@@ -124,13 +128,20 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 def cmd_demo(args: argparse.Namespace) -> int:
     from direg_core.demo import run_demo
     cfg = _config(args)
-    run_demo(cfg, Path(args.out), budget_min=args.budget, quick=args.quick, ros=args.ros)
+    kwargs = {} if args.budget is None else {"budget_min": args.budget}
+    run_demo(cfg, Path(args.out), quick=args.quick, ros=args.ros, **kwargs)
     return 0
 
 
-def cmd_play(args: argparse.Namespace) -> int:
-    from direg_ros.play import run_play
-    return run_play(args)
+def run_play(argv: list[str]) -> int:
+    """``direg play ...``: direg_ros's own entry (``ros2 run direg_ros play``), loaded only when
+    asked for, so that direg_core never imports ROS otherwise."""
+    try:
+        from direg_ros.play import main as play_main
+    except ImportError as e:
+        print(f"direg play: error: needs the ROS 2 Python packages (rclpy): {e}", file=sys.stderr)
+        return 2
+    return int(play_main(argv) or 0)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -181,23 +192,29 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("demo", help="simulate, train direg from scratch, evaluate, write a report")
     _add_config_args(p)
     p.add_argument("--out", type=Path, default=Path("runs/demo"))
-    p.add_argument("--budget", type=float, default=15.0, help="training minutes per trained method")
+    p.add_argument("--budget", type=float, default=None,
+                   help="training minutes per trained method (default: direg_core.demo.BUDGET_MIN)")
     p.add_argument("--quick", action="store_true", help="3-minute smoke run")
     p.add_argument("--ros", action="store_true", help="also evaluate through the ROS 2 graph")
     p.set_defaults(func=cmd_demo)
 
-    p = sub.add_parser("play", help="publish a recording's topics through rclpy (ros2 bag play stand-in)")
-    try:
-        from direg_ros.play import add_play_arguments
-        add_play_arguments(p)
-    except ImportError:
-        p.add_argument("bags", nargs="+")
-    p.set_defaults(func=cmd_play)
+    p = sub.add_parser("config", help="print the resolved configuration as YAML (exactly what a "
+                       "run with the same --config / --set uses)")
+    _add_config_args(p)
+    p.set_defaults(func=cmd_config)
+
+    p = sub.add_parser("play", add_help=False,
+                       help="publish a recording's topics through rclpy (ros2 bag play stand-in; "
+                            "`direg play --help` lists its options)")
+    p.add_argument("args", nargs=argparse.REMAINDER)  # main() hands them to run_play
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of `direg`; input errors are printed as one line, exit code 2."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["play"]:
+        return run_play(argv[1:])
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args) or 0)

@@ -68,3 +68,38 @@ class ScanPair:
     T_gt: np.ndarray | None = None
     name: str = ""
     prior_known: bool = True
+
+
+# A cloud is 3-D when its height spans at least this fraction of its horizontal extent: a room
+# (3DMatch) spans ~0.6, a planar radar scan 0 and a 3-D radar or LiDAR scan of a road ~0.1.
+VOLUMETRIC_EXTENT_RATIO = 0.3
+# A radar scan holds 1-3 detections per occupied 2-D voxel; a depth or LiDAR scan read as radar
+# (its z taken for a feature) hundreds. Far above this the cloud is not what the setting is for.
+MAX_POINTS_PER_2D_VOXEL = 50.0
+
+
+def dimension_mismatch(points: np.ndarray, dim: int, voxel_size: float = 0.0) -> str | None:
+    """Why ``points`` (N, 3) do not fit a ``dim``-D registration, or None where they do: a 2-D
+    setting drops z, which on a volumetric cloud gives silent garbage; a 3-D one on a planar cloud
+    (z constant) has no constraint along z. With ``voxel_size``, a 2-D setting also refuses a cloud
+    far denser than radar (a 3-D scan whose z column was read as a feature)."""
+    if len(points) < 3:
+        return None
+    lo, hi = points.min(axis=0), points.max(axis=0)
+    horizontal, height = float(max(hi[0] - lo[0], hi[1] - lo[1])), float(hi[2] - lo[2])
+    if dim == 2 and height > VOLUMETRIC_EXTENT_RATIO * horizontal:
+        return (f"the cloud is 3-D (z spans {height:.2f} m against {horizontal:.2f} m in x/y) but "
+                f"the registration is 2-D (voxel.dim 2, the radar setting, which drops z): use a "
+                f"3-D config or checkpoint (e.g. --config 3dmatch)")
+    if dim == 3 and height == 0.0:
+        return ("the cloud is planar (z is the same everywhere) but the registration is 3-D "
+                "(voxel.dim 3): use the 2-D radar setting (the defaults, or a 2-D checkpoint)")
+    if dim == 2 and voxel_size > 0:
+        cells = len(np.unique(np.floor(points[:, :2] / voxel_size).astype(np.int64), axis=0))
+        density = len(points) / cells
+        if density > MAX_POINTS_PER_2D_VOXEL:
+            return (f"the cloud holds {density:.0f} points per {voxel_size:g} m cell (a radar scan "
+                    f"holds 1-3): a dense 3-D scan under the 2-D radar setting (voxel.dim 2)? If "
+                    f"its columns are x, y, z, use a 3-D config or checkpoint (e.g. --config "
+                    f"3dmatch)")
+    return None

@@ -1,7 +1,10 @@
 """Typed configuration: one small dataclass per stage, every default here and only here.
 
-YAML files under ``config/`` override these defaults; unknown keys and wrongly typed values raise
-``ConfigError`` naming the key path (``train.lr``), never a silent ignore.
+The defaults are the product's radar setting (what ``direg train`` runs with no file); presets under
+``config/`` (``paper``: the paper's radar setting, ``3dmatch``, ``oxford``; ``presets.py`` finds
+them) and ``--set`` override them. Unknown keys and wrongly typed values raise ``ConfigError``
+naming the key path (``train.lr``), never a silent ignore. Why each departure from the paper has its
+value, with the figures: ``docs/DEPARTURES.md``.
 """
 from __future__ import annotations
 
@@ -49,8 +52,9 @@ class MatchingConfig:
 
     backend: Literal["auto", "faiss", "torch"] = "auto"
     # Candidates per source voxel handed to RANSAC, nearest first (1: the paper's nearest
-    # neighbour). IR and FMR always use the nearest one.
-    top_k: int = 1
+    # neighbour). On radar a voxel's nearest feature is its partner for ~6 % of voxels; 12 was
+    # picked without GT (forward-backward agreement). IR and FMR always use the nearest one.
+    top_k: int = 12
 
 
 @dataclass
@@ -63,13 +67,14 @@ class RansacConfig:
     confidence: float = 0.999
     # 3-D: open3d CorrespondenceCheckerBasedOnEdgeLength similarity
     edge_length_ratio: float = 0.8
-    # 2-D: reject samples whose two points are closer than this (m) (FINDINGS pitfall 1)
+    # 2-D: reject samples whose two points are closer than this (m): two nearby points fix the
+    # heading badly.
     min_sample_distance: float = 1.0
     refine: bool = True
     # Refit rounds (refit on the inliers -> recompute them) at each of these multiples of tau_1 in
     # turn (the paper: tau_1 only). A tighter last stage drops the matches that a 2-voxel band
     # admits on either side of the true partner (local optimisation, still correspondences only).
-    refine_thresholds: list[float] = field(default_factory=lambda: [1.0])
+    refine_thresholds: list[float] = field(default_factory=lambda: [1.0, 0.5])
     # 2-D: hypotheses whose correction of the prior exceeds these are dropped before scoring
     # (0: off, a global search as in the paper). A gate at the prior's uncertainty keeps RANSAC
     # from preferring a slide along a guardrail over the true pose.
@@ -80,7 +85,9 @@ class RansacConfig:
     # where the prior put it (the prior's heading is not trusted, so a rotation about the sensor
     # costs nothing). 0: off (the paper's count alone). A slide along a guardrail that fits a few
     # more matches than the truth loses to it when it needs a larger correction of the prior.
-    prior_sigma_m: float = 0.0
+    # 4 m: the simulated consumer GNSS's relative error per axis, sqrt(2 (1.5^2 + 2.5^2)); set it
+    # from the receiver's covariance on real drives.
+    prior_sigma_m: float = 4.0
     # 2-D: a hypothesis at least this far (m, at the source centroid) or this much rotated from
     # the chosen pose is a rival pose; the best rival's support over the chosen one's is the
     # result's ``ambiguity``. Aliasing periods of radar scenes (guardrail posts, windows) are 3-4 m.
@@ -144,7 +151,8 @@ class TrainConfig:
     max_steps: int = 0  # 0: epochs decide
     time_budget_s: float = 0.0  # 0: no budget; else stop (and schedule EMA) by wall time
     batch_size: int = 8
-    lr: float = 0.1
+    # FCGF's 0.1 is for 3DMatch; radar batches (~1,500 voxels) picked 0.3 by the unsupervised val FMR.
+    lr: float = 0.3
     momentum: float = 0.8
     weight_decay: float = 1e-4
     lr_decay: float = 0.99  # ExponentialLR gamma, per epoch
@@ -152,7 +160,8 @@ class TrainConfig:
     ema_end: float = 1.0
     # tau_2 = positive_threshold_voxels * voxel_size
     positive_threshold_voxels: float = 2.0
-    # Many-to-many cap: a voxel keeps at most this many positives, its nearest (0: all; FINDINGS 2)
+    # Many-to-many cap: a voxel keeps at most this many positives, its nearest (0: all): a dense
+    # voxel would otherwise dominate the positive sample.
     max_positives_per_voxel: int = 4
     # Sampled per *batch*, as FCGF's code does (num_pos_per_batch, num_hn_samples_per_batch): a
     # radar batch of 8 scans holds ~1,500 voxels, so per-pair counts would mine every voxel of the
@@ -161,15 +170,16 @@ class TrainConfig:
     num_neg_per_batch: int = 256
     pos_margin: float = 0.1
     neg_margin: float = 1.4
-    # Negatives closer than this (voxels) to a positive's match are not mined (FINDINGS pitfall 2)
+    # Negatives closer than this (voxels) to a positive's match are not mined: a neighbour of the
+    # true partner is no negative at 0.5 m voxels.
     neg_exclusion_voxels: float = 2.0
     # Optional gate on pseudo-labels: skip a pair whose teacher inlier ratio is below this
     min_label_inlier_ratio: float = 0.0
-    # Optional forward-backward gate (FINDINGS pitfall 3): the teacher also registers target ->
-    # source and a pair whose two poses disagree by more than this gets no positives (0: off, as
-    # the paper). Both limits apply when set.
-    label_max_cycle_m: float = 0.0
-    label_max_cycle_deg: float = 0.0
+    # Forward-backward gate: the teacher also registers target -> source and a pair whose two
+    # poses disagree by more than this gets no positives (0: off, as the paper). Both limits apply
+    # when set. An early teacher labels about half of all pairs wrong; this keeps the consistent.
+    label_max_cycle_m: float = 1.0
+    label_max_cycle_deg: float = 2.0
     # Optional ambiguity gate: a pair whose teacher RANSAC found a rival pose (``ransac.distinct_*``
     # away) with at least this fraction of the chosen pose's inliers gets no positives (0: off,
     # as the paper; 2-D only). Slides along periodic structure pass the forward-backward gate
@@ -178,23 +188,23 @@ class TrainConfig:
     # Rival negatives: the point pairs the teacher RANSAC's rival poses (``ransac.num_rivals``)
     # would make positives (a slide along periodic posts pairs each post with its neighbour)
     # become negatives of the loss, hinged at neg_margin like the mined ones (off: the paper; 2-D).
-    rival_negatives: bool = False
-    # The rival term's weight in the loss (the FCGF terms weigh 1 each).
-    rival_weight: float = 1.0
+    rival_negatives: bool = True
+    # The rival term's weight in the loss (the FCGF terms weigh 1 each; 2 beat 1 and 3).
+    rival_weight: float = 2.0
     # With a gate, batches shrink to the pairs that pass. label_pool > 1: the teacher labels
     # label_pool x batch_size candidates per step and the first batch_size usable ones train the
     # student (an epoch is every pair offered to the teacher once; supervised ignores it). 1: one
-    # batch, as the paper.
-    label_pool: int = 1
+    # batch, as the paper; 3 fills a batch behind the forward-backward gate.
+    label_pool: int = 3
     # The teacher's matching and refit (its labels and the unsupervised validation): the paper's
     # nearest neighbour and tau_1 refit by default, whatever matching.top_k and
-    # ransac.refine_thresholds say for inference (measured in config/radar.yaml).
+    # ransac.refine_thresholds say for inference (a top-k teacher trained worse).
     teacher_top_k: int = 1
     teacher_refine_thresholds: list[float] = field(default_factory=lambda: [1.0])
     # Label step t + 1 on a second thread (core) while the student trains on step t: its teacher
     # is one EMA update older than the sequential trainer's (direg, teacher_aug; see
-    # training/overlap.py). False: the paper's order.
-    overlap_teacher: bool = False
+    # training/overlap.py). False: the paper's order. On 2 cores it trains 2.2x the steps.
+    overlap_teacher: bool = True
     # Where the overlapped teacher runs: "process" (its own core, no shared GIL) or "thread"
     # (no start-up, nothing pickled). CUDA tensors stay in the training process: on a GPU
     # device "process" runs as "thread".
@@ -207,7 +217,9 @@ class TrainConfig:
     checkpoint_every_steps: int = 200
     seed: int = 0
     device: str = "cpu"
-    num_threads: int = 0  # 0: torch default
+    # Threads per process (student, labeller); 0: split the available cores between them so they
+    # never oversubscribe (direg_core/threads.py).
+    num_threads: int = 0
 
 
 @dataclass
@@ -317,6 +329,19 @@ def to_dict(cfg: Any) -> dict[str, Any]:
     return dataclasses.asdict(cfg)
 
 
+def to_yaml(cfg: DiregConfig) -> str:
+    """The whole resolved config as YAML, in schema order (``direg config``); ``load_config`` of
+    this text gives ``cfg`` back."""
+    class _Dumper(yaml.SafeDumper):
+        pass
+
+    # Lists inline ([32, 64]), mappings as blocks: reads like the files under config/.
+    _Dumper.add_representer(list, lambda d, v: d.represent_sequence(
+        "tag:yaml.org,2002:seq", v, flow_style=True))
+    return yaml.dump(to_dict(cfg), Dumper=_Dumper, sort_keys=False, default_flow_style=False,
+                     width=100)
+
+
 def merge(base: dict[str, Any], override: dict[str, Any]) -> dict[str, Any]:
     """Recursive dict merge, override wins."""
     out = dict(base)
@@ -326,12 +351,12 @@ def merge(base: dict[str, Any], override: dict[str, Any]) -> dict[str, Any]:
 
 
 def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> DiregConfig:
-    """Load a YAML config (missing keys take the dataclass defaults) and apply overrides."""
+    """The defaults, overridden by a YAML file or preset name (``paper``; see ``presets.py``), then
+    by ``overrides``; validated."""
     data: dict[str, Any] = {}
     if path is not None:
-        p = Path(path)
-        if not p.is_file():
-            raise ConfigError(f"config file not found: {p}")
+        from direg_core.presets import resolve_config
+        p = resolve_config(path)
         try:
             data = yaml.safe_load(p.read_text()) or {}
         except yaml.YAMLError as e:
@@ -351,13 +376,29 @@ def parse_override(text: str) -> dict[str, Any]:
     if "=" not in text:
         raise ConfigError(f"override '{text}' must look like key.path=value")
     key, raw = text.split("=", 1)
-    value = yaml.safe_load(raw)
+    return nested(key.strip(), yaml.safe_load(raw))
+
+
+def nested(key: str, value: Any) -> dict[str, Any]:
+    """``("train.lr", 0.05)`` -> ``{'train': {'lr': 0.05}}``."""
     out: dict[str, Any] = {}
     cur = out
-    parts = key.strip().split(".")
+    parts = key.split(".")
     for p in parts[:-1]:
         cur = cur.setdefault(p, {})
     cur[parts[-1]] = value
+    return out
+
+
+def with_overrides(cfg: DiregConfig, flat: dict[str, Any]) -> DiregConfig:
+    """``cfg`` with ``{"ransac.prior_sigma_m": 2.0, ...}`` applied and validated (a bad key or
+    value is a ``ConfigError`` naming it): the nodes' overrides of a checkpoint's config."""
+    data = to_dict(cfg)
+    for key, value in flat.items():
+        data = merge(data, nested(key, value))
+    from direg_core.config_checks import validate  # late: it imports this module's schemas
+    out = from_dict(DiregConfig, data)
+    validate(out)
     return out
 
 

@@ -19,16 +19,22 @@ import torch
 
 from direg_core import __version__
 from direg_core.cloud import Scan, ScanPair
-from direg_core.config import DiregConfig, to_dict
+from direg_core.config import DiregConfig, to_yaml
+from direg_core.errors import DiregInputError
 from direg_core.evaluation.evaluate import (Method, evaluate, fpfh_method, icp_refined,
                                             learned_method, odometry_config, prior_icp_baseline,
                                             prior_method)
-from direg_core.evaluation.metrics import ICP_COLUMN, format_table, rre_deg, rte
-from direg_core.evaluation.plots import plot_example_pairs, plot_run_comparison, plot_tracks
+from direg_core.evaluation.metrics import (ICP_COLUMN, format_table, rre_deg, rte,
+                                           success_of_errors)
+from direg_core.evaluation.plots import plot_example_pairs, plot_run_comparison, plot_track_errors
 from direg_core.registrar import Registrar
+from direg_core.threads import plan_threads
 from direg_core.transforms import invert
 
 TRAINED = ("direg", "supervised", "teacher_aug")
+# Training minutes per trained method: three of them, the baselines and the evaluation finish in
+# about half an hour on 2 cores (the README's main job).
+BUDGET_MIN = 8.0
 QUICK = dict(budget_min=0.75, test_pairs=40, val_pairs=16)
 
 
@@ -90,24 +96,38 @@ def train_or_resume(cfg: DiregConfig, mode: str, splits: dict[str, list[ScanPair
     return ckpt
 
 
-def _chain_track(registrar: Registrar, scans: list[Scan]) -> np.ndarray:
-    """Odometry by chaining direg relative poses, anchored at the first coarse (GNSS) fix; the
-    registrar should carry ``odometry_config`` (what register_node runs on a replay)."""
-    T_map = scans[0].T_map_from_sensor_coarse.copy()
-    xy = [T_map[:2, 3].copy()]
-    for prev, cur in zip(scans, scans[1:]):
-        # prior of T_prev_from_cur from the coarse poses, like register_node's initial guess
+def _odometry_errors(registrar: Registrar, keys: list[Scan]) -> dict[str, Any]:
+    """Chain direg's relative poses over consecutive keyframes (the registrar carries
+    ``odometry_config``: what register_node runs on a replay), anchored at the first GT pose so
+    that its error is the odometry's drift, beside GNSS; errors against GT per keyframe."""
+    gt = [s.T_map_from_sensor_gt for s in keys]
+    T = gt[0].copy()
+    xy, step_direg, step_gnss, refused = [T[:2, 3].copy()], [], [], 0
+    for prev, cur, g_prev, g_cur in zip(keys, keys[1:], gt, gt[1:]):
+        # the prior of T_prev_from_cur from the coarse poses, like register_node's initial guess
         prior = invert(prev.T_map_from_sensor_coarse) @ cur.T_map_from_sensor_coarse
         reg = registrar.register(cur, prev, prior)
         # a refused pose (register_node publishes none) falls back to the coarse motion
         T_rel = reg.T_target_from_source if reg.ok else prior
-        T_map = T_map @ T_rel
-        xy.append(T_map[:2, 3].copy())
-    return np.asarray(xy)
+        refused += not reg.ok
+        T_gt_rel = invert(g_prev) @ g_cur
+        step_direg.append(rte(T_rel, T_gt_rel))
+        step_gnss.append(rte(prior, T_gt_rel))
+        T = T @ T_rel
+        xy.append(T[:2, 3].copy())
+    xy_gt = np.array([g[:2, 3] for g in gt])
+    xy_gnss = np.array([s.T_map_from_sensor_coarse[:2, 3] for s in keys])
+    xy_direg = np.asarray(xy)
+    dist = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy_gt, axis=0), axis=1))])
+    return {"GT": xy_gt, "GNSS": xy_gnss, "direg": xy_direg, "distance_m": dist,
+            "error_gnss_m": np.linalg.norm(xy_gnss - xy_gt, axis=1),
+            "error_direg_m": np.linalg.norm(xy_direg - xy_gt, axis=1),
+            "step_error_gnss_m": np.asarray(step_gnss), "step_error_direg_m": np.asarray(step_direg),
+            "refused": refused}
 
 
 def _track_figure(registrar: Registrar, scans: list[Scan], test_pairs: list[ScanPair],
-                  png: Path, max_keyframes: int = 120, spacing_m: float = 4.0) -> Path:
+                  png: Path, max_keyframes: int = 120, spacing_m: float = 4.0) -> dict[str, Any]:
     test_ids = {(p.source.drive, p.source.index) for p in test_pairs}
     by_drive: dict[str, list[Scan]] = {}
     for s in scans:
@@ -125,13 +145,16 @@ def _track_figure(registrar: Registrar, scans: list[Scan], test_pairs: list[Scan
                 keys.append(s)
             if len(keys) >= max_keyframes:
                 break
-        if len(keys) < 3:
-            continue
-        tracks[drive] = {"GT": np.array([s.T_map_from_sensor_gt[:2, 3] for s in keys]),
-                         "GNSS": np.array([s.T_map_from_sensor_coarse[:2, 3] for s in keys]),
-                         "direg": _chain_track(registrar, keys)}
-    return plot_tracks(tracks, png, "test drives: GT, GNSS and direg odometry (register_node's "
-                                    "replay recipe: prior gate + ICP; anchored at the first GNSS fix)")
+        if len(keys) >= 3:
+            tracks[drive] = _odometry_errors(registrar, keys)
+    plot_track_errors(tracks, png, "test drives: direg odometry (config/register_node_odometry.yaml, "
+                                   "anchored at the first GT pose) and GNSS, against GT")
+    return {d: {"keyframes": len(t["GT"]), "distance_m": float(t["distance_m"][-1]),
+                "final_error_direg_m": float(t["error_direg_m"][-1]),
+                "median_error_gnss_m": float(np.median(t["error_gnss_m"])),
+                "median_step_error_direg_m": float(np.median(t["step_error_direg_m"])),
+                "median_step_error_gnss_m": float(np.median(t["step_error_gnss_m"])),
+                "refused": t["refused"]} for d, t in tracks.items()}
 
 
 def _examples_figure(registrar: Registrar, pairs: list[ScanPair], png: Path, cfg: DiregConfig) -> Path:
@@ -142,7 +165,7 @@ def _examples_figure(registrar: Registrar, pairs: list[ScanPair], png: Path, cfg
         if reg.source_voxels is None or p.T_gt is None:
             continue
         e_t, e_r = rte(reg.T_target_from_source, p.T_gt), rre_deg(reg.T_target_from_source, p.T_gt)
-        ok = e_t < cfg.eval.rte_threshold and e_r < cfg.eval.rre_threshold_deg
+        ok = success_of_errors(e_t, e_r, cfg.eval)
         if wanted[ok] == 0:
             continue
         wanted[ok] -= 1
@@ -167,27 +190,61 @@ def _score(make: Callable[[DiregConfig], Method], cfg: DiregConfig, pairs: list[
     return row
 
 
+def _git_commit() -> str:
+    """The checkout's commit (``-dirty`` with local changes), or "unknown" outside git."""
+    import subprocess
+    root = Path(__file__).resolve().parents[1]
+    try:
+        rev = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=root, capture_output=True,
+                             text=True, timeout=10, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,
+                               capture_output=True, text=True, timeout=10).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+    return rev + ("-dirty" if dirty else "")
+
+
 def _report(out: Path, cfg: DiregConfig, rows: dict[str, dict], trained: dict[str, dict],
-            splits: dict[str, list[ScanPair]], n_test: int, budget_min: float, wall_s: float) -> Path:
+            splits: dict[str, list[ScanPair]], n_test: int, budget_min: float, wall_s: float,
+            tracks: dict[str, dict]) -> Path:
+    plan = plan_threads(cfg.train.num_threads, cfg.train.overlap_teacher)
+    stamp = f"{time.strftime('%Y-%m-%d')}, commit {_git_commit()}"
+    steps = ", ".join(f"{m} {t['steps']:,} steps" for m, t in trained.items())
     lines = [
         "# direg demo report", "",
         f"Unsupervised `direg` trained from random initialisation on the simulator's unlabeled drives "
-        f"(GNSS prior only), {budget_min:g} min of training per trained method on "
-        f"{torch.get_num_threads()} CPU thread(s); evaluated on {n_test} cross-drive pairs of the "
-        f"held-out test tiles against ground truth.", "",
+        f"(GNSS prior only), {budget_min:g} min of training per trained method on {plan.cores} "
+        f"CPU core(s); evaluated on {n_test} cross-drive pairs of the held-out test tiles against "
+        f"ground truth.", "",
+        f"<!-- README demo table: `bash scripts/demo.sh`, {stamp} -->",
         format_table(rows), "",
+        f"`bash scripts/demo.sh` ({stamp}; {budget_min:g} min per trained method, "
+        f"{steps}; wall "
+        f"{wall_s / 60:.0f} min on {plan.cores} cores).", "",
         f"Success: RTE < {cfg.eval.rte_threshold} m and RRE < {cfg.eval.rre_threshold_deg} deg; RTE/RRE "
         f"are means over successful pairs. IR: inlier ratio of the method's correspondences under GT at "
         f"{cfg.eval.fmr_inlier_distance} m; FMR: pairs with IR > {cfg.eval.fmr_inlier_ratio:.0%}. "
         f"Time: per pair, voxelisation to pose. RR +ICP: the same method with point-to-point ICP "
         f"at tau_1 after RANSAC (the paper's radar setting has none; register_node's "
-        f"icp_max_distance_m); the GNSS + ICP row is ICP alone from the prior, coarse to fine.", "",
+        f"icp.enabled); the GNSS + ICP row is ICP alone from the prior, coarse to fine.", "",
         "## Training", "",
         "| method | steps | pairs/s | best unsupervised val FMR | at step |", "|---|---|---|---|---|"]
     for m, t in trained.items():
         fmr = t.get("best_fmr")
         lines.append(f"| {m} | {t['steps']} | {t['pairs_per_s']:.1f} | "
                      f"{'-' if fmr is None else f'{100 * fmr:.1f} %'} | {t.get('best_step')} |")
+    lines += ["", f"Threads: student {plan.student}, labeller process {plan.labeller} "
+              f"(train.num_threads {cfg.train.num_threads}: 0 splits the cores).", "",
+              "## Odometry on two test drives", "",
+              "direg's relative poses chained over keyframes ~4 m apart (the recipe of "
+              "config/register_node_odometry.yaml), anchored at the first GT pose, beside GNSS:", "",
+              "| drive | keyframes | distance (m) | direg drift at the end (m) | GNSS error, median (m) "
+              "| step error direg, median (m) | step error GNSS, median (m) | refused |",
+              "|---|---|---|---|---|---|---|---|"]
+    for d, t in tracks.items():
+        lines.append(f"| {d} | {t['keyframes']} | {t['distance_m']:.0f} | {t['final_error_direg_m']:.2f} "
+                     f"| {t['median_error_gnss_m']:.2f} | {t['median_step_error_direg_m']:.3f} "
+                     f"| {t['median_step_error_gnss_m']:.3f} | {t['refused']} |")
     lines += ["", "Pairs per split: " + ", ".join(f"{k} {len(v)}" for k, v in splits.items()), "",
               "## Figures", "", "![val FMR](fmr_bootstrap.png)", "", "![tracks](tracks.png)", "",
               "![examples](examples.png)", "", "![world](data/world.png)", "",
@@ -195,17 +252,18 @@ def _report(out: Path, cfg: DiregConfig, rows: dict[str, dict], trained: dict[st
               f"- direg {__version__}, torch {torch.__version__}, numpy {np.__version__}, "
               f"python {platform.python_version()}",
               f"- machine: {platform.machine()}, {platform.system()} {platform.release()}, "
-              f"{torch.get_num_threads()} torch thread(s)",
+              f"{plan.cores} core(s) available",
               f"- seeds: sim {cfg.sim.seed}, mining {cfg.data.mining.seed}, train {cfg.train.seed}, "
               f"ransac {cfg.ransac.seed}",
               f"- wall time: {wall_s / 60:.1f} min", "",
-              "## Config", "", "```json", json.dumps(to_dict(cfg), indent=1, default=str), "```"]
+              "## Config", "", "`direg config` prints the same for any run:", "",
+              "```yaml", to_yaml(cfg).rstrip(), "```"]
     path = out / "report.md"
     path.write_text("\n".join(lines) + "\n")
     return path
 
 
-def run_demo(cfg: DiregConfig, out: Path, budget_min: float = 15.0, quick: bool = False,
+def run_demo(cfg: DiregConfig, out: Path, budget_min: float = BUDGET_MIN, quick: bool = False,
              ros: bool = False, test_pairs: int = 200, val_pairs: int = 48) -> Path:
     """Run the whole demo into ``out``; returns the report path."""
     from direg_core.io.pairs import mine_pairs
@@ -259,15 +317,21 @@ def run_demo(cfg: DiregConfig, out: Path, budget_min: float = 15.0, quick: bool 
     plot_run_comparison({m: out / "runs" / m / "metrics.jsonl" for m in ("direg", "teacher_aug")},
                         "val_fmr", out / "fmr_bootstrap.png",
                         "unsupervised validation FMR during training (no GT)", "val FMR")
-    _track_figure(Registrar(odometry_config(c), model), scans, splits["test"], out / "tracks.png")
+    tracks = _track_figure(Registrar(odometry_config(c), model), scans, splits["test"],
+                           out / "tracks.png")
     _examples_figure(registrar, splits["test"], out / "examples.png", cfg)
-    if ros:
-        from direg_ros.evaluation import evaluate_through_ros
+    if ros:  # the one use of ROS, loaded from direg_ros only when asked for
+        try:
+            from direg_ros.evaluation import evaluate_through_ros
+        except ImportError as e:
+            raise DiregInputError(f"direg demo --ros needs the ROS 2 Python packages: {e}") from None
         label = "direg via register_node (ROS 2; consecutive scans of one drive)"
         rows[label] = evaluate_through_ros(out / "direg_model.pt", out / "data", cfg)
         _write_json(results_path, rows)
+    for mode in TRAINED:  # accuracy figures name their step count
+        rows[mode]["steps"] = trained[mode]["steps"]
     report = _report(out, cfg, rows, trained, splits, len(splits["test"]), budget_min,
-                     time.perf_counter() - t_start)
+                     time.perf_counter() - t_start, tracks)
     print(format_table(rows))
     _say(f"report: {report}; model: {out / 'direg_model.pt'}")
     return report

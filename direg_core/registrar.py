@@ -9,13 +9,15 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Sequence
 
 import numpy as np
 import torch
 
-from direg_core.cloud import Scan, ScanPair
+from direg_core.cloud import Scan, ScanPair, dimension_mismatch
 from direg_core.config import DiregConfig, inlier_threshold, without_prior
+from direg_core.errors import DiregInputError
 from direg_core.matching import feature_correspondences, nearest_only
 from direg_core.model.features import extract_features
 from direg_core.solvers import SolverResult, solve
@@ -79,13 +81,28 @@ class Registrar:
         # Without a prior there is nothing for the RANSAC prior gate to bound.
         self._ransac_no_prior = without_prior(cfg.ransac)
 
+    @classmethod
+    def from_checkpoint(cls, path: str | Path, device: str = "cpu") -> Registrar:
+        """The deployed model of a checkpoint (its EMA teacher) with the config it was trained
+        with: ``Registrar.from_checkpoint("runs/train/best.pt").register(source, target, T)``."""
+        from direg_core.training.checkpoint import load_model_for_inference
+        cfg, model = load_model_for_inference(path, device)
+        return cls(cfg, model, device)
+
     def set_model(self, model: torch.nn.Module) -> None:
         """Swap the network (hot reload); the caller makes sure no registration is running."""
         self.model = model
 
     def register(self, source: Scan, target: Scan, T_prior: np.ndarray | None = None) -> Registration:
         """Register ``source`` to ``target``; ``T_prior`` guesses ``T_target_from_source`` (None:
-        no guess, identity and a global RANSAC search whatever ``ransac.max_correction_*`` say)."""
+        no guess, identity and a global RANSAC search whatever ``ransac.max_correction_*`` say).
+        A cloud that does not fit the config's dimension (a room under the 2-D radar setting) is a
+        ``DiregInputError``."""
+        for role, scan in (("source", source), ("target", target)):
+            why = dimension_mismatch(scan.points, self.cfg.voxel.dim, self.cfg.voxel.voxel_size)
+            if why:
+                name = f" '{scan.frame_id}'" if scan.frame_id else ""
+                raise DiregInputError(f"{role} cloud{name}: {why}")
         pair = ScanPair(source, target, np.eye(4) if T_prior is None else T_prior,
                         prior_known=T_prior is not None)
         return self.register_many([pair])[0]

@@ -20,9 +20,10 @@ import numpy as np
 
 from direg_core.cloud import Scan
 from direg_core.config import DataConfig, DiregConfig, EvalConfig
-from direg_core.evaluation.evaluate import odometry_config
-from direg_core.evaluation.metrics import rre_deg, rte
+from direg_core.evaluation.evaluate import ODOMETRY_PARAMETERS
+from direg_core.evaluation.metrics import rre_deg, rte, success_of_errors
 from direg_core.io.bags import BagReader, read_scans
+from direg_core.presets import shipped_file
 from direg_core.transforms import invert, yaw_of
 
 
@@ -59,25 +60,20 @@ def _ros_value(v: Any) -> str:
 
 def replay_node_params(checkpoint: str | Path, bag: Path, data: DataConfig,
                        sensor_frame: str = "radar") -> dict[str, Any]:
-    """register_node parameters for scoring a replayed drive on consecutive scans: a keyframe every
-    scan (each pose is relative to the scan before), the bag's GNSS as the initial guess with the
-    RANSAC prior gate, ICP after RANSAC, the radar mount (base_link <- sensor_frame) from the bag's /tf_static,
-    reliable QoS for a replay."""
+    """The bag-specific register_node parameters of a replay scored on consecutive scans (the
+    recipe itself: ``--params-file`` ``odometry_parameters_file()``): the checkpoint, reliable QoS
+    for a replay, and the radar mount (base_link <- sensor_frame) from the bag's /tf_static."""
     static = BagReader.from_config(data, paths=[bag]).read_poses(bag).static
     mount = static.lookup("base_link", sensor_frame)
     mount = np.eye(4) if mount is None else mount
-    odo = odometry_config(DiregConfig())  # radar: tau_1 = 1 m
     return {"checkpoint": str(checkpoint), "qos_reliability": "reliable", "qos_depth": 1000,
-            "use_initial_guess": True, "keyframe_distance_m": 0.0, "keyframe_angle_deg": 0.0,
-            "keyframe_reset_after_failures": 1,
-            # the recipe of direg_core.evaluation.evaluate.odometry_config (why: its docstring)
-            "max_correction_m": odo.ransac.max_correction_m,
-            "max_correction_deg": odo.ransac.max_correction_deg,
-            "icp_max_distance_m": odo.icp.max_correspondence_distance,
-            "min_inlier_ratio": odo.registrar.min_inlier_ratio,
-            "min_inliers": odo.registrar.min_inliers,
             "base_from_sensor": [float(mount[0, 3]), float(mount[1, 3]), float(mount[2, 3]),
                                  0.0, 0.0, yaw_of(mount)]}
+
+
+def odometry_parameters_file() -> Path:
+    """``config/register_node_odometry.yaml`` as shipped (checkout or install)."""
+    return shipped_file(ODOMETRY_PARAMETERS)
 
 
 def evaluate_through_ros(checkpoint: Path, data_dir: Path, cfg: DiregConfig, drive: str | None = None,
@@ -96,6 +92,7 @@ def evaluate_through_ros(checkpoint: Path, data_dir: Path, cfg: DiregConfig, dri
     env = dict(os.environ, ROS_DOMAIN_ID=str(domain), PYTHONUNBUFFERED="1")
     args = [sys.executable, "-m", "direg_ros.register_node", "--ros-args",
             "-r", "points:=/radar/points", "-r", "initial_guess:=/gnss/odom",
+            "--params-file", str(odometry_parameters_file()),
             *ros_param_args(replay_node_params(checkpoint, bag, cfg.data,
                                                scans[0].frame_id or "radar"))]
     log = open(Path(data_dir).parent / "register_node.log", "w")
@@ -155,7 +152,7 @@ def score_consecutive(scans: Sequence[Scan], poses_by_stamp: dict[int, np.ndarra
         e_t, e_r = rte(T, T_gt), rre_deg(T, T_gt)
         all_t.append(e_t)
         all_r.append(e_r)
-        if e_t < cfg.rte_threshold and e_r < cfg.rre_threshold_deg:
+        if success_of_errors(e_t, e_r, cfg):
             hits += 1
             ok_t.append(e_t)
             ok_r.append(e_r)

@@ -1,8 +1,7 @@
-"""Model loading for the nodes: a checkpoint's teacher in a ``Registrar`` with the node's gates,
-validated by a dry run before anything swaps it in (runs on a worker thread)."""
+"""Model loading for the nodes: a checkpoint's teacher in a ``Registrar`` with the checkpoint's
+registration settings (and the node's overrides of them), validated by a dry run before anything swaps it in (runs on a worker thread)."""
 from __future__ import annotations
 
-import copy
 import hashlib
 import threading
 import time
@@ -14,7 +13,6 @@ import numpy as np
 
 from direg_core.cloud import Scan
 from direg_core.errors import ConfigError, DiregError, DiregInputError
-from direg_ros.params import RegisterNodeParams
 
 
 @dataclass
@@ -46,15 +44,17 @@ def probe_scan(feature_names: Sequence[str], n: int = 200, seed: int = 0) -> Sca
                 feature_names=tuple(feature_names), frame_id="probe")
 
 
-def load_registrar(path: str, device: str, gates: RegisterNodeParams,
+def load_registrar(path: str, device: str, overrides: dict[str, Any] | None = None,
                    probe: Scan | None = None) -> LoadedModel:
-    """Load a checkpoint's teacher, build a ``Registrar`` with the node's gates and dry-run it.
+    """Load a checkpoint's teacher into a ``Registrar`` with the checkpoint's own registration
+    settings, ``overrides`` (``{"ransac.prior_sigma_m": 2.0}``: the node parameters the user set)
+    applied, and dry-run it.
 
     The dry run registers ``probe`` (the newest real scan where one exists, so a checkpoint whose
     config wants fields the stream lacks is refused) against itself and checks that the forward
     pass and solver return a finite pose. Any problem raises ``DiregError`` naming the file.
     """
-    from direg_core.config_checks import validate
+    from direg_core.config import with_overrides
     from direg_core.model import build_model
     from direg_core.registrar import Registrar
     from direg_core.training.checkpoint import load_checkpoint, load_state
@@ -63,19 +63,8 @@ def load_registrar(path: str, device: str, gates: RegisterNodeParams,
         raise DiregInputError("no checkpoint path (set the 'checkpoint' parameter or publish one "
                               "on ~/checkpoint)")
     ckpt = load_checkpoint(path)  # one read: weights and version come from the same file
-    cfg = copy.deepcopy(ckpt.config)
-    cfg.registrar.min_points = gates.min_points
-    cfg.registrar.min_inliers = gates.min_inliers
-    cfg.registrar.min_inlier_ratio = gates.min_inlier_ratio
-    cfg.registrar.max_ambiguity = gates.max_ambiguity
-    cfg.ransac.max_correction_m = gates.max_correction_m
-    cfg.ransac.max_correction_deg = gates.max_correction_deg
-    cfg.ransac.prior_sigma_m = gates.prior_sigma_m
-    if gates.icp_max_distance_m > 0:
-        cfg.icp.enabled = True
-        cfg.icp.max_correspondence_distance = gates.icp_max_distance_m
-    try:
-        validate(cfg)  # the node's gates against the checkpoint's config (e.g. a 3-D model)
+    try:  # the node's overrides against the checkpoint's config (e.g. a 2-D option on a 3-D model)
+        cfg = with_overrides(ckpt.config, dict(overrides or {}))
     except ConfigError as e:
         raise DiregInputError(f"checkpoint {path} with this node's parameters: {e}") from None
     model = build_model(cfg)

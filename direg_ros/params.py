@@ -62,30 +62,9 @@ class RegisterNodeParams:
                                               "for one at or after its stamp (the two topics race; "
                                               "else it takes the last guess, one period stale); "
                                               "0: no wait", low=0.0, high=5.0)
-    min_points: int = _param(10, "fewest voxels in each cloud to try a registration",
-                             low=1, high=1000000)
-    min_inliers: int = _param(5, "fewest inlier correspondences to accept a registration",
-                              low=0, high=1000000)
-    min_inlier_ratio: float = _param(0.05, "lowest inlier ratio to accept a registration",
-                                     low=0.0, high=1.0)
-    max_ambiguity: float = _param(0.0, "refuse a pose whose 2-D RANSAC found a rival pose with "
-                                       "at least this fraction of its inliers (a slide along "
-                                       "periodic structure); 0: off", low=0.0, high=1.0)
-    max_correction_m: float = _param(0.0, "2-D RANSAC keeps only poses within this distance of "
-                                          "the prior (m; 0: global search); set it to the "
-                                          "prior's uncertainty", low=0.0, high=1000.0)
-    max_correction_deg: float = _param(0.0, "2-D RANSAC keeps only poses within this angle of "
-                                            "the prior (deg; 0: any)", low=0.0, high=180.0)
-    prior_sigma_m: float = _param(0.0, "2-D RANSAC scores each pose by its inliers less "
-                                       "0.5 (d / sigma)^2, d how far it moves the sensor from "
-                                       "where the initial guess put it (m, 1 sigma per axis of "
-                                       "the guess's position; 0: inliers alone)",
-                                  low=0.0, high=1000.0)
-    icp_max_distance_m: float = _param(0.0, "point-to-point ICP after RANSAC, pairing nearest "
-                                            "points within this distance (m; radar: 1.0 = tau_1 "
-                                            "closes RANSAC's near misses); 0: as the "
-                                            "checkpoint's config (radar: off, 3DMatch: 0.07 m)",
-                                       low=0.0, high=100.0)
+    num_threads: int = _param(0, "torch / OpenMP threads of the node (0: the cores this process "
+                                 "may run on; a radar scan gains little from more than 2)",
+                              low=0, high=1024, read_only=True)
     qos_reliability: str = _param("sensor_data", "input QoS: sensor_data (best effort) or "
                                                  "reliable (bag replay without drops)",
                                   choices=("sensor_data", "reliable"), read_only=True)
@@ -105,6 +84,39 @@ class RegisterNodeParams:
                                    low=0.0, high=3600.0)
 
 
+@dataclass(frozen=True)
+class ConfigOverride:
+    """A registration setting the node may override, named by its config key (``ransac.*``)."""
+
+    key: str
+    type: type
+    description: str
+
+
+# Unset by default: the checkpoint's config decides, as it did in training and in `direg eval`.
+REGISTRATION_OVERRIDES: tuple[ConfigOverride, ...] = (
+    ConfigOverride("registrar.min_points", int, "fewest voxels in each cloud to try a "
+                   "registration"),
+    ConfigOverride("registrar.min_inliers", int, "fewest inlier correspondences to accept a pose"),
+    ConfigOverride("registrar.min_inlier_ratio", float, "lowest inlier ratio to accept a pose"),
+    ConfigOverride("registrar.max_ambiguity", float, "refuse a pose whose 2-D RANSAC found a "
+                   "rival pose with at least this fraction of its inliers (a slide along "
+                   "periodic structure); 0: off"),
+    ConfigOverride("ransac.iterations", int, "RANSAC hypotheses per pair"),
+    ConfigOverride("ransac.prior_sigma_m", float, "2-D RANSAC scores each pose by its inliers "
+                   "less 0.5 (d / sigma)^2, d how far it moves the sensor from where the guess "
+                   "put it (m, 1 sigma per axis; 0: inliers alone)"),
+    ConfigOverride("ransac.max_correction_m", float, "2-D RANSAC keeps only poses within this "
+                   "distance of the guess (m; 0: global search)"),
+    ConfigOverride("ransac.max_correction_deg", float, "2-D RANSAC keeps only poses within this "
+                   "angle of the guess (deg; 0: any)"),
+    ConfigOverride("matching.top_k", int, "candidate matches per voxel handed to RANSAC"),
+    ConfigOverride("icp.enabled", bool, "point-to-point ICP after RANSAC"),
+    ConfigOverride("icp.max_correspondence_distance", float, "ICP pairs nearest points within "
+                   "this distance (m; radar: 1.0 = tau_1)"),
+)
+
+
 @dataclass
 class TrainerNodeParams:
     """Parameters of ``trainer_node``."""
@@ -114,7 +126,8 @@ class TrainerNodeParams:
                        choices=("offline", "live"), read_only=True)
     bags: list[str] = _param([], "offline: bag files or folders (rosbags: MCAP or sqlite3)",
                              read_only=True)
-    config: str = _param("", "DiReg YAML config (direg_core.config); empty: built-in defaults",
+    config: str = _param("", "DiReg YAML config file or preset name (paper, 3dmatch, oxford); "
+                             "empty: the built-in radar defaults",
                          read_only=True)
     overrides: list[str] = _param([], "config overrides, e.g. ['train.lr=0.05']", read_only=True)
     out_dir: str = _param("runs/trainer_node", "where checkpoints and logs go", read_only=True)
@@ -143,6 +156,25 @@ class TrainerNodeParams:
                                   read_only=True)
     qos_depth: int = _param(10, "live input queue depth", low=1, high=10000, read_only=True)
     diagnostics_period_s: float = _param(1.0, "period of /diagnostics", low=0.05, high=60.0)
+
+
+def declare_overrides(node: Any, overrides: tuple[ConfigOverride, ...] = REGISTRATION_OVERRIDES
+                      ) -> dict[str, Any]:
+    """Declare each override as a typed parameter without a default; return ``{key: value}`` of
+    those the user set (``-p ransac.prior_sigma_m:=2.0`` or a params file)."""
+    from rcl_interfaces.msg import ParameterDescriptor, ParameterType
+    from rclpy.parameter import Parameter
+    kinds = {str: ParameterType.PARAMETER_STRING, bool: ParameterType.PARAMETER_BOOL,
+             int: ParameterType.PARAMETER_INTEGER, float: ParameterType.PARAMETER_DOUBLE}
+    out: dict[str, Any] = {}
+    for o in overrides:
+        desc = ParameterDescriptor(name=o.key, type=kinds[o.type], read_only=True,
+                                   description=o.description + " (unset: the checkpoint's)")
+        declared = node.declare_parameter(o.key, Parameter.Type(kinds[o.type]), desc)
+        if declared.type_ != Parameter.Type.NOT_SET:
+            value = declared.value
+            out[o.key] = float(value) if o.type is float else value
+    return out
 
 
 def parameter_defaults(cls: type) -> dict[str, Any]:
@@ -185,6 +217,11 @@ def help_text(cls: type, node_name: str, summary: str) -> str:
         lines.append(f"  {f.name} ({_type_name(hints[f.name])}, default {default!r}"
                      + (", " + ", ".join(extra) if extra else "") + ")")
         lines.append(f"      {m['description']}")
+    if cls is RegisterNodeParams:
+        lines += ["", "registration settings (unset: the checkpoint's config, as in training and "
+                  "`direg eval`; set one to override it, e.g. -p ransac.prior_sigma_m:=2.0):"]
+        for o in REGISTRATION_OVERRIDES:
+            lines += [f"  {o.key} ({_type_name(o.type)}, read-only)", f"      {o.description}"]
     return "\n".join(lines)
 
 

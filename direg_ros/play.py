@@ -38,7 +38,7 @@ class PlayStats:
 
 
 def add_play_arguments(parser: argparse.ArgumentParser) -> None:
-    """The options of ``direg play`` (the CLI mounts them as a subcommand)."""
+    """The options of ``direg play`` (``direg play ARGS`` hands ARGS to ``main``)."""
     parser.add_argument("bags", nargs="+", type=Path, help="rosbag2 folders or files (.mcap, "
                         ".db3) or rosbag1 .bag files")
     parser.add_argument("--rate", type=float, default=1.0,

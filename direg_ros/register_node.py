@@ -22,6 +22,7 @@ from typing import Any, Sequence
 
 import numpy as np
 import rclpy
+import torch
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseWithCovarianceStamped
 from nav_msgs.msg import Odometry
@@ -34,12 +35,13 @@ from visualization_msgs.msg import MarkerArray
 
 from direg_core.cloud import Scan
 from direg_core.errors import DiregError, DiregInputError
+from direg_core.threads import available_cores, limit_threads
 from direg_core.transforms import invert
 from direg_ros import messages
 from direg_ros.keyframes import KeyframeTracker
 from direg_ros.model_loading import LoadedModel, ModelHandoff, load_registrar, resolve_device
 from direg_ros.entry import node_main, spin_node
-from direg_ros.params import RegisterNodeParams, declare_parameters
+from direg_ros.params import RegisterNodeParams, declare_overrides, declare_parameters
 from direg_ros.register_stats import RegisterStats
 from direg_ros.registration_outputs import correspondence_views, registration_covariance
 from direg_ros.qos import input_qos, latched_qos, output_qos
@@ -72,6 +74,9 @@ class RegisterNode(Node):
     def __init__(self, node_name: str = "register_node", **kwargs: Any) -> None:
         super().__init__(node_name, **kwargs)
         self.p = declare_parameters(self, RegisterNodeParams)
+        # The checkpoint's registration settings, less what the user set by the same names.
+        self.overrides = declare_overrides(self)
+        limit_threads(self.p.num_threads or available_cores())
         self.device = resolve_device(self.p.device, self.get_logger().warning)
         self.stats = RegisterStats()
         self.tracker = KeyframeTracker(self.p.keyframe_distance_m, self.p.keyframe_angle_deg,
@@ -149,12 +154,13 @@ class RegisterNode(Node):
             self._set_state("WARN", "no model loaded: set 'checkpoint' or publish on ~/checkpoint")
         self.get_logger().info(
             f"register_node up: pairing={self.p.pairing} device={self.device} "
-            f"qos={self.p.qos_reliability}/{self.p.qos_depth} model="
+            f"qos={self.p.qos_reliability}/{self.p.qos_depth} threads={torch.get_num_threads()} "
+            f"overrides={self.overrides or 'none'} model="
             f"{self.model.version if self.model else 'none'}")
 
     # -- model loading -------------------------------------------------------------------------
     def _load(self, path: str) -> LoadedModel:
-        loaded = load_registrar(path, self.device, self.p, self._last_scan)
+        loaded = load_registrar(path, self.device, self.overrides, self._last_scan)
         self.get_logger().info(f"loaded {loaded.version} from {path} in {loaded.load_s:.2f} s")
         return loaded
 

@@ -74,3 +74,88 @@ def test_eval_prior_and_checkpoint_on_a_pairs_csv(pair_files, checkpoint, tmp_pa
 def test_eval_without_a_method_is_an_error(tmp_path, capsys) -> None:
     assert main(["eval", "--pairs", str(tmp_path / "p.csv")]) == 2
     assert "--checkpoint" in capsys.readouterr().err
+
+
+def _room(rng: np.random.Generator, n: int = 2000) -> np.ndarray:
+    """Points on the walls, floor and ceiling of a 4 x 3 x 2.5 m room (a 3DMatch-like fragment)."""
+    pts = rng.uniform([0, 0, 0], [4, 3, 2.5], (n, 3))
+    face = rng.integers(0, 6, n)
+    for k, (axis, value) in enumerate([(0, 0), (0, 4), (1, 0), (1, 3), (2, 0), (2, 2.5)]):
+        pts[face == k, axis] = value
+    return pts
+
+
+def test_eval_refuses_3d_clouds_under_the_2d_radar_setting(tmp_path, capsys) -> None:
+    # The bug this guards: 3DMatch fragments run through the 2-D defaults (z dropped, 0.5 m
+    # voxels) printed a table of garbage (FPFH 0 % RR, RRE 120 deg) without a word of warning.
+    from direg_core.cloud import Scan
+    from direg_core.io.files import save_cloud
+    rng = np.random.default_rng(0)
+    for name in ("a", "b"):  # .ply, as 3DMatch ships its fragments
+        pts = _room(rng)
+        save_cloud(tmp_path / f"{name}.ply", Scan(points=pts, features=np.zeros((len(pts), 1),
+                                                  np.float32), feature_names=("rcs",)))
+    csv = write_pairs_csv(tmp_path / "pairs.csv", [PairEntry(tmp_path / "a.ply", tmp_path / "b.ply",
+                                                             np.eye(4), None)])
+    assert main(["eval", "--pairs", str(csv), "--method", "fpfh"]) == 2
+    err = capsys.readouterr().err
+    assert "a.ply" in err and "3-D" in err and "voxel.dim 2" in err and "--config 3dmatch" in err
+    assert err.count("\n") == 1  # one line, no traceback
+
+
+def test_eval_refuses_a_3d_npy_whose_z_would_be_read_as_rcs(tmp_path, capsys) -> None:
+    # An N x 3 .npy is x, y, rcs under the radar setting: a 3DMatch fragment saved so (x, y, z)
+    # becomes a flat, absurdly dense "radar scan". Its density gives it away.
+    rng = np.random.default_rng(0)
+    for name in ("a", "b"):
+        np.save(tmp_path / f"{name}.npy", _room(rng, 20000))
+    csv = write_pairs_csv(tmp_path / "pairs.csv", [PairEntry(tmp_path / "a.npy", tmp_path / "b.npy",
+                                                             np.eye(4), None)])
+    assert main(["eval", "--pairs", str(csv), "--method", "fpfh"]) == 2
+    err = capsys.readouterr().err
+    assert "points per 0.5 m cell" in err and "--config 3dmatch" in err
+
+
+def test_register_refuses_planar_clouds_with_a_3d_checkpoint(pair_files, tmp_path, capsys) -> None:
+    from direg_core.config import load_config
+    cfg = load_config("3dmatch")
+    cfg.model.encoder_channels, cfg.model.decoder_channels = [4, 8, 8, 8], [8, 8, 8, 8]
+    ckpt = write_untrained_checkpoint(tmp_path / "m3.pt", step=0, cfg=cfg)
+    src, tgt, _ = pair_files  # N x (x, y, rcs): read as x, y, z with no features, z = rcs
+    flat = tmp_path / "flat.npy"
+    np.save(flat, np.hstack([np.load(src)[:, :2], np.zeros((len(np.load(src)), 1))]))
+    assert main(["register", str(flat), str(flat), "--checkpoint", str(ckpt)]) == 2
+    err = capsys.readouterr().err
+    assert "planar" in err and "voxel.dim 3" in err
+
+
+def test_config_prints_what_a_run_uses_and_reads_back(tmp_path, capsys) -> None:
+    from direg_core.config import DiregConfig, load_config
+    assert main(["config"]) == 0
+    out = capsys.readouterr().out
+    f = tmp_path / "dumped.yaml"
+    f.write_text(out)
+    assert load_config(f) == DiregConfig()  # the defaults, nothing else
+    assert main(["config", "--config", "paper", "--set", "train.lr=0.05"]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith("# direg configuration: --config paper --set train.lr=0.05")
+    f.write_text(out)
+    assert load_config(f) == load_config("paper", {"train": {"lr": 0.05}})
+
+
+def test_an_unknown_preset_is_one_clear_line(capsys) -> None:
+    assert main(["config", "--config", "radar"]) == 2
+    err = capsys.readouterr().err
+    assert "radar" in err and "paper" in err and err.count("\n") == 1
+
+
+def test_the_cli_imports_no_ros_until_a_ros_verb_runs() -> None:
+    import subprocess
+    import sys
+    code = ("import sys; from direg_core.cli import build_parser; build_parser()\n"
+            "import direg_core.demo, direg_core.registrar, direg_core.training.trainer\n"
+            "print(sorted(m for m in sys.modules if m.split('.')[0] in "
+            "('rclpy', 'direg_ros', 'rosidl_runtime_py')))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                         check=True)
+    assert out.stdout.strip() == "[]"

@@ -12,24 +12,68 @@ from direg_core.errors import ConfigError
 CONFIG = Path(__file__).resolve().parents[1] / "config"
 
 
-@pytest.mark.parametrize("name", ["radar.yaml", "3dmatch.yaml", "oxford.yaml"])
-def test_shipped_configs_load(name):
-    cfg = load_config(CONFIG / name)
+@pytest.mark.parametrize("name", ["paper", "3dmatch", "oxford"])
+def test_shipped_presets_load_by_name_and_by_path(name):
+    cfg = load_config(name)
     assert cfg.voxel.dim in (2, 3)
+    assert load_config(CONFIG / f"{name}.yaml") == cfg == load_config(f"{name}.yaml")
 
 
-def test_shipped_configs_hold_the_paper_settings():
-    radar, match = load_config(CONFIG / "radar.yaml"), load_config(CONFIG / "3dmatch.yaml")
+def test_defaults_are_the_product_radar_setting():
+    # What `direg train` runs with no file: the settings behind the README's figures.
+    c = DiregConfig()
+    assert (c.voxel.dim, c.voxel.voxel_size, c.ransac.iterations) == (2, 0.5, 5000)
+    assert not c.icp.enabled
+    assert (c.matching.top_k, c.ransac.refine_thresholds, c.ransac.prior_sigma_m) == (12, [1.0, 0.5], 4.0)
+    t = c.train
+    assert (t.lr, t.momentum, t.weight_decay, t.lr_decay, t.batch_size) == (0.3, 0.8, 1e-4, 0.99, 8)
+    assert (t.label_max_cycle_m, t.label_max_cycle_deg, t.label_pool) == (1.0, 2.0, 3)
+    assert (t.rival_negatives, t.rival_weight, t.overlap_teacher) == (True, 2.0, True)
+    assert (t.teacher_top_k, t.teacher_refine_thresholds) == (1, [1.0])
+    assert t.num_threads == 0  # automatic split of the cores (direg_core.threads)
+
+
+def test_paper_preset_holds_the_paper_settings():
+    radar, match = load_config("paper"), load_config("3dmatch")
     assert (radar.voxel.dim, radar.voxel.voxel_size, radar.ransac.iterations) == (2, 0.5, 5000)
-    assert not radar.icp.enabled
-    assert (match.voxel.dim, match.voxel.voxel_size, match.ransac.iterations) == (3, 0.05, 10000)
-    assert match.icp.enabled and match.icp.max_correspondence_distance == pytest.approx(0.07)
-    t = DiregConfig().train
+    assert (radar.matching.top_k, radar.ransac.refine_thresholds, radar.ransac.prior_sigma_m) == (1, [1.0], 0.0)
+    t = radar.train
     assert (t.lr, t.momentum, t.weight_decay, t.lr_decay, t.batch_size) == (0.1, 0.8, 1e-4, 0.99, 8)
     assert (t.num_pos_per_batch, t.num_neg_per_batch, t.pos_margin, t.neg_margin) == (1024, 256, 0.1, 1.4)
-    # the paper's teacher: every label used, one batch per step
+    # the paper's teacher: every label used, one batch per step, in the paper's order
     assert (t.min_label_inlier_ratio, t.label_max_cycle_m, t.label_max_cycle_deg, t.label_pool) == (0, 0, 0, 1)
-    assert t.label_max_ambiguity == 0
+    assert (t.label_max_ambiguity, t.rival_negatives, t.overlap_teacher) == (0, False, False)
+    assert (match.voxel.dim, match.voxel.voxel_size, match.ransac.iterations) == (3, 0.05, 10000)
+    assert match.icp.enabled and match.icp.max_correspondence_distance == pytest.approx(0.07)
+    assert (match.eval.rte_threshold, match.eval.rre_threshold_deg) == (0.3, 15.0)
+
+
+def test_an_unknown_preset_or_a_missing_file_is_an_error_naming_the_presets(tmp_path):
+    # No silent fallback to the defaults (an installed direg once trained with other values).
+    with pytest.raises(ConfigError, match=r"radar.*presets \['3dmatch', 'oxford', 'paper'\]"):
+        load_config("radar")
+    with pytest.raises(ConfigError, match="nope.yaml"):
+        load_config(tmp_path / "nope.yaml")
+
+
+def test_to_yaml_gives_the_same_config_back(tmp_path):
+    from direg_core.config import to_yaml
+    cfg = load_config("paper", parse_override("train.lr=0.07"))
+    f = tmp_path / "dumped.yaml"
+    f.write_text(to_yaml(cfg))
+    assert load_config(f) == cfg
+    assert "top_k: 1" in f.read_text() and "refine_thresholds: [1.0]" in f.read_text()
+
+
+def test_with_overrides_applies_dotted_keys_and_validates():
+    from direg_core.config import with_overrides
+    cfg = with_overrides(DiregConfig(), {"ransac.prior_sigma_m": 2.0, "icp.enabled": True})
+    assert cfg.ransac.prior_sigma_m == 2.0 and cfg.icp.enabled
+    with pytest.raises(ConfigError, match=r"ransac\.prior_sgima"):
+        with_overrides(DiregConfig(), {"ransac.prior_sgima": 1.0})
+    three_d = load_config("3dmatch")
+    with pytest.raises(ConfigError, match="ransac.prior_sigma_m"):
+        with_overrides(three_d, {"ransac.prior_sigma_m": 4.0})
 
 
 def test_defaults_round_trip_through_a_dict():
@@ -51,7 +95,7 @@ def test_wrong_type_is_named_with_its_path():
 
 def test_override_syntax():
     assert parse_override("train.lr=0.05") == {"train": {"lr": 0.05}}
-    assert load_config(CONFIG / "radar.yaml", parse_override("ransac.iterations=100")).ransac.iterations == 100
+    assert load_config(None, parse_override("ransac.iterations=100")).ransac.iterations == 100
     with pytest.raises(ConfigError, match="key.path=value"):
         parse_override("train.lr")
 
@@ -73,20 +117,24 @@ def test_missing_and_malformed_files_are_named(tmp_path):
     ({"train": {"batch_size": 0}}, "train.batch_size"),
     ({"train": {"ema_start": 0.99, "ema_end": 0.9}}, "ema_start"),
     ({"ransac": {"max_correction_m": -1.0}}, "max_correction_m"),
-    ({"voxel": {"dim": 3}, "ransac": {"max_correction_deg": 5.0}}, "2-D RANSAC only"),
+    ({"voxel": {"dim": 3}, "ransac": {"max_correction_deg": 5.0, "prior_sigma_m": 0.0}},
+     "max_correction_deg gate the 2-D RANSAC only"),
     ({"ransac": {"prior_sigma_m": -1.0}}, "ransac.prior_sigma_m"),
     ({"voxel": {"dim": 3}, "ransac": {"prior_sigma_m": 4.0}}, "ransac.prior_sigma_m"),
     ({"train": {"label_pool": 0}}, "train.label_pool"),
     ({"train": {"label_max_cycle_deg": -1.0}}, "label_max_cycle"),
     ({"train": {"label_max_ambiguity": 1.5}}, "train.label_max_ambiguity"),
-    ({"voxel": {"dim": 3}, "train": {"label_max_ambiguity": 0.8}}, "2-D RANSAC"),
+    ({"voxel": {"dim": 3}, "ransac": {"prior_sigma_m": 0.0},
+      "train": {"label_max_ambiguity": 0.8, "rival_negatives": False}}, "train.label_max_ambiguity"),
     ({"ransac": {"distinct_m": 0.0}}, "ransac.distinct_m"),
-    ({"voxel": {"dim": 3}, "train": {"rival_negatives": True}}, "train.rival_negatives"),
+    ({"voxel": {"dim": 3}, "ransac": {"prior_sigma_m": 0.0}, "train": {"rival_negatives": True}},
+     "train.rival_negatives"),
     ({"ransac": {"num_rivals": -1}}, "ransac.num_rivals"),
     ({"train": {"rival_weight": -1.0}}, "train.rival_weight"),
     ({"ransac": {"num_rivals": 0}, "train": {"rival_negatives": True}}, "ransac.num_rivals"),
     ({"registrar": {"max_ambiguity": -0.1}}, "registrar.max_ambiguity"),
-    ({"voxel": {"dim": 3}, "registrar": {"max_ambiguity": 0.8}}, "registrar.max_ambiguity"),
+    ({"voxel": {"dim": 3}, "ransac": {"prior_sigma_m": 0.0}, "train": {"rival_negatives": False},
+      "registrar": {"max_ambiguity": 0.8}}, "registrar.max_ambiguity"),
 ])
 def test_cross_field_checks_name_the_option(override, match):
     with pytest.raises(ConfigError, match=match):

@@ -40,10 +40,11 @@ def test_rte_rre_hand_cases():
 
 def test_registration_success_is_strict_on_both():
     T_gt = np.eye(4)
-    assert registration_success(se2(0.4, 0, np.radians(0.9)), T_gt, 0.5, 1.0)
-    assert not registration_success(se2(0.6, 0, 0), T_gt, 0.5, 1.0)
-    assert not registration_success(se2(0, 0, np.radians(1.1)), T_gt, 0.5, 1.0)
-    assert not registration_success(se2(0.5, 0, 0), T_gt, 0.5, 1.0)
+    cfg = EvalConfig(rte_threshold=0.5, rre_threshold_deg=1.0)
+    assert registration_success(se2(0.4, 0, np.radians(0.9)), T_gt, cfg)
+    assert not registration_success(se2(0.6, 0, 0), T_gt, cfg)
+    assert not registration_success(se2(0, 0, np.radians(1.1)), T_gt, cfg)
+    assert not registration_success(se2(0.5, 0, 0), T_gt, cfg)
 
 
 def rec(name, x, yaw_deg, ir, t=0.1):

@@ -159,7 +159,7 @@ def test_a_ctrl_c_while_the_labeller_process_starts_does_not_kill_it(tmp_path: P
     from direg_core.model import build_model
     cfg = _cfg(max_steps=2)
     worker = ProcessWorker(LabellerSpec(cfg, "direg", _pairs(4, 1), 1, Registrar, "cpu"),
-                           build_model(cfg).eval())
+                           build_model(cfg).eval(), threads=1)
     try:
         os.kill(worker._proc.pid, signal.SIGINT)  # at once: the child is importing
         worker.submit(0)

@@ -98,7 +98,7 @@ def test_2d_seed_changes_sampling():
 
 
 def test_refinement_improves_noisy_pose():
-    # FINDINGS pitfall 1: a 2-point hypothesis carries its two points' noise; the least-squares
+    # a 2-point hypothesis carries its two points' noise; the least-squares
     # refit on all inliers is what makes sub-degree rotation errors reachable.
     rng = np.random.default_rng(11)
     errs = {True: [], False: []}
@@ -122,7 +122,7 @@ def test_staged_refinement_drops_the_band_of_near_matches(dim):
     Q = P @ T[:dim, :dim].T + T[:dim, 3] + rng.normal(0, 0.03, (400, dim))
     Q[:120, 0] += 0.8  # near matches, inside tau_1 = 1 m
     Q[300:] = rng.uniform(-30, 30, (100, dim))  # gross outliers
-    one = solve(P, Q, dim, 1.0, RansacConfig(iterations=2000))
+    one = solve(P, Q, dim, 1.0, RansacConfig(iterations=2000, refine_thresholds=[1.0]))
     staged = solve(P, Q, dim, 1.0, RansacConfig(iterations=2000, refine_thresholds=[1.0, 0.5]))
     assert translation_error(one.T, T) > 0.15
     assert translation_error(staged.T, T) < 0.05
@@ -384,8 +384,8 @@ def test_2d_position_prior_prefers_the_pose_near_the_prior_over_a_larger_slide(K
     T = se2(0.8, -0.4, np.radians(1.0))
     P, Q = _aliased_posts(rng, T, K_noise)
     anchor = np.array([0.0, -7.0])  # the source sensor, in the prior frame
-    free = ransac_2d(P, Q, 1.0, RansacConfig(iterations=5000), anchor)
-    assert translation_error(free.T, T) > 7.0  # prior_sigma_m 0 (default): the paper's count
+    free = ransac_2d(P, Q, 1.0, RansacConfig(iterations=5000, prior_sigma_m=0.0), anchor)
+    assert translation_error(free.T, T) > 7.0  # prior_sigma_m 0: the paper's count
     soft = ransac_2d(P, Q, 1.0, RansacConfig(iterations=5000, prior_sigma_m=4.0), anchor)
     assert soft.ok and translation_error(soft.T, T) < 0.1 and rotation_error_deg(soft.T, T) < 0.1
     # the slide is still reported as the rival, and scores above the chosen pose on inliers

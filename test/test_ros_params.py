@@ -87,3 +87,49 @@ def test_bad_choice_is_refused_by_name(ros_domain: int) -> None:
         node.destroy_node()
     finally:
         rclpy.shutdown(context=ctx)
+
+
+def test_registration_overrides_are_unset_unless_given(ros_domain: int) -> None:
+    import rclpy
+
+    from direg_ros.params import declare_overrides
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx, domain_id=ros_domain, args=["x"])
+    try:
+        node = rclpy.create_node("register_node", context=ctx)
+        assert declare_overrides(node) == {}  # the checkpoint's settings, untouched
+        node.destroy_node()
+    finally:
+        rclpy.shutdown(context=ctx)
+
+
+def test_odometry_recipe_file_sets_known_parameters_by_config_names(ros_domain: int) -> None:
+    import rclpy
+
+    from direg_core.presets import node_parameters
+    from direg_ros.params import REGISTRATION_OVERRIDES, declare_overrides, declare_parameters
+    recipe = node_parameters("register_node_odometry.yaml")
+    known = set(parameter_defaults(RegisterNodeParams)) | {o.key for o in REGISTRATION_OVERRIDES}
+    assert set(recipe) <= known, f"unknown parameters in the recipe: {set(recipe) - known}"
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx, domain_id=ros_domain, args=[
+        "x", "--ros-args", "--params-file", str(REPO / "config" / "register_node_odometry.yaml"),
+        "-p", "ransac.max_correction_m:=1.5"])
+    try:
+        node = rclpy.create_node("register_node", context=ctx)
+        p = declare_parameters(node, RegisterNodeParams)
+        got = declare_overrides(node)
+        assert p.use_initial_guess and p.keyframe_distance_m == 0.0
+        assert got["ransac.max_correction_m"] == 1.5  # -p wins over the file
+        assert got["icp.enabled"] is True and got["registrar.min_inliers"] == 5
+        assert "ransac.prior_sigma_m" not in got  # the checkpoint's
+        node.destroy_node()
+    finally:
+        rclpy.shutdown(context=ctx)
+
+
+def test_help_lists_the_registration_overrides() -> None:
+    from direg_ros.params import REGISTRATION_OVERRIDES, help_text
+    text = help_text(RegisterNodeParams, "register_node", "summary")
+    for o in REGISTRATION_OVERRIDES:
+        assert f"  {o.key} (" in text

@@ -13,7 +13,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from direg_core.cloud import Scan, ScanPair
-from direg_core.config import DiregConfig
+from direg_core.config import DiregConfig, load_config
 from direg_core.errors import CheckpointError, DiregInputError
 from direg_core.training.checkpoint import load_checkpoint, load_model_for_inference
 from direg_core.training.logging import StepStats
@@ -74,7 +74,9 @@ def _pairs(n: int, seed: int, cls: type = ScanPair) -> list[ScanPair]:
 
 
 def _cfg(mode: str = "direg", **train) -> DiregConfig:
-    cfg = DiregConfig()
+    # The paper's trainer (one batch per step, every label, no rivals, no overlap): the unit tests
+    # below switch each departure on where they test it.
+    cfg = load_config("paper")
     cfg.ransac.iterations = 200
     t = cfg.train
     t.mode, t.batch_size, t.max_steps, t.val_pairs = mode, 2, 4, 2

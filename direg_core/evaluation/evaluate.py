@@ -8,10 +8,12 @@ from typing import Callable, Sequence
 import numpy as np
 from tqdm import tqdm
 
-from direg_core.cloud import ScanPair
-from direg_core.config import DiregConfig, IcpConfig, inlier_threshold
+from direg_core.cloud import ScanPair, dimension_mismatch
+from direg_core.config import DiregConfig, IcpConfig, inlier_threshold, with_overrides
+from direg_core.errors import DiregInputError
 from direg_core.evaluation.baselines import fpfh_register
 from direg_core.evaluation.metrics import PairRecord, summarize
+from direg_core.presets import node_parameters
 from direg_core.registrar import Registrar
 from direg_core.solvers.icp import icp
 from direg_core.transforms import invert
@@ -72,17 +74,17 @@ def icp_refined(cfg: DiregConfig) -> DiregConfig:
                                     max_correspondence_distance=inlier_threshold(cfg)))
 
 
-def odometry_config(cfg: DiregConfig) -> DiregConfig:
-    """The consecutive-scan recipe with a GNSS guess (register_node replays, the demo's tracks).
+ODOMETRY_PARAMETERS = "register_node_odometry.yaml"
+CONFIG_SECTIONS = ("voxel", "matching", "ransac", "icp", "registrar")
 
-    RANSAC bounded to 2 m / 3 deg around the guess (the relative GNSS error over one scan interval
-    is ~0.4 m / 0.5 deg), ICP at tau_1 after it, and poses accepted on >= 5 inliers: in this bounded
-    search the feature inlier ratio no longer tells right from wrong poses (default world, 200
-    consecutive test pairs, 30-min model: min_inlier_ratio 0.05 refused 55 right poses, no wrong one).
-    """
-    c = icp_refined(cfg)
-    return replace(c, ransac=replace(c.ransac, max_correction_m=2.0, max_correction_deg=3.0),
-                   registrar=replace(c.registrar, min_inlier_ratio=0.0, min_inliers=5))
+
+def odometry_config(cfg: DiregConfig) -> DiregConfig:
+    """``cfg`` with the registration settings of register_node's odometry recipe
+    (``config/register_node_odometry.yaml``: consecutive scans with a GNSS guess; why each value,
+    there), so that the demo's tracks and the node's replays run the same recipe."""
+    params = node_parameters(ODOMETRY_PARAMETERS)
+    return with_overrides(cfg, {k: v for k, v in params.items()
+                                if k.split(".")[0] in CONFIG_SECTIONS})
 
 
 def icp_stages(cfg: DiregConfig) -> list[float]:
@@ -112,7 +114,13 @@ def prior_icp_method(stages: Sequence[float], iterations: int = 30, dim: int = 2
 
 def evaluate(method: Method, pairs: Sequence[ScanPair], cfg: DiregConfig, label: str = "eval",
              progress: bool = True) -> tuple[dict[str, float], list[PairRecord]]:
-    """Score ``method`` on ``pairs`` (each must carry ``T_gt``) with the thresholds of ``cfg.eval``."""
+    """Score ``method`` on ``pairs`` (each must carry ``T_gt``) with the thresholds of ``cfg.eval``;
+    clouds that do not fit the config's dimension are refused before any is scored."""
+    for pair in pairs:
+        for role, scan in (("source", pair.source), ("target", pair.target)):
+            why = dimension_mismatch(scan.points, cfg.voxel.dim, cfg.voxel.voxel_size)
+            if why:
+                raise DiregInputError(f"pair {pair.name or '?'}: {role} cloud: {why}")
     records = []
     for pair in tqdm(pairs, desc=label, disable=not progress, leave=False):
         t0 = time.perf_counter()

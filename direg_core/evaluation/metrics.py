@@ -59,10 +59,15 @@ def rre_deg(T_est: np.ndarray, T_gt: np.ndarray) -> float:
     return rotation_error_deg(_T(T_est, "T_est"), _T(T_gt, "T_gt"))
 
 
-def registration_success(T_est: np.ndarray, T_gt: np.ndarray, rte_thr: float,
-                         rre_thr: float) -> bool:
-    """``RTE < rte_thr`` (m) and ``RRE < rre_thr`` (deg)."""
-    return rte(T_est, T_gt) < rte_thr and rre_deg(T_est, T_gt) < rre_thr
+def success_of_errors(rte_m: float, rre_deg_: float, cfg: EvalConfig) -> bool:
+    """The success test on errors already computed: ``RTE < rte_threshold`` (m) and
+    ``RRE < rre_threshold_deg`` (deg), both strict."""
+    return rte_m < cfg.rte_threshold and rre_deg_ < cfg.rre_threshold_deg
+
+
+def registration_success(T_est: np.ndarray, T_gt: np.ndarray, cfg: EvalConfig) -> bool:
+    """The one success test (eval, bench, demo, the ROS replay): see ``success_of_errors``."""
+    return success_of_errors(rte(T_est, T_gt), rre_deg(T_est, T_gt), cfg)
 
 
 @dataclass
@@ -102,7 +107,7 @@ def summarize(records: Sequence[PairRecord], cfg: EvalConfig) -> dict[str, float
         e_t, e_r = rte(r.T_est, r.T_gt), rre_deg(r.T_est, r.T_gt)
         rtes.append(e_t)
         rres.append(e_r)
-        succ.append(e_t < cfg.rte_threshold and e_r < cfg.rre_threshold_deg)
+        succ.append(success_of_errors(e_t, e_r, cfg))
     ok = np.asarray(succ, bool)
     irs = np.asarray([r.inlier_ratio for r in records], dtype=np.float64)
     irs = irs[np.isfinite(irs)]

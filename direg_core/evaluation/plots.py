@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Mapping, Sequence
+from typing import Any, Mapping, Sequence
 
 import matplotlib
 
@@ -38,25 +38,40 @@ def plot_run_comparison(logs: Mapping[str, Path], key: str, out_png: Path, title
     return out_png
 
 
-def plot_tracks(tracks: Mapping[str, Mapping[str, np.ndarray]], out_png: Path, title: str) -> Path:
-    """One panel per drive: ``{drive: {"GT": (N,2), "GNSS": (N,2), "direg": (N,2)}}``."""
-    # GNSS drawn last (dashed, on top): where direg falls back to the coarse motion they coincide
-    styles = {"GT": dict(color="k", lw=1.8, zorder=1), "direg": dict(color="tab:blue", lw=1.4,
-              marker=".", ms=3, zorder=2), "GNSS": dict(color="tab:orange", lw=1.0, ls="--", zorder=3)}
+def plot_track_errors(tracks: Mapping[str, Mapping[str, Any]], out_png: Path, title: str) -> Path:
+    """One row per drive: the paths, the position error against GT along the drive, and each
+    step's relative translation error (log scale). ``tracks[drive]``: "GT", "GNSS", "direg" (N, 2),
+    "distance_m" (N,), "error_gnss_m" / "error_direg_m" (N,), "step_error_*_m" (N - 1,)."""
+    colours = {"GT": "k", "GNSS": "tab:orange", "direg": "tab:blue"}
     n = max(1, len(tracks))
-    fig, axes = plt.subplots(1, n, figsize=(5.5 * n, 5.0), squeeze=False)
-    for ax, (drive, kinds) in zip(axes[0], tracks.items()):
-        for kind, xy in kinds.items():
-            ax.plot(xy[:, 0], xy[:, 1], label=kind, **styles.get(kind, {}))
+    fig, axes = plt.subplots(n, 3, figsize=(16, 4.6 * n), squeeze=False)
+    for row, (drive, t) in zip(axes, tracks.items()):
+        ax = row[0]
+        for kind in ("GT", "GNSS", "direg"):
+            ax.plot(t[kind][:, 0], t[kind][:, 1], color=colours[kind], label=kind,
+                    lw=1.8 if kind == "GT" else 1.1, ls="--" if kind == "GNSS" else "-")
         ax.set_aspect("equal", adjustable="datalim")
-        ax.set_title(drive, fontsize=9)
-        ax.set_xlabel("x [m]")
-        ax.set_ylabel("y [m]")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
+        ax.set(title=f"{drive}: paths", xlabel="x [m]", ylabel="y [m]")
+        ax = row[1]
+        d = t["distance_m"]
+        for kind in ("GNSS", "direg"):
+            ax.plot(d, t[f"error_{kind.lower()}_m"], color=colours[kind], label=kind)
+        ax.set(title="position error against GT", xlabel="distance along the drive [m]",
+               ylabel="error [m]")
+        ax = row[2]
+        mid = 0.5 * (d[1:] + d[:-1])
+        for kind in ("GNSS", "direg"):
+            e = np.maximum(t[f"step_error_{kind.lower()}_m"], 1e-3)  # log axis: floor at 1 mm
+            ax.semilogy(mid, e, color=colours[kind], marker=".", ms=3, lw=0.8,
+                        label=f"{kind} (median {np.median(e):.2f} m)")
+        ax.set(title="relative pose error per step (keyframe to keyframe)",
+               xlabel="distance along the drive [m]", ylabel="translation error [m]")
+        for ax in row:
+            ax.grid(alpha=0.3)
+            ax.legend(fontsize=8)
     fig.suptitle(title, fontsize=10)
     fig.tight_layout()
-    fig.savefig(out_png, dpi=120)
+    fig.savefig(out_png, dpi=110)
     plt.close(fig)
     return out_png
 

@@ -15,7 +15,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from direg_core.cloud import Scan, ScanPair
+from direg_core.cloud import Scan, ScanPair, dimension_mismatch
 from direg_core.errors import DiregInputError
 from direg_core.io.pointcloud2 import alias_group, resolve_feature_field
 from direg_core.transforms import is_rigid
@@ -26,16 +26,25 @@ CLOUD_SUFFIXES = (".npy", ".pcd", ".ply")
 # ---------------------------------------------------------------------------------------------
 # Clouds
 # ---------------------------------------------------------------------------------------------
-def load_cloud(path: str | Path, feature_names: Sequence[str] = (), *, dim: int = 3,
+def load_cloud(path: str | Path, feature_names: Sequence[str] = (), *, dim: int | None = None,
                expected_by: str = "the model") -> Scan:
     """Read a cloud file into a ``Scan`` (``frame_id`` = the file's stem).
 
     ``feature_names``: the per-point channels wanted, by name. A plain N x K ``.npy`` array is read
-    by position: x, y[, z] (``dim`` = 2 or 3 coordinates; with dim 2 a z column is also accepted)
-    then one column per feature. Points with a non-finite value in any used column are dropped.
-    ``expected_by`` names the consumer in errors ("the checkpoint expects ...").
+    by position: x, y[, z] (``dim`` = 2 or 3 coordinates; with dim 2 or None a z column is also
+    accepted) then one column per feature. Points with a non-finite value in any used column are dropped.
+    ``expected_by`` names the consumer in errors ("the checkpoint expects ..."). A cloud that does
+    not fit ``dim`` (a room read for the 2-D radar setting, a planar scan for a 3-D one) is refused;
+    ``dim`` None reads whatever is stored and checks nothing.
     """
-    p = Path(path)
+    scan = _read_cloud(Path(path), feature_names, dim, expected_by)
+    why = None if dim is None else dimension_mismatch(scan.points, dim)
+    if why:
+        raise DiregInputError(f"{path}: {why}")
+    return scan
+
+
+def _read_cloud(p: Path, feature_names: Sequence[str], dim: int | None, expected_by: str) -> Scan:
     if not p.is_file():
         raise DiregInputError(f"cloud file {p} not found")
     suffix = p.suffix.lower()
@@ -56,14 +65,14 @@ def load_cloud(path: str | Path, feature_names: Sequence[str] = (), *, dim: int 
                           f"{', '.join(CLOUD_SUFFIXES)})")
 
 
-def _layouts(dim: int, feats: Sequence[str]) -> list[tuple[str, ...]]:
+def _layouts(dim: int | None, feats: Sequence[str]) -> list[tuple[str, ...]]:
     coords = [("x", "y", "z")] if dim == 3 else [("x", "y"), ("x", "y", "z")]
     return [c + tuple(feats) for c in coords]
 
 
-def _scan_from_matrix(p: Path, arr: np.ndarray, feats: Sequence[str], dim: int,
+def _scan_from_matrix(p: Path, arr: np.ndarray, feats: Sequence[str], dim: int | None,
                       expected_by: str) -> Scan:
-    if dim not in (2, 3):
+    if dim not in (2, 3, None):
         raise DiregInputError(f"dim must be 2 or 3, got {dim}")
     if arr.ndim != 2 or arr.dtype.kind not in "iuf":
         raise DiregInputError(f"{p.name} holds a {arr.dtype} array of shape {arr.shape}; expected "
@@ -432,7 +441,7 @@ def write_pairs_csv(path: str | Path, entries: Iterable[PairEntry | tuple]) -> P
     return p
 
 
-def load_pairs_csv(path: str | Path, feature_names: Sequence[str] = (), *, dim: int = 3,
+def load_pairs_csv(path: str | Path, feature_names: Sequence[str] = (), *, dim: int | None = None,
                    expected_by: str = "the model") -> list[ScanPair]:
     """The pairs of a pairs CSV with their clouds loaded (``load_cloud``; a cloud named by several
     rows is read once and shared): ``T_gt`` from the T column, ``T_prior`` from the prior column

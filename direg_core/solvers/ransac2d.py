@@ -72,7 +72,7 @@ def ransac_2d(src: np.ndarray, tgt: np.ndarray, threshold: float, cfg: RansacCon
     (same seed and input -> same result). Samples are rejected before scoring when their two source
     points are closer than ``cfg.min_sample_distance`` (a short baseline makes the angle
     ill-conditioned) or when the source and target segment lengths differ by more than
-    ``2 * threshold`` (two true inliers cannot, by the triangle inequality); see FINDINGS pitfall 1.
+    ``2 * threshold`` (two true inliers cannot, by the triangle inequality).
     Hypotheses are scored by inlier count (for K > ``PREEMPT_SUBSET``, preemptively: on a random
     subset first, the best ``PREEMPT_KEEP`` of each batch on all K), minus the soft position prior
     ``0.5 (d / cfg.prior_sigma_m)^2`` where ``cfg.prior_sigma_m > 0`` and ``anchor`` (the moving

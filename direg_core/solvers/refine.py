@@ -26,7 +26,7 @@ def refine(P: np.ndarray, Q: np.ndarray, T: np.ndarray, inliers: np.ndarray, tau
     """Least-squares refit on the inliers, then recompute them; repeated up to ``rounds`` times.
 
     A minimal sample's pose carries the noise of 2-3 points; the refit averages it over all
-    inliers, which is what brings RRE under 1 deg (FINDINGS pitfall 1). A refit that loses more
+    inliers, which is what brings RRE under 1 deg. A refit that loses more
     than half of the inliers (a fit dragged by a structured outlier group) is not taken.
     """
     for _ in range(rounds):

@@ -72,8 +72,11 @@ def save_checkpoint(path: str | Path, ckpt: Checkpoint) -> Path:
     """Write ``ckpt`` atomically to ``path`` (temp file in the same folder, then ``os.replace``)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    config = to_dict(ckpt.config)
+    # The simulator made the data, not the model: a checkpoint's config is what registers.
+    config.pop("sim", None)
     payload = {"format": CHECKPOINT_FORMAT, "model_version": ckpt.model_version,
-               "config": to_dict(ckpt.config), "model": ckpt.model, "teacher": ckpt.teacher,
+               "config": config, "model": ckpt.model, "teacher": ckpt.teacher,
                "optimizer": ckpt.optimizer, "scheduler": ckpt.scheduler, "step": ckpt.step,
                "epoch": ckpt.epoch, "best_metric": ckpt.best_metric, "rng": ckpt.rng,
                "trainer_state": ckpt.trainer_state}

@@ -18,7 +18,7 @@ Optionally (DiReg's trainer has no such term) given negative pairs, up to ``num_
 sampled, add ``w * rival``, ``rival = mean relu(m_neg - ||f0 - f1||)^2`` over them
 (``train.rival_negatives``, ``w = train.rival_weight``).
 
-The option FCGF lacks (FINDINGS pitfall 2): with ``exclusion_radius > 0`` candidates of the same
+The option FCGF lacks: with ``exclusion_radius > 0`` candidates of the same
 cloud closer than that to the positive's matched point are removed *before* the minimum, so on a
 dense guardrail the hardest negative is not the positive's own neighbour. Distances are measured
 in each cloud's own frame, so any rigid frame of the coordinates gives the same result.

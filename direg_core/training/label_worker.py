@@ -11,6 +11,7 @@ Both take one step at a time: ``submit(step)``, then ``result()`` before the nex
 """
 from __future__ import annotations
 
+import os
 import pickle
 import signal
 import threading
@@ -24,6 +25,7 @@ import torch
 from torch import nn
 
 from direg_core.errors import DiregInputError
+from direg_core.threads import POOL_VARIABLES, limit_threads
 from direg_core.training.labelling import LabellerSpec
 
 THREAD_NAME = "direg-labeller"
@@ -33,12 +35,11 @@ JOIN_TIMEOUT_S = 10.0
 class ThreadWorker:
     """Labels on one worker thread of this process with the caller's registrar."""
 
-    def __init__(self, label: Callable[[int, Any], Any], registrar: Any) -> None:
+    def __init__(self, label: Callable[[int, Any], Any], registrar: Any, threads: int) -> None:
         self._label, self._registrar = label, registrar
-        # Same intra-op thread count as the caller: the point is one more core, not more threads.
+        # torch's intra-op pool is per thread: the labeller's share of the cores (threads.py).
         self._pool = ThreadPoolExecutor(1, thread_name_prefix=THREAD_NAME,
-                                        initializer=torch.set_num_threads,
-                                        initargs=(torch.get_num_threads(),))
+                                        initializer=torch.set_num_threads, initargs=(threads,))
         self._future: Future | None = None
 
     def submit(self, step: int) -> None:
@@ -60,16 +61,16 @@ class ProcessWorker:
     raised by ``result()`` with the worker's traceback as a note; a dead worker is a RuntimeError.
     """
 
-    def __init__(self, spec: LabellerSpec, model: nn.Module) -> None:
+    def __init__(self, spec: LabellerSpec, model: nn.Module, threads: int) -> None:
         model.share_memory()
         # spawn: fork would copy the caller's torch thread pools and locks mid-use; torch's
         # context pickles the shared tensors as handles, not copies.
         ctx = torch.multiprocessing.get_context("spawn")
         self._conn, child = ctx.Pipe()
-        self._proc = ctx.Process(target=_serve, args=(child, spec, model, torch.get_num_threads()),
+        self._proc = ctx.Process(target=_serve, args=(child, spec, model, threads),
                                  name=THREAD_NAME, daemon=True)
         try:
-            with _sigint_ignored():
+            with _sigint_ignored(), _pool_environment(threads):
                 self._proc.start()
         except (pickle.PicklingError, AttributeError, TypeError) as e:
             child.close()
@@ -119,6 +120,22 @@ class ProcessWorker:
 
 
 @contextmanager
+def _pool_environment(threads: int) -> Iterator[None]:
+    """The OpenMP / BLAS pool sizes of a child being started: the child's imports of torch,
+    faiss and numpy size their pools from the environment before ``_serve`` runs."""
+    old = {var: os.environ.get(var) for var in POOL_VARIABLES}
+    os.environ.update({var: str(threads) for var in POOL_VARIABLES})
+    try:
+        yield
+    finally:
+        for var, value in old.items():
+            if value is None:
+                os.environ.pop(var, None)
+            else:
+                os.environ[var] = value
+
+
+@contextmanager
 def _sigint_ignored() -> Iterator[None]:
     """SIGINT ignored in this process while a child is started, so the child starts ignoring it.
 
@@ -143,7 +160,7 @@ def _serve(conn: Connection, spec: LabellerSpec, model: nn.Module, threads: int)
     # Ctrl-C goes to the whole process group; the trainer finishes its step and stops us.
     # (Already ignored since the start where the parent's main thread started us: _sigint_ignored.)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    torch.set_num_threads(threads)
+    limit_threads(threads)
     labeller, registrar = spec.build(model)
     while True:
         try:

@@ -31,13 +31,15 @@ class OverlappedLabeller(Generic[T]):
 
     ``teacher``: the EMA teacher (read at each sync, never written here); ``make_registrar``
     builds the registrar around the labelling copy. ``spec``: run the worker in a process of its
-    own, which rebuilds the labeller from it (None: a thread of this process). The copy is written
+    own, which rebuilds the labeller from it (None: a thread of this process); ``threads``: the
+    worker's share of the cores (``direg_core.threads``). The copy is written
     only between steps (by ``take``, in the caller's thread); while a step is pending the worker
     reads it (and so may a checkpoint's ``state_dict``).
     """
 
     def __init__(self, teacher: nn.Module, make_registrar: Callable[[nn.Module], Any],
-                 label: Callable[[int, Any], T], spec: LabellerSpec | None = None) -> None:
+                 label: Callable[[int, Any], T], spec: LabellerSpec | None = None,
+                 threads: int = 1) -> None:
         self.teacher = teacher
         self.model = copy.deepcopy(teacher).eval()
         for p in self.model.parameters():
@@ -45,6 +47,7 @@ class OverlappedLabeller(Generic[T]):
         self.registrar = make_registrar(self.model)
         self._label = label
         self._spec = spec
+        self._threads = threads
         self._worker: ThreadWorker | ProcessWorker | None = None
         self._pending: int | None = None
         self.prefetched_steps = 0  # steps whose labels came ready-made from the worker
@@ -75,8 +78,9 @@ class OverlappedLabeller(Generic[T]):
         """Start the worker now (a process takes seconds to import torch: the trainer starts it
         before its first validation, which hides that); ``take`` starts it otherwise."""
         if self._worker is None:
-            self._worker = (ThreadWorker(self._label, self.registrar) if self._spec is None
-                            else ProcessWorker(self._spec, self.model))
+            self._worker = (ThreadWorker(self._label, self.registrar, self._threads)
+                            if self._spec is None
+                            else ProcessWorker(self._spec, self.model, self._threads))
 
     def discard(self) -> None:
         """Wait for a pending step and drop it (a later ``take`` recomputes it identically)."""

@@ -7,7 +7,7 @@ voxelised, but each voxel keeps the index of its input point (``Voxels.kept``), 
 original-frame coordinates are known exactly and ``T_hat`` (found by the teacher in the original
 frames) never needs approximating in the augmented ones.
 
-On dense lines (guardrails) "every pair within tau_2" is many-to-many (FINDINGS pitfall 2); an
+On dense lines (guardrails) "every pair within tau_2" is many-to-many; an
 optional cap keeps, for every voxel on either side, only its ``max_per_voxel`` nearest partners.
 """
 from __future__ import annotations

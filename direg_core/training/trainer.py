@@ -29,6 +29,7 @@ from tqdm import tqdm
 from direg_core.cloud import ScanPair
 from direg_core.config import DiregConfig, teacher_config
 from direg_core.errors import DiregInputError
+from direg_core.threads import limit_threads, plan_threads
 from direg_core.training import checkpoint as ckpt_io
 from direg_core.training import pseudo_labels as pl
 from direg_core.training.data import PairData, steps_per_epoch
@@ -83,10 +84,13 @@ class Trainer:
                                       f"{len(missing)} lack it (first: {missing[:3]})")
         self.cfg, self.mode, self.out_dir = cfg, tc.mode, Path(out_dir)
         self.out_dir.mkdir(parents=True, exist_ok=True)
-        if tc.num_threads > 0:
-            torch.set_num_threads(tc.num_threads)
-        torch.manual_seed(tc.seed)
         self.device = tc.device
+        # The overlapped labeller is a process of its own on CPU, a thread otherwise: either way
+        # it takes its share of the cores (threads.py).
+        overlapped = tc.overlap_teacher and self.mode in EMA_MODES
+        self.threads = plan_threads(tc.num_threads, overlapped)
+        limit_threads(self.threads.student)
+        torch.manual_seed(tc.seed)
         if model is None:
             from direg_core.model import build_model  # late: the model package is heavy
             model = build_model(cfg)
@@ -111,13 +115,14 @@ class Trainer:
         self.draw = self.labelling.draw
         # Only an EMA teacher can lag a step; shared keeps theta_t = theta_s exactly.
         self.labeller: OverlappedLabeller[LabelledBatch] | None = None
-        if tc.overlap_teacher and self.mode in EMA_MODES:
+        if overlapped:
             spec = None
             if tc.overlap_worker == "process" and torch.device(self.device).type == "cpu":
                 spec = LabellerSpec(tcfg, self.mode, self.train_data.pairs, pool, registrar_factory,
                                     self.device)
             self.labeller = OverlappedLabeller(
-                self.teacher, lambda m: registrar_factory(tcfg, m, self.device), self.labelling, spec)
+                self.teacher, lambda m: registrar_factory(tcfg, m, self.device), self.labelling, spec,
+                threads=self.threads.labeller)
         self.spe = steps_per_epoch(len(train_pairs), self.draw)
         self.planned_steps = tc.max_steps if tc.max_steps > 0 else tc.epochs * self.spe
         self.val_interval = tc.val_every_steps if tc.val_every_steps > 0 else self.spe
@@ -135,6 +140,7 @@ class Trainer:
             self._restore(Path(resume_from))
         else:
             self.log.path.unlink(missing_ok=True)
+        self.log.write({**self.threads.as_record(), "step": self.step})
 
     def _sgp_round(self, epoch: int) -> None:
         """Relabel every training pair (FPFH first, then the current model) behind a verifier."""

@@ -30,7 +30,7 @@ class ValidationResult:
     runtime_s: float
 
     def selection_key(self) -> tuple[float, float]:
-        """Higher is better: FMR first, mean inlier ratio to break ties (FINDINGS: RR and FMR
+        """Higher is better: FMR first, mean inlier ratio to break ties (RR and FMR
         saturate early, the inlier ratio keeps separating models)."""
         return (self.fmr, self.mean_inlier_ratio)
 
