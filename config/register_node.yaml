@@ -15,7 +15,7 @@ register_node:
     use_initial_guess: false
     initial_guess_max_gap_s: 0.5
     initial_guess_wait_s: 0.2
-    num_threads: 0
+    num_threads: 1
     qos_reliability: "sensor_data"
     qos_depth: 5
     sensor_frame: ""

@@ -128,7 +128,9 @@ def _odometry_errors(registrar: Registrar, keys: list[Scan]) -> dict[str, Any]:
 
 def _track_figure(registrar: Registrar, scans: list[Scan], test_pairs: list[ScanPair],
                   png: Path, max_keyframes: int = 120, spacing_m: float = 4.0) -> dict[str, Any]:
-    test_ids = {(p.source.drive, p.source.index) for p in test_pairs}
+    # every scan of the held-out test tiles (any test pair's source or target), so keyframes ~4 m
+    # apart exist along a stretch of road the model never trained on
+    test_ids = {(s.drive, s.index) for p in test_pairs for s in (p.source, p.target)}
     by_drive: dict[str, list[Scan]] = {}
     for s in scans:
         if (s.drive, s.index) in test_ids and s.T_map_from_sensor_gt is not None:
@@ -139,9 +141,11 @@ def _track_figure(registrar: Registrar, scans: list[Scan], test_pairs: list[Scan
         # keyframes every ~spacing_m of coarse motion, along the first contiguous stretch
         keys = [ss[0]]
         for s in ss[1:]:
-            if s.index - keys[-1].index > 40:
-                break
-            if np.linalg.norm(s.T_map_from_sensor_coarse[:2, 3] - keys[-1].T_map_from_sensor_coarse[:2, 3]) >= spacing_m:
+            step = np.linalg.norm(s.T_map_from_sensor_coarse[:2, 3]
+                                  - keys[-1].T_map_from_sensor_coarse[:2, 3])
+            if s.index - keys[-1].index > 40 or step > 3 * spacing_m:
+                break  # the drive left the test tiles: no registration spans the gap
+            if step >= spacing_m:
                 keys.append(s)
             if len(keys) >= max_keyframes:
                 break
@@ -236,7 +240,7 @@ def _report(out: Path, cfg: DiregConfig, rows: dict[str, dict], trained: dict[st
     lines += ["", f"Threads: student {plan.student}, labeller process {plan.labeller} "
               f"(train.num_threads {cfg.train.num_threads}: 0 splits the cores).", "",
               "## Odometry on two test drives", "",
-              "direg's relative poses chained over keyframes ~4 m apart (the recipe of "
+              "direg's relative poses chained over keyframes at least 4 m apart (the recipe of "
               "config/register_node_odometry.yaml), anchored at the first GT pose, beside GNSS:", "",
               "| drive | keyframes | distance (m) | direg drift at the end (m) | GNSS error, median (m) "
               "| step error direg, median (m) | step error GNSS, median (m) | refused |",
@@ -276,7 +280,8 @@ def run_demo(cfg: DiregConfig, out: Path, budget_min: float = BUDGET_MIN, quick:
     scans = _simulate(cfg, out / "data")
     _say("stage 2/5: mining cross-drive pairs by coarse position, split by map tiles")
     splits = mine_pairs(scans, cfg.data.mining)
-    splits["test"] = _test_subset(splits["test"], test_pairs, cfg.data.mining.seed)
+    all_test = splits["test"]
+    splits["test"] = _test_subset(all_test, test_pairs, cfg.data.mining.seed)
     _say("  " + ", ".join(f"{k}: {len(v)} pairs" for k, v in splits.items()))
 
     results_path = out / "results.json"
@@ -317,7 +322,7 @@ def run_demo(cfg: DiregConfig, out: Path, budget_min: float = BUDGET_MIN, quick:
     plot_run_comparison({m: out / "runs" / m / "metrics.jsonl" for m in ("direg", "teacher_aug")},
                         "val_fmr", out / "fmr_bootstrap.png",
                         "unsupervised validation FMR during training (no GT)", "val FMR")
-    tracks = _track_figure(Registrar(odometry_config(c), model), scans, splits["test"],
+    tracks = _track_figure(Registrar(odometry_config(c), model), scans, all_test,
                            out / "tracks.png")
     _examples_figure(registrar, splits["test"], out / "examples.png", cfg)
     if ros:  # the one use of ROS, loaded from direg_ros only when asked for

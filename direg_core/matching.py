@@ -5,9 +5,9 @@ check: RANSAC handles the outliers and the trainer wants a match for every sourc
 ``k > 1`` hands RANSAC the k nearest target features of each source voxel (``matching.top_k``):
 on radar, where a voxel's nearest feature is right for ~6 % of voxels, the true partner is far
 more often among the first few, and the inlier count of the true pose grows faster than that of
-a wrong one (measured in ``config/radar.yaml``). The metrics (IR, FMR) use the nearest only.
+a wrong one (measured: docs/DEPARTURES.md). The metrics (IR, FMR) use the nearest only.
 Backends: faiss ``IndexFlatL2`` (exact) on CPU, the fastest there; torch (chunked matmul + argmin)
-for CUDA tensors or when faiss is not installed (``bench/bench_solvers.py`` compares them).
+for CUDA tensors or when faiss is not installed (``python -m bench.perf.solvers`` compares them).
 """
 from __future__ import annotations
 

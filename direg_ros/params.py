@@ -62,9 +62,10 @@ class RegisterNodeParams:
                                               "for one at or after its stamp (the two topics race; "
                                               "else it takes the last guess, one period stale); "
                                               "0: no wait", low=0.0, high=5.0)
-    num_threads: int = _param(0, "torch / OpenMP threads of the node (0: the cores this process "
-                                 "may run on; a radar scan gains little from more than 2)",
-                              low=0, high=1024, read_only=True)
+    num_threads: int = _param(1, "torch / OpenMP threads of the network and solvers (1: a "
+                                 "radar scan is too small to share; on 2 cores at 13 Hz 2 threads "
+                                 "ran 57 ms per scan against 42 and dropped scans)",
+                              low=1, high=1024, read_only=True)
     qos_reliability: str = _param("sensor_data", "input QoS: sensor_data (best effort) or "
                                                  "reliable (bag replay without drops)",
                                   choices=("sensor_data", "reliable"), read_only=True)

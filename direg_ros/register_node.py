@@ -35,7 +35,7 @@ from visualization_msgs.msg import MarkerArray
 
 from direg_core.cloud import Scan
 from direg_core.errors import DiregError, DiregInputError
-from direg_core.threads import available_cores, limit_threads
+from direg_core.threads import limit_threads
 from direg_core.transforms import invert
 from direg_ros import messages
 from direg_ros.keyframes import KeyframeTracker
@@ -76,7 +76,7 @@ class RegisterNode(Node):
         self.p = declare_parameters(self, RegisterNodeParams)
         # The checkpoint's registration settings, less what the user set by the same names.
         self.overrides = declare_overrides(self)
-        limit_threads(self.p.num_threads or available_cores())
+        limit_threads(self.p.num_threads)
         self.device = resolve_device(self.p.device, self.get_logger().warning)
         self.stats = RegisterStats()
         self.tracker = KeyframeTracker(self.p.keyframe_distance_m, self.p.keyframe_angle_deg,

@@ -30,6 +30,9 @@ class RegisterStats:
     def runtime_p50(self) -> float:
         return float(np.median(self.runtimes_s)) if self.runtimes_s else 0.0
 
+    def runtime_p95(self) -> float:
+        return float(np.percentile(self.runtimes_s, 95)) if self.runtimes_s else 0.0
+
     def as_values(self) -> dict[str, Any]:
         """The diagnostic key/values of these counters."""
         return {"scans_received": self.scans_received, "inputs_rejected": self.inputs_rejected,
@@ -39,5 +42,6 @@ class RegisterStats:
                 "keyframe_resets": self.keyframe_resets,
                 "inlier_ratio": self.last_inlier_ratio, "num_inliers": self.last_num_inliers,
                 "runtime_s": self.last_runtime_s, "runtime_p50_s": self.runtime_p50(),
+                "runtime_p95_s": self.runtime_p95(),
                 "reloads_ok": self.reloads_ok, "reloads_failed": self.reloads_failed,
                 "sync_dropped": self.sync_dropped}

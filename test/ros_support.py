@@ -123,8 +123,12 @@ class NodeProcess:
     """A node started as its own process (``python -m MODULE --ros-args ...``), log to a file."""
 
     def __init__(self, module: str, params: dict[str, Any], log: Path,
-                 remaps: Sequence[str] = (), name: str | None = None) -> None:
-        args = [sys.executable, "-m", module, "--ros-args", *ros_param_args(params)]
+                 remaps: Sequence[str] = (), name: str | None = None,
+                 params_file: Path | None = None) -> None:
+        args = [sys.executable, "-m", module, "--ros-args"]
+        if params_file is not None:  # first: the -p values below win over the file
+            args += ["--params-file", str(params_file)]
+        args += ros_param_args(params)
         for r in remaps:
             args += ["-r", r]
         if name:

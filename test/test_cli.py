@@ -159,3 +159,40 @@ def test_the_cli_imports_no_ros_until_a_ros_verb_runs() -> None:
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
                          check=True)
     assert out.stdout.strip() == "[]"
+
+
+def test_ctrl_c_stops_default_training_promptly_and_leaves_a_checkpoint(tmp_path) -> None:
+    """`direg train` as a user starts it (default threads: student + labeller process), then
+    Ctrl-C, which a terminal sends to the whole process group. It used to take ~50 s (steps of
+    12 s on oversubscribed cores); now it finishes the step, writes last.pt and exits 130."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+    out = tmp_path / "run"
+    small = ["--set", "sim.world.city_grid=2", "--set", "sim.world.rural_length=400.0",
+             "--set", "sim.world.highway_length=600.0", "--set", "sim.fleet.num_drives=3",
+             "--set", "sim.fleet.num_cars=2"]
+    env = {k: v for k, v in os.environ.items() if k not in ("OMP_NUM_THREADS", "MKL_NUM_THREADS")}
+    proc = subprocess.Popen([sys.executable, "-m", "direg_core.cli", "train", "--out", str(out),
+                             "--budget", "10", *small], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, start_new_session=True, env=env)
+    try:
+        deadline = time.monotonic() + 300
+        while time.monotonic() < deadline and proc.poll() is None:
+            log = out / "metrics.jsonl"  # the first validation is written before step 1
+            if log.is_file() and '"kind": "val"' in log.read_text():
+                break
+            time.sleep(0.5)
+        time.sleep(3.0)  # mid-training, with the labeller process running
+        t0 = time.monotonic()
+        os.killpg(proc.pid, signal.SIGINT)
+        _, err = proc.communicate(timeout=120)
+        stopped_s = time.monotonic() - t0
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    print(f"Ctrl-C to exit: {stopped_s:.1f} s")
+    assert proc.returncode == 130, err[-2000:]
+    assert "interrupted" in err and (out / "last.pt").is_file()

@@ -123,7 +123,7 @@ def test_fpfh_ransac_registers_a_2d_road(yaw):
     res, src_c, tgt_c = fpfh_register(src, tgt, 2, 0.5, RansacConfig(), IcpConfig(),
                                       return_correspondences=True)
     assert res.ok
-    # The radar success thresholds of config/radar.yaml: 0.5 m, 1 deg.
+    # The radar success thresholds (the defaults): 0.5 m, 1 deg.
     assert translation_error(res.T, T_gt) < 0.5 and rotation_error_deg(res.T, T_gt) < 1.0
     assert src_c.shape == tgt_c.shape and src_c.shape[1] == 2
     assert res.inliers.shape == (len(src_c),)

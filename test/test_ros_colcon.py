@@ -68,7 +68,8 @@ def test_ament_index_finds_the_install(install: Path) -> None:
     assert Path(prefix) == install / "direg_ros"
     # The installed module, not the source tree's editable install, is what runs.
     assert Path(module).is_relative_to(install)
-    for f in ["config/register_node.yaml", "config/trainer_node.yaml",
+    for f in ["config/register_node.yaml", "config/trainer_node.yaml", "config/paper.yaml",
+              "config/register_node_odometry.yaml",
               "launch/direg_replay.launch.py", "package.xml"]:
         assert (Path(share) / f).is_file(), f"share/direg_ros/{f} is not installed"
 
@@ -83,6 +84,36 @@ def test_register_node_help_runs_like_ros2_run(install: Path) -> None:
     assert "pairing" in out.stdout and "checkpoint" in out.stdout
     for name in ("trainer_node", "play"):
         assert (install / "direg_ros" / "lib" / "direg_ros" / name).exists()
+
+
+def test_installed_direg_trains_with_the_product_defaults(install: Path) -> None:
+    """The bug this guards: an installed ``direg`` looked for config/radar.yaml beside the
+    source tree, found nothing and trained with other values, silently. The defaults now live in
+    the schema, and the presets are found in the install's share/direg_ros/config."""
+    env = _install_env(install)
+    exe = install / "direg_ros" / "lib" / "direg_ros" / "direg"
+    code = ("import direg_core.presets as p, direg_core.config as c; "
+            "from direg_ros.trainer_node import config_from_params; "
+            "from direg_ros.params import TrainerNodeParams as P; "
+            "print(p.config_dir()); print(config_from_params(P(), 'cpu') == c.DiregConfig()); "
+            "print(config_from_params(P(config='paper'), 'cpu').ransac.prior_sigma_m)")
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                         timeout=120, cwd=install)
+    assert out.returncode == 0, out.stderr
+    share, node_defaults, paper_sigma = out.stdout.split()
+    assert Path(share) == install / "direg_ros" / "share" / "direg_ros" / "config"
+    assert node_defaults == "True" and float(paper_sigma) == 0.0  # trainer_node: config "" / paper
+    dumped = subprocess.run([str(exe), "config"], env=env, capture_output=True, text=True,
+                            timeout=120, cwd=install)
+    assert dumped.returncode == 0, dumped.stderr
+    from direg_core.config import DiregConfig, to_yaml
+    assert dumped.stdout.split("\n", 1)[1] == to_yaml(DiregConfig())
+    paper = subprocess.run([str(exe), "config", "--config", "paper"], env=env,
+                           capture_output=True, text=True, timeout=120, cwd=install)
+    assert paper.returncode == 0 and "prior_sigma_m: 0.0" in paper.stdout, paper.stderr
+    missing = subprocess.run([str(exe), "config", "--config", "radar"], env=env,
+                             capture_output=True, text=True, timeout=120, cwd=install)
+    assert missing.returncode == 2 and "paper" in missing.stderr  # an error, never a fallback
 
 
 def test_package_xml_lists_runtime_dependencies() -> None:

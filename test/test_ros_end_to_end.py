@@ -26,7 +26,7 @@ if os.environ.get("DIREG_E2E") == "0":
 
 def _small_world_config():
     from direg_core.config import load_config
-    cfg = load_config(REPO / "config" / "radar.yaml")  # the radar setting the package ships
+    cfg = load_config()  # the radar setting the package ships: the built-in defaults
     w, f = cfg.sim.world, cfg.sim.fleet
     w.city_grid, w.rural_length, w.highway_length = 2, 400.0, 600.0  # the simulator's minimum
     f.num_drives, f.num_cars = 3, 2
@@ -54,11 +54,14 @@ def _replay_score(ros: RosHarness, ckpt: str, drive: Path, scans: list, cfg, log
     from diagnostic_msgs.msg import DiagnosticArray
     from geometry_msgs.msg import PoseWithCovarianceStamped
 
-    from direg_ros.evaluation import replay_node_params, score_consecutive
+    from direg_ros.evaluation import (odometry_parameters_file, replay_node_params,
+                                      score_consecutive)
     from direg_ros.messages import diagnostic_values, matrix_from_pose
+    # The README's odometry recipe file, as a user runs it, plus the replay's own settings.
     node = NodeProcess("direg_ros.register_node",
                        replay_node_params(ckpt, drive, cfg.data, scans[0].frame_id or "radar"),
-                       log, remaps=["points:=/radar/points", "initial_guess:=/gnss/odom"])
+                       log, remaps=["points:=/radar/points", "initial_guess:=/gnss/odom"],
+                       params_file=odometry_parameters_file())
     try:
         poses = ros.collect(PoseWithCovarianceStamped, "/register_node/relative_pose")
         diags = ros.collect(DiagnosticArray, "/diagnostics",

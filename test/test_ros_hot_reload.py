@@ -29,7 +29,7 @@ def test_hot_reload_mid_stream_drops_no_scan(ros: RosHarness, tmp_path: Path) ->
     corrupt.write_bytes(b"not a checkpoint")
     node = NodeProcess("direg_ros.register_node",
                        {"checkpoint": str(a), "qos_reliability": "reliable", "qos_depth": 500,
-                        "min_inlier_ratio": 0.0, "min_inliers": 0, "diagnostics_period_s": 0.2},
+                        "registrar.min_inlier_ratio": 0.0, "registrar.min_inliers": 0, "diagnostics_period_s": 0.2},
                        tmp_path / "node.log")
     try:
         poses = ros.collect(PoseWithCovarianceStamped, f"{NODE}/relative_pose")

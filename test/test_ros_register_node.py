@@ -26,7 +26,7 @@ def checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def _start(tmp_path: Path, checkpoint: Path, **params: Any) -> NodeProcess:
     base = {"checkpoint": str(checkpoint), "qos_reliability": "reliable", "qos_depth": 50,
             # An untrained model on a toy world: accept what it finds, the plumbing is tested here.
-            "min_inlier_ratio": 0.0, "min_inliers": 0, "log_throttle_s": 0.0}
+            "registrar.min_inlier_ratio": 0.0, "registrar.min_inliers": 0, "log_throttle_s": 0.0}
     return NodeProcess("direg_ros.register_node", {**base, **params}, tmp_path / "node.log")
 
 
@@ -186,8 +186,8 @@ def test_a_scan_waits_for_the_initial_guess_at_its_stamp(ros: RosHarness, tmp_pa
                   # a correction of at most 0.5 m: only the guess at the scan's own stamp (the
                   # truth here) leads to a pose within 0.5 m; with the guesses one scan stale the
                   # prior is the step before's motion, 1.5-2 m off (the steps vary)
-                  max_correction_m=0.5, max_correction_deg=2.0, keyframe_distance_m=0.0,
-                  keyframe_angle_deg=0.0, sensor_frame="radar")
+                  keyframe_distance_m=0.0, keyframe_angle_deg=0.0, sensor_frame="radar",
+                  **{"ransac.max_correction_m": 0.5, "ransac.max_correction_deg": 2.0})
     try:
         pub, poses, _ = _io(ros)
         odom = ros.publisher(Odometry, "/initial_guess")

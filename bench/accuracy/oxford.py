@@ -20,13 +20,14 @@ ratio IR (1 m) and FMR (5 %). The ``rot`` columns repeat RR / IR with every sour
 about the sensor by a random heading (seeded) and the prior still identity: a network that only
 works in the prior's orientation fails there (the student is trained for rotation invariance).
 
-    .venv/bin/python bench/bench_oxford.py [--minutes 5] [--quick] [--sparse K] [--json OUT]
+    python -m bench.accuracy.oxford [--minutes 5] [--quick] [--sparse K] [--json OUT]
+
+Figures: printed, and as JSON in ``--json`` (default runs/bench/oxford.json), with the training
+step count (the DiReg rows name their step).
 """
 from __future__ import annotations
 
 import argparse
-import json
-import sys
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -34,24 +35,21 @@ from pathlib import Path
 import numpy as np
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from bench.common import (CONFIG_DIR, REPO, SHARED_DATA, add_json_arg, add_set_arg, add_threads_arg,
+                          network_method, set_threads, write_json)
+from direg_core.cloud import Scan, ScanPair
+from direg_core.config import DiregConfig, load_config, merge, parse_overrides
+from direg_core.evaluation.evaluate import Method, evaluate, fpfh_method, prior_icp_method, prior_method
+from direg_core.evaluation.metrics import format_table
+from direg_core.io.datasets.oxford import load_oxford_scans, oxford_pairs, sparsify_scan
+from direg_core.model import build_model
+from direg_core.training.augment import transformed_scan
+from direg_core.training.checkpoint import load_model_for_inference
+from direg_core.training.trainer import Trainer
+from direg_core.transforms import invert, se2
+from direg_core.voxelize import voxelize_scan
 
-from direg_core.cloud import Scan, ScanPair  # noqa: E402
-from direg_core.config import DiregConfig, load_config, merge, parse_overrides  # noqa: E402
-from direg_core.evaluation.evaluate import (Method, evaluate, fpfh_method, learned_method,  # noqa: E402
-                                            prior_icp_method, prior_method)
-from direg_core.evaluation.metrics import format_table  # noqa: E402
-from direg_core.io.datasets.oxford import load_oxford_scans, oxford_pairs, sparsify_scan  # noqa: E402
-from direg_core.model import build_model  # noqa: E402
-from direg_core.registrar import Registrar  # noqa: E402
-from direg_core.training.augment import transformed_scan  # noqa: E402
-from direg_core.training.checkpoint import load_model_for_inference  # noqa: E402
-from direg_core.training.trainer import Trainer  # noqa: E402
-from direg_core.transforms import invert, se2  # noqa: E402
-from direg_core.voxelize import voxelize_scan  # noqa: E402
-
-REPO = Path(__file__).resolve().parents[1]
-DEFAULT_DATA = REPO.parent / "shared" / "data" / "oxford_radar_robotcar_tiny"
+DEFAULT_DATA = SHARED_DATA / "oxford_radar_robotcar_tiny"
 MAX_GAP = 3
 # 2-D ICP baselines (max correspondence distance per stage, m), fixed before looking at results.
 ICP_SCHEDULES = {"ICP 2-D (1 m)": [1.0], "ICP 2-D (4>2>1>0.5 m)": [4.0, 2.0, 1.0, 0.5]}
@@ -72,10 +70,6 @@ def rotated_pairs(pairs: list[ScanPair], seed: int = 0) -> list[ScanPair]:
         out.append(ScanPair(transformed_scan(p.source, R), p.target, np.eye(4),
                             None if p.T_gt is None else p.T_gt @ invert(R), p.name + ":rot"))
     return out
-
-
-def network_method(cfg: DiregConfig, model: torch.nn.Module) -> Method:
-    return learned_method(Registrar(cfg, model.eval(), "cpu"))
 
 
 def score(method: Method, pairs: list[ScanPair], rot: list[ScanPair], cfg: DiregConfig,
@@ -107,18 +101,17 @@ def main() -> None:
                     help="keep the K strongest returns per azimuth (400 azimuths; automotive-like "
                          "density, e.g. 1 -> <= 400 points); 0: all ~4.8k points (default)")
     ap.add_argument("--out", type=Path, default=REPO / "runs" / "bench_oxford")
-    ap.add_argument("--threads", type=int, default=1)
+    add_threads_arg(ap)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--progress", action="store_true", help="show the training progress bar")
-    ap.add_argument("--json", type=Path, help="also write the figures here")
-    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                    help="override an option of config/oxford.yaml for training and scoring, "
-                         "e.g. --set matching.top_k=12")
+    add_json_arg(ap, "oxford")
+    add_set_arg(ap, "override an option of config/oxford.yaml for training and scoring, "
+                    "e.g. --set matching.top_k=12")
     args = ap.parse_args()
-    torch.set_num_threads(args.threads)
+    set_threads(args.threads)
     t_all = time.perf_counter()
     minutes = 0.5 if args.quick else args.minutes
-    cfg = load_config(REPO / "config" / "oxford.yaml", merge(parse_overrides(args.set), {
+    cfg = load_config(CONFIG_DIR / "oxford.yaml", merge(parse_overrides(args.set), {
         "data": {"paths": [str(args.data)]},
         "train": {"epochs": 10 ** 5, "time_budget_s": 60.0 * minutes, "seed": args.seed,
                   "val_every_steps": 4 if args.quick else 12, "checkpoint_every_steps": 10 ** 6,
@@ -169,12 +162,11 @@ def main() -> None:
           f"{100 * cfg.eval.fmr_inlier_ratio:.0f} %; rot = source rotated by a random heading")
     print(format_table(rows))
     print(f"wall time {time.perf_counter() - t_all:.0f} s (training {train_wall:.0f} s)")
-    if args.json:
-        args.json.write_text(json.dumps({
-            "rows": rows, "train": {"steps": res.steps, "epochs": res.epochs, "wall_s": train_wall,
-                                    "pairs_per_s": res.pairs_per_s, "best_step": res.best_step,
-                                    "best_val_fmr": res.best_fmr},
-            "sparse_k": args.sparse, "minutes": minutes}, indent=2, default=float))
+    write_json(args, {
+        "rows": rows, "train": {"steps": res.steps, "epochs": res.epochs, "wall_s": train_wall,
+                                "pairs_per_s": res.pairs_per_s, "best_step": res.best_step,
+                                "best_val_fmr": res.best_fmr, "stopped_by": res.stopped_by}},
+        config="config/oxford.yaml", minutes=minutes)
 
 
 if __name__ == "__main__":

@@ -3,38 +3,33 @@
 Options of a run (rival weight, schedule) cannot be chosen by the test RR without using ground
 truth. For each checkpoint this prints two unsupervised criteria on the default world's
 *validation* pairs, beside the test RR they should predict (ground truth, the table's 200 pairs,
-``bench_core_table.score``, cached beside each checkpoint):
+``bench.common.score``, cached beside each checkpoint) and the checkpoint's step:
 
 - the forward-backward agreement (``direg_core.evaluation.agreement``) of ``--val-pairs`` val
-  pairs, registered with ``config/radar.yaml``'s protocol, within the RR thresholds;
+  pairs, registered with the ``--config`` protocol (default: the built-in defaults, as the
+  table's; ``--config paper``: the paper's settings), within the RR thresholds;
 - the val FMR under the teacher's poses that the trainer selected the checkpoint by
   (``done.json``'s ``best_fmr``).
 
 and the Spearman rank correlation of each with the test RR over the checkpoints given.
 
-    python bench/bench_selection.py --checkpoint runs/a/direg/best.pt runs/b/direg/best.pt ...
+    python -m bench.accuracy.selection --checkpoint runs/a/direg/best.pt runs/b/direg/best.pt ...
 """
 from __future__ import annotations
 
 import argparse
 import json
-import sys
 from pathlib import Path
 
-import torch
 from scipy.stats import spearmanr
 from tqdm import tqdm
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-sys.path.insert(0, str(REPO / "bench"))
-
-from bench_core_table import (TABLE_PAIRS, protocol_model, rotated_copy, sample_pairs, score,  # noqa: E402
-                              test_pairs)
-from direg_core.config import load_config  # noqa: E402
-from direg_core.evaluation.agreement import forward_backward_agreement  # noqa: E402
-from direg_core.evaluation.metrics import format_table  # noqa: E402
-from direg_core.registrar import Registrar  # noqa: E402
+from bench.common import (TABLE_PAIRS, add_config_arg, add_json_arg, add_threads_arg, checkpoint_step,
+                          config_label, load_bench_config, protocol_model, rotated_copy, sample_pairs,
+                          score, set_threads, test_pairs, write_json)
+from direg_core.evaluation.agreement import forward_backward_agreement
+from direg_core.evaluation.metrics import format_table
+from direg_core.registrar import Registrar
 
 
 def main() -> None:
@@ -42,10 +37,12 @@ def main() -> None:
     ap.add_argument("--checkpoint", type=Path, nargs="+", required=True,
                     help="best.pt of trained runs (done.json beside each)")
     ap.add_argument("--val-pairs", type=int, default=200, help="validation pairs for the agreement")
-    ap.add_argument("--threads", type=int, default=1)
+    add_threads_arg(ap)
+    add_config_arg(ap)
+    add_json_arg(ap, "selection")
     args = ap.parse_args()
-    torch.set_num_threads(args.threads)
-    cfg = load_config(REPO / "config" / "radar.yaml")
+    set_threads(args.threads)
+    cfg = load_bench_config(args.config)
     splits, test = test_pairs(cfg, TABLE_PAIRS)
     test_rot = rotated_copy(test, seed=1)
     val = sample_pairs(splits["val"], args.val_pairs, seed=0)
@@ -61,13 +58,18 @@ def main() -> None:
         rows[str(ck)] = {
             "val agreement (%)": 100 * forward_backward_agreement(Registrar(c, net), val, max_m, max_deg),
             "val FMR, teacher poses (%)": 100 * best_fmr,
-            "test RR (%), GT": 100 * score(ck, test, test_rot, cfg)["RR"]}
+            "test RR (%), GT": 100 * score(ck, test, test_rot, cfg)["RR"],
+            "steps": checkpoint_step(ck)}
     print(format_table(rows))
+    spearman: dict[str, float] = {}
     if len(rows) >= 3:
         rr = [r["test RR (%), GT"] for r in rows.values()]
         for key in ("val agreement (%)", "val FMR, teacher poses (%)"):
             rho = spearmanr([r[key] for r in rows.values()], rr).statistic
+            spearman[key.split(" (")[0]] = float(rho)
             print(f"Spearman rank correlation with the test RR: {key.split(' (')[0]} {rho:+.2f}")
+    write_json(args, {"checkpoints": rows, "spearman_with_test_rr": spearman},
+               config=config_label(args.config), val_pairs=len(val), test_pairs=len(test))
 
 
 if __name__ == "__main__":

@@ -22,34 +22,33 @@ cell (the MAC pair is raw ~6 mm full resolution, 250k points; the others are ~1.
 the per-step re-augmentation is cheap; the 5 cm voxels the network and RANSAC see are unchanged
 up to which point represents a voxel. No cropping.
 
-    .venv/bin/python bench/bench_3dmatch.py [--minutes 5] [--quick] [--json OUT]
+    python -m bench.accuracy.threedmatch [--minutes 5] [--quick] [--json OUT]
+
+Figures: printed, and as JSON in ``--json`` (default runs/bench/threedmatch.json), with the
+training step count of every trained row.
 """
 from __future__ import annotations
 
 import argparse
-import json
-import sys
 import time
 from dataclasses import replace
 from pathlib import Path
 
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from bench.common import (CONFIG_DIR, REPO, SHARED_DATA, add_json_arg, add_threads_arg,
+                          network_method, set_threads, write_json)
+from direg_core.cloud import Scan
+from direg_core.config import load_config
+from direg_core.evaluation.evaluate import Method, evaluate, fpfh_method
+from direg_core.evaluation.metrics import format_table, rre_deg, rte
+from direg_core.io.datasets.threedmatch import load_demo_pairs
+from direg_core.model import build_model
+from direg_core.training.checkpoint import load_model_for_inference
+from direg_core.training.trainer import Trainer
+from direg_core.voxelize import voxelize_points, voxelize_scan
 
-from direg_core.cloud import Scan  # noqa: E402
-from direg_core.config import DiregConfig, load_config  # noqa: E402
-from direg_core.evaluation.evaluate import Method, evaluate, fpfh_method, learned_method  # noqa: E402
-from direg_core.evaluation.metrics import format_table, rre_deg, rte  # noqa: E402
-from direg_core.io.datasets.threedmatch import load_demo_pairs  # noqa: E402
-from direg_core.model import build_model  # noqa: E402
-from direg_core.registrar import Registrar  # noqa: E402
-from direg_core.training.checkpoint import load_model_for_inference  # noqa: E402
-from direg_core.training.trainer import Trainer  # noqa: E402
-from direg_core.voxelize import voxelize_points, voxelize_scan  # noqa: E402
-
-REPO = Path(__file__).resolve().parents[1]
-DEFAULT_DATA = REPO.parent / "shared" / "data" / "3dmatch_demo_pairs"
+DEFAULT_DATA = SHARED_DATA / "3dmatch_demo_pairs"
 THIN_VOXEL = 0.01  # m: one point per 1 cm cell before anything else
 
 
@@ -59,26 +58,22 @@ def thin(scan: Scan, cell: float = THIN_VOXEL) -> Scan:
     return replace(scan, points=scan.points[v.kept], features=scan.features[v.kept])
 
 
-def network_method(cfg: DiregConfig, model: torch.nn.Module) -> Method:
-    return learned_method(Registrar(cfg, model.eval(), "cpu"))
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--minutes", type=float, default=5.0, help="training wall-time budget (default 5)")
     ap.add_argument("--quick", action="store_true", help="3 training steps, for a smoke run")
     ap.add_argument("--data", type=Path, default=DEFAULT_DATA)
     ap.add_argument("--out", type=Path, default=REPO / "runs" / "bench_3dmatch")
-    ap.add_argument("--threads", type=int, default=1)
+    add_threads_arg(ap)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--progress", action="store_true", help="show the training progress bar")
-    ap.add_argument("--json", type=Path, help="also write the figures here")
+    add_json_arg(ap, "threedmatch")
     args = ap.parse_args()
-    torch.set_num_threads(args.threads)
+    set_threads(args.threads)
     t_all = time.perf_counter()
     train_over = ({"max_steps": 3} if args.quick else
                   {"epochs": 10 ** 5, "time_budget_s": 60.0 * args.minutes})
-    cfg = load_config(REPO / "config" / "3dmatch.yaml", {
+    cfg = load_config(CONFIG_DIR / "3dmatch.yaml", {
         "data": {"paths": [str(args.data)]},
         "train": {**train_over, "seed": args.seed, "val_pairs": 0, "val_every_steps": 5,
                   "checkpoint_every_steps": 10 ** 6, "num_threads": args.threads}})
@@ -135,10 +130,10 @@ def main() -> None:
     for m, recs in per_pair.items():
         print(f"| {m} | " + " | ".join(f"{a:.3f} / {b:.2f} / {100 * c:.1f}" for _, a, b, c in recs) + " |")
     print(f"wall time {time.perf_counter() - t_all:.0f} s (training {train_wall:.0f} s)")
-    if args.json:
-        args.json.write_text(json.dumps({"rows": rows, "per_pair": per_pair, "train": {
-            "steps": res.steps, "wall_s": train_wall, "pairs_per_s": res.pairs_per_s,
-            "best_step": res.best_step, "best_val_fmr": res.best_fmr}}, indent=2, default=float))
+    write_json(args, {"rows": rows, "per_pair": per_pair, "train": {
+        "steps": res.steps, "wall_s": train_wall, "pairs_per_s": res.pairs_per_s,
+        "best_step": res.best_step, "best_val_fmr": res.best_fmr, "stopped_by": res.stopped_by}},
+        config="config/3dmatch.yaml", minutes=None if args.quick else args.minutes)
 
 
 if __name__ == "__main__":

@@ -10,12 +10,14 @@ within tau_2 under the true pose too. Then, for each gate (none, the inlier-rati
 the ambiguity gate ``train.label_max_ambiguity`` alone and with the forward-backward one),
 the fraction of labels it keeps and their quality.
 
-    python bench/bench_label_quality.py [--pairs 200] [--threads 1] [--checkpoint CKPT ...]
+The config is ``--config`` (default: the built-in defaults; ``--config paper``: the paper's
+settings) with ``--set`` overrides.
+
+    python -m bench.experiments.label_quality [--pairs 200] [--threads 1] [--checkpoint CKPT ...]
 """
 from __future__ import annotations
 
 import argparse
-import sys
 from dataclasses import replace
 from pathlib import Path
 
@@ -23,18 +25,17 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-
-from direg_core.config import load_config, parse_overrides, teacher_config  # noqa: E402
-from direg_core.evaluation.metrics import format_table, rre_deg, rte  # noqa: E402
-from direg_core.io.pairs import mine_pairs  # noqa: E402
-from direg_core.model import build_model  # noqa: E402
-from direg_core.registrar import Registrar  # noqa: E402
-from direg_core.sources import simulated_scans  # noqa: E402
-from direg_core.training.checkpoint import load_model_for_inference  # noqa: E402
-from direg_core.training.pseudo_labels import positive_pairs  # noqa: E402
-from direg_core.transforms import apply, invert  # noqa: E402
+from bench.common import (add_config_arg, add_json_arg, add_set_arg, add_threads_arg, checkpoint_step,
+                          config_label, load_bench_config, sample_pairs, set_threads, write_json)
+from direg_core.config import parse_overrides, teacher_config
+from direg_core.evaluation.metrics import format_table, rre_deg, rte
+from direg_core.io.pairs import mine_pairs
+from direg_core.model import build_model
+from direg_core.registrar import Registrar
+from direg_core.sources import simulated_scans
+from direg_core.training.checkpoint import load_model_for_inference
+from direg_core.training.pseudo_labels import positive_pairs
+from direg_core.transforms import apply, invert
 
 # (name, min inlier ratio, max cycle m, max cycle deg, max ambiguity)
 GATES = [("none", 0.0, 0.0, 0.0, 0.0), ("inlier ratio >= 0.05", 0.05, 0.0, 0.0, 0.0),
@@ -65,7 +66,8 @@ def label_records(registrar: Registrar, pairs: list, batch: int, tau2: float) ->
     return np.array(rows, float)
 
 
-def gate_rows(model: str, a: np.ndarray, rte_thr: float, rre_thr: float) -> dict[str, dict]:
+def gate_rows(model: str, a: np.ndarray, rte_thr: float, rre_thr: float,
+              steps: int | None = None) -> dict[str, dict]:
     right = (a[:, 0] < rte_thr) & (a[:, 1] < rre_thr)
     near = (a[:, 0] < 3 * rte_thr) & (a[:, 1] < 3 * rre_thr) & ~right
     out = {}
@@ -83,40 +85,43 @@ def gate_rows(model: str, a: np.ndarray, rte_thr: float, rre_thr: float) -> dict
                "wrong (%)": 100 * (keep & ~right & ~near).sum() / k,
                "positive precision (%)": 100 * np.nanmean(a[keep, 5]) if keep.any() else np.nan}
         out[f"{model}, gate {name}"] = {**{key: round(float(v), 1) for key, v in row.items()},
-                                        "n": int(keep.sum())}
+                                        "n": int(keep.sum()), "steps": steps}
     return out
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--pairs", type=int, default=200, help="training pairs to label")
-    ap.add_argument("--threads", type=int, default=1)
+    add_threads_arg(ap)
     ap.add_argument("--checkpoint", type=Path, nargs="*", default=[], help="trained teachers to score")
-    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                    help="override an option of config/radar.yaml, e.g. --set train.teacher_top_k=12;"
-                         " every teacher registers as the trainer's does (train.teacher_*)")
+    add_set_arg(ap, "override an option of --config, e.g. --set train.teacher_top_k=12;"
+                    " every teacher registers as the trainer's does (train.teacher_*)")
+    add_config_arg(ap)
+    add_json_arg(ap, "label_quality")
     args = ap.parse_args()
-    torch.set_num_threads(args.threads)
+    set_threads(args.threads)
     overrides = parse_overrides(args.set)
-    cfg = teacher_config(load_config(REPO / "config" / "radar.yaml", overrides))
+    cfg = teacher_config(load_bench_config(args.config, overrides))
     train = mine_pairs(simulated_scans(cfg), cfg.data.mining)["train"]
-    rng = np.random.default_rng(1)
-    pairs = [train[i] for i in sorted(rng.choice(len(train), min(args.pairs, len(train)), replace=False))]
+    pairs = sample_pairs(train, args.pairs, seed=1)
     torch.manual_seed(cfg.train.seed)
     models = {"untrained": (cfg, build_model(cfg).eval())}
+    steps: dict[str, int | None] = {"untrained": 0}
     for ck in args.checkpoint:
         c, net = load_model_for_inference(ck)  # keyed by the path: run folders share names
         models[str(ck)] = (replace(c, matching=cfg.matching, ransac=cfg.ransac), net)
+        steps[str(ck)] = checkpoint_step(ck)
     rows: dict[str, dict] = {}
     for name, (c, net) in models.items():
         a = label_records(Registrar(c, net), pairs, c.train.batch_size,
                           c.train.positive_threshold_voxels * c.voxel.voxel_size)
-        rows.update(gate_rows(name, a, c.eval.rte_threshold, c.eval.rre_threshold_deg))
+        rows.update(gate_rows(name, a, c.eval.rte_threshold, c.eval.rre_threshold_deg, steps[name]))
     print(f"Teacher pseudo-labels on {len(pairs)} training pairs of the default world, "
           f"teacher top_k {cfg.matching.top_k}, refine_thresholds {cfg.ransac.refine_thresholds} "
           f"(right: RTE < {cfg.eval.rte_threshold} m and RRE < {cfg.eval.rre_threshold_deg} deg; "
           f"near miss: within 3x those)")
     print(format_table(rows))
+    write_json(args, rows, config=config_label(args.config), pairs=len(pairs))
 
 
 if __name__ == "__main__":

@@ -2,30 +2,27 @@
 
 Each checkpoint (and, with ``--fpfh``, FPFH + RANSAC) registers the table's 200 test pairs of the
 default world, their rotated copies and ``--held-out`` other test pairs (disjoint from them) with
-``config/radar.yaml``'s protocol, once per sigma: 0 is the paper's inlier count alone; the
-config's 4.0 m is the simulated GNSS error (relative, per axis). The rotated copies keep the prior
-while the source turns about its sensor, so a prior that scored the heading would fail them.
+the ``--config`` protocol (default: the built-in defaults; ``--config paper``: the paper's
+settings), once per sigma: 0 is the paper's inlier count alone; the defaults' 4.0 m is the
+simulated GNSS error (relative, per axis). The rotated copies keep the prior while the source turns
+about its sensor, so a prior that scored the heading would fail them. Rows name the checkpoint's
+step.
 
-    python bench/bench_prior_sigma.py --checkpoint runs/a/direg/best.pt --sigmas 0 2 3 4 6 8
+    python -m bench.experiments.prior_sigma --checkpoint runs/a/direg/best.pt --sigmas 0 2 3 4 6 8
 """
 from __future__ import annotations
 
 import argparse
-import sys
 from dataclasses import replace
 from pathlib import Path
 
-import torch
-
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-sys.path.insert(0, str(REPO / "bench"))
-
-from bench_core_table import TABLE_PAIRS, protocol_model, rotated_copy, test_pairs  # noqa: E402
-from direg_core.config import DiregConfig, load_config  # noqa: E402
-from direg_core.evaluation.evaluate import Method, evaluate, fpfh_method, learned_method  # noqa: E402
-from direg_core.evaluation.metrics import format_table  # noqa: E402
-from direg_core.registrar import Registrar  # noqa: E402
+from bench.common import (TABLE_PAIRS, add_config_arg, add_json_arg, add_threads_arg, checkpoint_step,
+                          config_label, load_bench_config, protocol_model, rotated_copy, set_threads,
+                          test_pairs, write_json)
+from direg_core.config import DiregConfig
+from direg_core.evaluation.evaluate import Method, evaluate, fpfh_method, learned_method
+from direg_core.evaluation.metrics import format_table
+from direg_core.registrar import Registrar
 
 
 def with_sigma(cfg: DiregConfig, sigma: float) -> DiregConfig:
@@ -38,12 +35,14 @@ def main() -> None:
     ap.add_argument("--fpfh", action="store_true", help="also score FPFH + RANSAC")
     ap.add_argument("--sigmas", type=float, nargs="+", default=[0.0, 2.0, 3.0, 4.0, 6.0, 8.0])
     ap.add_argument("--held-out", type=int, default=500, help="held-out test pairs (0: none)")
-    ap.add_argument("--threads", type=int, default=1)
+    add_threads_arg(ap)
+    add_config_arg(ap)
+    add_json_arg(ap, "prior_sigma")
     args = ap.parse_args()
     if not args.checkpoint and not args.fpfh:
         ap.error("give --checkpoint CKPT... and/or --fpfh")
-    torch.set_num_threads(args.threads)
-    cfg = load_config(REPO / "config" / "radar.yaml")
+    set_threads(args.threads)
+    cfg = load_bench_config(args.config)
     splits, test = test_pairs(cfg, TABLE_PAIRS)
     rot = rotated_copy(test, seed=1)  # the table's rotated copies
     held = test_pairs(cfg, args.held_out, held_out=True)[1] if args.held_out else []
@@ -51,6 +50,7 @@ def main() -> None:
           f"{len(splits['test'])}); sigma in m", flush=True)
     models: list[tuple[str, DiregConfig, object]] = [
         (str(ck), *protocol_model(ck, cfg)) for ck in args.checkpoint]
+    steps: dict[str, int | None] = {str(ck): checkpoint_step(ck) for ck in args.checkpoint}
     if args.fpfh:
         models.append(("FPFH + RANSAC", cfg, None))
     rows = {}
@@ -67,9 +67,11 @@ def main() -> None:
                 row[f"RR held-out {len(held)} (%)"] = 100 * h["RR"]
                 row[f"RR all {len(test) + len(held)} (%)"] = (
                     100 * (s["RR"] * len(test) + h["RR"] * len(held)) / (len(test) + len(held)))
-            rows[label] = row
             print(label, " ".join(f"{k} {v:.1f}" for k, v in row.items()), flush=True)
+            rows[label] = {**row, "steps": steps.get(name)} if net is not None else row
     print(format_table(rows))
+    write_json(args, rows, config=config_label(args.config),
+               test_pairs=len(test), held_out_pairs=len(held))
 
 
 if __name__ == "__main__":

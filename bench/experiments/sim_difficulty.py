@@ -13,31 +13,31 @@ a seeded sample of the *test* split:
   - optionally (--supervised MIN) a network trained with GT poses for MIN minutes.
 Per road kind (city / rural / highway) too, plus pair statistics.
 
-    python bench/bench_sim_difficulty.py [--quick] [--pairs N] [--supervised MIN]
+The config is ``--config`` (default: the built-in defaults; ``--config paper``: the paper's
+settings) with ``--set`` overrides.
+
+    python -m bench.experiments.sim_difficulty [--quick] [--pairs N] [--supervised MIN]
 """
 from __future__ import annotations
 
 import argparse
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from direg_core.cloud import ScanPair  # noqa: E402
-from direg_core.config import (DiregConfig, inlier_threshold, load_config, merge,  # noqa: E402
-                               parse_override)
-from direg_core.evaluation.evaluate import (evaluate, fpfh_method,  # noqa: E402
-                                            prior_icp_baseline, prior_method)
-from direg_core.evaluation.metrics import format_table  # noqa: E402
-from direg_core.io.pairs import format_pair_statistics, mine_pairs, pair_statistics  # noqa: E402
-from direg_core.sim.drives import SimDrive, simulate_fleet  # noqa: E402
-from direg_core.sim.radar import Detections  # noqa: E402
-from direg_core.sim.scene import DRIVE_ID_BASE, World  # noqa: E402
-from direg_core.sim.world import simulate_world  # noqa: E402
-from direg_core.solvers import solve  # noqa: E402
+from bench.common import (CONFIG_HELP, add_config_arg, add_json_arg, add_set_arg, config_label,
+                          load_bench_config, sample_pairs, write_json)
+from direg_core.cloud import ScanPair
+from direg_core.config import DiregConfig, inlier_threshold, parse_overrides
+from direg_core.evaluation.evaluate import evaluate, fpfh_method, prior_icp_baseline, prior_method
+from direg_core.evaluation.metrics import format_table
+from direg_core.io.pairs import format_pair_statistics, mine_pairs, pair_statistics
+from direg_core.sim.drives import SimDrive, simulate_fleet
+from direg_core.sim.radar import Detections
+from direg_core.sim.scene import DRIVE_ID_BASE, World
+from direg_core.sim.world import simulate_world
+from direg_core.solvers import solve
 
 
 def road_kind(world: World, xy: np.ndarray) -> str:
@@ -120,7 +120,8 @@ def untrained_method(cfg: DiregConfig, seed: int = 0):
 
 def supervised_method(cfg: DiregConfig, train_pairs: list[ScanPair], val_pairs: list[ScanPair],
                       minutes: float, out: Path):
-    """Train in supervised mode (GT poses) for ``minutes`` and return the trained model's method."""
+    """Train in supervised mode (GT poses) for ``minutes``; (the kept model's method, its step,
+    the steps trained)."""
     from direg_core.evaluation.evaluate import learned_method
     from direg_core.registrar import Registrar
     from direg_core.training.trainer import Trainer
@@ -130,24 +131,21 @@ def supervised_method(cfg: DiregConfig, train_pairs: list[ScanPair], val_pairs: 
     from direg_core.training.checkpoint import load_model_for_inference
     result = Trainer(cfg, train_pairs, val_pairs, out).fit(progress=False)
     _, model = load_model_for_inference(result.best_checkpoint, "cpu")
-    return learned_method(Registrar(cfg, model, "cpu"))
+    return learned_method(Registrar(cfg, model, "cpu")), result.best_step, result.steps
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="40 test pairs instead of 200")
     ap.add_argument("--pairs", type=int, default=None, help="test pairs to score")
-    ap.add_argument("--config", type=Path, default=None)
+    add_config_arg(ap, CONFIG_HELP)
     ap.add_argument("--no-network", action="store_true", help="skip the untrained network")
     ap.add_argument("--supervised", type=float, default=0.0, help="minutes of supervised training")
     ap.add_argument("--out", type=Path, default=Path("runs/bench_sim_difficulty"))
-    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                    help="config override, e.g. sim.radar.ground_clutter=30 (repeatable)")
+    add_set_arg(ap, "config override, e.g. sim.radar.ground_clutter=30 (repeatable)")
+    add_json_arg(ap, "sim_difficulty")
     args = ap.parse_args()
-    overrides: dict = {}
-    for text in args.set:
-        overrides = merge(overrides, parse_override(text))
-    cfg = load_config(args.config, overrides)
+    cfg = load_bench_config(args.config, parse_overrides(args.set))
     n_pairs = args.pairs or (40 if args.quick else 200)
 
     t0 = time.perf_counter()
@@ -162,12 +160,11 @@ def main() -> int:
           f"mean {counts.mean():.0f} (5-95 %: {np.percentile(counts, 5):.0f}-"
           f"{np.percentile(counts, 95):.0f})")
     splits = mine_pairs(scans, cfg.data.mining)
-    print(format_pair_statistics(pair_statistics(splits, overlap_radius=1.0)))
+    pair_stats = pair_statistics(splits, overlap_radius=1.0)
+    print(format_pair_statistics(pair_stats))
 
     test = splits["test"]
-    rng = np.random.default_rng(0)
-    sample = [test[i] for i in sorted(rng.choice(len(test), size=min(n_pairs, len(test)),
-                                                 replace=False))]
+    sample = sample_pairs(test, n_pairs, seed=0)
     kinds = [road_kind(world, p.source.T_map_from_sensor_gt[:2, 3]) for p in sample]
     print(f"scoring {len(sample)} test pairs: " + ", ".join(
         f"{k} {kinds.count(k)}" for k in ("city", "rural", "highway")))
@@ -179,8 +176,9 @@ def main() -> int:
     methods["context descriptor + RANSAC"] = context_method(cfg)
     methods["oracle ids + RANSAC"] = oracle_method(cfg, labels)
     if args.supervised > 0:
-        methods[f"supervised {args.supervised:g} min"] = supervised_method(
+        method, best_step, steps = supervised_method(
             cfg, splits["train"], splits["val"], args.supervised, args.out / "supervised")
+        methods[f"supervised {args.supervised:g} min (step {best_step} of {steps})"] = method
     rows: dict[str, dict[str, float]] = {}
     for name, method in methods.items():
         t0 = time.perf_counter()
@@ -194,6 +192,13 @@ def main() -> int:
         print(f"{name}: RR {summary['RR'] * 100:.1f} % ({time.perf_counter() - t0:.1f} s)",
               flush=True)
     print(format_table(rows))
+    write_json(args, rows, config=config_label(args.config), world={
+        "road_km": world.length / 1000, "static_scatterers": len(world.static),
+        "drives": len(drives), "scans": len(scans), "sim_s": t_sim,
+        "detections_per_scan_mean": float(counts.mean()),
+        "detections_per_scan_p5_p95": [float(np.percentile(counts, 5)), float(np.percentile(counts, 95))]},
+        pair_statistics=pair_stats, test_pairs=len(sample),
+        road_kinds={k: kinds.count(k) for k in ("city", "rural", "highway")})
     return 0
 
 

@@ -1,18 +1,17 @@
 """Bag read throughput and PointCloud2 conversion cost, on data this script makes itself.
 
-    python bench/bench_io.py [--quick] [--scans N]
+    python -m bench.perf.io [--quick] [--scans N]
 
 Writes one synthetic radar drive (~300 detections per scan, x y z rcs v_r, GNSS + GT odometry,
 a mount on /tf_static) to a temporary folder as MCAP and as sqlite3, reads it back with
 ``BagReader`` (scans/s, poses interpolated), and times PointCloud2 decode (``pointcloud2_to_scan``)
 and encode (``scan_to_pointcloud2``) per scan for a 300-point radar scan and a ~70k-point LiDAR scan
-(the real HDL-32E scan in ../shared/data when present), for rosbags and rclpy messages.
+(the real HDL-32E scan in ../shared/data when present), for rosbags and rclpy messages. Figures:
+printed, and as JSON in ``--json`` (default runs/bench/io.json).
 """
 from __future__ import annotations
 
 import argparse
-import os
-import sys
 import tempfile
 import time
 from collections.abc import Callable
@@ -20,16 +19,14 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from bench.common import SHARED_DATA, add_json_arg, write_json
+from direg_core.cloud import Scan
+from direg_core.io.bag_writer import write_drive_bag
+from direg_core.io.bags import BagReader
+from direg_core.io.pointcloud2 import pointcloud2_to_scan, scan_to_pointcloud2
+from direg_core.transforms import se2
 
-from direg_core.cloud import Scan  # noqa: E402
-from direg_core.io.bag_writer import write_drive_bag  # noqa: E402
-from direg_core.io.bags import BagReader  # noqa: E402
-from direg_core.io.pointcloud2 import pointcloud2_to_scan, scan_to_pointcloud2  # noqa: E402
-from direg_core.transforms import se2  # noqa: E402
-
-SHARED = Path(os.environ.get("DIREG_SHARED_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
-LIDAR_PCD = SHARED / "lidar_hdl32_pair_fast_gicp" / "251370668.pcd"
+LIDAR_PCD = SHARED_DATA / "lidar_hdl32_pair_fast_gicp" / "251370668.pcd"
 
 
 def radar_drive(n: int, points: int = 300, seed: int = 0) -> list[Scan]:
@@ -68,8 +65,9 @@ def per_call_us(fn: Callable[[], object], repeats: int) -> float:
     return float(np.median(times) * 1e6)
 
 
-def bench_bags(n: int) -> None:
+def bench_bags(n: int) -> list[dict]:
     scans = radar_drive(n)
+    rows = []
     print(f"bag I/O: {n} radar scans (~300 points), GNSS + GT odometry at scan rate, /tf_static")
     with tempfile.TemporaryDirectory() as tmp:
         for storage in ("mcap", "sqlite3"):
@@ -84,10 +82,14 @@ def bench_bags(n: int) -> None:
             assert got == n
             print(f"  {storage:<8} write {n / t_write:8.0f} scans/s   read {n / t_read:8.0f} scans/s"
                   f"   ({size:.1f} MB)")
+            rows.append({"storage": storage, "scans": n, "write_scans_per_s": n / t_write,
+                         "read_scans_per_s": n / t_read, "size_mb": size})
+    return rows
 
 
-def bench_conversion(repeats: int) -> None:
+def bench_conversion(repeats: int) -> list[dict]:
     radar = radar_drive(1)[0]
+    rows = []
     lidar, what = lidar_scan()
     flavours = ["rosbags"]
     try:
@@ -103,16 +105,21 @@ def bench_conversion(repeats: int) -> None:
             enc = per_call_us(lambda f=flavour, s=scan: scan_to_pointcloud2(s, msg_cls=f), reps)
             print(f"  {name:<34} {len(scan):>6} pts  {flavour:<7} decode {dec:9.1f} µs   "
                   f"encode {enc:9.1f} µs")
+            rows.append({"scan": name, "points": len(scan), "messages": flavour,
+                         "decode_us": dec, "encode_us": enc, "repeats": reps})
+    return rows
 
 
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="small sizes (a few seconds)")
     ap.add_argument("--scans", type=int, default=None, help="scans in the bag (default 2000)")
+    add_json_arg(ap, "io")
     args = ap.parse_args(argv)
     n = args.scans or (200 if args.quick else 2000)
-    bench_bags(n)
-    bench_conversion(100 if args.quick else 1000)
+    bags = bench_bags(n)
+    conversion = bench_conversion(100 if args.quick else 1000)
+    write_json(args, {"bags": bags, "pointcloud2": conversion})
 
 
 if __name__ == "__main__":

@@ -12,21 +12,22 @@
    - ~500-point radar pairs: the 27 real Oxford Radar RobotCar pairs (gaps 1..3, identity prior,
      config/oxford.yaml), each scan thinned to 500 random points (seeded) of its ~4.8k, each pair
      registered ``--reps`` times (skipped where ../shared/data is absent);
-   - the radar simulator's default-world test pairs (config/radar.yaml, GNSS-grade prior), whose
-     scans hold ~100 detections after the simulator's detection model.
+   - the radar simulator's default-world test pairs (``--config``: default the built-in defaults,
+     ``--config paper`` the paper's settings; GNSS-grade prior), whose scans hold ~100 detections
+     after the simulator's detection model.
 2. Training throughput: a short ``direg`` run (default 20 steps of batch 8) from random
    initialisation on the simulator's training split (``direg_core.sources.training_pairs`` with
    the default config; simulating takes 30-80 s), pairs/s over the steps (validation excluded) and
    the per-step split; beside FPFH + RANSAC registrations/s and the network's batched inference
    (``register_many``, 8 pairs per forward) pairs/s on the same training pairs.
 
-    .venv/bin/python bench/bench_latency.py [--quick] [--pairs 40] [--steps 20] [--threads 1]
+    python -m bench.perf.latency [--quick] [--pairs 40] [--steps 20] [--threads 1]
+
+Figures: printed, and as JSON in ``--json`` (default runs/bench/latency.json).
 """
 from __future__ import annotations
 
 import argparse
-import json
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -34,27 +35,25 @@ from pathlib import Path
 import numpy as np
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from bench.common import (CONFIG_DIR, SHARED_DATA, TRAIN_STAGES, add_config_arg, add_json_arg,
+                          add_threads_arg, config_label, load_bench_config, median_p95, set_threads,
+                          write_json)
+from direg_core.cloud import ScanPair
+from direg_core.config import DiregConfig, load_config
+from direg_core.evaluation.baselines import fpfh_register
+from direg_core.model import build_model
+from direg_core.registrar import Registrar
+from direg_core.sources import training_pairs
+from direg_core.training.trainer import Trainer
+from direg_core.voxelize import voxelize_scan
 
-from direg_core.cloud import ScanPair  # noqa: E402
-from direg_core.config import DiregConfig, load_config  # noqa: E402
-from direg_core.evaluation.baselines import fpfh_register  # noqa: E402
-from direg_core.model import build_model  # noqa: E402
-from direg_core.registrar import Registrar  # noqa: E402
-from direg_core.sources import training_pairs  # noqa: E402
-from direg_core.training.trainer import Trainer  # noqa: E402
-from direg_core.voxelize import voxelize_scan  # noqa: E402
-
-REPO = Path(__file__).resolve().parents[1]
 WARMUP = 2
-STAGES = [("data", "data"), ("teacher_net", "teacher fwd"), ("teacher_nn", "NN"),
-          ("teacher_ransac", "RANSAC"), ("student_fwd_loss", "student fwd+loss"),
-          ("backward_ema", "backward+EMA")]
+STAGES = TRAIN_STAGES
 
 
 def stats(rows: list[dict[str, float]]) -> dict[str, tuple[float, float]]:
-    return {k: (float(np.median([r[k] for r in rows])), float(np.percentile([r[k] for r in rows], 95)))
-            for k in rows[0]}
+    """(median, p95) of every key of ``rows``."""
+    return {k: median_p95([r[k] for r in rows]) for k in rows[0]}
 
 
 def latency(cfg: DiregConfig, pairs: list[ScanPair], reps: int = 1) -> dict:
@@ -96,8 +95,8 @@ def describe(pairs: list[ScanPair], cfg: DiregConfig) -> str:
 
 
 def throughput(cfg: DiregConfig, train: list[ScanPair], val: list[ScanPair], steps: int,
-               n_baseline: int) -> dict:
-    tcfg = load_config(REPO / "config" / "radar.yaml", {"train": {
+               n_baseline: int, config: str | Path | None = None) -> dict:
+    tcfg = load_bench_config(config, {"train": {
         "mode": "direg", "max_steps": steps, "val_pairs": len(val), "val_every_steps": 10 ** 6,
         "checkpoint_every_steps": 10 ** 6, "num_threads": torch.get_num_threads()}})
     with tempfile.TemporaryDirectory() as tmp:
@@ -132,15 +131,15 @@ def main() -> None:
                     help="simulated latency pairs (the first WARMUP not counted)")
     ap.add_argument("--steps", type=int, default=20, help="training steps (batch 8)")
     ap.add_argument("--reps", type=int, default=2, help="registrations per Oxford pair")
-    ap.add_argument("--oxford", type=Path,
-                    default=REPO.parent / "shared" / "data" / "oxford_radar_robotcar_tiny")
-    ap.add_argument("--threads", type=int, default=1)
-    ap.add_argument("--json", type=Path, help="also write the figures here")
+    ap.add_argument("--oxford", type=Path, default=SHARED_DATA / "oxford_radar_robotcar_tiny")
+    add_threads_arg(ap)
+    add_config_arg(ap)
+    add_json_arg(ap, "latency")
     args = ap.parse_args()
-    torch.set_num_threads(args.threads)
+    set_threads(args.threads)
     n_lat, steps = (10, 3) if args.quick else (args.pairs, args.steps)
     reps = 1 if args.quick else args.reps
-    cfg = load_config(REPO / "config" / "radar.yaml")
+    cfg = load_bench_config(args.config)
     t_all = time.perf_counter()
     print(f"CPU, torch threads {args.threads}, RANSAC up to {cfg.ransac.iterations} samples "
           f"(confidence stop {cfg.ransac.confidence}), "
@@ -148,7 +147,7 @@ def main() -> None:
     sets = []
     ox = oxford_500(args.oxford)
     if ox is not None:
-        ox_cfg = load_config(REPO / "config" / "oxford.yaml")
+        ox_cfg = load_config(CONFIG_DIR / "oxford.yaml")
         ox = ox[:n_lat] if args.quick else ox
         print(f"Oxford, 500 points: {describe(ox, ox_cfg)}, x{reps} repetitions", flush=True)
         sets.append(("Oxford 500 pts", ox_cfg, ox, reps))
@@ -177,7 +176,8 @@ def main() -> None:
             print(f"| {label} (n={lat[label]['n']}) | {name} | " + " | ".join(cells) + f" | {it} |",
                   flush=True)
 
-    thr = throughput(cfg, train, val, steps, n_baseline=min(len(train), 16 if args.quick else 40))
+    thr = throughput(cfg, train, val, steps, n_baseline=min(len(train), 16 if args.quick else 40),
+                     config=args.config)
     print(f"\nthroughput, pairs/s (training: {thr['steps']} direg steps of batch "
           f"{cfg.train.batch_size} from random init; baselines on the first {thr['n_baseline']} "
           f"training pairs)")
@@ -190,9 +190,10 @@ def main() -> None:
           + "---|" * (len(STAGES) + 2))
     print("| " + " | ".join(f"{thr['ms'][k]:.0f}" for k, _ in STAGES)
           + f" | {thr['ms']['teacher other']:.0f} | {thr['step_ms']:.0f} |")
-    print(f"wall time {time.perf_counter() - t_all:.0f} s (simulation {t_sim:.0f} s)")
-    if args.json:
-        args.json.write_text(json.dumps({"latency_s": lat, "throughput": thr, "sim_s": t_sim}, indent=2))
+    wall = time.perf_counter() - t_all
+    print(f"wall time {wall:.0f} s (simulation {t_sim:.0f} s)")
+    write_json(args, {"latency_s": lat, "throughput": thr, "sim_s": t_sim, "wall_s": wall},
+               config=config_label(args.config))
 
 
 if __name__ == "__main__":

@@ -1,13 +1,19 @@
 """Benchmark register_node over real DDS: scans in at 13 Hz, poses out.
 
-    python bench/bench_register_node.py [--duration 120 | --quick] [--checkpoint CKPT]
+    python -m bench.perf.register_node [--duration 120 | --quick] [--checkpoint CKPT]
         [--bag BAG] [--reliable] [--json OUT.json]
 
 Starts ``register_node`` as its own process (as ``ros2 run`` would), publishes PointCloud2 scans at
-``--rate`` Hz (from ``--bag``, looped, or a synthetic ~300-point radar scan stream) and reports the
-median and p95 latency from publish to ``~/relative_pose`` received, the node's CPU use, its memory
-(RSS) at start and end, and scans dropped (published, but neither a pose nor a counted failure).
-Without ``--checkpoint`` an untrained model of the default config is used: same network, same cost.
+``--rate`` Hz (from ``--bag``, looped, or a synthetic ~300-point radar scan stream) and reports:
+the median and p95 latency from publish to ``~/relative_pose`` received; the node's CPU use; its
+memory (RSS) at start and end and its slope in MB per hour (RSS sampled every 10 s, least-squares
+line; over a short run such as ``--quick`` the slope is the warm-up's, not a leak: judge leaks on
+runs of ten minutes or more); the node's registration runtime per scan (p50 / p95 from its
+diagnostics where it reports them, and from the last runtime sampled at each diagnostics
+message); poses per scan (poses / (scans published - 1): the first scan is the first keyframe);
+and scans dropped (published, but neither a pose nor a counted failure). Without
+``--checkpoint`` an untrained model of the default config is used: same network, same cost.
+Figures: printed, and as JSON in ``--json`` (default runs/bench/register_node.json).
 """
 from __future__ import annotations
 
@@ -23,14 +29,16 @@ from pathlib import Path
 
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
+from bench.common import REPO, add_json_arg, median_p95, write_json
+
 os.environ.setdefault("AMENT_PREFIX_PATH", str(REPO / ".venv"))
 os.environ.setdefault("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp")
 os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 os.environ.setdefault("ROS_DOMAIN_ID", str(os.getpid() % 200 + 20))
 
 from direg_ros.evaluation import stop_process  # noqa: E402
+
+RSS_SAMPLE_S = 10.0  # seconds between RSS samples of the node
 
 
 def proc_cpu_s(pid: int) -> float:
@@ -44,6 +52,41 @@ def proc_rss_mb(pid: int) -> float:
         if line.startswith("VmRSS:"):
             return int(line.split()[1]) / 1024
     return float("nan")
+
+
+class RssSampler(threading.Thread):
+    """(seconds since start, RSS MB) of a process every ``period`` s until ``stop()``."""
+
+    def __init__(self, pid: int, period: float = RSS_SAMPLE_S) -> None:
+        super().__init__(daemon=True)
+        self.pid, self.period = pid, period
+        self.samples: list[tuple[float, float]] = []
+        self._stop_event = threading.Event()
+        self._t0 = time.monotonic()
+
+    def sample(self) -> None:
+        try:
+            self.samples.append((time.monotonic() - self._t0, proc_rss_mb(self.pid)))
+        except OSError:  # the process is gone
+            pass
+
+    def run(self) -> None:
+        while not self._stop_event.wait(self.period):
+            self.sample()
+
+    def stop(self) -> None:
+        self._stop_event.set()
+        self.join(timeout=5)
+        self.sample()  # the end of the run
+
+
+def rss_slope_mb_per_h(samples: list[tuple[float, float]]) -> float:
+    """Least-squares slope of RSS against time, MB per hour (NaN with fewer than 2 samples)."""
+    pts = [(t, m) for t, m in samples if np.isfinite(m)]
+    if len(pts) < 2 or pts[-1][0] - pts[0][0] <= 0:
+        return float("nan")
+    t, m = np.array(pts).T
+    return float(np.polyfit(t / 3600.0, m, 1)[0])
 
 
 def synthetic_stream(n: int, seed: int = 0):
@@ -77,7 +120,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--depth", type=int, default=None,
                     help="register_node qos_depth (default: the node's default)")
     ap.add_argument("--device", default="cpu")
-    ap.add_argument("--json", type=Path, default=None, help="write the figures here too")
+    ap.add_argument("--param", action="append", default=[], metavar="NAME:=VALUE",
+                    help="one more register_node parameter (repeatable), e.g. num_threads:=2")
+    add_json_arg(ap, "register_node")
     args = ap.parse_args(argv)
     duration = 20.0 if args.quick else args.duration
     n = int(duration * args.rate)
@@ -119,13 +164,16 @@ def main(argv: list[str] | None = None) -> int:
         [sys.executable, "-m", "direg_ros.register_node", "--ros-args", "-p",
          f"checkpoint:={ckpt}", "-p", f"qos_reliability:={qos_name}", "-p", f"device:={args.device}",
          "-p", "keyframe_distance_m:=0.0",
-         *(["-p", f"qos_depth:={args.depth}"] if args.depth else [])],
+         *(["-p", f"qos_depth:={args.depth}"] if args.depth else []),
+         *[a for p in args.param for a in ("-p", p)]],
         stdout=log, stderr=subprocess.STDOUT, cwd=REPO, env=dict(os.environ, PYTHONUNBUFFERED="1"))
     rclpy.init()
     node = rclpy.create_node("bench_register_node")
     sent: dict[int, float] = {}
     latency: list[float] = []
     diag: dict[str, str] = {}
+    runtimes_s: list[float] = []  # the node's last registration runtime at each diagnostics message
+    measuring = threading.Event()
 
     def on_pose(m: PoseWithCovarianceStamped) -> None:
         t = time.perf_counter()
@@ -135,7 +183,13 @@ def main(argv: list[str] | None = None) -> int:
 
     def on_diag(m: DiagnosticArray) -> None:
         if m.status and "registration" in m.status[0].name:
-            diag.update(diagnostic_values(m), message=m.status[0].message)
+            values = diagnostic_values(m)
+            diag.update(values, message=m.status[0].message)
+            if measuring.is_set() and int(float(values.get("registrations_ok", 0) or 0)) > 0:
+                try:
+                    runtimes_s.append(float(values["runtime_s"]))
+                except (KeyError, ValueError):
+                    pass
 
     node.create_subscription(PoseWithCovarianceStamped, "/register_node/relative_pose", on_pose,
                              QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE))
@@ -155,6 +209,10 @@ def main(argv: list[str] | None = None) -> int:
             time.sleep(0.1)
         time.sleep(1.0)
         cpu0, rss0, wall0 = proc_cpu_s(node_proc.pid), proc_rss_mb(node_proc.pid), time.monotonic()
+        rss = RssSampler(node_proc.pid)
+        rss.sample()
+        rss.start()
+        measuring.set()
         period = 1.0 / args.rate
         t_next = time.perf_counter()
         for k, m in enumerate(msgs):
@@ -164,7 +222,9 @@ def main(argv: list[str] | None = None) -> int:
             time.sleep(max(0.0, t_next - time.perf_counter()))
         time.sleep(3.0)  # the last poses
         cpu1, rss1, wall1 = proc_cpu_s(node_proc.pid), proc_rss_mb(node_proc.pid), time.monotonic()
+        rss.stop()
         time.sleep(1.2)  # one more diagnostics period
+        measuring.clear()
     finally:
         stop.set()
         spinner.join(timeout=5)
@@ -175,6 +235,15 @@ def main(argv: list[str] | None = None) -> int:
     received = int(diag.get("scans_received", 0))
     poses = len(latency)
     lat = np.array(latency) * 1e3 if latency else np.array([np.nan])
+
+    def diag_ms(key: str) -> float | None:
+        """A diagnostics runtime (s) in ms; None where the node does not report it."""
+        try:
+            return float(diag[key]) * 1e3
+        except (KeyError, ValueError):
+            return None
+
+    sampled_p50, sampled_p95 = median_p95(runtimes_s)
     result = {
         "scans_published": n, "rate_hz": args.rate, "duration_s": duration, "qos": qos_name,
         "qos_depth": args.depth or "default",
@@ -186,14 +255,20 @@ def main(argv: list[str] | None = None) -> int:
         "scans_dropped": n - 1 - poses - failed - int(diag.get("inputs_rejected", 0)),
         "latency_ms_median": float(np.median(lat)), "latency_ms_p95": float(np.percentile(lat, 95)),
         "latency_ms_max": float(lat.max()),
-        "node_registration_runtime_ms_p50": float(diag.get("runtime_p50_s", "nan")) * 1e3,
+        "poses_per_scan": poses / max(n - 1, 1),
+        "node_registration_runtime_ms_p50": diag_ms("runtime_p50_s"),
+        "node_registration_runtime_ms_p95": diag_ms("runtime_p95_s"),
+        # the last registration's runtime at each diagnostics message (~1 Hz) over the run
+        "node_runtime_ms_sampled_p50": 1e3 * sampled_p50, "node_runtime_ms_sampled_p95": 1e3 * sampled_p95,
+        "node_runtime_samples": len(runtimes_s),
         "node_cpu_percent": 100.0 * (cpu1 - cpu0) / (wall1 - wall0),
         "node_rss_mb_start": rss0, "node_rss_mb_end": rss1,
+        "node_rss_mb_per_h": rss_slope_mb_per_h(rss.samples),
+        "node_rss_samples": [[round(t, 1), round(m, 2)] for t, m in rss.samples],
         "model_version": diag.get("model_version", ""), "cpu_count": os.cpu_count(),
     }
-    print(json.dumps(result, indent=2))
-    if args.json:
-        args.json.write_text(json.dumps(result, indent=2))
+    print(json.dumps({k: v for k, v in result.items() if k != "node_rss_samples"}, indent=2))
+    write_json(args, result)
     return 0
 
 

@@ -1,32 +1,28 @@
-#!/usr/bin/env python3
 """Latency of the solver stage: RANSAC 2-D / 3-D, feature matching (faiss vs torch), FPFH.
 
-    python bench/bench_solvers.py            # full sizes (~1 min on 2 cores)
-    python bench/bench_solvers.py --quick    # smaller matching problem, fewer repeats (~10 s)
+    python -m bench.perf.solvers            # full sizes (~1 min on 2 cores)
+    python -m bench.perf.solvers --quick    # smaller matching problem, fewer repeats (~10 s)
 
 Prints median / p95 wall time per call (ms) and the accuracy of the RANSAC runs on their synthetic
-problems (80 % outliers), so a speed-up that breaks the solver shows up here too.
+problems (80 % outliers), so a speed-up that breaks the solver shows up here too; as JSON too in
+``--json`` (default runs/bench/solvers.json).
 """
 from __future__ import annotations
 
 import argparse
 import os
-import sys
 import time
-from pathlib import Path
 from typing import Callable
 
 import numpy as np
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from direg_core.config import RansacConfig  # noqa: E402
-from direg_core.evaluation.baselines import fpfh_features  # noqa: E402
-from direg_core.matching import faiss_available, feature_correspondences  # noqa: E402
-from direg_core.solvers import ransac_2d, ransac_3d  # noqa: E402
-from direg_core.transforms import (from_rt, rotation_about_axis, rotation_error_deg, se2,  # noqa: E402
-                                   translation_error)
+from bench.common import add_json_arg, markdown_table, median_p95, set_threads, write_json
+from direg_core.config import RansacConfig
+from direg_core.evaluation.baselines import fpfh_features
+from direg_core.matching import faiss_available, feature_correspondences
+from direg_core.solvers import ransac_2d, ransac_3d
+from direg_core.transforms import from_rt, rotation_about_axis, rotation_error_deg, se2, translation_error
 
 
 def timeit(fn: Callable[[], object], reps: int, warmup: int = 1) -> tuple[float, float, object]:
@@ -39,7 +35,7 @@ def timeit(fn: Callable[[], object], reps: int, warmup: int = 1) -> tuple[float,
         t0 = time.perf_counter()
         out = fn()
         ts.append(1000 * (time.perf_counter() - t0))
-    return float(np.median(ts)), float(np.percentile(ts, 95)), out
+    return (*median_p95(ts), out)
 
 
 def problem(rng: np.random.Generator, dim: int, K: int, extent: float, noise: float, outliers: float):
@@ -68,9 +64,9 @@ def main() -> None:
     ap.add_argument("--reps", type=int, default=0, help="repeats per measurement (0: by mode)")
     ap.add_argument("--threads", type=int, default=1,
                     help="torch (and so faiss) threads; 1 by default, as in the tests (0: torch default)")
+    add_json_arg(ap, "solvers")
     args = ap.parse_args()
-    if args.threads > 0:
-        torch.set_num_threads(args.threads)
+    set_threads(args.threads)
     reps = args.reps or (5 if args.quick else 20)
     rng = np.random.default_rng(0)
     rows: list[tuple[str, float, float, str]] = []
@@ -111,11 +107,12 @@ def main() -> None:
     med, p95, _ = timeit(lambda: fpfh_features(pts2, 0.5, 2), reps)
     rows.append(("fpfh_features 2-D, N=500, voxel 0.5 m", med, p95, ""))
 
-    print(f"# bench_solvers ({'quick' if args.quick else 'full'}, {reps} reps; {os.cpu_count()} CPUs, "
+    print(f"# bench.perf.solvers ({'quick' if args.quick else 'full'}, {reps} reps; {os.cpu_count()} CPUs, "
           f"torch/faiss threads {torch.get_num_threads()}, load average {os.getloadavg()[0]:.2f})")
-    print("| case | median (ms) | p95 (ms) | note |\n|---|---|---|---|")
-    for name, med, p95, note in rows:
-        print(f"| {name} | {med:.1f} | {p95:.1f} | {note} |")
+    print(markdown_table(["case", "median (ms)", "p95 (ms)", "note"],
+                         [(name, f"{med:.1f}", f"{p95:.1f}", note) for name, med, p95, note in rows]))
+    write_json(args, [{"case": name, "median_ms": med, "p95_ms": p95, "note": note}
+                           for name, med, p95, note in rows], reps=reps)
 
 
 if __name__ == "__main__":

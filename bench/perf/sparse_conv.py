@@ -1,34 +1,31 @@
 """Timings of the pure-torch sparse conv and the ResUNet on CPU (or --device cuda).
 
-    python bench/bench_sparse_conv.py [--quick] [--threads N] [--device cpu]
+    python -m bench.perf.sparse_conv [--quick] [--threads N] [--device cpu]
 
 Clouds: a real 3DMatch fragment (../shared/data, redkitchen cloud_bin_21) cropped to the 20k
 voxels nearest its centre at 2.5 cm, and a real Oxford radar scan voxelised to ~500 2-D voxels;
 synthetic stand-ins where the data folder is absent. Prints the median and min wall time and the
-min process CPU time of N runs, in ms (the CPU time of a 1-thread run discounts other tenants).
+min process CPU time of N runs, in ms (the CPU time of a 1-thread run discounts other tenants);
+as JSON too in ``--json`` (default runs/bench/sparse_conv.json).
 """
 from __future__ import annotations
 
 import argparse
 import os
 import statistics
-import sys
 import time
-from pathlib import Path
 from typing import Callable
 
 import numpy as np
 import torch
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
+from bench.common import SHARED_DATA, add_json_arg, add_threads_arg, set_threads, write_json
+from direg_core.config import DiregConfig
+from direg_core.model import build_model
+from direg_core.sparse import SparseConv, SparseTensor, batch_voxels
+from direg_core.voxelize import Voxels, voxelize_points
 
-from direg_core.config import DiregConfig  # noqa: E402
-from direg_core.model import build_model  # noqa: E402
-from direg_core.sparse import SparseConv, SparseTensor, batch_voxels  # noqa: E402
-from direg_core.voxelize import Voxels, voxelize_points  # noqa: E402
-
-DATA = Path(os.environ.get("DIREG_SHARED_DATA", REPO.parent / "shared" / "data"))
+DATA = SHARED_DATA
 
 
 def cloud_3d(n_voxels: int = 20000) -> tuple[Voxels, str]:
@@ -92,7 +89,12 @@ def fmt(name: str, t: tuple[float, ...]) -> str:
     return f"{name:58s} {t[0]:8.1f} ms wall (min {t[1]:.1f}, cpu {t[2]:.1f})"
 
 
-def bench_conv(v: Voxels, reps: int, device: str, method: str) -> None:
+def as_row(name: str, t: tuple[float, ...]) -> dict:
+    """The JSON form of one timing (ms)."""
+    return {"case": name.strip(), "wall_ms_median": t[0], "wall_ms_min": t[1], "cpu_ms_min": t[2]}
+
+
+def bench_conv(v: Voxels, reps: int, device: str, method: str) -> list[dict]:
     """One 32 -> 64 3^3 submanifold conv: forward, backward, and the kernel-map build."""
     base = batch_voxels([v], device)
     feats = torch.randn(len(base), 32, device=device)
@@ -118,14 +120,20 @@ def bench_conv(v: Voxels, reps: int, device: str, method: str) -> None:
 
     kmap, _ = conv.kernel_map(x)
     t_f, t_fb = timed(fwd, reps, device), timed(fwd_bwd, reps, device)
-    print(f"conv 32->64 3^3, {len(base)} voxels, {kmap.num_pairs / len(base):.1f} neighbours/voxel, "
-          f"method={method}")
-    print(fmt("  kernel map build (3^3, fresh cache)", timed(map_build, reps, device)))
-    print(fmt("  forward (cached map)", t_f))
-    print(fmt("  backward (fwd+bwd minus fwd)", tuple(b - f for b, f in zip(t_fb, t_f))))
+    head = (f"conv 32->64 3^3, {len(base)} voxels, {kmap.num_pairs / len(base):.1f} neighbours/voxel, "
+            f"method={method}")
+    print(head)
+    rows = []
+    for name, t in (("kernel map build (3^3, fresh cache)", timed(map_build, reps, device)),
+                    ("forward (cached map)", t_f),
+                    ("backward (fwd+bwd minus fwd)", tuple(b - f for b, f in zip(t_fb, t_f)))):
+        print(fmt("  " + name, t))
+        rows.append({**as_row(f"{head}: {name}", t), "method": method})
+    return rows
 
 
-def bench_resunet(v: Voxels, dim: int, reps: int, device: str, train: bool, batch: int = 1) -> str:
+def bench_resunet(v: Voxels, dim: int, reps: int, device: str, train: bool, batch: int = 1
+                  ) -> tuple[str, dict]:
     cfg = DiregConfig()
     cfg.voxel.dim = dim
     cfg.voxel.feature_fields = []
@@ -142,16 +150,18 @@ def bench_resunet(v: Voxels, dim: int, reps: int, device: str, train: bool, batc
                 model(x)
 
     what = "forward+backward (train)" if train else "forward (eval, no grad)"
-    return fmt(f"ResUNet {dim}-D {batch}x{len(v)} voxels, {what}", timed(fwd, reps, device))
+    name, t = f"ResUNet {dim}-D {batch}x{len(v)} voxels, {what}", timed(fwd, reps, device)
+    return fmt(name, t), as_row(name, t)
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer repetitions, fewer cases")
-    ap.add_argument("--threads", type=int, default=1, help="torch intra-op threads (default 1)")
+    add_threads_arg(ap, help="torch intra-op threads (default 1)")
     ap.add_argument("--device", default="cpu")
+    add_json_arg(ap, "sparse_conv")
     args = ap.parse_args()
-    torch.set_num_threads(args.threads)
+    set_threads(args.threads)
     torch.manual_seed(0)
     reps = 3 if args.quick else 7
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
@@ -160,15 +170,18 @@ def main() -> None:
     v3, src3 = cloud_3d()
     v2, src2 = cloud_2d()
     print(f"3-D cloud: {src3}, {len(v3)} voxels; 2-D cloud: {src2}, {len(v2)} voxels")
-    bench_conv(v3, reps, args.device, "gather")
+    rows = bench_conv(v3, reps, args.device, "gather")
     if not args.quick:
-        bench_conv(v3, reps, args.device, "im2col")
-    print(bench_resunet(v2, 2, reps, args.device, train=False))
-    print(bench_resunet(v3, 3, reps, args.device, train=False))
+        rows += bench_conv(v3, reps, args.device, "im2col")
+    cases = [(v2, 2, reps, False, 1), (v3, 3, reps, False, 1)]
     if not args.quick:
-        print(bench_resunet(v2, 2, reps, args.device, train=False, batch=16))
-        print(bench_resunet(v2, 2, reps, args.device, train=True, batch=16))
-        print(bench_resunet(v3, 3, max(1, reps // 2), args.device, train=True))
+        cases += [(v2, 2, reps, False, 16), (v2, 2, reps, True, 16), (v3, 3, max(1, reps // 2), True, 1)]
+    for v, dim, n, train, batch in cases:
+        line, row = bench_resunet(v, dim, n, args.device, train=train, batch=batch)
+        print(line, flush=True)
+        rows.append(row)
+    write_json(args, rows, reps=reps, load_average=load,
+               clouds={"3d": {"source": src3, "voxels": len(v3)}, "2d": {"source": src2, "voxels": len(v2)}})
 
 
 if __name__ == "__main__":

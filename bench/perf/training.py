@@ -2,7 +2,7 @@
 
 Radar-like synthetic pairs (FINDINGS' setting: ~240 returns per scan along guardrails and posts,
 RCS per return, cross-lane pairs ~4 m apart, a GNSS-grade prior) and the real ResUNet at the
-radar config (batch 8, 2-D RANSAC 5k iterations). Per mode it runs a short ``Trainer.fit`` and
+default config (batch 8, 2-D RANSAC 5k iterations). Per mode it runs a short ``Trainer.fit`` and
 reports the mean per step of: data (augment, voxelise, positives), teacher forward, NN matching,
 RANSAC, student forward + loss, backward + optimiser + EMA. SGP's labelling round (FPFH over all
 training pairs) is reported on its own. ``--overlap`` adds the EMA modes with
@@ -11,14 +11,16 @@ overlap, so compare the wall step and pairs/s, both measured after the first two
 labeller process starts; run it with ``--threads 1`` on a 2-core machine). FPFH + RANSAC
 registration throughput on the same pairs closes the table.
 
-    .venv/bin/python bench/bench_training.py [--quick] [--steps N] [--threads T] [--modes ...]
-        [--overlap [thread] [process]]
+    python -m bench.perf.training [--quick] [--steps N] [--threads T] [--modes ...]
+        [--overlap [thread] [process]] [--config paper] [--set KEY=VALUE ...]
+
+The config is ``--config`` (default: the built-in defaults; ``--config paper``: the paper's
+settings) with ``--set`` overrides. Figures: printed, and as JSON in ``--json`` (default
+runs/bench/training.json). For the thread counts ``direg train`` picks, see bench.perf.threads.
 """
 from __future__ import annotations
 
 import argparse
-import json
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -26,20 +28,17 @@ from pathlib import Path
 import numpy as np
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from bench.common import (TRAIN_STAGES, add_config_arg, add_json_arg, add_set_arg, add_threads_arg,
+                          config_label, load_bench_config, set_threads, write_json)
+from direg_core.cloud import Scan, ScanPair
+from direg_core.config import merge, parse_overrides
+from direg_core.evaluation.baselines import fpfh_register
+from direg_core.training.trainer import Trainer
+from direg_core.transforms import apply, invert, se2
+from direg_core.voxelize import voxelize_scan
 
-from direg_core.cloud import Scan, ScanPair  # noqa: E402
-from direg_core.config import load_config, merge, parse_overrides  # noqa: E402
-from direg_core.evaluation.baselines import fpfh_register  # noqa: E402
-from direg_core.training.trainer import Trainer  # noqa: E402
-from direg_core.transforms import apply, invert, se2  # noqa: E402
-from direg_core.voxelize import voxelize_scan  # noqa: E402
-
-REPO = Path(__file__).resolve().parents[1]
 MODES = ["direg", "shared", "teacher_aug", "supervised", "sgp"]
-STAGES = [("data", "data"), ("teacher_net", "teacher fwd"), ("teacher_nn", "NN"),
-          ("teacher_ransac", "RANSAC"), ("student_fwd_loss", "student fwd+loss"),
-          ("backward_ema", "backward+EMA")]
+STAGES = TRAIN_STAGES
 
 
 def radar_like_pairs(n: int, seed: int = 0, detect_prob: float = 0.8) -> list[ScanPair]:
@@ -80,10 +79,11 @@ def radar_like_pairs(n: int, seed: int = 0, detect_prob: float = 0.8) -> list[Sc
 
 
 def bench_mode(mode: str, train: list[ScanPair], val: list[ScanPair], steps: int, out: Path,
-               overlap: str | None = None, overrides: dict | None = None) -> dict:
+               overlap: str | None = None, overrides: dict | None = None,
+               config: str | Path | None = None) -> dict:
     """One short fit; ``overlap``: the overlapped teacher's worker ("thread" / "process");
-    ``overrides``: options over config/radar.yaml (``--set``)."""
-    cfg = load_config(REPO / "config" / "radar.yaml", merge(overrides or {}, {"train": {
+    ``overrides``: options over ``config`` (``--set``; ``config`` None: the built-in defaults)."""
+    cfg = load_bench_config(config, merge(overrides or {}, {"train": {
         "mode": mode, "max_steps": steps, "overlap_teacher": overlap is not None,
         "overlap_worker": overlap or "process", "val_pairs": len(val),
         "val_every_steps": 10 ** 6, "checkpoint_every_steps": 10 ** 6, "sgp_every_epochs": 1000,
@@ -119,8 +119,8 @@ def bench_mode(mode: str, train: list[ScanPair], val: list[ScanPair], steps: int
             "step_ms": 1000 * step_s, "label_round_s": labels[0]["time_s"] if labels else None}
 
 
-def bench_fpfh(pairs: list[ScanPair]) -> float:
-    cfg = load_config(REPO / "config" / "radar.yaml")
+def bench_fpfh(pairs: list[ScanPair], config: str | Path | None = None) -> float:
+    cfg = load_bench_config(config)
     t0 = time.perf_counter()
     for p in pairs:
         sv, tv = voxelize_scan(p.source, cfg.voxel, p.T_prior), voxelize_scan(p.target, cfg.voxel)
@@ -132,32 +132,34 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="3 steps per mode, 16 training pairs")
     ap.add_argument("--steps", type=int, default=20)
-    ap.add_argument("--threads", type=int, default=2)
+    add_threads_arg(ap, default=2)
     ap.add_argument("--modes", nargs="+", default=MODES, choices=MODES)
     ap.add_argument("--overlap", nargs="*", choices=["thread", "process"], default=None,
                     help="also run direg and teacher_aug with train.overlap_teacher on these "
                          "workers (no value: both)")
-    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                    help="override an option of config/radar.yaml, e.g. --set matching.top_k=1")
-    ap.add_argument("--json", type=Path, help="also write the figures here")
+    add_set_arg(ap, "override an option of --config, e.g. --set matching.top_k=1")
+    add_config_arg(ap)
+    add_json_arg(ap, "training")
     args = ap.parse_args()
     overrides = parse_overrides(args.set)
-    torch.set_num_threads(args.threads)
+    set_threads(args.threads)
     steps = 3 if args.quick else args.steps
     train = radar_like_pairs(8 * steps if not args.quick else 24, seed=0)
     val = radar_like_pairs(4, seed=1)
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for mode in args.modes:
-            rows.append(bench_mode(mode, train, val, steps, Path(tmp), overrides=overrides))
+            rows.append(bench_mode(mode, train, val, steps, Path(tmp), overrides=overrides,
+                                   config=args.config))
             if args.overlap is not None and mode in ("direg", "teacher_aug"):
                 for worker in args.overlap or ["thread", "process"]:
                     rows.append(bench_mode(mode, train, val, steps, Path(tmp), overlap=worker,
-                                           overrides=overrides))
-    fpfh = bench_fpfh(train[:16])
-    vox = [len(voxelize_scan(p.source, load_config(REPO / "config" / "radar.yaml").voxel)) for p in train]
+                                           overrides=overrides, config=args.config))
+    fpfh = bench_fpfh(train[:16], args.config)
+    vox_cfg = load_bench_config(args.config).voxel
+    vox = [len(voxelize_scan(p.source, vox_cfg)) for p in train]
     print(f"device cpu, torch threads {args.threads}, batch 8, {steps} steps/mode, "
-          f"{' '.join(args.set) or 'config/radar.yaml'}, "
+          f"{config_label(args.config)}{' ' + ' '.join(args.set) if args.set else ''}, "
           f"{np.mean(vox):.0f} voxels/scan (0.5 m), per-step means in ms")
     print(f"{'mode':<26}{'pairs/s':>8}" + "".join(f"{name:>17}" for _, name in STAGES)
           + f"{'teacher other':>15}{'stages':>9}{'label wait':>12}{'wall step':>11}{'labels ok':>11}")
@@ -167,8 +169,8 @@ def main() -> None:
               + f"{r['wall_step_ms']:>11.1f}{r['usable_labels']:>11.2f}"
               + (f"   (+ FPFH label round {r['label_round_s']:.2f} s)" if r["label_round_s"] else ""))
     print(f"{'FPFH+RANSAC':<26}{fpfh:>8.2f}  registrations/s on the same pairs (no training)")
-    if args.json:
-        args.json.write_text(json.dumps({"rows": rows, "fpfh_pairs_per_s": fpfh}, indent=2))
+    write_json(args, {"rows": rows, "fpfh_pairs_per_s": fpfh}, config=config_label(args.config),
+               steps_per_mode=steps, voxels_per_scan=float(np.mean(vox)))
 
 
 if __name__ == "__main__":

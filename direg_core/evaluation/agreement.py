@@ -6,7 +6,7 @@ compose to within ``max_m`` / ``max_deg`` of the identity. A wrong pose rarely c
 both ways, so the share of agreeing pairs on unlabeled validation pairs tracks the test RR. The
 same measure chose ``matching.top_k`` for the radar protocol, and it ranks whole training runs
 (rival weights, schedules) as their test RR does, where the validation FMR under the teacher's own
-poses does not (measured in ``bench/bench_selection.py``).
+poses does not (measured in ``python -m bench.accuracy.selection``).
 """
 from __future__ import annotations
 

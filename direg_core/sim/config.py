@@ -1,6 +1,6 @@
 """Schema of the radar simulator's options (owned by direg_core.sim; defaults live here only).
 
-The defaults are calibrated (bench/bench_sim_difficulty.py) so that the default test pairs are
+The defaults are calibrated (python -m bench.experiments.sim_difficulty) so that the default test pairs are
 hard the way crowdsourced radar is hard: the GNSS prior alone registers almost none of them and
 hand-crafted or untrained descriptors + RANSAC register well under half, while the world keeps
 enough consistent structure (poles, signs, corners, trunks) for a trained network to learn.

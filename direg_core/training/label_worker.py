@@ -1,7 +1,7 @@
 """Where the overlapped labeller runs the next step: a thread, or a process of its own.
 
 A thread is simple but shares Python's GIL with the student: the sparse convolutions are many
-small torch ops, so the two halves of a step slow each other down (bench_training: the student's
+small torch ops, so the two halves of a step slow each other down (bench.perf.training: the student's
 half 0.32 -> 0.52 s beside the thread). A spawned process runs the teacher at full speed on the
 second core: it rebuilds the labeller from a ``LabellerSpec`` and reads the labelling copy of the
 teacher from shared memory, which the caller rewrites in place between steps. Batches come back

@@ -1,0 +1,1 @@
+"""Performance benches: latency, throughput, thread counts, I/O, the register node."""
