@@ -58,12 +58,9 @@ def limit_threads(n: int) -> None:
     pools already loaded (threadpoolctl) and, through the environment, those loaded later and
     those of child processes."""
     import torch
+    from threadpoolctl import threadpool_limits
     n = max(1, int(n))
     for var in POOL_VARIABLES:
         os.environ[var] = str(n)
     torch.set_num_threads(n)
-    try:
-        from threadpoolctl import threadpool_limits
-    except ImportError:  # optional: torch's pool is the one that matters most
-        return
     threadpool_limits(limits=n)
