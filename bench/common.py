@@ -99,10 +99,14 @@ def load_bench_config(value: str | Path | None = None, overrides: dict[str, Any]
 
 
 def set_threads(n: int) -> int:
-    """Set torch's intra-op threads to ``n`` (``n <= 0``: leave torch's default); the count now."""
+    """Cap this process's pools (torch, OpenMP, BLAS) at ``n`` as the product does
+    (``direg_core.threads.limit_threads``; ``n <= 0``: leave them, and a trainer splits the cores
+    itself); the torch thread count now."""
     import torch
+
+    from direg_core.threads import limit_threads
     if n > 0:
-        torch.set_num_threads(n)
+        limit_threads(n)
     return torch.get_num_threads()
 
 

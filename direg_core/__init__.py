@@ -4,7 +4,8 @@ The one-call entry points are re-exported here (imported on first use: torch and
 
     from direg_core import Registrar, load_cloud
     registrar = Registrar.from_checkpoint("runs/train/best.pt")
-    reg = registrar.register(load_cloud("a.npy", ("rcs",), dim=2), load_cloud("b.npy", ("rcs",), dim=2))
+    source, target = load_cloud("a.npy", ("rcs",), dim=2), load_cloud("b.npy", ("rcs",), dim=2)
+    reg = registrar.register(source, target)
 """
 from __future__ import annotations
 

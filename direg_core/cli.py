@@ -4,12 +4,14 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 
 from direg_core.errors import DiregError
+
 
 def _config(args: argparse.Namespace) -> Any:
     from direg_core.config import load_config, parse_overrides
@@ -147,7 +149,8 @@ def run_play(argv: list[str]) -> int:
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of every `direg` verb."""
     parser = argparse.ArgumentParser(prog="direg", description=(
-        "Unsupervised point-cloud registration by self-distillation (DiReg): simulate radar drives, "
+        "Unsupervised point-cloud registration by self-distillation (DiReg): "
+        "simulate radar drives, "
         "train without ground truth, register and evaluate."))
     sub = parser.add_subparsers(dest="command", required=True)
 

@@ -1,4 +1,4 @@
-"""The one in-memory type for a scan, shared by readers, the simulator, the trainer and the nodes."""
+"""The one in-memory type for a scan, shared by readers, simulator, trainer and the nodes."""
 from __future__ import annotations
 
 from dataclasses import dataclass, field

@@ -142,20 +142,35 @@ class AugmentConfig:
     center: bool = True
 
 
+TrainMode = Literal["direg", "shared", "teacher_aug", "supervised", "sgp"]
+
+
 @dataclass
 class TrainConfig:
     """The one trainer and its modes."""
 
-    mode: Literal["direg", "shared", "teacher_aug", "supervised", "sgp"] = "direg"
+    mode: TrainMode = "direg"
     epochs: int = 20
     max_steps: int = 0  # 0: epochs decide
     time_budget_s: float = 0.0  # 0: no budget; else stop (and schedule EMA) by wall time
     batch_size: int = 8
-    # FCGF's 0.1 is for 3DMatch; radar batches (~1,500 voxels) picked 0.3 by the unsupervised val FMR.
+    # FCGF's 0.1 is for 3DMatch; radar batches (~1,500 voxels) picked 0.3 by the unsupervised
+    # val FMR.
     lr: float = 0.3
     momentum: float = 0.8
     weight_decay: float = 1e-4
     lr_decay: float = 0.99  # ExponentialLR gamma, per epoch
+    augment: AugmentConfig = field(default_factory=AugmentConfig)
+    val_every_steps: int = 0  # 0: once per epoch
+    val_pairs: int = 64
+    checkpoint_every_steps: int = 200
+    seed: int = 0
+    device: str = "cpu"
+    # Threads per process (student, labeller); 0: split the available cores between them so they
+    # never oversubscribe (direg_core/threads.py).
+    num_threads: int = 0
+    # ---- Research options: the method's internals, each measured (docs/DEPARTURES.md); a
+    # user seldom sets them. EMA, loss sampling, label gates, rivals, overlap, SGP. ----
     ema_start: float = 0.9
     ema_end: float = 1.0
     # tau_2 = positive_threshold_voxels * voxel_size
@@ -211,15 +226,6 @@ class TrainConfig:
     overlap_worker: str = "process"
     sgp_every_epochs: int = 2
     sgp_min_fitness: float = 0.3
-    augment: AugmentConfig = field(default_factory=AugmentConfig)
-    val_every_steps: int = 0  # 0: once per epoch
-    val_pairs: int = 64
-    checkpoint_every_steps: int = 200
-    seed: int = 0
-    device: str = "cpu"
-    # Threads per process (student, labeller); 0: split the available cores between them so they
-    # never oversubscribe (direg_core/threads.py).
-    num_threads: int = 0
 
 
 @dataclass
@@ -270,7 +276,7 @@ def _convert(tp: Any, value: Any, path: str) -> Any:
     if dataclasses.is_dataclass(tp):
         if not isinstance(value, dict):
             raise ConfigError(f"{path}: expected a mapping, got {value!r}")
-        return from_dict(tp, value, path)
+        return from_dict(typing.cast(type, tp), value, path)
     if origin is Literal:
         if value not in args:
             raise ConfigError(f"{path}: {value!r} is not one of {list(args)}")
@@ -423,7 +429,8 @@ def without_prior(r: RansacConfig) -> RansacConfig:
 
 def teacher_config(cfg: DiregConfig) -> DiregConfig:
     """The config the teacher registers with: ``cfg`` with ``matching.top_k`` and
-    ``ransac.refine_thresholds`` taken from ``train.teacher_top_k`` / ``teacher_refine_thresholds``."""
+    ``ransac.refine_thresholds`` taken from ``train.teacher_top_k`` /
+    ``teacher_refine_thresholds``."""
     return replace(cfg, matching=replace(cfg.matching, top_k=cfg.train.teacher_top_k),
                    ransac=replace(cfg.ransac,
                                   refine_thresholds=list(cfg.train.teacher_refine_thresholds)))

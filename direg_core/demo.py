@@ -10,32 +10,40 @@ import json
 import platform
 import shutil
 import time
+from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, cast
 
 import numpy as np
 import torch
 
 from direg_core import __version__
 from direg_core.cloud import Scan, ScanPair
-from direg_core.config import DiregConfig, to_yaml
+from direg_core.config import DiregConfig, PairMiningConfig, TrainMode, to_yaml
 from direg_core.errors import DiregInputError
-from direg_core.evaluation.evaluate import (Method, evaluate, fpfh_method, icp_refined,
-                                            learned_method, odometry_config, prior_icp_baseline,
-                                            prior_method)
-from direg_core.evaluation.metrics import (ICP_COLUMN, format_table, rre_deg, rte,
-                                           success_of_errors)
+from direg_core.evaluation.evaluate import (
+    Method,
+    evaluate,
+    fpfh_method,
+    icp_refined,
+    learned_method,
+    odometry_config,
+    prior_icp_baseline,
+    prior_method,
+)
+from direg_core.evaluation.metrics import ICP_COLUMN, format_table, rre_deg, rte, success_of_errors
 from direg_core.evaluation.plots import plot_example_pairs, plot_run_comparison, plot_track_errors
+from direg_core.io.pairs import scan_splits
 from direg_core.registrar import Registrar
 from direg_core.threads import plan_threads
 from direg_core.transforms import invert
 
-TRAINED = ("direg", "supervised", "teacher_aug")
+TRAINED: tuple[TrainMode, ...] = ("direg", "supervised", "teacher_aug")
 # Training minutes per trained method: three of them, the baselines and the evaluation finish in
 # about half an hour on 2 cores (the README's main job).
 BUDGET_MIN = 8.0
-QUICK = dict(budget_min=0.75, test_pairs=40, val_pairs=16)
+QUICK: dict[str, Any] = dict(budget_min=0.75, test_pairs=40, val_pairs=16)
 
 
 def _say(msg: str) -> None:
@@ -72,7 +80,7 @@ def _simulate(cfg: DiregConfig, data_dir: Path) -> list[Scan]:
     return list(BagReader.from_config(cfg.data, paths=bags))
 
 
-def train_or_resume(cfg: DiregConfig, mode: str, splits: dict[str, list[ScanPair]], run_dir: Path,
+def train_or_resume(cfg: DiregConfig, mode: TrainMode, splits: dict[str, list[ScanPair]], run_dir: Path,
            budget_min: float, val_pairs: int) -> Path:
     """Train ``mode`` for ``budget_min`` into ``run_dir`` (resuming an interrupted run; a finished
     one is not redone) and return its selected checkpoint (best unsupervised val FMR)."""
@@ -100,11 +108,13 @@ def _odometry_errors(registrar: Registrar, keys: list[Scan]) -> dict[str, Any]:
     """Chain direg's relative poses over consecutive keyframes (the registrar carries
     ``odometry_config``: what register_node runs on a replay), anchored at the first GT pose so
     that its error is the odometry's drift, beside GNSS; errors against GT per keyframe."""
-    gt = [s.T_map_from_sensor_gt for s in keys]
+    gt = [cast(np.ndarray, s.T_map_from_sensor_gt) for s in keys]  # keyframes have GT
     T = gt[0].copy()
     xy, step_direg, step_gnss, refused = [T[:2, 3].copy()], [], [], 0
     for prev, cur, g_prev, g_cur in zip(keys, keys[1:], gt, gt[1:]):
         # the prior of T_prev_from_cur from the coarse poses, like register_node's initial guess
+        assert prev.T_map_from_sensor_coarse is not None  # simulated scans carry coarse poses
+        assert cur.T_map_from_sensor_coarse is not None
         prior = invert(prev.T_map_from_sensor_coarse) @ cur.T_map_from_sensor_coarse
         reg = registrar.register(cur, prev, prior)
         # a refused pose (register_node publishes none) falls back to the coarse motion
@@ -116,7 +126,7 @@ def _odometry_errors(registrar: Registrar, keys: list[Scan]) -> dict[str, Any]:
         T = T @ T_rel
         xy.append(T[:2, 3].copy())
     xy_gt = np.array([g[:2, 3] for g in gt])
-    xy_gnss = np.array([s.T_map_from_sensor_coarse[:2, 3] for s in keys])
+    xy_gnss = np.array([cast(np.ndarray, s.T_map_from_sensor_coarse)[:2, 3] for s in keys])
     xy_direg = np.asarray(xy)
     dist = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy_gt, axis=0), axis=1))])
     return {"GT": xy_gt, "GNSS": xy_gnss, "direg": xy_direg, "distance_m": dist,
@@ -126,14 +136,13 @@ def _odometry_errors(registrar: Registrar, keys: list[Scan]) -> dict[str, Any]:
             "refused": refused}
 
 
-def _track_figure(registrar: Registrar, scans: list[Scan], test_pairs: list[ScanPair],
+def _track_figure(registrar: Registrar, scans: list[Scan], mining: PairMiningConfig,
                   png: Path, max_keyframes: int = 120, spacing_m: float = 4.0) -> dict[str, Any]:
-    # every scan of the held-out test tiles (any test pair's source or target), so keyframes ~4 m
-    # apart exist along a stretch of road the model never trained on
-    test_ids = {(s.drive, s.index) for p in test_pairs for s in (p.source, p.target)}
+    # every scan in the held-out test tiles, so that keyframes ~4 m apart follow a stretch of road
+    # the model never trained on
     by_drive: dict[str, list[Scan]] = {}
-    for s in scans:
-        if (s.drive, s.index) in test_ids and s.T_map_from_sensor_gt is not None:
+    for s, split in zip(scans, scan_splits(scans, mining)):
+        if split == "test" and s.T_map_from_sensor_gt is not None:
             by_drive.setdefault(s.drive, []).append(s)
     tracks = {}
     for drive, ss in sorted(by_drive.items(), key=lambda kv: -len(kv[1]))[:2]:
@@ -141,8 +150,8 @@ def _track_figure(registrar: Registrar, scans: list[Scan], test_pairs: list[Scan
         # keyframes every ~spacing_m of coarse motion, along the first contiguous stretch
         keys = [ss[0]]
         for s in ss[1:]:
-            step = np.linalg.norm(s.T_map_from_sensor_coarse[:2, 3]
-                                  - keys[-1].T_map_from_sensor_coarse[:2, 3])
+            step = np.linalg.norm(cast(np.ndarray, s.T_map_from_sensor_coarse)[:2, 3]
+                                  - cast(np.ndarray, keys[-1].T_map_from_sensor_coarse)[:2, 3])
             if s.index - keys[-1].index > 40 or step > 3 * spacing_m:
                 break  # the drive left the test tiles: no registration spans the gap
             if step >= spacing_m:
@@ -173,6 +182,7 @@ def _examples_figure(registrar: Registrar, pairs: list[ScanPair], png: Path, cfg
         if wanted[ok] == 0:
             continue
         wanted[ok] -= 1
+        assert reg.target_voxels is not None  # set together with source_voxels
         c = reg.correspondences[reg.inliers]
         examples.append(dict(source=reg.source_voxels.points[:, :2], target=reg.target_voxels.points[:, :2],
                              T=reg.T_correction, src_inl=reg.source_voxels.points[c[:, 0], :2],
@@ -216,7 +226,8 @@ def _report(out: Path, cfg: DiregConfig, rows: dict[str, dict], trained: dict[st
     steps = ", ".join(f"{m} {t['steps']:,} steps" for m, t in trained.items())
     lines = [
         "# direg demo report", "",
-        f"Unsupervised `direg` trained from random initialisation on the simulator's unlabeled drives "
+        f"Unsupervised `direg` trained from random initialisation on the simulator's "
+        f"unlabeled drives "
         f"(GNSS prior only), {budget_min:g} min of training per trained method on {plan.cores} "
         f"CPU core(s); evaluated on {n_test} cross-drive pairs of the held-out test tiles against "
         f"ground truth.", "",
@@ -225,8 +236,9 @@ def _report(out: Path, cfg: DiregConfig, rows: dict[str, dict], trained: dict[st
         f"`bash scripts/demo.sh` ({stamp}; {budget_min:g} min per trained method, "
         f"{steps}; wall "
         f"{wall_s / 60:.0f} min on {plan.cores} cores).", "",
-        f"Success: RTE < {cfg.eval.rte_threshold} m and RRE < {cfg.eval.rre_threshold_deg} deg; RTE/RRE "
-        f"are means over successful pairs. IR: inlier ratio of the method's correspondences under GT at "
+        f"Success: RTE < {cfg.eval.rte_threshold} m and RRE < {cfg.eval.rre_threshold_deg} deg; "
+        f"RTE/RRE are means over successful pairs. IR: inlier ratio of the method's "
+        f"correspondences under GT at "
         f"{cfg.eval.fmr_inlier_distance} m; FMR: pairs with IR > {cfg.eval.fmr_inlier_ratio:.0%}. "
         f"Time: per pair, voxelisation to pose. RR +ICP: the same method with point-to-point ICP "
         f"at tau_1 after RANSAC (the paper's radar setting has none; register_node's "
@@ -280,8 +292,7 @@ def run_demo(cfg: DiregConfig, out: Path, budget_min: float = BUDGET_MIN, quick:
     scans = _simulate(cfg, out / "data")
     _say("stage 2/5: mining cross-drive pairs by coarse position, split by map tiles")
     splits = mine_pairs(scans, cfg.data.mining)
-    all_test = splits["test"]
-    splits["test"] = _test_subset(all_test, test_pairs, cfg.data.mining.seed)
+    splits["test"] = _test_subset(splits["test"], test_pairs, cfg.data.mining.seed)
     _say("  " + ", ".join(f"{k}: {len(v)} pairs" for k, v in splits.items()))
 
     results_path = out / "results.json"
@@ -302,7 +313,8 @@ def run_demo(cfg: DiregConfig, out: Path, budget_min: float = BUDGET_MIN, quick:
             _write_json(results_path, rows)
 
     _say(f"stage 4/5: training {', '.join(TRAINED)} ({budget_min:g} min each)")
-    ckpts, trained = {}, {}
+    ckpts: dict[str, Path] = {}
+    trained: dict[str, dict] = {}
     for mode in TRAINED:
         ckpts[mode] = train_or_resume(cfg, mode, splits, out / "runs" / mode, budget_min, val_pairs)
         trained[mode] = _load_json(out / "runs" / mode / "done.json")
@@ -311,8 +323,9 @@ def run_demo(cfg: DiregConfig, out: Path, budget_min: float = BUDGET_MIN, quick:
     for mode in TRAINED:
         if mode not in rows or ICP_COLUMN not in rows[mode]:
             c, model = load_model_for_inference(ckpts[mode])
-            rows[mode] = _score(lambda cc: learned_method(Registrar(cc, model)), c, splits["test"],
-                                mode, True)
+            # _score calls the lambda before the next iteration rebinds model
+            rows[mode] = _score(lambda cc: learned_method(Registrar(cc, model)),  # noqa: B023
+                                c, splits["test"], mode, True)
             _write_json(results_path, rows)
     order = list(TRAINED) + [k for k in baselines]
     rows = {k: rows[k] for k in order if k in rows}
@@ -322,7 +335,7 @@ def run_demo(cfg: DiregConfig, out: Path, budget_min: float = BUDGET_MIN, quick:
     plot_run_comparison({m: out / "runs" / m / "metrics.jsonl" for m in ("direg", "teacher_aug")},
                         "val_fmr", out / "fmr_bootstrap.png",
                         "unsupervised validation FMR during training (no GT)", "val FMR")
-    tracks = _track_figure(Registrar(odometry_config(c), model), scans, all_test,
+    tracks = _track_figure(Registrar(odometry_config(c), model), scans, cfg.data.mining,
                            out / "tracks.png")
     _examples_figure(registrar, splits["test"], out / "examples.png", cfg)
     if ros:  # the one use of ROS, loaded from direg_ros only when asked for

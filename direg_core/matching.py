@@ -11,6 +11,7 @@ for CUDA tensors or when faiss is not installed (``python -m bench.perf.solvers`
 """
 from __future__ import annotations
 
+from types import ModuleType
 from typing import Literal
 
 import numpy as np
@@ -18,6 +19,7 @@ import torch
 
 from direg_core.errors import DiregInputError
 
+faiss: ModuleType | None
 try:  # faiss-cpu is optional: torch covers everything, only slower on CPU
     import faiss
 except ImportError:  # pragma: no cover - exercised only where faiss is absent
@@ -56,6 +58,7 @@ def _nn_faiss(fs: np.ndarray, ft: np.ndarray, k: int) -> np.ndarray:
     # faiss has its own OpenMP pool; follow torch's thread setting (train.num_threads, 1 in the
     # tests) so one knob governs both. Measured on 2 busy cores: 2 spinning faiss threads made a
     # 20k x 20k search 10x slower (6 s vs 0.6 s with 1 thread).
+    assert faiss is not None  # the caller checked faiss_available()
     faiss.omp_set_num_threads(max(1, torch.get_num_threads()))
     index = faiss.IndexFlatL2(ft.shape[1])
     index.add(ft)
@@ -113,10 +116,10 @@ def feature_correspondences(f_src: np.ndarray | torch.Tensor, f_tgt: np.ndarray 
         j = _nn_faiss(fs, ft, k)
     else:
         device = torch.device("cuda") if on_cuda else torch.device("cpu")
-        fs, ft = _to_torch(f_src, device), _to_torch(f_tgt, device)
-        if not (torch.isfinite(fs).all() and torch.isfinite(ft).all()):
+        ts, tt = _to_torch(f_src, device), _to_torch(f_tgt, device)
+        if not (torch.isfinite(ts).all() and torch.isfinite(tt).all()):
             raise DiregInputError("f_src / f_tgt contain NaN or inf")
-        j = _nn_torch(fs, ft, k)
+        j = _nn_torch(ts, tt, k)
     i = np.repeat(np.arange(len(j), dtype=np.int64), j.shape[1])
     return np.stack([i, j.reshape(-1)], axis=1)
 

@@ -8,9 +8,9 @@ GNSS) so the network sees both scans in one coarse frame; RANSAC then finds the 
 from __future__ import annotations
 
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 import torch

@@ -68,7 +68,8 @@ def translation_error(T_est: np.ndarray, T_gt: np.ndarray) -> float:
 
 
 def is_rigid(T: np.ndarray, atol: float = 1e-4) -> bool:
-    """True if T is a finite 4x4 rigid transform (orthonormal rotation, det +1, last row 0 0 0 1)."""
+    """True if T is a finite 4x4 rigid transform (orthonormal rotation, det +1, last row
+    0 0 0 1)."""
     T = np.asarray(T)
     if T.shape != (4, 4) or not np.all(np.isfinite(T)):
         return False

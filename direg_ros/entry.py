@@ -3,7 +3,8 @@ executor until shutdown (Ctrl-C and external shutdown are normal ends)."""
 from __future__ import annotations
 
 import sys
-from typing import Any, Callable, Sequence
+from collections.abc import Callable, Sequence
+from typing import Any
 
 from direg_ros.params import help_text
 
@@ -32,7 +33,8 @@ def spin_node(factory: Callable[[str], Any], node_name: str, num_threads: int,
 
 def node_main(argv: Sequence[str] | None, params_cls: type, node_name: str, summary: str,
               run: Callable[[list[str]], int]) -> int:
-    """``--help`` / ``-h`` before ``--ros-args`` prints the parameters; anything else runs the node."""
+    """``--help`` / ``-h`` before ``--ros-args`` prints the parameters; anything else runs the
+    node."""
     args = list(sys.argv[1:] if argv is None else argv)
     user_args = args[:args.index("--ros-args")] if "--ros-args" in args else args
     if "-h" in user_args or "--help" in user_args:

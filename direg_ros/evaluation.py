@@ -13,8 +13,9 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, cast
 
 import numpy as np
 
@@ -40,7 +41,8 @@ def stop_process(proc: subprocess.Popen, timeout: float = 10.0) -> int | None:
 
 
 def ros_param_args(params: dict[str, Any]) -> list[str]:
-    """``--ros-args`` ``-p name:=value`` pairs for Python values (bools, numbers, strings, lists)."""
+    """``--ros-args`` ``-p name:=value`` pairs for Python values (bools, numbers, strings,
+    lists)."""
     out: list[str] = []
     for k, v in params.items():
         out += ["-p", f"{k}:={_ros_value(v)}"]
@@ -148,7 +150,8 @@ def score_consecutive(scans: Sequence[Scan], poses_by_stamp: dict[int, np.ndarra
         T = poses_by_stamp.get(cur.stamp_ns)
         if T is None:
             continue
-        T_gt = invert(prev.T_map_from_sensor_gt) @ cur.T_map_from_sensor_gt
+        # scored scans carry GT (the caller's contract; a scan without it fails here as before)
+        T_gt = invert(cast(np.ndarray, prev.T_map_from_sensor_gt)) @ cur.T_map_from_sensor_gt
         e_t, e_r = rte(T, T_gt), rre_deg(T, T_gt)
         all_t.append(e_t)
         all_r.append(e_r)

@@ -6,13 +6,22 @@ frame b expressed in frame a is ``T_a_from_b``.
 """
 from __future__ import annotations
 
-from typing import Any, Mapping
+from collections.abc import Mapping
+from typing import Any
 
 import numpy as np
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from geometry_msgs.msg import (Point, Pose, PoseWithCovarianceStamped, Quaternion, Transform,
-                               TransformStamped, Twist, Vector3)
+from geometry_msgs.msg import (
+    Point,
+    Pose,
+    PoseWithCovarianceStamped,
+    Quaternion,
+    Transform,
+    TransformStamped,
+    Twist,
+    Vector3,
+)
 from nav_msgs.msg import Odometry
 from scipy.spatial.transform import Rotation
 from std_msgs.msg import ColorRGBA, Header
@@ -146,6 +155,7 @@ def covariance_from_inliers(scan_points_in_ref: np.ndarray, ref_points: np.ndarr
     if k * dim <= n_par:
         return cov
     sigma2 = max(float((r ** 2).sum()) / (k * dim - n_par), voxel_size ** 2 / 12.0)
+    J: np.ndarray
     if dim == 2:
         J = np.zeros((k, 2, 3))
         J[:, 0, 0] = J[:, 1, 1] = 1.0

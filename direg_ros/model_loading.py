@@ -1,13 +1,15 @@
 """Model loading for the nodes: a checkpoint's teacher in a ``Registrar`` with the checkpoint's
-registration settings (and the node's overrides of them), validated by a dry run before anything swaps it in (runs on a worker thread)."""
+registration settings (and the node's overrides of them), validated by a dry run before anything
+swaps it in (runs on a worker thread)."""
 from __future__ import annotations
 
 import hashlib
 import threading
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -68,7 +70,8 @@ def load_registrar(path: str, device: str, overrides: dict[str, Any] | None = No
     except ConfigError as e:
         raise DiregInputError(f"checkpoint {path} with this node's parameters: {e}") from None
     model = build_model(cfg)
-    # The teacher is the deployed model, as in direg_core.training.checkpoint.load_model_for_inference.
+    # The teacher is the deployed model, as in
+    # direg_core.training.checkpoint.load_model_for_inference.
     load_state(model, ckpt.teacher, path, "teacher")
     model = model.to(device).eval()
     registrar = Registrar(cfg, model, device)

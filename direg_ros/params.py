@@ -232,8 +232,12 @@ def declare_parameters(node: Any, cls: type[P]) -> P:
     Values that break a descriptor's choices raise ``ConfigError`` naming the parameter (ranges are
     enforced by rclpy itself through the descriptor).
     """
-    from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
-                                    ParameterType)
+    from rcl_interfaces.msg import (
+        FloatingPointRange,
+        IntegerRange,
+        ParameterDescriptor,
+        ParameterType,
+    )
     kinds = {str: ParameterType.PARAMETER_STRING, bool: ParameterType.PARAMETER_BOOL,
              int: ParameterType.PARAMETER_INTEGER, float: ParameterType.PARAMETER_DOUBLE}
     arrays = {str: ParameterType.PARAMETER_STRING_ARRAY,

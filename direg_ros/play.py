@@ -12,9 +12,10 @@ import argparse
 import importlib
 import sys
 import time
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterator, Sequence
+from typing import Any
 
 from direg_core.errors import DiregInputError
 
@@ -131,8 +132,12 @@ class BagPlayer:
     """Publishes bags on an rclpy node (the caller owns rclpy's init / shutdown)."""
 
     def __init__(self, node: Any, args: argparse.Namespace) -> None:
-        from rclpy.qos import (DurabilityPolicy, QoSProfile, ReliabilityPolicy,
-                               qos_profile_sensor_data)
+        from rclpy.qos import (
+            DurabilityPolicy,
+            QoSProfile,
+            ReliabilityPolicy,
+            qos_profile_sensor_data,
+        )
         self.node = node
         self.args = args
         self.remaps = parse_remaps(args.remap)
@@ -241,7 +246,7 @@ class BagPlayer:
                 if rate > 0:
                     target = wall0 + (t_ns - first_bag) * 1e-9 / rate
                     fb = first_bag
-                    self._sleep_until(target, lambda now, fb=fb: fb + int((now - wall0) * rate * 1e9))
+                    self._sleep_until(target, lambda now, fb=fb, w0=wall0: fb + int((now - w0) * rate * 1e9))
                 self._publish_clock(t_ns)
                 if pub is not None:
                     pub.publish(raw)

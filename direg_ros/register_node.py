@@ -18,7 +18,8 @@ from __future__ import annotations
 import concurrent.futures
 import sys
 import threading
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 import rclpy
@@ -38,13 +39,13 @@ from direg_core.errors import DiregError, DiregInputError
 from direg_core.threads import limit_threads
 from direg_core.transforms import invert
 from direg_ros import messages
+from direg_ros.entry import node_main, spin_node
 from direg_ros.keyframes import KeyframeTracker
 from direg_ros.model_loading import LoadedModel, ModelHandoff, load_registrar, resolve_device
-from direg_ros.entry import node_main, spin_node
 from direg_ros.params import RegisterNodeParams, declare_overrides, declare_parameters
+from direg_ros.qos import input_qos, latched_qos, output_qos
 from direg_ros.register_stats import RegisterStats
 from direg_ros.registration_outputs import correspondence_views, registration_covariance
-from direg_ros.qos import input_qos, latched_qos, output_qos
 from direg_ros.sync import PoseBuffer, StampSynchroniser
 
 try:  # tf2_ros is part of a full ROS install, not of the PyPI wheels

@@ -1,7 +1,8 @@
 """Stamp synchronisation without message_filters: pairing two topics, and poses at a stamp.
 
-``StampSynchroniser`` pairs messages of two roles (``source`` / ``target``) whose stamps lie within a
-slop, nearest stamp first, as ``message_filters.ApproximateTimeSynchronizer`` would for two topics.
+``StampSynchroniser`` pairs messages of two roles (``source`` / ``target``) whose stamps lie within
+a slop, nearest stamp first, as ``message_filters.ApproximateTimeSynchronizer`` would for two
+topics.
 ``PoseBuffer`` keeps a window of stamped poses (e.g. GNSS odometry) and interpolates one at a scan's
 stamp. Both are plain Python (no rclpy), stamps in integer nanoseconds.
 """

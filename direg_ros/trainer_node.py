@@ -1,7 +1,7 @@
 """trainer_node: DiReg training as a ROS node, offline on bags or live on arriving scans.
 
-A thin shell over ``direg_core.training.trainer.Trainer``, which runs on a worker thread in chunks of
-``checkpoint_every_steps`` (``Trainer.fit(until_step=...)``); after each chunk the checkpoint is
+A thin shell over ``direg_core.training.trainer.Trainer``, which runs on a worker thread in chunks
+of ``checkpoint_every_steps`` (``Trainer.fit(until_step=...)``); after each chunk the checkpoint is
 linked to a step-numbered file and its path published on ``~/checkpoint`` (std_msgs/String,
 transient local: ``register_node`` hot-reloads it, a late joiner still gets the newest).
 A restart resumes from ``out_dir/last.pt`` (the newest), so at most one chunk is lost.
@@ -26,8 +26,9 @@ import sys
 import threading
 import time
 from collections import deque
+from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any
 
 from diagnostic_msgs.msg import DiagnosticArray
 from nav_msgs.msg import Odometry
@@ -42,9 +43,9 @@ from direg_core.config import DiregConfig, load_config, merge, parse_override
 from direg_core.errors import DiregError, DiregInputError
 from direg_ros import messages
 from direg_ros.entry import node_main, spin_node
+from direg_ros.model_loading import resolve_device
 from direg_ros.params import TrainerNodeParams, declare_parameters
 from direg_ros.qos import input_qos, latched_qos, output_qos
-from direg_ros.model_loading import resolve_device
 from direg_ros.sync import PoseBuffer
 
 SUMMARY = """trainer_node: trains a DiReg model without ground truth, offline on bags or live on
@@ -110,7 +111,8 @@ def mine_live_pairs(scans: Sequence[Scan], cfg: DiregConfig, gaps: Sequence[int]
 
 
 class TrainerNode(Node):
-    """rclpy shell around ``Trainer``: inputs, a worker thread, checkpoints, services, diagnostics."""
+    """rclpy shell around ``Trainer``: inputs, a worker thread, checkpoints, services and
+    diagnostics."""
 
     def __init__(self, node_name: str = "trainer_node", **kwargs: Any) -> None:
         super().__init__(node_name, **kwargs)

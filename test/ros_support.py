@@ -8,8 +8,9 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
-from typing import Any, Callable, Iterator, Sequence
+from typing import Any
 
 import numpy as np
 import pytest
@@ -85,7 +86,7 @@ class RosHarness:
         """Wait until each collected topic is matched with a publisher (no message lost)."""
         for t in topics:
             sub = self.subscriptions[t]
-            wait_until(lambda: sub.get_publisher_count() > 0, timeout, f"a publisher on {t}")
+            wait_until(lambda s=sub: s.get_publisher_count() > 0, timeout, f"a publisher on {t}")
 
     def publisher(self, msg_type: Any, topic: str, reliable: bool = True, depth: int = 1000,
                   latched: bool = False) -> Any:

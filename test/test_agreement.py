@@ -5,12 +5,12 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from test_registrar import _pair_10m_apart, _registrar
 
 from direg_core.cloud import Scan, ScanPair
 from direg_core.errors import DiregInputError
 from direg_core.evaluation.agreement import agrees, forward_backward_agreement
 from direg_core.registrar import failed_registration
-from test_registrar import _pair_10m_apart, _registrar
 
 
 def _checked(ok: bool, m: float, deg: float):

@@ -4,9 +4,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from direg_core.cloud import Scan
 from direg_core.config import AugmentConfig
 from direg_core.training.augment import augment_points, transformed_scan
-from direg_core.cloud import Scan
 from direg_core.transforms import is_rigid, yaw_of
 
 

@@ -1,4 +1,4 @@
-"""Checkpoints: atomic writes, full round trip, clear errors, inference loading (teacher weights)."""
+"""Checkpoints: atomic writes, full round trip, clear errors, inference loading (teacher)."""
 from __future__ import annotations
 
 import random

@@ -1,4 +1,4 @@
-"""`direg` CLI contracts: register and eval on files a user would have, clear errors on bad input."""
+"""`direg` CLI contracts: register and eval on a user's files, clear errors on bad input."""
 from __future__ import annotations
 
 import json

@@ -8,7 +8,11 @@ import pytest
 from scipy.spatial import cKDTree
 
 from direg_core.cloud import ScanPair
-from direg_core.io.datasets.hires2019 import astyx_synthetic_pairs, load_astyx_frames, load_astyx_txt
+from direg_core.io.datasets.hires2019 import (
+    astyx_synthetic_pairs,
+    load_astyx_frames,
+    load_astyx_txt,
+)
 from direg_core.io.datasets.oxford import (
     PAIRS_GT,
     load_oxford_scans,

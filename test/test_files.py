@@ -11,8 +11,8 @@ from direg_core.errors import DiregInputError
 from direg_core.io.files import (
     PairEntry,
     load_cloud,
-    load_pairs_csv,
     load_matrix_txt,
+    load_pairs_csv,
     lzf_decompress,
     read_pairs_csv,
     save_cloud,
@@ -84,8 +84,8 @@ def test_pcd_binary_compressed(tmp_path: Path) -> None:
     # a valid LZF stream of literal runs only (<= 32 bytes each)
     lzf = b"".join(bytes([len(c) - 1]) + c for c in
                    (column_major[i:i + 32] for i in range(0, len(column_major), 32)))
-    head = ("VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\nWIDTH 4\nHEIGHT 1\n"
-            "POINTS 4\nDATA binary_compressed\n").encode()
+    head = (b"VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\nWIDTH 4\nHEIGHT 1\n"
+            b"POINTS 4\nDATA binary_compressed\n")
     (tmp_path / "z.pcd").write_bytes(head + np.array([len(lzf), len(column_major)], "<u4").tobytes()
                                      + lzf)
     np.testing.assert_array_equal(load_cloud(tmp_path / "z.pcd").points, xyz)

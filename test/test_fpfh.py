@@ -8,10 +8,22 @@ import pytest
 
 from direg_core.config import IcpConfig, RansacConfig
 from direg_core.errors import DiregInputError
-from direg_core.evaluation.baselines import _planar_normals, fpfh_features, fpfh_register, prior_only
+from direg_core.evaluation.baselines import (
+    _planar_normals,
+    fpfh_features,
+    fpfh_register,
+    prior_only,
+)
 from direg_core.evaluation.metrics import inlier_ratio
-from direg_core.transforms import (apply, from_rt, invert, rotation_about_axis, rotation_error_deg,
-                                   se2, translation_error)
+from direg_core.transforms import (
+    apply,
+    from_rt,
+    invert,
+    rotation_about_axis,
+    rotation_error_deg,
+    se2,
+    translation_error,
+)
 
 
 def box_surface(rng, center, size, density):

@@ -7,8 +7,13 @@ import pytest
 from direg_core.config import IcpConfig
 from direg_core.errors import DiregInputError
 from direg_core.solvers import icp
-from direg_core.transforms import (from_rt, rotation_about_axis, rotation_error_deg, se2,
-                                   translation_error)
+from direg_core.transforms import (
+    from_rt,
+    rotation_about_axis,
+    rotation_error_deg,
+    se2,
+    translation_error,
+)
 
 
 def planar_structure(rng: np.random.Generator) -> np.ndarray:

@@ -8,8 +8,15 @@ import pytest
 
 from direg_core.config import EvalConfig
 from direg_core.errors import DiregInputError
-from direg_core.evaluation.metrics import (PairRecord, format_table, inlier_ratio,
-                                           registration_success, rre_deg, rte, summarize)
+from direg_core.evaluation.metrics import (
+    PairRecord,
+    format_table,
+    inlier_ratio,
+    registration_success,
+    rre_deg,
+    rte,
+    summarize,
+)
 from direg_core.transforms import from_rt, rotation_about_axis, se2
 
 

@@ -11,11 +11,11 @@ from pathlib import Path
 
 import pytest
 import torch
+from test_trainer import _cfg, _pairs, _state, _trainer
 
 from direg_core.errors import DiregInputError
 from direg_core.registrar import Registrar
 from direg_core.training.checkpoint import load_checkpoint
-from test_trainer import _cfg, _pairs, _state, _trainer
 
 
 def _checksum(m: torch.nn.Module) -> float:
@@ -154,9 +154,9 @@ def test_a_labeller_process_labels_exactly_as_a_thread(tmp_path: Path) -> None:
 def test_a_ctrl_c_while_the_labeller_process_starts_does_not_kill_it(tmp_path: Path) -> None:
     """Ctrl-C reaches the whole process group; in its first seconds the spawned labeller is
     still importing torch, before it can ignore SIGINT itself."""
+    from direg_core.model import build_model
     from direg_core.training.label_worker import ProcessWorker
     from direg_core.training.labelling import LabellerSpec
-    from direg_core.model import build_model
     cfg = _cfg(max_steps=2)
     worker = ProcessWorker(LabellerSpec(cfg, "direg", _pairs(4, 1), 1, Registrar, "cpu"),
                            build_model(cfg).eval(), threads=1)

@@ -7,10 +7,16 @@ import pytest
 from direg_core.cloud import Scan, ScanPair
 from direg_core.config import DiregConfig
 from direg_core.training.data import PairData
-from direg_core.training.pseudo_labels import (PoseLabel, gate_label, labels_from_state,
-                                               labels_to_state, map_pose_from_augmented,
-                                               map_pose_to_augmented, positive_pairs,
-                                               rival_negatives)
+from direg_core.training.pseudo_labels import (
+    PoseLabel,
+    gate_label,
+    labels_from_state,
+    labels_to_state,
+    map_pose_from_augmented,
+    map_pose_to_augmented,
+    positive_pairs,
+    rival_negatives,
+)
 from direg_core.transforms import apply, from_rt, invert, rotation_about_axis, se2
 
 

@@ -8,8 +8,14 @@ from direg_core.config import ConfigError, DiregConfig, RansacConfig
 from direg_core.config_checks import validate
 from direg_core.errors import DiregInputError
 from direg_core.solvers import SolverResult, ransac_2d, ransac_3d, rigid_fit, solve
-from direg_core.transforms import (from_rt, is_rigid, rotation_about_axis, rotation_error_deg,
-                                   se2, translation_error)
+from direg_core.transforms import (
+    from_rt,
+    is_rigid,
+    rotation_about_axis,
+    rotation_error_deg,
+    se2,
+    translation_error,
+)
 
 
 def random_pose(rng: np.random.Generator, dim: int) -> np.ndarray:
@@ -19,7 +25,7 @@ def random_pose(rng: np.random.Generator, dim: int) -> np.ndarray:
 
 
 def correspondences(rng, dim, K, outlier_fraction, extent, noise, T=None):
-    """K putative matches, a fraction replaced by uniform outliers; returns (P, Q, T, inlier mask)."""
+    """K putative matches, a fraction replaced by uniform outliers: (P, Q, T, inlier mask)."""
     T = random_pose(rng, dim) if T is None else T
     P = rng.uniform(-extent, extent, (K, dim))
     Q = P @ T[:dim, :dim].T + T[:dim, 3] + rng.normal(0, noise, (K, dim))

@@ -73,7 +73,7 @@ def test_oxford_gt_is_an_icp_fixed_point(shared_data: Path) -> None:
 
 
 def test_oxford_direg_step_runs(shared_data: Path, tmp_path: Path) -> None:
-    """One unsupervised step on real radar pairs without GT, then the checkpoint registers a pair."""
+    """One unsupervised step on real radar pairs without GT, then the checkpoint registers one."""
     from direg_core.training.checkpoint import load_model_for_inference
     from direg_core.training.trainer import Trainer
     cfg = _oxford_cfg(shared_data, max_steps=1, batch_size=2, val_pairs=1, checkpoint_every_steps=100,
@@ -96,7 +96,7 @@ def test_3dmatch_demo_gt_aligns(shared_data: Path) -> None:
         src = p.source.points[rng.choice(len(p.source), min(5000, len(p.source)), replace=False)]
         tree = cKDTree(tgt)
 
-        def near(T: np.ndarray) -> float:
+        def near(T: np.ndarray, tree: cKDTree = tree, src: np.ndarray = src) -> float:
             return float(np.mean(tree.query(apply(T, src), distance_upper_bound=0.0375)[0] < 0.0375))
 
         # PROVENANCE.md: ~40 % (0/6), ~22 % (21/34), ~30 % (0/7) within 3.75 cm under GT; these

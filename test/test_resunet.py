@@ -107,7 +107,7 @@ def test_backward_step_changes_weights_deterministically():
             assert p.grad is not None and torch.isfinite(p.grad).all(), name
         opt.step()
         after = model.state_dict()
-        for name, p in model.named_parameters():
+        for name, _p in model.named_parameters():
             assert not torch.equal(before[name], after[name]), f"{name} did not change"
         # BatchNorm running statistics moved too (train mode).
         assert not torch.equal(before["enc1.norm.bn.running_mean"], after["enc1.norm.bn.running_mean"])

@@ -15,8 +15,7 @@ import time
 from pathlib import Path
 
 import pytest
-from ros_support import (REPO, NodeProcess, RosHarness, ros, wait_until,  # noqa: F401
-                         write_untrained_checkpoint)
+from ros_support import REPO, NodeProcess, RosHarness, ros, wait_until, write_untrained_checkpoint  # noqa: F401
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow, pytest.mark.timeout(3600)]
 RR_MIN = 0.80
@@ -50,12 +49,12 @@ def _train(cfg, bags: list[Path], out: Path, budget_s: float) -> Path:
 
 
 def _replay_score(ros: RosHarness, ckpt: str, drive: Path, scans: list, cfg, log: Path) -> dict:
-    """Replay ``drive`` into a register_node running ``ckpt``; score its poses on consecutive scans."""
+    """Replay ``drive`` into a register_node running ``ckpt``; score its poses on consecutive
+    scans."""
     from diagnostic_msgs.msg import DiagnosticArray
     from geometry_msgs.msg import PoseWithCovarianceStamped
 
-    from direg_ros.evaluation import (odometry_parameters_file, replay_node_params,
-                                      score_consecutive)
+    from direg_ros.evaluation import odometry_parameters_file, replay_node_params, score_consecutive
     from direg_ros.messages import diagnostic_values, matrix_from_pose
     # The README's odometry recipe file, as a user runs it, plus the replay's own settings.
     node = NodeProcess("direg_ros.register_node",

@@ -6,8 +6,16 @@ import time
 from pathlib import Path
 
 import pytest
-from ros_support import (NodeProcess, RosHarness, landmark_world, ros,  # noqa: F401
-                         scan_msg, synthetic_scan, wait_until, write_untrained_checkpoint)
+from ros_support import (  # noqa: F401
+    NodeProcess,
+    RosHarness,
+    landmark_world,
+    ros,
+    scan_msg,
+    synthetic_scan,
+    wait_until,
+    write_untrained_checkpoint,
+)
 
 from direg_core.transforms import se2
 

@@ -10,8 +10,12 @@ from pathlib import Path
 import pytest
 from ros_support import ros_domain  # noqa: F401  (fixture)
 
-from direg_ros.params import (RegisterNodeParams, TrainerNodeParams, parameter_defaults,
-                              yaml_parameters)
+from direg_ros.params import (
+    RegisterNodeParams,
+    TrainerNodeParams,
+    parameter_defaults,
+    yaml_parameters,
+)
 
 REPO = Path(__file__).resolve().parents[1]
 NODES = [(RegisterNodeParams, "register_node"), (TrainerNodeParams, "trainer_node")]

@@ -8,8 +8,7 @@ import time
 from pathlib import Path
 
 import pytest
-from ros_support import (REPO, RosHarness, ros,  # noqa: F401
-                         wait_until, write_synthetic_drive_bags)
+from ros_support import REPO, RosHarness, ros, wait_until, write_synthetic_drive_bags  # noqa: F401
 
 pytestmark = pytest.mark.ros
 

@@ -4,13 +4,22 @@ from __future__ import annotations
 
 import array
 import copy
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 import numpy as np
 import pytest
-from ros_support import (NodeProcess, RosHarness, landmark_world, ros,  # noqa: F401
-                         scan_msg, synthetic_scan, wait_until, write_untrained_checkpoint)
+from ros_support import (  # noqa: F401
+    NodeProcess,
+    RosHarness,
+    landmark_world,
+    ros,
+    scan_msg,
+    synthetic_scan,
+    wait_until,
+    write_untrained_checkpoint,
+)
 
 from direg_core.transforms import se2
 
@@ -217,3 +226,40 @@ def test_a_scan_waits_for_the_initial_guess_at_its_stamp(ros: RosHarness, tmp_pa
         assert "registering without prior" not in proc.text()
     finally:
         proc.stop()
+
+
+def test_only_checkpoint_set_registers_with_the_checkpoints_settings(ros: RosHarness,
+                                                                    tmp_path: Path) -> None:
+    """`register_node -p checkpoint:=MODEL` alone: the checkpoint's gates decide (the node's own
+    defaults once overrode them and refused most radar poses). A checkpoint whose config demands
+    10^6 inliers gets every pose refused by that gate, named; the same model with
+    ``-p registrar.min_inliers:=0`` publishes poses."""
+    from direg_core.config import DiregConfig
+    from direg_ros.messages import diagnostic_values
+    cfg = DiregConfig()
+    cfg.registrar.min_inliers = 1_000_000
+    strict = write_untrained_checkpoint(tmp_path / "strict.pt", step=1, cfg=cfg)
+    world = landmark_world()
+    for name, params in (("checkpoint only", {}), ("override", {"registrar.min_inliers": 0})):
+        node = NodeProcess("direg_ros.register_node",
+                           {"checkpoint": str(strict), "qos_reliability": "reliable",
+                            "qos_depth": 50, **params}, tmp_path / f"{name.replace(' ', '_')}.log")
+        try:
+            pub, poses, diags = _io(ros)
+            start = len(diags)
+            for k in range(4):
+                pub.publish(scan_msg(synthetic_scan(world, se2(0.9 * k, 0.0, 0.0),
+                                                    int((70 + 0.1 * k) * 1e9), seed=k)))
+            def handled(diags: list = diags, start: int = start) -> bool:
+                values = [diagnostic_values(d) for d in diags[start:] if d is not None]
+                return any(int(v.get("registrations_ok", 0)) + int(v.get("registrations_failed", 0))
+                           >= 3 for v in values)
+            wait_until(handled, 30, f"{name}: 3 scans registered or refused")
+            if name == "checkpoint only":
+                assert not poses
+                assert "registrar.min_inliers 1000000" in node.text()
+            else:
+                wait_until(lambda poses=poses: len(poses) >= 3, 15, "3 poses")
+            poses.clear()
+        finally:
+            node.stop()

@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 
 from direg_core.cloud import Scan
+from direg_core.io.poses import interpolate_pose
 from direg_core.transforms import invert, se2, yaw_of
 from direg_ros.keyframes import KeyframeTracker, motion_exceeds
-from direg_core.io.poses import interpolate_pose
 from direg_ros.sync import PoseBuffer, StampSynchroniser
 
 MS = 1_000_000

@@ -167,7 +167,7 @@ def test_batches_do_not_leak(dim):
     """Clouds overlapping in space stay independent: batched result == each cloud alone."""
     rng = np.random.default_rng(3)
     clouds = []
-    for b in range(3):
+    for _ in range(3):
         c = np.unique(rng.integers(-5, 5, (60, dim)), axis=0)
         clouds.append(Voxels(coords=c, points=c.astype(float), kept=np.arange(len(c)),
                              features=rng.normal(size=(len(c), 2)).astype(np.float32),

@@ -55,9 +55,9 @@ def test_default_trainer_caps_every_pool_at_its_share(tmp_path: Path, monkeypatc
     """The trainer with the default train.num_threads (0) on 2 cores: the student's process runs
     1 thread in torch, faiss and every BLAS, and hands the labeller process 1 as well."""
     import faiss  # noqa: F401 - its OpenMP and BLAS pools must be capped too
+    from test_trainer import _cfg, _trainer
 
     from direg_core.threads import POOL_VARIABLES
-    from test_trainer import _cfg, _trainer
     monkeypatch.setattr("direg_core.training.trainer.plan_threads",
                         lambda n, lab: plan_threads(n, lab, cores=2))
     for var in POOL_VARIABLES:

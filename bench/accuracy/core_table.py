@@ -26,14 +26,32 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from bench.common import (TABLE_PAIRS, add_config_arg, add_json_arg, add_set_arg, add_threads_arg,
-                          config_label, load_bench_config, protocol_tag, rotated_copy, score,
-                          set_threads, test_pairs, write_json)
+from bench.common import (
+    TABLE_PAIRS,
+    add_config_arg,
+    add_json_arg,
+    add_set_arg,
+    add_threads_arg,
+    config_label,
+    load_bench_config,
+    protocol_tag,
+    rotated_copy,
+    score,
+    set_threads,
+    test_pairs,
+    write_json,
+)
 from direg_core.cloud import ScanPair
 from direg_core.config import DiregConfig, parse_overrides
 from direg_core.demo import train_or_resume
-from direg_core.evaluation.evaluate import (evaluate, fpfh_method, icp_refined, learned_method,
-                                            prior_icp_baseline, prior_method)
+from direg_core.evaluation.evaluate import (
+    evaluate,
+    fpfh_method,
+    icp_refined,
+    learned_method,
+    prior_icp_baseline,
+    prior_method,
+)
 from direg_core.evaluation.metrics import ICP_COLUMN, format_table
 from direg_core.io.pairs import mine_pairs
 from direg_core.model import build_model

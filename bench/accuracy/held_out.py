@@ -7,16 +7,26 @@ same world, disjoint from them (``bench.common.test_pairs(held_out=True)``), reg
 ``--config`` protocol exactly as the table's rows are (default: the built-in defaults, as the
 table's; ``--config paper``: the paper's settings). Each row names its checkpoint's step.
 
-    python -m bench.accuracy.held_out --checkpoint runs/a/direg/best.pt runs/b/direg/best.pt [--pairs 500]
+    python -m bench.accuracy.held_out --checkpoint runs/a/best.pt runs/b/best.pt [--pairs 500]
 """
 from __future__ import annotations
 
 import argparse
 from pathlib import Path
 
-from bench.common import (TABLE_PAIRS, add_config_arg, add_json_arg, add_threads_arg, checkpoint_step,
-                          config_label, load_bench_config, protocol_model, set_threads, test_pairs,
-                          write_json)
+from bench.common import (
+    TABLE_PAIRS,
+    add_config_arg,
+    add_json_arg,
+    add_threads_arg,
+    checkpoint_step,
+    config_label,
+    load_bench_config,
+    protocol_model,
+    set_threads,
+    test_pairs,
+    write_json,
+)
 from direg_core.evaluation.evaluate import evaluate, learned_method
 from direg_core.evaluation.metrics import format_table
 from direg_core.registrar import Registrar

@@ -35,11 +35,26 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from bench.common import (CONFIG_DIR, REPO, SHARED_DATA, add_json_arg, add_set_arg, add_threads_arg,
-                          network_method, set_threads, write_json)
+from bench.common import (
+    CONFIG_DIR,
+    REPO,
+    SHARED_DATA,
+    add_json_arg,
+    add_set_arg,
+    add_threads_arg,
+    network_method,
+    set_threads,
+    write_json,
+)
 from direg_core.cloud import Scan, ScanPair
 from direg_core.config import DiregConfig, load_config, merge, parse_overrides
-from direg_core.evaluation.evaluate import Method, evaluate, fpfh_method, prior_icp_method, prior_method
+from direg_core.evaluation.evaluate import (
+    Method,
+    evaluate,
+    fpfh_method,
+    prior_icp_method,
+    prior_method,
+)
 from direg_core.evaluation.metrics import format_table
 from direg_core.io.datasets.oxford import load_oxford_scans, oxford_pairs, sparsify_scan
 from direg_core.model import build_model
@@ -62,7 +77,8 @@ def without_gt(scans: list[Scan]) -> list[Scan]:
 
 
 def rotated_pairs(pairs: list[ScanPair], seed: int = 0) -> list[ScanPair]:
-    """Each source rotated about its sensor by a uniform random heading; prior identity, GT fixed."""
+    """Each source rotated about its sensor by a uniform random heading; prior identity, GT
+    fixed."""
     rng = np.random.default_rng(seed)
     out = []
     for p in pairs:
@@ -126,9 +142,11 @@ def main() -> None:
     yaw = [abs(np.degrees(np.arctan2(p.T_gt[1, 0], p.T_gt[0, 0]))) for p in pairs]
     nvox = [len(voxelize_scan(s, cfg.voxel)) for s in scans]
     print(f"Oxford Radar RobotCar tiny: {len(scans)} scans, {np.mean([len(s) for s in scans]):.0f} "
-          f"points/scan{f' (sparsified: {args.sparse} strongest per azimuth)' if args.sparse else ''}, "
+          f"points/scan"
+          f"{f' (sparsified: {args.sparse} strongest per azimuth)' if args.sparse else ''}, "
           f"{np.mean(nvox):.0f} voxels/scan at {cfg.voxel.voxel_size} m; {len(pairs)} pairs (gaps "
-          f"1..{MAX_GAP}), GT distance {min(dist):.1f}-{max(dist):.1f} m, |yaw| <= {max(yaw):.2f} deg; "
+          f"1..{MAX_GAP}), GT distance {min(dist):.1f}-{max(dist):.1f} m, "
+          f"|yaw| <= {max(yaw):.2f} deg; "
           f"prior = identity (no GNSS)", flush=True)
 
     # Untrained network: the same seed as the trainer's initialisation.

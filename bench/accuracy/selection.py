@@ -24,9 +24,22 @@ from pathlib import Path
 from scipy.stats import spearmanr
 from tqdm import tqdm
 
-from bench.common import (TABLE_PAIRS, add_config_arg, add_json_arg, add_threads_arg, checkpoint_step,
-                          config_label, load_bench_config, protocol_model, rotated_copy, sample_pairs,
-                          score, set_threads, test_pairs, write_json)
+from bench.common import (
+    TABLE_PAIRS,
+    add_config_arg,
+    add_json_arg,
+    add_threads_arg,
+    checkpoint_step,
+    config_label,
+    load_bench_config,
+    protocol_model,
+    rotated_copy,
+    sample_pairs,
+    score,
+    set_threads,
+    test_pairs,
+    write_json,
+)
 from direg_core.evaluation.agreement import forward_backward_agreement
 from direg_core.evaluation.metrics import format_table
 from direg_core.registrar import Registrar

@@ -36,8 +36,16 @@ from pathlib import Path
 
 import torch
 
-from bench.common import (CONFIG_DIR, REPO, SHARED_DATA, add_json_arg, add_threads_arg,
-                          network_method, set_threads, write_json)
+from bench.common import (
+    CONFIG_DIR,
+    REPO,
+    SHARED_DATA,
+    add_json_arg,
+    add_threads_arg,
+    network_method,
+    set_threads,
+    write_json,
+)
 from direg_core.cloud import Scan
 from direg_core.config import load_config
 from direg_core.evaluation.evaluate import Method, evaluate, fpfh_method
@@ -98,7 +106,8 @@ def main() -> None:
     res = Trainer(cfg, train_pairs, train_pairs, args.out).fit(progress=args.progress)
     train_wall = time.perf_counter() - t0
     v = res.last_validation
-    print(f"  {res.steps} steps x {min(cfg.train.batch_size, len(pairs))} pairs in {train_wall:.0f} s "
+    print(f"  {res.steps} steps x {min(cfg.train.batch_size, len(pairs))} pairs "
+          f"in {train_wall:.0f} s "
           f"({res.pairs_per_s:.2f} pairs/s), stopped by {res.stopped_by}; best unsupervised val FMR "
           f"{res.best_fmr:.3f} at step {res.best_step}; last val FMR {v.fmr:.3f}, unsup. IR "
           f"{v.mean_inlier_ratio:.4f}", flush=True)

@@ -20,9 +20,19 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from bench.common import (TABLE_PAIRS, add_config_arg, add_json_arg, add_threads_arg, checkpoint_step,
-                          config_label, load_bench_config, protocol_model, set_threads, test_pairs,
-                          write_json)
+from bench.common import (
+    TABLE_PAIRS,
+    add_config_arg,
+    add_json_arg,
+    add_threads_arg,
+    checkpoint_step,
+    config_label,
+    load_bench_config,
+    protocol_model,
+    set_threads,
+    test_pairs,
+    write_json,
+)
 from direg_core.evaluation.metrics import format_table, rre_deg, rte
 from direg_core.model import build_model
 from direg_core.registrar import Registrar

@@ -25,8 +25,18 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from bench.common import (add_config_arg, add_json_arg, add_set_arg, add_threads_arg, checkpoint_step,
-                          config_label, load_bench_config, sample_pairs, set_threads, write_json)
+from bench.common import (
+    add_config_arg,
+    add_json_arg,
+    add_set_arg,
+    add_threads_arg,
+    checkpoint_step,
+    config_label,
+    load_bench_config,
+    sample_pairs,
+    set_threads,
+    write_json,
+)
 from direg_core.config import parse_overrides, teacher_config
 from direg_core.evaluation.metrics import format_table, rre_deg, rte
 from direg_core.io.pairs import mine_pairs

@@ -22,8 +22,16 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from bench.common import (add_config_arg, add_json_arg, add_threads_arg, checkpoint_step, config_label,
-                          load_bench_config, set_threads, write_json)
+from bench.common import (
+    add_config_arg,
+    add_json_arg,
+    add_threads_arg,
+    checkpoint_step,
+    config_label,
+    load_bench_config,
+    set_threads,
+    write_json,
+)
 from direg_core.evaluation.evaluate import evaluate, icp_refined, learned_method, prior_method
 from direg_core.evaluation.metrics import format_table
 from direg_core.io.pairs import mine_pairs

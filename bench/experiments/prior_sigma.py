@@ -16,9 +16,20 @@ import argparse
 from dataclasses import replace
 from pathlib import Path
 
-from bench.common import (TABLE_PAIRS, add_config_arg, add_json_arg, add_threads_arg, checkpoint_step,
-                          config_label, load_bench_config, protocol_model, rotated_copy, set_threads,
-                          test_pairs, write_json)
+from bench.common import (
+    TABLE_PAIRS,
+    add_config_arg,
+    add_json_arg,
+    add_threads_arg,
+    checkpoint_step,
+    config_label,
+    load_bench_config,
+    protocol_model,
+    rotated_copy,
+    set_threads,
+    test_pairs,
+    write_json,
+)
 from direg_core.config import DiregConfig
 from direg_core.evaluation.evaluate import Method, evaluate, fpfh_method, learned_method
 from direg_core.evaluation.metrics import format_table

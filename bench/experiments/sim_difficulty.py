@@ -26,8 +26,16 @@ from pathlib import Path
 
 import numpy as np
 
-from bench.common import (CONFIG_HELP, add_config_arg, add_json_arg, add_set_arg, config_label,
-                          load_bench_config, sample_pairs, write_json)
+from bench.common import (
+    CONFIG_HELP,
+    add_config_arg,
+    add_json_arg,
+    add_set_arg,
+    config_label,
+    load_bench_config,
+    sample_pairs,
+    write_json,
+)
 from direg_core.cloud import ScanPair
 from direg_core.config import DiregConfig, inlier_threshold, parse_overrides
 from direg_core.evaluation.evaluate import evaluate, fpfh_method, prior_icp_baseline, prior_method

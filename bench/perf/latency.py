@@ -35,9 +35,19 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from bench.common import (CONFIG_DIR, SHARED_DATA, TRAIN_STAGES, add_config_arg, add_json_arg,
-                          add_threads_arg, config_label, load_bench_config, median_p95, set_threads,
-                          write_json)
+from bench.common import (
+    CONFIG_DIR,
+    SHARED_DATA,
+    TRAIN_STAGES,
+    add_config_arg,
+    add_json_arg,
+    add_threads_arg,
+    config_label,
+    load_bench_config,
+    median_p95,
+    set_threads,
+    write_json,
+)
 from direg_core.cloud import ScanPair
 from direg_core.config import DiregConfig, load_config
 from direg_core.evaluation.baselines import fpfh_register
@@ -78,7 +88,7 @@ def latency(cfg: DiregConfig, pairs: list[ScanPair], reps: int = 1) -> dict:
 
 
 def oxford_500(data: Path, seed: int = 0) -> list[ScanPair] | None:
-    """The 27 Oxford pairs with every scan thinned to 500 random points, or None without the data."""
+    """The 27 Oxford pairs, every scan thinned to 500 random points; None without the data."""
     if not data.is_dir():
         return None
     from direg_core.io.datasets.oxford import load_oxford_scans, oxford_pairs, sparsify_scan
@@ -157,7 +167,8 @@ def main() -> None:
     splits = training_pairs(cfg)
     t_sim = time.perf_counter() - t0
     test, train, val = splits["test"][:n_lat], splits["train"], splits["val"][:8]
-    print(f"simulated default world in {t_sim:.0f} s: {len(train)} train / {len(splits['val'])} val / "
+    print(f"simulated default world in {t_sim:.0f} s: {len(train)} train / "
+          f"{len(splits['val'])} val / "
           f"{len(splits['test'])} test pairs; latency on the first {describe(test, cfg)}", flush=True)
     sets.append(("sim", cfg, test, 1))
 
@@ -183,7 +194,8 @@ def main() -> None:
           f"training pairs)")
     print("| what | pairs/s |\n|---|---|")
     print(f"| direg training (teacher registration + student step) | {thr['train_pairs_per_s']:.2f} |")
-    print(f"| network + RANSAC inference (register_many, batch 8) | {thr['inference_pairs_per_s']:.2f} |")
+    print("| network + RANSAC inference (register_many, batch 8) | "
+          f"{thr['inference_pairs_per_s']:.2f} |")
     print(f"| FPFH + RANSAC registration (fpfh_register) | {thr['fpfh_pairs_per_s']:.2f} |")
     print("\ndireg training step split, ms per step (batch 8):")
     print("| " + " | ".join(n for _, n in STAGES) + " | teacher other | step |\n|"

@@ -12,7 +12,7 @@ from __future__ import annotations
 import argparse
 import os
 import time
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 import torch
@@ -22,7 +22,13 @@ from direg_core.config import RansacConfig
 from direg_core.evaluation.baselines import fpfh_features
 from direg_core.matching import faiss_available, feature_correspondences
 from direg_core.solvers import ransac_2d, ransac_3d
-from direg_core.transforms import from_rt, rotation_about_axis, rotation_error_deg, se2, translation_error
+from direg_core.transforms import (
+    from_rt,
+    rotation_about_axis,
+    rotation_error_deg,
+    se2,
+    translation_error,
+)
 
 
 def timeit(fn: Callable[[], object], reps: int, warmup: int = 1) -> tuple[float, float, object]:
@@ -92,7 +98,7 @@ def main() -> None:
     mreps = max(3, reps // 4)
     res = {}
     for backend in (["faiss"] if faiss_available() else []) + ["torch"]:
-        med, p95, res[backend] = timeit(lambda: feature_correspondences(fs, ft, backend), mreps)
+        med, p95, res[backend] = timeit(lambda b=backend: feature_correspondences(fs, ft, b), mreps)
         rows.append((f"match {backend} {n}x{n} 32-d", med, p95, ""))
     if len(res) == 2:
         agree = float(np.mean(res["faiss"][:, 1] == res["torch"][:, 1]))
@@ -107,7 +113,8 @@ def main() -> None:
     med, p95, _ = timeit(lambda: fpfh_features(pts2, 0.5, 2), reps)
     rows.append(("fpfh_features 2-D, N=500, voxel 0.5 m", med, p95, ""))
 
-    print(f"# bench.perf.solvers ({'quick' if args.quick else 'full'}, {reps} reps; {os.cpu_count()} CPUs, "
+    print(f"# bench.perf.solvers ({'quick' if args.quick else 'full'}, {reps} reps; "
+          f"{os.cpu_count()} CPUs, "
           f"torch/faiss threads {torch.get_num_threads()}, load average {os.getloadavg()[0]:.2f})")
     print(markdown_table(["case", "median (ms)", "p95 (ms)", "note"],
                          [(name, f"{med:.1f}", f"{p95:.1f}", note) for name, med, p95, note in rows]))

@@ -4,7 +4,7 @@ Runs, one after another in the same invocation (so on the same machine and load)
 subprocesses from the repository root:
 
     python -m direg_core.cli train --budget B --out TMP/default
-    python -m direg_core.cli train --budget B --out TMP/threads_K --set train.num_threads=K   # per K
+    python -m direg_core.cli train --budget B --out TMP/threads_K --set train.num_threads=K  # per K
 
 for every K of ``--threads-list`` (default 1 2), each with a training budget of ``--budget``
 minutes (default 2; ``--quick``: 0.5). Per run it reports, from the run's ``metrics.jsonl`` and
@@ -40,8 +40,17 @@ import time
 from pathlib import Path
 from typing import Any
 
-from bench.common import (REPO, add_config_arg, add_json_arg, add_set_arg, config_label, config_path,
-                          load_bench_config, markdown_table, write_json)
+from bench.common import (
+    REPO,
+    add_config_arg,
+    add_json_arg,
+    add_set_arg,
+    config_label,
+    config_path,
+    load_bench_config,
+    markdown_table,
+    write_json,
+)
 from direg_core.config import parse_overrides
 
 DEFAULT_LABEL = "default"
@@ -158,7 +167,8 @@ def main(argv: list[str] | None = None) -> int:
             if rc != 0:
                 fig["log_tail"] = log.read_text(errors="replace")[-2000:]
                 print(f"[{label}] exit code {rc}; log {log}:\n{fig['log_tail']}", flush=True)
-            print(f"[{label}] {fmt(fig['steps'], 'd')} steps, {fmt(fig['steps_per_min'], '.1f')} steps/min, "
+            print(f"[{label}] {fmt(fig['steps'], 'd')} steps, "
+                  f"{fmt(fig['steps_per_min'], '.1f')} steps/min, "
                   f"wall {wall:.0f} s; threads: {fig['thread_plan_text']}", flush=True)
             rows[label] = fig
     finally:
@@ -187,7 +197,8 @@ def main(argv: list[str] | None = None) -> int:
     else:
         print("default / best hand-set: n/a (a run failed or did no step)")
     print("(setup s: each run's wall time outside its training budget: simulating the world, mining "
-          "pairs, building the model; `direg train` keeps no data cache, so every run simulates again)")
+          "pairs, building the model; `direg train` keeps no data cache, "
+          "so every run simulates again)")
     write_json(args, {"runs": rows, "default_over_best": ratio, "best_hand_set": best},
                budget_min=budget, config=config_label(args.config), thread_env=thread_env)
     return 0 if all(r["returncode"] == 0 for r in rows.values()) else 1

@@ -28,8 +28,17 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from bench.common import (TRAIN_STAGES, add_config_arg, add_json_arg, add_set_arg, add_threads_arg,
-                          config_label, load_bench_config, set_threads, write_json)
+from bench.common import (
+    TRAIN_STAGES,
+    add_config_arg,
+    add_json_arg,
+    add_set_arg,
+    add_threads_arg,
+    config_label,
+    load_bench_config,
+    set_threads,
+    write_json,
+)
 from direg_core.cloud import Scan, ScanPair
 from direg_core.config import merge, parse_overrides
 from direg_core.evaluation.baselines import fpfh_register
@@ -87,7 +96,7 @@ def bench_mode(mode: str, train: list[ScanPair], val: list[ScanPair], steps: int
         "mode": mode, "max_steps": steps, "overlap_teacher": overlap is not None,
         "overlap_worker": overlap or "process", "val_pairs": len(val),
         "val_every_steps": 10 ** 6, "checkpoint_every_steps": 10 ** 6, "sgp_every_epochs": 1000,
-        # Throughput, not accuracy: let every SGP label through the verifier so steps train.
+        # Throughput, not accuracy: every SGP label passes the verifier, so steps train.
         "sgp_min_fitness": 0.0}}))
     torch.manual_seed(0)
     name = f"{mode}+overlap({overlap})" if overlap else mode

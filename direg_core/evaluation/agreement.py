@@ -11,7 +11,7 @@ poses does not (measured in ``python -m bench.accuracy.selection``).
 from __future__ import annotations
 
 import math
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 

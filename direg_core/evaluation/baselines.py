@@ -6,6 +6,7 @@ as the learned features, so the comparison isolates the descriptor.
 from __future__ import annotations
 
 import time
+from typing import Literal, overload
 
 import numpy as np
 import open3d as o3d
@@ -16,8 +17,13 @@ from direg_core.errors import DiregInputError
 from direg_core.matching import feature_correspondences, nearest_only
 from direg_core.solvers import solve
 from direg_core.solvers.icp import icp
-from direg_core.solvers.result import (SolverResult, as_points, check_threshold, failed_result,
-                                       residual_inliers)
+from direg_core.solvers.result import (
+    SolverResult,
+    as_points,
+    check_threshold,
+    failed_result,
+    residual_inliers,
+)
 from direg_core.voxelize import voxelize_points
 
 # Radii in voxels. 3-D: 2 (normals) and 5 (FPFH) as in the open3d global-registration tutorial
@@ -93,9 +99,33 @@ def fpfh_features(points: np.ndarray, voxel_size: float, dim: int,
             radius=NORMAL_RADIUS_VOXELS[3] * vs, max_nn=NORMAL_MAX_NN))
         if vp is not None:
             pcd.orient_normals_towards_camera_location(vp)
-    f = o3d.pipelines.registration.compute_fpfh_feature(
+    # open3d's stub drops the default of ``indices`` (None: every point), which the binding has.
+    f = o3d.pipelines.registration.compute_fpfh_feature(  # type: ignore[call-arg]
         pcd, o3d.geometry.KDTreeSearchParamHybrid(radius=FPFH_RADIUS_VOXELS * vs, max_nn=FPFH_MAX_NN))
     return np.ascontiguousarray(np.asarray(f.data).T, dtype=np.float32)
+
+
+@overload
+def fpfh_register(source_pts: np.ndarray, target_pts: np.ndarray, dim: int, voxel_size: float,
+                  ransac_cfg: RansacConfig, icp_cfg: IcpConfig, T_prior: np.ndarray | None = ...,
+                  return_correspondences: Literal[False] = ..., top_k: int = ...,
+                  timings: dict[str, float] | None = ...) -> SolverResult: ...
+
+
+@overload
+def fpfh_register(source_pts: np.ndarray, target_pts: np.ndarray, dim: int, voxel_size: float,
+                  ransac_cfg: RansacConfig, icp_cfg: IcpConfig, T_prior: np.ndarray | None = ...,
+                  *, return_correspondences: Literal[True], top_k: int = ...,
+                  timings: dict[str, float] | None = ...
+                  ) -> tuple[SolverResult, np.ndarray, np.ndarray]: ...
+
+
+@overload
+def fpfh_register(source_pts: np.ndarray, target_pts: np.ndarray, dim: int, voxel_size: float,
+                  ransac_cfg: RansacConfig, icp_cfg: IcpConfig, T_prior: np.ndarray | None = ...,
+                  return_correspondences: bool = ..., top_k: int = ...,
+                  timings: dict[str, float] | None = ...
+                  ) -> SolverResult | tuple[SolverResult, np.ndarray, np.ndarray]: ...
 
 
 def fpfh_register(source_pts: np.ndarray, target_pts: np.ndarray, dim: int, voxel_size: float,
@@ -143,7 +173,7 @@ def fpfh_register(source_pts: np.ndarray, target_pts: np.ndarray, dim: int, voxe
                                f"got {len(Sv)} and {len(Tv)}")
         res.T = Tp.copy()
         return out(res)
-    # The source sensor sits at the prior's translation once the source is moved into the prior frame.
+    # The source sensor sits at the prior's translation once the source is in the prior frame.
     fs = fpfh_features(Sv, vs, dim, viewpoint=Tp[:3, 3].copy())
     ft = fpfh_features(Tv, vs, dim)
     t1 = time.perf_counter()

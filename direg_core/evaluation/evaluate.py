@@ -2,8 +2,8 @@
 from __future__ import annotations
 
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import replace
-from typing import Callable, Sequence
 
 import numpy as np
 from tqdm import tqdm
@@ -42,6 +42,7 @@ def learned_method(registrar: Registrar) -> Method:
         reg = registrar.register_many([pair])[0]
         if reg.source_voxels is None:
             return reg.T_target_from_source, np.zeros((0, 3)), np.zeros((0, 3))
+        assert reg.target_voxels is not None  # set together with source_voxels
         c = reg.correspondences
         return (reg.T_target_from_source, reg.source_voxels.points[c[:, 0]],
                 reg.target_voxels.points[c[:, 1]])

@@ -11,8 +11,9 @@ Definitions follow FCGF (Choy et al. 2019) and DiReg:
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -84,11 +85,11 @@ class PairRecord:
     num_correspondences: int
 
 
-def _mean(x: Sequence[float]) -> float:
+def _mean(x: Sequence[float] | np.ndarray) -> float:
     return float(np.mean(x)) if len(x) else math.nan
 
 
-def _median(x: Sequence[float]) -> float:
+def _median(x: Sequence[float] | np.ndarray) -> float:
     return float(np.median(x)) if len(x) else math.nan
 
 
@@ -124,7 +125,8 @@ def summarize(records: Sequence[PairRecord], cfg: EvalConfig) -> dict[str, float
     }
 
 
-# RR with ICP at tau_1 after RANSAC (evaluate.icp_refined): a column of the benchmark and demo tables.
+# RR with ICP at tau_1 after RANSAC (evaluate.icp_refined): a column of the benchmark and demo
+# tables.
 ICP_COLUMN = "RR +ICP"
 
 # Column label and formatter of the known metrics, in display order; others follow, generic.

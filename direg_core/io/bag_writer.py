@@ -15,11 +15,19 @@ from typing import Any, Literal
 import numpy as np
 
 from direg_core.cloud import Scan
-from direg_core.io.bags import (META_FILE, ODOMETRY, POINTCLOUD2, TF_STATIC_TOPIC, TFMESSAGE, _DEFAULTS,
-                                BagError)
+from direg_core.io.bags import (
+    _DEFAULTS,
+    META_FILE,
+    ODOMETRY,
+    POINTCLOUD2,
+    TF_STATIC_TOPIC,
+    TFMESSAGE,
+    BagError,
+)
 from direg_core.io.pointcloud2 import default_typestore, scan_to_pointcloud2
 from direg_core.io.poses import PoseSample, quaternion_from_matrix
 from direg_core.transforms import invert
+
 
 def _time(ts: Any, stamp_ns: int) -> Any:
     sec, nanosec = divmod(int(stamp_ns), 1_000_000_000)
@@ -58,8 +66,14 @@ def _tf_static(ts: Any, stamp_ns: int, T: np.ndarray, parent: str, child: str) -
 
 def _latched_qos() -> list[Any]:
     """QoS of a static transform broadcaster: reliable, transient local, depth 1."""
-    from rosbags.interfaces import (Qos, QosDurability, QosHistory, QosLiveliness,
-                                    QosReliability, QosTime)
+    from rosbags.interfaces import (
+        Qos,
+        QosDurability,
+        QosHistory,
+        QosLiveliness,
+        QosReliability,
+        QosTime,
+    )
     zero = QosTime(0, 0)
     return [Qos(QosHistory.KEEP_LAST, 1, QosReliability.RELIABLE, QosDurability.TRANSIENT_LOCAL,
                 zero, zero, QosLiveliness.AUTOMATIC, zero, False)]
@@ -84,9 +98,9 @@ def write_drive_bag(path: str | Path, scans: Iterable[Scan],
     ``scans`` (stamp-ordered; a generator is fine, nothing is held in memory) are written on
     ``points_topic`` in ``radar_frame`` (a scan's own ``frame_id`` must match it when set).
     ``coarse`` / ``gt`` are odometry samples ``(stamp_ns, T_map_from_base)``; when ``None`` they are
-    derived from each scan's ``T_map_from_sensor_coarse`` / ``_gt`` at its stamp (through the mount),
-    and a topic with no sample is not created. ``T_base_from_radar`` (default identity) goes to
-    ``/tf_static``. ``metadata`` (JSON-serialisable) is written as ``<path>/direg_meta.json``.
+    derived from each scan's ``T_map_from_sensor_coarse`` / ``_gt`` at its stamp (through the
+    mount), and a topic with no sample is not created. ``T_base_from_radar`` (default identity) goes
+    to ``/tf_static``. ``metadata`` (JSON-serialisable) is written as ``<path>/direg_meta.json``.
     """
     from rosbags.rosbag2 import StoragePlugin, Writer, WriterError
     path = Path(path)

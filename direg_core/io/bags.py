@@ -5,7 +5,8 @@ ROS 1 ``.bag`` files, or folders holding such bags). Each bag is one drive. Per 
 topic it yields a ``Scan`` with ``header.stamp``, frame, points and features, and the coarse (GNSS)
 and ground-truth poses of the *sensor*: the nav_msgs/Odometry poses of the vehicle, interpolated to
 the scan stamp, composed with the sensor mount from ``/tf_static``
-(``T_map_from_sensor = T_map_from_base(t) @ T_base_from_sensor``; identity when no mount is recorded).
+(``T_map_from_sensor = T_map_from_base(t) @ T_base_from_sensor``; identity when no mount is
+recorded).
 
 Writing is ``direg_core.io.bag_writer.write_drive_bag``; pose maths is ``direg_core.io.poses``.
 """
@@ -23,7 +24,13 @@ from direg_core.cloud import Scan
 from direg_core.config import DataConfig
 from direg_core.errors import DiregInputError, PointCloud2Error
 from direg_core.io.pointcloud2 import default_typestore, pointcloud2_to_scan
-from direg_core.io.poses import PoseSample, PoseTrack, StaticTransforms, _stamp_ns, _transform_matrix
+from direg_core.io.poses import (
+    PoseSample,
+    PoseTrack,
+    StaticTransforms,
+    _stamp_ns,
+    _transform_matrix,
+)
 
 _DEFAULTS = DataConfig()
 TF_STATIC_TOPIC = _DEFAULTS.tf_static_topic
@@ -114,7 +121,7 @@ class BagReader:
         self._topics: dict[Path, dict[str, TopicSummary]] = {}
 
     @classmethod
-    def from_config(cls, cfg: DataConfig, paths: Sequence[str | Path] | None = None,
+    def from_config(cls, cfg: DataConfig, paths: str | Path | Sequence[str | Path] | None = None,
                     **kwargs: Any) -> BagReader:
         """A reader on ``paths`` (default ``cfg.paths``) with the topics and pose gap of ``cfg``."""
         return cls(paths if paths is not None else cfg.paths, points_topic=cfg.points_topic,

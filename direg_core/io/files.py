@@ -32,7 +32,8 @@ def load_cloud(path: str | Path, feature_names: Sequence[str] = (), *, dim: int 
 
     ``feature_names``: the per-point channels wanted, by name. A plain N x K ``.npy`` array is read
     by position: x, y[, z] (``dim`` = 2 or 3 coordinates; with dim 2 or None a z column is also
-    accepted) then one column per feature. Points with a non-finite value in any used column are dropped.
+    accepted) then one column per feature. Points with a non-finite value in any used column are
+    dropped.
     ``expected_by`` names the consumer in errors ("the checkpoint expects ..."). A cloud that does
     not fit ``dim`` (a room read for the 2-D radar setting, a planar scan for a 3-D one) is refused;
     ``dim`` None reads whatever is stored and checks nothing.
@@ -158,11 +159,11 @@ def read_pcd(path: str | Path) -> dict[str, np.ndarray]:
         if len(text) < n * width:
             raise DiregInputError(f"{p.name}: {len(text)} values in DATA ascii, expected "
                                   f"{n} points x {width}")
-        vals = np.array(text[: n * width], dtype=np.float64).reshape(n, width)
+        table = np.array(text[: n * width], dtype=np.float64).reshape(n, width)
         out, col = {}, 0
         for name, fmt, c in zip(names, fmts, counts):
             if name != "_":
-                out[name] = vals[:, col:col + c].astype(fmt)
+                out[name] = table[:, col:col + c].astype(fmt)
             col += c
         return out
     if mode == "binary":
@@ -328,7 +329,7 @@ def save_cloud(path: str | Path, scan: Scan, *, binary: bool = True) -> Path:
 # ---------------------------------------------------------------------------------------------
 # Matrices and pairs CSV
 # ---------------------------------------------------------------------------------------------
-def matrix_from_numbers(values: Sequence[float], where: str) -> np.ndarray:
+def matrix_from_numbers(values: Sequence[float] | np.ndarray, where: str) -> np.ndarray:
     """4x4 from 16 numbers (row-major), 12 (3x4) or 9 (a 3x3 SE(2) matrix, embedded)."""
     v = np.asarray(values, dtype=np.float64).reshape(-1)
     if v.size == 16:
@@ -382,8 +383,9 @@ PAIRS_HEADER = ("source", "target", "T_target_from_source", "prior")
 
 
 def read_pairs_csv(path: str | Path) -> list[PairEntry]:
-    """Rows of ``source,target,T_target_from_source[,prior]`` (16 numbers row-major, space-separated;
-    an empty cell is None). Cloud paths are relative to the CSV's folder unless absolute."""
+    """Rows of ``source,target,T_target_from_source[,prior]`` (16 numbers row-major,
+    space-separated; an empty cell is None). Cloud paths are relative to the CSV's folder unless
+    absolute."""
     p = Path(path)
     if not p.is_file():
         raise DiregInputError(f"pairs file {p} not found")

@@ -14,8 +14,9 @@ splits.
 """
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import Any, cast
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -80,8 +81,9 @@ def mine_cross_drive_pairs(scans: Sequence[Scan], cfg: PairMiningConfig,
     idx = [i for i, s in enumerate(scans) if s.T_map_from_sensor_coarse is not None]
     if len(idx) < 2 or cfg.max_pairs_per_scan == 0:
         return []
-    xy = np.array([scans[i].T_map_from_sensor_coarse[:2, 3] for i in idx])
-    yaw = np.array([yaw_of(scans[i].T_map_from_sensor_coarse) for i in idx])
+    coarse = [cast(np.ndarray, scans[i].T_map_from_sensor_coarse) for i in idx]  # not None: idx
+    xy = np.array([T[:2, 3] for T in coarse])
+    yaw = np.array([yaw_of(T) for T in coarse])
     drive = [scans[i].drive for i in idx]
     neighbours = cKDTree(xy).query_ball_point(xy, r=cfg.cross_drive_radius)
     max_dyaw = np.radians(cfg.max_heading_diff_deg)
@@ -111,8 +113,8 @@ def mine_within_drive_pairs(scans: Sequence[Scan], cfg: PairMiningConfig,
     """Scan ``i + gap`` (source) against scan ``i`` (target) of the same drive, per gap."""
     _check(cfg)
     by_drive: dict[str, list[int]] = {}
-    for i, s in enumerate(scans):
-        by_drive.setdefault(s.drive, []).append(i)
+    for i, scan in enumerate(scans):
+        by_drive.setdefault(scan.drive, []).append(i)
     pairs: list[ScanPair] = []
     for members in by_drive.values():
         members.sort(key=lambda i: (scans[i].stamp_ns, scans[i].index))
@@ -173,7 +175,8 @@ def scan_splits(scans: Sequence[Scan], cfg: PairMiningConfig) -> list[str | None
 
 
 def mine_pairs(scans: Sequence[Scan], cfg: PairMiningConfig) -> dict[str, list[ScanPair]]:
-    """Cross-drive and within-drive pairs, by split: ``{'train': [...], 'val': [...], 'test': [...]}``.
+    """Cross-drive and within-drive pairs, by split:
+    ``{'train': [...], 'val': [...], 'test': [...]}``.
 
     Splits are fixed per scan first, so a scan near a tile border keeps its pair quota among the
     scans of its own split instead of losing pairs that would be dropped afterwards.
@@ -222,21 +225,23 @@ def overlap_ratio(pair: ScanPair, radius: float, dim: int = 2) -> float:
 def pair_statistics(splits: dict[str, list[ScanPair]], overlap_radius: float | None = None,
                     dim: int = 2) -> dict[str, PairStats]:
     """Per split: pair count, distance between the two scans (GT, else prior), GNSS prior error vs
-    GT (translation m, rotation deg), and optionally the mean overlap ratio at ``overlap_radius``."""
+    GT (translation m, rotation deg), and optionally the mean overlap ratio at
+    ``overlap_radius``."""
     nan = float("nan")
     out: dict[str, PairStats] = {}
     for name, pairs in splits.items():
         dist = np.array([np.linalg.norm((p.T_gt if p.T_gt is not None else p.T_prior)[:3, 3])
                          for p in pairs])
-        with_gt = [p for p in pairs if p.T_gt is not None]
-        te = np.array([translation_error(p.T_prior, p.T_gt) for p in with_gt])
-        re = np.array([rotation_error_deg(p.T_prior, p.T_gt) for p in with_gt])
+        with_gt = [(p.T_prior, p.T_gt) for p in pairs if p.T_gt is not None]
+        te = np.array([translation_error(T_prior, T_gt) for T_prior, T_gt in with_gt])
+        re = np.array([rotation_error_deg(T_prior, T_gt) for T_prior, T_gt in with_gt])
 
         def stat(a: np.ndarray, f: str) -> float:
             if len(a) == 0:
                 return nan
-            return float({"mean": np.mean, "median": np.median}[f](a)) if f != "p90" \
-                else float(np.percentile(a, 90))
+            average: dict[str, Callable[[np.ndarray], Any]] = {"mean": np.mean,
+                                                               "median": np.median}
+            return float(average[f](a)) if f != "p90" else float(np.percentile(a, 90))
         overlap = None
         if overlap_radius is not None and pairs:
             overlap = float(np.mean([overlap_ratio(p, overlap_radius, dim) for p in pairs]))

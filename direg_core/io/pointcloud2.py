@@ -18,7 +18,7 @@ import functools
 import operator
 import sys
 from collections.abc import Sequence
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
@@ -74,7 +74,7 @@ def message_dtype(fields: Sequence[Any], point_step: int, big_endian: bool) -> n
 
     A field with ``count > 1`` becomes a sub-array of that length.
     """
-    order = ">" if big_endian else "<"
+    order: Literal[">", "<"] = ">" if big_endian else "<"
     names: list[str] = []
     formats: list[Any] = []
     offsets: list[int] = []
@@ -368,12 +368,14 @@ def array_to_pointcloud2(points: np.ndarray, *, frame_id: str = "", stamp_ns: in
         raise PointCloud2Error(f"stamp_ns must be >= 0, got {stamp_ns}")
     grid = points.reshape(1, -1) if points.ndim == 1 else points
     height, width = grid.shape
-    order = ">" if big_endian else "<"
+    order: Literal[">", "<"] = ">" if big_endian else "<"
     names = list(points.dtype.names)
+    fields = points.dtype.fields
+    assert fields is not None  # a structured dtype (names checked above)
     fields_spec = []
     formats = []
     for n in names:
-        dt, offset = points.dtype.fields[n][:2]
+        dt, offset = fields[n][:2]
         code, count = _field_datatype(n, dt)
         fields_spec.append((n, offset, code, count))
         base = DATATYPES[code].newbyteorder(order)
@@ -394,7 +396,7 @@ def array_to_pointcloud2(points: np.ndarray, *, frame_id: str = "", stamp_ns: in
     data = np.ascontiguousarray(raw).reshape(-1)
     if is_dense is None:
         is_dense = all(bool(np.isfinite(grid[n]).all()) for n in names
-                       if points.dtype.fields[n][0].base.kind == "f")
+                       if fields[n][0].base.kind == "f")
     sec, nanosec = divmod(int(stamp_ns), 1_000_000_000)
     flavour, cls = _resolve_msg_cls(msg_cls)
     if flavour == "rosbags":

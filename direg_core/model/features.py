@@ -1,7 +1,7 @@
 """Per-voxel descriptors of clouds: one batched network forward, split back per cloud."""
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import torch
 from torch import Tensor, nn

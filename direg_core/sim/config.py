@@ -1,9 +1,9 @@
 """Schema of the radar simulator's options (owned by direg_core.sim; defaults live here only).
 
-The defaults are calibrated (python -m bench.experiments.sim_difficulty) so that the default test pairs are
-hard the way crowdsourced radar is hard: the GNSS prior alone registers almost none of them and
-hand-crafted or untrained descriptors + RANSAC register well under half, while the world keeps
-enough consistent structure (poles, signs, corners, trunks) for a trained network to learn.
+The defaults are calibrated (python -m bench.experiments.sim_difficulty) so that the default test
+pairs are hard the way crowdsourced radar is hard: the GNSS prior alone registers almost none of
+them and hand-crafted or untrained descriptors + RANSAC register well under half, while the world
+keeps enough consistent structure (poles, signs, corners, trunks) for a trained network to learn.
 Measured on 200 default test pairs (seed 0; 238 detections per scan, 5-95 %: 80-417),
 RR(0.5 m, 1 deg): GNSS prior 0 %, FPFH + RANSAC 9.5 %, untrained ResUNet + RANSAC 29.5 %, a
 hand-made RCS-weighted context descriptor 78.5 %, true scatterer-id correspondences 99.5 %. The

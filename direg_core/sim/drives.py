@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import heapq
 from dataclasses import dataclass
+from typing import Any, cast
 
 import numpy as np
 from scipy.ndimage import gaussian_filter1d
@@ -121,6 +122,8 @@ def plan_route(world: World, drive: int, rng: np.random.Generator) -> list[tuple
 def build_path(world: World, route: list[tuple[int, bool]], fcfg: FleetConfig,
                rng: np.random.Generator) -> Path:
     """The route's driven path: lanes, lane changes, rounded corners, speed limits and stops."""
+    pts: list[np.ndarray]
+    d_target: list[np.ndarray]
     pts, d_target, v_road, node_s = [], [], [], []
     factor = rng.uniform(1 - fcfg.speed_variation, 1 + fcfg.speed_variation)
     speeds = {"city": fcfg.speed_city, "rural": fcfg.speed_rural, "highway": fcfg.speed_highway}
@@ -164,7 +167,7 @@ def build_path(world: World, route: list[tuple[int, bool]], fcfg: FleetConfig,
     frac = s[-1] / max(s_acc, 1e-9)  # corners cut by the smoothing shorten the path a little
     for sn, kind in node_s[1:]:
         if kind == "city" and rng.uniform() < fcfg.stop_probability:
-            stops.append((max(0.0, sn * frac - 12.0), rng.uniform(*fcfg.stop_duration)))
+            stops.append((max(0.0, sn * frac - 12.0), rng.uniform(*cast(Any, fcfg.stop_duration))))
     return Path(s=s, xy=P, yaw=yaw, kappa=kappa, v_limit=v_lim, stops=stops)
 
 

@@ -1,8 +1,8 @@
 """PNG of the simulated world: scatterers by class, and each drive's GT and GNSS tracks."""
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import matplotlib
 
@@ -44,7 +44,9 @@ def plot_world(world: World, drives: Sequence[SimDrive], path: str | Path,
     if scan is not None:
         d = drives[scan[0]]
         sc = d.scans[scan[1]]
-        p = sc.points[:, :2] @ sc.T_map_from_sensor_gt[:2, :2].T + sc.T_map_from_sensor_gt[:2, 3]
+        T_gt = sc.T_map_from_sensor_gt
+        assert T_gt is not None  # simulated scans carry their GT pose
+        p = sc.points[:, :2] @ T_gt[:2, :2].T + T_gt[:2, 3]
         ax.scatter(p[:, 0], p[:, 1], s=3, c="k", lw=0, label=f"scan {d.name}#{scan[1]}")
     ax.set_aspect("equal")
     ax.set_xlabel("x [m]")

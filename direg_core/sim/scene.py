@@ -11,6 +11,7 @@ from scipy.spatial import cKDTree
 
 from direg_core.sim.config import WorldConfig
 
+
 class Cls(IntEnum):
     """Scatterer / detection classes (also the colours of the world plot)."""
 

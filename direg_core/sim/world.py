@@ -7,13 +7,26 @@ drives: which parking slots hold which car, which vegetation is there, and the m
 """
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 from scipy.spatial import cKDTree
 
 from direg_core.errors import DiregInputError
 from direg_core.sim.config import SimConfig, WorldConfig
-from direg_core.sim.scene import (_SCATTERER_FIELDS, DRIVE_ID_BASE, RCS_TABLE, Cls, Road, Scatterers,
-                                  Scene, Traffic, Walls, World)
+from direg_core.sim.scene import (
+    _SCATTERER_FIELDS,
+    DRIVE_ID_BASE,
+    RCS_TABLE,
+    Cls,
+    Road,
+    Scatterers,
+    Scene,
+    Traffic,
+    Walls,
+    World,
+)
+
 
 def _curvy_road(start: np.ndarray, yaw0: float, length: float, min_radius: float,
                 rng: np.random.Generator) -> np.ndarray:
@@ -108,7 +121,7 @@ def _regular(s0: float, s1: float, spacing: float, jitter: float,
 
 
 def _line(b: _Builder, road: Road, s0: float, s1: float, d: float, spacing: float, cls: Cls,
-          jitter: float = 0.0, **kw: float) -> np.ndarray:
+          jitter: float = 0.0, **kw: Any) -> np.ndarray:
     """Scatterers along the road at offset d; returns their arc lengths."""
     s = _regular(s0, s1, spacing, jitter, b.rng)
     if len(s):

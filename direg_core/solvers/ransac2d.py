@@ -7,13 +7,19 @@ far more often (probability w^2 instead of w^3).
 from __future__ import annotations
 
 import math
+from typing import cast
 
 import numpy as np
 
 from direg_core.config import RansacConfig
-from direg_core.solvers.result import (SolverResult, check_pair, check_threshold, failed_result,
-                                       is_degenerate)
 from direg_core.solvers.refine import refine_staged
+from direg_core.solvers.result import (
+    SolverResult,
+    check_pair,
+    check_threshold,
+    failed_result,
+    is_degenerate,
+)
 from direg_core.transforms import se2
 
 # Hypotheses scored at once; the residual arrays are (batch, K), so the batch shrinks with K to keep
@@ -77,10 +83,10 @@ def ransac_2d(src: np.ndarray, tgt: np.ndarray, threshold: float, cfg: RansacCon
     subset first, the best ``PREEMPT_KEEP`` of each batch on all K), minus the soft position prior
     ``0.5 (d / cfg.prior_sigma_m)^2`` where ``cfg.prior_sigma_m > 0`` and ``anchor`` (the moving
     cloud's sensor position in the input frame, where the prior put it) is given, d how far the
-    hypothesis moves the anchor (the subset score pays the same share of it); the best is refit by least
-    squares on its inliers a few times (refit -> recompute inliers) when ``cfg.refine``, at each
-    ``cfg.refine_thresholds`` multiple of ``threshold`` in turn (``refine_staged``); the result's
-    ``ambiguity`` compares it with the best rival pose among the scored hypotheses (see
+    hypothesis moves the anchor (the subset score pays the same share of it); the best is refit by
+    least squares on its inliers a few times (refit -> recompute inliers) when ``cfg.refine``, at
+    each ``cfg.refine_thresholds`` multiple of ``threshold`` in turn (``refine_staged``); the
+    result's ``ambiguity`` compares it with the best rival pose among the scored hypotheses (see
     ``SolverResult``). Stops early once the draws reach the
     ``cfg.confidence`` bound for the best inlier fraction so far. Too few correspondences,
     coincident points or no valid sample give ``ok=False`` with the identity, never an exception;
@@ -162,7 +168,7 @@ def ransac_2d(src: np.ndarray, tgt: np.ndarray, threshold: float, cfg: RansacCon
             top = np.sort(np.argpartition(-pre, n_keep - 1)[:n_keep])
             hyp = tuple(h[top] for h in hyp)
             counts = _inlier_counts(hyp, px, py, qx, qy, tau2)
-            scores = counts - (cost if a_in is None else cost[top])
+            scores = counts - (cost if a_in is None else cast(np.ndarray, cost)[top])
             kk = int(np.argmax(scores))
             k = int(top[kk])
         scored.append((hyp, scores))

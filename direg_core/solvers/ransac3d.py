@@ -6,8 +6,13 @@ import open3d as o3d
 
 from direg_core.config import RansacConfig
 from direg_core.solvers.refine import refine_staged
-from direg_core.solvers.result import (SolverResult, check_pair, check_threshold, failed_result,
-                                       is_degenerate)
+from direg_core.solvers.result import (
+    SolverResult,
+    check_pair,
+    check_threshold,
+    failed_result,
+    is_degenerate,
+)
 
 _reg = o3d.pipelines.registration
 

@@ -36,7 +36,8 @@ class SolverResult:
     reason: str = ""
     ambiguity: float = float("nan")
     # The best rival hypotheses (``ransac.num_rivals``, best first, each distinct from the chosen
-    # pose and from the ones before it) as poses of the input points (unrefined; empty: no rival, 3-D).
+    # pose and from the ones before it) as poses of the input points (unrefined; empty: no rival,
+    # 3-D).
     T_rivals: tuple[np.ndarray, ...] = ()
 
 

@@ -1,8 +1,9 @@
 """Sparse convolution in pure torch: gather -> per-tap matmul -> scatter-add, any D, any device.
 
 Weights are (K^D, C_in, C_out), tap ``k`` in the raveled order of a dense ``torch.conv{D}d``
-kernel (see ``kernel_map.kernel_offsets``), so ``dense.permute(2, ..., 1, 0).reshape(K^D, Cin, Cout)``
-converts a dense conv weight (and ``permute(2, ..., 0, 1)`` a dense transposed-conv weight).
+kernel (see ``kernel_map.kernel_offsets``), so
+``dense.permute(2, ..., 1, 0).reshape(K^D, Cin, Cout)`` converts a dense conv weight (and
+``permute(2, ..., 0, 1)`` a dense transposed-conv weight).
 """
 from __future__ import annotations
 
@@ -13,8 +14,13 @@ from torch import Tensor, nn
 from torch.autograd.function import once_differentiable
 
 from direg_core.errors import DiregInputError
-from direg_core.sparse.kernel_map import (KernelMap, strided_map, submanifold_map, transposed_map,
-                                          transposed_submanifold_map)
+from direg_core.sparse.kernel_map import (
+    KernelMap,
+    strided_map,
+    submanifold_map,
+    transposed_map,
+    transposed_submanifold_map,
+)
 from direg_core.sparse.tensor import SparseTensor
 
 
@@ -37,19 +43,20 @@ class _SparseConvFunction(torch.autograd.Function):
     both the input and the weight gradient."""
 
     @staticmethod
-    def forward(ctx, feats: Tensor, weight: Tensor, kmap: KernelMap) -> Tensor:  # type: ignore[override]
+    def forward(ctx, feats: Tensor, weight: Tensor, kmap: KernelMap) -> Tensor:
         ctx.kmap = kmap
         ctx.save_for_backward(feats, weight)
         return _forward(feats, weight, kmap)
 
     @staticmethod
     @once_differentiable
-    def backward(ctx, grad_out: Tensor):  # type: ignore[override]
+    def backward(ctx, grad_out: Tensor):
         feats, weight = ctx.saved_tensors
         kmap: KernelMap = ctx.kmap
         need_x, need_w = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
         grad_out = grad_out.contiguous()
-        grad_x = grad_w = None
+        grad_x: Tensor | None = None
+        grad_w: Tensor | None = None
         if need_w:
             grad_w = torch.zeros_like(weight)
         if need_x:
@@ -58,18 +65,22 @@ class _SparseConvFunction(torch.autograd.Function):
             else:
                 grad_x = feats.new_zeros(feats.shape)
         if need_w and kmap.identity is not None:
+            assert grad_w is not None  # set above when need_w
             grad_w[kmap.identity] = feats.T @ grad_out
         for k, i, o in kmap.per_offset():
             g = grad_out.index_select(0, o)
             if need_w:
+                assert grad_w is not None
                 torch.mm(feats.index_select(0, i).T, g, out=grad_w[k])
             if need_x:
+                assert grad_x is not None
                 grad_x.index_add_(0, i, g @ weight[k].T)
         return grad_x, grad_w, None
 
 
 def _columns(feats: Tensor, table: Tensor) -> Tensor:
-    """(n_out, K * Cin) im2col matrix: every output's K neighbours side by side, zeros where absent."""
+    """(n_out, K * Cin) im2col matrix: every output's K neighbours side by side, zeros where
+    absent."""
     padded = torch.cat([feats, feats.new_zeros((1, feats.shape[1]))])
     return padded.index_select(0, table.view(-1)).view(len(table), -1)
 
@@ -83,14 +94,14 @@ class _Im2colConvFunction(torch.autograd.Function):
     """
 
     @staticmethod
-    def forward(ctx, feats: Tensor, weight: Tensor, kmap: KernelMap) -> Tensor:  # type: ignore[override]
+    def forward(ctx, feats: Tensor, weight: Tensor, kmap: KernelMap) -> Tensor:
         ctx.kmap = kmap
         ctx.save_for_backward(feats, weight)
         return _columns(feats, kmap.neighbour_table()) @ weight.reshape(-1, weight.shape[2])
 
     @staticmethod
     @once_differentiable
-    def backward(ctx, grad_out: Tensor):  # type: ignore[override]
+    def backward(ctx, grad_out: Tensor):
         feats, weight = ctx.saved_tensors
         table = ctx.kmap.neighbour_table()
         grad_out = grad_out.contiguous()

@@ -10,8 +10,9 @@ is cached beside the maps, so the maps of one stride share it.
 
 Semantics follow MinkowskiEngine (hypercube kernels, cross-correlation like ``torch.conv*d``):
 - submanifold (stride 1): output set = input set, ``step = tensor_stride * dilation``;
-- strided (stride t): output set = ``unique(floor(c / (s t)) * s t)``, taps at ``offset * s * dilation``
-  around each output (equals a dense conv with stride t, padding k // 2, at the occupied sites);
+- strided (stride t): output set = ``unique(floor(c / (s t)) * s t)``, taps at
+  ``offset * s * dilation`` around each output (equals a dense conv with stride t, padding k // 2,
+  at the occupied sites);
 - transposed: the strided map from the finer cached set, with in and out swapped.
 """
 from __future__ import annotations
@@ -301,7 +302,8 @@ def _find_pairs(cache: CoordinateCache, in_stride: int, out_coords: Tensor,
 
 
 def coords_at(cache: CoordinateCache, stride: int, from_stride: int) -> Tensor:
-    """The coordinate set at ``stride``, derived (and cached) by flooring the set at ``from_stride``.
+    """The coordinate set at ``stride``, derived (and cached) by flooring the set at
+    ``from_stride``.
 
     Rows are sorted by (batch, x, y, z) so the order depends only on each cloud's own voxels.
     """
@@ -351,7 +353,8 @@ def transposed_submanifold_map(cache: CoordinateCache, stride: int, kernel_size:
 
 def strided_map(cache: CoordinateCache, stride: int, kernel_size: int, conv_stride: int,
                 dilation: int = 1) -> KernelMap:
-    """Kernel map of a conv from the set at ``stride`` down to the set at ``stride * conv_stride``."""
+    """Kernel map of a conv from the set at ``stride`` down to the set at
+    ``stride * conv_stride``."""
     key = (stride, kernel_size, dilation, "down", conv_stride)
     if key not in cache.kernel_maps:
         fine = cache.coords[stride]
@@ -364,7 +367,8 @@ def strided_map(cache: CoordinateCache, stride: int, kernel_size: int, conv_stri
 
 def transposed_map(cache: CoordinateCache, stride: int, kernel_size: int, conv_stride: int,
                    dilation: int = 1) -> KernelMap:
-    """Kernel map of a transposed conv from ``stride`` up onto the cached set at ``stride / conv_stride``."""
+    """Kernel map of a transposed conv from ``stride`` up onto the cached set at
+    ``stride / conv_stride``."""
     if stride % conv_stride or (stride // conv_stride) not in cache.coords:
         raise DiregInputError(f"transposed conv from stride {stride} needs the stride "
                               f"{stride // conv_stride} coordinates of the encoder in the cache "

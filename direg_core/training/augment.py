@@ -23,7 +23,7 @@ def random_rotation(dim: int, max_rotation_deg: float, rng: np.random.Generator)
     else:
         axis = rng.normal(size=3)
         # A normal draw normalised is uniform on the sphere; the guard only avoids a zero vector.
-        axis = axis / max(np.linalg.norm(axis), 1e-12)
+        axis = axis / max(float(np.linalg.norm(axis)), 1e-12)
     return rotation_about_axis(axis, angle)
 
 

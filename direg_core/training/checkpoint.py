@@ -12,9 +12,10 @@ from __future__ import annotations
 import os
 import random
 import tempfile
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, cast
 
 import numpy as np
 import torch
@@ -48,7 +49,9 @@ class Checkpoint:
 
 def rng_states() -> dict[str, Any]:
     """Python, numpy (legacy global) and torch RNG states as plain types / tensors."""
-    name, keys, pos, has_gauss, cached = np.random.get_state()
+    # legacy=True (the default) gives the tuple; numpy's stub types the dict form too.
+    name, keys, pos, has_gauss, cached = cast(tuple[str, np.ndarray, int, int, float],
+                                              np.random.get_state())
     return {"python": random.getstate(),
             "numpy": {"name": name, "keys": torch.from_numpy(keys.astype(np.int64)), "pos": int(pos),
                       "has_gauss": int(has_gauss), "cached_gaussian": float(cached)},
@@ -95,7 +98,8 @@ def save_checkpoint(path: str | Path, ckpt: Checkpoint) -> Path:
 
 
 def load_checkpoint(path: str | Path) -> Checkpoint:
-    """Read a checkpoint; raise ``CheckpointError`` naming the file if missing, corrupt or foreign."""
+    """Read a checkpoint; raise a ``CheckpointError`` naming the file if missing, corrupt or
+    foreign."""
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"checkpoint not found: {path}")
@@ -139,7 +143,8 @@ def load_resumable(path: str | Path, cfg: DiregConfig) -> Checkpoint:
 
 
 def load_state(model: nn.Module, state: dict[str, torch.Tensor], path: str | Path, what: str) -> None:
-    """``model.load_state_dict(state)`` with a ``CheckpointError`` naming file and part on mismatch."""
+    """``model.load_state_dict(state)``, with a ``CheckpointError`` naming file and part on
+    mismatch."""
     try:
         model.load_state_dict(state)
     except RuntimeError as e:

@@ -12,8 +12,8 @@ at any step draws the same batches, augmentations and loss samples as the run it
 from __future__ import annotations
 
 from collections import OrderedDict
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Callable, Sequence
 
 import numpy as np
 

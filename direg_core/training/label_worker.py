@@ -1,10 +1,10 @@
 """Where the overlapped labeller runs the next step: a thread, or a process of its own.
 
 A thread is simple but shares Python's GIL with the student: the sparse convolutions are many
-small torch ops, so the two halves of a step slow each other down (bench.perf.training: the student's
-half 0.32 -> 0.52 s beside the thread). A spawned process runs the teacher at full speed on the
-second core: it rebuilds the labeller from a ``LabellerSpec`` and reads the labelling copy of the
-teacher from shared memory, which the caller rewrites in place between steps. Batches come back
+small torch ops, so the two halves of a step slow each other down (bench.perf.training: the
+student's half 0.32 -> 0.52 s beside the thread). A spawned process runs the teacher at full speed
+on the second core: it rebuilds the labeller from a ``LabellerSpec`` and reads the labelling copy of
+the teacher from shared memory, which the caller rewrites in place between steps. Batches come back
 pickled (a few hundred kB of numpy arrays per step).
 
 Both take one step at a time: ``submit(step)``, then ``result()`` before the next ``submit``.
@@ -16,10 +16,11 @@ import pickle
 import signal
 import threading
 import traceback
+from collections.abc import Callable, Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
 from contextlib import contextmanager
 from multiprocessing.connection import Connection
-from typing import Any, Callable, Iterator
+from typing import Any
 
 import torch
 from torch import nn

@@ -7,8 +7,9 @@ what lets ``overlap.py`` label the next step beside the student's half of this o
 """
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any, Callable, Sequence
+from typing import Any
 
 import numpy as np
 from torch import nn

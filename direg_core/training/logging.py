@@ -10,9 +10,10 @@ from __future__ import annotations
 import json
 import math
 import time
+from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any, Iterator, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -103,7 +104,8 @@ class StepStats:
             self.times[stage] = self.times.get(stage, 0.0) + time.perf_counter() - t0
 
     def add_registrations(self, regs: Sequence[Any]) -> None:
-        """Split the teacher's time into network / matching / solver from the Registrar's timings."""
+        """Split the teacher's time into network / matching / solver, from the Registrar's
+        timings."""
         for key, stage in (("network", "teacher_net"), ("matching", "teacher_nn"),
                            ("solver", "teacher_ransac")):
             self.times[stage] = self.times.get(stage, 0.0) + sum(

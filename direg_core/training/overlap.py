@@ -15,7 +15,8 @@ on CPU: it escapes the GIL) labels exactly as a worker thread would.
 from __future__ import annotations
 
 import copy
-from typing import Any, Callable, Generic, TypeVar
+from collections.abc import Callable
+from typing import Any, Generic, TypeVar
 
 import torch
 from torch import nn

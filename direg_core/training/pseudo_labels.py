@@ -13,9 +13,9 @@ optional cap keeps, for every voxel on either side, only its ``max_per_voxel`` n
 from __future__ import annotations
 
 import math
-
+from collections.abc import Sequence
 from dataclasses import dataclass, replace
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 import torch

@@ -1,7 +1,7 @@
 """The student's half of a training step: forward, hardest-contrastive loss, SGD, EMA."""
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 import torch

@@ -17,9 +17,10 @@ from __future__ import annotations
 import signal
 import threading
 import time
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, cast
 
 import numpy as np
 import torch
@@ -34,7 +35,12 @@ from direg_core.training import checkpoint as ckpt_io
 from direg_core.training import pseudo_labels as pl
 from direg_core.training.data import PairData, steps_per_epoch
 from direg_core.training.ema import ema_momentum, make_teacher
-from direg_core.training.labelling import LabelledBatch, LabellerSpec, RegistrarFactory, StepLabeller
+from direg_core.training.labelling import (
+    LabelledBatch,
+    LabellerSpec,
+    RegistrarFactory,
+    StepLabeller,
+)
 from direg_core.training.logging import MetricsLog, StepStats, Window, plot_curves
 from direg_core.training.overlap import OverlappedLabeller
 from direg_core.training.student import student_step
@@ -136,7 +142,7 @@ class Trainer:
         self._stop_requested = self._in_step = False
         if resume_from is True:
             resume_from = self.out_dir / "last.pt"
-        if resume_from not in (None, False):
+        if resume_from is not None and resume_from is not False:
             self._restore(Path(resume_from))
         else:
             self.log.path.unlink(missing_ok=True)
@@ -224,8 +230,9 @@ class Trainer:
         ckpt_io.load_state(self.student, ck.model, path, "student")
         if self.teacher is not self.student:
             ckpt_io.load_state(self.teacher, ck.teacher, path, "teacher")
-        self.optimizer.load_state_dict(ck.optimizer)
-        self.scheduler.load_state_dict(ck.scheduler)
+        # A checkpoint saved by a Trainer holds both; load_resumable does not check it.
+        self.optimizer.load_state_dict(cast(dict[str, Any], ck.optimizer))
+        self.scheduler.load_state_dict(cast(dict[str, Any], ck.scheduler))
         ckpt_io.set_rng_states(ck.rng)
         self.step, self.total_steps, self.elapsed_s = ck.step, int(ts["total_steps"]), ts["elapsed_s"]
         self.best_key = tuple(ts["best_key"]) if ts.get("best_key") else None

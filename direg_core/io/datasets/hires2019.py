@@ -66,8 +66,8 @@ def astyx_synthetic_pairs(scans: Sequence[Scan], *, max_translation: float = 5.0
     rng = np.random.default_rng(seed)
     pairs = []
     for s in scans:
-        T = se2(*rng.uniform(-max_translation, max_translation, 2),
-                np.radians(rng.uniform(-max_yaw_deg, max_yaw_deg)))
+        tx, ty = rng.uniform(-max_translation, max_translation, 2)
+        T = se2(tx, ty, np.radians(rng.uniform(-max_yaw_deg, max_yaw_deg)))
         keep = np.sort(rng.choice(len(s), size=max(1, int(keep_fraction * len(s))), replace=False))
         src = Scan(points=apply(invert(T), s.points[keep]), features=s.features[keep],
                    feature_names=s.feature_names, frame_id=s.frame_id, drive=s.drive,

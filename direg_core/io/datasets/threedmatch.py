@@ -19,7 +19,8 @@ from direg_core.io.files import load_cloud, load_matrix_txt
 
 
 class GtLogEntry(NamedTuple):
-    """One gt.log block: fragments ``i`` (target), ``j`` (source), scene size ``n``, ``T_i_from_j``."""
+    """One gt.log block: fragments ``i`` (target), ``j`` (source), scene size ``n``,
+    ``T_i_from_j``."""
 
     i: int
     j: int
@@ -77,7 +78,8 @@ SCENE = "7-scenes-redkitchen"
 
 def load_demo_pairs(root: str | Path, names: Iterable[str] | None = None) -> list[ScanPair]:
     """The demo fragment pairs of ``3dmatch_demo_pairs/`` (default all three) as ScanPairs with
-    ``T_gt`` from their ``T_i_from_j.txt`` and an identity prior; no features (3DMatch uses ones)."""
+    ``T_gt`` from their ``T_i_from_j.txt`` and an identity prior; no features (3DMatch uses
+    ones)."""
     root = Path(root)
     out = []
     for name in names if names is not None else DEMO_PAIRS:
