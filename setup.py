@@ -1,4 +1,5 @@
 """ament_python package direg_ros: the ROS 2 nodes (direg_ros), the ROS-free core (direg_core)."""
+
 from glob import glob
 
 from setuptools import find_packages, setup

@@ -6,6 +6,7 @@ Run the benches as modules from the repository root (``python -m bench.perf.late
 ``bench`` and ``direg_core`` import without any ``sys.path`` edits. This module imports only the
 standard library and numpy at the top; direg_core and torch are imported where they are used.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -43,8 +44,10 @@ T = TypeVar("T")
 # ---------------------------------------------------------------------------------------------
 # Command-line helpers
 
-CONFIG_HELP = ("YAML config file or preset name under config/ (default: the built-in defaults; "
-               "--config paper: the paper's settings, config/paper.yaml)")
+CONFIG_HELP = (
+    "YAML config file or preset name under config/ (default: the built-in defaults; "
+    "--config paper: the paper's settings, config/paper.yaml)"
+)
 
 
 def add_config_arg(ap: argparse.ArgumentParser, help: str = CONFIG_HELP) -> None:
@@ -55,20 +58,34 @@ def add_config_arg(ap: argparse.ArgumentParser, help: str = CONFIG_HELP) -> None
 
 def add_set_arg(ap: argparse.ArgumentParser, help: str | None = None) -> None:
     """``--set KEY=VALUE`` (repeatable), read with ``direg_core.config.parse_overrides``."""
-    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                    help=help or "override one config option, e.g. --set train.lr=0.05 (repeatable)")
+    ap.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help=help or "override one config option, e.g. --set train.lr=0.05 (repeatable)",
+    )
 
 
 def add_threads_arg(ap: argparse.ArgumentParser, default: int = 1, help: str | None = None) -> None:
-    ap.add_argument("--threads", type=int, default=default,
-                    help=help or f"torch intra-op threads (default {default})")
+    ap.add_argument(
+        "--threads",
+        type=int,
+        default=default,
+        help=help or f"torch intra-op threads (default {default})",
+    )
 
 
 def add_json_arg(ap: argparse.ArgumentParser, name: str) -> None:
     """``--json PATH``: where the figures go as JSON (default ``runs/bench/<name>.json``)."""
     default = JSON_DIR / f"{name}.json"
-    ap.add_argument("--json", type=Path, default=default, metavar="PATH",
-                    help=f"also write the figures here as JSON (default {default.relative_to(REPO)})")
+    ap.add_argument(
+        "--json",
+        type=Path,
+        default=default,
+        metavar="PATH",
+        help=f"also write the figures here as JSON (default {default.relative_to(REPO)})",
+    )
 
 
 def config_path(value: str | Path | None) -> str | Path | None:
@@ -91,10 +108,12 @@ def config_label(value: str | Path | None) -> str:
     return "built-in defaults" if value is None else str(value)
 
 
-def load_bench_config(value: str | Path | None = None, overrides: dict[str, Any] | None = None
-                      ) -> DiregConfig:
+def load_bench_config(
+    value: str | Path | None = None, overrides: dict[str, Any] | None = None
+) -> DiregConfig:
     """``load_config`` of a ``--config`` value (None: the built-in defaults)."""
     from direg_core.config import load_config
+
     return load_config(config_path(value), overrides)
 
 
@@ -105,6 +124,7 @@ def set_threads(n: int) -> int:
     import torch
 
     from direg_core.threads import limit_threads
+
     if n > 0:
         limit_threads(n)
     return torch.get_num_threads()
@@ -112,6 +132,7 @@ def set_threads(n: int) -> int:
 
 # ---------------------------------------------------------------------------------------------
 # The JSON record
+
 
 def _clean(v: Any) -> Any:
     """Plain JSON: NaN / inf as null, numpy and Path values as their Python forms."""
@@ -145,7 +166,9 @@ def _git(*args: str) -> str | None:
 def command_line() -> str:
     """The command that runs this process, as ``python -m bench.<folder>.<script> ARGS``."""
     spec = getattr(sys.modules.get("__main__"), "__spec__", None)
-    head = ["python", "-m", spec.name] if spec is not None and spec.name else ["python", sys.argv[0]]
+    head = (
+        ["python", "-m", spec.name] if spec is not None and spec.name else ["python", sys.argv[0]]
+    )
     return shlex.join(head + sys.argv[1:])
 
 
@@ -155,6 +178,7 @@ def run_info() -> dict[str, Any]:
     torch_version: str | None = None
     try:
         import torch
+
         torch_threads, torch_version = torch.get_num_threads(), str(torch.__version__)
     except ImportError:
         pass
@@ -164,7 +188,8 @@ def run_info() -> dict[str, Any]:
         "git_commit": _git("rev-parse", "--short", "HEAD"),
         "git_dirty": None if status is None else bool(status),
         "date": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-        "torch_threads": torch_threads, "torch_version": torch_version,
+        "torch_threads": torch_threads,
+        "torch_version": torch_version,
         "cpu_count": os.cpu_count(),
         "cpus_usable": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None,
         "load_average_1min": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
@@ -181,8 +206,12 @@ def write_json(args: argparse.Namespace | Path | None, figures: Any, **info: Any
         return None
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    record = {"run": run_info(), **({"args": flags} if flags is not None else {}), **info,
-              "figures": figures}
+    record = {
+        "run": run_info(),
+        **({"args": flags} if flags is not None else {}),
+        **info,
+        "figures": figures,
+    }
     path.write_text(json.dumps(_clean(record), indent=2) + "\n")
     print(f"figures written to {path}", flush=True)
     return path
@@ -190,6 +219,7 @@ def write_json(args: argparse.Namespace | Path | None, figures: Any, **info: Any
 
 # ---------------------------------------------------------------------------------------------
 # Small statistics and tables
+
 
 def median_p95(values: Sequence[float]) -> tuple[float, float]:
     a = np.asarray(values, float)
@@ -206,9 +236,14 @@ def markdown_table(header: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
 
 
 # The stages of a training step as the trainer times them (key, column name).
-TRAIN_STAGES = [("data", "data"), ("teacher_net", "teacher fwd"), ("teacher_nn", "NN"),
-                ("teacher_ransac", "RANSAC"), ("student_fwd_loss", "student fwd+loss"),
-                ("backward_ema", "backward+EMA")]
+TRAIN_STAGES = [
+    ("data", "data"),
+    ("teacher_net", "teacher fwd"),
+    ("teacher_nn", "NN"),
+    ("teacher_ransac", "RANSAC"),
+    ("student_fwd_loss", "student fwd+loss"),
+    ("backward_ema", "backward+EMA"),
+]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -230,8 +265,9 @@ def sample_pairs(items: list[T], n: int, seed: int) -> list[T]:
     return [items[i] for i in pick]
 
 
-def test_pairs(cfg: DiregConfig, n: int, held_out: bool = False
-               ) -> tuple[dict[str, list[ScanPair]], list[ScanPair]]:
+def test_pairs(
+    cfg: DiregConfig, n: int, held_out: bool = False
+) -> tuple[dict[str, list[ScanPair]], list[ScanPair]]:
     """(the default world's splits, the ``n`` test pairs every table row is scored on).
 
     ``held_out``: ``n`` other test pairs instead, disjoint from the table's ``TABLE_PAIRS``, for
@@ -239,6 +275,7 @@ def test_pairs(cfg: DiregConfig, n: int, held_out: bool = False
     """
     from direg_core.io.pairs import mine_pairs
     from direg_core.sources import simulated_scans
+
     splits = mine_pairs(simulated_scans(cfg), cfg.data.mining)
     test = splits["test"]
     if not held_out:
@@ -255,6 +292,7 @@ def rotated_copy(pairs: list[ScanPair], seed: int) -> list[ScanPair]:
     """
     from direg_core.cloud import ScanPair
     from direg_core.transforms import invert, se2
+
     rng = np.random.default_rng(seed)
     out = []
     for p in pairs:
@@ -268,6 +306,7 @@ def protocol_model(ckpt: Path, cfg: DiregConfig) -> tuple[DiregConfig, torch.nn.
     """A checkpoint's config with ``cfg``'s ``PROTOCOL`` sections, and its model: how every
     trained row is registered, whatever protocol the checkpoint was trained with."""
     from direg_core.training.checkpoint import load_model_for_inference
+
     c, m = load_model_for_inference(ckpt)
     return dataclasses.replace(c, **{k: getattr(cfg, k) for k in PROTOCOL}), m
 
@@ -287,6 +326,7 @@ def score(ckpt: Path, test: list[ScanPair], test_rot: list[ScanPair], cfg: Direg
     from direg_core.evaluation.evaluate import evaluate, icp_refined, learned_method
     from direg_core.evaluation.metrics import ICP_COLUMN
     from direg_core.registrar import Registrar
+
     tag = protocol_tag(cfg)
     cached = ckpt.parent / f"score_{ckpt.stem}_{len(test)}_{tag}.json"
     stamp = ckpt.stat().st_mtime_ns  # a rewritten checkpoint is scored again
@@ -309,6 +349,7 @@ def network_method(cfg: DiregConfig, model: torch.nn.Module) -> Method:
     """A network + RANSAC through the Registrar on CPU, as the real-data benches score one."""
     from direg_core.evaluation.evaluate import learned_method
     from direg_core.registrar import Registrar
+
     return learned_method(Registrar(cfg, model.eval(), "cpu"))
 
 
@@ -316,6 +357,7 @@ def checkpoint_step(ckpt: Path) -> int | None:
     """The training step a checkpoint holds (accuracy figures name it); None if unreadable."""
     from direg_core.errors import DiregError
     from direg_core.training.checkpoint import load_checkpoint
+
     try:
         return load_checkpoint(ckpt).step
     except DiregError:

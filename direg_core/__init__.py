@@ -7,6 +7,7 @@ The one-call entry points are re-exported here (imported on first use: torch and
     source, target = load_cloud("a.npy", ("rcs",), dim=2), load_cloud("b.npy", ("rcs",), dim=2)
     reg = registrar.register(source, target)
 """
+
 from __future__ import annotations
 
 import importlib
@@ -15,10 +16,14 @@ from typing import Any
 __version__ = "0.1.0"
 
 _EXPORTS = {
-    "Registrar": "direg_core.registrar", "Registration": "direg_core.registrar",
-    "DiregConfig": "direg_core.config", "load_config": "direg_core.config",
-    "Scan": "direg_core.cloud", "ScanPair": "direg_core.cloud",
-    "load_cloud": "direg_core.io.files", "Trainer": "direg_core.training.trainer",
+    "Registrar": "direg_core.registrar",
+    "Registration": "direg_core.registrar",
+    "DiregConfig": "direg_core.config",
+    "load_config": "direg_core.config",
+    "Scan": "direg_core.cloud",
+    "ScanPair": "direg_core.cloud",
+    "load_cloud": "direg_core.io.files",
+    "Trainer": "direg_core.training.trainer",
 }
 __all__ = ["__version__", *_EXPORTS]
 

@@ -1,4 +1,5 @@
 """`direg` command line: thin argparse layer over direg_core (each verb calls one function)."""
+
 from __future__ import annotations
 
 import argparse
@@ -15,16 +16,25 @@ from direg_core.errors import DiregError
 
 def _config(args: argparse.Namespace) -> Any:
     from direg_core.config import load_config, parse_overrides
+
     return load_config(args.config, parse_overrides(getattr(args, "set", None)))
 
 
 def _add_config_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--config", default=None, metavar="NAME_OR_FILE",
-                   help="a YAML file or a shipped preset: paper (the paper's radar setting), "
-                        "3dmatch, oxford (default: none, the built-in radar setting; "
-                        "`direg config` prints it)")
-    p.add_argument("--set", action="append", metavar="KEY=VALUE",
-                   help="override one option, e.g. --set train.lr=0.05 (repeatable)")
+    p.add_argument(
+        "--config",
+        default=None,
+        metavar="NAME_OR_FILE",
+        help="a YAML file or a shipped preset: paper (the paper's radar setting), "
+        "3dmatch, oxford (default: none, the built-in radar setting; "
+        "`direg config` prints it)",
+    )
+    p.add_argument(
+        "--set",
+        action="append",
+        metavar="KEY=VALUE",
+        help="override one option, e.g. --set train.lr=0.05 (repeatable)",
+    )
 
 
 def _matrix_str(T: np.ndarray) -> str:
@@ -35,17 +45,24 @@ def cmd_register(args: argparse.Namespace) -> int:
     from direg_core.io.files import load_cloud, load_matrix_txt
     from direg_core.registrar import Registrar
     from direg_core.training.checkpoint import load_model_for_inference
+
     cfg, model = load_model_for_inference(args.checkpoint, args.device)
     fields = tuple(cfg.voxel.feature_fields)
     source = load_cloud(args.source, feature_names=fields, dim=cfg.voxel.dim)
     target = load_cloud(args.target, feature_names=fields, dim=cfg.voxel.dim)
     prior = load_matrix_txt(args.prior) if args.prior else None  # None: no prior to gate by
     reg = Registrar(cfg, model, args.device).register(source, target, prior)
-    out = {"T_target_from_source": reg.T_target_from_source.tolist(), "inlier_ratio": reg.inlier_ratio,
-           "num_correspondences": reg.num_correspondences, "num_inliers": reg.num_inliers,
-           "ok": reg.ok, "reason": reg.reason, "runtime_s": reg.runtime_s,
-           # null where the solver cannot tell (3-D): strict JSON has no NaN
-           "ambiguity": None if np.isnan(reg.ambiguity) else reg.ambiguity}
+    out = {
+        "T_target_from_source": reg.T_target_from_source.tolist(),
+        "inlier_ratio": reg.inlier_ratio,
+        "num_correspondences": reg.num_correspondences,
+        "num_inliers": reg.num_inliers,
+        "ok": reg.ok,
+        "reason": reg.reason,
+        "runtime_s": reg.runtime_s,
+        # null where the solver cannot tell (3-D): strict JSON has no NaN
+        "ambiguity": None if np.isnan(reg.ambiguity) else reg.ambiguity,
+    }
     if args.json:
         print(json.dumps(out, indent=2))
     else:
@@ -64,36 +81,60 @@ def cmd_eval(args: argparse.Namespace) -> int:
     from direg_core.evaluation.evaluate import evaluate, fpfh_method, learned_method, prior_method
     from direg_core.evaluation.metrics import format_table
     from direg_core.io.files import load_pairs_csv
+
     if args.checkpoint is None and args.method is None:
         raise DiregError("give --checkpoint CKPT or --method fpfh|prior")
     if args.checkpoint is not None:
         from direg_core.registrar import Registrar
         from direg_core.training.checkpoint import load_model_for_inference
+
         cfg, model = load_model_for_inference(args.checkpoint, args.device)
         method, label = learned_method(Registrar(cfg, model, args.device)), "direg"
     else:
         cfg = _config(args)
-        method, label = (fpfh_method(cfg), "fpfh") if args.method == "fpfh" else (prior_method(), "prior")
+        method, label = (
+            (fpfh_method(cfg), "fpfh") if args.method == "fpfh" else (prior_method(), "prior")
+        )
     if args.rte is not None:
         cfg.eval.rte_threshold = args.rte
     if args.rre is not None:
         cfg.eval.rre_threshold_deg = args.rre
-    pairs = load_pairs_csv(args.pairs, feature_names=tuple(cfg.voxel.feature_fields), dim=cfg.voxel.dim)
+    pairs = load_pairs_csv(
+        args.pairs, feature_names=tuple(cfg.voxel.feature_fields), dim=cfg.voxel.dim
+    )
     summary, records = evaluate(method, pairs, cfg, label)
     print(format_table({label: summary}))
-    print(f"(success: RTE < {cfg.eval.rte_threshold} m and RRE < {cfg.eval.rre_threshold_deg} deg; "
-          f"FMR: inlier ratio > {cfg.eval.fmr_inlier_ratio} at {cfg.eval.fmr_inlier_distance} m)")
+    print(
+        f"(success: RTE < {cfg.eval.rte_threshold} m and RRE < {cfg.eval.rre_threshold_deg} deg; "
+        f"FMR: inlier ratio > {cfg.eval.fmr_inlier_ratio} at {cfg.eval.fmr_inlier_distance} m)"
+    )
     if args.json:
-        Path(args.json).write_text(json.dumps({"method": label, "summary": summary, "pairs": [
-            {"name": r.name, "T_est": np.asarray(r.T_est).tolist(), "inlier_ratio": r.inlier_ratio,
-             "runtime_s": r.runtime_s, "num_correspondences": r.num_correspondences}
-            for r in records]}, indent=2))
+        Path(args.json).write_text(
+            json.dumps(
+                {
+                    "method": label,
+                    "summary": summary,
+                    "pairs": [
+                        {
+                            "name": r.name,
+                            "T_est": np.asarray(r.T_est).tolist(),
+                            "inlier_ratio": r.inlier_ratio,
+                            "runtime_s": r.runtime_s,
+                            "num_correspondences": r.num_correspondences,
+                        }
+                        for r in records
+                    ],
+                },
+                indent=2,
+            )
+        )
     return 0
 
 
 def cmd_train(args: argparse.Namespace) -> int:
     from direg_core.sources import training_pairs
     from direg_core.training.trainer import Trainer
+
     cfg = _config(args)
     if args.mode:
         cfg.train.mode = args.mode
@@ -102,8 +143,13 @@ def cmd_train(args: argparse.Namespace) -> int:
     if args.data:
         cfg.data.source, cfg.data.paths = "bags", [str(p) for p in args.data]
     splits = training_pairs(cfg)
-    trainer = Trainer(cfg, splits["train"], splits["val"], Path(args.out),
-                      resume_from=True if args.resume else None)
+    trainer = Trainer(
+        cfg,
+        splits["train"],
+        splits["val"],
+        Path(args.out),
+        resume_from=True if args.resume else None,
+    )
     result = trainer.fit(progress=True)
     print(f"best checkpoint: {result.best_checkpoint}")
     return 0
@@ -111,6 +157,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 def cmd_config(args: argparse.Namespace) -> int:
     from direg_core.config import to_yaml
+
     cfg = _config(args)
     source = f"--config {args.config}" if args.config else "the built-in defaults"
     sets = " ".join(f"--set {s}" for s in args.set or [])
@@ -121,6 +168,7 @@ def cmd_config(args: argparse.Namespace) -> int:
 
 def cmd_simulate(args: argparse.Namespace) -> int:
     from direg_core.sim.record import simulate
+
     cfg = _config(args)
     summary = simulate(cfg, Path(args.out), storage=args.storage)
     print(summary)
@@ -129,6 +177,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
 def cmd_demo(args: argparse.Namespace) -> int:
     from direg_core.demo import run_demo
+
     cfg = _config(args)
     kwargs = {} if args.budget is None else {"budget_min": args.budget}
     run_demo(cfg, Path(args.out), quick=args.quick, ros=args.ros, **kwargs)
@@ -148,25 +197,39 @@ def run_play(argv: list[str]) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of every `direg` verb."""
-    parser = argparse.ArgumentParser(prog="direg", description=(
-        "Unsupervised point-cloud registration by self-distillation (DiReg): "
-        "simulate radar drives, "
-        "train without ground truth, register and evaluate."))
+    parser = argparse.ArgumentParser(
+        prog="direg",
+        description=(
+            "Unsupervised point-cloud registration by self-distillation (DiReg): "
+            "simulate radar drives, "
+            "train without ground truth, register and evaluate."
+        ),
+    )
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("register", help="register SOURCE to TARGET with a trained checkpoint")
-    p.add_argument("source", type=Path, help="cloud .npy (N x D or N x (D + features)), .pcd or .ply")
+    p.add_argument(
+        "source", type=Path, help="cloud .npy (N x D or N x (D + features)), .pcd or .ply"
+    )
     p.add_argument("target", type=Path)
     p.add_argument("--checkpoint", type=Path, required=True)
-    p.add_argument("--prior", type=Path, help="4x4 initial guess of T_target_from_source (text); "
-                   "RANSAC weighs it by the checkpoint's ransac.prior_sigma_m (none: global search)")
+    p.add_argument(
+        "--prior",
+        type=Path,
+        help="4x4 initial guess of T_target_from_source (text); "
+        "RANSAC weighs it by the checkpoint's ransac.prior_sigma_m (none: global search)",
+    )
     p.add_argument("--device", default="cpu")
     p.add_argument("--json", action="store_true", help="print JSON instead of text")
     p.set_defaults(func=cmd_register)
 
     p = sub.add_parser("eval", help="score a checkpoint or a classical method on PAIRS.csv")
-    p.add_argument("--pairs", type=Path, required=True,
-                   help="CSV: source,target,T_target_from_source[,prior] (16 numbers row-major)")
+    p.add_argument(
+        "--pairs",
+        type=Path,
+        required=True,
+        help="CSV: source,target,T_target_from_source[,prior] (16 numbers row-major)",
+    )
     g = p.add_mutually_exclusive_group()
     g.add_argument("--checkpoint", type=Path)
     g.add_argument("--method", choices=["fpfh", "prior"])
@@ -179,7 +242,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("train", help="train a model (default mode: unsupervised direg)")
     _add_config_args(p)
-    p.add_argument("--data", type=Path, nargs="*", help="bag files or folders (default: config data)")
+    p.add_argument(
+        "--data", type=Path, nargs="*", help="bag files or folders (default: config data)"
+    )
     p.add_argument("--mode", choices=["direg", "shared", "teacher_aug", "supervised", "sgp"])
     p.add_argument("--budget", type=float, help="time budget in minutes")
     p.add_argument("--out", type=Path, default=Path("runs/train"))
@@ -195,20 +260,30 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("demo", help="simulate, train direg from scratch, evaluate, write a report")
     _add_config_args(p)
     p.add_argument("--out", type=Path, default=Path("runs/demo"))
-    p.add_argument("--budget", type=float, default=None,
-                   help="training minutes per trained method (default: direg_core.demo.BUDGET_MIN)")
+    p.add_argument(
+        "--budget",
+        type=float,
+        default=None,
+        help="training minutes per trained method (default: direg_core.demo.BUDGET_MIN)",
+    )
     p.add_argument("--quick", action="store_true", help="3-minute smoke run")
     p.add_argument("--ros", action="store_true", help="also evaluate through the ROS 2 graph")
     p.set_defaults(func=cmd_demo)
 
-    p = sub.add_parser("config", help="print the resolved configuration as YAML (exactly what a "
-                       "run with the same --config / --set uses)")
+    p = sub.add_parser(
+        "config",
+        help="print the resolved configuration as YAML (exactly what a "
+        "run with the same --config / --set uses)",
+    )
     _add_config_args(p)
     p.set_defaults(func=cmd_config)
 
-    p = sub.add_parser("play", add_help=False,
-                       help="publish a recording's topics through rclpy (ros2 bag play stand-in; "
-                            "`direg play --help` lists its options)")
+    p = sub.add_parser(
+        "play",
+        add_help=False,
+        help="publish a recording's topics through rclpy (ros2 bag play stand-in; "
+        "`direg play --help` lists its options)",
+    )
     p.add_argument("args", nargs=argparse.REMAINDER)  # main() hands them to run_play
     return parser
 

@@ -1,4 +1,5 @@
 """The one in-memory type for a scan, shared by readers, simulator, trainer and the nodes."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -40,7 +41,8 @@ class Scan:
         if self.features.shape != (len(self.points), len(self.feature_names)):
             raise DiregInputError(
                 f"scan features must be (N={len(self.points)}, C={len(self.feature_names)}) for "
-                f"feature_names {self.feature_names}, got {self.features.shape}")
+                f"feature_names {self.feature_names}, got {self.features.shape}"
+            )
 
     def __len__(self) -> int:
         return len(self.points)
@@ -48,7 +50,9 @@ class Scan:
     def feature(self, name: str) -> np.ndarray:
         """One feature channel by name."""
         if name not in self.feature_names:
-            raise DiregInputError(f"scan has no feature '{name}' (it has {list(self.feature_names)})")
+            raise DiregInputError(
+                f"scan has no feature '{name}' (it has {list(self.feature_names)})"
+            )
         return self.features[:, self.feature_names.index(name)]
 
 
@@ -88,18 +92,24 @@ def dimension_mismatch(points: np.ndarray, dim: int, voxel_size: float = 0.0) ->
     lo, hi = points.min(axis=0), points.max(axis=0)
     horizontal, height = float(max(hi[0] - lo[0], hi[1] - lo[1])), float(hi[2] - lo[2])
     if dim == 2 and height > VOLUMETRIC_EXTENT_RATIO * horizontal:
-        return (f"the cloud is 3-D (z spans {height:.2f} m against {horizontal:.2f} m in x/y) but "
-                f"the registration is 2-D (voxel.dim 2, the radar setting, which drops z): use a "
-                f"3-D config or checkpoint (e.g. --config 3dmatch)")
+        return (
+            f"the cloud is 3-D (z spans {height:.2f} m against {horizontal:.2f} m in x/y) but "
+            f"the registration is 2-D (voxel.dim 2, the radar setting, which drops z): use a "
+            f"3-D config or checkpoint (e.g. --config 3dmatch)"
+        )
     if dim == 3 and height == 0.0:
-        return ("the cloud is planar (z is the same everywhere) but the registration is 3-D "
-                "(voxel.dim 3): use the 2-D radar setting (the defaults, or a 2-D checkpoint)")
+        return (
+            "the cloud is planar (z is the same everywhere) but the registration is 3-D "
+            "(voxel.dim 3): use the 2-D radar setting (the defaults, or a 2-D checkpoint)"
+        )
     if dim == 2 and voxel_size > 0:
         cells = len(np.unique(np.floor(points[:, :2] / voxel_size).astype(np.int64), axis=0))
         density = len(points) / cells
         if density > MAX_POINTS_PER_2D_VOXEL:
-            return (f"the cloud holds {density:.0f} points per {voxel_size:g} m cell (a radar scan "
-                    f"holds 1-3): a dense 3-D scan under the 2-D radar setting (voxel.dim 2)? If "
-                    f"its columns are x, y, z, use a 3-D config or checkpoint (e.g. --config "
-                    f"3dmatch)")
+            return (
+                f"the cloud holds {density:.0f} points per {voxel_size:g} m cell (a radar scan "
+                f"holds 1-3): a dense 3-D scan under the 2-D radar setting (voxel.dim 2)? If "
+                f"its columns are x, y, z, use a 3-D config or checkpoint (e.g. --config "
+                f"3dmatch)"
+            )
     return None

@@ -6,6 +6,7 @@ them) and ``--set`` override them. Unknown keys and wrongly typed values raise `
 naming the key path (``train.lr``), never a silent ignore. Why each departure from the paper has its
 value, with the figures: ``docs/DEPARTURES.md``.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -324,8 +325,10 @@ def from_dict(cls: type, data: dict[str, Any], path: str = "") -> Any:
     unknown = set(data) - names
     if unknown:
         where = f"{path}." if path else ""
-        raise ConfigError(f"unknown config key(s) {sorted(where + k for k in unknown)}; "
-                          f"valid keys{' of ' + path if path else ''}: {sorted(names)}")
+        raise ConfigError(
+            f"unknown config key(s) {sorted(where + k for k in unknown)}; "
+            f"valid keys{' of ' + path if path else ''}: {sorted(names)}"
+        )
     kwargs = {k: _convert(hints[k], v, f"{path}.{k}" if path else k) for k, v in data.items()}
     return cls(**kwargs)
 
@@ -338,14 +341,17 @@ def to_dict(cfg: Any) -> dict[str, Any]:
 def to_yaml(cfg: DiregConfig) -> str:
     """The whole resolved config as YAML, in schema order (``direg config``); ``load_config`` of
     this text gives ``cfg`` back."""
+
     class _Dumper(yaml.SafeDumper):
         pass
 
     # Lists inline ([32, 64]), mappings as blocks: reads like the files under config/.
-    _Dumper.add_representer(list, lambda d, v: d.represent_sequence(
-        "tag:yaml.org,2002:seq", v, flow_style=True))
-    return yaml.dump(to_dict(cfg), Dumper=_Dumper, sort_keys=False, default_flow_style=False,
-                     width=100)
+    _Dumper.add_representer(
+        list, lambda d, v: d.represent_sequence("tag:yaml.org,2002:seq", v, flow_style=True)
+    )
+    return yaml.dump(
+        to_dict(cfg), Dumper=_Dumper, sort_keys=False, default_flow_style=False, width=100
+    )
 
 
 def merge(base: dict[str, Any], override: dict[str, Any]) -> dict[str, Any]:
@@ -356,12 +362,15 @@ def merge(base: dict[str, Any], override: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
-def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> DiregConfig:
+def load_config(
+    path: str | Path | None = None, overrides: dict[str, Any] | None = None
+) -> DiregConfig:
     """The defaults, overridden by a YAML file or preset name (``paper``; see ``presets.py``), then
     by ``overrides``; validated."""
     data: dict[str, Any] = {}
     if path is not None:
         from direg_core.presets import resolve_config
+
         p = resolve_config(path)
         try:
             data = yaml.safe_load(p.read_text()) or {}
@@ -372,6 +381,7 @@ def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None
     if overrides:
         data = merge(data, overrides)
     from direg_core.config_checks import validate  # late: it imports this module's schemas
+
     cfg = from_dict(DiregConfig, data)
     validate(cfg)
     return cfg
@@ -403,6 +413,7 @@ def with_overrides(cfg: DiregConfig, flat: dict[str, Any]) -> DiregConfig:
     for key, value in flat.items():
         data = merge(data, nested(key, value))
     from direg_core.config_checks import validate  # late: it imports this module's schemas
+
     out = from_dict(DiregConfig, data)
     validate(out)
     return out
@@ -431,9 +442,11 @@ def teacher_config(cfg: DiregConfig) -> DiregConfig:
     """The config the teacher registers with: ``cfg`` with ``matching.top_k`` and
     ``ransac.refine_thresholds`` taken from ``train.teacher_top_k`` /
     ``teacher_refine_thresholds``."""
-    return replace(cfg, matching=replace(cfg.matching, top_k=cfg.train.teacher_top_k),
-                   ransac=replace(cfg.ransac,
-                                  refine_thresholds=list(cfg.train.teacher_refine_thresholds)))
+    return replace(
+        cfg,
+        matching=replace(cfg.matching, top_k=cfg.train.teacher_top_k),
+        ransac=replace(cfg.ransac, refine_thresholds=list(cfg.train.teacher_refine_thresholds)),
+    )
 
 
 def in_channels(cfg: VoxelConfig) -> int:

@@ -3,6 +3,7 @@
 ``load_config`` runs them on every config it builds; callers that edit a config afterwards (the
 register node's gates) run them again. Each failure raises ``ConfigError`` naming the option.
 """
+
 from __future__ import annotations
 
 from direg_core.config import DiregConfig
@@ -16,8 +17,10 @@ def validate(cfg: DiregConfig) -> None:
         raise ConfigError(f"voxel.voxel_size must be > 0, got {v.voxel_size}")
     n = len(v.feature_fields)
     if len(v.feature_offset) != n or len(v.feature_scale) != n:
-        raise ConfigError(f"voxel.feature_offset and voxel.feature_scale need {n} entries, one per "
-                          f"voxel.feature_fields {v.feature_fields}")
+        raise ConfigError(
+            f"voxel.feature_offset and voxel.feature_scale need {n} entries, one per "
+            f"voxel.feature_fields {v.feature_fields}"
+        )
     if any(s == 0 for s in v.feature_scale):
         raise ConfigError("voxel.feature_scale entries must be non-zero")
     if cfg.ransac.iterations < 1:
@@ -25,57 +28,79 @@ def validate(cfg: DiregConfig) -> None:
     r = cfg.ransac
     t = cfg.train
     for k_name, k, f_name, fr in [
-            ("matching.top_k", cfg.matching.top_k, "ransac.refine_thresholds", r.refine_thresholds),
-            ("train.teacher_top_k", t.teacher_top_k, "train.teacher_refine_thresholds",
-             t.teacher_refine_thresholds)]:
+        ("matching.top_k", cfg.matching.top_k, "ransac.refine_thresholds", r.refine_thresholds),
+        (
+            "train.teacher_top_k",
+            t.teacher_top_k,
+            "train.teacher_refine_thresholds",
+            t.teacher_refine_thresholds,
+        ),
+    ]:
         if k < 1:
             raise ConfigError(f"{k_name} must be >= 1 (1: nearest neighbour), got {k}")
         if not fr or any(not 0 < f <= 1 for f in fr):
-            raise ConfigError(f"{f_name} must be one or more multiples of tau_1 in (0, 1], "
-                              f"got {fr}")
+            raise ConfigError(
+                f"{f_name} must be one or more multiples of tau_1 in (0, 1], got {fr}"
+            )
     if r.prior_sigma_m < 0:
         raise ConfigError("ransac.prior_sigma_m must be >= 0 (0: off)")
     if v.dim == 3 and r.prior_sigma_m > 0:
-        raise ConfigError("ransac.prior_sigma_m scores the 2-D RANSAC only; set it to 0 with "
-                          "voxel.dim=3")
+        raise ConfigError(
+            "ransac.prior_sigma_m scores the 2-D RANSAC only; set it to 0 with voxel.dim=3"
+        )
     if r.max_correction_m < 0 or r.max_correction_deg < 0:
         raise ConfigError("ransac.max_correction_m / max_correction_deg must be >= 0 (0: off)")
     if v.dim == 3 and (r.max_correction_m > 0 or r.max_correction_deg > 0):
-        raise ConfigError("ransac.max_correction_m / max_correction_deg gate the 2-D RANSAC only; "
-                          "set them to 0 with voxel.dim=3")
+        raise ConfigError(
+            "ransac.max_correction_m / max_correction_deg gate the 2-D RANSAC only; "
+            "set them to 0 with voxel.dim=3"
+        )
     if r.distinct_m <= 0 or r.distinct_deg <= 0:
-        raise ConfigError(f"ransac.distinct_m / distinct_deg must be > 0, got {r.distinct_m} / "
-                          f"{r.distinct_deg}")
+        raise ConfigError(
+            f"ransac.distinct_m / distinct_deg must be > 0, got {r.distinct_m} / {r.distinct_deg}"
+        )
     if r.num_rivals < 0:
         raise ConfigError(f"ransac.num_rivals must be >= 0 (0: none), got {r.num_rivals}")
     if cfg.train.rival_weight < 0:
         raise ConfigError(f"train.rival_weight must be >= 0, got {cfg.train.rival_weight}")
     if cfg.train.rival_negatives and r.num_rivals == 0:
-        raise ConfigError("train.rival_negatives needs ransac.num_rivals >= 1 (the rival poses "
-                          "whose pairs become negatives)")
+        raise ConfigError(
+            "train.rival_negatives needs ransac.num_rivals >= 1 (the rival poses "
+            "whose pairs become negatives)"
+        )
     if cfg.train.batch_size < 1:
         raise ConfigError("train.batch_size must be >= 1")
     if cfg.train.overlap_worker not in ("process", "thread"):
-        raise ConfigError(f"train.overlap_worker must be 'process' or 'thread', got "
-                          f"{cfg.train.overlap_worker!r}")
+        raise ConfigError(
+            f"train.overlap_worker must be 'process' or 'thread', got {cfg.train.overlap_worker!r}"
+        )
     if cfg.train.label_pool < 1:
         raise ConfigError(f"train.label_pool must be >= 1 (1: no pool), got {cfg.train.label_pool}")
     if cfg.train.label_max_cycle_m < 0 or cfg.train.label_max_cycle_deg < 0:
         raise ConfigError("train.label_max_cycle_m / label_max_cycle_deg must be >= 0 (0: off)")
     if not 0 <= cfg.train.label_max_ambiguity <= 1:
-        raise ConfigError("train.label_max_ambiguity must be in [0, 1] (0: off), got "
-                          f"{cfg.train.label_max_ambiguity}")
+        raise ConfigError(
+            "train.label_max_ambiguity must be in [0, 1] (0: off), got "
+            f"{cfg.train.label_max_ambiguity}"
+        )
     if not 0 <= cfg.registrar.max_ambiguity <= 1:
-        raise ConfigError("registrar.max_ambiguity must be in [0, 1] (0: off), got "
-                          f"{cfg.registrar.max_ambiguity}")
+        raise ConfigError(
+            f"registrar.max_ambiguity must be in [0, 1] (0: off), got {cfg.registrar.max_ambiguity}"
+        )
     if cfg.registrar.max_ambiguity > 0 and v.dim == 3:
-        raise ConfigError("registrar.max_ambiguity needs the 2-D RANSAC (voxel.dim 2): open3d's "
-                          "3-D RANSAC does not report its rival hypotheses")
+        raise ConfigError(
+            "registrar.max_ambiguity needs the 2-D RANSAC (voxel.dim 2): open3d's "
+            "3-D RANSAC does not report its rival hypotheses"
+        )
     if cfg.train.rival_negatives and v.dim == 3:
-        raise ConfigError("train.rival_negatives needs the 2-D RANSAC (voxel.dim 2): open3d's "
-                          "3-D RANSAC does not report its rival hypotheses")
+        raise ConfigError(
+            "train.rival_negatives needs the 2-D RANSAC (voxel.dim 2): open3d's "
+            "3-D RANSAC does not report its rival hypotheses"
+        )
     if cfg.train.label_max_ambiguity > 0 and v.dim == 3:
-        raise ConfigError("train.label_max_ambiguity needs the 2-D RANSAC (voxel.dim 2): open3d's "
-                          "3-D RANSAC does not report its rival hypotheses")
+        raise ConfigError(
+            "train.label_max_ambiguity needs the 2-D RANSAC (voxel.dim 2): open3d's "
+            "3-D RANSAC does not report its rival hypotheses"
+        )
     if not 0 <= cfg.train.ema_start <= cfg.train.ema_end <= 1:
         raise ConfigError("train.ema_start <= train.ema_end must both lie in [0, 1]")

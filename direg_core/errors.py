@@ -4,6 +4,7 @@ Every problem with user-supplied input (a cloud, a file, a message, a parameter)
 ``DiregInputError`` naming the offending thing, so callers at the edge (CLI, nodes) can report it
 and carry on. Code past the edge assumes validated inputs.
 """
+
 from __future__ import annotations
 
 

@@ -9,6 +9,7 @@ a wrong one (measured: docs/DEPARTURES.md). The metrics (IR, FMR) use the neares
 Backends: faiss ``IndexFlatL2`` (exact) on CPU, the fastest there; torch (chunked matmul + argmin)
 for CUDA tensors or when faiss is not installed (``python -m bench.perf.solvers`` compares them).
 """
+
 from __future__ import annotations
 
 from types import ModuleType
@@ -37,7 +38,9 @@ def faiss_available() -> bool:
 
 def _check(f: np.ndarray | torch.Tensor, name: str) -> None:
     if f.ndim != 2:
-        raise DiregInputError(f"{name} must be a 2-D (N, C) feature array, got shape {tuple(f.shape)}")
+        raise DiregInputError(
+            f"{name} must be a 2-D (N, C) feature array, got shape {tuple(f.shape)}"
+        )
     if f.shape[0] == 0 or f.shape[1] == 0:
         raise DiregInputError(f"{name} is empty (shape {tuple(f.shape)}): no features to match")
 
@@ -76,14 +79,21 @@ def _nn_torch(fs: torch.Tensor, ft: torch.Tensor, k: int) -> np.ndarray:
         sq = (ft * ft).sum(1)
         ftt = ft.t().contiguous()
         for a in range(0, fs.shape[0], rows):
-            d = torch.addmm(sq, fs[a:a + rows], ftt, beta=1.0, alpha=-2.0)
-            out.append(d.argmin(dim=1, keepdim=True) if k == 1 else
-                       d.topk(k, dim=1, largest=False, sorted=True).indices)
+            d = torch.addmm(sq, fs[a : a + rows], ftt, beta=1.0, alpha=-2.0)
+            out.append(
+                d.argmin(dim=1, keepdim=True)
+                if k == 1
+                else d.topk(k, dim=1, largest=False, sorted=True).indices
+            )
     return torch.cat(out).cpu().numpy().astype(np.int64)
 
 
-def feature_correspondences(f_src: np.ndarray | torch.Tensor, f_tgt: np.ndarray | torch.Tensor,
-                            backend: Backend = "auto", k: int = 1) -> np.ndarray:
+def feature_correspondences(
+    f_src: np.ndarray | torch.Tensor,
+    f_tgt: np.ndarray | torch.Tensor,
+    backend: Backend = "auto",
+    k: int = 1,
+) -> np.ndarray:
     """(N_src * k', 2) int64 ``[i_src, j_tgt]``: for every source row its k nearest target rows
     (L2), source-major, nearest first; ``k' = min(k, N_tgt)`` (k = 1: the paper's matching).
 
@@ -96,10 +106,14 @@ def feature_correspondences(f_src: np.ndarray | torch.Tensor, f_tgt: np.ndarray 
     _check(f_src, "f_src")
     _check(f_tgt, "f_tgt")
     if f_src.shape[1] != f_tgt.shape[1]:
-        raise DiregInputError(f"f_src and f_tgt must have the same feature width, got "
-                              f"{f_src.shape[1]} and {f_tgt.shape[1]}")
+        raise DiregInputError(
+            f"f_src and f_tgt must have the same feature width, got "
+            f"{f_src.shape[1]} and {f_tgt.shape[1]}"
+        )
     if backend not in ("auto", "faiss", "torch"):
-        raise DiregInputError(f"matching backend must be 'auto', 'faiss' or 'torch', got {backend!r}")
+        raise DiregInputError(
+            f"matching backend must be 'auto', 'faiss' or 'torch', got {backend!r}"
+        )
     if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 1:
         raise DiregInputError(f"matching top_k must be an integer >= 1, got {k!r}")
     k = int(min(k, f_tgt.shape[0]))
@@ -108,8 +122,10 @@ def feature_correspondences(f_src: np.ndarray | torch.Tensor, f_tgt: np.ndarray 
         backend = "torch" if on_cuda or faiss is None else "faiss"
     if backend == "faiss":
         if faiss is None:
-            raise DiregInputError("matching backend 'faiss' requested but faiss is not installed "
-                                  "(pip install faiss-cpu, or set matching.backend: torch)")
+            raise DiregInputError(
+                "matching backend 'faiss' requested but faiss is not installed "
+                "(pip install faiss-cpu, or set matching.backend: torch)"
+            )
         fs, ft = _to_numpy(f_src), _to_numpy(f_tgt)
         if not (np.all(np.isfinite(fs)) and np.all(np.isfinite(ft))):
             raise DiregInputError("f_src / f_tgt contain NaN or inf")

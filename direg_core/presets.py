@@ -7,6 +7,7 @@ direg_core``), ``sys.prefix`` for a pip install into an environment, or one of `
 for a sourced colcon workspace. Nothing falls back silently: a preset that none of them holds is a
 ``ConfigError`` listing where it looked.
 """
+
 from __future__ import annotations
 
 import os
@@ -39,14 +40,16 @@ def config_dir() -> Path:
     for c in candidates:
         if c.is_dir():
             return c
-    raise ConfigError("direg's config folder was not found (looked in: "
-                      + ", ".join(str(c) for c in candidates) + "); reinstall the package")
+    raise ConfigError(
+        "direg's config folder was not found (looked in: "
+        + ", ".join(str(c) for c in candidates)
+        + "); reinstall the package"
+    )
 
 
 def preset_names() -> list[str]:
     """The presets one can name with ``--config NAME`` (``paper``, ``3dmatch``, ...)."""
-    return sorted(p.stem for p in config_dir().glob("*.yaml")
-                  if NODE_FILE_SUFFIX not in p.stem)
+    return sorted(p.stem for p in config_dir().glob("*.yaml") if NODE_FILE_SUFFIX not in p.stem)
 
 
 def shipped_file(name: str) -> Path:
@@ -68,14 +71,17 @@ def resolve_config(name_or_path: str | Path) -> Path:
         preset = config_dir() / f"{stem}.yaml"
         if preset.is_file() and NODE_FILE_SUFFIX not in stem:
             return preset
-    raise ConfigError(f"config file not found: {name_or_path} (a path to a YAML file, or one of "
-                      f"the presets {preset_names()}; the built-in defaults need no file)")
+    raise ConfigError(
+        f"config file not found: {name_or_path} (a path to a YAML file, or one of "
+        f"the presets {preset_names()}; the built-in defaults need no file)"
+    )
 
 
 def node_parameters(name: str, node: str = "register_node") -> dict[str, Any]:
     """The ``ros__parameters`` of ``node`` in the shipped parameter file ``name``, nested
     mappings flattened to dotted names as ROS does (``ransac.max_correction_m``)."""
     import yaml
+
     path = shipped_file(name)
     try:
         params = (yaml.safe_load(path.read_text()) or {})[node]["ros__parameters"]
@@ -87,4 +93,5 @@ def node_parameters(name: str, node: str = "register_node") -> dict[str, Any]:
         for k, v in d.items():
             out.update(flat(v, f"{prefix}{k}.") if isinstance(v, dict) else {f"{prefix}{k}": v})
         return out
+
     return flat(params)

@@ -5,6 +5,7 @@ The same object serves the trainer's teacher, ``direg register``, ``direg eval``
 The source is first moved by the prior (``T_prior``, a guess of ``T_target_from_source``, e.g. from
 GNSS) so the network sees both scans in one coarse frame; RANSAC then finds the correction.
 """
+
 from __future__ import annotations
 
 import time
@@ -64,10 +65,19 @@ class Registration:
 
 def failed_registration(T_prior: np.ndarray, reason: str, runtime_s: float = 0.0) -> Registration:
     """A failed result that keeps the prior as its pose (callers must check ``ok``)."""
-    return Registration(T_target_from_source=T_prior.copy(), T_correction=np.eye(4), inlier_ratio=0.0,
-                        num_correspondences=0, correspondences=np.zeros((0, 2), np.int64),
-                        inliers=np.zeros(0, bool), source_voxels=None, target_voxels=None,
-                        runtime_s=runtime_s, ok=False, reason=reason)
+    return Registration(
+        T_target_from_source=T_prior.copy(),
+        T_correction=np.eye(4),
+        inlier_ratio=0.0,
+        num_correspondences=0,
+        correspondences=np.zeros((0, 2), np.int64),
+        inliers=np.zeros(0, bool),
+        source_voxels=None,
+        target_voxels=None,
+        runtime_s=runtime_s,
+        ok=False,
+        reason=reason,
+    )
 
 
 class Registrar:
@@ -86,6 +96,7 @@ class Registrar:
         """The deployed model of a checkpoint (its EMA teacher) with the config it was trained
         with: ``Registrar.from_checkpoint("runs/train/best.pt").register(source, target, T)``."""
         from direg_core.training.checkpoint import load_model_for_inference
+
         cfg, model = load_model_for_inference(path, device)
         return cls(cfg, model, device)
 
@@ -93,7 +104,9 @@ class Registrar:
         """Swap the network (hot reload); the caller makes sure no registration is running."""
         self.model = model
 
-    def register(self, source: Scan, target: Scan, T_prior: np.ndarray | None = None) -> Registration:
+    def register(
+        self, source: Scan, target: Scan, T_prior: np.ndarray | None = None
+    ) -> Registration:
         """Register ``source`` to ``target``; ``T_prior`` guesses ``T_target_from_source`` (None:
         no guess, identity and a global RANSAC search whatever ``ransac.max_correction_*`` say).
         A cloud that does not fit the config's dimension (a room under the 2-D radar setting) is a
@@ -103,19 +116,28 @@ class Registrar:
             if why:
                 name = f" '{scan.frame_id}'" if scan.frame_id else ""
                 raise DiregInputError(f"{role} cloud{name}: {why}")
-        pair = ScanPair(source, target, np.eye(4) if T_prior is None else T_prior,
-                        prior_known=T_prior is not None)
+        pair = ScanPair(
+            source,
+            target,
+            np.eye(4) if T_prior is None else T_prior,
+            prior_known=T_prior is not None,
+        )
         return self.register_many([pair])[0]
 
     def voxelize_pair(self, pair: ScanPair) -> tuple[Voxels, Voxels]:
         """Source voxelised in the prior frame, target in its own frame."""
-        return (voxelize_scan(pair.source, self.cfg.voxel, pair.T_prior),
-                voxelize_scan(pair.target, self.cfg.voxel))
+        return (
+            voxelize_scan(pair.source, self.cfg.voxel, pair.T_prior),
+            voxelize_scan(pair.target, self.cfg.voxel),
+        )
 
-    def register_many(self, pairs: Sequence[ScanPair],
-                      voxels: Sequence[tuple[Voxels, Voxels]] | None = None,
-                      check_cycle: bool = False,
-                      ambiguity_cutoff: float = 0.0) -> list[Registration]:
+    def register_many(
+        self,
+        pairs: Sequence[ScanPair],
+        voxels: Sequence[tuple[Voxels, Voxels]] | None = None,
+        check_cycle: bool = False,
+        ambiguity_cutoff: float = 0.0,
+    ) -> list[Registration]:
         """Register several pairs with one batched network forward; failures are marked, not raised.
         A pair whose ``prior_known`` is False has a placeholder ``T_prior``: the prior gate and the
         position prior are off for it.
@@ -127,7 +149,9 @@ class Registrar:
         if voxels is None:
             voxels = [self.voxelize_pair(p) for p in pairs]
         min_pts = self.cfg.registrar.min_points
-        usable = [i for i, (sv, tv) in enumerate(voxels) if len(sv) >= min_pts and len(tv) >= min_pts]
+        usable = [
+            i for i, (sv, tv) in enumerate(voxels) if len(sv) >= min_pts and len(tv) >= min_pts
+        ]
         clouds = [v for i in usable for v in voxels[i]]
         feats = extract_features(self.model, clouds, self.device) if clouds else []
         t_net = (time.perf_counter() - t0) / max(1, len(usable))
@@ -136,16 +160,27 @@ class Registrar:
         for i, pair in enumerate(pairs):
             sv, tv = voxels[i]
             if i not in feat_of:
-                out.append(failed_registration(
-                    pair.T_prior, f"too few voxels (source {len(sv)}, target {len(tv)}; "
-                    f"need registrar.min_points={min_pts})", t_net))
+                out.append(
+                    failed_registration(
+                        pair.T_prior,
+                        f"too few voxels (source {len(sv)}, target {len(tv)}; "
+                        f"need registrar.min_points={min_pts})",
+                        t_net,
+                    )
+                )
                 continue
             out.append(self._solve(pair, sv, tv, *feat_of[i], t_net, check_cycle, ambiguity_cutoff))
         return out
 
-    def _correction(self, sv: Voxels, tv: Voxels, fs: torch.Tensor, ft: torch.Tensor,
-                    prior_known: bool, anchor: np.ndarray
-                    ) -> tuple[np.ndarray, np.ndarray, float, SolverResult]:
+    def _correction(
+        self,
+        sv: Voxels,
+        tv: Voxels,
+        fs: torch.Tensor,
+        ft: torch.Tensor,
+        prior_known: bool,
+        anchor: np.ndarray,
+    ) -> tuple[np.ndarray, np.ndarray, float, SolverResult]:
         """(correction aligning ``sv`` to ``tv``, the source->target nearest-neighbour
         correspondences, the matching's seconds, RANSAC's result); RANSAC sees
         ``matching.top_k`` candidates per voxel; ``anchor``: ``sv``'s sensor position in its
@@ -155,23 +190,38 @@ class Registrar:
         cand = feature_correspondences(fs, ft, self.cfg.matching.backend, self.cfg.matching.top_k)
         corr = nearest_only(cand)
         t_nn = time.perf_counter() - t0
-        res = solve(sv.points[cand[:, 0]], tv.points[cand[:, 1]], dim, self.inlier_threshold,
-                    self.cfg.ransac if prior_known else self._ransac_no_prior, anchor)
+        res = solve(
+            sv.points[cand[:, 0]],
+            tv.points[cand[:, 1]],
+            dim,
+            self.inlier_threshold,
+            self.cfg.ransac if prior_known else self._ransac_no_prior,
+            anchor,
+        )
         T_corr = res.T
         if self.cfg.icp.enabled:
             T_corr = icp(sv.points, tv.points, T_corr, self.cfg.icp, dim)
         return T_corr, corr, t_nn, res
 
-    def _solve(self, pair: ScanPair, sv: Voxels, tv: Voxels, fs: torch.Tensor, ft: torch.Tensor,
-               t_net: float, check_cycle: bool = False,
-               ambiguity_cutoff: float = 0.0) -> Registration:
+    def _solve(
+        self,
+        pair: ScanPair,
+        sv: Voxels,
+        tv: Voxels,
+        fs: torch.Tensor,
+        ft: torch.Tensor,
+        t_net: float,
+        check_cycle: bool = False,
+        ambiguity_cutoff: float = 0.0,
+    ) -> Registration:
         t0 = time.perf_counter()
         dim = self.cfg.voxel.dim
         prior_known = pair.prior_known
         # The source is voxelised in the prior frame, so its sensor sits at the prior's
         # translation; the target's (the backward solve's moving cloud) at its own origin.
-        T_corr, corr, t_nn, res = self._correction(sv, tv, fs, ft, prior_known,
-                                                   pair.T_prior[:dim, 3])
+        T_corr, corr, t_nn, res = self._correction(
+            sv, tv, fs, ft, prior_known, pair.T_prior[:dim, 3]
+        )
         cycle_m = cycle_deg = float("nan")
         if check_cycle and not (ambiguity_cutoff > 0 and res.ambiguity >= ambiguity_cutoff):
             # Wrong poses (aliasing along periodic structure) rarely come out the same both ways.
@@ -185,21 +235,38 @@ class Registrar:
         inliers = np.linalg.norm(moved - tgt_c, axis=1) < self.inlier_threshold
         ratio = float(inliers.mean()) if len(inliers) else 0.0
         gate = self.cfg.registrar
-        refused = [f"inlier ratio {ratio:.3f} < registrar.min_inlier_ratio {gate.min_inlier_ratio}"
-                   ] if ratio < gate.min_inlier_ratio else []
+        refused = (
+            [f"inlier ratio {ratio:.3f} < registrar.min_inlier_ratio {gate.min_inlier_ratio}"]
+            if ratio < gate.min_inlier_ratio
+            else []
+        )
         if int(inliers.sum()) < gate.min_inliers:
-            refused.append(f"inliers {int(inliers.sum())} < registrar.min_inliers {gate.min_inliers}")
+            refused.append(
+                f"inliers {int(inliers.sum())} < registrar.min_inliers {gate.min_inliers}"
+            )
         if gate.max_ambiguity > 0 and res.ambiguity >= gate.max_ambiguity:
-            refused.append(f"ambiguity {res.ambiguity:.2f} >= registrar.max_ambiguity "
-                           f"{gate.max_ambiguity} (a rival pose fits the matches nearly as well)")
+            refused.append(
+                f"ambiguity {res.ambiguity:.2f} >= registrar.max_ambiguity "
+                f"{gate.max_ambiguity} (a rival pose fits the matches nearly as well)"
+            )
         ok, reason = not refused, "; ".join(refused)
         t_solve = time.perf_counter() - t0 - t_nn
-        return Registration(T_target_from_source=T_corr @ pair.T_prior, T_correction=T_corr,
-                            inlier_ratio=ratio, num_correspondences=len(corr), correspondences=corr,
-                            inliers=inliers, source_voxels=sv, target_voxels=tv,
-                            runtime_s=t_net + t_nn + t_solve, ok=ok, reason=reason,
-                            timings={"network": t_net, "matching": t_nn, "solver": t_solve},
-                            cycle_error_m=cycle_m, cycle_error_deg=cycle_deg,
-                            ransac_iterations=res.iterations, ambiguity=res.ambiguity,
-                            T_rivals_target_from_source=tuple(T @ pair.T_prior
-                                                              for T in res.T_rivals))
+        return Registration(
+            T_target_from_source=T_corr @ pair.T_prior,
+            T_correction=T_corr,
+            inlier_ratio=ratio,
+            num_correspondences=len(corr),
+            correspondences=corr,
+            inliers=inliers,
+            source_voxels=sv,
+            target_voxels=tv,
+            runtime_s=t_net + t_nn + t_solve,
+            ok=ok,
+            reason=reason,
+            timings={"network": t_net, "matching": t_nn, "solver": t_solve},
+            cycle_error_m=cycle_m,
+            cycle_error_deg=cycle_deg,
+            ransac_iterations=res.iterations,
+            ambiguity=res.ambiguity,
+            T_rivals_target_from_source=tuple(T @ pair.T_prior for T in res.T_rivals),
+        )

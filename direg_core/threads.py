@@ -8,6 +8,7 @@ steps in 2 min against 245 with one thread each (``bench/perf/threads.py``). So 
 cores (the affinity mask, not the machine's count: containers and ``taskset`` shrink it) are split
 between the processes, and every pool of a process is capped at its share.
 """
+
 from __future__ import annotations
 
 import os
@@ -59,6 +60,7 @@ def limit_threads(n: int) -> None:
     those of child processes."""
     import torch
     from threadpoolctl import threadpool_limits
+
     n = max(1, int(n))
     for var in POOL_VARIABLES:
         os.environ[var] = str(n)

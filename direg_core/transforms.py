@@ -4,6 +4,7 @@ Convention everywhere: ``T_a_from_b`` maps points expressed in frame b into fram
 ``p_a = T_a_from_b[:3, :3] @ p_b + T_a_from_b[:3, 3]``. 2-D (SE(2)) poses are embedded in 4x4
 matrices (rotation about z, zero z translation) so that one type serves D = 2 and D = 3.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -74,5 +75,8 @@ def is_rigid(T: np.ndarray, atol: float = 1e-4) -> bool:
     if T.shape != (4, 4) or not np.all(np.isfinite(T)):
         return False
     R = T[:3, :3]
-    return (np.allclose(R.T @ R, np.eye(3), atol=atol) and abs(np.linalg.det(R) - 1) < atol
-            and np.allclose(T[3], [0, 0, 0, 1], atol=atol))
+    return (
+        np.allclose(R.T @ R, np.eye(3), atol=atol)
+        and abs(np.linalg.det(R) - 1) < atol
+        and np.allclose(T[3], [0, 0, 0, 1], atol=atol)
+    )

@@ -1,4 +1,5 @@
 """Points + per-point channels -> one kept point per voxel, with index maps both ways."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -39,8 +40,14 @@ def voxelize_points(points: np.ndarray, features: np.ndarray, voxel_size: float)
         raise DiregInputError("points contain NaN or inf; filter them before voxelising")
     coords = np.floor(points / voxel_size).astype(np.int64)
     _, kept, inverse = np.unique(coords, axis=0, return_index=True, return_inverse=True)
-    return Voxels(coords=coords[kept], points=points[kept], features=features[kept],
-                  kept=kept, point_to_voxel=inverse.reshape(-1), voxel_size=voxel_size)
+    return Voxels(
+        coords=coords[kept],
+        points=points[kept],
+        features=features[kept],
+        kept=kept,
+        point_to_voxel=inverse.reshape(-1),
+        voxel_size=voxel_size,
+    )
 
 
 def input_features(scan: Scan, cfg: VoxelConfig) -> np.ndarray:
@@ -49,10 +56,14 @@ def input_features(scan: Scan, cfg: VoxelConfig) -> np.ndarray:
         return np.ones((len(scan), 1), np.float32)
     missing = [f for f in cfg.feature_fields if f not in scan.feature_names]
     if missing:
-        raise DiregInputError(f"cloud lacks feature field(s) {missing} that the model needs "
-                              f"(it has {list(scan.feature_names)}; config voxel.feature_fields)")
-    cols = [(scan.feature(f) - o) / s for f, o, s in
-            zip(cfg.feature_fields, cfg.feature_offset, cfg.feature_scale)]
+        raise DiregInputError(
+            f"cloud lacks feature field(s) {missing} that the model needs "
+            f"(it has {list(scan.feature_names)}; config voxel.feature_fields)"
+        )
+    cols = [
+        (scan.feature(f) - o) / s
+        for f, o, s in zip(cfg.feature_fields, cfg.feature_offset, cfg.feature_scale)
+    ]
     return np.stack(cols, axis=1).astype(np.float32)
 
 

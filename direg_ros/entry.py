@@ -1,5 +1,6 @@
 """The one way both nodes start: ``--help`` without ROS, else rclpy spinning a multi-threaded
 executor until shutdown (Ctrl-C and external shutdown are normal ends)."""
+
 from __future__ import annotations
 
 import sys
@@ -9,11 +10,16 @@ from typing import Any
 from direg_ros.params import help_text
 
 
-def spin_node(factory: Callable[[str], Any], node_name: str, num_threads: int,
-              args: Sequence[str] | None = None) -> int:
+def spin_node(
+    factory: Callable[[str], Any],
+    node_name: str,
+    num_threads: int,
+    args: Sequence[str] | None = None,
+) -> int:
     """Start rclpy, spin ``factory(node_name)`` on a ``MultiThreadedExecutor`` until shutdown."""
     import rclpy
     from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+
     rclpy.init(args=args)
     node = None
     try:
@@ -31,12 +37,17 @@ def spin_node(factory: Callable[[str], Any], node_name: str, num_threads: int,
     return 0
 
 
-def node_main(argv: Sequence[str] | None, params_cls: type, node_name: str, summary: str,
-              run: Callable[[list[str]], int]) -> int:
+def node_main(
+    argv: Sequence[str] | None,
+    params_cls: type,
+    node_name: str,
+    summary: str,
+    run: Callable[[list[str]], int],
+) -> int:
     """``--help`` / ``-h`` before ``--ros-args`` prints the parameters; anything else runs the
     node."""
     args = list(sys.argv[1:] if argv is None else argv)
-    user_args = args[:args.index("--ros-args")] if "--ros-args" in args else args
+    user_args = args[: args.index("--ros-args")] if "--ros-args" in args else args
     if "-h" in user_args or "--help" in user_args:
         print(help_text(params_cls, node_name, summary))
         return 0

@@ -4,6 +4,7 @@ their own processes, over real DDS) and score the relative poses it publishes ag
 Used by ``direg demo --ros``; the same numbers as ``direg eval`` but through the node's pairing,
 gating and message conversion.
 """
+
 from __future__ import annotations
 
 import json
@@ -53,24 +54,36 @@ def _ros_value(v: Any) -> str:
     if isinstance(v, bool):
         return "true" if v else "false"
     if isinstance(v, (list, tuple)):  # YAML flow list; strings quoted (they may hold brackets)
-        return "[" + ",".join(json.dumps(x) if isinstance(x, str) else _ros_value(x)
-                              for x in v) + "]"
+        return (
+            "[" + ",".join(json.dumps(x) if isinstance(x, str) else _ros_value(x) for x in v) + "]"
+        )
     if isinstance(v, str):
         return v if v else "''"
     return repr(v)
 
 
-def replay_node_params(checkpoint: str | Path, bag: Path, data: DataConfig,
-                       sensor_frame: str = "radar") -> dict[str, Any]:
+def replay_node_params(
+    checkpoint: str | Path, bag: Path, data: DataConfig, sensor_frame: str = "radar"
+) -> dict[str, Any]:
     """The bag-specific register_node parameters of a replay scored on consecutive scans (the
     recipe itself: ``--params-file`` ``odometry_parameters_file()``): the checkpoint, reliable QoS
     for a replay, and the radar mount (base_link <- sensor_frame) from the bag's /tf_static."""
     static = BagReader.from_config(data, paths=[bag]).read_poses(bag).static
     mount = static.lookup("base_link", sensor_frame)
     mount = np.eye(4) if mount is None else mount
-    return {"checkpoint": str(checkpoint), "qos_reliability": "reliable", "qos_depth": 1000,
-            "base_from_sensor": [float(mount[0, 3]), float(mount[1, 3]), float(mount[2, 3]),
-                                 0.0, 0.0, yaw_of(mount)]}
+    return {
+        "checkpoint": str(checkpoint),
+        "qos_reliability": "reliable",
+        "qos_depth": 1000,
+        "base_from_sensor": [
+            float(mount[0, 3]),
+            float(mount[1, 3]),
+            float(mount[2, 3]),
+            0.0,
+            0.0,
+            yaw_of(mount),
+        ],
+    }
 
 
 def odometry_parameters_file() -> Path:
@@ -78,8 +91,14 @@ def odometry_parameters_file() -> Path:
     return shipped_file(ODOMETRY_PARAMETERS)
 
 
-def evaluate_through_ros(checkpoint: Path, data_dir: Path, cfg: DiregConfig, drive: str | None = None,
-                         rate: float = 2.0, timeout_s: float = 900.0) -> dict[str, float]:
+def evaluate_through_ros(
+    checkpoint: Path,
+    data_dir: Path,
+    cfg: DiregConfig,
+    drive: str | None = None,
+    rate: float = 2.0,
+    timeout_s: float = 900.0,
+) -> dict[str, float]:
     """RR / RTE / RRE of register_node (consecutive scans, GNSS initial guess) on one drive."""
     import rclpy
     from geometry_msgs.msg import PoseWithCovarianceStamped
@@ -92,11 +111,21 @@ def evaluate_through_ros(checkpoint: Path, data_dir: Path, cfg: DiregConfig, dri
     scans = read_scans([bag], cfg.data)
     domain = os.getpid() % 100 + 120
     env = dict(os.environ, ROS_DOMAIN_ID=str(domain), PYTHONUNBUFFERED="1")
-    args = [sys.executable, "-m", "direg_ros.register_node", "--ros-args",
-            "-r", "points:=/radar/points", "-r", "initial_guess:=/gnss/odom",
-            "--params-file", str(odometry_parameters_file()),
-            *ros_param_args(replay_node_params(checkpoint, bag, cfg.data,
-                                               scans[0].frame_id or "radar"))]
+    args = [
+        sys.executable,
+        "-m",
+        "direg_ros.register_node",
+        "--ros-args",
+        "-r",
+        "points:=/radar/points",
+        "-r",
+        "initial_guess:=/gnss/odom",
+        "--params-file",
+        str(odometry_parameters_file()),
+        *ros_param_args(
+            replay_node_params(checkpoint, bag, cfg.data, scans[0].frame_id or "radar")
+        ),
+    ]
     log = open(Path(data_dir).parent / "register_node.log", "w")
     node = subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT, env=env)
     ctx = rclpy.Context()
@@ -104,11 +133,15 @@ def evaluate_through_ros(checkpoint: Path, data_dir: Path, cfg: DiregConfig, dri
     listener = rclpy.create_node("direg_demo_listener", context=ctx)
     poses: dict[int, np.ndarray] = {}
     listener.create_subscription(
-        PoseWithCovarianceStamped, "/register_node/relative_pose",
-        lambda m: poses.__setitem__(m.header.stamp.sec * 10**9 + m.header.stamp.nanosec,
-                                    matrix_from_pose(m.pose.pose)),
-        QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE))
+        PoseWithCovarianceStamped,
+        "/register_node/relative_pose",
+        lambda m: poses.__setitem__(
+            m.header.stamp.sec * 10**9 + m.header.stamp.nanosec, matrix_from_pose(m.pose.pose)
+        ),
+        QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE),
+    )
     from rclpy.executors import SingleThreadedExecutor
+
     executor = SingleThreadedExecutor(context=ctx)
     executor.add_node(listener)
     stop = threading.Event()
@@ -116,13 +149,28 @@ def evaluate_through_ros(checkpoint: Path, data_dir: Path, cfg: DiregConfig, dri
     def _spin() -> None:
         while not stop.is_set():
             executor.spin_once(timeout_sec=0.05)
+
     spin = threading.Thread(target=_spin, daemon=True)
     spin.start()
     t0 = time.monotonic()
     try:
-        subprocess.run([sys.executable, "-m", "direg_core.cli", "play", str(bag), "--rate", str(rate),
-                        "--wait-for", "/radar/points", "/gnss/odom"], env=env, check=True,
-                       timeout=timeout_s)
+        subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "direg_core.cli",
+                "play",
+                str(bag),
+                "--rate",
+                str(rate),
+                "--wait-for",
+                "/radar/points",
+                "/gnss/odom",
+            ],
+            env=env,
+            check=True,
+            timeout=timeout_s,
+        )
         # the node may still be working through its queue
         last, idle = len(poses), time.monotonic()
         while time.monotonic() - idle < 10.0 and node.poll() is None:
@@ -136,12 +184,16 @@ def evaluate_through_ros(checkpoint: Path, data_dir: Path, cfg: DiregConfig, dri
         log.close()
         listener.destroy_node()
         rclpy.shutdown(context=ctx)
-    return {**score_consecutive(scans, poses, cfg.eval), "poses": float(len(poses)),
-            "wall_s": time.monotonic() - t0}
+    return {
+        **score_consecutive(scans, poses, cfg.eval),
+        "poses": float(len(poses)),
+        "wall_s": time.monotonic() - t0,
+    }
 
 
-def score_consecutive(scans: Sequence[Scan], poses_by_stamp: dict[int, np.ndarray],
-                      cfg: EvalConfig) -> dict[str, float]:
+def score_consecutive(
+    scans: Sequence[Scan], poses_by_stamp: dict[int, np.ndarray], cfg: EvalConfig
+) -> dict[str, float]:
     """RR over consecutive scans (a missing pose counts as a failure), mean RTE / RRE over the
     successes, medians over every pose received; each pose is ``T_previous_from_scan`` stamped
     with the scan's stamp, as register_node publishes it with a keyframe every scan."""
@@ -160,7 +212,11 @@ def score_consecutive(scans: Sequence[Scan], poses_by_stamp: dict[int, np.ndarra
             ok_t.append(e_t)
             ok_r.append(e_r)
     nan = float("nan")
-    return {"RR": hits / max(1, len(scans) - 1), "RTE": float(np.mean(ok_t)) if ok_t else nan,
-            "RRE": float(np.mean(ok_r)) if ok_r else nan,
-            "RTE_median": float(np.median(all_t)) if all_t else nan,
-            "RRE_median": float(np.median(all_r)) if all_r else nan, "n": float(len(scans) - 1)}
+    return {
+        "RR": hits / max(1, len(scans) - 1),
+        "RTE": float(np.mean(ok_t)) if ok_t else nan,
+        "RRE": float(np.mean(ok_r)) if ok_r else nan,
+        "RTE_median": float(np.median(all_t)) if all_t else nan,
+        "RRE_median": float(np.median(all_r)) if all_r else nan,
+        "n": float(len(scans) - 1),
+    }

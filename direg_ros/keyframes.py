@@ -9,6 +9,7 @@ run backwards, the current scan becomes the keyframe without a registration: the
 from the coarse motion where it is known, else from the last pose (a gap the diagnostics report).
 Plain Python over ``direg_core`` types; no rclpy.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -71,17 +72,27 @@ class KeyframeTracker:
         T = self.guess(T_map_from_scan_coarse)
         return np.eye(4) if T is None else T
 
-    def start(self, scan: Scan, T_map_from_scan_coarse: np.ndarray | None,
-              T_odom_from_sensor: np.ndarray | None = None) -> None:
+    def start(
+        self,
+        scan: Scan,
+        T_map_from_scan_coarse: np.ndarray | None,
+        T_odom_from_sensor: np.ndarray | None = None,
+    ) -> None:
         """Make ``scan`` the keyframe (the first scan, or a reset), placed at the given pose."""
         T = self.T_odom_from_sensor_last if T_odom_from_sensor is None else T_odom_from_sensor
-        self.keyframe = Keyframe(scan, T.copy(), T_map_from_scan_coarse, self.covariance_last.copy())
+        self.keyframe = Keyframe(
+            scan, T.copy(), T_map_from_scan_coarse, self.covariance_last.copy()
+        )
         self.T_odom_from_sensor_last = T.copy()
         self.keyframes += 1
 
-    def accept(self, scan: Scan, T_keyframe_from_scan: np.ndarray,
-               T_map_from_scan_coarse: np.ndarray | None,
-               covariance: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, bool]:
+    def accept(
+        self,
+        scan: Scan,
+        T_keyframe_from_scan: np.ndarray,
+        T_map_from_scan_coarse: np.ndarray | None,
+        covariance: np.ndarray | None = None,
+    ) -> tuple[np.ndarray, np.ndarray, bool]:
         """A successful registration (``covariance`` of it in the keyframe's frame): return the
         scan's odometry pose, that pose's covariance, and whether the scan became the keyframe.
 
@@ -92,14 +103,22 @@ class KeyframeTracker:
         self.consecutive_failures = 0
         kf = self.keyframe
         T_odom = kf.T_odom_from_sensor @ T_keyframe_from_scan
-        cov = kf.covariance + (np.zeros((6, 6)) if covariance is None
-                               else rotate_covariance(covariance, kf.T_odom_from_sensor[:3, :3]))
+        cov = kf.covariance + (
+            np.zeros((6, 6))
+            if covariance is None
+            else rotate_covariance(covariance, kf.T_odom_from_sensor[:3, :3])
+        )
         self.T_odom_from_sensor_last = T_odom
         self.covariance_last = cov
         coarse = self.prior(T_map_from_scan_coarse)
-        motion = coarse if (T_map_from_scan_coarse is not None
-                            and self.keyframe.T_map_from_sensor_coarse is not None) \
+        motion = (
+            coarse
+            if (
+                T_map_from_scan_coarse is not None
+                and self.keyframe.T_map_from_sensor_coarse is not None
+            )
             else T_keyframe_from_scan
+        )
         if motion_exceeds(motion, self.distance_m, self.angle_deg):
             self.keyframe = Keyframe(scan, T_odom.copy(), T_map_from_scan_coarse, cov.copy())
             self.keyframes += 1
@@ -117,8 +136,11 @@ class KeyframeTracker:
     def reset(self, scan: Scan, T_map_from_scan_coarse: np.ndarray | None) -> None:
         """Restart the chain at ``scan``: dead-reckon on the coarse motion where known."""
         T = self.T_odom_from_sensor_last
-        if self.keyframe is not None and self.keyframe.T_map_from_sensor_coarse is not None \
-                and T_map_from_scan_coarse is not None:
+        if (
+            self.keyframe is not None
+            and self.keyframe.T_map_from_sensor_coarse is not None
+            and T_map_from_scan_coarse is not None
+        ):
             T = self.keyframe.T_odom_from_sensor @ self.prior(T_map_from_scan_coarse)
         self.resets += 1
         self.consecutive_failures = 0

@@ -4,6 +4,7 @@ Pure functions from numpy / direg_core values to rclpy messages (and back); no n
 Poses follow ``direg_core.transforms``: ``T_a_from_b`` maps frame b into frame a, so the pose of
 frame b expressed in frame a is ``T_a_from_b``.
 """
+
 from __future__ import annotations
 
 from collections.abc import Mapping
@@ -33,8 +34,12 @@ from direg_core.transforms import invert
 # (z, roll, pitch): small, since the planar model really does hold them at zero.
 PLANAR_FIXED_VARIANCE = 1e-6
 
-LEVELS = {"OK": DiagnosticStatus.OK, "WARN": DiagnosticStatus.WARN,
-          "ERROR": DiagnosticStatus.ERROR, "STALE": DiagnosticStatus.STALE}
+LEVELS = {
+    "OK": DiagnosticStatus.OK,
+    "WARN": DiagnosticStatus.WARN,
+    "ERROR": DiagnosticStatus.ERROR,
+    "STALE": DiagnosticStatus.STALE,
+}
 
 
 def to_time(stamp_ns: int) -> Time:
@@ -50,8 +55,10 @@ def header(stamp_ns: int, frame_id: str) -> Header:
 def pose_from_matrix(T: np.ndarray) -> Pose:
     """geometry_msgs/Pose of a 4x4 transform (the pose of b in a for ``T_a_from_b``)."""
     x, y, z, w = Rotation.from_matrix(T[:3, :3]).as_quat()
-    return Pose(position=Point(x=float(T[0, 3]), y=float(T[1, 3]), z=float(T[2, 3])),
-                orientation=Quaternion(x=float(x), y=float(y), z=float(z), w=float(w)))
+    return Pose(
+        position=Point(x=float(T[0, 3]), y=float(T[1, 3]), z=float(T[2, 3])),
+        orientation=Quaternion(x=float(x), y=float(y), z=float(z), w=float(w)),
+    )
 
 
 def matrix_from_pose(pose: Any) -> np.ndarray:
@@ -86,8 +93,9 @@ def matrix_from_xyz_rpy(values: list[float]) -> np.ndarray:
     return T
 
 
-def relative_pose_msg(T_reference_from_scan: np.ndarray, covariance: np.ndarray, stamp_ns: int,
-                      reference_frame: str) -> PoseWithCovarianceStamped:
+def relative_pose_msg(
+    T_reference_from_scan: np.ndarray, covariance: np.ndarray, stamp_ns: int, reference_frame: str
+) -> PoseWithCovarianceStamped:
     """~/relative_pose: the scan's pose in the reference scan's frame, at the scan's stamp."""
     msg = PoseWithCovarianceStamped(header=header(stamp_ns, reference_frame))
     msg.pose.pose = pose_from_matrix(T_reference_from_scan)
@@ -95,7 +103,9 @@ def relative_pose_msg(T_reference_from_scan: np.ndarray, covariance: np.ndarray,
     return msg
 
 
-def twist_between(T_odom_from_prev: np.ndarray, T_odom_from_cur: np.ndarray, dt_s: float) -> np.ndarray:
+def twist_between(
+    T_odom_from_prev: np.ndarray, T_odom_from_cur: np.ndarray, dt_s: float
+) -> np.ndarray:
     """(vx, vy, vz, wx, wy, wz) in the current child frame from two poses ``dt_s`` apart."""
     if dt_s <= 0:
         return np.zeros(6)
@@ -107,15 +117,23 @@ def twist_between(T_odom_from_prev: np.ndarray, T_odom_from_cur: np.ndarray, dt_
     return np.concatenate([v, w])
 
 
-def odometry_msg(T_odom_from_base: np.ndarray, twist: np.ndarray, pose_covariance: np.ndarray,
-                 twist_covariance: np.ndarray, stamp_ns: int, odom_frame: str,
-                 base_frame: str) -> Odometry:
+def odometry_msg(
+    T_odom_from_base: np.ndarray,
+    twist: np.ndarray,
+    pose_covariance: np.ndarray,
+    twist_covariance: np.ndarray,
+    stamp_ns: int,
+    odom_frame: str,
+    base_frame: str,
+) -> Odometry:
     """~/odometry: the chained pose of ``base_frame`` in ``odom_frame``, twist in ``base_frame``."""
     msg = Odometry(header=header(stamp_ns, odom_frame), child_frame_id=base_frame)
     msg.pose.pose = pose_from_matrix(T_odom_from_base)
     msg.pose.covariance = [float(v) for v in np.asarray(pose_covariance, float).reshape(36)]
-    msg.twist.twist = Twist(linear=Vector3(x=float(twist[0]), y=float(twist[1]), z=float(twist[2])),
-                            angular=Vector3(x=float(twist[3]), y=float(twist[4]), z=float(twist[5])))
+    msg.twist.twist = Twist(
+        linear=Vector3(x=float(twist[0]), y=float(twist[1]), z=float(twist[2])),
+        angular=Vector3(x=float(twist[3]), y=float(twist[4]), z=float(twist[5])),
+    )
     msg.twist.covariance = [float(v) for v in np.asarray(twist_covariance, float).reshape(36)]
     return msg
 
@@ -126,18 +144,24 @@ def odometry_pose(msg: Any) -> tuple[int, np.ndarray]:
     return int(s.sec) * 1_000_000_000 + int(s.nanosec), matrix_from_pose(msg.pose.pose)
 
 
-def transform_msg(T_parent_from_child: np.ndarray, stamp_ns: int, parent: str,
-                  child: str) -> TransformStamped:
+def transform_msg(
+    T_parent_from_child: np.ndarray, stamp_ns: int, parent: str, child: str
+) -> TransformStamped:
     """geometry_msgs/TransformStamped for TF."""
     p = pose_from_matrix(T_parent_from_child)
     return TransformStamped(
-        header=header(stamp_ns, parent), child_frame_id=child,
-        transform=Transform(translation=Vector3(x=p.position.x, y=p.position.y, z=p.position.z),
-                            rotation=p.orientation))
+        header=header(stamp_ns, parent),
+        child_frame_id=child,
+        transform=Transform(
+            translation=Vector3(x=p.position.x, y=p.position.y, z=p.position.z),
+            rotation=p.orientation,
+        ),
+    )
 
 
-def covariance_from_inliers(scan_points_in_ref: np.ndarray, ref_points: np.ndarray, dim: int,
-                            voxel_size: float) -> np.ndarray:
+def covariance_from_inliers(
+    scan_points_in_ref: np.ndarray, ref_points: np.ndarray, dim: int, voxel_size: float
+) -> np.ndarray:
     """6x6 covariance (x y z roll pitch yaw, in the reference frame) of a rigid fit on inliers.
 
     Gauss-Newton: ``sigma^2 (J^T J)^-1`` with J the Jacobian of the residuals
@@ -154,7 +178,7 @@ def covariance_from_inliers(scan_points_in_ref: np.ndarray, ref_points: np.ndarr
         cov[2, 2] = cov[3, 3] = cov[4, 4] = PLANAR_FIXED_VARIANCE
     if k * dim <= n_par:
         return cov
-    sigma2 = max(float((r ** 2).sum()) / (k * dim - n_par), voxel_size ** 2 / 12.0)
+    sigma2 = max(float((r**2).sum()) / (k * dim - n_par), voxel_size**2 / 12.0)
     J: np.ndarray
     if dim == 2:
         J = np.zeros((k, 2, 3))
@@ -178,34 +202,53 @@ def covariance_from_inliers(scan_points_in_ref: np.ndarray, ref_points: np.ndarr
     return cov
 
 
-def correspondence_markers(scan_points_in_ref: np.ndarray, ref_points: np.ndarray,
-                           inliers: np.ndarray, stamp_ns: int, frame_id: str,
-                           ns: str = "correspondences") -> MarkerArray:
+def correspondence_markers(
+    scan_points_in_ref: np.ndarray,
+    ref_points: np.ndarray,
+    inliers: np.ndarray,
+    stamp_ns: int,
+    frame_id: str,
+    ns: str = "correspondences",
+) -> MarkerArray:
     """~/correspondences: one LINE_LIST of inliers (green) and one of outliers (red), scan points
     moved into the reference frame by the estimate, so that inlier lines are short."""
     out = MarkerArray()
-    for mid, (mask, rgba) in enumerate([(inliers, (0.1, 0.9, 0.1, 0.9)),
-                                        (~inliers, (0.9, 0.1, 0.1, 0.5))]):
-        m = Marker(header=header(stamp_ns, frame_id), ns=ns, id=mid, type=Marker.LINE_LIST,
-                   action=Marker.ADD)
+    for mid, (mask, rgba) in enumerate(
+        [(inliers, (0.1, 0.9, 0.1, 0.9)), (~inliers, (0.9, 0.1, 0.1, 0.5))]
+    ):
+        m = Marker(
+            header=header(stamp_ns, frame_id),
+            ns=ns,
+            id=mid,
+            type=Marker.LINE_LIST,
+            action=Marker.ADD,
+        )
         m.pose.orientation.w = 1.0
         m.scale.x = 0.05
         m.color = ColorRGBA(r=rgba[0], g=rgba[1], b=rgba[2], a=rgba[3])
         a, b = scan_points_in_ref[mask], ref_points[mask]
         for pa, pb in zip(a, b):
-            m.points.append(Point(x=float(pa[0]), y=float(pa[1]), z=float(pa[2]) if len(pa) > 2 else 0.0))
-            m.points.append(Point(x=float(pb[0]), y=float(pb[1]), z=float(pb[2]) if len(pb) > 2 else 0.0))
+            m.points.append(
+                Point(x=float(pa[0]), y=float(pa[1]), z=float(pa[2]) if len(pa) > 2 else 0.0)
+            )
+            m.points.append(
+                Point(x=float(pb[0]), y=float(pb[1]), z=float(pb[2]) if len(pb) > 2 else 0.0)
+            )
         out.markers.append(m)
     return out
 
 
-def diagnostic_array(name: str, hardware_id: str, level: str, message: str,
-                     values: Mapping[str, Any], stamp_ns: int) -> DiagnosticArray:
+def diagnostic_array(
+    name: str, hardware_id: str, level: str, message: str, values: Mapping[str, Any], stamp_ns: int
+) -> DiagnosticArray:
     """/diagnostics with one status; ``level`` is OK, WARN, ERROR or STALE."""
-    status = DiagnosticStatus(level=LEVELS[level], name=name, message=message[:1000],
-                              hardware_id=hardware_id)
-    status.values = [KeyValue(key=str(k), value=f"{v:.6g}" if isinstance(v, float) else str(v))
-                     for k, v in values.items()]
+    status = DiagnosticStatus(
+        level=LEVELS[level], name=name, message=message[:1000], hardware_id=hardware_id
+    )
+    status.values = [
+        KeyValue(key=str(k), value=f"{v:.6g}" if isinstance(v, float) else str(v))
+        for k, v in values.items()
+    ]
     return DiagnosticArray(header=Header(stamp=to_time(stamp_ns)), status=[status])
 
 

@@ -1,6 +1,7 @@
 """Model loading for the nodes: a checkpoint's teacher in a ``Registrar`` with the checkpoint's
 registration settings (and the node's overrides of them), validated by a dry run before anything
 swaps it in (runs on a worker thread)."""
+
 from __future__ import annotations
 
 import hashlib
@@ -30,6 +31,7 @@ class LoadedModel:
 def resolve_device(requested: str, warn: Any = None) -> str:
     """``cuda`` where CUDA is there, else ``cpu`` (with a warning through ``warn``)."""
     import torch
+
     if requested.startswith("cuda") and not torch.cuda.is_available():
         if warn is not None:
             warn(f"device '{requested}' requested but CUDA is not available: falling back to cpu")
@@ -42,12 +44,17 @@ def probe_scan(feature_names: Sequence[str], n: int = 200, seed: int = 0) -> Sca
     rng = np.random.default_rng(seed)
     r, a = rng.uniform(5, 60, n), rng.uniform(-1.0, 1.0, n)
     pts = np.stack([r * np.cos(a), r * np.sin(a), np.zeros(n)], axis=1)
-    return Scan(points=pts, features=rng.normal(size=(n, len(feature_names))).astype(np.float32),
-                feature_names=tuple(feature_names), frame_id="probe")
+    return Scan(
+        points=pts,
+        features=rng.normal(size=(n, len(feature_names))).astype(np.float32),
+        feature_names=tuple(feature_names),
+        frame_id="probe",
+    )
 
 
-def load_registrar(path: str, device: str, overrides: dict[str, Any] | None = None,
-                   probe: Scan | None = None) -> LoadedModel:
+def load_registrar(
+    path: str, device: str, overrides: dict[str, Any] | None = None, probe: Scan | None = None
+) -> LoadedModel:
     """Load a checkpoint's teacher into a ``Registrar`` with the checkpoint's own registration
     settings, ``overrides`` (``{"ransac.prior_sigma_m": 2.0}``: the node parameters the user set)
     applied, and dry-run it.
@@ -60,10 +67,12 @@ def load_registrar(path: str, device: str, overrides: dict[str, Any] | None = No
     from direg_core.model import build_model
     from direg_core.registrar import Registrar
     from direg_core.training.checkpoint import load_checkpoint, load_state
+
     t0 = time.perf_counter()
     if not path:
-        raise DiregInputError("no checkpoint path (set the 'checkpoint' parameter or publish one "
-                              "on ~/checkpoint)")
+        raise DiregInputError(
+            "no checkpoint path (set the 'checkpoint' parameter or publish one on ~/checkpoint)"
+        )
     ckpt = load_checkpoint(path)  # one read: weights and version come from the same file
     try:  # the node's overrides against the checkpoint's config (e.g. a 2-D option on a 3-D model)
         cfg = with_overrides(ckpt.config, dict(overrides or {}))
@@ -79,10 +88,13 @@ def load_registrar(path: str, device: str, overrides: dict[str, Any] | None = No
     try:
         reg = registrar.register(scan, scan)
     except DiregError as e:
-        raise DiregInputError(f"checkpoint {path}: dry run on a {len(scan)}-point scan failed: {e}") \
-            from None
+        raise DiregInputError(
+            f"checkpoint {path}: dry run on a {len(scan)}-point scan failed: {e}"
+        ) from None
     except Exception as e:  # a model that crashes on real input must never be swapped in
-        raise DiregInputError(f"checkpoint {path}: dry run raised {type(e).__name__}: {e}") from None
+        raise DiregInputError(
+            f"checkpoint {path}: dry run raised {type(e).__name__}: {e}"
+        ) from None
     if not np.all(np.isfinite(reg.T_target_from_source)):
         raise DiregInputError(f"checkpoint {path}: dry run gave a non-finite pose")
     version = f"{ckpt.model_version}/step-{ckpt.step}/{Path(path).name}"
@@ -113,4 +125,3 @@ class ModelHandoff:
             loaded, self._loaded = self._loaded, None
             errors, self._errors = self._errors, []
         return loaded, errors
-

@@ -6,6 +6,7 @@ CDR bytes (``Publisher.publish(bytes)``: no decode, any type whose Python messag
 installed), at a rate factor, optionally with ``/clock``, after waiting for subscribers. Several
 bags play one after the other, or merged by stamp with ``--merge``.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -40,33 +41,78 @@ class PlayStats:
 
 def add_play_arguments(parser: argparse.ArgumentParser) -> None:
     """The options of ``direg play`` (``direg play ARGS`` hands ARGS to ``main``)."""
-    parser.add_argument("bags", nargs="+", type=Path, help="rosbag2 folders or files (.mcap, "
-                        ".db3) or rosbag1 .bag files")
-    parser.add_argument("--rate", type=float, default=1.0,
-                        help="playback rate factor (2: twice as fast; 0: as fast as possible)")
-    parser.add_argument("--topics", nargs="+", default=None, metavar="TOPIC",
-                        help="play only these topics (default: all)")
-    parser.add_argument("--remap", action="append", default=[], metavar="FROM:=TO",
-                        help="publish topic FROM as TO (repeatable)")
-    parser.add_argument("--clock", action="store_true",
-                        help="publish /clock (rosgraph_msgs/Clock) from the bag time")
-    parser.add_argument("--clock-rate", type=float, default=100.0,
-                        help="/clock messages per second of wall time while waiting (default 100)")
-    parser.add_argument("--qos", choices=("reliable", "sensor_data"), default="reliable",
-                        help="publisher reliability; reliable (default, as ros2 bag play) also "
-                        "feeds best-effort subscribers, sensor_data never blocks on a slow one")
+    parser.add_argument(
+        "bags",
+        nargs="+",
+        type=Path,
+        help="rosbag2 folders or files (.mcap, .db3) or rosbag1 .bag files",
+    )
+    parser.add_argument(
+        "--rate",
+        type=float,
+        default=1.0,
+        help="playback rate factor (2: twice as fast; 0: as fast as possible)",
+    )
+    parser.add_argument(
+        "--topics",
+        nargs="+",
+        default=None,
+        metavar="TOPIC",
+        help="play only these topics (default: all)",
+    )
+    parser.add_argument(
+        "--remap",
+        action="append",
+        default=[],
+        metavar="FROM:=TO",
+        help="publish topic FROM as TO (repeatable)",
+    )
+    parser.add_argument(
+        "--clock",
+        action="store_true",
+        help="publish /clock (rosgraph_msgs/Clock) from the bag time",
+    )
+    parser.add_argument(
+        "--clock-rate",
+        type=float,
+        default=100.0,
+        help="/clock messages per second of wall time while waiting (default 100)",
+    )
+    parser.add_argument(
+        "--qos",
+        choices=("reliable", "sensor_data"),
+        default="reliable",
+        help="publisher reliability; reliable (default, as ros2 bag play) also "
+        "feeds best-effort subscribers, sensor_data never blocks on a slow one",
+    )
     parser.add_argument("--depth", type=int, default=100, help="publisher queue depth")
-    parser.add_argument("--wait-for", nargs="+", default=None, metavar="TOPIC",
-                        help="wait until each of these (remapped) topics has a subscriber "
-                        "(default: until any played topic has one)")
+    parser.add_argument(
+        "--wait-for",
+        nargs="+",
+        default=None,
+        metavar="TOPIC",
+        help="wait until each of these (remapped) topics has a subscriber "
+        "(default: until any played topic has one)",
+    )
     parser.add_argument("--no-wait", action="store_true", help="start at once")
-    parser.add_argument("--wait-timeout", type=float, default=30.0,
-                        help="give up waiting after this many seconds and play anyway")
-    parser.add_argument("--settle", type=float, default=0.5,
-                        help="seconds between subscribers appearing and the first message "
-                        "(lets the other topics' subscribers match too)")
-    parser.add_argument("--merge", action="store_true",
-                        help="merge several bags by stamp (default: one after the other)")
+    parser.add_argument(
+        "--wait-timeout",
+        type=float,
+        default=30.0,
+        help="give up waiting after this many seconds and play anyway",
+    )
+    parser.add_argument(
+        "--settle",
+        type=float,
+        default=0.5,
+        help="seconds between subscribers appearing and the first message "
+        "(lets the other topics' subscribers match too)",
+    )
+    parser.add_argument(
+        "--merge",
+        action="store_true",
+        help="merge several bags by stamp (default: one after the other)",
+    )
     parser.add_argument("--quiet", action="store_true", help="no progress lines")
 
 
@@ -92,8 +138,9 @@ def parse_remaps(remaps: Sequence[str]) -> dict[str, str]:
     return out
 
 
-def _bag_messages(paths: Sequence[Path], topics: Sequence[str] | None
-                  ) -> Iterator[tuple[str, str, int, bytes]]:
+def _bag_messages(
+    paths: Sequence[Path], topics: Sequence[str] | None
+) -> Iterator[tuple[str, str, int, bytes]]:
     """(topic, msgtype, log time ns, CDR bytes) in stamp order over ``paths``, read together."""
     reader = _open(paths)
     try:
@@ -108,6 +155,7 @@ def _bag_messages(paths: Sequence[Path], topics: Sequence[str] | None
 def _open(paths: Sequence[Path]) -> Any:
     """An open rosbags ``AnyReader``; missing or unreadable bags raise ``DiregInputError``."""
     from rosbags.highlevel import AnyReader
+
     missing = [p for p in paths if not Path(p).exists()]
     if missing:
         raise DiregInputError(f"bag(s) not found: {', '.join(map(str, missing))}")
@@ -138,19 +186,28 @@ class BagPlayer:
             ReliabilityPolicy,
             qos_profile_sensor_data,
         )
+
         self.node = node
         self.args = args
         self.remaps = parse_remaps(args.remap)
         self._pubs: dict[str, Any] = {}
         self.stats = PlayStats()
         reliable = args.qos == "reliable"
-        self._qos = QoSProfile(depth=args.depth, reliability=ReliabilityPolicy.RELIABLE
-                               if reliable else qos_profile_sensor_data.reliability)
-        self._latched = QoSProfile(depth=max(args.depth, 1), reliability=ReliabilityPolicy.RELIABLE,
-                                   durability=DurabilityPolicy.TRANSIENT_LOCAL)
+        self._qos = QoSProfile(
+            depth=args.depth,
+            reliability=ReliabilityPolicy.RELIABLE
+            if reliable
+            else qos_profile_sensor_data.reliability,
+        )
+        self._latched = QoSProfile(
+            depth=max(args.depth, 1),
+            reliability=ReliabilityPolicy.RELIABLE,
+            durability=DurabilityPolicy.TRANSIENT_LOCAL,
+        )
         self._clock_pub = None
         if args.clock:
             from rosgraph_msgs.msg import Clock
+
             self._clock_cls = Clock
             self._clock_pub = node.create_publisher(Clock, "/clock", 10)
         self._last_clock_wall = 0.0
@@ -162,12 +219,14 @@ class BagPlayer:
         pub = None
         if cls is None:
             self.stats.skipped_types[topic] = msgtype
-            self.node.get_logger().warning(f"{topic}: message type {msgtype} is not installed "
-                                           "here: not played")
+            self.node.get_logger().warning(
+                f"{topic}: message type {msgtype} is not installed here: not played"
+            )
         else:
             out = self.remaps.get(topic, topic)
-            pub = self.node.create_publisher(cls, out, self._latched if topic in LATCHED_TOPICS
-                                             else self._qos)
+            pub = self.node.create_publisher(
+                cls, out, self._latched if topic in LATCHED_TOPICS else self._qos
+            )
         self._pubs[topic] = pub
         return pub
 
@@ -177,8 +236,9 @@ class BagPlayer:
         if self.args.topics is not None:
             unknown = [t for t in self.args.topics if t not in topics]
             if unknown:
-                raise DiregInputError(f"topic(s) {unknown} are not in the bag(s) (they hold "
-                                      f"{sorted(topics)})")
+                raise DiregInputError(
+                    f"topic(s) {unknown} are not in the bag(s) (they hold {sorted(topics)})"
+                )
         played = [t for t in topics if self.args.topics is None or t in self.args.topics]
         for t in played:
             self._publisher(t, topics[t])
@@ -193,8 +253,9 @@ class BagPlayer:
         if wanted:
             unknown = [t for t in wanted if t not in by_name]
             if unknown:
-                raise DiregInputError(f"--wait-for topic(s) {unknown} are not played "
-                                      f"(played: {sorted(by_name)})")
+                raise DiregInputError(
+                    f"--wait-for topic(s) {unknown} are not played (played: {sorted(by_name)})"
+                )
         deadline = time.monotonic() + self.args.wait_timeout
         while time.monotonic() < deadline:
             counts = {t: p.get_subscription_count() for t, p in by_name.items()}
@@ -203,16 +264,20 @@ class BagPlayer:
                 time.sleep(self.args.settle)
                 return True
             time.sleep(0.05)
-        self.node.get_logger().warning(f"no subscriber after {self.args.wait_timeout} s "
-                                       f"(waited for {wanted or 'any topic'}): playing anyway")
+        self.node.get_logger().warning(
+            f"no subscriber after {self.args.wait_timeout} s "
+            f"(waited for {wanted or 'any topic'}): playing anyway"
+        )
         return False
 
     def _publish_clock(self, bag_ns: int) -> None:
         if self._clock_pub is None:
             return
         from builtin_interfaces.msg import Time
-        self._clock_pub.publish(self._clock_cls(clock=Time(sec=bag_ns // 1_000_000_000,
-                                                            nanosec=bag_ns % 1_000_000_000)))
+
+        self._clock_pub.publish(
+            self._clock_cls(clock=Time(sec=bag_ns // 1_000_000_000, nanosec=bag_ns % 1_000_000_000))
+        )
         self.stats.clock_messages += 1
         self._last_clock_wall = time.monotonic()
 
@@ -246,7 +311,9 @@ class BagPlayer:
                 if rate > 0:
                     target = wall0 + (t_ns - first_bag) * 1e-9 / rate
                     fb = first_bag
-                    self._sleep_until(target, lambda now, fb=fb, w0=wall0: fb + int((now - w0) * rate * 1e9))
+                    self._sleep_until(
+                        target, lambda now, fb=fb, w0=wall0: fb + int((now - w0) * rate * 1e9)
+                    )
                 self._publish_clock(t_ns)
                 if pub is not None:
                     pub.publish(raw)
@@ -261,6 +328,7 @@ class BagPlayer:
 def run_play(args: argparse.Namespace) -> int:
     """``direg play``: init rclpy, wait, play, shut down. Returns the exit code."""
     import rclpy
+
     if args.rate < 0:
         raise DiregInputError(f"--rate must be >= 0, got {args.rate}")
     rclpy.init(args=["direg_play"])  # not sys.argv: `--remap a:=b` is ours, not an rcl rule
@@ -274,8 +342,11 @@ def run_play(args: argparse.Namespace) -> int:
         stats = player.play(args.bags)
         if not args.quiet:
             counts = ", ".join(f"{t} {n}" for t, n in stats.published.items())
-            print(f"direg play: published {stats.total} messages ({counts}) of {stats.bag_s:.1f} s "
-                  f"of recording in {stats.wall_s:.1f} s", flush=True)
+            print(
+                f"direg play: published {stats.total} messages ({counts}) of {stats.bag_s:.1f} s "
+                f"of recording in {stats.wall_s:.1f} s",
+                flush=True,
+            )
         # Give reliable subscribers time to take the last messages before the writers go away.
         time.sleep(0.5)
         node.destroy_node()

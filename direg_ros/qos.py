@@ -1,4 +1,5 @@
 """QoS profiles of the nodes' topics, in one place."""
+
 from __future__ import annotations
 
 from rclpy.qos import (
@@ -21,19 +22,30 @@ def input_qos(reliability: str, depth: int) -> QoSProfile:
     profile = QoSProfile(depth=depth)
     profile.history = HistoryPolicy.KEEP_LAST
     profile.durability = DurabilityPolicy.VOLATILE
-    profile.reliability = (qos_profile_sensor_data.reliability if reliability == "sensor_data"
-                           else ReliabilityPolicy.RELIABLE)
+    profile.reliability = (
+        qos_profile_sensor_data.reliability
+        if reliability == "sensor_data"
+        else ReliabilityPolicy.RELIABLE
+    )
     return profile
 
 
 def output_qos(depth: int = 10) -> QoSProfile:
     """Poses, odometry, markers: reliable, volatile (any subscriber matches it)."""
-    return QoSProfile(depth=depth, reliability=ReliabilityPolicy.RELIABLE,
-                      durability=DurabilityPolicy.VOLATILE, history=HistoryPolicy.KEEP_LAST)
+    return QoSProfile(
+        depth=depth,
+        reliability=ReliabilityPolicy.RELIABLE,
+        durability=DurabilityPolicy.VOLATILE,
+        history=HistoryPolicy.KEEP_LAST,
+    )
 
 
 def latched_qos() -> QoSProfile:
     """The ``~/checkpoint`` topic: reliable, transient-local, depth 1, so a late joiner gets the
     newest checkpoint path."""
-    return QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
-                      durability=DurabilityPolicy.TRANSIENT_LOCAL, history=HistoryPolicy.KEEP_LAST)
+    return QoSProfile(
+        depth=1,
+        reliability=ReliabilityPolicy.RELIABLE,
+        durability=DurabilityPolicy.TRANSIENT_LOCAL,
+        history=HistoryPolicy.KEEP_LAST,
+    )

@@ -13,6 +13,7 @@ Roles: the *reference* is the keyframe (consecutive) or the ``points_source`` cl
 (source = scan, target = reference), so it returns ``T_reference_from_scan`` directly: the target's
 pose in the source frame of the issue's wording.
 """
+
 from __future__ import annotations
 
 import concurrent.futures
@@ -80,10 +81,14 @@ class RegisterNode(Node):
         limit_threads(self.p.num_threads)
         self.device = resolve_device(self.p.device, self.get_logger().warning)
         self.stats = RegisterStats()
-        self.tracker = KeyframeTracker(self.p.keyframe_distance_m, self.p.keyframe_angle_deg,
-                                       self.p.keyframe_reset_after_failures)
+        self.tracker = KeyframeTracker(
+            self.p.keyframe_distance_m,
+            self.p.keyframe_angle_deg,
+            self.p.keyframe_reset_after_failures,
+        )
         self.sync: StampSynchroniser[Scan] = StampSynchroniser(
-            int(self.p.sync_slop_s * 1e9), self.p.sync_queue_size)
+            int(self.p.sync_slop_s * 1e9), self.p.sync_queue_size
+        )
         self.poses = PoseBuffer(int(self.p.initial_guess_max_gap_s * 1e9))
         self._poses_cond = threading.Condition()  # guards poses; notified by each initial guess
         self._guess_child_frame = ""
@@ -105,30 +110,48 @@ class RegisterNode(Node):
         side_group = MutuallyExclusiveCallbackGroup()  # initial guess, checkpoint topic
         reload_group = MutuallyExclusiveCallbackGroup()  # the blocking ~/reload service
         qin = input_qos(self.p.qos_reliability, self.p.qos_depth)
-        self.pub_pose = self.create_publisher(PoseWithCovarianceStamped, "~/relative_pose",
-                                              output_qos())
+        self.pub_pose = self.create_publisher(
+            PoseWithCovarianceStamped, "~/relative_pose", output_qos()
+        )
         self.pub_odom = self.create_publisher(Odometry, "~/odometry", output_qos())
         self.pub_markers = self.create_publisher(MarkerArray, "~/correspondences", output_qos(2))
-        self.pub_cloud_scan = self.create_publisher(PointCloud2, "~/correspondences/scan",
-                                                    output_qos(2))
-        self.pub_cloud_ref = self.create_publisher(PointCloud2, "~/correspondences/reference",
-                                                   output_qos(2))
+        self.pub_cloud_scan = self.create_publisher(
+            PointCloud2, "~/correspondences/scan", output_qos(2)
+        )
+        self.pub_cloud_ref = self.create_publisher(
+            PointCloud2, "~/correspondences/reference", output_qos(2)
+        )
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", output_qos())
         if self.p.pairing == "consecutive":
-            self.create_subscription(PointCloud2, "points", self._on_points, qin,
-                                     callback_group=scan_group)
+            self.create_subscription(
+                PointCloud2, "points", self._on_points, qin, callback_group=scan_group
+            )
         else:
-            self.create_subscription(PointCloud2, "points_source",
-                                     lambda m: self._on_synced("source", m), qin,
-                                     callback_group=scan_group)
-            self.create_subscription(PointCloud2, "points_target",
-                                     lambda m: self._on_synced("target", m), qin,
-                                     callback_group=scan_group)
+            self.create_subscription(
+                PointCloud2,
+                "points_source",
+                lambda m: self._on_synced("source", m),
+                qin,
+                callback_group=scan_group,
+            )
+            self.create_subscription(
+                PointCloud2,
+                "points_target",
+                lambda m: self._on_synced("target", m),
+                qin,
+                callback_group=scan_group,
+            )
         if self.p.use_initial_guess:
-            self.create_subscription(Odometry, "initial_guess", self._on_initial_guess, qin,
-                                     callback_group=side_group)
-        self.create_subscription(String, "~/checkpoint", self._on_checkpoint_topic, latched_qos(),
-                                 callback_group=side_group)
+            self.create_subscription(
+                Odometry, "initial_guess", self._on_initial_guess, qin, callback_group=side_group
+            )
+        self.create_subscription(
+            String,
+            "~/checkpoint",
+            self._on_checkpoint_topic,
+            latched_qos(),
+            callback_group=side_group,
+        )
         self.create_service(Trigger, "~/reload", self._on_reload, callback_group=reload_group)
         self.create_timer(self.p.diagnostics_period_s, self._on_timer, callback_group=scan_group)
 
@@ -136,8 +159,10 @@ class RegisterNode(Node):
         self.tf_buffer = None
         if self.p.publish_tf:
             if TransformBroadcaster is None:
-                self.get_logger().warning("tf2_ros is not installed: TF odom -> base is not "
-                                          "published (~/odometry still is)")
+                self.get_logger().warning(
+                    "tf2_ros is not installed: TF odom -> base is not "
+                    "published (~/odometry still is)"
+                )
             else:
                 self.tf_broadcaster = TransformBroadcaster(self)
         if TfBuffer is not None:
@@ -157,7 +182,8 @@ class RegisterNode(Node):
             f"register_node up: pairing={self.p.pairing} device={self.device} "
             f"qos={self.p.qos_reliability}/{self.p.qos_depth} threads={torch.get_num_threads()} "
             f"overrides={self.overrides or 'none'} model="
-            f"{self.model.version if self.model else 'none'}")
+            f"{self.model.version if self.model else 'none'}"
+        )
 
     # -- model loading -------------------------------------------------------------------------
     def _load(self, path: str) -> LoadedModel:
@@ -170,17 +196,21 @@ class RegisterNode(Node):
 
         The future resolves to ``(ok, message)``; on failure the current model stays.
         """
+
         def work() -> tuple[bool, str]:
             try:
                 loaded = self._load(path)
             except Exception as e:  # never let a bad file take the node down
-                msg = f"reload of {path!r} failed, keeping " \
-                      f"{self.model.version if self.model else 'no model'}: {e}"
+                msg = (
+                    f"reload of {path!r} failed, keeping "
+                    f"{self.model.version if self.model else 'no model'}: {e}"
+                )
                 self.get_logger().error(msg)
                 self._handoff.fail(msg)
                 return False, msg
             self._handoff.offer(loaded)
             return True, f"loaded {loaded.version}; active from the next scan"
+
         return self._loader.submit(work)
 
     def _swap_pending_model(self) -> None:
@@ -207,8 +237,10 @@ class RegisterNode(Node):
     def _on_reload(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
         path = self.get_parameter("checkpoint").value or self._last_checkpoint_topic
         if not path:
-            response.success, response.message = False, "no checkpoint path: set the " \
-                "'checkpoint' parameter or publish one on ~/checkpoint"
+            response.success, response.message = (
+                False,
+                "no checkpoint path: set the 'checkpoint' parameter or publish one on ~/checkpoint",
+            )
             return response
         # Blocks this service's own callback group only; scans go on in theirs.
         response.success, response.message = self.request_reload(path).result()
@@ -229,6 +261,7 @@ class RegisterNode(Node):
     def _decode(self, msg: PointCloud2, role: str = "points") -> Scan | None:
         """Decode and validate a cloud; None (counted, reported) when it is unusable."""
         from direg_core.io.pointcloud2 import pointcloud2_to_scan
+
         self.stats.scans_received += 1
         try:
             fields = self.model.registrar.cfg.voxel.feature_fields if self.model else None
@@ -240,11 +273,14 @@ class RegisterNode(Node):
                 if not self._stream_frame:
                     self._stream_frame = frame
                 elif frame != self._stream_frame:
-                    raise DiregInputError(f"cloud frame_id '{frame}' is not the stream's frame "
-                                          f"'{self._stream_frame}' (parameter sensor_frame)")
+                    raise DiregInputError(
+                        f"cloud frame_id '{frame}' is not the stream's frame "
+                        f"'{self._stream_frame}' (parameter sensor_frame)"
+                    )
             elif self.p.sensor_frame and frame != self.p.sensor_frame:
-                raise DiregInputError(f"cloud frame_id '{frame}' is not sensor_frame "
-                                      f"'{self.p.sensor_frame}'")
+                raise DiregInputError(
+                    f"cloud frame_id '{frame}' is not sensor_frame '{self.p.sensor_frame}'"
+                )
         except DiregError as e:
             self._reject(f"{role}: rejected cloud: {e}")
             return None
@@ -263,12 +299,15 @@ class RegisterNode(Node):
         if not self.p.use_initial_guess:
             return scan
         with self._poses_cond:  # guesses come in their own callback group: waiting is safe
-            self._poses_cond.wait_for(lambda: not self.poses.awaits(scan.stamp_ns),
-                                      self.p.initial_guess_wait_s)
+            self._poses_cond.wait_for(
+                lambda: not self.poses.awaits(scan.stamp_ns), self.p.initial_guess_wait_s
+            )
             T_map_from_child, child = self.poses.pose_at(scan.stamp_ns), self._guess_child_frame
         if T_map_from_child is None:
-            self._warn_throttled(f"no initial_guess near scan stamp {scan.stamp_ns * 1e-9:.3f}: "
-                                 "registering without prior (initial_guess_max_gap_s)")
+            self._warn_throttled(
+                f"no initial_guess near scan stamp {scan.stamp_ns * 1e-9:.3f}: "
+                "registering without prior (initial_guess_max_gap_s)"
+            )
             return scan
         T_child_from_sensor = np.eye(4) if child == scan.frame_id else self._base_from_sensor(scan)
         scan.T_map_from_sensor_coarse = T_map_from_child @ T_child_from_sensor
@@ -277,8 +316,9 @@ class RegisterNode(Node):
     def _base_from_sensor(self, scan: Scan) -> np.ndarray:
         if self.tf_buffer is not None and not self._mount_from_tf:
             try:
-                tf = self.tf_buffer.lookup_transform(self.p.base_frame, scan.frame_id,
-                                                     rclpy.time.Time())
+                tf = self.tf_buffer.lookup_transform(
+                    self.p.base_frame, scan.frame_id, rclpy.time.Time()
+                )
                 self._T_base_from_sensor = messages.matrix_from_transform(tf.transform)
                 self._mount_from_tf = True
             except Exception:  # not (yet) on TF: the base_from_sensor parameter stands in
@@ -302,8 +342,10 @@ class RegisterNode(Node):
             self._reject(f"cloud stamp {scan.stamp_ns * 1e-9:.6f} repeats the keyframe's: skipped")
             return
         if scan.stamp_ns < kf.scan.stamp_ns:
-            why = (f"stamps went backwards by {(kf.scan.stamp_ns - scan.stamp_ns) * 1e-9:.3f} s "
-                   "(a replay restarted?): keyframe reset to this scan")
+            why = (
+                f"stamps went backwards by {(kf.scan.stamp_ns - scan.stamp_ns) * 1e-9:.3f} s "
+                "(a replay restarted?): keyframe reset to this scan"
+            )
             self.tracker.reset(scan, scan.T_map_from_sensor_coarse)
             self._last_odom = None
             self.stats.keyframe_resets += 1
@@ -317,8 +359,9 @@ class RegisterNode(Node):
                 self._last_odom = None
             return
         cov = self._covariance(reg)
-        T_odom, cov_odom, _ = self.tracker.accept(scan, reg.T_target_from_source,
-                                                  scan.T_map_from_sensor_coarse, cov)
+        T_odom, cov_odom, _ = self.tracker.accept(
+            scan, reg.T_target_from_source, scan.T_map_from_sensor_coarse, cov
+        )
         self._publish_result(scan, kf.scan, reg, cov)
         self._publish_odometry(scan.stamp_ns, T_odom, cov_odom)
 
@@ -333,13 +376,18 @@ class RegisterNode(Node):
         pair = self.sync.add(role, scan.stamp_ns, scan)
         self.stats.sync_dropped = self.sync.dropped
         if self.sync.dropped > dropped:
-            self._warn_throttled(f"synchroniser dropped {self.sync.dropped - dropped} cloud(s) "
-                                 f"with no partner within {self.p.sync_slop_s} s")
+            self._warn_throttled(
+                f"synchroniser dropped {self.sync.dropped - dropped} cloud(s) "
+                f"with no partner within {self.p.sync_slop_s} s"
+            )
         if pair is None:
             return
         reference, scan = pair.source, pair.target
         prior = None
-        if reference.T_map_from_sensor_coarse is not None and scan.T_map_from_sensor_coarse is not None:
+        if (
+            reference.T_map_from_sensor_coarse is not None
+            and scan.T_map_from_sensor_coarse is not None
+        ):
             prior = invert(reference.T_map_from_sensor_coarse) @ scan.T_map_from_sensor_coarse
         reg = self._register(scan, reference, prior)
         if reg is not None and reg.ok:
@@ -350,7 +398,9 @@ class RegisterNode(Node):
         """``Registrar.register(scan -> reference)`` (``prior`` None: none known); None or a
         failed result is reported."""
         if self.model is None:
-            self._fail("no model loaded: set 'checkpoint', publish on ~/checkpoint or call ~/reload")
+            self._fail(
+                "no model loaded: set 'checkpoint', publish on ~/checkpoint or call ~/reload"
+            )
             return None
         try:
             reg = self.model.registrar.register(scan, reference, prior)
@@ -372,8 +422,11 @@ class RegisterNode(Node):
             return reg
         self.stats.registrations_ok += 1
         self.stats.consecutive_failures = 0
-        self._set_state("OK", f"registered: inlier ratio {reg.inlier_ratio:.3f}, "
-                              f"{reg.num_inliers} inliers, {reg.runtime_s * 1e3:.0f} ms")
+        self._set_state(
+            "OK",
+            f"registered: inlier ratio {reg.inlier_ratio:.3f}, "
+            f"{reg.num_inliers} inliers, {reg.runtime_s * 1e3:.0f} ms",
+        )
         return reg
 
     def _fail(self, why: str) -> None:
@@ -386,18 +439,28 @@ class RegisterNode(Node):
         return registration_covariance(reg, self.model.registrar.cfg.voxel)
 
     def _publish_result(self, scan: Scan, reference: Scan, reg: Any, cov: np.ndarray) -> None:
-        self.pub_pose.publish(messages.relative_pose_msg(reg.T_target_from_source, cov,
-                                                         scan.stamp_ns, reference.frame_id))
-        views = correspondence_views(reg, scan.stamp_ns, reference.frame_id,
-                                     markers=self.pub_markers.get_subscription_count() > 0,
-                                     clouds=(self.pub_cloud_scan.get_subscription_count() > 0
-                                             or self.pub_cloud_ref.get_subscription_count() > 0))
+        self.pub_pose.publish(
+            messages.relative_pose_msg(
+                reg.T_target_from_source, cov, scan.stamp_ns, reference.frame_id
+            )
+        )
+        views = correspondence_views(
+            reg,
+            scan.stamp_ns,
+            reference.frame_id,
+            markers=self.pub_markers.get_subscription_count() > 0,
+            clouds=(
+                self.pub_cloud_scan.get_subscription_count() > 0
+                or self.pub_cloud_ref.get_subscription_count() > 0
+            ),
+        )
         for pub, msg in zip((self.pub_markers, self.pub_cloud_scan, self.pub_cloud_ref), views):
             if msg is not None:
                 pub.publish(msg)
 
-    def _publish_odometry(self, stamp_ns: int, T_odom_from_sensor: np.ndarray,
-                          cov: np.ndarray) -> None:
+    def _publish_odometry(
+        self, stamp_ns: int, T_odom_from_sensor: np.ndarray, cov: np.ndarray
+    ) -> None:
         T_b_s = self._T_base_from_sensor
         # odom is the base pose at the first scan: T_odom_from_base = T_b_s T_s0_from_s T_s_b
         T_odom_from_base = T_b_s @ T_odom_from_sensor @ invert(T_b_s)
@@ -405,14 +468,25 @@ class RegisterNode(Node):
         if self._last_odom is not None and stamp_ns > self._last_odom[0]:
             dt = (stamp_ns - self._last_odom[0]) * 1e-9
             twist = messages.twist_between(self._last_odom[1], T_odom_from_base, dt)
-            twist_cov = np.diag(np.clip(np.diag(cov), 1e-9, None)) * (2.0 / dt ** 2)
+            twist_cov = np.diag(np.clip(np.diag(cov), 1e-9, None)) * (2.0 / dt**2)
         self._last_odom = (stamp_ns, T_odom_from_base)
-        self.pub_odom.publish(messages.odometry_msg(T_odom_from_base, twist, cov, twist_cov,
-                                                    stamp_ns, self.p.odom_frame,
-                                                    self.p.base_frame))
+        self.pub_odom.publish(
+            messages.odometry_msg(
+                T_odom_from_base,
+                twist,
+                cov,
+                twist_cov,
+                stamp_ns,
+                self.p.odom_frame,
+                self.p.base_frame,
+            )
+        )
         if self.tf_broadcaster is not None:
-            self.tf_broadcaster.sendTransform(messages.transform_msg(
-                T_odom_from_base, stamp_ns, self.p.odom_frame, self.p.base_frame))
+            self.tf_broadcaster.sendTransform(
+                messages.transform_msg(
+                    T_odom_from_base, stamp_ns, self.p.odom_frame, self.p.base_frame
+                )
+            )
 
     # -- diagnostics ---------------------------------------------------------------------------
     def _set_state(self, level: str, message: str) -> None:
@@ -425,14 +499,25 @@ class RegisterNode(Node):
         self._publish_diagnostics()
 
     def _publish_diagnostics(self) -> None:
-        values = {"model_version": self.model.version if self.model else "none",
-                  "model_path": self.model.path if self.model else "",
-                  "device": self.device, "pairing": self.p.pairing,
-                  "keyframes": self.tracker.keyframes, **self.stats.as_values()}
+        values = {
+            "model_version": self.model.version if self.model else "none",
+            "model_path": self.model.path if self.model else "",
+            "device": self.device,
+            "pairing": self.p.pairing,
+            "keyframes": self.tracker.keyframes,
+            **self.stats.as_values(),
+        }
         now = self.get_clock().now().nanoseconds
-        self.pub_diag.publish(messages.diagnostic_array(
-            f"{self.get_name()}: registration", self._stream_frame or "radar", self._level,
-            self._message, values, now))
+        self.pub_diag.publish(
+            messages.diagnostic_array(
+                f"{self.get_name()}: registration",
+                self._stream_frame or "radar",
+                self._level,
+                self._message,
+                values,
+                now,
+            )
+        )
         self._published_state = (self._level, self._message)
 
     def _warn_throttled(self, text: str) -> None:

@@ -1,4 +1,5 @@
 """register_node's counters, as /diagnostics reports them."""
+
 from __future__ import annotations
 
 from collections import deque
@@ -35,13 +36,19 @@ class RegisterStats:
 
     def as_values(self) -> dict[str, Any]:
         """The diagnostic key/values of these counters."""
-        return {"scans_received": self.scans_received, "inputs_rejected": self.inputs_rejected,
-                "registrations_ok": self.registrations_ok,
-                "registrations_failed": self.registrations_failed,
-                "consecutive_failures": self.consecutive_failures,
-                "keyframe_resets": self.keyframe_resets,
-                "inlier_ratio": self.last_inlier_ratio, "num_inliers": self.last_num_inliers,
-                "runtime_s": self.last_runtime_s, "runtime_p50_s": self.runtime_p50(),
-                "runtime_p95_s": self.runtime_p95(),
-                "reloads_ok": self.reloads_ok, "reloads_failed": self.reloads_failed,
-                "sync_dropped": self.sync_dropped}
+        return {
+            "scans_received": self.scans_received,
+            "inputs_rejected": self.inputs_rejected,
+            "registrations_ok": self.registrations_ok,
+            "registrations_failed": self.registrations_failed,
+            "consecutive_failures": self.consecutive_failures,
+            "keyframe_resets": self.keyframe_resets,
+            "inlier_ratio": self.last_inlier_ratio,
+            "num_inliers": self.last_num_inliers,
+            "runtime_s": self.last_runtime_s,
+            "runtime_p50_s": self.runtime_p50(),
+            "runtime_p95_s": self.runtime_p95(),
+            "reloads_ok": self.reloads_ok,
+            "reloads_failed": self.reloads_failed,
+            "sync_dropped": self.sync_dropped,
+        }

@@ -1,6 +1,7 @@
 """What register_node publishes about one registration besides the pose: its covariance and the
 correspondence views (markers, and the two clouds in the reference frame), built from a
 ``direg_core.registrar.Registration``."""
+
 from __future__ import annotations
 
 from typing import Any
@@ -17,12 +18,14 @@ def registration_covariance(reg: Any, voxel: VoxelConfig) -> np.ndarray:
     """Covariance of ``T_reference_from_scan`` from the inlier correspondences."""
     corr = reg.correspondences[reg.inliers]
     moved = apply(reg.T_correction, reg.source_voxels.points[corr[:, 0]])
-    return messages.covariance_from_inliers(moved, reg.target_voxels.points[corr[:, 1]],
-                                            voxel.dim, voxel.voxel_size)
+    return messages.covariance_from_inliers(
+        moved, reg.target_voxels.points[corr[:, 1]], voxel.dim, voxel.voxel_size
+    )
 
 
-def correspondence_views(reg: Any, stamp_ns: int, frame_id: str, markers: bool,
-                         clouds: bool) -> tuple[Any, Any, Any]:
+def correspondence_views(
+    reg: Any, stamp_ns: int, frame_id: str, markers: bool, clouds: bool
+) -> tuple[Any, Any, Any]:
     """(MarkerArray | None, scan cloud | None, reference cloud | None), in the reference frame;
     only what is asked for is built (the node asks for what has subscribers)."""
     if not (markers or clouds):
@@ -32,13 +35,18 @@ def correspondence_views(reg: Any, stamp_ns: int, frame_id: str, markers: bool,
     marker_msg = scan_msg = ref_msg = None
     if markers:
         c = reg.correspondences
-        marker_msg = messages.correspondence_markers(src[c[:, 0]], ref[c[:, 1]], reg.inliers,
-                                                     stamp_ns, frame_id)
+        marker_msg = messages.correspondence_markers(
+            src[c[:, 0]], ref[c[:, 1]], reg.inliers, stamp_ns, frame_id
+        )
     if clouds:
         from direg_core.io.pointcloud2 import scan_to_pointcloud2
-        scan_msg, ref_msg = (scan_to_pointcloud2(Scan(points=pts), msg_cls="rclpy",
-                                                 frame_id=frame_id, stamp_ns=stamp_ns)
-                             for pts in (src, ref))
+
+        scan_msg, ref_msg = (
+            scan_to_pointcloud2(
+                Scan(points=pts), msg_cls="rclpy", frame_id=frame_id, stamp_ns=stamp_ns
+            )
+            for pts in (src, ref)
+        )
     return marker_msg, scan_msg, ref_msg
 
 

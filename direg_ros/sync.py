@@ -6,6 +6,7 @@ topics.
 ``PoseBuffer`` keeps a window of stamped poses (e.g. GNSS odometry) and interpolates one at a scan's
 stamp. Both are plain Python (no rclpy), stamps in integer nanoseconds.
 """
+
 from __future__ import annotations
 
 import bisect
@@ -44,7 +45,9 @@ class StampSynchroniser(Generic[T]):
 
     def __init__(self, slop_ns: int, queue_size: int = 10, reset_after_ns: int = 1_000_000_000):
         if slop_ns < 0 or queue_size < 1:
-            raise ValueError(f"slop_ns must be >= 0 and queue_size >= 1, got {slop_ns}, {queue_size}")
+            raise ValueError(
+                f"slop_ns must be >= 0 and queue_size >= 1, got {slop_ns}, {queue_size}"
+            )
         self.slop_ns = int(slop_ns)
         self.queue_size = int(queue_size)
         self.reset_after_ns = int(reset_after_ns)
@@ -138,8 +141,13 @@ class PoseBuffer:
             return self._poses[i].copy()
         if 0 < i < len(stamps):
             t0, t1 = stamps[i - 1], stamps[i]
-            if t1 - t0 <= 2 * self.max_gap_ns or min(stamp_ns - t0, t1 - stamp_ns) <= self.max_gap_ns:
-                return interpolate_pose(self._poses[i - 1], self._poses[i], (stamp_ns - t0) / (t1 - t0))
+            if (
+                t1 - t0 <= 2 * self.max_gap_ns
+                or min(stamp_ns - t0, t1 - stamp_ns) <= self.max_gap_ns
+            ):
+                return interpolate_pose(
+                    self._poses[i - 1], self._poses[i], (stamp_ns - t0) / (t1 - t0)
+                )
         j = 0 if i == 0 else len(stamps) - 1
         if abs(stamps[j] - stamp_ns) <= self.max_gap_ns:
             return self._poses[j].copy()

@@ -16,6 +16,7 @@ A restart resumes from ``out_dir/last.pt`` (the newest), so at most one chunk is
 Services (std_srvs/Trigger): ``~/save_now``, ``~/pause``, ``~/resume``. Progress: the log and
 ``/diagnostics``.
 """
+
 from __future__ import annotations
 
 import concurrent.futures
@@ -95,17 +96,19 @@ def link_checkpoint(last: Path, step: int, keep: int) -> Path:
     return out
 
 
-def mine_live_pairs(scans: Sequence[Scan], cfg: DiregConfig, gaps: Sequence[int]
-                    ) -> tuple[list[ScanPair], list[ScanPair]]:
+def mine_live_pairs(
+    scans: Sequence[Scan], cfg: DiregConfig, gaps: Sequence[int]
+) -> tuple[list[ScanPair], list[ScanPair]]:
     """(train, val) pairs of a live buffer: cross-drive pairs by the coarse poses, within-drive
     pairs at ``gaps``; every ``LIVE_VAL_EVERY``-th held out. No geographic split: a live buffer
     covers too little ground for tiles."""
     from direg_core.io.pairs import mine_cross_drive_pairs, mine_within_drive_pairs
+
     mining = copy.deepcopy(cfg.data.mining)
     mining.within_drive_gaps = [int(g) for g in gaps]
     with_pose = [s for s in scans if s.T_map_from_sensor_coarse is not None]
     pairs = mine_cross_drive_pairs(with_pose, mining) + mine_within_drive_pairs(with_pose, mining)
-    val = pairs[LIVE_VAL_EVERY - 1::LIVE_VAL_EVERY]
+    val = pairs[LIVE_VAL_EVERY - 1 :: LIVE_VAL_EVERY]
     held = {id(p) for p in val}
     return [p for p in pairs if id(p) not in held], val
 
@@ -150,9 +153,11 @@ class TrainerNode(Node):
             self.create_subscription(Odometry, "initial_guess", self._on_initial_guess, qin)
         self._worker = threading.Thread(target=self._work, name="direg_trainer", daemon=True)
         self._worker.start()
-        self.get_logger().info(f"trainer_node up: mode={self.p.mode} device={self.device} "
-                               f"out_dir={self.out_dir} checkpoint every "
-                               f"{self.p.checkpoint_every_steps} steps")
+        self.get_logger().info(
+            f"trainer_node up: mode={self.p.mode} device={self.device} "
+            f"out_dir={self.out_dir} checkpoint every "
+            f"{self.p.checkpoint_every_steps} steps"
+        )
 
     # -- live inputs (callbacks only append) ---------------------------------------------------
     def _on_initial_guess(self, msg: Odometry) -> None:
@@ -165,6 +170,7 @@ class TrainerNode(Node):
 
     def _on_points(self, msg: PointCloud2) -> None:
         from direg_core.io.pointcloud2 import pointcloud2_to_scan
+
         self.scans_received += 1
         try:
             scan = pointcloud2_to_scan(msg, self.cfg.voxel.feature_fields)
@@ -174,7 +180,8 @@ class TrainerNode(Node):
             return
         with self._buffer_lock:
             if self._last_stamp is not None and not (
-                    0 < scan.stamp_ns - self._last_stamp < NEW_DRIVE_GAP_NS):
+                0 < scan.stamp_ns - self._last_stamp < NEW_DRIVE_GAP_NS
+            ):
                 self._drive += 1  # a replay restarted or the car paused: a new "drive"
                 self._index = 0
             self._last_stamp = scan.stamp_ns
@@ -207,13 +214,16 @@ class TrainerNode(Node):
     def _offline_pairs(self) -> tuple[list[ScanPair], list[ScanPair]]:
         from direg_core.io.bags import read_scans
         from direg_core.io.pairs import mine_pairs
+
         if not self.p.bags:
             raise DiregInputError("mode offline needs the 'bags' parameter (bag files or folders)")
         scans = read_scans(self.p.bags, self.cfg.data, feature_names=self.cfg.voxel.feature_fields)
         self.state = "mining pairs"
         splits = mine_pairs(scans, self.cfg.data.mining)
-        self.get_logger().info(f"{len(scans)} scans from {len(self.p.bags)} bag path(s): "
-                               f"{len(splits['train'])} train / {len(splits['val'])} val pairs")
+        self.get_logger().info(
+            f"{len(scans)} scans from {len(self.p.bags)} bag path(s): "
+            f"{len(splits['train'])} train / {len(splits['val'])} val pairs"
+        )
         return splits["train"], splits["val"]
 
     def _live_pairs(self) -> tuple[list[ScanPair], list[ScanPair]] | None:
@@ -224,6 +234,7 @@ class TrainerNode(Node):
 
     def _make_trainer(self, train: list[ScanPair], val: list[ScanPair]) -> Any:
         from direg_core.training.trainer import Trainer
+
         last = self.out_dir / "last.pt"
         resume = last if (last.is_file() and (self.p.resume or self.trainer is not None)) else None
         trainer = Trainer(self.cfg, train, val, self.out_dir, resume_from=resume)
@@ -272,17 +283,19 @@ class TrainerNode(Node):
                 self._steps_per_s = (tr.step - s0) / max(1e-9, time.perf_counter() - t0)
             self._publish_checkpoint(tr.step)
             fmr = tr.last_val.fmr if tr.last_val is not None else float("nan")
-            self.get_logger().info(f"step {tr.step}/{tr.total_steps} ({self._steps_per_s:.2f} "
-                                   f"steps/s) val FMR {fmr:.3f}"
-                                   + (" (interrupted on request)" if interrupted else ""))
+            self.get_logger().info(
+                f"step {tr.step}/{tr.total_steps} ({self._steps_per_s:.2f} "
+                f"steps/s) val FMR {fmr:.3f}" + (" (interrupted on request)" if interrupted else "")
+            )
         if self.trainer is not None and not self._shutdown.is_set():
             best = self.out_dir / "best.pt"
             if best.is_file():
                 self.last_checkpoint = str(best)
                 self.pub_ckpt.publish(String(data=str(best)))
             self.state = "done"
-            self.get_logger().info(f"training done at step {self.trainer.step}; published "
-                                   f"{self.last_checkpoint}")
+            self.get_logger().info(
+                f"training done at step {self.trainer.step}; published {self.last_checkpoint}"
+            )
 
     def _publish_checkpoint(self, step: int) -> None:
         last = self.out_dir / "last.pt"
@@ -315,7 +328,9 @@ class TrainerNode(Node):
         return False
 
     # -- services ------------------------------------------------------------------------------
-    def _on_save_now(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
+    def _on_save_now(
+        self, request: Trigger.Request, response: Trigger.Response
+    ) -> Trigger.Response:
         fut: concurrent.futures.Future = concurrent.futures.Future()
         with self._lock:
             self._save_waiters.append(fut)
@@ -343,19 +358,35 @@ class TrainerNode(Node):
         tr = self.trainer
         level = {"failed": "ERROR", "paused": "WARN"}.get(self.state, "OK")
         values: dict[str, Any] = {
-            "mode": self.p.mode, "state": self.state, "step": tr.step if tr else 0,
-            "total_steps": tr.total_steps if tr else 0, "steps_per_s": self._steps_per_s,
-            "train_pairs": self.train_pairs, "val_pairs": self.val_pairs,
-            "last_checkpoint": self.last_checkpoint, "device": self.device,
+            "mode": self.p.mode,
+            "state": self.state,
+            "step": tr.step if tr else 0,
+            "total_steps": tr.total_steps if tr else 0,
+            "steps_per_s": self._steps_per_s,
+            "train_pairs": self.train_pairs,
+            "val_pairs": self.val_pairs,
+            "last_checkpoint": self.last_checkpoint,
+            "device": self.device,
             "val_fmr": tr.last_val.fmr if tr is not None and tr.last_val is not None else "",
-            "best_fmr": tr.best_key[0] if tr is not None and tr.best_key else ""}
+            "best_fmr": tr.best_key[0] if tr is not None and tr.best_key else "",
+        }
         if self.p.mode == "live":
-            values.update(buffer_scans=len(self._buffer), scans_received=self.scans_received,
-                          scans_rejected=self.scans_rejected)
+            values.update(
+                buffer_scans=len(self._buffer),
+                scans_received=self.scans_received,
+                scans_rejected=self.scans_rejected,
+            )
         msg = self.error or (f"{self.state}: step {values['step']}/{values['total_steps']}")
-        self.pub_diag.publish(messages.diagnostic_array(
-            f"{self.get_name()}: training", self.p.mode, level, msg, values,
-            self.get_clock().now().nanoseconds))
+        self.pub_diag.publish(
+            messages.diagnostic_array(
+                f"{self.get_name()}: training",
+                self.p.mode,
+                level,
+                msg,
+                values,
+                self.get_clock().now().nanoseconds,
+            )
+        )
 
     def destroy_node(self) -> None:
         self._shutdown.set()

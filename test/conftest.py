@@ -1,4 +1,5 @@
 """Shared fixtures: the real data beside the repo (skipped where absent) and a quiet torch."""
+
 from __future__ import annotations
 
 import os

@@ -1,6 +1,7 @@
 """Helpers of the test_ros_* files: a private DDS domain, a spinning test node, node processes,
 synthetic radar scans and small checkpoints. Real rclpy and DDS; nothing is mocked.
 """
+
 from __future__ import annotations
 
 import os
@@ -36,8 +37,9 @@ def ros_domain() -> int:
     return DOMAIN_ID
 
 
-def wait_until(predicate: Callable[[], bool], timeout: float, what: str = "condition",
-               poll: float = 0.02) -> None:
+def wait_until(
+    predicate: Callable[[], bool], timeout: float, what: str = "condition", poll: float = 0.02
+) -> None:
     """Poll ``predicate`` until true; fail the test naming ``what`` after ``timeout`` s."""
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
@@ -53,6 +55,7 @@ class RosHarness:
     def __init__(self, name: str = "direg_test") -> None:
         import rclpy
         from rclpy.executors import SingleThreadedExecutor
+
         self.ctx = rclpy.Context()
         rclpy.init(context=self.ctx, domain_id=DOMAIN_ID)
         self.node = rclpy.create_node(name, context=self.ctx)
@@ -72,14 +75,21 @@ class RosHarness:
                     return
                 raise
 
-    def collect(self, msg_type: Any, topic: str, qos: Any = None,
-                transform: Callable[[Any], Any] | None = None) -> list[Any]:
+    def collect(
+        self,
+        msg_type: Any,
+        topic: str,
+        qos: Any = None,
+        transform: Callable[[Any], Any] | None = None,
+    ) -> list[Any]:
         """Subscribe and append every message (or ``transform(msg)``) to the returned list."""
         from rclpy.qos import QoSProfile, ReliabilityPolicy
+
         out: list[Any] = []
         qos = qos or QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
         self.subscriptions[topic] = self.node.create_subscription(
-            msg_type, topic, lambda m: out.append(transform(m) if transform else m), qos)
+            msg_type, topic, lambda m: out.append(transform(m) if transform else m), qos
+        )
         return out
 
     def wait_publishers(self, *topics: str, timeout: float = 40.0) -> None:
@@ -88,11 +98,20 @@ class RosHarness:
             sub = self.subscriptions[t]
             wait_until(lambda s=sub: s.get_publisher_count() > 0, timeout, f"a publisher on {t}")
 
-    def publisher(self, msg_type: Any, topic: str, reliable: bool = True, depth: int = 1000,
-                  latched: bool = False) -> Any:
+    def publisher(
+        self,
+        msg_type: Any,
+        topic: str,
+        reliable: bool = True,
+        depth: int = 1000,
+        latched: bool = False,
+    ) -> Any:
         from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
-        qos = QoSProfile(depth=depth, reliability=ReliabilityPolicy.RELIABLE if reliable
-                         else ReliabilityPolicy.BEST_EFFORT)
+
+        qos = QoSProfile(
+            depth=depth,
+            reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT,
+        )
         if latched:
             qos.durability = DurabilityPolicy.TRANSIENT_LOCAL
         return self.node.create_publisher(msg_type, topic, qos)
@@ -106,6 +125,7 @@ class RosHarness:
 
     def close(self) -> None:
         import rclpy
+
         self._stop = True
         self._thread.join(timeout=5)
         self.node.destroy_node()
@@ -123,9 +143,15 @@ def ros() -> Iterator[RosHarness]:
 class NodeProcess:
     """A node started as its own process (``python -m MODULE --ros-args ...``), log to a file."""
 
-    def __init__(self, module: str, params: dict[str, Any], log: Path,
-                 remaps: Sequence[str] = (), name: str | None = None,
-                 params_file: Path | None = None) -> None:
+    def __init__(
+        self,
+        module: str,
+        params: dict[str, Any],
+        log: Path,
+        remaps: Sequence[str] = (),
+        name: str | None = None,
+        params_file: Path | None = None,
+    ) -> None:
         args = [sys.executable, "-m", module, "--ros-args"]
         if params_file is not None:  # first: the -p values below win over the file
             args += ["--params-file", str(params_file)]
@@ -137,8 +163,9 @@ class NodeProcess:
         self.log = log
         self._log_file = open(log, "w")
         env = dict(os.environ, PYTHONUNBUFFERED="1", OMP_NUM_THREADS="1")
-        self.proc = subprocess.Popen(args, stdout=self._log_file, stderr=subprocess.STDOUT,
-                                     env=env, cwd=REPO)
+        self.proc = subprocess.Popen(
+            args, stdout=self._log_file, stderr=subprocess.STDOUT, env=env, cwd=REPO
+        )
 
     def alive(self) -> bool:
         return self.proc.poll() is None
@@ -157,32 +184,49 @@ class NodeProcess:
 # ---------------------------------------------------------------------------------------------
 # Synthetic radar scans (a small world of point landmarks), when the simulator is not needed
 # ---------------------------------------------------------------------------------------------
-def landmark_world(n: int = 600, extent: float = 200.0, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+def landmark_world(
+    n: int = 600, extent: float = 200.0, seed: int = 0
+) -> tuple[np.ndarray, np.ndarray]:
     """(N, 2) landmark positions and their RCS, along a road on the x axis."""
     rng = np.random.default_rng(seed)
     xy = np.stack([rng.uniform(-20, extent, n), rng.normal(0, 15, n)], axis=1)
     return xy, rng.uniform(-5, 25, n).astype(np.float32)
 
 
-def synthetic_scan(world: tuple[np.ndarray, np.ndarray], T_map_from_sensor: np.ndarray,
-                   stamp_ns: int, seed: int = 0, frame_id: str = "radar", noise: float = 0.05) -> Any:
+def synthetic_scan(
+    world: tuple[np.ndarray, np.ndarray],
+    T_map_from_sensor: np.ndarray,
+    stamp_ns: int,
+    seed: int = 0,
+    frame_id: str = "radar",
+    noise: float = 0.05,
+) -> Any:
     """A planar ``Scan`` of the landmarks within 80 m and +-60 deg of the sensor."""
     from direg_core.cloud import Scan
     from direg_core.transforms import apply, invert
+
     xy, rcs = world
     rng = np.random.default_rng(seed)
     local = apply(invert(T_map_from_sensor), np.hstack([xy, np.zeros((len(xy), 1))]))
     r, az = np.hypot(local[:, 0], local[:, 1]), np.arctan2(local[:, 1], local[:, 0])
     keep = (r < 80) & (np.abs(az) < np.radians(60)) & (rng.random(len(xy)) < 0.9)
-    pts = local[keep] + np.hstack([rng.normal(0, noise, (keep.sum(), 2)), np.zeros((keep.sum(), 1))])
+    pts = local[keep] + np.hstack(
+        [rng.normal(0, noise, (keep.sum(), 2)), np.zeros((keep.sum(), 1))]
+    )
     feats = np.stack([rcs[keep] + rng.normal(0, 1, keep.sum()), np.zeros(keep.sum())], 1)
-    return Scan(points=pts, features=feats.astype(np.float32), feature_names=("rcs", "v_r"),
-                stamp_ns=stamp_ns, frame_id=frame_id)
+    return Scan(
+        points=pts,
+        features=feats.astype(np.float32),
+        feature_names=("rcs", "v_r"),
+        stamp_ns=stamp_ns,
+        frame_id=frame_id,
+    )
 
 
 def scan_msg(scan: Any) -> Any:
     """rclpy PointCloud2 of a Scan."""
     from direg_core.io.pointcloud2 import scan_to_pointcloud2
+
     return scan_to_pointcloud2(scan, msg_cls="rclpy")
 
 
@@ -193,6 +237,7 @@ def write_untrained_checkpoint(path: Path, step: int, seed: int = 0, cfg: Any = 
     from direg_core.config import DiregConfig
     from direg_core.model import build_model
     from direg_core.training.checkpoint import Checkpoint, save_checkpoint
+
     cfg = cfg or DiregConfig()
     torch.manual_seed(seed)
     model = build_model(cfg)
@@ -200,12 +245,19 @@ def write_untrained_checkpoint(path: Path, step: int, seed: int = 0, cfg: Any = 
     return save_checkpoint(path, Checkpoint(config=cfg, model=state, teacher=state, step=step))
 
 
-def write_synthetic_drive_bags(out_dir: Path, drives: int = 2, scans: int = 12, spacing: float = 2.0,
-                               rate_hz: float = 10.0, seed: int = 0) -> list[Path]:
+def write_synthetic_drive_bags(
+    out_dir: Path,
+    drives: int = 2,
+    scans: int = 12,
+    spacing: float = 2.0,
+    rate_hz: float = 10.0,
+    seed: int = 0,
+) -> list[Path]:
     """Small rosbag2 drives through one landmark world: the same road, lanes 3 m apart, with a
     GNSS-like coarse pose (0.3 m, 1 deg noise) and the GT pose, written by direg_core.io.bags."""
     from direg_core.io.bag_writer import write_drive_bag
     from direg_core.transforms import se2
+
     world = landmark_world(seed=seed)
     rng = np.random.default_rng(seed + 1)
     paths = []
@@ -216,8 +268,9 @@ def write_synthetic_drive_bags(out_dir: Path, drives: int = 2, scans: int = 12, 
             T_gt = se2(spacing * k, 3.0 * d, 0.002 * k)
             s = synthetic_scan(world, T_gt, t0 + int(k * 1e9 / rate_hz), seed=100 * d + k)
             s.T_map_from_sensor_gt = T_gt
-            s.T_map_from_sensor_coarse = T_gt @ se2(rng.normal(0, 0.3), rng.normal(0, 0.3),
-                                                    np.radians(rng.normal(0, 1.0)))
+            s.T_map_from_sensor_coarse = T_gt @ se2(
+                rng.normal(0, 0.3), rng.normal(0, 0.3), np.radians(rng.normal(0, 1.0))
+            )
             s.drive, s.index = f"drive_{d}", k
             out.append(s)
         paths.append(write_drive_bag(out_dir / f"drive_{d}", out))

@@ -1,4 +1,5 @@
 """Forward-backward agreement: the unsupervised score that ranks runs (no ground truth)."""
+
 from __future__ import annotations
 
 from dataclasses import replace
@@ -36,12 +37,17 @@ def test_bad_bounds_and_no_pairs_are_named():
 def test_a_clean_pair_agrees_and_an_unrelated_one_does_not():
     source, target = _pair_10m_apart()
     rng = np.random.default_rng(1)
-    noise = Scan(points=np.column_stack([rng.uniform(-30, 30, (300, 2)), np.zeros(300)]),
-                 features=source.features, feature_names=("rcs",))
+    noise = Scan(
+        points=np.column_stack([rng.uniform(-30, 30, (300, 2)), np.zeros(300)]),
+        features=source.features,
+        feature_names=("rcs",),
+    )
     registrar = _registrar(gate_m=0.0)
     clean, unrelated = ScanPair(source, target, np.eye(4)), ScanPair(noise, target, np.eye(4))
     # no ground truth is read: the pairs carry none
     assert clean.T_gt is None and unrelated.T_gt is None
     assert forward_backward_agreement(registrar, [clean], 0.5, 1.0) == 1.0
     assert forward_backward_agreement(registrar, [unrelated], 0.5, 1.0) == 0.0
-    assert forward_backward_agreement(registrar, [clean, unrelated, clean], 0.5, 1.0) == pytest.approx(2 / 3)
+    assert forward_backward_agreement(
+        registrar, [clean, unrelated, clean], 0.5, 1.0
+    ) == pytest.approx(2 / 3)

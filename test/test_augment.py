@@ -1,4 +1,5 @@
 """Student augmentation: rotation about z (2-D) / a random axis (3-D), centring, exact T_aug."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -54,15 +55,18 @@ def test_3d_axes_vary_and_full_range_rotates_far() -> None:
 
 def test_no_rotation_no_centring_is_identity() -> None:
     pts = _cloud(3)
-    aug, T = augment_points(pts, 3, AugmentConfig(max_rotation_deg=0.0, center=False),
-                            np.random.default_rng(0))
+    aug, T = augment_points(
+        pts, 3, AugmentConfig(max_rotation_deg=0.0, center=False), np.random.default_rng(0)
+    )
     np.testing.assert_allclose(T, np.eye(4), atol=1e-12)
     np.testing.assert_array_equal(aug, pts)
 
 
 def test_transformed_scan_rebuilds_the_augmented_points_exactly() -> None:
     pts = _cloud(2, 50)
-    scan = Scan(points=pts, features=np.arange(50, dtype=np.float32)[:, None], feature_names=("rcs",))
+    scan = Scan(
+        points=pts, features=np.arange(50, dtype=np.float32)[:, None], feature_names=("rcs",)
+    )
     aug, T = augment_points(pts, 2, AugmentConfig(), np.random.default_rng(4))
     moved = transformed_scan(scan, T)
     np.testing.assert_array_equal(moved.points, aug)

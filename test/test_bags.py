@@ -1,4 +1,5 @@
 """Bag round trips on MCAP and sqlite3: stamps, points, features, interpolated sensor poses."""
+
 from __future__ import annotations
 
 import warnings
@@ -33,10 +34,18 @@ def make_scans(n: int, drive: str = "d0", seed: int = 0) -> list[Scan]:
         stamp = T0 + 500_000_000 + i * PERIOD
         m = int(rng.integers(150, 400))
         pts = np.c_[rng.uniform(0, 150, (m, 2)), np.zeros(m)]
-        out.append(Scan(points=pts, features=rng.normal(0, 5, (m, 2)).astype(np.float32),
-                        feature_names=("rcs", "v_r"), stamp_ns=stamp, frame_id="radar",
-                        T_map_from_sensor_gt=T_map_from_base(stamp) @ MOUNT @ se2(0.01, 0, 0),
-                        drive=drive, index=i))
+        out.append(
+            Scan(
+                points=pts,
+                features=rng.normal(0, 5, (m, 2)).astype(np.float32),
+                feature_names=("rcs", "v_r"),
+                stamp_ns=stamp,
+                frame_id="radar",
+                T_map_from_sensor_gt=T_map_from_base(stamp) @ MOUNT @ se2(0.01, 0, 0),
+                drive=drive,
+                index=i,
+            )
+        )
     return out
 
 
@@ -48,8 +57,14 @@ def storage(request: pytest.FixtureRequest) -> str:
 def test_write_read_round_trip(tmp_path: Path, storage: str) -> None:
     scans = make_scans(25)
     coarse = [(T0 + k * 250_000_000, T_map_from_base(T0 + k * 250_000_000)) for k in range(12)]
-    bag = write_drive_bag(tmp_path / "drive_a", iter(scans), coarse=coarse, T_base_from_radar=MOUNT,
-                          storage=storage, metadata={"seed": 3, "T": np.eye(2)})
+    bag = write_drive_bag(
+        tmp_path / "drive_a",
+        iter(scans),
+        coarse=coarse,
+        T_base_from_radar=MOUNT,
+        storage=storage,
+        metadata={"seed": 3, "T": np.eye(2)},
+    )
     assert read_bag_metadata(bag) == {"seed": 3, "T": [[1.0, 0.0], [0.0, 1.0]]}
     reader = BagReader(bag)
     topics = reader.topics()
@@ -67,8 +82,9 @@ def test_write_read_round_trip(tmp_path: Path, storage: str) -> None:
         np.testing.assert_array_equal(b.features, s.features)
         np.testing.assert_allclose(b.T_map_from_sensor_gt, s.T_map_from_sensor_gt, atol=1e-9)
         if s.stamp_ns <= last_coarse:
-            np.testing.assert_allclose(b.T_map_from_sensor_coarse,
-                                       T_map_from_base(s.stamp_ns) @ MOUNT, atol=1e-9)
+            np.testing.assert_allclose(
+                b.T_map_from_sensor_coarse, T_map_from_base(s.stamp_ns) @ MOUNT, atol=1e-9
+            )
         else:
             assert b.T_map_from_sensor_coarse is None
     assert [b.index for b in back] == list(range(25))
@@ -86,15 +102,17 @@ def test_gaps_are_not_bridged(tmp_path: Path) -> None:
 
 
 def test_identity_mount_without_tf_static(tmp_path: Path) -> None:
-    bag = write_drive_bag(tmp_path / "notf", make_scans(3), tf_static_topic="/not_tf",
-                          T_base_from_radar=MOUNT)
+    bag = write_drive_bag(
+        tmp_path / "notf", make_scans(3), tf_static_topic="/not_tf", T_base_from_radar=MOUNT
+    )
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # absent topic: identity, silently
         back = list(BagReader(bag))
     # GT was written as base poses = sensor @ inv(mount); read with no mount it stays base poses
     s = make_scans(3)[1]
-    np.testing.assert_allclose(back[1].T_map_from_sensor_gt,
-                               s.T_map_from_sensor_gt @ np.linalg.inv(MOUNT), atol=1e-9)
+    np.testing.assert_allclose(
+        back[1].T_map_from_sensor_gt, s.T_map_from_sensor_gt @ np.linalg.inv(MOUNT), atol=1e-9
+    )
 
 
 def test_many_bags_folder_and_bare_files(tmp_path: Path, storage: str) -> None:

@@ -1,4 +1,5 @@
 """Checkpoints: atomic writes, full round trip, clear errors, inference loading (teacher)."""
+
 from __future__ import annotations
 
 import random
@@ -27,9 +28,18 @@ def _ckpt(cfg: DiregConfig) -> ck.Checkpoint:
     student, teacher = build_model(cfg), build_model(cfg)
     opt = torch.optim.SGD(student.parameters(), lr=0.1, momentum=0.8)
     sched = torch.optim.lr_scheduler.ExponentialLR(opt, 0.99)
-    return ck.Checkpoint(config=cfg, model=student.state_dict(), teacher=teacher.state_dict(),
-                         optimizer=opt.state_dict(), scheduler=sched.state_dict(), step=12, epoch=3,
-                         best_metric=0.5, rng=ck.rng_states(), trainer_state={"total_steps": 40})
+    return ck.Checkpoint(
+        config=cfg,
+        model=student.state_dict(),
+        teacher=teacher.state_dict(),
+        optimizer=opt.state_dict(),
+        scheduler=sched.state_dict(),
+        step=12,
+        epoch=3,
+        best_metric=0.5,
+        rng=ck.rng_states(),
+        trainer_state={"total_steps": 40},
+    )
 
 
 def test_round_trip_restores_everything_and_rng(tmp_path: Path) -> None:

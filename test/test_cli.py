@@ -1,4 +1,5 @@
 """`direg` CLI contracts: register and eval on a user's files, clear errors on bad input."""
+
 from __future__ import annotations
 
 import json
@@ -59,15 +60,30 @@ def test_register_missing_checkpoint_is_one_clear_line(pair_files, tmp_path, cap
 
 def test_eval_prior_and_checkpoint_on_a_pairs_csv(pair_files, checkpoint, tmp_path, capsys) -> None:
     src, tgt, T = pair_files
-    csv = write_pairs_csv(tmp_path / "pairs.csv", [PairEntry(src, tgt, T, None),
-                                                   PairEntry(src, tgt, T, T)])
+    csv = write_pairs_csv(
+        tmp_path / "pairs.csv", [PairEntry(src, tgt, T, None), PairEntry(src, tgt, T, T)]
+    )
     out_json = tmp_path / "prior.json"
     assert main(["eval", "--pairs", str(csv), "--method", "prior", "--json", str(out_json)]) == 0
     res = json.loads(out_json.read_text())
     # the second row's prior is the GT itself: the prior alone registers exactly that one
     assert res["summary"]["RR"] == pytest.approx(0.5) and len(res["pairs"]) == 2
-    assert main(["eval", "--pairs", str(csv), "--checkpoint", str(checkpoint), "--rte", "2",
-                 "--rre", "5"]) == 0
+    assert (
+        main(
+            [
+                "eval",
+                "--pairs",
+                str(csv),
+                "--checkpoint",
+                str(checkpoint),
+                "--rte",
+                "2",
+                "--rre",
+                "5",
+            ]
+        )
+        == 0
+    )
     assert "RR (%)" in capsys.readouterr().out
 
 
@@ -90,13 +106,17 @@ def test_eval_refuses_3d_clouds_under_the_2d_radar_setting(tmp_path, capsys) -> 
     # voxels) printed a table of garbage (FPFH 0 % RR, RRE 120 deg) without a word of warning.
     from direg_core.cloud import Scan
     from direg_core.io.files import save_cloud
+
     rng = np.random.default_rng(0)
     for name in ("a", "b"):  # .ply, as 3DMatch ships its fragments
         pts = _room(rng)
-        save_cloud(tmp_path / f"{name}.ply", Scan(points=pts, features=np.zeros((len(pts), 1),
-                                                  np.float32), feature_names=("rcs",)))
-    csv = write_pairs_csv(tmp_path / "pairs.csv", [PairEntry(tmp_path / "a.ply", tmp_path / "b.ply",
-                                                             np.eye(4), None)])
+        save_cloud(
+            tmp_path / f"{name}.ply",
+            Scan(points=pts, features=np.zeros((len(pts), 1), np.float32), feature_names=("rcs",)),
+        )
+    csv = write_pairs_csv(
+        tmp_path / "pairs.csv", [PairEntry(tmp_path / "a.ply", tmp_path / "b.ply", np.eye(4), None)]
+    )
     assert main(["eval", "--pairs", str(csv), "--method", "fpfh"]) == 2
     err = capsys.readouterr().err
     assert "a.ply" in err and "3-D" in err and "voxel.dim 2" in err and "--config 3dmatch" in err
@@ -109,8 +129,9 @@ def test_eval_refuses_a_3d_npy_whose_z_would_be_read_as_rcs(tmp_path, capsys) ->
     rng = np.random.default_rng(0)
     for name in ("a", "b"):
         np.save(tmp_path / f"{name}.npy", _room(rng, 20000))
-    csv = write_pairs_csv(tmp_path / "pairs.csv", [PairEntry(tmp_path / "a.npy", tmp_path / "b.npy",
-                                                             np.eye(4), None)])
+    csv = write_pairs_csv(
+        tmp_path / "pairs.csv", [PairEntry(tmp_path / "a.npy", tmp_path / "b.npy", np.eye(4), None)]
+    )
     assert main(["eval", "--pairs", str(csv), "--method", "fpfh"]) == 2
     err = capsys.readouterr().err
     assert "points per 0.5 m cell" in err and "--config 3dmatch" in err
@@ -118,6 +139,7 @@ def test_eval_refuses_a_3d_npy_whose_z_would_be_read_as_rcs(tmp_path, capsys) ->
 
 def test_register_refuses_planar_clouds_with_a_3d_checkpoint(pair_files, tmp_path, capsys) -> None:
     from direg_core.config import load_config
+
     cfg = load_config("3dmatch")
     cfg.model.encoder_channels, cfg.model.decoder_channels = [4, 8, 8, 8], [8, 8, 8, 8]
     ckpt = write_untrained_checkpoint(tmp_path / "m3.pt", step=0, cfg=cfg)
@@ -131,6 +153,7 @@ def test_register_refuses_planar_clouds_with_a_3d_checkpoint(pair_files, tmp_pat
 
 def test_config_prints_what_a_run_uses_and_reads_back(tmp_path, capsys) -> None:
     from direg_core.config import DiregConfig, load_config
+
     assert main(["config"]) == 0
     out = capsys.readouterr().out
     f = tmp_path / "dumped.yaml"
@@ -152,12 +175,16 @@ def test_an_unknown_preset_is_one_clear_line(capsys) -> None:
 def test_the_cli_imports_no_ros_until_a_ros_verb_runs() -> None:
     import subprocess
     import sys
-    code = ("import sys; from direg_core.cli import build_parser; build_parser()\n"
-            "import direg_core.demo, direg_core.registrar, direg_core.training.trainer\n"
-            "print(sorted(m for m in sys.modules if m.split('.')[0] in "
-            "('rclpy', 'direg_ros', 'rosidl_runtime_py')))")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
-                         check=True)
+
+    code = (
+        "import sys; from direg_core.cli import build_parser; build_parser()\n"
+        "import direg_core.demo, direg_core.registrar, direg_core.training.trainer\n"
+        "print(sorted(m for m in sys.modules if m.split('.')[0] in "
+        "('rclpy', 'direg_ros', 'rosidl_runtime_py')))"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True
+    )
     assert out.stdout.strip() == "[]"
 
 
@@ -170,14 +197,39 @@ def test_ctrl_c_stops_default_training_promptly_and_leaves_a_checkpoint(tmp_path
     import subprocess
     import sys
     import time
+
     out = tmp_path / "run"
-    small = ["--set", "sim.world.city_grid=2", "--set", "sim.world.rural_length=400.0",
-             "--set", "sim.world.highway_length=600.0", "--set", "sim.fleet.num_drives=3",
-             "--set", "sim.fleet.num_cars=2"]
+    small = [
+        "--set",
+        "sim.world.city_grid=2",
+        "--set",
+        "sim.world.rural_length=400.0",
+        "--set",
+        "sim.world.highway_length=600.0",
+        "--set",
+        "sim.fleet.num_drives=3",
+        "--set",
+        "sim.fleet.num_cars=2",
+    ]
     env = {k: v for k, v in os.environ.items() if k not in ("OMP_NUM_THREADS", "MKL_NUM_THREADS")}
-    proc = subprocess.Popen([sys.executable, "-m", "direg_core.cli", "train", "--out", str(out),
-                             "--budget", "10", *small], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, start_new_session=True, env=env)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "direg_core.cli",
+            "train",
+            "--out",
+            str(out),
+            "--budget",
+            "10",
+            *small,
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+        env=env,
+    )
     try:
         deadline = time.monotonic() + 300
         while time.monotonic() < deadline and proc.poll() is None:

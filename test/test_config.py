@@ -1,5 +1,6 @@
 """Typed YAML configuration: the shipped files load, bad keys / types / combinations are refused
 with a message naming the option."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -24,7 +25,11 @@ def test_defaults_are_the_product_radar_setting():
     c = DiregConfig()
     assert (c.voxel.dim, c.voxel.voxel_size, c.ransac.iterations) == (2, 0.5, 5000)
     assert not c.icp.enabled
-    assert (c.matching.top_k, c.ransac.refine_thresholds, c.ransac.prior_sigma_m) == (12, [1.0, 0.5], 4.0)
+    assert (c.matching.top_k, c.ransac.refine_thresholds, c.ransac.prior_sigma_m) == (
+        12,
+        [1.0, 0.5],
+        4.0,
+    )
     t = c.train
     assert (t.lr, t.momentum, t.weight_decay, t.lr_decay, t.batch_size) == (0.3, 0.8, 1e-4, 0.99, 8)
     assert (t.label_max_cycle_m, t.label_max_cycle_deg, t.label_pool) == (1.0, 2.0, 3)
@@ -36,12 +41,26 @@ def test_defaults_are_the_product_radar_setting():
 def test_paper_preset_holds_the_paper_settings():
     radar, match = load_config("paper"), load_config("3dmatch")
     assert (radar.voxel.dim, radar.voxel.voxel_size, radar.ransac.iterations) == (2, 0.5, 5000)
-    assert (radar.matching.top_k, radar.ransac.refine_thresholds, radar.ransac.prior_sigma_m) == (1, [1.0], 0.0)
+    assert (radar.matching.top_k, radar.ransac.refine_thresholds, radar.ransac.prior_sigma_m) == (
+        1,
+        [1.0],
+        0.0,
+    )
     t = radar.train
     assert (t.lr, t.momentum, t.weight_decay, t.lr_decay, t.batch_size) == (0.1, 0.8, 1e-4, 0.99, 8)
-    assert (t.num_pos_per_batch, t.num_neg_per_batch, t.pos_margin, t.neg_margin) == (1024, 256, 0.1, 1.4)
+    assert (t.num_pos_per_batch, t.num_neg_per_batch, t.pos_margin, t.neg_margin) == (
+        1024,
+        256,
+        0.1,
+        1.4,
+    )
     # the paper's teacher: every label used, one batch per step, in the paper's order
-    assert (t.min_label_inlier_ratio, t.label_max_cycle_m, t.label_max_cycle_deg, t.label_pool) == (0, 0, 0, 1)
+    assert (t.min_label_inlier_ratio, t.label_max_cycle_m, t.label_max_cycle_deg, t.label_pool) == (
+        0,
+        0,
+        0,
+        1,
+    )
     assert (t.label_max_ambiguity, t.rival_negatives, t.overlap_teacher) == (0, False, False)
     assert (match.voxel.dim, match.voxel.voxel_size, match.ransac.iterations) == (3, 0.05, 10000)
     assert match.icp.enabled and match.icp.max_correspondence_distance == pytest.approx(0.07)
@@ -58,6 +77,7 @@ def test_an_unknown_preset_or_a_missing_file_is_an_error_naming_the_presets(tmp_
 
 def test_to_yaml_gives_the_same_config_back(tmp_path):
     from direg_core.config import to_yaml
+
     cfg = load_config("paper", parse_override("train.lr=0.07"))
     f = tmp_path / "dumped.yaml"
     f.write_text(to_yaml(cfg))
@@ -67,6 +87,7 @@ def test_to_yaml_gives_the_same_config_back(tmp_path):
 
 def test_with_overrides_applies_dotted_keys_and_validates():
     from direg_core.config import with_overrides
+
     cfg = with_overrides(DiregConfig(), {"ransac.prior_sigma_m": 2.0, "icp.enabled": True})
     assert cfg.ransac.prior_sigma_m == 2.0 and cfg.icp.enabled
     with pytest.raises(ConfigError, match=r"ransac\.prior_sgima"):
@@ -109,33 +130,57 @@ def test_missing_and_malformed_files_are_named(tmp_path):
         load_config(bad)
 
 
-@pytest.mark.parametrize("override, match", [
-    ({"voxel": {"voxel_size": 0.0}}, "voxel.voxel_size"),
-    ({"voxel": {"feature_scale": [0.0]}}, "feature_scale"),
-    ({"voxel": {"feature_fields": ["rcs", "v_r"]}}, "feature_offset"),
-    ({"ransac": {"iterations": 0}}, "ransac.iterations"),
-    ({"train": {"batch_size": 0}}, "train.batch_size"),
-    ({"train": {"ema_start": 0.99, "ema_end": 0.9}}, "ema_start"),
-    ({"ransac": {"max_correction_m": -1.0}}, "max_correction_m"),
-    ({"voxel": {"dim": 3}, "ransac": {"max_correction_deg": 5.0, "prior_sigma_m": 0.0}},
-     "max_correction_deg gate the 2-D RANSAC only"),
-    ({"ransac": {"prior_sigma_m": -1.0}}, "ransac.prior_sigma_m"),
-    ({"voxel": {"dim": 3}, "ransac": {"prior_sigma_m": 4.0}}, "ransac.prior_sigma_m"),
-    ({"train": {"label_pool": 0}}, "train.label_pool"),
-    ({"train": {"label_max_cycle_deg": -1.0}}, "label_max_cycle"),
-    ({"train": {"label_max_ambiguity": 1.5}}, "train.label_max_ambiguity"),
-    ({"voxel": {"dim": 3}, "ransac": {"prior_sigma_m": 0.0},
-      "train": {"label_max_ambiguity": 0.8, "rival_negatives": False}}, "train.label_max_ambiguity"),
-    ({"ransac": {"distinct_m": 0.0}}, "ransac.distinct_m"),
-    ({"voxel": {"dim": 3}, "ransac": {"prior_sigma_m": 0.0}, "train": {"rival_negatives": True}},
-     "train.rival_negatives"),
-    ({"ransac": {"num_rivals": -1}}, "ransac.num_rivals"),
-    ({"train": {"rival_weight": -1.0}}, "train.rival_weight"),
-    ({"ransac": {"num_rivals": 0}, "train": {"rival_negatives": True}}, "ransac.num_rivals"),
-    ({"registrar": {"max_ambiguity": -0.1}}, "registrar.max_ambiguity"),
-    ({"voxel": {"dim": 3}, "ransac": {"prior_sigma_m": 0.0}, "train": {"rival_negatives": False},
-      "registrar": {"max_ambiguity": 0.8}}, "registrar.max_ambiguity"),
-])
+@pytest.mark.parametrize(
+    "override, match",
+    [
+        ({"voxel": {"voxel_size": 0.0}}, "voxel.voxel_size"),
+        ({"voxel": {"feature_scale": [0.0]}}, "feature_scale"),
+        ({"voxel": {"feature_fields": ["rcs", "v_r"]}}, "feature_offset"),
+        ({"ransac": {"iterations": 0}}, "ransac.iterations"),
+        ({"train": {"batch_size": 0}}, "train.batch_size"),
+        ({"train": {"ema_start": 0.99, "ema_end": 0.9}}, "ema_start"),
+        ({"ransac": {"max_correction_m": -1.0}}, "max_correction_m"),
+        (
+            {"voxel": {"dim": 3}, "ransac": {"max_correction_deg": 5.0, "prior_sigma_m": 0.0}},
+            "max_correction_deg gate the 2-D RANSAC only",
+        ),
+        ({"ransac": {"prior_sigma_m": -1.0}}, "ransac.prior_sigma_m"),
+        ({"voxel": {"dim": 3}, "ransac": {"prior_sigma_m": 4.0}}, "ransac.prior_sigma_m"),
+        ({"train": {"label_pool": 0}}, "train.label_pool"),
+        ({"train": {"label_max_cycle_deg": -1.0}}, "label_max_cycle"),
+        ({"train": {"label_max_ambiguity": 1.5}}, "train.label_max_ambiguity"),
+        (
+            {
+                "voxel": {"dim": 3},
+                "ransac": {"prior_sigma_m": 0.0},
+                "train": {"label_max_ambiguity": 0.8, "rival_negatives": False},
+            },
+            "train.label_max_ambiguity",
+        ),
+        ({"ransac": {"distinct_m": 0.0}}, "ransac.distinct_m"),
+        (
+            {
+                "voxel": {"dim": 3},
+                "ransac": {"prior_sigma_m": 0.0},
+                "train": {"rival_negatives": True},
+            },
+            "train.rival_negatives",
+        ),
+        ({"ransac": {"num_rivals": -1}}, "ransac.num_rivals"),
+        ({"train": {"rival_weight": -1.0}}, "train.rival_weight"),
+        ({"ransac": {"num_rivals": 0}, "train": {"rival_negatives": True}}, "ransac.num_rivals"),
+        ({"registrar": {"max_ambiguity": -0.1}}, "registrar.max_ambiguity"),
+        (
+            {
+                "voxel": {"dim": 3},
+                "ransac": {"prior_sigma_m": 0.0},
+                "train": {"rival_negatives": False},
+                "registrar": {"max_ambiguity": 0.8},
+            },
+            "registrar.max_ambiguity",
+        ),
+    ],
+)
 def test_cross_field_checks_name_the_option(override, match):
     with pytest.raises(ConfigError, match=match):
         load_config(overrides=override)

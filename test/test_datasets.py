@@ -1,4 +1,5 @@
 """Real-data loaders (skipped where ../shared/data is absent) and the gt.log round trip."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -51,7 +52,10 @@ def test_oxford_scans_and_composed_gt(shared_data: Path) -> None:
     far = next(p for p in pairs if p.source.index == 10 and p.target.index == 0)
     assert np.linalg.norm(far.T_gt[:2, 3]) == pytest.approx(19.4, abs=0.1)  # PROVENANCE.md
     # the convention is right only if GT aligns better than identity and than the inverse
-    gt, ident = inlier_fraction(first, first.T_gt, 0.3, 2), inlier_fraction(first, np.eye(4), 0.3, 2)
+    gt, ident = (
+        inlier_fraction(first, first.T_gt, 0.3, 2),
+        inlier_fraction(first, np.eye(4), 0.3, 2),
+    )
     inv = inlier_fraction(first, np.linalg.inv(first.T_gt), 0.3, 2)
     assert gt > 0.6 and gt > ident + 0.1 and gt > inv + 0.1
 
@@ -67,8 +71,9 @@ def test_oxford_sparsify(shared_data: Path) -> None:
         assert rcs == scan.feature("rcs")[az == bin_].max()
     r1 = sparsify_scan(scan, method="random", num_points=300, seed=4)
     assert len(r1) == 300
-    np.testing.assert_array_equal(r1.points, sparsify_scan(scan, method="random", num_points=300,
-                                                           seed=4).points)
+    np.testing.assert_array_equal(
+        r1.points, sparsify_scan(scan, method="random", num_points=300, seed=4).points
+    )
 
 
 def test_astyx_frames(shared_data: Path) -> None:
@@ -83,16 +88,24 @@ def test_astyx_frames(shared_data: Path) -> None:
 
 
 def test_threedmatch_demo_pairs_match_gt_log(shared_data: Path) -> None:
-    pairs = load_demo_pairs(shared_data / "3dmatch_demo_pairs",
-                            ["geotransformer_redkitchen_0_6", "predator_redkitchen_21_34"])
-    gt = gt_log_dict(read_gt_log(shared_data / "3dmatch_benchmark/3DMatch/7-scenes-redkitchen/gt.log"))
-    lo = gt_log_dict(read_gt_log(shared_data / "3dmatch_benchmark/3DLoMatch/7-scenes-redkitchen/gt.log"))
+    pairs = load_demo_pairs(
+        shared_data / "3dmatch_demo_pairs",
+        ["geotransformer_redkitchen_0_6", "predator_redkitchen_21_34"],
+    )
+    gt = gt_log_dict(
+        read_gt_log(shared_data / "3dmatch_benchmark/3DMatch/7-scenes-redkitchen/gt.log")
+    )
+    lo = gt_log_dict(
+        read_gt_log(shared_data / "3dmatch_benchmark/3DLoMatch/7-scenes-redkitchen/gt.log")
+    )
     geo, pred = pairs
     assert (geo.target.index, geo.source.index) == (0, 6)
     np.testing.assert_allclose(geo.T_gt, gt[(0, 6)], atol=1e-7)
     np.testing.assert_allclose(pred.T_gt, lo[(21, 34)], atol=1e-7)
     # "T maps fragment j into frame i": GT aligns the source onto the target (PROVENANCE: ~40 %)
-    assert inlier_fraction(geo, geo.T_gt, 0.0375, 3) > 0.3 > inlier_fraction(geo, np.eye(4), 0.0375, 3)
+    assert (
+        inlier_fraction(geo, geo.T_gt, 0.0375, 3) > 0.3 > inlier_fraction(geo, np.eye(4), 0.0375, 3)
+    )
 
 
 def test_gt_log_round_trip(tmp_path: Path, shared_data: Path) -> None:

@@ -1,4 +1,5 @@
 """`direg demo` end to end on a small world: report, figures and model, resumable, every row."""
+
 from __future__ import annotations
 
 import json

@@ -1,4 +1,5 @@
 """EMA teacher: the cosine momentum schedule and the parameter + BatchNorm-buffer update."""
+
 from __future__ import annotations
 
 import math
@@ -18,7 +19,8 @@ def test_schedule_follows_the_cosine_from_start_to_end() -> None:
     assert ema_momentum(250, total, 0.9, 1.0) == pytest.approx(1.0)  # past the plan: frozen
     for s in (7, 33, 81):
         assert ema_momentum(s, total, 0.9, 1.0) == pytest.approx(
-            1 - 0.1 * (math.cos(math.pi * s / total) + 1) / 2)
+            1 - 0.1 * (math.cos(math.pi * s / total) + 1) / 2
+        )
     vals = [ema_momentum(s, total) for s in range(total + 1)]
     assert all(b >= a for a, b in zip(vals, vals[1:]))
 

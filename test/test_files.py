@@ -1,4 +1,5 @@
 """Cloud files (.npy/.pcd/.ply), pairs CSV and matrix text files."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -24,8 +25,11 @@ from direg_core.transforms import se2
 
 def _scan(n: int = 50) -> Scan:
     rng = np.random.default_rng(0)
-    return Scan(points=rng.normal(0, 20, (n, 3)), features=rng.uniform(0, 50, (n, 2)).astype(np.float32),
-                feature_names=("intensity", "v_r"))
+    return Scan(
+        points=rng.normal(0, 20, (n, 3)),
+        features=rng.uniform(0, 50, (n, 2)).astype(np.float32),
+        feature_names=("intensity", "v_r"),
+    )
 
 
 @pytest.mark.parametrize("name", ["c.pcd", "c.ply", "c.npy"])
@@ -43,8 +47,11 @@ def test_save_load_round_trip(tmp_path: Path, name: str, binary: bool) -> None:
 def test_npy_columns_and_errors(tmp_path: Path) -> None:
     arr = np.random.default_rng(1).normal(size=(10, 5))
     np.save(tmp_path / "cloud.npy", arr)
-    with pytest.raises(DiregInputError, match=r"cloud.npy has 5 columns; the checkpoint expects "
-                                              r"3 \(x, y, rcs\) or 4 \(x, y, z, rcs\)"):
+    with pytest.raises(
+        DiregInputError,
+        match=r"cloud.npy has 5 columns; the checkpoint expects "
+        r"3 \(x, y, rcs\) or 4 \(x, y, z, rcs\)",
+    ):
         load_cloud(tmp_path / "cloud.npy", ("rcs",), dim=2, expected_by="the checkpoint")
     s = load_cloud(tmp_path / "cloud.npy", ("rcs", "v_r"), dim=3)
     np.testing.assert_allclose(s.feature("v_r"), arr[:, 4].astype(np.float32))
@@ -62,8 +69,11 @@ def test_npy_columns_and_errors(tmp_path: Path) -> None:
 
 def test_missing_feature_is_named(tmp_path: Path) -> None:
     save_cloud(tmp_path / "c.pcd", Scan(points=np.zeros((3, 3))))
-    with pytest.raises(DiregInputError, match=r"c.pcd has no field for feature 'rcs' \(looked for "
-                                              r"rcs, amplitude, snr, intensity; fields: x, y, z\)"):
+    with pytest.raises(
+        DiregInputError,
+        match=r"c.pcd has no field for feature 'rcs' \(looked for "
+        r"rcs, amplitude, snr, intensity; fields: x, y, z\)",
+    ):
         load_cloud(tmp_path / "c.pcd", ("rcs",))
 
 
@@ -74,7 +84,9 @@ def test_ply_written_by_open3d(tmp_path: Path) -> None:
     pc.colors = o3d.utility.Vector3dVector(np.full((40, 3), 0.5))
     for ascii_ in (True, False):
         o3d.io.write_point_cloud(str(tmp_path / "o.ply"), pc, write_ascii=ascii_)
-        np.testing.assert_allclose(load_cloud(tmp_path / "o.ply").points, pts, atol=1e-5)  # ascii: 6 digits
+        np.testing.assert_allclose(
+            load_cloud(tmp_path / "o.ply").points, pts, atol=1e-5
+        )  # ascii: 6 digits
 
 
 def test_pcd_binary_compressed(tmp_path: Path) -> None:
@@ -82,12 +94,17 @@ def test_pcd_binary_compressed(tmp_path: Path) -> None:
     xyz = np.arange(12, dtype="<f4").reshape(4, 3)
     column_major = b"".join(xyz[:, k].tobytes() for k in range(3))
     # a valid LZF stream of literal runs only (<= 32 bytes each)
-    lzf = b"".join(bytes([len(c) - 1]) + c for c in
-                   (column_major[i:i + 32] for i in range(0, len(column_major), 32)))
-    head = (b"VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\nWIDTH 4\nHEIGHT 1\n"
-            b"POINTS 4\nDATA binary_compressed\n")
-    (tmp_path / "z.pcd").write_bytes(head + np.array([len(lzf), len(column_major)], "<u4").tobytes()
-                                     + lzf)
+    lzf = b"".join(
+        bytes([len(c) - 1]) + c
+        for c in (column_major[i : i + 32] for i in range(0, len(column_major), 32))
+    )
+    head = (
+        b"VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\nWIDTH 4\nHEIGHT 1\n"
+        b"POINTS 4\nDATA binary_compressed\n"
+    )
+    (tmp_path / "z.pcd").write_bytes(
+        head + np.array([len(lzf), len(column_major)], "<u4").tobytes() + lzf
+    )
     np.testing.assert_array_equal(load_cloud(tmp_path / "z.pcd").points, xyz)
     with pytest.raises(DiregInputError, match="LZF"):
         lzf_decompress(bytes([0x80, 9]), 9)
@@ -104,9 +121,12 @@ def test_real_pcd_files(shared_data: Path) -> None:
 
 def test_pairs_csv_round_trip(tmp_path: Path) -> None:
     (tmp_path / "clouds").mkdir()
-    entries = [PairEntry(tmp_path / "clouds/a.npy", tmp_path / "clouds/b.npy", se2(1, 2, 0.3),
-                         se2(1.1, 2, 0.3)),
-               PairEntry(tmp_path / "clouds/c.npy", tmp_path / "clouds/d.npy", None, None)]
+    entries = [
+        PairEntry(
+            tmp_path / "clouds/a.npy", tmp_path / "clouds/b.npy", se2(1, 2, 0.3), se2(1.1, 2, 0.3)
+        ),
+        PairEntry(tmp_path / "clouds/c.npy", tmp_path / "clouds/d.npy", None, None),
+    ]
     csv = write_pairs_csv(tmp_path / "pairs.csv", entries)
     text = csv.read_text().splitlines()
     assert text[0] == "source,target,T_target_from_source,prior"
@@ -119,8 +139,10 @@ def test_pairs_csv_round_trip(tmp_path: Path) -> None:
     for name in "abc":
         save_cloud(tmp_path / f"clouds/{name}.npy", Scan(points=np.ones((3, 3))))
     save_cloud(tmp_path / "clouds/d.npy", Scan(points=np.ones((3, 3))))
-    write_pairs_csv(tmp_path / "p2.csv", entries + [PairEntry(tmp_path / "clouds/a.npy",
-                                                              tmp_path / "clouds/c.npy", None, None)])
+    write_pairs_csv(
+        tmp_path / "p2.csv",
+        entries + [PairEntry(tmp_path / "clouds/a.npy", tmp_path / "clouds/c.npy", None, None)],
+    )
     pairs = load_pairs_csv(tmp_path / "p2.csv")
     assert [p.name for p in pairs] == ["a.npy->b.npy", "c.npy->d.npy", "a.npy->c.npy"]
     assert pairs[0].source is pairs[2].source  # read once, shared
@@ -140,8 +162,10 @@ def test_matrix_txt_forms(tmp_path: Path) -> None:
     T = se2(3, -1, 0.2)
     save_matrix_txt(tmp_path / "T.txt", T)
     np.testing.assert_array_equal(load_matrix_txt(tmp_path / "T.txt"), T)
-    np.savetxt(tmp_path / "se2.txt", [[np.cos(0.2), -np.sin(0.2), 3], [np.sin(0.2), np.cos(0.2), -1],
-                                      [0, 0, 1]])
+    np.savetxt(
+        tmp_path / "se2.txt",
+        [[np.cos(0.2), -np.sin(0.2), 3], [np.sin(0.2), np.cos(0.2), -1], [0, 0, 1]],
+    )
     np.testing.assert_allclose(load_matrix_txt(tmp_path / "se2.txt"), T, atol=1e-15)
     np.savetxt(tmp_path / "kitti.txt", T[:3].reshape(1, 12))
     np.testing.assert_allclose(load_matrix_txt(tmp_path / "kitti.txt"), T)

@@ -1,4 +1,5 @@
 """FPFH features and the classical FPFH + RANSAC baseline, in 3-D and 2-D."""
+
 from __future__ import annotations
 
 import time
@@ -42,34 +43,58 @@ def box_surface(rng, center, size, density):
 
 def room(rng, density=150.0):
     """A 4 m x 4 m corner of a room: floor, two walls, four boxes (points per m^2: density)."""
+
     def plane(n, fill):
         return fill(int(n * density))
+
     floor = plane(16, lambda n: np.c_[rng.uniform(-2, 2, (n, 2)), np.zeros(n)])
-    wall_a = plane(10, lambda n: np.c_[rng.uniform(-2, 2, n), np.full(n, 2.0), rng.uniform(0, 2.5, n)])
-    wall_b = plane(10, lambda n: np.c_[np.full(n, -2.0), rng.uniform(-2, 2, n), rng.uniform(0, 2.5, n)])
-    boxes = [box_surface(rng, c, s, density) for c, s in [
-        ([0.5, 0.3, 0.4], [0.8, 0.6, 0.8]), ([-1, 1, 0.25], [0.5, 0.5, 0.5]),
-        ([1.2, -1.0, 0.6], [0.4, 1.0, 1.2]), ([-0.8, -1.1, 0.15], [1.0, 0.4, 0.3])]]
+    wall_a = plane(
+        10, lambda n: np.c_[rng.uniform(-2, 2, n), np.full(n, 2.0), rng.uniform(0, 2.5, n)]
+    )
+    wall_b = plane(
+        10, lambda n: np.c_[np.full(n, -2.0), rng.uniform(-2, 2, n), rng.uniform(0, 2.5, n)]
+    )
+    boxes = [
+        box_surface(rng, c, s, density)
+        for c, s in [
+            ([0.5, 0.3, 0.4], [0.8, 0.6, 0.8]),
+            ([-1, 1, 0.25], [0.5, 0.5, 0.5]),
+            ([1.2, -1.0, 0.6], [0.4, 1.0, 1.2]),
+            ([-0.8, -1.1, 0.15], [1.0, 0.4, 0.3]),
+        ]
+    ]
     return np.vstack([floor, wall_a, wall_b] + boxes)
 
 
 def road(rng):
     """A radar-like planar world (metres): guardrails, side streets, poles."""
+
     def seg(a, b, n):
         u = rng.random((n, 1))
         return np.asarray(a) * (1 - u) + np.asarray(b) * u
-    parts = [seg([-40, -6], [40, -6], 400), seg([-40, 7], [-5, 7], 200), seg([-5, 7], [-5, 15], 60),
-             seg([5, 7], [40, 7], 200), seg([5, 7], [5, 12], 40), seg([12, 7], [18, 14], 60),
-             seg([-25, -6], [-25, -14], 60), seg([20, -6], [28, -12], 60)]
-    parts += [np.asarray(c) + rng.normal(0, 0.2, (8, 2)) for c in
-              [(-30, 3), (-12, -3), (0, 4), (15, 2), (30, -2), (-20, 10), (25, 10)]]
+
+    parts = [
+        seg([-40, -6], [40, -6], 400),
+        seg([-40, 7], [-5, 7], 200),
+        seg([-5, 7], [-5, 15], 60),
+        seg([5, 7], [40, 7], 200),
+        seg([5, 7], [5, 12], 40),
+        seg([12, 7], [18, 14], 60),
+        seg([-25, -6], [-25, -14], 60),
+        seg([20, -6], [28, -12], 60),
+    ]
+    parts += [
+        np.asarray(c) + rng.normal(0, 0.2, (8, 2))
+        for c in [(-30, 3), (-12, -3), (0, 4), (15, 2), (30, -2), (-20, 10), (25, 10)]
+    ]
     return np.vstack(parts)
 
 
 def scan_pair_3d(rng):
     """Two independent samplings of the room seen from two sensor poses, in their own frames."""
-    T_w_s = from_rt(rotation_about_axis([0, 0, 1], 0.3) @ rotation_about_axis([1, 0, 0], 0.1),
-                    [0.2, -0.3, 1.0])
+    T_w_s = from_rt(
+        rotation_about_axis([0, 0, 1], 0.3) @ rotation_about_axis([1, 0, 0], 0.1), [0.2, -0.3, 1.0]
+    )
     T_w_t = from_rt(rotation_about_axis([0, 0, 1], -1.5), [-0.3, 0.2, 1.2])
     src, tgt = room(rng), room(rng)
     src = apply(invert(T_w_s), src + rng.normal(0, 0.005, src.shape))
@@ -104,7 +129,9 @@ def test_planar_normals_lie_in_the_plane_and_face_the_viewpoint():
     n = _planar_normals(xy, 1.5, np.zeros(3))
     np.testing.assert_allclose(n[:, 2], 0.0)
     np.testing.assert_allclose(np.linalg.norm(n, axis=1), 1.0)
-    np.testing.assert_allclose(n[:, :2], np.tile([0.0, -1.0], (200, 1)), atol=1e-9)  # towards origin
+    np.testing.assert_allclose(
+        n[:, :2], np.tile([0.0, -1.0], (200, 1)), atol=1e-9
+    )  # towards origin
 
 
 def test_2d_fpfh_is_rotation_invariant():
@@ -124,16 +151,18 @@ def test_fpfh_ransac_registers_a_3d_room():
     assert res.ok
     assert translation_error(res.T, T_gt) < 0.05 and rotation_error_deg(res.T, T_gt) < 1.0
     # ICP (FCGF's 3DMatch setting, scaled to this 10 cm voxel) tightens it further.
-    res_icp = fpfh_register(src, tgt, 3, 0.1, RANSAC_3D,
-                            IcpConfig(enabled=True, max_correspondence_distance=0.1))
+    res_icp = fpfh_register(
+        src, tgt, 3, 0.1, RANSAC_3D, IcpConfig(enabled=True, max_correspondence_distance=0.1)
+    )
     assert translation_error(res_icp.T, T_gt) < 0.02 and rotation_error_deg(res_icp.T, T_gt) < 0.5
 
 
 @pytest.mark.parametrize("yaw", [0.3, 2.5])
 def test_fpfh_ransac_registers_a_2d_road(yaw):
     src, tgt, T_gt = scan_pair_2d(np.random.default_rng(4), yaw)
-    res, src_c, tgt_c = fpfh_register(src, tgt, 2, 0.5, RansacConfig(), IcpConfig(),
-                                      return_correspondences=True)
+    res, src_c, tgt_c = fpfh_register(
+        src, tgt, 2, 0.5, RansacConfig(), IcpConfig(), return_correspondences=True
+    )
     assert res.ok
     # The radar success thresholds (the defaults): 0.5 m, 1 deg.
     assert translation_error(res.T, T_gt) < 0.5 and rotation_error_deg(res.T, T_gt) < 1.0
@@ -145,8 +174,9 @@ def test_fpfh_ransac_registers_a_2d_road(yaw):
 def test_fpfh_register_with_prior_returns_the_full_pose():
     src, tgt, T_gt = scan_pair_2d(np.random.default_rng(5), 0.4)
     T_prior = se2(2.0, -1.5, np.radians(10)) @ T_gt  # a GNSS-grade guess
-    res, src_c, tgt_c = fpfh_register(src, tgt, 2, 0.5, RansacConfig(), IcpConfig(), T_prior=T_prior,
-                                      return_correspondences=True)
+    res, src_c, tgt_c = fpfh_register(
+        src, tgt, 2, 0.5, RansacConfig(), IcpConfig(), T_prior=T_prior, return_correspondences=True
+    )
     assert translation_error(res.T, T_gt) < 0.5 and rotation_error_deg(res.T, T_gt) < 1.0
     # The correspondence points are in the prior frame: the correction maps them.
     T_corr = res.T @ invert(T_prior)
@@ -154,26 +184,30 @@ def test_fpfh_register_with_prior_returns_the_full_pose():
     # The stage times, as the Registrar reports them, for the latency bench; the pose is the same.
     split: dict[str, float] = {}
     t0 = time.perf_counter()
-    timed = fpfh_register(src, tgt, 2, 0.5, RansacConfig(), IcpConfig(), T_prior=T_prior,
-                          timings=split)
+    timed = fpfh_register(
+        src, tgt, 2, 0.5, RansacConfig(), IcpConfig(), T_prior=T_prior, timings=split
+    )
     wall = time.perf_counter() - t0
     assert set(split) == {"network", "matching", "solver"} and min(split.values()) > 0
     assert sum(split.values()) <= wall
     np.testing.assert_array_equal(timed.T, res.T)
     # The position prior measures the correction at the source sensor (the prior's translation):
     # a guess 2.5 m off keeps the pose; without a guess it is off, whatever sigma says.
-    soft = fpfh_register(src, tgt, 2, 0.5, RansacConfig(prior_sigma_m=4.0), IcpConfig(),
-                         T_prior=T_prior)
+    soft = fpfh_register(
+        src, tgt, 2, 0.5, RansacConfig(prior_sigma_m=4.0), IcpConfig(), T_prior=T_prior
+    )
     assert translation_error(soft.T, T_gt) < 0.5 and rotation_error_deg(soft.T, T_gt) < 1.0
     no_guess = fpfh_register(src, tgt, 2, 0.5, RansacConfig(prior_sigma_m=0.01), IcpConfig())
     np.testing.assert_array_equal(
-        no_guess.T, fpfh_register(src, tgt, 2, 0.5, RansacConfig(), IcpConfig()).T)
+        no_guess.T, fpfh_register(src, tgt, 2, 0.5, RansacConfig(), IcpConfig()).T
+    )
 
 
 def test_fpfh_register_degenerate_and_bad_input():
     T_prior = se2(1.0, 2.0, 0.1)
-    res = fpfh_register(np.zeros((2, 2)), np.zeros((50, 2)), 2, 0.5, RansacConfig(), IcpConfig(),
-                        T_prior=T_prior)
+    res = fpfh_register(
+        np.zeros((2, 2)), np.zeros((50, 2)), 2, 0.5, RansacConfig(), IcpConfig(), T_prior=T_prior
+    )
     assert not res.ok and np.array_equal(res.T, T_prior)
     res = fpfh_register(np.ones((50, 3)), np.ones((50, 3)), 3, 0.1, RansacConfig(), IcpConfig())
     assert not res.ok

@@ -1,4 +1,5 @@
 """FCGF hardest-contrastive loss: a hand computation, the spatial exclusion, FCGF's reference."""
+
 from __future__ import annotations
 
 import math
@@ -21,8 +22,17 @@ def _relu(x: float) -> float:
 
 def _loss(exclusion: NegativeExclusion | None = None):
     # num_pos / num_hn above the sizes: every positive and every candidate is used.
-    return hardest_contrastive_loss(F0, F1, POS, np.random.default_rng(0), num_pos=10, num_hn=10,
-                                    pos_margin=0.1, neg_margin=1.4, exclusion=exclusion)
+    return hardest_contrastive_loss(
+        F0,
+        F1,
+        POS,
+        np.random.default_rng(0),
+        num_pos=10,
+        num_hn=10,
+        pos_margin=0.1,
+        neg_margin=1.4,
+        exclusion=exclusion,
+    )
 
 
 def test_equals_hand_computation_without_exclusion() -> None:
@@ -42,9 +52,13 @@ def test_equals_hand_computation_without_exclusion() -> None:
 
 
 def test_equals_hand_computation_with_spatial_exclusion() -> None:
-    ex = NegativeExclusion(points0=np.array([[0.0, 0.0], [3.0, 0.0], [3.5, 0.0]]),
-                           points1=np.array([[0.0, 0.0], [0.5, 0.0], [5.0, 0.0]]),
-                           cloud0=np.zeros(3, int), cloud1=np.zeros(3, int), radius=1.0)
+    ex = NegativeExclusion(
+        points0=np.array([[0.0, 0.0], [3.0, 0.0], [3.5, 0.0]]),
+        points1=np.array([[0.0, 0.0], [0.5, 0.0], [5.0, 0.0]]),
+        cloud0=np.zeros(3, int),
+        cloud1=np.zeros(3, int),
+        radius=1.0,
+    )
     pos = (_relu(0.4 - 0.1) + _relu(2.0 - 0.1)) / 2
     # D01, anchor (0, 0): f1_0, f1_1 lie within 1 of target point 0 -> only f1_2 (distance 2)
     # remains, (0, 2) no positive, hinge relu(1.4 - 2) = 0. Anchor (1, 2): only f1_2 itself is
@@ -104,13 +118,15 @@ def test_matches_fcgf_reference_with_sampling_and_gradients() -> None:
     B = F.normalize(torch.randn(280, 32, generator=g), dim=1).requires_grad_()
     rng = np.random.default_rng(1)
     positives = np.stack([rng.integers(0, 300, 900), rng.integers(0, 280, 900)], 1)
-    out = hardest_contrastive_loss(A, B, positives, np.random.default_rng(7), num_pos=256, num_hn=64)
+    out = hardest_contrastive_loss(
+        A, B, positives, np.random.default_rng(7), num_pos=256, num_hn=64
+    )
     ref_pos, ref_neg = _fcgf_reference(A, B, positives, np.random.default_rng(7), 256, 64)
     torch.testing.assert_close(out.pos_loss, ref_pos)
     torch.testing.assert_close(out.neg_loss, ref_neg, rtol=1e-5, atol=1e-6)
     assert out.num_pos == 256
-    ga, = torch.autograd.grad(out.loss, A, retain_graph=True)
-    gr, = torch.autograd.grad(ref_pos + ref_neg, A)
+    (ga,) = torch.autograd.grad(out.loss, A, retain_graph=True)
+    (gr,) = torch.autograd.grad(ref_pos + ref_neg, A)
     torch.testing.assert_close(ga, gr, rtol=1e-4, atol=1e-6)
 
 
@@ -125,17 +141,46 @@ def test_rival_negatives_add_their_hinge_and_leave_the_rest_unchanged() -> None:
     plain = _loss()
     # (0, 1): ||f0_0 - f1_1|| = sqrt 2 > 1.4 -> 0; (2, 0): sqrt(0.08) -> (1.4 - sqrt 0.08)^2.
     neg = np.array([[0, 1], [2, 0]])
-    out = hardest_contrastive_loss(F0, F1, POS, np.random.default_rng(0), num_pos=10, num_hn=10,
-                                   pos_margin=0.1, neg_margin=1.4, negatives=neg)
+    out = hardest_contrastive_loss(
+        F0,
+        F1,
+        POS,
+        np.random.default_rng(0),
+        num_pos=10,
+        num_hn=10,
+        pos_margin=0.1,
+        neg_margin=1.4,
+        negatives=neg,
+    )
     rival = (0.0 + _relu(1.4 - math.sqrt(0.08 + 1e-7)) ** 2) / 2
     assert out.rival_loss.item() == pytest.approx(rival, rel=1e-6) and out.num_rival == 2
-    assert out.pos_loss.item() == plain.pos_loss.item() and out.neg_loss.item() == plain.neg_loss.item()
+    assert (
+        out.pos_loss.item() == plain.pos_loss.item()
+        and out.neg_loss.item() == plain.neg_loss.item()
+    )
     assert out.loss.item() == pytest.approx(plain.loss.item() + rival, rel=1e-6)
-    heavy = hardest_contrastive_loss(F0, F1, POS, np.random.default_rng(0), num_pos=10, num_hn=10,
-                                     pos_margin=0.1, neg_margin=1.4, negatives=neg, rival_weight=3.0)
+    heavy = hardest_contrastive_loss(
+        F0,
+        F1,
+        POS,
+        np.random.default_rng(0),
+        num_pos=10,
+        num_hn=10,
+        pos_margin=0.1,
+        neg_margin=1.4,
+        negatives=neg,
+        rival_weight=3.0,
+    )
     assert heavy.rival_loss.item() == pytest.approx(rival, rel=1e-6)  # reported unweighted
     assert heavy.loss.item() == pytest.approx(plain.loss.item() + 3 * rival, rel=1e-6)
     assert plain.rival_loss is None and plain.num_rival == 0
-    none = hardest_contrastive_loss(F0, F1, POS, np.random.default_rng(0), num_pos=10, num_hn=10,
-                                    negatives=np.zeros((0, 2), np.int64))
+    none = hardest_contrastive_loss(
+        F0,
+        F1,
+        POS,
+        np.random.default_rng(0),
+        num_pos=10,
+        num_hn=10,
+        negatives=np.zeros((0, 2), np.int64),
+    )
     assert none.rival_loss.item() == 0.0 and none.loss.item() == pytest.approx(plain.loss.item())

@@ -1,4 +1,5 @@
 """Point-to-point ICP: 2-D (here) and 3-D (open3d)."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -18,12 +19,20 @@ from direg_core.transforms import (
 
 def planar_structure(rng: np.random.Generator) -> np.ndarray:
     """Radar-like 2-D points: two guardrails, a corner, a few pole clusters (metres)."""
+
     def seg(a, b, n):
         u = rng.random((n, 1))
         return np.asarray(a) * (1 - u) + np.asarray(b) * u
-    parts = [seg([-30, -6], [30, -6], 300), seg([-30, 7], [0, 7], 150), seg([0, 7], [0, 15], 40),
-             seg([10, 7], [25, 12], 80)]
-    parts += [np.asarray(c) + rng.normal(0, 0.2, (8, 2)) for c in [(-20, 2), (-5, -3), (12, 3), (20, -2)]]
+
+    parts = [
+        seg([-30, -6], [30, -6], 300),
+        seg([-30, 7], [0, 7], 150),
+        seg([0, 7], [0, 15], 40),
+        seg([10, 7], [25, 12], 80),
+    ]
+    parts += [
+        np.asarray(c) + rng.normal(0, 0.2, (8, 2)) for c in [(-20, 2), (-5, -3), (12, 3), (20, -2)]
+    ]
     return np.vstack(parts)
 
 
@@ -45,7 +54,9 @@ def test_icp_2d_converges_from_a_small_offset():
     T_gt = se2(4.0, -1.0, np.radians(30))
     Q = P @ T_gt[:2, :2].T + T_gt[:2, 3]
     T_init = se2(0.4, -0.3, np.radians(2.0)) @ T_gt  # 0.5 m, 2 deg off
-    T = icp(P, Q, T_init, IcpConfig(enabled=True, max_correspondence_distance=1.5, iterations=50), 2)
+    T = icp(
+        P, Q, T_init, IcpConfig(enabled=True, max_correspondence_distance=1.5, iterations=50), 2
+    )
     assert translation_error(T, T_gt) < 1e-3 and rotation_error_deg(T, T_gt) < 0.01
     assert translation_error(T_init, T_gt) > 0.4
 
@@ -56,8 +67,13 @@ def test_icp_2d_noisy_resampled_target():
     Q = planar_structure(rng)  # a different sampling of the same world
     P, Q = P + rng.normal(0, 0.05, P.shape), Q + rng.normal(0, 0.05, Q.shape)
     T_gt = np.eye(4)
-    T = icp(P, Q, se2(0.3, 0.2, np.radians(1.0)),
-            IcpConfig(enabled=True, max_correspondence_distance=1.0, iterations=50), 2)
+    T = icp(
+        P,
+        Q,
+        se2(0.3, 0.2, np.radians(1.0)),
+        IcpConfig(enabled=True, max_correspondence_distance=1.0, iterations=50),
+        2,
+    )
     assert translation_error(T, T_gt) < 0.15 and rotation_error_deg(T, T_gt) < 0.3
 
 
@@ -81,7 +97,9 @@ def test_icp_3d_converges_from_a_small_offset():
     T_gt = from_rt(rotation_about_axis([0.2, 0.3, 1.0], 0.7), [0.3, -0.2, 0.1])
     Q = P @ T_gt[:3, :3].T + T_gt[:3, 3]
     dT = from_rt(rotation_about_axis([1.0, -0.5, 0.2], np.radians(1.5)), [0.02, -0.02, 0.01])
-    T = icp(P, Q, dT @ T_gt, IcpConfig(enabled=True, max_correspondence_distance=0.07, iterations=60), 3)
+    T = icp(
+        P, Q, dT @ T_gt, IcpConfig(enabled=True, max_correspondence_distance=0.07, iterations=60), 3
+    )
     assert translation_error(T, T_gt) < 2e-3 and rotation_error_deg(T, T_gt) < 0.05
 
 

@@ -1,4 +1,5 @@
 """Feature nearest-neighbour correspondences (faiss and torch backends)."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -74,19 +75,24 @@ def test_missing_faiss_falls_back_or_explains(monkeypatch):
     monkeypatch.setattr(matching, "faiss", None)
     rng = np.random.default_rng(4)
     fs, ft = features(rng, 20), features(rng, 30)
-    np.testing.assert_array_equal(feature_correspondences(fs, ft, "auto")[:, 1], brute_force(fs, ft))
+    np.testing.assert_array_equal(
+        feature_correspondences(fs, ft, "auto")[:, 1], brute_force(fs, ft)
+    )
     with pytest.raises(DiregInputError, match="faiss"):
         feature_correspondences(fs, ft, "faiss")
 
 
-@pytest.mark.parametrize("fs,ft,match", [
-    (np.zeros((0, 32), np.float32), np.zeros((5, 32), np.float32), "f_src"),
-    (np.zeros((5, 32), np.float32), np.zeros((0, 32), np.float32), "f_tgt"),
-    (torch.zeros(0, 32), torch.zeros(5, 32), "f_src"),
-    (np.zeros(32, np.float32), np.zeros((5, 32), np.float32), "f_src"),
-    (np.zeros((5, 16), np.float32), np.zeros((5, 32), np.float32), "width"),
-    (np.full((5, 32), np.nan, np.float32), np.zeros((5, 32), np.float32), "NaN"),
-])
+@pytest.mark.parametrize(
+    "fs,ft,match",
+    [
+        (np.zeros((0, 32), np.float32), np.zeros((5, 32), np.float32), "f_src"),
+        (np.zeros((5, 32), np.float32), np.zeros((0, 32), np.float32), "f_tgt"),
+        (torch.zeros(0, 32), torch.zeros(5, 32), "f_src"),
+        (np.zeros(32, np.float32), np.zeros((5, 32), np.float32), "f_src"),
+        (np.zeros((5, 16), np.float32), np.zeros((5, 32), np.float32), "width"),
+        (np.full((5, 32), np.nan, np.float32), np.zeros((5, 32), np.float32), "NaN"),
+    ],
+)
 def test_bad_input_raises(fs, ft, match):
     with pytest.raises(DiregInputError, match=match):
         feature_correspondences(fs, ft)

@@ -1,4 +1,5 @@
 """Metrics on hand-computed cases."""
+
 from __future__ import annotations
 
 import math
@@ -55,25 +56,33 @@ def test_registration_success_is_strict_on_both():
 
 
 def rec(name, x, yaw_deg, ir, t=0.1):
-    return PairRecord(name=name, T_est=se2(x, 0, np.radians(yaw_deg)), T_gt=np.eye(4),
-                      inlier_ratio=ir, runtime_s=t, num_correspondences=100)
+    return PairRecord(
+        name=name,
+        T_est=se2(x, 0, np.radians(yaw_deg)),
+        T_gt=np.eye(4),
+        inlier_ratio=ir,
+        runtime_s=t,
+        num_correspondences=100,
+    )
 
 
 def test_summarize_hand_case():
     cfg = EvalConfig(rte_threshold=0.5, rre_threshold_deg=1.0, fmr_inlier_ratio=0.05)
-    records = [rec("a", 0.1, 0.2, 0.30, 0.1),  # success
-               rec("b", 0.3, 0.6, 0.04, 0.2),  # success, but IR below the FMR bar
-               rec("c", 2.0, 0.0, 0.10, 0.3),  # fails on translation
-               rec("d", 0.0, 5.0, 0.00, 0.4)]  # fails on rotation
+    records = [
+        rec("a", 0.1, 0.2, 0.30, 0.1),  # success
+        rec("b", 0.3, 0.6, 0.04, 0.2),  # success, but IR below the FMR bar
+        rec("c", 2.0, 0.0, 0.10, 0.3),  # fails on translation
+        rec("d", 0.0, 5.0, 0.00, 0.4),
+    ]  # fails on rotation
     s = summarize(records, cfg)
     assert s["n"] == 4
     assert s["RR"] == pytest.approx(0.5)
-    assert s["RTE"] == pytest.approx(0.2)     # mean over successful pairs only
+    assert s["RTE"] == pytest.approx(0.2)  # mean over successful pairs only
     assert s["RRE"] == pytest.approx(0.4)
-    assert s["RTE_median"] == pytest.approx(0.2)   # median of 0.1, 0.3, 2.0, 0.0
-    assert s["RRE_median"] == pytest.approx(0.4)   # median of 0.2, 0.6, 0, 5
+    assert s["RTE_median"] == pytest.approx(0.2)  # median of 0.1, 0.3, 2.0, 0.0
+    assert s["RRE_median"] == pytest.approx(0.4)  # median of 0.2, 0.6, 0, 5
     assert s["IR"] == pytest.approx(0.11)
-    assert s["FMR"] == pytest.approx(0.5)          # 0.30 and 0.10 exceed 0.05
+    assert s["FMR"] == pytest.approx(0.5)  # 0.30 and 0.10 exceed 0.05
     assert s["runtime_s"] == pytest.approx(0.25)
 
 

@@ -1,6 +1,7 @@
 """The overlapped labeller (``train.overlap_teacher``): step t + 1 is labelled on a worker thread
 or process by the teacher as it was before step t's update, deterministically, resumably, and
 only where an EMA teacher exists."""
+
 from __future__ import annotations
 
 import multiprocessing
@@ -43,8 +44,9 @@ def _recording(log: list[tuple[str, float, str]]):
 def _run(tmp_path: Path, steps: int = 5, **train) -> tuple[object, list, list[float]]:
     """An overlapped direg run; the teacher's checksum after each update, the initial one first."""
     log: list = []
-    cfg = _cfg(max_steps=steps, val_every_steps=0, overlap_teacher=True, overlap_worker="thread",
-               **train)
+    cfg = _cfg(
+        max_steps=steps, val_every_steps=0, overlap_teacher=True, overlap_worker="thread", **train
+    )
     tr = _trainer(cfg, tmp_path, registrar_factory=_recording(log))
     teacher_sums = [_checksum(tr.teacher)]
     real = tr._train_step
@@ -59,7 +61,9 @@ def _run(tmp_path: Path, steps: int = 5, **train) -> tuple[object, list, list[fl
     return tr, log, teacher_sums
 
 
-def test_the_next_step_is_labelled_on_a_worker_by_the_teacher_one_update_back(tmp_path: Path) -> None:
+def test_the_next_step_is_labelled_on_a_worker_by_the_teacher_one_update_back(
+    tmp_path: Path,
+) -> None:
     tr, log, teacher = _run(tmp_path)
     labels = [(s, th) for role, s, th in log if role == "labeller"]
     assert len(labels) == 5  # one labelling per step, validation on the main registrar
@@ -91,8 +95,15 @@ def test_an_overlapped_run_resumes_bit_identically(tmp_path: Path) -> None:
 
 def test_overlap_changes_the_run_only_by_the_teacher_lag(tmp_path: Path) -> None:
     # With the EMA frozen at alpha = 1 the lagged teacher is the same teacher: identical runs.
-    runs = [_trainer(_cfg(max_steps=3, ema_start=1.0, ema_end=1.0, overlap_teacher=o,
-                          overlap_worker="thread"), tmp_path / str(o)) for o in (False, True)]
+    runs = [
+        _trainer(
+            _cfg(
+                max_steps=3, ema_start=1.0, ema_end=1.0, overlap_teacher=o, overlap_worker="thread"
+            ),
+            tmp_path / str(o),
+        )
+        for o in (False, True)
+    ]
     for tr in runs:
         tr.fit(progress=False)
     a, b = _state(runs[0].student), _state(runs[1].student)
@@ -113,8 +124,11 @@ def test_a_worker_error_reaches_the_caller(tmp_path: Path) -> None:
                 raise ValueError("labeller broke")
             return super().register_many(pairs, voxels, check_cycle, **kw)
 
-    tr = _trainer(_cfg(max_steps=4, overlap_teacher=True, overlap_worker="thread"), tmp_path,
-                  registrar_factory=Failing)
+    tr = _trainer(
+        _cfg(max_steps=4, overlap_teacher=True, overlap_worker="thread"),
+        tmp_path,
+        registrar_factory=Failing,
+    )
     with pytest.raises(ValueError, match="labeller broke"):
         tr.fit(progress=False)
     assert not any(t.name.startswith("direg-labeller") for t in threading.enumerate())
@@ -139,8 +153,10 @@ class _DiesInTheLabeller(Registrar):
 
 def test_a_labeller_process_labels_exactly_as_a_thread(tmp_path: Path) -> None:
     # The EMA moves the teacher every step, so equal weights mean equal labels at every step.
-    runs = {w: _trainer(_cfg(max_steps=4, overlap_teacher=True, overlap_worker=w), tmp_path / w)
-            for w in ("thread", "process")}
+    runs = {
+        w: _trainer(_cfg(max_steps=4, overlap_teacher=True, overlap_worker=w), tmp_path / w)
+        for w in ("thread", "process")
+    }
     for tr in runs.values():
         tr.fit(progress=False)
         assert tr.labeller is not None and tr.labeller.prefetched_steps == 3
@@ -157,9 +173,13 @@ def test_a_ctrl_c_while_the_labeller_process_starts_does_not_kill_it(tmp_path: P
     from direg_core.model import build_model
     from direg_core.training.label_worker import ProcessWorker
     from direg_core.training.labelling import LabellerSpec
+
     cfg = _cfg(max_steps=2)
-    worker = ProcessWorker(LabellerSpec(cfg, "direg", _pairs(4, 1), 1, Registrar, "cpu"),
-                           build_model(cfg).eval(), threads=1)
+    worker = ProcessWorker(
+        LabellerSpec(cfg, "direg", _pairs(4, 1), 1, Registrar, "cpu"),
+        build_model(cfg).eval(),
+        threads=1,
+    )
     try:
         os.kill(worker._proc.pid, signal.SIGINT)  # at once: the child is importing
         worker.submit(0)
@@ -199,8 +219,11 @@ def test_a_labeller_process_resumes_bit_identically(tmp_path: Path) -> None:
 
 
 def test_a_labeller_process_error_reaches_the_caller(tmp_path: Path) -> None:
-    tr = _trainer(_cfg(max_steps=4, overlap_teacher=True, overlap_worker="process"), tmp_path,
-                  registrar_factory=_FailsInTheLabeller)
+    tr = _trainer(
+        _cfg(max_steps=4, overlap_teacher=True, overlap_worker="process"),
+        tmp_path,
+        registrar_factory=_FailsInTheLabeller,
+    )
     with pytest.raises(ValueError, match="labeller broke") as err:
         tr.fit(progress=False)
     assert any("labeller process" in n for n in getattr(err.value, "__notes__", []))
@@ -208,8 +231,11 @@ def test_a_labeller_process_error_reaches_the_caller(tmp_path: Path) -> None:
 
 
 def test_a_dead_labeller_process_is_a_clear_error(tmp_path: Path) -> None:
-    tr = _trainer(_cfg(max_steps=4, overlap_teacher=True, overlap_worker="process"), tmp_path,
-                  registrar_factory=_DiesInTheLabeller)
+    tr = _trainer(
+        _cfg(max_steps=4, overlap_teacher=True, overlap_worker="process"),
+        tmp_path,
+        registrar_factory=_DiesInTheLabeller,
+    )
     with pytest.raises(RuntimeError, match="labeller process .* exited with code 3"):
         tr.fit(progress=False)
     assert not multiprocessing.active_children()
@@ -219,8 +245,11 @@ def test_an_unpicklable_registrar_factory_names_the_thread_worker(tmp_path: Path
     class Local(Registrar):
         pass
 
-    tr = _trainer(_cfg(max_steps=2, overlap_teacher=True, overlap_worker="process"), tmp_path,
-                  registrar_factory=Local)
+    tr = _trainer(
+        _cfg(max_steps=2, overlap_teacher=True, overlap_worker="process"),
+        tmp_path,
+        registrar_factory=Local,
+    )
     with pytest.raises(DiregInputError, match="overlap_worker=thread"):
         tr.fit(progress=False)
     assert not multiprocessing.active_children()

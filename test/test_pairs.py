@@ -1,4 +1,5 @@
 """Pair mining: radius / heading / cap respected, conventions exact, splits disjoint by place."""
+
 from __future__ import annotations
 
 import itertools
@@ -41,22 +42,39 @@ def drives(n_drives: int = 4, n: int = 120, step: float = 8.0) -> list[Scan]:
             T_gt = se2(x, y, yaw)
             T_coarse = se2(*OFFSETS[name], 0.0) @ T_gt
             pts = apply(invert(T_gt), np.c_[WORLD, np.zeros(len(WORLD))])  # world -> sensor
-            scans.append(Scan(points=pts, stamp_ns=i * 10**8, drive=name, index=i,
-                              T_map_from_sensor_coarse=T_coarse, T_map_from_sensor_gt=T_gt))
+            scans.append(
+                Scan(
+                    points=pts,
+                    stamp_ns=i * 10**8,
+                    drive=name,
+                    index=i,
+                    T_map_from_sensor_coarse=T_coarse,
+                    T_map_from_sensor_gt=T_gt,
+                )
+            )
     return scans
 
 
-CFG = PairMiningConfig(cross_drive_radius=15.0, max_heading_diff_deg=60.0, within_drive_gaps=[1, 3],
-                       max_pairs_per_scan=2, tile_size=100.0, split_fractions=[0.6, 0.2, 0.2],
-                       seed=0)
+CFG = PairMiningConfig(
+    cross_drive_radius=15.0,
+    max_heading_diff_deg=60.0,
+    within_drive_gaps=[1, 3],
+    max_pairs_per_scan=2,
+    tile_size=100.0,
+    split_fractions=[0.6, 0.2, 0.2],
+    seed=0,
+)
 
 
 def test_conventions_exact() -> None:
     scans = drives(2, 5)
     pair = make_pair(scans[7], scans[1])
     world = apply(scans[7].T_map_from_sensor_gt, scans[7].points)
-    np.testing.assert_allclose(apply(pair.T_gt, scans[7].points),
-                               apply(invert(scans[1].T_map_from_sensor_gt), world), atol=1e-9)
+    np.testing.assert_allclose(
+        apply(pair.T_gt, scans[7].points),
+        apply(invert(scans[1].T_map_from_sensor_gt), world),
+        atol=1e-9,
+    )
     T_prior = invert(scans[1].T_map_from_sensor_coarse) @ scans[7].T_map_from_sensor_coarse
     np.testing.assert_array_equal(pair.T_prior, T_prior)
     no_coarse = replace(scans[7], T_map_from_sensor_coarse=None, T_map_from_sensor_gt=None)
@@ -68,8 +86,11 @@ def test_conventions_exact() -> None:
 def _valid_cross(a: Scan, b: Scan, cfg: PairMiningConfig) -> bool:
     ca, cb = a.T_map_from_sensor_coarse, b.T_map_from_sensor_coarse
     dyaw = abs(np.degrees(np.angle(np.exp(1j * (yaw_of(ca) - yaw_of(cb))))))
-    return (a.drive != b.drive and np.linalg.norm(ca[:2, 3] - cb[:2, 3]) <= cfg.cross_drive_radius
-            and dyaw <= cfg.max_heading_diff_deg)
+    return (
+        a.drive != b.drive
+        and np.linalg.norm(ca[:2, 3] - cb[:2, 3]) <= cfg.cross_drive_radius
+        and dyaw <= cfg.max_heading_diff_deg
+    )
 
 
 def test_cross_drive_radius_heading_cap_and_completeness() -> None:
@@ -88,8 +109,11 @@ def test_cross_drive_radius_heading_cap_and_completeness() -> None:
     # with no cap, exactly the brute-force set of valid unordered pairs comes out, once each
     big = replace(CFG, max_pairs_per_scan=10_000)
     got = [frozenset((id(p.source), id(p.target))) for p in mine_cross_drive_pairs(scans, big)]
-    want = {frozenset((id(a), id(b))) for a, b in itertools.combinations(scans, 2)
-            if _valid_cross(a, b, big)}
+    want = {
+        frozenset((id(a), id(b)))
+        for a, b in itertools.combinations(scans, 2)
+        if _valid_cross(a, b, big)
+    }
     assert len(got) == len(set(got)) and set(got) == want
 
 

@@ -1,4 +1,5 @@
 """PointCloud2 <-> numpy: round trips for every layout and flavour, and a fuzzed decoder."""
+
 from __future__ import annotations
 
 import math
@@ -43,8 +44,9 @@ def _layout(code: int, count: int, pad: int) -> np.dtype:
     names = ["x", "y", "val", "z"]
     formats = ["<f4", "<f4", f, "<f8"]
     offsets = [0, 4, 8, 8 + base.itemsize * count + 3]  # +3: an odd gap, so z is unaligned
-    return np.dtype({"names": names, "formats": formats, "offsets": offsets,
-                     "itemsize": offsets[-1] + 8 + pad})
+    return np.dtype(
+        {"names": names, "formats": formats, "offsets": offsets, "itemsize": offsets[-1] + 8 + pad}
+    )
 
 
 @pytest.mark.parametrize("flavour", sorted(FLAVOURS))
@@ -60,9 +62,14 @@ def test_round_trip_every_datatype(flavour: str, code: int, big_endian: bool) ->
             arr[n] = _random_values(sub.base, shape + sub.shape, rng)
         width = shape[-1]
         row_step = dt.itemsize * width + row_pad
-        msg = array_to_pointcloud2(arr, frame_id="radar", stamp_ns=5_000_000_123,
-                                   msg_cls=FLAVOURS[flavour], big_endian=big_endian,
-                                   row_step=row_step)
+        msg = array_to_pointcloud2(
+            arr,
+            frame_id="radar",
+            stamp_ns=5_000_000_123,
+            msg_cls=FLAVOURS[flavour],
+            big_endian=big_endian,
+            row_step=row_step,
+        )
         assert isinstance(msg, FLAVOURS[flavour])
         assert msg.point_step == dt.itemsize and msg.row_step == row_step
         assert msg.height == (shape[0] if len(shape) == 2 else 1)
@@ -87,9 +94,13 @@ def test_round_trip_every_datatype(flavour: str, code: int, big_endian: bool) ->
 
 def test_rosbags_cdr_round_trip() -> None:
     ts = default_typestore()
-    scan = Scan(points=np.random.default_rng(0).normal(size=(50, 3)),
-                features=np.arange(100, dtype=np.float32).reshape(50, 2),
-                feature_names=("rcs", "v_r"), stamp_ns=1_700_000_000_000_000_001, frame_id="radar")
+    scan = Scan(
+        points=np.random.default_rng(0).normal(size=(50, 3)),
+        features=np.arange(100, dtype=np.float32).reshape(50, 2),
+        feature_names=("rcs", "v_r"),
+        stamp_ns=1_700_000_000_000_000_001,
+        frame_id="radar",
+    )
     raw = ts.serialize_cdr(scan_to_pointcloud2(scan), "sensor_msgs/msg/PointCloud2")
     msg = ts.deserialize_cdr(raw, "sensor_msgs/msg/PointCloud2")
     assert isinstance(msg.data, np.ndarray)
@@ -101,8 +112,13 @@ def test_rosbags_cdr_round_trip() -> None:
 
 def test_rclpy_serialization_round_trip() -> None:
     serialization = pytest.importorskip("rclpy.serialization")
-    scan = Scan(points=np.ones((4, 3)), features=np.full((4, 1), 7, np.float32),
-                feature_names=("rcs",), stamp_ns=42, frame_id="r")
+    scan = Scan(
+        points=np.ones((4, 3)),
+        features=np.full((4, 1), 7, np.float32),
+        feature_names=("rcs",),
+        stamp_ns=42,
+        frame_id="r",
+    )
     msg = scan_to_pointcloud2(scan, msg_cls="rclpy")
     raw = serialization.serialize_message(msg)
     back = serialization.deserialize_message(raw, rclpy_msg.PointCloud2)
@@ -111,34 +127,52 @@ def test_rclpy_serialization_round_trip() -> None:
     assert out.stamp_ns == 42 and out.frame_id == "r"
 
 
-def _msg(fields: list[tuple[str, int, int, int]], width: int, height: int = 1,
-         point_step: int | None = None, row_step: int | None = None, data: bytes | None = None,
-         big: bool = False) -> SimpleNamespace:
-    ps = point_step if point_step is not None else max(o + DATATYPES[d].itemsize * c
-                                                       for _, o, d, c in fields)
+def _msg(
+    fields: list[tuple[str, int, int, int]],
+    width: int,
+    height: int = 1,
+    point_step: int | None = None,
+    row_step: int | None = None,
+    data: bytes | None = None,
+    big: bool = False,
+) -> SimpleNamespace:
+    ps = (
+        point_step
+        if point_step is not None
+        else max(o + DATATYPES[d].itemsize * c for _, o, d, c in fields)
+    )
     rs = row_step if row_step is not None else ps * width
     return SimpleNamespace(
         header=SimpleNamespace(stamp=SimpleNamespace(sec=1, nanosec=2), frame_id="f"),
-        height=height, width=width, is_bigendian=big, point_step=ps, row_step=rs,
+        height=height,
+        width=width,
+        is_bigendian=big,
+        point_step=ps,
+        row_step=rs,
         fields=[SimpleNamespace(name=n, offset=o, datatype=d, count=c) for n, o, d, c in fields],
-        data=bytes(rs * height) if data is None else data, is_dense=True)
+        data=bytes(rs * height) if data is None else data,
+        is_dense=True,
+    )
 
 
 XY = [("x", 0, 7, 1), ("y", 4, 7, 1)]
 
 
-@pytest.mark.parametrize("msg, words", [
-    (_msg(XY, 4, data=bytes(31)), "data has 31 bytes"),
-    (_msg(XY, 4, row_step=31), "row_step 31 is smaller"),
-    (_msg(XY + [("rcs", 6, 7, 1)], 2, point_step=8), "'rcs' (offset 6, 4 bytes) extends past"),
-    (_msg(XY + [("rcs", 8, 9, 1)], 2, point_step=12), "unknown datatype 9"),
-    (_msg(XY + [("rcs", 8, 7, 0)], 2, point_step=12), "'rcs' has count 0"),
-    (_msg([("x", 0, 7, 1), ("z", 4, 7, 1)], 2), "no 'y' field"),
-    (_msg(XY, 0), "empty cloud"),
-    (_msg([], 1, point_step=8), "no fields"),
-    (_msg(XY + [("x", 8, 7, 1)], 1), "'x' appears twice"),
-    (_msg([("x", 0, 7, 2), ("y", 8, 7, 1)], 1), "'x' has count 2"),
-])
+@pytest.mark.parametrize(
+    "msg, words",
+    [
+        (_msg(XY, 4, data=bytes(31)), "data has 31 bytes"),
+        (_msg(XY, 4, row_step=31), "row_step 31 is smaller"),
+        (_msg(XY + [("rcs", 6, 7, 1)], 2, point_step=8), "'rcs' (offset 6, 4 bytes) extends past"),
+        (_msg(XY + [("rcs", 8, 9, 1)], 2, point_step=12), "unknown datatype 9"),
+        (_msg(XY + [("rcs", 8, 7, 0)], 2, point_step=12), "'rcs' has count 0"),
+        (_msg([("x", 0, 7, 1), ("z", 4, 7, 1)], 2), "no 'y' field"),
+        (_msg(XY, 0), "empty cloud"),
+        (_msg([], 1, point_step=8), "no fields"),
+        (_msg(XY + [("x", 8, 7, 1)], 1), "'x' appears twice"),
+        (_msg([("x", 0, 7, 2), ("y", 8, 7, 1)], 1), "'x' has count 2"),
+    ],
+)
 def test_bad_messages_name_the_problem(msg: SimpleNamespace, words: str) -> None:
     with pytest.raises(PointCloud2Error, match=words.replace("(", r"\(").replace(")", r"\)")):
         pointcloud2_to_scan(msg)
@@ -149,13 +183,19 @@ def test_not_a_message() -> None:
         pointcloud2_to_scan(object())
 
 
-@pytest.mark.parametrize("change, words", [
-    ({"height": -1}, "height must be >= 0"), ({"width": 1.5}, "width must be an unsigned integer"),
-    ({"point_step": True}, "point_step must be an unsigned"), ({"data": None}, "not a byte buffer"),
-    ({"data": [1, 300]}, "not a byte buffer"), ({"data": np.zeros(8, np.float32)}, "must be uint8"),
-    ({"fields": None}, "fields must be a sequence"), ({"header": SimpleNamespace(stamp="now")},
-                                                       "header.stamp"),
-])
+@pytest.mark.parametrize(
+    "change, words",
+    [
+        ({"height": -1}, "height must be >= 0"),
+        ({"width": 1.5}, "width must be an unsigned integer"),
+        ({"point_step": True}, "point_step must be an unsigned"),
+        ({"data": None}, "not a byte buffer"),
+        ({"data": [1, 300]}, "not a byte buffer"),
+        ({"data": np.zeros(8, np.float32)}, "must be uint8"),
+        ({"fields": None}, "fields must be a sequence"),
+        ({"header": SimpleNamespace(stamp="now")}, "header.stamp"),
+    ],
+)
 def test_wrong_types_raise_pointcloud2error(change: dict, words: str) -> None:
     msg = _msg(XY, 1)
     for k, v in change.items():
@@ -168,8 +208,17 @@ def test_wrong_types_raise_pointcloud2error(change: dict, words: str) -> None:
 
 
 def test_nonfinite_mask_and_aliases() -> None:
-    arr = np.zeros(5, [("x", "<f4"), ("y", "<f4"), ("intensity", "<f4"), ("doppler", "<f8"),
-                       ("ring", "<u2"), ("t", "<f4")])
+    arr = np.zeros(
+        5,
+        [
+            ("x", "<f4"),
+            ("y", "<f4"),
+            ("intensity", "<f4"),
+            ("doppler", "<f8"),
+            ("ring", "<u2"),
+            ("t", "<f4"),
+        ],
+    )
     arr["x"] = [0, 1, np.nan, 3, 4]
     arr["intensity"] = [1, 2, 3, np.inf, 5]
     arr["doppler"] = [0, 0, 0, 0, 1e300]  # overflows float32: not finite once converted
@@ -229,7 +278,11 @@ def _reference(msg: SimpleNamespace, feature_names: tuple[str, ...]) -> tuple | 
     if "x" not in seen or "y" not in seen or any(seen[c][2] != 1 for c in "xyz" if c in seen):
         return None
     n = msg.width * msg.height
-    if n == 0 or msg.row_step < msg.point_step * msg.width or len(msg.data) < msg.row_step * msg.height:
+    if (
+        n == 0
+        or msg.row_step < msg.point_step * msg.width
+        or len(msg.data) < msg.row_step * msg.height
+    ):
         return None
     alias = {"rcs": ["rcs", "intensity"], "v_r": ["v_r", "doppler"]}
     used = []
@@ -248,21 +301,40 @@ def _reference(msg: SimpleNamespace, feature_names: tuple[str, ...]) -> tuple | 
                 off, dt, _ = seen[field]
                 fmt = e + _STRUCT[dt]
                 return struct.unpack_from(fmt, msg.data, base + off + k * struct.calcsize(fmt))[0]
+
             p = [float(val(cc)) if cc in seen else 0.0 for cc in "xyz"]
             with np.errstate(over="ignore"):
                 fv = [float(np.float32(val(f, k))) for f in used for k in range(seen[f][2])]
             if all(math.isfinite(v) for v in p + fv):
                 pts.append(p)
                 feats.append(fv)
-    return (np.array(pts).reshape(-1, 3), np.array(feats, np.float32).reshape(len(pts), -1)) \
-        if pts else None
+    return (
+        (np.array(pts).reshape(-1, 3), np.array(feats, np.float32).reshape(len(pts), -1))
+        if pts
+        else None
+    )
 
 
 @st.composite
 def messages(draw: st.DrawFn) -> SimpleNamespace:
     """A valid random layout, then (mostly) one targeted corruption, or a wholly random one."""
-    mutation = draw(st.sampled_from(["none", "none", "none", "short_data", "row_step", "past_end",
-                                     "datatype", "count", "drop_field", "empty", "random"]))
+    mutation = draw(
+        st.sampled_from(
+            [
+                "none",
+                "none",
+                "none",
+                "short_data",
+                "row_step",
+                "past_end",
+                "datatype",
+                "count",
+                "drop_field",
+                "empty",
+                "random",
+            ]
+        )
+    )
     fields, offset = [], 0
     names = ["x", "y"] + draw(st.lists(st.sampled_from(NAMES[2:]), max_size=3, unique=True))
     for name in draw(st.permutations(names)):
@@ -277,11 +349,20 @@ def messages(draw: st.DrawFn) -> SimpleNamespace:
     size = row_step * height + draw(st.integers(0, 3))
     victim = draw(st.sampled_from(fields))
     if mutation == "random":
-        fields = [SimpleNamespace(name=draw(st.sampled_from(NAMES)), offset=draw(st.integers(-2, 40)),
-                                  datatype=draw(st.integers(-1, 10)), count=draw(st.integers(-1, 3)))
-                  for _ in range(draw(st.integers(0, 5)))]
-        point_step, width, height = (draw(st.integers(-1, 48)), draw(st.integers(0, 5)),
-                                     draw(st.integers(0, 3)))
+        fields = [
+            SimpleNamespace(
+                name=draw(st.sampled_from(NAMES)),
+                offset=draw(st.integers(-2, 40)),
+                datatype=draw(st.integers(-1, 10)),
+                count=draw(st.integers(-1, 3)),
+            )
+            for _ in range(draw(st.integers(0, 5)))
+        ]
+        point_step, width, height = (
+            draw(st.integers(-1, 48)),
+            draw(st.integers(0, 5)),
+            draw(st.integers(0, 3)),
+        )
         row_step = max(point_step, 0) * width + draw(st.integers(-3, 6))
         size = draw(st.integers(0, max(row_step, 0) * height + 5))
     elif mutation == "short_data":
@@ -304,22 +385,30 @@ def messages(draw: st.DrawFn) -> SimpleNamespace:
         data_obj: object = np.frombuffer(data, np.uint8)
     elif container == "array":
         import array
+
         data_obj = array.array("B", data)
     else:
         data_obj = data
-    msg = SimpleNamespace(header=SimpleNamespace(stamp=SimpleNamespace(sec=3, nanosec=4),
-                                                 frame_id="radar"),
-                          height=height, width=width, point_step=point_step, row_step=row_step,
-                          fields=fields, is_bigendian=draw(st.booleans()), data=data_obj,
-                          is_dense=draw(st.booleans()))
+    msg = SimpleNamespace(
+        header=SimpleNamespace(stamp=SimpleNamespace(sec=3, nanosec=4), frame_id="radar"),
+        height=height,
+        width=width,
+        point_step=point_step,
+        row_step=row_step,
+        fields=fields,
+        is_bigendian=draw(st.booleans()),
+        data=data_obj,
+        is_dense=draw(st.booleans()),
+    )
     msg.raw = data
     return msg
 
 
 @settings(max_examples=FUZZ_EXAMPLES, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(msg=messages(), feats=st.sampled_from([(), ("rcs",), ("rcs", "v_r"), ("ring",)]))
-def test_fuzz_decoder_only_raises_pointcloud2error_and_never_lies(msg: SimpleNamespace,
-                                                                  feats: tuple[str, ...]) -> None:
+def test_fuzz_decoder_only_raises_pointcloud2error_and_never_lies(
+    msg: SimpleNamespace, feats: tuple[str, ...]
+) -> None:
     ref_msg = SimpleNamespace(**{**vars(msg), "data": msg.raw})
     expected = _reference(ref_msg, feats)
     try:

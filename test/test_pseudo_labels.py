@@ -1,4 +1,5 @@
 """Pseudo-labels: positives within tau_2, the many-to-many cap, exactness after augmentation."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -57,11 +58,14 @@ def _pair(dim: int, seed: int = 0) -> tuple[ScanPair, np.ndarray]:
         world[:, 2] = 0.0
         T_gt = se2(1.5, -0.7, 0.3)
     else:
-        T_gt = from_rt(rotation_about_axis(np.array([0.3, -0.2, 1.0]), 0.4), np.array([1.0, 0.5, -0.2]))
+        T_gt = from_rt(
+            rotation_about_axis(np.array([0.3, -0.2, 1.0]), 0.4), np.array([1.0, 0.5, -0.2])
+        )
     # target = world; source = the same world seen from another pose, different subset + noise.
     tgt_idx, src_idx = rng.permutation(n)[:300], rng.permutation(n)[:300]
     src_pts = apply(invert(T_gt), world[src_idx]) + rng.normal(0, 0.02, (300, 3)) * (
-        [1, 1, 0] if dim == 2 else 1)
+        [1, 1, 0] if dim == 2 else 1
+    )
     feats = rng.uniform(0, 20, (n, 1)).astype(np.float32)
     src = Scan(points=src_pts, features=feats[src_idx], feature_names=("rcs",))
     tgt = Scan(points=world[tgt_idx], features=feats[tgt_idx], feature_names=("rcs",))
@@ -85,17 +89,20 @@ def test_labels_under_true_pose_are_exact_after_augmentation(dim: int) -> None:
         d = np.linalg.norm(moved[pos[:, 0]] - sp.target.points[pos[:, 1]], axis=1)
         assert len(pos) > 50 and np.all(d < tau2 + 1e-9)
         # ... and the set is exactly the GT positives of the augmented voxels.
-        assert {tuple(p) for p in pos.tolist()} == _brute_force(sp.source.points, sp.target.points,
-                                                                T_aug, tau2)
+        assert {tuple(p) for p in pos.tolist()} == _brute_force(
+            sp.source.points, sp.target.points, T_aug, tau2
+        )
         # Original coordinates are the kept input points of the augmented voxels.
-        np.testing.assert_allclose(apply(sp.T_aug_source, sp.source_orig), sp.source.points,
-                                   atol=1e-9)
+        np.testing.assert_allclose(
+            apply(sp.T_aug_source, sp.source_orig), sp.source.points, atol=1e-9
+        )
 
 
 def test_pose_maps_between_frames_are_inverse() -> None:
     Ts, Tt, T = se2(3, 1, 0.5), se2(-2, 4, -1.2), se2(0.3, 0.1, 0.05)
-    np.testing.assert_allclose(map_pose_from_augmented(map_pose_to_augmented(T, Ts, Tt), Ts, Tt), T,
-                               atol=1e-12)
+    np.testing.assert_allclose(
+        map_pose_from_augmented(map_pose_to_augmented(T, Ts, Tt), Ts, Tt), T, atol=1e-12
+    )
 
 
 def test_gate_and_state_roundtrip() -> None:
@@ -129,7 +136,9 @@ def test_ambiguity_gate() -> None:
     rival = gate_label(lab, 0.0, max_ambiguity=0.7)  # at the limit: refused
     assert not rival.usable and "ambiguity 0.70" in rival.reason
     unknown = PoseLabel(se2(0, 0, 0), 0.2)  # a solver that cannot tell (3-D), or never asked
-    assert gate_label(unknown, 0.0).usable and not gate_label(unknown, 0.0, max_ambiguity=0.8).usable
+    assert (
+        gate_label(unknown, 0.0).usable and not gate_label(unknown, 0.0, max_ambiguity=0.8).usable
+    )
     skipped = PoseLabel(se2(0, 0, 0), 0.2, ambiguity=0.9)  # the teacher skipped its cycle check
     both = gate_label(skipped, 0.0, 1.0, 2.0, max_ambiguity=0.8)
     assert not both.usable and "forward-backward" not in both.reason and "ambiguity" in both.reason
@@ -146,6 +155,10 @@ def test_rival_negatives_pair_each_post_with_its_neighbour() -> None:
     assert len(rival_negatives(posts, posts, T, [], 1.0, 1.0)) == 0
     # Two rivals (one post and two posts along) pool their pairs, each pair once, sorted.
     both = rival_negatives(posts, posts, T, [T_rival, se2(-8.0, 0.0, 0.0), T_rival], 1.0, 1.0)
-    expected = np.concatenate([np.stack([np.arange(9), np.arange(1, 10)], 1),
-                               np.stack([np.arange(2, 10), np.arange(8)], 1)])
+    expected = np.concatenate(
+        [
+            np.stack([np.arange(9), np.arange(1, 10)], 1),
+            np.stack([np.arange(2, 10), np.arange(8)], 1),
+        ]
+    )
     np.testing.assert_array_equal(both, expected[np.lexsort((expected[:, 1], expected[:, 0]))])

@@ -1,4 +1,5 @@
 """RANSAC (2-D SE(2) and 3-D open3d), rigid fit and the solve() dispatcher."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -21,7 +22,9 @@ from direg_core.transforms import (
 def random_pose(rng: np.random.Generator, dim: int) -> np.ndarray:
     if dim == 2:
         return se2(*rng.uniform(-10, 10, 2), rng.uniform(-np.pi, np.pi))
-    return from_rt(rotation_about_axis(rng.normal(size=3), rng.uniform(0, np.pi)), rng.uniform(-1, 1, 3))
+    return from_rt(
+        rotation_about_axis(rng.normal(size=3), rng.uniform(0, np.pi)), rng.uniform(-1, 1, 3)
+    )
 
 
 def correspondences(rng, dim, K, outlier_fraction, extent, noise, T=None):
@@ -35,8 +38,10 @@ def correspondences(rng, dim, K, outlier_fraction, extent, noise, T=None):
 
 
 # Radar scale in 2-D (50 m, tau = 2 voxels of 0.5 m), 3DMatch scale in 3-D (2 m, tau = 0.1 m).
-CASES = {2: dict(K=500, extent=50.0, noise=0.05, tau=1.0, cfg=RansacConfig(iterations=5000)),
-         3: dict(K=1000, extent=2.0, noise=0.01, tau=0.1, cfg=RansacConfig(iterations=10000))}
+CASES = {
+    2: dict(K=500, extent=50.0, noise=0.05, tau=1.0, cfg=RansacConfig(iterations=5000)),
+    3: dict(K=1000, extent=2.0, noise=0.01, tau=0.1, cfg=RansacConfig(iterations=10000)),
+}
 
 
 @pytest.mark.parametrize("dim", [2, 3])
@@ -98,8 +103,10 @@ def test_same_seed_same_result(dim):
 
 def test_2d_seed_changes_sampling():
     P, Q, _, _ = correspondences(np.random.default_rng(5), 2, 400, 0.9, 50.0, 0.3)
-    Ts = {solve(P, Q, 2, 1.0, RansacConfig(iterations=50, refine=False, seed=s)).T.tobytes()
-          for s in range(5)}
+    Ts = {
+        solve(P, Q, 2, 1.0, RansacConfig(iterations=50, refine=False, seed=s)).T.tobytes()
+        for s in range(5)
+    }
     assert len(Ts) > 1  # the seed really drives the sampling
 
 
@@ -141,6 +148,7 @@ def test_large_correspondence_sets_are_scored_preemptively_and_still_recovered()
     # top-k matching hands RANSAC k x voxels candidates; above PREEMPT_SUBSET every hypothesis is
     # scored on a subset first. It must still find the pose among 90 % outliers, repeatably.
     from direg_core.solvers import ransac2d
+
     rng = np.random.default_rng(21)
     K = 6 * ransac2d.PREEMPT_SUBSET
     P, Q, T, inl = correspondences(rng, 2, K, 0.9, 50.0, 0.05)
@@ -200,19 +208,26 @@ def test_identical_points_are_a_failed_result(dim):
 
 def test_3d_all_outliers_does_not_crash():
     rng = np.random.default_rng(2)
-    res = ransac_3d(rng.uniform(-1, 1, (200, 3)), rng.uniform(-1, 1, (200, 3)), 0.01,
-                    RansacConfig(iterations=2000))
+    res = ransac_3d(
+        rng.uniform(-1, 1, (200, 3)),
+        rng.uniform(-1, 1, (200, 3)),
+        0.01,
+        RansacConfig(iterations=2000),
+    )
     assert is_rigid(res.T) and res.inliers.shape == (200,)
 
 
-@pytest.mark.parametrize("bad,match", [
-    (dict(src=np.zeros((5, 4))), "src"),
-    (dict(tgt=np.zeros((6, 2))), "row-aligned"),
-    (dict(src=np.full((5, 2), np.nan)), "NaN"),
-    (dict(threshold=0.0), "threshold"),
-    (dict(threshold=-1.0), "threshold"),
-    (dict(dim=4), "dim"),
-])
+@pytest.mark.parametrize(
+    "bad,match",
+    [
+        (dict(src=np.zeros((5, 4))), "src"),
+        (dict(tgt=np.zeros((6, 2))), "row-aligned"),
+        (dict(src=np.full((5, 2), np.nan)), "NaN"),
+        (dict(threshold=0.0), "threshold"),
+        (dict(threshold=-1.0), "threshold"),
+        (dict(dim=4), "dim"),
+    ],
+)
 def test_malformed_input_raises_naming_the_parameter(bad, match):
     args = dict(src=np.zeros((5, 2)), tgt=np.zeros((5, 2)), dim=2, threshold=1.0)
     args.update(bad)
@@ -221,6 +236,7 @@ def test_malformed_input_raises_naming_the_parameter(bad, match):
 
 
 # ---- rigid_fit ---------------------------------------------------------------------------------
+
 
 @pytest.mark.parametrize("dim", [2, 3])
 def test_rigid_fit_exact_on_noise_free_data(dim):
@@ -283,8 +299,9 @@ def test_2d_prior_gate_prefers_the_true_pose_over_a_larger_aliased_consensus():
     Q[25:65] = P[25:65] @ T_alias[:2, :2].T + T_alias[:2, 3]
     free = ransac_2d(P, Q, 1.0, RansacConfig(iterations=5000))
     assert translation_error(free.T, T_alias) < 0.1
-    gated = ransac_2d(P, Q, 1.0, RansacConfig(iterations=5000, max_correction_m=2.0,
-                                              max_correction_deg=5.0))
+    gated = ransac_2d(
+        P, Q, 1.0, RansacConfig(iterations=5000, max_correction_m=2.0, max_correction_deg=5.0)
+    )
     assert gated.ok and translation_error(gated.T, T_true) < 0.1
     assert rotation_error_deg(gated.T, T_true) < 0.1
 
@@ -300,7 +317,9 @@ def test_2d_gate_that_excludes_every_hypothesis_fails_cleanly_naming_the_option(
 def _posts(rng: np.random.Generator, period: float = 4.0) -> np.ndarray:
     """Guardrail posts every ``period`` m on both sides of a 60 m road: exactly periodic."""
     x = np.arange(-30.0, 30.0 + 1e-9, period)
-    return np.concatenate([np.stack([x, np.full_like(x, -7.0)], 1), np.stack([x, np.full_like(x, 7.0)], 1)])
+    return np.concatenate(
+        [np.stack([x, np.full_like(x, -7.0)], 1), np.stack([x, np.full_like(x, 7.0)], 1)]
+    )
 
 
 def test_2d_ambiguity_is_high_for_a_slide_along_periodic_posts_and_low_for_a_unique_pose():
@@ -320,7 +339,9 @@ def test_2d_ambiguity_is_high_for_a_slide_along_periodic_posts_and_low_for_a_uni
     assert len(aliased.T_rivals) == 1  # ransac.num_rivals, default 1
     assert abs(translation_error(aliased.T_rivals[0], aliased.T) - 4.0) < 0.5
     # A rival must be another pose: with distinct_m beyond the period the slide is the same one.
-    same_mode = ransac_2d(P, Q, 1.0, RansacConfig(iterations=5000, distinct_m=10.0, distinct_deg=30.0))
+    same_mode = ransac_2d(
+        P, Q, 1.0, RansacConfig(iterations=5000, distinct_m=10.0, distinct_deg=30.0)
+    )
     assert same_mode.ambiguity < aliased.ambiguity
     Pu = rng.uniform(-30, 30, (200, 2))
     Qu = Pu @ T[:2, :2].T + T[:2, 3]
@@ -349,7 +370,7 @@ def test_2d_reports_several_rivals_each_a_different_slide():
     poses = [two.T, *two.T_rivals]
     assert len(two.T_rivals) == 2
     assert all(min(translation_error(X, S) for S in slides) < 0.5 for X in poses)
-    assert all(translation_error(a, b) > 3.5 for i, a in enumerate(poses) for b in poses[i + 1:])
+    assert all(translation_error(a, b) > 3.5 for i, a in enumerate(poses) for b in poses[i + 1 :])
     assert two.ambiguity == one.ambiguity > 0.8
     np.testing.assert_allclose(one.T_rivals[0], two.T_rivals[0])
     none = ransac_2d(P, Q, 1.0, RansacConfig(iterations=5000, num_rivals=0))
@@ -370,8 +391,9 @@ def test_ambiguity_is_reported_under_preemptive_scoring_and_unknown_in_3d():
     assert np.isnan(res3.ambiguity) and res3.T_rivals == ()
 
 
-def _aliased_posts(rng: np.random.Generator, T: np.ndarray, K_noise: int
-                   ) -> tuple[np.ndarray, np.ndarray]:
+def _aliased_posts(
+    rng: np.random.Generator, T: np.ndarray, K_noise: int
+) -> tuple[np.ndarray, np.ndarray]:
     """Posts matched to themselves under ``T`` and, a few more of them, to the post two periods
     along (an 8 m slide with more support than the truth), plus ``K_noise`` outliers."""
     posts = _posts(rng)

@@ -4,6 +4,7 @@ Fast (each well under 20 s on 2 busy cores): the Oxford radar pairs register und
 GT, the 3DMatch demo GT aligns its fragments, and the network paths (Registrar, one direg step)
 run on real clouds with a freshly built model.
 """
+
 from __future__ import annotations
 
 from dataclasses import replace
@@ -32,9 +33,12 @@ DEMO = "3dmatch_demo_pairs"
 
 
 def _oxford_cfg(shared_data: Path, **train):
-    return load_config(REPO / "config" / "oxford.yaml",
-                       {"data": {"paths": [str(shared_data / OXFORD)]}, "train": train} if train else
-                       {"data": {"paths": [str(shared_data / OXFORD)]}})
+    return load_config(
+        REPO / "config" / "oxford.yaml",
+        {"data": {"paths": [str(shared_data / OXFORD)]}, "train": train}
+        if train
+        else {"data": {"paths": [str(shared_data / OXFORD)]}},
+    )
 
 
 def test_oxford_config_and_sources(shared_data: Path) -> None:
@@ -55,8 +59,15 @@ def test_oxford_fpfh_registers_consecutive_pairs(shared_data: Path) -> None:
     pairs = oxford_pairs(load_oxford_scans(shared_data / OXFORD), max_gap=1)
     ok = 0
     for p in pairs:
-        res = fpfh_register(p.source.points, p.target.points, 2, cfg.voxel.voxel_size, cfg.ransac,
-                            cfg.icp, T_prior=p.T_prior)
+        res = fpfh_register(
+            p.source.points,
+            p.target.points,
+            2,
+            cfg.voxel.voxel_size,
+            cfg.ransac,
+            cfg.icp,
+            T_prior=p.T_prior,
+        )
         ok += rte(res.T, p.T_gt) < 1.0 and rre_deg(res.T, p.T_gt) < 2.0
         # identity is 2-3 m off, so success is not the prior's
         assert rte(p.T_prior, p.T_gt) > 1.5
@@ -76,8 +87,15 @@ def test_oxford_direg_step_runs(shared_data: Path, tmp_path: Path) -> None:
     """One unsupervised step on real radar pairs without GT, then the checkpoint registers one."""
     from direg_core.training.checkpoint import load_model_for_inference
     from direg_core.training.trainer import Trainer
-    cfg = _oxford_cfg(shared_data, max_steps=1, batch_size=2, val_pairs=1, checkpoint_every_steps=100,
-                      num_threads=1)
+
+    cfg = _oxford_cfg(
+        shared_data,
+        max_steps=1,
+        batch_size=2,
+        val_pairs=1,
+        checkpoint_every_steps=100,
+        num_threads=1,
+    )
     scans = [replace(s, T_map_from_sensor_gt=None) for s in load_oxford_scans(shared_data / OXFORD)]
     pairs = oxford_pairs(scans, max_gap=1)[:2]
     assert all(p.T_gt is None for p in pairs)
@@ -97,12 +115,19 @@ def test_3dmatch_demo_gt_aligns(shared_data: Path) -> None:
         tree = cKDTree(tgt)
 
         def near(T: np.ndarray, tree: cKDTree = tree, src: np.ndarray = src) -> float:
-            return float(np.mean(tree.query(apply(T, src), distance_upper_bound=0.0375)[0] < 0.0375))
+            return float(
+                np.mean(tree.query(apply(T, src), distance_upper_bound=0.0375)[0] < 0.0375)
+            )
 
         # PROVENANCE.md: ~40 % (0/6), ~22 % (21/34), ~30 % (0/7) within 3.75 cm under GT; these
         # fragments are partly aligned already (4-14 % under identity), the inverse GT is worse.
         near_gt, near_id, near_inv = near(p.T_gt), near(np.eye(4)), near(invert(p.T_gt))
-        assert near_gt > 0.15 and near_gt > 2 * max(near_id, near_inv), (p.name, near_gt, near_id, near_inv)
+        assert near_gt > 0.15 and near_gt > 2 * max(near_id, near_inv), (
+            p.name,
+            near_gt,
+            near_id,
+            near_inv,
+        )
         # gt.log rotations are stored to ~1e-4 and are not exactly orthonormal (det 0.9997-0.9999)
         assert is_rigid(p.T_gt, atol=1e-3)
 
@@ -111,7 +136,9 @@ def test_registrar_on_3dmatch_fragment(shared_data: Path) -> None:
     cfg = load_config(REPO / "config" / "3dmatch.yaml", {"ransac": {"iterations": 2000}})
     pair = load_demo_pairs(shared_data / DEMO, names=["geotransformer_redkitchen_0_6"])[0]
     torch.manual_seed(0)
-    reg = Registrar(cfg, build_model(cfg).eval(), "cpu").register(pair.source, pair.target, pair.T_prior)
+    reg = Registrar(cfg, build_model(cfg).eval(), "cpu").register(
+        pair.source, pair.target, pair.T_prior
+    )
     assert reg.source_voxels is not None and 3000 < len(reg.source_voxels) < 6000  # 5 cm voxels
     assert reg.source_voxels.points.shape[1] == 3
     assert reg.num_correspondences == len(reg.source_voxels)
@@ -124,6 +151,16 @@ def test_3dmatch_fpfh_registers_easy_pair(shared_data: Path, name: str) -> None:
     """FPFH + RANSAC (10k) + ICP registers the 35 %-overlap 3DMatch pair (RR thresholds)."""
     cfg = load_config(REPO / "config" / "3dmatch.yaml")
     p = load_demo_pairs(shared_data / DEMO, names=[name])[0]
-    res = fpfh_register(p.source.points, p.target.points, 3, cfg.voxel.voxel_size, cfg.ransac,
-                        cfg.icp, T_prior=p.T_prior)
-    assert rte(res.T, p.T_gt) < cfg.eval.rte_threshold and rre_deg(res.T, p.T_gt) < cfg.eval.rre_threshold_deg
+    res = fpfh_register(
+        p.source.points,
+        p.target.points,
+        3,
+        cfg.voxel.voxel_size,
+        cfg.ransac,
+        cfg.icp,
+        T_prior=p.T_prior,
+    )
+    assert (
+        rte(res.T, p.T_gt) < cfg.eval.rte_threshold
+        and rre_deg(res.T, p.T_gt) < cfg.eval.rre_threshold_deg
+    )

@@ -1,5 +1,6 @@
 """Registrar: one pair in, pose out; the RANSAC prior gate bounds a known prior only; the
 forward-backward check; RANSAC on the top-k feature candidates."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -40,11 +41,13 @@ def test_without_a_prior_the_gate_is_off_and_the_search_global():
     assert np.allclose(reg.T_target_from_source[:2, 3], [10.0, 0.0], atol=0.05)
     # so is the position prior, however tight, and for a pair that says its prior is unknown
     tight = _registrar(gate_m=0.0, prior_sigma_m=0.2)
-    assert np.allclose(tight.register(source, target).T_target_from_source[:2, 3], [10.0, 0.0],
-                       atol=0.05)
+    assert np.allclose(
+        tight.register(source, target).T_target_from_source[:2, 3], [10.0, 0.0], atol=0.05
+    )
     unknown = ScanPair(source, target, np.eye(4), prior_known=False)
-    assert np.allclose(tight.register_many([unknown])[0].T_target_from_source[:2, 3], [10.0, 0.0],
-                       atol=0.05)
+    assert np.allclose(
+        tight.register_many([unknown])[0].T_target_from_source[:2, 3], [10.0, 0.0], atol=0.05
+    )
 
 
 def test_a_given_prior_is_bounded_by_the_gate():
@@ -80,9 +83,11 @@ def test_the_cycle_check_is_skipped_for_poses_an_ambiguity_gate_refuses():
     source, target = _pair_10m_apart()
     rng = np.random.default_rng(1)
     # Noisy returns: some nearest features are wrong, so hypotheses scatter around the pose.
-    source = Scan(points=source.points + np.c_[rng.normal(0, 0.3, (300, 2)), np.zeros(300)],
-                  features=source.features + rng.normal(0, 3, (300, 1)).astype(np.float32),
-                  feature_names=("rcs",))
+    source = Scan(
+        points=source.points + np.c_[rng.normal(0, 0.3, (300, 2)), np.zeros(300)],
+        features=source.features + rng.normal(0, 3, (300, 1)).astype(np.float32),
+        feature_names=("rcs",),
+    )
     registrar = _registrar(gate_m=0.0)
     # Hypotheses a few cm from the chosen one count as rivals here, so the ambiguity is high.
     registrar.cfg.ransac.distinct_m, registrar.cfg.ransac.distinct_deg = 0.02, 0.05
@@ -103,9 +108,11 @@ def test_the_ambiguity_gate_refuses_a_pose_with_a_rival_by_name():
     registrar.cfg.ransac.distinct_m, registrar.cfg.ransac.distinct_deg = 0.02, 0.05
     registrar.cfg.registrar.max_ambiguity = 0.5
     rng = np.random.default_rng(1)
-    noisy = Scan(points=source.points + np.c_[rng.normal(0, 0.3, (300, 2)), np.zeros(300)],
-                 features=source.features + rng.normal(0, 3, (300, 1)).astype(np.float32),
-                 feature_names=("rcs",))
+    noisy = Scan(
+        points=source.points + np.c_[rng.normal(0, 0.3, (300, 2)), np.zeros(300)],
+        features=source.features + rng.normal(0, 3, (300, 1)).astype(np.float32),
+        feature_names=("rcs",),
+    )
     reg = registrar.register_many([ScanPair(noisy, target, np.eye(4))])[0]
     assert reg.ambiguity >= 0.5 and not reg.ok and "registrar.max_ambiguity" in reg.reason
 
@@ -114,18 +121,27 @@ def test_the_cycle_check_flags_poses_the_two_directions_disagree_on():
     source, target = _pair_10m_apart()
     rng = np.random.default_rng(1)
     # Unrelated clouds: any pose RANSAC finds is chance, and chance rarely repeats both ways.
-    noise = Scan(points=np.column_stack([rng.uniform(-30, 30, (300, 2)), np.zeros(300)]),
-                 features=source.features, feature_names=("rcs",))
-    checked = _registrar(gate_m=0.0).register_many([ScanPair(noise, target, np.eye(4))],
-                                                   check_cycle=True)[0]
+    noise = Scan(
+        points=np.column_stack([rng.uniform(-30, 30, (300, 2)), np.zeros(300)]),
+        features=source.features,
+        feature_names=("rcs",),
+    )
+    checked = _registrar(gate_m=0.0).register_many(
+        [ScanPair(noise, target, np.eye(4))], check_cycle=True
+    )[0]
     assert checked.cycle_error_m > 1.0 or checked.cycle_error_deg > 2.0
 
 
 def _voxels(points: np.ndarray) -> Voxels:
     n = len(points)
-    return Voxels(coords=np.floor(points / 0.5).astype(np.int64), points=points,
-                  features=np.ones((n, 1), np.float32), kept=np.arange(n),
-                  point_to_voxel=np.arange(n), voxel_size=0.5)
+    return Voxels(
+        coords=np.floor(points / 0.5).astype(np.int64),
+        points=points,
+        features=np.ones((n, 1), np.float32),
+        kept=np.arange(n),
+        point_to_voxel=np.arange(n),
+        voxel_size=0.5,
+    )
 
 
 def test_top_k_candidates_find_the_pose_when_the_nearest_feature_is_a_decoy():
@@ -144,14 +160,17 @@ def test_top_k_candidates_find_the_pose_when_the_nearest_feature_is_a_decoy():
 
     Q = np.vstack([P @ T[:2, :2].T + T[:2, 3], rng.uniform(-30, 30, (3 * n, 2))])
     fs = torch.from_numpy(f.astype(np.float32))
-    ft = torch.from_numpy(np.vstack([near(0.6), near(0.1), near(0.1), near(0.1)]).astype(np.float32))
+    ft = torch.from_numpy(
+        np.vstack([near(0.6), near(0.1), near(0.1), near(0.1)]).astype(np.float32)
+    )
     sv, tv = _voxels(P), _voxels(Q)
     poses, corr = {}, {}
     for k in (1, 8):
         registrar = _registrar(gate_m=0.0)
         registrar.cfg.matching.top_k = k
-        poses[k], corr[k], _, _ = registrar._correction(sv, tv, fs, ft, prior_known=True,
-                                                            anchor=np.zeros(2))
+        poses[k], corr[k], _, _ = registrar._correction(
+            sv, tv, fs, ft, prior_known=True, anchor=np.zeros(2)
+        )
     assert translation_error(poses[1], T) > 1.0
     assert translation_error(poses[8], T) < 0.1 and rotation_error_deg(poses[8], T) < 0.1
     # what the metrics see is the nearest neighbour of each source voxel, whatever k is
@@ -164,6 +183,7 @@ def test_the_source_sensor_is_the_position_priors_anchor_and_no_prior_turns_it_o
     the prior's translation (forward) and at the target's origin (the backward solve); without a
     prior the position prior is off like the gate."""
     import direg_core.registrar as registrar_module
+
     seen: list[tuple[float, np.ndarray]] = []
     real = registrar_module.solve
 

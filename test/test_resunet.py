@@ -1,4 +1,5 @@
 """The FCGF ResUNet on the pure-torch sparse conv: shapes, row alignment, batching, training."""
+
 from __future__ import annotations
 
 import copy
@@ -12,8 +13,12 @@ from direg_core.model import ResUNet, build_model, extract_features
 from direg_core.sparse import SparseTensor, batch_voxels
 from direg_core.voxelize import Voxels, voxelize_points
 
-SMALL = ModelConfig(encoder_channels=[8, 12, 16, 16], decoder_channels=[8, 8, 12, 16],
-                    conv1_kernel_size=3, out_channels=16)
+SMALL = ModelConfig(
+    encoder_channels=[8, 12, 16, 16],
+    decoder_channels=[8, 8, 12, 16],
+    conv1_kernel_size=3,
+    out_channels=16,
+)
 
 
 def _cloud(dim: int, n: int, seed: int, channels: int = 1) -> Voxels:
@@ -74,8 +79,14 @@ def test_rows_follow_input_order(dim):
     model = _model(dim).eval()
     v = _cloud(dim, 500, seed=10 + dim)
     perm = np.random.default_rng(0).permutation(len(v))
-    vp = Voxels(v.coords[perm], v.points[perm], v.features[perm], v.kept[perm],
-                v.point_to_voxel, v.voxel_size)
+    vp = Voxels(
+        v.coords[perm],
+        v.points[perm],
+        v.features[perm],
+        v.kept[perm],
+        v.point_to_voxel,
+        v.voxel_size,
+    )
     (a,) = extract_features(model, [v], "cpu")
     (b,) = extract_features(model, [vp], "cpu")
     torch.testing.assert_close(b, a[perm], rtol=1e-5, atol=1e-5)
@@ -97,8 +108,9 @@ def test_backward_step_changes_weights_deterministically():
         model = _model(2, seed=3).train()
         opt = torch.optim.SGD(model.parameters(), lr=0.1)
         before = copy.deepcopy(model.state_dict())
-        feats = extract_features(model, [_cloud(2, 300, seed=7), _cloud(2, 300, seed=8)], "cpu",
-                                 grad=True)
+        feats = extract_features(
+            model, [_cloud(2, 300, seed=7), _cloud(2, 300, seed=8)], "cpu", grad=True
+        )
         # Pull the two clouds' mean descriptors apart: every layer feeds the output.
         loss = (feats[0].mean(0) * feats[1].mean(0)).sum() + feats[0].std(0).sum()
         opt.zero_grad()
@@ -110,7 +122,9 @@ def test_backward_step_changes_weights_deterministically():
         for name, _p in model.named_parameters():
             assert not torch.equal(before[name], after[name]), f"{name} did not change"
         # BatchNorm running statistics moved too (train mode).
-        assert not torch.equal(before["enc1.norm.bn.running_mean"], after["enc1.norm.bn.running_mean"])
+        assert not torch.equal(
+            before["enc1.norm.bn.running_mean"], after["enc1.norm.bn.running_mean"]
+        )
         return {k: v.clone() for k, v in after.items()}
 
     a, b = one_step(), one_step()
@@ -120,8 +134,13 @@ def test_backward_step_changes_weights_deterministically():
 
 def test_gradcheck_tiny_network():
     """Finite differences through the whole UNet (every conv kind, BN, skip links), float64."""
-    cfg = ModelConfig(encoder_channels=[2, 2, 3, 3], decoder_channels=[2, 2, 2, 3],
-                      conv1_kernel_size=3, out_channels=3, normalize_feature=True)
+    cfg = ModelConfig(
+        encoder_channels=[2, 2, 3, 3],
+        decoder_channels=[2, 2, 2, 3],
+        conv1_kernel_size=3,
+        out_channels=3,
+        normalize_feature=True,
+    )
     model = _model(2, cfg).double().eval()
     v = _cloud(2, 60, seed=4)
     x = batch_voxels([v])

@@ -1,5 +1,6 @@
 """Hot reload over real DDS: the model version changes mid-stream on ~/checkpoint and ~/reload,
 a bad checkpoint keeps the old model, and with reliable QoS no scan is dropped meanwhile."""
+
 from __future__ import annotations
 
 import time
@@ -31,21 +32,41 @@ def test_hot_reload_mid_stream_drops_no_scan(ros: RosHarness, tmp_path: Path) ->
     from std_srvs.srv import Trigger
 
     from direg_ros.messages import diagnostic_values
+
     a = write_untrained_checkpoint(tmp_path / "a.pt", step=100, seed=0)
     b = write_untrained_checkpoint(tmp_path / "b.pt", step=200, seed=1)
     corrupt = tmp_path / "corrupt.pt"
     corrupt.write_bytes(b"not a checkpoint")
-    node = NodeProcess("direg_ros.register_node",
-                       {"checkpoint": str(a), "qos_reliability": "reliable", "qos_depth": 500,
-                        "registrar.min_inlier_ratio": 0.0, "registrar.min_inliers": 0, "diagnostics_period_s": 0.2},
-                       tmp_path / "node.log")
+    node = NodeProcess(
+        "direg_ros.register_node",
+        {
+            "checkpoint": str(a),
+            "qos_reliability": "reliable",
+            "qos_depth": 500,
+            "registrar.min_inlier_ratio": 0.0,
+            "registrar.min_inliers": 0,
+            "diagnostics_period_s": 0.2,
+        },
+        tmp_path / "node.log",
+    )
     try:
         poses = ros.collect(PoseWithCovarianceStamped, f"{NODE}/relative_pose")
         versions: list[tuple[int, str]] = []  # (poses so far, version) at each diagnostic
-        ros.collect(DiagnosticArray, "/diagnostics", transform=lambda m: versions.append(
-            (len(poses), diagnostic_values(m).get("model_version", ""),
-             diagnostic_values(m).get("reloads_failed", ""))) if m.status and
-            "registration" in m.status[0].name else None)
+        ros.collect(
+            DiagnosticArray,
+            "/diagnostics",
+            transform=lambda m: (
+                versions.append(
+                    (
+                        len(poses),
+                        diagnostic_values(m).get("model_version", ""),
+                        diagnostic_values(m).get("reloads_failed", ""),
+                    )
+                )
+                if m.status and "registration" in m.status[0].name
+                else None
+            ),
+        )
         pub = ros.publisher(PointCloud2, "/points")
         ckpt_pub = ros.publisher(String, f"{NODE}/checkpoint", latched=True, depth=1)
         wait_until(lambda: pub.get_subscription_count() > 0, 40, "the node's subscription")
@@ -71,8 +92,9 @@ def test_hot_reload_mid_stream_drops_no_scan(ros: RosHarness, tmp_path: Path) ->
         seen = [v for _, v, _ in versions]
         order = [v for i, v in enumerate(seen) if i == 0 or v != seen[i - 1]]
         # A, then B (from the topic, mid-stream), then A again (from ~/reload)
-        assert len(order) == 3 and "a.pt" in order[0] and "b.pt" in order[1] and \
-            order[2] == order[0], f"model versions seen on /diagnostics: {order}"
+        assert (
+            len(order) == 3 and "a.pt" in order[0] and "b.pt" in order[1] and order[2] == order[0]
+        ), f"model versions seen on /diagnostics: {order}"
         first_b = next(i for i, v, _ in versions if v == order[1])
         assert 0 < first_b < n - 1, "the swap happened while scans were streaming"
         assert versions[-1][2] == "1", "the corrupt checkpoint was counted as a failed reload"

@@ -1,4 +1,5 @@
 """Message builders: pose round trips, twist, covariance from inliers, markers, diagnostics."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -12,7 +13,9 @@ def test_pose_round_trip_and_mount() -> None:
     T[2, 3] = 0.4
     assert np.allclose(m.matrix_from_pose(m.pose_from_matrix(T)), T)
     tf = m.transform_msg(T, 5, "odom", "base_link")
-    assert np.allclose(m.matrix_from_transform(tf.transform), T) and tf.child_frame_id == "base_link"
+    assert (
+        np.allclose(m.matrix_from_transform(tf.transform), T) and tf.child_frame_id == "base_link"
+    )
     assert np.allclose(m.matrix_from_xyz_rpy([3.0, -2.0, 0.4, 0.0, 0.0, 0.7]), T)
 
 
@@ -33,7 +36,7 @@ def test_covariance_from_inliers_scales_with_noise_and_geometry() -> None:
     assert large[0, 0] > 10 * small[0, 0] and large[5, 5] > 10 * small[5, 5]
     # the voxel quantisation floor: exact matches are not infinitely certain
     exact = m.covariance_from_inliers(ref, ref, 2, 0.5)
-    assert exact[0, 0] >= 0.5 ** 2 / 12 / 300 * 0.9
+    assert exact[0, 0] >= 0.5**2 / 12 / 300 * 0.9
     # one correspondence cannot fix a rotation: reported as unknown
     assert m.covariance_from_inliers(ref[:1], ref[:1], 2, 0.1)[0, 0] >= 1e5
 
@@ -62,8 +65,12 @@ def test_score_consecutive_counts_missing_and_wrong_poses() -> None:
     from direg_core.config import EvalConfig
     from direg_core.transforms import invert, se2
     from direg_ros.evaluation import score_consecutive
+
     poses = [se2(2.0 * k, 0.1 * k, 0.01 * k) for k in range(5)]
-    scans = [Scan(points=np.zeros((1, 3)), stamp_ns=k, T_map_from_sensor_gt=T) for k, T in enumerate(poses)]
+    scans = [
+        Scan(points=np.zeros((1, 3)), stamp_ns=k, T_map_from_sensor_gt=T)
+        for k, T in enumerate(poses)
+    ]
     rel = {k: invert(poses[k - 1]) @ poses[k] for k in range(1, 5)}
     rel[2] = rel[2] @ se2(1.0, 0.0, 0.0)  # 1 m off: a failure
     del rel[4]  # never published: a failure too

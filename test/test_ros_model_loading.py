@@ -1,5 +1,6 @@
 """register_node's model loading: the checkpoint's own registration settings reach the Registrar,
 and only what the node's user set overrides them (by the config's names)."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -35,16 +36,25 @@ def test_no_override_registers_with_the_checkpoint_settings(tmp_path: Path) -> N
     cfg.registrar.min_inliers, cfg.ransac.prior_sigma_m, cfg.icp.enabled = 4, 3.5, True
     ckpt = write_untrained_checkpoint(tmp_path / "m.pt", step=3, cfg=cfg)
     loaded = load_registrar(str(ckpt), "cpu").registrar.cfg
-    assert (loaded.registrar, loaded.ransac, loaded.icp, loaded.matching) == \
-        (cfg.registrar, cfg.ransac, cfg.icp, cfg.matching)
+    assert (loaded.registrar, loaded.ransac, loaded.icp, loaded.matching) == (
+        cfg.registrar,
+        cfg.ransac,
+        cfg.icp,
+        cfg.matching,
+    )
 
 
 def test_set_parameters_override_the_checkpoint_config(tmp_path: Path) -> None:
     ckpt = write_untrained_checkpoint(tmp_path / "m.pt", step=3, cfg=_radar_cfg())
-    overrides = {"registrar.min_inliers": 7, "ransac.max_correction_m": 2.0,
-                 "ransac.max_correction_deg": 3.0, "icp.enabled": True,
-                 "icp.max_correspondence_distance": 1.0, "registrar.max_ambiguity": 0.8,
-                 "ransac.prior_sigma_m": 2.0}
+    overrides = {
+        "registrar.min_inliers": 7,
+        "ransac.max_correction_m": 2.0,
+        "ransac.max_correction_deg": 3.0,
+        "icp.enabled": True,
+        "icp.max_correspondence_distance": 1.0,
+        "registrar.max_ambiguity": 0.8,
+        "ransac.prior_sigma_m": 2.0,
+    }
     cfg = load_registrar(str(ckpt), "cpu", overrides).registrar.cfg
     assert cfg.registrar.min_inliers == 7 and cfg.registrar.max_ambiguity == 0.8
     assert (cfg.ransac.max_correction_m, cfg.ransac.max_correction_deg) == (2.0, 3.0)
@@ -53,14 +63,18 @@ def test_set_parameters_override_the_checkpoint_config(tmp_path: Path) -> None:
     assert cfg.registrar.min_inlier_ratio == _radar_cfg().registrar.min_inlier_ratio  # not set
 
 
-@pytest.mark.parametrize("override, name", [
-    ({"ransac.max_correction_m": 1.0}, "max_correction"),
-    ({"registrar.max_ambiguity": 0.8}, "max_ambiguity"),
-    ({"ransac.prior_sigma_m": 4.0}, "prior_sigma_m"),
-    ({"ransac.no_such_option": 1.0}, r"ransac\.no_such_option"),
-])
+@pytest.mark.parametrize(
+    "override, name",
+    [
+        ({"ransac.max_correction_m": 1.0}, "max_correction"),
+        ({"registrar.max_ambiguity": 0.8}, "max_ambiguity"),
+        ({"ransac.prior_sigma_m": 4.0}, "prior_sigma_m"),
+        ({"ransac.no_such_option": 1.0}, r"ransac\.no_such_option"),
+    ],
+)
 def test_an_override_that_does_not_fit_the_checkpoint_is_refused_by_name(
-        tmp_path: Path, override: dict, name: str) -> None:
+    tmp_path: Path, override: dict, name: str
+) -> None:
     ckpt = write_untrained_checkpoint(tmp_path / "m3.pt", step=1, cfg=_three_d_cfg())
     with pytest.raises(DiregInputError, match=name):
         load_registrar(str(ckpt), "cpu", override)

@@ -1,5 +1,6 @@
 """register_node over real DDS: poses out, and survival of malformed input with diagnostics that
 say why. The node runs as its own process (``python -m direg_ros.register_node``)."""
+
 from __future__ import annotations
 
 import array
@@ -33,9 +34,15 @@ def checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def _start(tmp_path: Path, checkpoint: Path, **params: Any) -> NodeProcess:
-    base = {"checkpoint": str(checkpoint), "qos_reliability": "reliable", "qos_depth": 50,
-            # An untrained model on a toy world: accept what it finds, the plumbing is tested here.
-            "registrar.min_inlier_ratio": 0.0, "registrar.min_inliers": 0, "log_throttle_s": 0.0}
+    base = {
+        "checkpoint": str(checkpoint),
+        "qos_reliability": "reliable",
+        "qos_depth": 50,
+        # An untrained model on a toy world: accept what it finds, the plumbing is tested here.
+        "registrar.min_inlier_ratio": 0.0,
+        "registrar.min_inliers": 0,
+        "log_throttle_s": 0.0,
+    }
     return NodeProcess("direg_ros.register_node", {**base, **params}, tmp_path / "node.log")
 
 
@@ -50,10 +57,13 @@ def _io(ros: RosHarness, topic: str = "/points") -> tuple[Any, list, list]:
     from diagnostic_msgs.msg import DiagnosticArray
     from geometry_msgs.msg import PoseWithCovarianceStamped
     from sensor_msgs.msg import PointCloud2
+
     poses = ros.collect(PoseWithCovarianceStamped, f"{NODE}/relative_pose")
-    diags = ros.collect(DiagnosticArray, "/diagnostics",
-                        transform=lambda m: m if m.status and "registration" in m.status[0].name
-                        else None)
+    diags = ros.collect(
+        DiagnosticArray,
+        "/diagnostics",
+        transform=lambda m: m if m.status and "registration" in m.status[0].name else None,
+    )
     pub = ros.publisher(PointCloud2, topic)
     wait_until(lambda: pub.get_subscription_count() > 0, 40, "register_node subscribing")
     ros.wait_publishers(f"{NODE}/relative_pose", "/diagnostics")
@@ -61,8 +71,11 @@ def _io(ros: RosHarness, topic: str = "/points") -> tuple[Any, list, list]:
 
 
 def _diag_saying(diags: list, text: str, after: int) -> Any:
-    wait_until(lambda: any(d is not None and text in d.status[0].message for d in diags[after:]),
-               15, f"a diagnostic saying {text!r}")
+    wait_until(
+        lambda: any(d is not None and text in d.status[0].message for d in diags[after:]),
+        15,
+        f"a diagnostic saying {text!r}",
+    )
     return next(d for d in diags[after:] if d is not None and text in d.status[0].message)
 
 
@@ -70,6 +83,7 @@ def test_poses_odometry_and_diagnostics(ros: RosHarness, node: NodeProcess) -> N
     from nav_msgs.msg import Odometry
 
     from direg_ros.messages import diagnostic_values, matrix_from_pose
+
     odom = ros.collect(Odometry, f"{NODE}/odometry")
     pub, poses, diags = _io(ros)
     ros.wait_publishers(f"{NODE}/odometry")
@@ -88,8 +102,13 @@ def test_poses_odometry_and_diagnostics(ros: RosHarness, node: NodeProcess) -> N
     assert np.linalg.norm(T_last[:2, 3] - truth[-1][:2, 3]) < 0.5, "odometry chains the poses"
     assert odom[-1].header.frame_id == "odom" and odom[-1].child_frame_id == "base_link"
     assert odom[-1].twist.twist.linear.x > 5.0  # ~9 m/s
-    wait_until(lambda: any(d is not None and diagnostic_values(d).get("registrations_ok") == "4"
-                           for d in diags), 10, "diagnostics counting 4 registrations")
+    wait_until(
+        lambda: any(
+            d is not None and diagnostic_values(d).get("registrations_ok") == "4" for d in diags
+        ),
+        10,
+        "diagnostics counting 4 registrations",
+    )
     d = diagnostic_values([d for d in diags if d is not None][-1])
     assert d["model_version"].startswith("direg-resunet") and float(d["runtime_s"]) > 0
     assert "inlier_ratio" in d and d["consecutive_failures"] == "0"
@@ -112,10 +131,13 @@ def test_survives_malformed_clouds_and_says_why(ros: RosHarness, node: NodeProce
 
     from direg_core.cloud import Scan
     from direg_ros.messages import diagnostic_values
+
     pub, poses, diags = _io(ros)
     world = landmark_world()
-    good = [scan_msg(synthetic_scan(world, se2(0.8 * k, 0, 0), int((10 + k) * 1e9), seed=k))
-            for k in range(4)]
+    good = [
+        scan_msg(synthetic_scan(world, se2(0.8 * k, 0, 0), int((10 + k) * 1e9), seed=k))
+        for k in range(4)
+    ]
     pub.publish(good[0])
     pub.publish(good[1])
     wait_until(lambda: len(poses) == 1, 20, "the first pose")
@@ -123,8 +145,9 @@ def test_survives_malformed_clouds_and_says_why(ros: RosHarness, node: NodeProce
     nan_scan.points[:] = np.nan
     xyz_only = Scan(points=nan_scan.points * 0 + 1.0, frame_id="radar", stamp_ns=int(12e9))
     bad_field = _cloud(good[2])
-    bad_field.fields = list(bad_field.fields) + [PointField(name="snr", offset=400, datatype=7,
-                                                            count=1)]
+    bad_field.fields = list(bad_field.fields) + [
+        PointField(name="snr", offset=400, datatype=7, count=1)
+    ]
     cases = [
         (_cloud(good[2], data=array.array("B", bytes(good[2].data)[:-7])), "data"),
         (_cloud(good[2], width=0, row_step=0, data=array.array("B")), "empty"),
@@ -145,8 +168,13 @@ def test_survives_malformed_clouds_and_says_why(ros: RosHarness, node: NodeProce
     n_poses = len(poses)
     pub.publish(_cloud(good[3], stamp_s=4))
     wait_until(lambda: len(poses) > n_poses, 20, "a pose after the bad clouds")
-    wait_until(lambda: any(d is not None and int(diagnostic_values(d)["inputs_rejected"]) >= 7
-                           for d in diags), 10, "7 rejected inputs counted")
+    wait_until(
+        lambda: any(
+            d is not None and int(diagnostic_values(d)["inputs_rejected"]) >= 7 for d in diags
+        ),
+        10,
+        "7 rejected inputs counted",
+    )
     assert node.alive()
 
 
@@ -154,6 +182,7 @@ def test_synced_pairs_by_stamp(ros: RosHarness, tmp_path: Path, checkpoint: Path
     from sensor_msgs.msg import PointCloud2
 
     from direg_ros.messages import matrix_from_pose
+
     proc = _start(tmp_path, checkpoint, pairing="synced", sync_slop_s=0.02)
     try:
         pub_t, poses, _ = _io(ros, "/points_target")
@@ -164,26 +193,31 @@ def test_synced_pairs_by_stamp(ros: RosHarness, tmp_path: Path, checkpoint: Path
             t = int((20 + k) * 1e9)
             pub_s.publish(scan_msg(synthetic_scan(world, se2(10 * k, 0, 0), t, seed=k)))
             # target 10 ms later (within the slop), 1.5 m ahead: its pose in the source frame
-            pub_t.publish(scan_msg(synthetic_scan(world, se2(10 * k + 1.5, 0, 0.02), t + 10**7,
-                                                  seed=10 + k)))
+            pub_t.publish(
+                scan_msg(synthetic_scan(world, se2(10 * k + 1.5, 0, 0.02), t + 10**7, seed=10 + k))
+            )
         # unmatched: 50 ms apart, beyond the slop
         pub_s.publish(scan_msg(synthetic_scan(world, se2(40, 0, 0), int(30e9), seed=5)))
         pub_t.publish(scan_msg(synthetic_scan(world, se2(40, 0, 0), int(30.05e9), seed=6)))
         wait_until(lambda: len(poses) >= 3, 30, "3 synced poses")
         assert [p.header.stamp.sec for p in poses] == [20, 21, 22]
-        assert all(p.header.stamp.nanosec == 10**7 for p in poses), "stamped with the target's stamp"
+        assert all(p.header.stamp.nanosec == 10**7 for p in poses), (
+            "stamped with the target's stamp"
+        )
         for p in poses:
             T = matrix_from_pose(p.pose.pose)
             assert abs(T[0, 3] - 1.5) < 0.3, "the target's pose in the source frame"
         import time
+
         time.sleep(1.0)
         assert len(poses) == 3
     finally:
         proc.stop()
 
 
-def test_a_scan_waits_for_the_initial_guess_at_its_stamp(ros: RosHarness, tmp_path: Path,
-                                                          checkpoint: Path) -> None:
+def test_a_scan_waits_for_the_initial_guess_at_its_stamp(
+    ros: RosHarness, tmp_path: Path, checkpoint: Path
+) -> None:
     """Each guess comes 0.3 s after its scan, as two topics of one recording may race: the scan
     waits for it (``initial_guess_wait_s``) instead of taking the guess one scan period stale."""
     import time
@@ -191,12 +225,20 @@ def test_a_scan_waits_for_the_initial_guess_at_its_stamp(ros: RosHarness, tmp_pa
     from nav_msgs.msg import Odometry
 
     from direg_ros.messages import matrix_from_pose, odometry_msg
-    proc = _start(tmp_path, checkpoint, use_initial_guess=True, initial_guess_wait_s=1.0,
-                  # a correction of at most 0.5 m: only the guess at the scan's own stamp (the
-                  # truth here) leads to a pose within 0.5 m; with the guesses one scan stale the
-                  # prior is the step before's motion, 1.5-2 m off (the steps vary)
-                  keyframe_distance_m=0.0, keyframe_angle_deg=0.0, sensor_frame="radar",
-                  **{"ransac.max_correction_m": 0.5, "ransac.max_correction_deg": 2.0})
+
+    proc = _start(
+        tmp_path,
+        checkpoint,
+        use_initial_guess=True,
+        initial_guess_wait_s=1.0,
+        # a correction of at most 0.5 m: only the guess at the scan's own stamp (the
+        # truth here) leads to a pose within 0.5 m; with the guesses one scan stale the
+        # prior is the step before's motion, 1.5-2 m off (the steps vary)
+        keyframe_distance_m=0.0,
+        keyframe_angle_deg=0.0,
+        sensor_frame="radar",
+        **{"ransac.max_correction_m": 0.5, "ransac.max_correction_deg": 2.0},
+    )
     try:
         pub, poses, _ = _io(ros)
         odom = ros.publisher(Odometry, "/initial_guess")
@@ -207,15 +249,25 @@ def test_a_scan_waits_for_the_initial_guess_at_its_stamp(ros: RosHarness, tmp_pa
         # the guess stream runs before the first scan, as a GNSS receiver's does (an empty
         # buffer awaits nothing); several messages, as a fresh DDS match may miss the first
         for k in range(5, 0, -1):
-            odom.publish(odometry_msg(se2(-2.0 * k, 0.0, 0.0), np.zeros(6), np.eye(6), np.eye(6),
-                                      stamps[0] - k * 10**8, "map", "radar"))
+            odom.publish(
+                odometry_msg(
+                    se2(-2.0 * k, 0.0, 0.0),
+                    np.zeros(6),
+                    np.eye(6),
+                    np.eye(6),
+                    stamps[0] - k * 10**8,
+                    "map",
+                    "radar",
+                )
+            )
             time.sleep(0.1)
         time.sleep(0.3)
         for x, t in zip(xs, stamps):
             pub.publish(scan_msg(synthetic_scan(world, se2(x, 0.0, 0.0), t, seed=t % 97)))
             time.sleep(0.3)  # the node is idle when each scan comes: it would not wait by chance
-            odom.publish(odometry_msg(se2(x, 0.0, 0.0), np.zeros(6), np.eye(6), np.eye(6), t,
-                                      "map", "radar"))
+            odom.publish(
+                odometry_msg(se2(x, 0.0, 0.0), np.zeros(6), np.eye(6), np.eye(6), t, "map", "radar")
+            )
             time.sleep(1.0)
         wait_until(lambda: len(poses) >= 3, 30, "3 poses")
         step = {t: x1 - x0 for x0, x1, t in zip(xs, xs[1:], stamps[1:])}
@@ -228,32 +280,45 @@ def test_a_scan_waits_for_the_initial_guess_at_its_stamp(ros: RosHarness, tmp_pa
         proc.stop()
 
 
-def test_only_checkpoint_set_registers_with_the_checkpoints_settings(ros: RosHarness,
-                                                                    tmp_path: Path) -> None:
+def test_only_checkpoint_set_registers_with_the_checkpoints_settings(
+    ros: RosHarness, tmp_path: Path
+) -> None:
     """`register_node -p checkpoint:=MODEL` alone: the checkpoint's gates decide (the node's own
     defaults once overrode them and refused most radar poses). A checkpoint whose config demands
     10^6 inliers gets every pose refused by that gate, named; the same model with
     ``-p registrar.min_inliers:=0`` publishes poses."""
     from direg_core.config import DiregConfig
     from direg_ros.messages import diagnostic_values
+
     cfg = DiregConfig()
     cfg.registrar.min_inliers = 1_000_000
     strict = write_untrained_checkpoint(tmp_path / "strict.pt", step=1, cfg=cfg)
     world = landmark_world()
     for name, params in (("checkpoint only", {}), ("override", {"registrar.min_inliers": 0})):
-        node = NodeProcess("direg_ros.register_node",
-                           {"checkpoint": str(strict), "qos_reliability": "reliable",
-                            "qos_depth": 50, **params}, tmp_path / f"{name.replace(' ', '_')}.log")
+        node = NodeProcess(
+            "direg_ros.register_node",
+            {"checkpoint": str(strict), "qos_reliability": "reliable", "qos_depth": 50, **params},
+            tmp_path / f"{name.replace(' ', '_')}.log",
+        )
         try:
             pub, poses, diags = _io(ros)
             start = len(diags)
             for k in range(4):
-                pub.publish(scan_msg(synthetic_scan(world, se2(0.9 * k, 0.0, 0.0),
-                                                    int((70 + 0.1 * k) * 1e9), seed=k)))
+                pub.publish(
+                    scan_msg(
+                        synthetic_scan(
+                            world, se2(0.9 * k, 0.0, 0.0), int((70 + 0.1 * k) * 1e9), seed=k
+                        )
+                    )
+                )
+
             def handled(diags: list = diags, start: int = start) -> bool:
                 values = [diagnostic_values(d) for d in diags[start:] if d is not None]
-                return any(int(v.get("registrations_ok", 0)) + int(v.get("registrations_failed", 0))
-                           >= 3 for v in values)
+                return any(
+                    int(v.get("registrations_ok", 0)) + int(v.get("registrations_failed", 0)) >= 3
+                    for v in values
+                )
+
             wait_until(handled, 30, f"{name}: 3 scans registered or refused")
             if name == "checkpoint only":
                 assert not poses

@@ -1,4 +1,5 @@
 """Unit tests of the stamp synchroniser, the pose buffer and keyframe selection (no DDS)."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -72,7 +73,9 @@ def test_pose_buffer_interpolates_and_limits_gap() -> None:
 
 def test_interpolate_pose_endpoints() -> None:
     A, B = se2(1, 2, 0.3), se2(-4, 1, -2.0)
-    assert np.allclose(interpolate_pose(A, B, 0.0), A) and np.allclose(interpolate_pose(A, B, 1.0), B)
+    assert np.allclose(interpolate_pose(A, B, 0.0), A) and np.allclose(
+        interpolate_pose(A, B, 1.0), B
+    )
 
 
 def _scan(stamp_s: float) -> Scan:

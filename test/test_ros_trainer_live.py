@@ -1,5 +1,6 @@
 """trainer_node live mode over real DDS: scans and coarse poses arrive on topics, are buffered
 (bounded), mined into pairs and trained on a worker thread; checkpoints come out on ~/checkpoint."""
+
 from __future__ import annotations
 
 import time
@@ -32,22 +33,42 @@ def test_live_training_from_topics(ros: RosHarness, tmp_path: Path) -> None:
 
     from direg_core.training.checkpoint import load_checkpoint
     from direg_ros.messages import diagnostic_values, odometry_msg
-    latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
-                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
+
+    latched = QoSProfile(
+        depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL
+    )
     ckpts = ros.collect(String, f"{NODE}/checkpoint", latched, transform=lambda m: m.data)
-    diags = ros.collect(DiagnosticArray, "/diagnostics",
-                        transform=lambda m: diagnostic_values(m) if m.status and
-                        "training" in m.status[0].name else None)
-    node = NodeProcess("direg_ros.trainer_node", {
-        "mode": "live", "out_dir": str(tmp_path / "live"), "checkpoint_every_steps": 2,
-        "max_steps": 2, "buffer_size": 15, "min_pairs": 4, "live_gaps": [1, 2],
-        "qos_reliability": "reliable", "overrides": OVERRIDES, "diagnostics_period_s": 0.2},
-        tmp_path / "live.log")
+    diags = ros.collect(
+        DiagnosticArray,
+        "/diagnostics",
+        transform=lambda m: (
+            diagnostic_values(m) if m.status and "training" in m.status[0].name else None
+        ),
+    )
+    node = NodeProcess(
+        "direg_ros.trainer_node",
+        {
+            "mode": "live",
+            "out_dir": str(tmp_path / "live"),
+            "checkpoint_every_steps": 2,
+            "max_steps": 2,
+            "buffer_size": 15,
+            "min_pairs": 4,
+            "live_gaps": [1, 2],
+            "qos_reliability": "reliable",
+            "overrides": OVERRIDES,
+            "diagnostics_period_s": 0.2,
+        },
+        tmp_path / "live.log",
+    )
     try:
         pub = ros.publisher(PointCloud2, "/points")
         odom = ros.publisher(Odometry, "/initial_guess")
-        wait_until(lambda: pub.get_subscription_count() > 0 and odom.get_subscription_count() > 0,
-                   40, "trainer_node subscribing")
+        wait_until(
+            lambda: pub.get_subscription_count() > 0 and odom.get_subscription_count() > 0,
+            40,
+            "trainer_node subscribing",
+        )
         world = landmark_world()
         for k in range(20):
             stamp = int((500 + 0.1 * k) * 1e9)
@@ -58,8 +79,11 @@ def test_live_training_from_topics(ros: RosHarness, tmp_path: Path) -> None:
             time.sleep(0.05)
         # diagnostics arrive periodically: wait for one that reports all 20 scans, then check that
         # very report (a later one may already show the buffer re-mined or training started)
-        wait_until(lambda: any(d and int(d.get("scans_received", 0)) == 20 for d in diags), 20,
-                   "20 scans received")
+        wait_until(
+            lambda: any(d and int(d.get("scans_received", 0)) == 20 for d in diags),
+            20,
+            "20 scans received",
+        )
         d = next(d for d in diags if d and int(d.get("scans_received", 0)) == 20)
         assert int(d["buffer_scans"]) == 15, f"the buffer keeps the newest buffer_size scans: {d}"
         wait_until(lambda: len(ckpts) >= 1, 120, "a checkpoint from live training")

@@ -1,6 +1,7 @@
 """trainer_node over real DDS: offline training on bags writes step-numbered checkpoints and
 publishes them on ~/checkpoint (transient local), resumes after a crash from the newest, and
 answers pause / save_now / resume."""
+
 from __future__ import annotations
 
 import signal
@@ -13,17 +14,32 @@ from ros_support import NodeProcess, RosHarness, ros, wait_until, write_syntheti
 pytestmark = pytest.mark.ros
 NODE = "/trainer_node"
 # Tiny run: a small network and batch so that a step takes well under a second on 2 cores.
-OVERRIDES = ["train.batch_size=2", "train.val_pairs=4", "train.num_pos_per_batch=128", "train.num_neg_per_batch=64",
-             "model.encoder_channels=[8,16,16,16]", "model.decoder_channels=[16,16,16,16]",
-             "model.out_channels=16", "ransac.iterations=200", "data.mining.within_drive_gaps=[1]",
-             "data.mining.tile_size=10000", "data.mining.split_fractions=[1,0,0]",
-             "train.num_threads=1"]
+OVERRIDES = [
+    "train.batch_size=2",
+    "train.val_pairs=4",
+    "train.num_pos_per_batch=128",
+    "train.num_neg_per_batch=64",
+    "model.encoder_channels=[8,16,16,16]",
+    "model.decoder_channels=[16,16,16,16]",
+    "model.out_channels=16",
+    "ransac.iterations=200",
+    "data.mining.within_drive_gaps=[1]",
+    "data.mining.tile_size=10000",
+    "data.mining.split_fractions=[1,0,0]",
+    "train.num_threads=1",
+]
 
 
 def _params(bags: list[Path], out: Path, max_steps: int) -> dict:
-    return {"mode": "offline", "bags": [str(b) for b in bags], "out_dir": str(out),
-            "checkpoint_every_steps": 2, "max_steps": max_steps, "overrides": OVERRIDES,
-            "diagnostics_period_s": 0.2}
+    return {
+        "mode": "offline",
+        "bags": [str(b) for b in bags],
+        "out_dir": str(out),
+        "checkpoint_every_steps": 2,
+        "max_steps": max_steps,
+        "overrides": OVERRIDES,
+        "diagnostics_period_s": 0.2,
+    }
 
 
 def test_checkpoints_published_resumed_and_controlled(ros: RosHarness, tmp_path: Path) -> None:
@@ -34,14 +50,20 @@ def test_checkpoints_published_resumed_and_controlled(ros: RosHarness, tmp_path:
 
     from direg_core.training.checkpoint import load_checkpoint
     from direg_ros.messages import diagnostic_values
+
     bags = write_synthetic_drive_bags(tmp_path / "bags", drives=2, scans=10)
     out = tmp_path / "run"
-    latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
-                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
+    latched = QoSProfile(
+        depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL
+    )
     ckpts = ros.collect(String, f"{NODE}/checkpoint", latched, transform=lambda m: m.data)
-    diags = ros.collect(DiagnosticArray, "/diagnostics",
-                        transform=lambda m: diagnostic_values(m) if m.status and
-                        "training" in m.status[0].name else None)
+    diags = ros.collect(
+        DiagnosticArray,
+        "/diagnostics",
+        transform=lambda m: (
+            diagnostic_values(m) if m.status and "training" in m.status[0].name else None
+        ),
+    )
 
     # Run 1: crash (SIGKILL) right after the first published checkpoint.
     node = NodeProcess("direg_ros.trainer_node", _params(bags, out, 8), tmp_path / "run1.log")
@@ -64,8 +86,11 @@ def test_checkpoints_published_resumed_and_controlled(ros: RosHarness, tmp_path:
         assert f"at step {step_at_crash}" in node.text()
         reply = ros.call(Trigger, f"{NODE}/pause")
         assert reply.success
-        wait_until(lambda: any(d and d.get("state") == "paused" for d in diags[-5:]), 60,
-                   "diagnostics saying paused")
+        wait_until(
+            lambda: any(d and d.get("state") == "paused" for d in diags[-5:]),
+            60,
+            "diagnostics saying paused",
+        )
         paused_step = int([d for d in diags if d][-1]["step"])
         saved = ros.call(Trigger, f"{NODE}/save_now")
         assert saved.success and Path(saved.message).is_file(), saved.message
@@ -73,8 +98,9 @@ def test_checkpoints_published_resumed_and_controlled(ros: RosHarness, tmp_path:
         time.sleep(1.0)
         assert int([d for d in diags if d][-1]["step"]) == paused_step, "paused means no steps"
         assert ros.call(Trigger, f"{NODE}/resume").success
-        wait_until(lambda: any(d and d.get("state") == "done" for d in diags[-5:]), 120,
-                   "training done")
+        wait_until(
+            lambda: any(d and d.get("state") == "done" for d in diags[-5:]), 120, "training done"
+        )
         assert int([d for d in diags if d][-1]["step"]) == 8
         # No val split in this tiny run, so no best.pt: the last step checkpoint is the newest.
         assert Path(ckpts[-1]).name == "step_00000008.pt"
@@ -82,8 +108,9 @@ def test_checkpoints_published_resumed_and_controlled(ros: RosHarness, tmp_path:
         assert numbered[-1] == "step_00000008.pt" and len(numbered) <= 3
         # A late joiner still gets the newest checkpoint (transient local).
         late: list[str] = []
-        ros.node.create_subscription(String, f"{NODE}/checkpoint", lambda m: late.append(m.data),
-                                     latched)
+        ros.node.create_subscription(
+            String, f"{NODE}/checkpoint", lambda m: late.append(m.data), latched
+        )
         wait_until(lambda: len(late) == 1, 20, "the latched checkpoint for a late joiner")
         assert late == [ckpts[-1]]
         assert node.alive()
@@ -117,17 +144,22 @@ def test_the_labeller_process_inside_the_node(ros: RosHarness, tmp_path: Path) -
     from std_msgs.msg import String
 
     from direg_core.training.checkpoint import load_checkpoint
+
     bags = write_synthetic_drive_bags(tmp_path / "bags", drives=2, scans=10)
-    latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
-                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
+    latched = QoSProfile(
+        depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL
+    )
     ckpts = ros.collect(String, f"{NODE}/checkpoint", latched, transform=lambda m: m.data)
     params = _params(bags, tmp_path / "run", 6)
     params["overrides"] = OVERRIDES + ["train.overlap_teacher=true", "train.overlap_worker=process"]
     node = NodeProcess("direg_ros.trainer_node", params, tmp_path / "node.log")
     try:
         wait_until(lambda: bool(_spawned_children(node.proc.pid)), 90, "a labeller process")
-        wait_until(lambda: any(Path(c).name == "step_00000006.pt" for c in ckpts), 120,
-                   "the step-6 checkpoint (three chunks, three labeller processes)")
+        wait_until(
+            lambda: any(Path(c).name == "step_00000006.pt" for c in ckpts),
+            120,
+            "the step-6 checkpoint (three chunks, three labeller processes)",
+        )
         ck = load_checkpoint(tmp_path / "run" / "step_00000006.pt")
         assert ck.step == 6 and "label_teacher" in ck.trainer_state  # the overlap was on
         wait_until(lambda: not _spawned_children(node.proc.pid), 20, "no labeller process left")

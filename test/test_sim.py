@@ -2,6 +2,7 @@
 
 A small world (one city block, short rural road and highway, three drives) keeps this file fast.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -89,8 +90,11 @@ def test_static_landmark_maps_to_one_world_point_under_gt(sim) -> None:
     seen: dict[int, list[np.ndarray]] = {}
     for d in drives:
         for s, det in zip(d.scans[::3], d.detections[::3]):
-            m = (det.source >= 0) & (det.source < DRIVE_ID_BASE) & np.isin(
-                det.cls, [Cls.POLE, Cls.SIGN, Cls.TRUNK, Cls.CORNER])
+            m = (
+                (det.source >= 0)
+                & (det.source < DRIVE_ID_BASE)
+                & np.isin(det.cls, [Cls.POLE, Cls.SIGN, Cls.TRUNK, Cls.CORNER])
+            )
             p = apply(s.T_map_from_sensor_gt, s.points[m, :2])
             for sid, q in zip(det.source[m], p):
                 seen.setdefault(int(sid), []).append(q)
@@ -127,13 +131,14 @@ def test_drives_coarse_pose_error_is_metres_and_degrees(sim) -> None:
     _, _, drives = sim
     dp = np.concatenate([d.base_coarse[:, :2] - d.base_gt[:, :2] for d in drives])
     dyaw = np.degrees(np.concatenate([d.base_coarse[:, 2] - d.base_gt[:, 2] for d in drives]))
-    assert 0.5 < np.sqrt(np.mean(dp ** 2)) < 10.0
-    assert 0.5 < np.sqrt(np.mean(dyaw ** 2)) < 15.0
+    assert 0.5 < np.sqrt(np.mean(dp**2)) < 10.0
+    assert 0.5 < np.sqrt(np.mean(dyaw**2)) < 15.0
     # the coarse sensor pose is the GT pose moved by the base error, through the same mount
     s = drives[0].scans[5]
     T_err = s.T_map_from_sensor_coarse @ invert(s.T_map_from_sensor_gt)
     assert np.degrees(abs(np.arctan2(T_err[1, 0], T_err[0, 0]))) == pytest.approx(
-        abs(dyaw[5]), abs=1e-6)
+        abs(dyaw[5]), abs=1e-6
+    )
 
 
 def test_moving_traffic_is_filtered_by_default_and_kept_on_request(sim) -> None:
@@ -166,8 +171,9 @@ def test_bad_world_parameters_are_named() -> None:
 
 
 def test_sim_options_load_from_yaml_overrides() -> None:
-    cfg = load_config(overrides={"sim": {"radar": {"max_range": 100.0},
-                                         "fleet": {"num_drives": 8}}})
+    cfg = load_config(
+        overrides={"sim": {"radar": {"max_range": 100.0}, "fleet": {"num_drives": 8}}}
+    )
     assert cfg.sim.radar.max_range == 100.0 and cfg.sim.fleet.num_drives == 8
     with pytest.raises(ConfigError, match="sim.radar"):
         load_config(overrides={"sim": {"radar": {"range_max": 1}}})
@@ -177,6 +183,7 @@ def test_sim_options_load_from_yaml_overrides() -> None:
 def test_simulate_writes_readable_bags_metadata_and_png(sim, tmp_path) -> None:
     bags = pytest.importorskip("direg_core.io.bags")
     from direg_core.sim.record import simulate
+
     cfg = small_config()
     cfg.fleet.num_drives = 2
     summary = simulate(cfg, tmp_path / "mcap")

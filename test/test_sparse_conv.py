@@ -1,4 +1,5 @@
 """Sparse conv == torch dense conv (outputs and gradients) on small occupied grids, D = 2 and 3."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -13,7 +14,9 @@ from direg_core.sparse.kernel_map import _KeyTable, coords_at
 from direg_core.voxelize import Voxels
 
 TOL = dict(rtol=1e-5, atol=1e-5)
-SHIFT = -8  # a multiple of every stride used: negative coords exercise floor division, cells stay put
+SHIFT = (
+    -8
+)  # a multiple of every stride used: negative coords exercise floor division, cells stay put
 DENSE = {2: (F.conv2d, F.conv_transpose2d), 3: (F.conv3d, F.conv_transpose3d)}
 
 
@@ -58,8 +61,9 @@ METHODS = pytest.mark.parametrize("method", ["gather", "im2col"])
 
 
 @METHODS
-@pytest.mark.parametrize("dim,n,k,dilation", [(2, 12, 3, 1), (2, 12, 5, 1), (2, 12, 3, 2),
-                                              (3, 8, 3, 1), (3, 8, 5, 1)])
+@pytest.mark.parametrize(
+    "dim,n,k,dilation", [(2, 12, 3, 1), (2, 12, 5, 1), (2, 12, 3, 2), (3, 8, 3, 1), (3, 8, 5, 1)]
+)
 def test_submanifold_matches_dense(dim, n, k, dilation, method):
     torch.manual_seed(0)
     cin, cout = 3, 4
@@ -99,9 +103,11 @@ def test_strided_chain_matches_dense(dim, n, method):
     coords, feats = _sparse_from_mask(mask, dense.detach())
     feats.requires_grad_(True)
     x = SparseTensor(coords, feats)
-    convs = [_conv(cin, c1, 3, dim, w1.detach(), stride=2, method=method),
-             _conv(c1, c2, 3, dim, w2.detach(), stride=2, method=method),
-             _conv(c2, c2, 3, dim, w3.detach(), method=method)]
+    convs = [
+        _conv(cin, c1, 3, dim, w1.detach(), stride=2, method=method),
+        _conv(c1, c2, 3, dim, w2.detach(), stride=2, method=method),
+        _conv(c2, c2, 3, dim, w3.detach(), method=method),
+    ]
     s2 = convs[0](x)
     s4 = convs[1](s2)
     s4b = convs[2](s4)
@@ -118,8 +124,12 @@ def test_strided_chain_matches_dense(dim, n, method):
     d4 = conv_d(d2, w2, stride=2, padding=1) * occ(s4.coords, 4, n // 4)
     d4b = conv_d(d4, w3, padding=1)
     # The coarse sets are exactly the cells holding a finer voxel.
-    assert torch.equal(occ(s2.coords, 2, n // 2)[:, 0], F.max_pool2d(mask.double(), 2).bool()
-                       if dim == 2 else F.max_pool3d(mask.double(), 2).bool())
+    assert torch.equal(
+        occ(s2.coords, 2, n // 2)[:, 0],
+        F.max_pool2d(mask.double(), 2).bool()
+        if dim == 2
+        else F.max_pool3d(mask.double(), 2).bool(),
+    )
     for got, ref, st in [(s2, d2, 2), (s4, d4, 4), (s4b, d4b, 4)]:
         torch.testing.assert_close(got.feats, _dense_at(ref, got.coords, st), **TOL)
     r = torch.randn_like(s4b.feats)
@@ -169,12 +179,22 @@ def test_batches_do_not_leak(dim):
     clouds = []
     for _ in range(3):
         c = np.unique(rng.integers(-5, 5, (60, dim)), axis=0)
-        clouds.append(Voxels(coords=c, points=c.astype(float), kept=np.arange(len(c)),
-                             features=rng.normal(size=(len(c), 2)).astype(np.float32),
-                             point_to_voxel=np.arange(len(c)), voxel_size=1.0))
+        clouds.append(
+            Voxels(
+                coords=c,
+                points=c.astype(float),
+                kept=np.arange(len(c)),
+                features=rng.normal(size=(len(c), 2)).astype(np.float32),
+                point_to_voxel=np.arange(len(c)),
+                voxel_size=1.0,
+            )
+        )
     torch.manual_seed(0)
-    convs = [SparseConv(2, 4, 3, dim=dim), SparseConv(4, 4, 3, stride=2, dim=dim),
-             SparseConv(4, 3, 3, stride=2, dim=dim, transposed=True)]
+    convs = [
+        SparseConv(2, 4, 3, dim=dim),
+        SparseConv(4, 4, 3, stride=2, dim=dim),
+        SparseConv(4, 3, 3, stride=2, dim=dim, transposed=True),
+    ]
 
     def run(vs):
         x = batch_voxels(vs)
@@ -187,9 +207,17 @@ def test_batches_do_not_leak(dim):
 
 def test_batch_voxels_layout():
     rng = np.random.default_rng(4)
-    vs = [Voxels(coords=c, points=c.astype(float), features=np.ones((len(c), 1), np.float32),
-                 kept=np.arange(len(c)), point_to_voxel=np.arange(len(c)), voxel_size=0.5)
-          for c in (rng.integers(0, 9, (5, 2)), rng.integers(0, 9, (3, 2)))]
+    vs = [
+        Voxels(
+            coords=c,
+            points=c.astype(float),
+            features=np.ones((len(c), 1), np.float32),
+            kept=np.arange(len(c)),
+            point_to_voxel=np.arange(len(c)),
+            voxel_size=0.5,
+        )
+        for c in (rng.integers(0, 9, (5, 2)), rng.integers(0, 9, (3, 2)))
+    ]
     x = batch_voxels(vs)
     assert x.coords.dtype == torch.int64 and x.coords.shape == (8, 3)
     assert x.coords[:, 0].tolist() == [0] * 5 + [1] * 3
@@ -233,8 +261,12 @@ def test_hash_and_dense_indexes_give_the_same_maps(dim, monkeypatch):
 
     def maps() -> list:
         x = SparseTensor(coords, torch.zeros(len(coords), 1))
-        out = [km.submanifold_map(x.cache, 1, 5), km.strided_map(x.cache, 1, 3, 2),
-               km.submanifold_map(x.cache, 2, 3), km.strided_map(x.cache, 2, 3, 2)]
+        out = [
+            km.submanifold_map(x.cache, 1, 5),
+            km.strided_map(x.cache, 1, 3, 2),
+            km.submanifold_map(x.cache, 2, 3),
+            km.strided_map(x.cache, 2, 3, 2),
+        ]
         kinds = {type(v.table).__name__ for k, v in x.cache.kernel_maps.items() if k[0] == "index"}
         return [(m.counts, m.in_idx, m.out_idx) for m in out], kinds
 
@@ -248,7 +280,7 @@ def test_hash_and_dense_indexes_give_the_same_maps(dim, monkeypatch):
 
 def test_int64_multiplication_wraps():
     """The hash relies on two's-complement wrap of int64 products."""
-    a = torch.tensor([2 ** 62], dtype=torch.int64)
+    a = torch.tensor([2**62], dtype=torch.int64)
     assert int(a * 4) == 0
 
 

@@ -1,5 +1,6 @@
 """Thread counts: a run's processes split the cores instead of each taking all of them (on 2 cores
 two processes of 2 OpenMP threads each made `direg train` ~30x slower than one thread each)."""
+
 from __future__ import annotations
 
 import os
@@ -15,16 +16,20 @@ from direg_core.threads import ThreadPlan, available_cores, plan_threads
 REPO = Path(__file__).resolve().parents[1]
 
 
-@pytest.mark.parametrize("cores, labeller, plan", [
-    (2, True, (1, 1)),     # this machine and CI: one core each, never 2 + 2
-    (2, False, (2, 0)),    # supervised / shared: no labeller, every core to the student
-    (1, True, (1, 1)),     # one core: the two processes take turns
-    (4, True, (2, 2)),
-    (16, True, (8, 8)),
-    (5, True, (2, 3)),
-])
-def test_automatic_plan_never_gives_more_threads_than_cores(cores: int, labeller: bool,
-                                                            plan: tuple[int, int]) -> None:
+@pytest.mark.parametrize(
+    "cores, labeller, plan",
+    [
+        (2, True, (1, 1)),  # this machine and CI: one core each, never 2 + 2
+        (2, False, (2, 0)),  # supervised / shared: no labeller, every core to the student
+        (1, True, (1, 1)),  # one core: the two processes take turns
+        (4, True, (2, 2)),
+        (16, True, (8, 8)),
+        (5, True, (2, 3)),
+    ],
+)
+def test_automatic_plan_never_gives_more_threads_than_cores(
+    cores: int, labeller: bool, plan: tuple[int, int]
+) -> None:
     p = plan_threads(0, labeller, cores=cores)
     assert (p.student, p.labeller) == plan
     assert p.student + p.labeller <= max(cores, 2)
@@ -37,18 +42,29 @@ def test_a_set_thread_count_is_the_users_choice_per_process() -> None:
 
 def test_available_cores_follow_the_affinity_mask() -> None:
     # taskset / containers shrink the mask below os.cpu_count(): the plan must follow the mask.
-    code = ("import os; os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]}); "
-            "from direg_core.threads import available_cores; print(available_cores())")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
-                         cwd=REPO, check=True)
+    code = (
+        "import os; os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]}); "
+        "from direg_core.threads import available_cores; print(available_cores())"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=REPO,
+        check=True,
+    )
     assert out.stdout.strip() == "1"
     assert available_cores() == len(os.sched_getaffinity(0))
 
 
 def _pool_sizes() -> dict[str, int]:
     from threadpoolctl import threadpool_info
-    return {f"{i['internal_api']}:{Path(i['filepath']).name}": i["num_threads"]
-            for i in threadpool_info()}
+
+    return {
+        f"{i['internal_api']}:{Path(i['filepath']).name}": i["num_threads"]
+        for i in threadpool_info()
+    }
 
 
 def test_default_trainer_caps_every_pool_at_its_share(tmp_path: Path, monkeypatch) -> None:
@@ -58,8 +74,10 @@ def test_default_trainer_caps_every_pool_at_its_share(tmp_path: Path, monkeypatc
     from test_trainer import _cfg, _trainer
 
     from direg_core.threads import POOL_VARIABLES
-    monkeypatch.setattr("direg_core.training.trainer.plan_threads",
-                        lambda n, lab: plan_threads(n, lab, cores=2))
+
+    monkeypatch.setattr(
+        "direg_core.training.trainer.plan_threads", lambda n, lab: plan_threads(n, lab, cores=2)
+    )
     for var in POOL_VARIABLES:
         monkeypatch.setenv(var, "2")
     torch.set_num_threads(2)
@@ -83,6 +101,7 @@ def _report_pools(queue) -> None:  # runs in a spawned child
     import numpy  # noqa: F401
     import torch as t
     from threadpoolctl import threadpool_info
+
     queue.put((t.get_num_threads(), {i["filepath"]: i["num_threads"] for i in threadpool_info()}))
 
 
@@ -92,6 +111,7 @@ def test_a_spawned_labeller_starts_with_its_share(monkeypatch) -> None:
     import multiprocessing
 
     from direg_core.training.label_worker import _pool_environment
+
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         monkeypatch.delenv(var, raising=False)
     ctx = multiprocessing.get_context("spawn")

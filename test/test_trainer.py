@@ -1,5 +1,6 @@
 """The trainer: every mode learns on tiny synthetic pairs, no GT outside `supervised`, resume and
 Ctrl-C continue bit-identically, logs / checkpoints / budget behave."""
+
 from __future__ import annotations
 
 import os
@@ -60,9 +61,15 @@ def _pairs(n: int, seed: int, cls: type = ScanPair) -> list[ScanPair]:
     def scan(T_map: np.ndarray) -> Scan:
         near = np.flatnonzero(np.linalg.norm(world[:, :2] - T_map[:2, 3], axis=1) < 22)
         idx = rng.choice(near, min(len(near), 160), replace=False)
-        pts = apply(invert(T_map), world[idx]) + np.c_[rng.normal(0, 0.03, (len(idx), 2)), np.zeros(len(idx))]
-        return Scan(points=pts, features=(rcs[idx] + rng.normal(0, 1, len(idx)))[:, None].astype(np.float32),
-                    feature_names=("rcs",))
+        pts = (
+            apply(invert(T_map), world[idx])
+            + np.c_[rng.normal(0, 0.03, (len(idx), 2)), np.zeros(len(idx))]
+        )
+        return Scan(
+            points=pts,
+            features=(rcs[idx] + rng.normal(0, 1, len(idx)))[:, None].astype(np.float32),
+            feature_names=("rcs",),
+        )
 
     out = []
     for k in range(n):
@@ -80,7 +87,12 @@ def _cfg(mode: str = "direg", **train) -> DiregConfig:
     cfg.ransac.iterations = 200
     t = cfg.train
     t.mode, t.batch_size, t.max_steps, t.val_pairs = mode, 2, 4, 2
-    t.val_every_steps, t.checkpoint_every_steps, t.num_pos_per_batch, t.num_neg_per_batch = 2, 2, 128, 64
+    t.val_every_steps, t.checkpoint_every_steps, t.num_pos_per_batch, t.num_neg_per_batch = (
+        2,
+        2,
+        128,
+        64,
+    )
     t.sgp_every_epochs, t.sgp_min_fitness = 1, 0.0
     for k, v in train.items():
         setattr(t, k, v)
@@ -89,8 +101,14 @@ def _cfg(mode: str = "direg", **train) -> DiregConfig:
 
 def _trainer(cfg: DiregConfig, out: Path, pairs=None, val=None, **kw) -> Trainer:
     torch.manual_seed(0)
-    return Trainer(cfg, pairs if pairs is not None else _pairs(6, 1),
-                   val if val is not None else _pairs(2, 2), out, model=TinyNet(), **kw)
+    return Trainer(
+        cfg,
+        pairs if pairs is not None else _pairs(6, 1),
+        val if val is not None else _pairs(2, 2),
+        out,
+        model=TinyNet(),
+        **kw,
+    )
 
 
 def _state(m: nn.Module) -> dict[str, torch.Tensor]:
@@ -99,7 +117,9 @@ def _state(m: nn.Module) -> dict[str, torch.Tensor]:
 
 @pytest.mark.parametrize("mode", ["direg", "shared", "teacher_aug", "sgp"])
 def test_unsupervised_modes_learn_without_reading_gt(mode: str, tmp_path: Path) -> None:
-    tr = _trainer(_cfg(mode, max_steps=2), tmp_path, _pairs(4, 1, NoPeekPair), _pairs(2, 2, NoPeekPair))
+    tr = _trainer(
+        _cfg(mode, max_steps=2), tmp_path, _pairs(4, 1, NoPeekPair), _pairs(2, 2, NoPeekPair)
+    )
     s0, t0 = _state(tr.student), _state(tr.teacher)
     res = tr.fit(progress=False)
     assert res.steps == 2 and res.stopped_by == "steps"
@@ -140,8 +160,11 @@ def straight(tmp_path_factory) -> dict[str, dict[str, torch.Tensor]]:
     tr = _trainer(_cfg(), tmp_path_factory.mktemp("straight"))
     res = tr.fit(progress=False)
     assert res.steps == 4
-    return {"student": _state(tr.student), "teacher": _state(tr.teacher),
-            "momentum": {str(k): v["momentum_buffer"].clone() for k, v in tr.optimizer.state.items()}}
+    return {
+        "student": _state(tr.student),
+        "teacher": _state(tr.teacher),
+        "momentum": {str(k): v["momentum_buffer"].clone() for k, v in tr.optimizer.state.items()},
+    }
 
 
 def _assert_same_run(tr: Trainer, straight: dict) -> None:
@@ -163,7 +186,9 @@ def test_resume_continues_bit_identically(straight, tmp_path: Path) -> None:
     assert steps == sorted(steps) and len(steps) == len(set(steps))  # one run's log, no repeats
 
 
-def test_ctrl_c_checkpoints_the_finished_step_and_resumes_identically(straight, tmp_path: Path) -> None:
+def test_ctrl_c_checkpoints_the_finished_step_and_resumes_identically(
+    straight, tmp_path: Path
+) -> None:
     tr = _trainer(_cfg(), tmp_path)
     real_step = tr._train_step
 
@@ -188,8 +213,12 @@ def test_ctrl_c_checkpoints_the_finished_step_and_resumes_identically(straight, 
 def test_outputs_checkpoints_and_inference_model(tmp_path: Path) -> None:
     tr = _trainer(_cfg(), tmp_path)
     res = tr.fit(progress=False)
-    assert (tmp_path / "metrics.jsonl").is_file() and (tmp_path / "curves.png").stat().st_size > 1000
-    assert res.best_checkpoint == tmp_path / "best.pt" and res.last_checkpoint == tmp_path / "last.pt"
+    assert (tmp_path / "metrics.jsonl").is_file() and (
+        tmp_path / "curves.png"
+    ).stat().st_size > 1000
+    assert (
+        res.best_checkpoint == tmp_path / "best.pt" and res.last_checkpoint == tmp_path / "last.pt"
+    )
     assert res.best_fmr is not None and res.last_validation is not None
     assert set(res.timings) >= {"data", "teacher", "student_fwd_loss", "backward_ema"}
     cfg, model = load_model_for_inference(res.last_checkpoint, "cpu", builder=lambda c: TinyNet())
@@ -208,9 +237,11 @@ def test_label_gate_skips_updates(tmp_path: Path) -> None:
 
 
 @pytest.mark.parametrize("mode", ["direg", "teacher_aug"])
-def test_cycle_gate_asks_the_teacher_both_ways_and_drops_disagreeing_pairs(mode: str,
-                                                                            tmp_path: Path) -> None:
+def test_cycle_gate_asks_the_teacher_both_ways_and_drops_disagreeing_pairs(
+    mode: str, tmp_path: Path
+) -> None:
     from direg_core.registrar import Registrar
+
     asked: list[bool] = []
 
     class Disagreeing(Registrar):
@@ -221,8 +252,9 @@ def test_cycle_gate_asks_the_teacher_both_ways_and_drops_disagreeing_pairs(mode:
                 r.cycle_error_m = 99.0  # every pose disagrees with its reverse
             return regs
 
-    tr = _trainer(_cfg(mode, max_steps=2, label_max_cycle_m=1.0), tmp_path,
-                  registrar_factory=Disagreeing)
+    tr = _trainer(
+        _cfg(mode, max_steps=2, label_max_cycle_m=1.0), tmp_path, registrar_factory=Disagreeing
+    )
     s0 = _state(tr.student)
     tr.fit(progress=False)
     assert True in asked  # the training labels were checked (validation needs no check)
@@ -277,7 +309,9 @@ def test_more_rival_poses_give_more_rival_negatives(tmp_path: Path) -> None:
         cfg.ransac.num_rivals = n
         tr = _trainer(cfg, tmp_path / str(n))
         tr.fit(progress=False)
-        counts[n] = [r for r in tr.log.read() if r["kind"] == "train"][-1]["rival_negatives_per_pair"]
+        counts[n] = [r for r in tr.log.read() if r["kind"] == "train"][-1][
+            "rival_negatives_per_pair"
+        ]
     assert counts[3] > counts[1] > 0
 
 
@@ -312,9 +346,13 @@ def test_a_label_pool_fills_the_batch_with_pairs_that_pass(tmp_path: Path) -> No
     assert rec["labelled_pairs"] == 2.0  # the batch is full all the same
     assert label_calls.count(True) == 4  # two batches of the pool per step, not three
     refuse_every_other, label_calls[:] = False, []
-    _trainer(cfg, tmp_path / "all", pairs=_pairs(12, 1), registrar_factory=Labeller).fit(progress=False)
+    _trainer(cfg, tmp_path / "all", pairs=_pairs(12, 1), registrar_factory=Labeller).fit(
+        progress=False
+    )
     assert label_calls.count(True) == 2  # the first batch filled it: the rest is not labelled
-    sup = _trainer(_cfg("supervised", batch_size=2, label_pool=2), tmp_path / "sup", pairs=_pairs(8, 1))
+    sup = _trainer(
+        _cfg("supervised", batch_size=2, label_pool=2), tmp_path / "sup", pairs=_pairs(8, 1)
+    )
     assert sup.spe == 4  # ground truth refuses nothing: no pool
 
 
@@ -338,23 +376,25 @@ def test_request_stop_and_incompatible_resume(tmp_path: Path) -> None:
 
 
 @pytest.mark.parametrize("mode, prior_known", [("direg", True), ("teacher_aug", False)])
-def test_the_teacher_uses_the_prior_only_where_the_pair_has_one(mode: str, prior_known: bool,
-                                                                 tmp_path: Path) -> None:
+def test_the_teacher_uses_the_prior_only_where_the_pair_has_one(
+    mode: str, prior_known: bool, tmp_path: Path
+) -> None:
     # direg's teacher sees both scans in the map frame through the GNSS prior (the RANSAC prior
     # gate and position prior apply); EYOC-style augmentation rotates and centres each cloud on
     # its own, so its pairs have no prior to gate or score by.
     from direg_core.registrar import Registrar
+
     seen: dict[str, set[bool]] = {"labels": set(), "validation": set()}
 
     class Recording(Registrar):
         def register_many(self, pairs, voxels=None, **kw):
             # the labeller passes its ambiguity cutoff, the validation does not
             seen["labels" if "ambiguity_cutoff" in kw else "validation"].update(
-                p.prior_known for p in pairs)
+                p.prior_known for p in pairs
+            )
             return super().register_many(pairs, voxels, **kw)
 
-    tr = _trainer(_cfg(mode, max_steps=2, val_every_steps=0), tmp_path,
-                  registrar_factory=Recording)
+    tr = _trainer(_cfg(mode, max_steps=2, val_every_steps=0), tmp_path, registrar_factory=Recording)
     tr.fit(progress=False)
     # the validation registers the un-augmented val pairs through their prior in every mode
     assert seen == {"labels": {prior_known}, "validation": {True}}
@@ -365,6 +405,7 @@ def test_the_teacher_registers_with_its_own_matching(overlap: bool, tmp_path: Pa
     # Inference draws RANSAC candidates from the 12 nearest features; the teacher (labels and the
     # unsupervised validation) keeps train.teacher_top_k / teacher_refine_thresholds.
     from direg_core.registrar import Registrar
+
     seen: list[tuple[int, list[float]]] = []
 
     class Recording(Registrar):

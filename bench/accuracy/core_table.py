@@ -15,6 +15,7 @@ scored with live in ``bench.common`` (the held-out, selection and experiment ben
 Figures: printed, and as JSON in ``--json`` (default runs/bench/core_table.json) beside
 ``--out``/table.json. Accuracy figures name their step count (the ``steps`` column).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -77,29 +78,48 @@ def scaled_gnss(cfg: DiregConfig, k: float) -> DiregConfig:
     """``cfg`` with the simulated GNSS error, and the RANSAC position prior's sigma that
     describes it (a receiver reports its own covariance), ``k`` times larger."""
     g = cfg.sim.gnss
-    gnss = replace(g, position_bias=k * g.position_bias, position_sigma=k * g.position_sigma,
-                   heading_bias_deg=k * g.heading_bias_deg, heading_sigma_deg=k * g.heading_sigma_deg)
-    return replace(cfg, sim=replace(cfg.sim, gnss=gnss),
-                   ransac=replace(cfg.ransac, prior_sigma_m=k * cfg.ransac.prior_sigma_m))
+    gnss = replace(
+        g,
+        position_bias=k * g.position_bias,
+        position_sigma=k * g.position_sigma,
+        heading_bias_deg=k * g.heading_bias_deg,
+        heading_sigma_deg=k * g.heading_sigma_deg,
+    )
+    return replace(
+        cfg,
+        sim=replace(cfg.sim, gnss=gnss),
+        ransac=replace(cfg.ransac, prior_sigma_m=k * cfg.ransac.prior_sigma_m),
+    )
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     add_config_arg(ap)
     ap.add_argument("--budget", type=float, default=30.0, help="training minutes per model")
     ap.add_argument("--test-pairs", type=int, default=TABLE_PAIRS)
     ap.add_argument("--val-pairs", type=int, default=48)
     ap.add_argument("--modes", nargs="+", default=["direg", "supervised", "teacher_aug", "shared"])
     ap.add_argument("--no-sweep", action="store_true", help="skip the prior-error sweep")
-    ap.add_argument("--sweep-budget", type=float, default=None,
-                    help="training minutes per sweep model (default: --budget)")
+    ap.add_argument(
+        "--sweep-budget",
+        type=float,
+        default=None,
+        help="training minutes per sweep model (default: --budget)",
+    )
     add_threads_arg(ap, default=2)
     ap.add_argument("--out", type=Path, default=Path("runs/bench_core"))
     ap.add_argument("--quick", action="store_true", help="1-minute budgets, 30 test pairs")
-    ap.add_argument("--score-last", action="store_true",
-                    help="also score each run's last checkpoint where selection kept another")
-    add_set_arg(ap, "override an option of --config for training and scoring, e.g. "
-                    "--set ransac.num_rivals=3")
+    ap.add_argument(
+        "--score-last",
+        action="store_true",
+        help="also score each run's last checkpoint where selection kept another",
+    )
+    add_set_arg(
+        ap,
+        "override an option of --config for training and scoring, e.g. --set ransac.num_rivals=3",
+    )
     add_json_arg(ap, "core_table")
     args = ap.parse_args()
     if args.quick:
@@ -109,8 +129,11 @@ def main() -> None:
     cfg = load_bench_config(args.config, parse_overrides(args.set))
     splits, test = test_pairs(cfg, args.test_pairs)
     test_rot = rotated_copy(test, seed=1)
-    print(f"pairs: train {len(splits['train'])}, val {len(splits['val'])}, test {len(test)} "
-          f"(of {len(splits['test'])}); {args.threads} thread(s); budget {args.budget:g} min/model", flush=True)
+    print(
+        f"pairs: train {len(splits['train'])}, val {len(splits['val'])}, test {len(test)} "
+        f"(of {len(splits['test'])}); {args.threads} thread(s); budget {args.budget:g} min/model",
+        flush=True,
+    )
     # The untrained rows are scored once per output folder and test set (runs of single modes
     # into one folder, as on a 2-core machine, would otherwise rescore them every time).
     cached = args.out / f"baselines_{len(test)}_{protocol_tag(cfg)}.json"
@@ -120,16 +143,22 @@ def main() -> None:
         untrained = build_model(cfg).eval()
         ci = icp_refined(cfg)
         for name, method, method_icp in [
-                ("GNSS prior", prior_method(), None),
-                (*prior_icp_baseline(cfg), None),
-                ("FPFH + RANSAC", fpfh_method(cfg), fpfh_method(ci)),
-                ("untrained net", learned_method(Registrar(cfg, untrained)),
-                 learned_method(Registrar(ci, untrained)))]:
+            ("GNSS prior", prior_method(), None),
+            (*prior_icp_baseline(cfg), None),
+            ("FPFH + RANSAC", fpfh_method(cfg), fpfh_method(ci)),
+            (
+                "untrained net",
+                learned_method(Registrar(cfg, untrained)),
+                learned_method(Registrar(ci, untrained)),
+            ),
+        ]:
             s, _ = evaluate(method, test, cfg, name, progress=False)
             r, _ = evaluate(method, test_rot, cfg, name, progress=False)
             rows[name] = {**s, "RR rotated": r["RR"]}
             if method_icp is not None:
-                rows[name][ICP_COLUMN] = evaluate(method_icp, test, ci, name, progress=False)[0]["RR"]
+                rows[name][ICP_COLUMN] = evaluate(method_icp, test, ci, name, progress=False)[0][
+                    "RR"
+                ]
         args.out.mkdir(parents=True, exist_ok=True)
         cached.write_text(json.dumps(rows, indent=2, default=float))
     for name, row in rows.items():
@@ -139,47 +168,86 @@ def main() -> None:
         run = args.out / mode
         ckpt = train_or_resume(cfg, mode, splits, run, args.budget, args.val_pairs)
         info[mode] = json.loads((run / "done.json").read_text())
-        rows[mode] = {**score(ckpt, test, test_rot, cfg), "steps": info[mode]["steps"],
-                      "budget (min)": info[mode].get("budget_min", "-")}
-        print(f"{mode}: RR {rows[mode]['RR']:.3f}, rotated {rows[mode]['RR rotated']:.3f}, "
-              f"steps {info[mode]['steps']}", flush=True)
+        rows[mode] = {
+            **score(ckpt, test, test_rot, cfg),
+            "steps": info[mode]["steps"],
+            "budget (min)": info[mode].get("budget_min", "-"),
+        }
+        print(
+            f"{mode}: RR {rows[mode]['RR']:.3f}, rotated {rows[mode]['RR rotated']:.3f}, "
+            f"steps {info[mode]['steps']}",
+            flush=True,
+        )
         last = run / "last.pt"
         if args.score_last and last.is_file() and Path(ckpt).resolve() != last.resolve():
             rows[f"{mode} (last.pt; selection kept step {info[mode].get('best_step')})"] = {
-                **score(last, test, test_rot, cfg), "steps": info[mode]["steps"],
-                "budget (min)": info[mode].get("budget_min", "-")}
+                **score(last, test, test_rot, cfg),
+                "steps": info[mode]["steps"],
+                "budget (min)": info[mode].get("budget_min", "-"),
+            }
     print("\n## Methods (test tiles of the default world)\n")
     print(format_table(rows))
     sweep: dict[str, dict] = {}
     if not args.no_sweep:
-        variants = {"GNSS error 0": ("zero", cfg), "GNSS default": (None, cfg),
-                    "GNSS 3x default": (None, scaled_gnss(cfg, 3.0)),
-                    "random heading": ("random", cfg)}
+        variants = {
+            "GNSS error 0": ("zero", cfg),
+            "GNSS default": (None, cfg),
+            "GNSS 3x default": (None, scaled_gnss(cfg, 3.0)),
+            "random heading": ("random", cfg),
+        }
         for label, (kind, vcfg) in variants.items():
             if label == "GNSS default" and "direg" in rows:
-                sweep[label] = {k: rows["direg"][k] for k in ("RR", "RR rotated", ICP_COLUMN, "RTE",
-                                                              "RRE", "FMR", "steps", "budget (min)")}
+                sweep[label] = {
+                    k: rows["direg"][k]
+                    for k in (
+                        "RR",
+                        "RR rotated",
+                        ICP_COLUMN,
+                        "RTE",
+                        "RRE",
+                        "FMR",
+                        "steps",
+                        "budget (min)",
+                    )
+                }
                 continue
             vs = splits if vcfg is cfg else mine_pairs(simulated_scans(vcfg), vcfg.data.mining)
             train = with_prior(vs["train"], kind, seed=2) if kind else vs["train"]
             val = with_prior(vs["val"], kind, seed=3) if kind else vs["val"]
             slug = label.replace(" ", "_")
             run = args.out / f"sweep_{slug}"
-            ckpt = train_or_resume(vcfg, "direg", {"train": train, "val": val}, run,
-                                   args.sweep_budget or args.budget, args.val_pairs)
+            ckpt = train_or_resume(
+                vcfg,
+                "direg",
+                {"train": train, "val": val},
+                run,
+                args.sweep_budget or args.budget,
+                args.val_pairs,
+            )
             done = json.loads((run / "done.json").read_text())
             s = score(ckpt, test, test_rot, cfg)
-            sweep[label] = {**{k: s[k] for k in ("RR", "RR rotated", ICP_COLUMN, "RTE", "RRE", "FMR")},
-                            "steps": done["steps"], "budget (min)": done.get("budget_min", "-")}
+            sweep[label] = {
+                **{k: s[k] for k in ("RR", "RR rotated", ICP_COLUMN, "RTE", "RRE", "FMR")},
+                "steps": done["steps"],
+                "budget (min)": done.get("budget_min", "-"),
+            }
             print(f"{label}: RR {s['RR']:.3f}", flush=True)
         print("\n## direg by the training prior's error (same test pairs)\n")
         print(format_table(sweep))
     (args.out / "table.json").write_text(json.dumps(rows, indent=2, default=float))
     wall_min = (time.perf_counter() - t0) / 60
     print(f"\nwall time {wall_min:.1f} min")
-    write_json(args, {"methods": rows, "prior_sweep": sweep}, config=config_label(args.config),
-               budget_min=args.budget, sweep_budget_min=args.sweep_budget or args.budget,
-               test_pairs=len(test), protocol_tag=protocol_tag(cfg), out=args.out, wall_min=wall_min)
+    write_json(
+        args,
+        {"methods": rows, "prior_sweep": sweep},
+        config=config_label(args.config),
+        budget_min=args.budget,
+        sweep_budget_min=args.sweep_budget or args.budget,
+        test_pairs=len(test),
+        protocol_tag=protocol_tag(cfg),
+        out=args.out,
+        wall_min=wall_min,
+    )
 
 
 if __name__ == "__main__":

@@ -9,6 +9,7 @@ table's; ``--config paper``: the paper's settings). Each row names its checkpoin
 
     python -m bench.accuracy.held_out --checkpoint runs/a/best.pt runs/b/best.pt [--pairs 500]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -33,8 +34,12 @@ from direg_core.registrar import Registrar
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--checkpoint", type=Path, nargs="+", required=True, help="trained models to score")
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    ap.add_argument(
+        "--checkpoint", type=Path, nargs="+", required=True, help="trained models to score"
+    )
     ap.add_argument("--pairs", type=int, default=500, help="held-out test pairs")
     add_threads_arg(ap)
     add_config_arg(ap)
@@ -43,8 +48,11 @@ def main() -> None:
     set_threads(args.threads)
     cfg = load_bench_config(args.config)
     splits, pairs = test_pairs(cfg, args.pairs, held_out=True)
-    print(f"{len(pairs)} test pairs, disjoint from the table's {TABLE_PAIRS} "
-          f"(of {len(splits['test'])})", flush=True)
+    print(
+        f"{len(pairs)} test pairs, disjoint from the table's {TABLE_PAIRS} "
+        f"(of {len(splits['test'])})",
+        flush=True,
+    )
     rows = {}
     for ck in args.checkpoint:
         c, net = protocol_model(ck, cfg)

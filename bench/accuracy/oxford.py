@@ -25,6 +25,7 @@ works in the prior's orientation fails there (the student is trained for rotatio
 Figures: printed, and as JSON in ``--json`` (default runs/bench/oxford.json), with the training
 step count (the DiReg rows name their step).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -83,13 +84,21 @@ def rotated_pairs(pairs: list[ScanPair], seed: int = 0) -> list[ScanPair]:
     out = []
     for p in pairs:
         R = se2(0.0, 0.0, rng.uniform(-np.pi, np.pi))
-        out.append(ScanPair(transformed_scan(p.source, R), p.target, np.eye(4),
-                            None if p.T_gt is None else p.T_gt @ invert(R), p.name + ":rot"))
+        out.append(
+            ScanPair(
+                transformed_scan(p.source, R),
+                p.target,
+                np.eye(4),
+                None if p.T_gt is None else p.T_gt @ invert(R),
+                p.name + ":rot",
+            )
+        )
     return out
 
 
-def score(method: Method, pairs: list[ScanPair], rot: list[ScanPair], cfg: DiregConfig,
-          label: str) -> dict:
+def score(
+    method: Method, pairs: list[ScanPair], rot: list[ScanPair], cfg: DiregConfig, label: str
+) -> dict:
     row, _ = evaluate(method, pairs, cfg, label, progress=False)
     row_rot, _ = evaluate(method, rot, cfg, label + " rot", progress=False)
     row["RR rot (%)"] = f"{100 * row_rot['RR']:.1f}"
@@ -109,29 +118,53 @@ def train(cfg: DiregConfig, scans: list[Scan], out: Path, progress: bool):
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--minutes", type=float, default=5.0, help="training wall-time budget (default 5)")
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    ap.add_argument(
+        "--minutes", type=float, default=5.0, help="training wall-time budget (default 5)"
+    )
     ap.add_argument("--quick", action="store_true", help="0.5 min of training, for a smoke run")
     ap.add_argument("--data", type=Path, default=DEFAULT_DATA)
-    ap.add_argument("--sparse", type=int, default=0, metavar="K",
-                    help="keep the K strongest returns per azimuth (400 azimuths; automotive-like "
-                         "density, e.g. 1 -> <= 400 points); 0: all ~4.8k points (default)")
+    ap.add_argument(
+        "--sparse",
+        type=int,
+        default=0,
+        metavar="K",
+        help="keep the K strongest returns per azimuth (400 azimuths; automotive-like "
+        "density, e.g. 1 -> <= 400 points); 0: all ~4.8k points (default)",
+    )
     ap.add_argument("--out", type=Path, default=REPO / "runs" / "bench_oxford")
     add_threads_arg(ap)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--progress", action="store_true", help="show the training progress bar")
     add_json_arg(ap, "oxford")
-    add_set_arg(ap, "override an option of config/oxford.yaml for training and scoring, "
-                    "e.g. --set matching.top_k=12")
+    add_set_arg(
+        ap,
+        "override an option of config/oxford.yaml for training and scoring, "
+        "e.g. --set matching.top_k=12",
+    )
     args = ap.parse_args()
     set_threads(args.threads)
     t_all = time.perf_counter()
     minutes = 0.5 if args.quick else args.minutes
-    cfg = load_config(CONFIG_DIR / "oxford.yaml", merge(parse_overrides(args.set), {
-        "data": {"paths": [str(args.data)]},
-        "train": {"epochs": 10 ** 5, "time_budget_s": 60.0 * minutes, "seed": args.seed,
-                  "val_every_steps": 4 if args.quick else 12, "checkpoint_every_steps": 10 ** 6,
-                  "num_threads": args.threads}}))
+    cfg = load_config(
+        CONFIG_DIR / "oxford.yaml",
+        merge(
+            parse_overrides(args.set),
+            {
+                "data": {"paths": [str(args.data)]},
+                "train": {
+                    "epochs": 10**5,
+                    "time_budget_s": 60.0 * minutes,
+                    "seed": args.seed,
+                    "val_every_steps": 4 if args.quick else 12,
+                    "checkpoint_every_steps": 10**6,
+                    "num_threads": args.threads,
+                },
+            },
+        ),
+    )
 
     scans = load_oxford_scans(args.data)
     if args.sparse > 0:
@@ -141,50 +174,76 @@ def main() -> None:
     dist = [np.hypot(*p.T_gt[:2, 3]) for p in pairs]
     yaw = [abs(np.degrees(np.arctan2(p.T_gt[1, 0], p.T_gt[0, 0]))) for p in pairs]
     nvox = [len(voxelize_scan(s, cfg.voxel)) for s in scans]
-    print(f"Oxford Radar RobotCar tiny: {len(scans)} scans, {np.mean([len(s) for s in scans]):.0f} "
-          f"points/scan"
-          f"{f' (sparsified: {args.sparse} strongest per azimuth)' if args.sparse else ''}, "
-          f"{np.mean(nvox):.0f} voxels/scan at {cfg.voxel.voxel_size} m; {len(pairs)} pairs (gaps "
-          f"1..{MAX_GAP}), GT distance {min(dist):.1f}-{max(dist):.1f} m, "
-          f"|yaw| <= {max(yaw):.2f} deg; "
-          f"prior = identity (no GNSS)", flush=True)
+    print(
+        f"Oxford Radar RobotCar tiny: {len(scans)} scans, {np.mean([len(s) for s in scans]):.0f} "
+        f"points/scan"
+        f"{f' (sparsified: {args.sparse} strongest per azimuth)' if args.sparse else ''}, "
+        f"{np.mean(nvox):.0f} voxels/scan at {cfg.voxel.voxel_size} m; {len(pairs)} pairs (gaps "
+        f"1..{MAX_GAP}), GT distance {min(dist):.1f}-{max(dist):.1f} m, "
+        f"|yaw| <= {max(yaw):.2f} deg; "
+        f"prior = identity (no GNSS)",
+        flush=True,
+    )
 
     # Untrained network: the same seed as the trainer's initialisation.
     torch.manual_seed(args.seed)
     untrained = build_model(cfg)
 
-    print(f"training direg for {minutes:g} min (CPU, {args.threads} thread(s)), no GT ...", flush=True)
+    print(
+        f"training direg for {minutes:g} min (CPU, {args.threads} thread(s)), no GT ...", flush=True
+    )
     res, train_wall = train(cfg, scans, args.out, args.progress)
     v = res.last_validation
-    print(f"  {res.steps} steps x batch {cfg.train.batch_size} = {res.epochs:.1f} epochs in "
-          f"{train_wall:.0f} s ({res.pairs_per_s:.2f} pairs/s), stopped by {res.stopped_by}; "
-          f"best unsupervised val FMR {res.best_fmr:.3f} at step {res.best_step}; last val FMR "
-          f"{v.fmr:.3f}, unsup. IR {v.mean_inlier_ratio:.3f}", flush=True)
+    print(
+        f"  {res.steps} steps x batch {cfg.train.batch_size} = {res.epochs:.1f} epochs in "
+        f"{train_wall:.0f} s ({res.pairs_per_s:.2f} pairs/s), stopped by {res.stopped_by}; "
+        f"best unsupervised val FMR {res.best_fmr:.3f} at step {res.best_step}; last val FMR "
+        f"{v.fmr:.3f}, unsup. IR {v.mean_inlier_ratio:.3f}",
+        flush=True,
+    )
 
     rows: dict[str, dict] = {}
     rows["identity prior"] = score(prior_method(), pairs, rot, cfg, "identity prior")
     for name, stages in ICP_SCHEDULES.items():
         rows[name] = score(prior_icp_method(stages, ICP_ITERATIONS), pairs, rot, cfg, name)
     rows["FPFH + RANSAC"] = score(fpfh_method(cfg), pairs, rot, cfg, "FPFH + RANSAC")
-    rows["untrained net + RANSAC"] = score(network_method(cfg, untrained), pairs, rot, cfg, "untrained")
-    ckpts = {f"DiReg best (step {res.best_step})": res.best_checkpoint,
-             f"DiReg last (step {res.steps})": res.last_checkpoint}
+    rows["untrained net + RANSAC"] = score(
+        network_method(cfg, untrained), pairs, rot, cfg, "untrained"
+    )
+    ckpts = {
+        f"DiReg best (step {res.best_step})": res.best_checkpoint,
+        f"DiReg last (step {res.steps})": res.last_checkpoint,
+    }
     for name, path in ckpts.items():
         if path is None or (name.startswith("DiReg last") and res.best_step == res.steps):
             continue
         _, model = load_model_for_inference(path)
         rows[name] = score(network_method(cfg, model), pairs, rot, cfg, name)
 
-    print(f"\nOxford Radar RobotCar, {len(pairs)} pairs, RR: RTE < {cfg.eval.rte_threshold} m and "
-          f"RRE < {cfg.eval.rre_threshold_deg} deg; IR / FMR at {cfg.eval.fmr_inlier_distance} m / "
-          f"{100 * cfg.eval.fmr_inlier_ratio:.0f} %; rot = source rotated by a random heading")
+    print(
+        f"\nOxford Radar RobotCar, {len(pairs)} pairs, RR: RTE < {cfg.eval.rte_threshold} m and "
+        f"RRE < {cfg.eval.rre_threshold_deg} deg; IR / FMR at {cfg.eval.fmr_inlier_distance} m / "
+        f"{100 * cfg.eval.fmr_inlier_ratio:.0f} %; rot = source rotated by a random heading"
+    )
     print(format_table(rows))
     print(f"wall time {time.perf_counter() - t_all:.0f} s (training {train_wall:.0f} s)")
-    write_json(args, {
-        "rows": rows, "train": {"steps": res.steps, "epochs": res.epochs, "wall_s": train_wall,
-                                "pairs_per_s": res.pairs_per_s, "best_step": res.best_step,
-                                "best_val_fmr": res.best_fmr, "stopped_by": res.stopped_by}},
-        config="config/oxford.yaml", minutes=minutes)
+    write_json(
+        args,
+        {
+            "rows": rows,
+            "train": {
+                "steps": res.steps,
+                "epochs": res.epochs,
+                "wall_s": train_wall,
+                "pairs_per_s": res.pairs_per_s,
+                "best_step": res.best_step,
+                "best_val_fmr": res.best_fmr,
+                "stopped_by": res.stopped_by,
+            },
+        },
+        config="config/oxford.yaml",
+        minutes=minutes,
+    )
 
 
 if __name__ == "__main__":

@@ -15,6 +15,7 @@ and the Spearman rank correlation of each with the test RR over the checkpoints 
 
     python -m bench.accuracy.selection --checkpoint runs/a/direg/best.pt runs/b/direg/best.pt ...
 """
+
 from __future__ import annotations
 
 import argparse
@@ -46,9 +47,16 @@ from direg_core.registrar import Registrar
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--checkpoint", type=Path, nargs="+", required=True,
-                    help="best.pt of trained runs (done.json beside each)")
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    ap.add_argument(
+        "--checkpoint",
+        type=Path,
+        nargs="+",
+        required=True,
+        help="best.pt of trained runs (done.json beside each)",
+    )
     ap.add_argument("--val-pairs", type=int, default=200, help="validation pairs for the agreement")
     add_threads_arg(ap)
     add_config_arg(ap)
@@ -60,19 +68,27 @@ def main() -> None:
     test_rot = rotated_copy(test, seed=1)
     val = sample_pairs(splits["val"], args.val_pairs, seed=0)
     max_m, max_deg = cfg.eval.rte_threshold, cfg.eval.rre_threshold_deg
-    print(f"{len(val)} val pairs (agreement within {max_m:g} m / {max_deg:g} deg), "
-          f"{len(test)} test pairs", flush=True)
+    print(
+        f"{len(val)} val pairs (agreement within {max_m:g} m / {max_deg:g} deg), "
+        f"{len(test)} test pairs",
+        flush=True,
+    )
     rows: dict[str, dict] = {}
     for ck in tqdm(args.checkpoint, desc="checkpoints"):
         c, net = protocol_model(ck, cfg)
         done = ck.parent / "done.json"
-        best_fmr = (json.loads(done.read_text()).get("best_fmr", float("nan")) if done.is_file()
-                    else float("nan"))
+        best_fmr = (
+            json.loads(done.read_text()).get("best_fmr", float("nan"))
+            if done.is_file()
+            else float("nan")
+        )
         rows[str(ck)] = {
-            "val agreement (%)": 100 * forward_backward_agreement(Registrar(c, net), val, max_m, max_deg),
+            "val agreement (%)": 100
+            * forward_backward_agreement(Registrar(c, net), val, max_m, max_deg),
             "val FMR, teacher poses (%)": 100 * best_fmr,
             "test RR (%), GT": 100 * score(ck, test, test_rot, cfg)["RR"],
-            "steps": checkpoint_step(ck)}
+            "steps": checkpoint_step(ck),
+        }
     print(format_table(rows))
     spearman: dict[str, float] = {}
     if len(rows) >= 3:
@@ -81,8 +97,13 @@ def main() -> None:
             rho = spearmanr([r[key] for r in rows.values()], rr).statistic
             spearman[key.split(" (")[0]] = float(rho)
             print(f"Spearman rank correlation with the test RR: {key.split(' (')[0]} {rho:+.2f}")
-    write_json(args, {"checkpoints": rows, "spearman_with_test_rr": spearman},
-               config=config_label(args.config), val_pairs=len(val), test_pairs=len(test))
+    write_json(
+        args,
+        {"checkpoints": rows, "spearman_with_test_rr": spearman},
+        config=config_label(args.config),
+        val_pairs=len(val),
+        test_pairs=len(test),
+    )
 
 
 if __name__ == "__main__":

@@ -27,6 +27,7 @@ up to which point represents a voxel. No cropping.
 Figures: printed, and as JSON in ``--json`` (default runs/bench/threedmatch.json), with the
 training step count of every trained row.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -67,8 +68,12 @@ def thin(scan: Scan, cell: float = THIN_VOXEL) -> Scan:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--minutes", type=float, default=5.0, help="training wall-time budget (default 5)")
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    ap.add_argument(
+        "--minutes", type=float, default=5.0, help="training wall-time budget (default 5)"
+    )
     ap.add_argument("--quick", action="store_true", help="3 training steps, for a smoke run")
     ap.add_argument("--data", type=Path, default=DEFAULT_DATA)
     ap.add_argument("--out", type=Path, default=REPO / "runs" / "bench_3dmatch")
@@ -79,70 +84,115 @@ def main() -> None:
     args = ap.parse_args()
     set_threads(args.threads)
     t_all = time.perf_counter()
-    train_over = ({"max_steps": 3} if args.quick else
-                  {"epochs": 10 ** 5, "time_budget_s": 60.0 * args.minutes})
-    cfg = load_config(CONFIG_DIR / "3dmatch.yaml", {
-        "data": {"paths": [str(args.data)]},
-        "train": {**train_over, "seed": args.seed, "val_pairs": 0, "val_every_steps": 5,
-                  "checkpoint_every_steps": 10 ** 6, "num_threads": args.threads}})
+    train_over = (
+        {"max_steps": 3} if args.quick else {"epochs": 10**5, "time_budget_s": 60.0 * args.minutes}
+    )
+    cfg = load_config(
+        CONFIG_DIR / "3dmatch.yaml",
+        {
+            "data": {"paths": [str(args.data)]},
+            "train": {
+                **train_over,
+                "seed": args.seed,
+                "val_pairs": 0,
+                "val_every_steps": 5,
+                "checkpoint_every_steps": 10**6,
+                "num_threads": args.threads,
+            },
+        },
+    )
 
     raw = load_demo_pairs(args.data)
     pairs = [replace(p, source=thin(p.source), target=thin(p.target)) for p in raw]
-    print("3DMatch demo pairs (7-scenes-redkitchen), identity priors; points raw -> 1 cm thinned -> "
-          f"{cfg.voxel.voxel_size * 100:.0f} cm voxels:")
+    print(
+        "3DMatch demo pairs (7-scenes-redkitchen), identity priors; points raw -> 1 cm thinned -> "
+        f"{cfg.voxel.voxel_size * 100:.0f} cm voxels:"
+    )
     for r, p in zip(raw, pairs):
         nv = [len(voxelize_scan(s, cfg.voxel)) for s in (p.source, p.target)]
-        print(f"  {p.name}: source {len(r.source)} -> {len(p.source)} -> {nv[0]}, target "
-              f"{len(r.target)} -> {len(p.target)} -> {nv[1]}")
+        print(
+            f"  {p.name}: source {len(r.source)} -> {len(p.source)} -> {nv[0]}, target "
+            f"{len(r.target)} -> {len(p.target)} -> {nv[1]}"
+        )
 
     torch.manual_seed(args.seed)
     untrained = build_model(cfg)
 
     budget = "3 steps" if args.quick else f"{args.minutes:g} min"
-    print(f"training direg for {budget} (CPU, {args.threads} thread(s)) on the 3 pairs, no GT ...",
-          flush=True)
+    print(
+        f"training direg for {budget} (CPU, {args.threads} thread(s)) on the 3 pairs, no GT ...",
+        flush=True,
+    )
     train_pairs = [replace(p, T_gt=None) for p in pairs]
     t0 = time.perf_counter()
     res = Trainer(cfg, train_pairs, train_pairs, args.out).fit(progress=args.progress)
     train_wall = time.perf_counter() - t0
     v = res.last_validation
-    print(f"  {res.steps} steps x {min(cfg.train.batch_size, len(pairs))} pairs "
-          f"in {train_wall:.0f} s "
-          f"({res.pairs_per_s:.2f} pairs/s), stopped by {res.stopped_by}; best unsupervised val FMR "
-          f"{res.best_fmr:.3f} at step {res.best_step}; last val FMR {v.fmr:.3f}, unsup. IR "
-          f"{v.mean_inlier_ratio:.4f}", flush=True)
+    print(
+        f"  {res.steps} steps x {min(cfg.train.batch_size, len(pairs))} pairs "
+        f"in {train_wall:.0f} s "
+        f"({res.pairs_per_s:.2f} pairs/s), stopped by {res.stopped_by}; best unsupervised val FMR "
+        f"{res.best_fmr:.3f} at step {res.best_step}; last val FMR {v.fmr:.3f}, unsup. IR "
+        f"{v.mean_inlier_ratio:.4f}",
+        flush=True,
+    )
 
-    methods: dict[str, Method] = {"FPFH + RANSAC + ICP": fpfh_method(cfg),
-                                  "untrained net + RANSAC + ICP": network_method(cfg, untrained)}
+    methods: dict[str, Method] = {
+        "FPFH + RANSAC + ICP": fpfh_method(cfg),
+        "untrained net + RANSAC + ICP": network_method(cfg, untrained),
+    }
     if res.best_checkpoint is not None:
         init = " = the untrained init" if res.best_step == 0 else ""
         methods[f"DiReg smoke, best (step {res.best_step}{init})"] = network_method(
-            cfg, load_model_for_inference(res.best_checkpoint)[1])
+            cfg, load_model_for_inference(res.best_checkpoint)[1]
+        )
     if res.best_step != res.steps:
         methods[f"DiReg smoke, last (step {res.steps})"] = network_method(
-            cfg, load_model_for_inference(res.last_checkpoint)[1])
+            cfg, load_model_for_inference(res.last_checkpoint)[1]
+        )
     rows, per_pair = {}, {}
     for name, m in methods.items():
         rows[name], recs = evaluate(m, pairs, cfg, name, progress=False)
-        per_pair[name] = [(r.name.split(":")[0], rte(r.T_est, r.T_gt), rre_deg(r.T_est, r.T_gt),
-                           r.inlier_ratio) for r in recs]
+        per_pair[name] = [
+            (r.name.split(":")[0], rte(r.T_est, r.T_gt), rre_deg(r.T_est, r.T_gt), r.inlier_ratio)
+            for r in recs
+        ]
         print(f"  scored {name}", flush=True)
 
     e = cfg.eval
-    print(f"\n3DMatch demo pairs, {len(pairs)} pairs, RR: RTE < {e.rte_threshold} m and RRE < "
-          f"{e.rre_threshold_deg} deg; FMR: GT inlier ratio (at {e.fmr_inlier_distance} m) > "
-          f"{100 * e.fmr_inlier_ratio:.0f} %")
+    print(
+        f"\n3DMatch demo pairs, {len(pairs)} pairs, RR: RTE < {e.rte_threshold} m and RRE < "
+        f"{e.rre_threshold_deg} deg; FMR: GT inlier ratio (at {e.fmr_inlier_distance} m) > "
+        f"{100 * e.fmr_inlier_ratio:.0f} %"
+    )
     print(format_table(rows))
     print("\nper pair: RTE (m) / RRE (deg) / GT IR (%)")
     names = [n for n, *_ in next(iter(per_pair.values()))]
     print("| method | " + " | ".join(names) + " |\n|---|" + "---|" * len(names))
     for m, recs in per_pair.items():
-        print(f"| {m} | " + " | ".join(f"{a:.3f} / {b:.2f} / {100 * c:.1f}" for _, a, b, c in recs) + " |")
+        print(
+            f"| {m} | "
+            + " | ".join(f"{a:.3f} / {b:.2f} / {100 * c:.1f}" for _, a, b, c in recs)
+            + " |"
+        )
     print(f"wall time {time.perf_counter() - t_all:.0f} s (training {train_wall:.0f} s)")
-    write_json(args, {"rows": rows, "per_pair": per_pair, "train": {
-        "steps": res.steps, "wall_s": train_wall, "pairs_per_s": res.pairs_per_s,
-        "best_step": res.best_step, "best_val_fmr": res.best_fmr, "stopped_by": res.stopped_by}},
-        config="config/3dmatch.yaml", minutes=None if args.quick else args.minutes)
+    write_json(
+        args,
+        {
+            "rows": rows,
+            "per_pair": per_pair,
+            "train": {
+                "steps": res.steps,
+                "wall_s": train_wall,
+                "pairs_per_s": res.pairs_per_s,
+                "best_step": res.best_step,
+                "best_val_fmr": res.best_fmr,
+                "stopped_by": res.stopped_by,
+            },
+        },
+        config="config/3dmatch.yaml",
+        minutes=None if args.quick else args.minutes,
+    )
 
 
 if __name__ == "__main__":

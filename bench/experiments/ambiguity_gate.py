@@ -11,6 +11,7 @@ through, against the GT -- what a mapping stack that trusts every published pose
 
     python -m bench.experiments.ambiguity_gate [--pairs 200] [--threads 1] [--checkpoint CKPT ...]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -41,10 +42,14 @@ THRESHOLDS = [0.0, 0.95, 0.9, 0.8, 0.7, 0.6]
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--pairs", type=int, default=TABLE_PAIRS, help="test pairs")
     add_threads_arg(ap)
-    ap.add_argument("--checkpoint", type=Path, nargs="*", default=[], help="trained models to score")
+    ap.add_argument(
+        "--checkpoint", type=Path, nargs="*", default=[], help="trained models to score"
+    )
     add_config_arg(ap)
     add_json_arg(ap, "ambiguity_gate")
     args = ap.parse_args()
@@ -64,7 +69,10 @@ def main() -> None:
         for p in tqdm(pairs, desc=name, leave=False):
             r = reg.register_many([p])[0]
             T = r.T_target_from_source
-            right.append(rte(T, p.T_gt) < c.eval.rte_threshold and rre_deg(T, p.T_gt) < c.eval.rre_threshold_deg)
+            right.append(
+                rte(T, p.T_gt) < c.eval.rte_threshold
+                and rre_deg(T, p.T_gt) < c.eval.rre_threshold_deg
+            )
             ok.append(r.ok)
             amb.append(r.ambiguity)
         right_a, ok_a, amb_a = np.array(right), np.array(ok), np.array(amb)
@@ -76,16 +84,21 @@ def main() -> None:
                 "right of published (%)": round(100 * (pub & right_a).sum() / n, 1),
                 "RR (%)": round(100 * (pub & right_a).mean(), 1),
                 "wrong published": int((pub & ~right_a).sum()),
-                "right refused": int((~pub & right_a).sum()), "n": len(pairs),
-                "steps": steps[name]}
-    print(f"Ambiguity gate on {len(pairs)} test pairs of the default world, protocol of "
-          f"{config_label(args.config)} "
-          f"(top_k {cfg.matching.top_k}, distinct {cfg.ransac.distinct_m} m / "
-          f"{cfg.ransac.distinct_deg} deg; right: RTE < {cfg.eval.rte_threshold} m and "
-          f"RRE < {cfg.eval.rre_threshold_deg} deg)")
+                "right refused": int((~pub & right_a).sum()),
+                "n": len(pairs),
+                "steps": steps[name],
+            }
+    print(
+        f"Ambiguity gate on {len(pairs)} test pairs of the default world, protocol of "
+        f"{config_label(args.config)} "
+        f"(top_k {cfg.matching.top_k}, distinct {cfg.ransac.distinct_m} m / "
+        f"{cfg.ransac.distinct_deg} deg; right: RTE < {cfg.eval.rte_threshold} m and "
+        f"RRE < {cfg.eval.rre_threshold_deg} deg)"
+    )
     print(format_table(rows))
-    write_json(args, rows, config=config_label(args.config), pairs=len(pairs),
-               thresholds=THRESHOLDS)
+    write_json(
+        args, rows, config=config_label(args.config), pairs=len(pairs), thresholds=THRESHOLDS
+    )
 
 
 if __name__ == "__main__":

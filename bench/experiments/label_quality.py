@@ -15,6 +15,7 @@ settings) with ``--set`` overrides.
 
     python -m bench.experiments.label_quality [--pairs 200] [--threads 1] [--checkpoint CKPT ...]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -48,19 +49,22 @@ from direg_core.training.pseudo_labels import positive_pairs
 from direg_core.transforms import apply, invert
 
 # (name, min inlier ratio, max cycle m, max cycle deg, max ambiguity)
-GATES = [("none", 0.0, 0.0, 0.0, 0.0), ("inlier ratio >= 0.05", 0.05, 0.0, 0.0, 0.0),
-         ("forward-backward 2 m / 3 deg", 0.0, 2.0, 3.0, 0.0),
-         ("forward-backward 1 m / 2 deg", 0.0, 1.0, 2.0, 0.0),
-         ("ambiguity < 0.8", 0.0, 0.0, 0.0, 0.8),
-         ("forward-backward 1 m / 2 deg + ambiguity < 0.8", 0.0, 1.0, 2.0, 0.8),
-         ("forward-backward 1 m / 2 deg + ambiguity < 0.7", 0.0, 1.0, 2.0, 0.7)]
+GATES = [
+    ("none", 0.0, 0.0, 0.0, 0.0),
+    ("inlier ratio >= 0.05", 0.05, 0.0, 0.0, 0.0),
+    ("forward-backward 2 m / 3 deg", 0.0, 2.0, 3.0, 0.0),
+    ("forward-backward 1 m / 2 deg", 0.0, 1.0, 2.0, 0.0),
+    ("ambiguity < 0.8", 0.0, 0.0, 0.0, 0.8),
+    ("forward-backward 1 m / 2 deg + ambiguity < 0.8", 0.0, 1.0, 2.0, 0.8),
+    ("forward-backward 1 m / 2 deg + ambiguity < 0.7", 0.0, 1.0, 2.0, 0.7),
+]
 
 
 def label_records(registrar: Registrar, pairs: list, batch: int, tau2: float) -> np.ndarray:
     """Per pair: (RTE, RRE, inlier ratio, cycle m, cycle deg, positive precision, ambiguity)."""
     rows = []
     for s in tqdm(range(0, len(pairs), batch), desc="labels", leave=False):
-        chunk = pairs[s:s + batch]
+        chunk = pairs[s : s + batch]
         for p, r in zip(chunk, registrar.register_many(chunk, check_cycle=True)):
             T = r.T_target_from_source
             prec = np.nan
@@ -71,13 +75,23 @@ def label_records(registrar: Registrar, pairs: list, batch: int, tau2: float) ->
                     T_gt_corr = p.T_gt @ invert(p.T_prior)
                     d = np.linalg.norm(apply(T_gt_corr, sv[pos[:, 0]]) - tv[pos[:, 1]], axis=1)
                     prec = float(np.mean(d < tau2))
-            rows.append((rte(T, p.T_gt), rre_deg(T, p.T_gt), r.inlier_ratio, r.cycle_error_m,
-                         r.cycle_error_deg, prec, r.ambiguity))
+            rows.append(
+                (
+                    rte(T, p.T_gt),
+                    rre_deg(T, p.T_gt),
+                    r.inlier_ratio,
+                    r.cycle_error_m,
+                    r.cycle_error_deg,
+                    prec,
+                    r.ambiguity,
+                )
+            )
     return np.array(rows, float)
 
 
-def gate_rows(model: str, a: np.ndarray, rte_thr: float, rre_thr: float,
-              steps: int | None = None) -> dict[str, dict]:
+def gate_rows(
+    model: str, a: np.ndarray, rte_thr: float, rre_thr: float, steps: int | None = None
+) -> dict[str, dict]:
     right = (a[:, 0] < rte_thr) & (a[:, 1] < rre_thr)
     near = (a[:, 0] < 3 * rte_thr) & (a[:, 1] < 3 * rre_thr) & ~right
     out = {}
@@ -90,22 +104,35 @@ def gate_rows(model: str, a: np.ndarray, rte_thr: float, rre_thr: float,
         if amb > 0:
             keep &= a[:, 6] < amb
         k = max(int(keep.sum()), 1)
-        row = {"kept (%)": 100 * keep.mean(), "right (%)": 100 * right[keep].sum() / k,
-               "near miss (%)": 100 * near[keep].sum() / k,
-               "wrong (%)": 100 * (keep & ~right & ~near).sum() / k,
-               "positive precision (%)": 100 * np.nanmean(a[keep, 5]) if keep.any() else np.nan}
-        out[f"{model}, gate {name}"] = {**{key: round(float(v), 1) for key, v in row.items()},
-                                        "n": int(keep.sum()), "steps": steps}
+        row = {
+            "kept (%)": 100 * keep.mean(),
+            "right (%)": 100 * right[keep].sum() / k,
+            "near miss (%)": 100 * near[keep].sum() / k,
+            "wrong (%)": 100 * (keep & ~right & ~near).sum() / k,
+            "positive precision (%)": 100 * np.nanmean(a[keep, 5]) if keep.any() else np.nan,
+        }
+        out[f"{model}, gate {name}"] = {
+            **{key: round(float(v), 1) for key, v in row.items()},
+            "n": int(keep.sum()),
+            "steps": steps,
+        }
     return out
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--pairs", type=int, default=200, help="training pairs to label")
     add_threads_arg(ap)
-    ap.add_argument("--checkpoint", type=Path, nargs="*", default=[], help="trained teachers to score")
-    add_set_arg(ap, "override an option of --config, e.g. --set train.teacher_top_k=12;"
-                    " every teacher registers as the trainer's does (train.teacher_*)")
+    ap.add_argument(
+        "--checkpoint", type=Path, nargs="*", default=[], help="trained teachers to score"
+    )
+    add_set_arg(
+        ap,
+        "override an option of --config, e.g. --set train.teacher_top_k=12;"
+        " every teacher registers as the trainer's does (train.teacher_*)",
+    )
     add_config_arg(ap)
     add_json_arg(ap, "label_quality")
     args = ap.parse_args()
@@ -123,13 +150,19 @@ def main() -> None:
         steps[str(ck)] = checkpoint_step(ck)
     rows: dict[str, dict] = {}
     for name, (c, net) in models.items():
-        a = label_records(Registrar(c, net), pairs, c.train.batch_size,
-                          c.train.positive_threshold_voxels * c.voxel.voxel_size)
+        a = label_records(
+            Registrar(c, net),
+            pairs,
+            c.train.batch_size,
+            c.train.positive_threshold_voxels * c.voxel.voxel_size,
+        )
         rows.update(gate_rows(name, a, c.eval.rte_threshold, c.eval.rre_threshold_deg, steps[name]))
-    print(f"Teacher pseudo-labels on {len(pairs)} training pairs of the default world, "
-          f"teacher top_k {cfg.matching.top_k}, refine_thresholds {cfg.ransac.refine_thresholds} "
-          f"(right: RTE < {cfg.eval.rte_threshold} m and RRE < {cfg.eval.rre_threshold_deg} deg; "
-          f"near miss: within 3x those)")
+    print(
+        f"Teacher pseudo-labels on {len(pairs)} training pairs of the default world, "
+        f"teacher top_k {cfg.matching.top_k}, refine_thresholds {cfg.ransac.refine_thresholds} "
+        f"(right: RTE < {cfg.eval.rte_threshold} m and RRE < {cfg.eval.rre_threshold_deg} deg; "
+        f"near miss: within 3x those)"
+    )
     print(format_table(rows))
     write_json(args, rows, config=config_label(args.config), pairs=len(pairs))
 

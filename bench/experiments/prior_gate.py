@@ -11,6 +11,7 @@ paper's global search) and at two widths, each without ICP (the paper's radar se
 With ``--checkpoint`` a trained model is scored beside the untrained one. The config is
 ``--config`` (default: the built-in defaults; ``--config paper``: the paper's settings).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -40,12 +41,16 @@ from direg_core.registrar import Registrar
 from direg_core.sources import simulated_scans
 from direg_core.training.checkpoint import load_model_for_inference
 
-GATES = {"consecutive": [(0.0, 0.0), (2.0, 3.0), (1.0, 2.0)],
-         "cross-drive": [(0.0, 0.0), (15.0, 15.0), (10.0, 10.0)]}
+GATES = {
+    "consecutive": [(0.0, 0.0), (2.0, 3.0), (1.0, 2.0)],
+    "cross-drive": [(0.0, 0.0), (15.0, 15.0), (10.0, 10.0)],
+}
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--pairs", type=int, default=120, help="pairs per kind")
     add_threads_arg(ap)
     ap.add_argument("--checkpoint", type=Path, help="also score this trained model")
@@ -56,10 +61,14 @@ def main() -> None:
     cfg = load_bench_config(args.config)
     splits = mine_pairs(simulated_scans(cfg), replace(cfg.data.mining, within_drive_gaps=[1]))
     rng = np.random.default_rng(0)
-    kinds = {"consecutive": [p for p in splits["test"] if p.source.drive == p.target.drive],
-             "cross-drive": [p for p in splits["test"] if p.source.drive != p.target.drive]}
-    kinds = {k: [v[i] for i in rng.choice(len(v), min(args.pairs, len(v)), replace=False)]
-             for k, v in kinds.items()}
+    kinds = {
+        "consecutive": [p for p in splits["test"] if p.source.drive == p.target.drive],
+        "cross-drive": [p for p in splits["test"] if p.source.drive != p.target.drive],
+    }
+    kinds = {
+        k: [v[i] for i in rng.choice(len(v), min(args.pairs, len(v)), replace=False)]
+        for k, v in kinds.items()
+    }
     torch.manual_seed(cfg.train.seed)
     models = {"untrained net": (cfg, build_model(cfg).eval())}
     steps: dict[str, int | None] = {"untrained net": 0}
@@ -77,13 +86,16 @@ def main() -> None:
                 c.ransac.max_correction_m, c.ransac.max_correction_deg = gate_m, gate_deg
                 s, _ = evaluate(learned_method(Registrar(c, net)), pairs, c, kind, progress=False)
                 label = "off" if gate_m == 0 else f"{gate_m:g} m / {gate_deg:g} deg"
-                label += f", ICP {c.icp.max_correspondence_distance:g} m" if with_icp else ", no ICP"
+                label += (
+                    f", ICP {c.icp.max_correspondence_distance:g} m" if with_icp else ", no ICP"
+                )
                 rows[f"{kind}: {name}, gate {label}"] = {**s, "steps": steps[name]}
                 print(f"{kind} {name} gate {label}: RR {s['RR']:.3f}", flush=True)
     print()
     print(format_table(rows))
-    write_json(args, rows, config=config_label(args.config),
-               pairs={k: len(v) for k, v in kinds.items()})
+    write_json(
+        args, rows, config=config_label(args.config), pairs={k: len(v) for k, v in kinds.items()}
+    )
 
 
 if __name__ == "__main__":

@@ -10,6 +10,7 @@ step.
 
     python -m bench.experiments.prior_sigma --checkpoint runs/a/direg/best.pt --sigmas 0 2 3 4 6 8
 """
+
 from __future__ import annotations
 
 import argparse
@@ -41,8 +42,12 @@ def with_sigma(cfg: DiregConfig, sigma: float) -> DiregConfig:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--checkpoint", type=Path, nargs="*", default=[], help="trained models to score")
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    ap.add_argument(
+        "--checkpoint", type=Path, nargs="*", default=[], help="trained models to score"
+    )
     ap.add_argument("--fpfh", action="store_true", help="also score FPFH + RANSAC")
     ap.add_argument("--sigmas", type=float, nargs="+", default=[0.0, 2.0, 3.0, 4.0, 6.0, 8.0])
     ap.add_argument("--held-out", type=int, default=500, help="held-out test pairs (0: none)")
@@ -57,10 +62,14 @@ def main() -> None:
     splits, test = test_pairs(cfg, TABLE_PAIRS)
     rot = rotated_copy(test, seed=1)  # the table's rotated copies
     held = test_pairs(cfg, args.held_out, held_out=True)[1] if args.held_out else []
-    print(f"{len(test)} table test pairs (+ rotated), {len(held)} held-out (of "
-          f"{len(splits['test'])}); sigma in m", flush=True)
+    print(
+        f"{len(test)} table test pairs (+ rotated), {len(held)} held-out (of "
+        f"{len(splits['test'])}); sigma in m",
+        flush=True,
+    )
     models: list[tuple[str, DiregConfig, object]] = [
-        (str(ck), *protocol_model(ck, cfg)) for ck in args.checkpoint]
+        (str(ck), *protocol_model(ck, cfg)) for ck in args.checkpoint
+    ]
     steps: dict[str, int | None] = {str(ck): checkpoint_step(ck) for ck in args.checkpoint}
     if args.fpfh:
         models.append(("FPFH + RANSAC", cfg, None))
@@ -77,12 +86,14 @@ def main() -> None:
                 h, _ = evaluate(method, held, cs, label, progress=False)
                 row[f"RR held-out {len(held)} (%)"] = 100 * h["RR"]
                 row[f"RR all {len(test) + len(held)} (%)"] = (
-                    100 * (s["RR"] * len(test) + h["RR"] * len(held)) / (len(test) + len(held)))
+                    100 * (s["RR"] * len(test) + h["RR"] * len(held)) / (len(test) + len(held))
+                )
             print(label, " ".join(f"{k} {v:.1f}" for k, v in row.items()), flush=True)
             rows[label] = {**row, "steps": steps.get(name)} if net is not None else row
     print(format_table(rows))
-    write_json(args, rows, config=config_label(args.config),
-               test_pairs=len(test), held_out_pairs=len(held))
+    write_json(
+        args, rows, config=config_label(args.config), test_pairs=len(test), held_out_pairs=len(held)
+    )
 
 
 if __name__ == "__main__":

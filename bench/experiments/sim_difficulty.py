@@ -18,6 +18,7 @@ settings) with ``--set`` overrides.
 
     python -m bench.experiments.sim_difficulty [--quick] [--pairs N] [--supervised MIN]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -74,11 +75,13 @@ def oracle_method(cfg: DiregConfig, labels: dict[int, Detections]):
         j[miss] = rng.integers(len(tgt), size=int(miss.sum()))
         res = solve(src, tgt[j], 2, tau, cfg.ransac)
         return res.T @ T, src, tgt[j]
+
     return run
 
 
-def context_descriptors(xy: np.ndarray, rcs: np.ndarray, half: float = 12.0, cell: float = 2.0
-                        ) -> np.ndarray:
+def context_descriptors(
+    xy: np.ndarray, rcs: np.ndarray, half: float = 12.0, cell: float = 2.0
+) -> np.ndarray:
     """Hand-made context descriptor: RCS-weighted occupancy of a (2 half)^2 m window, L2-normed.
 
     Weights rise from 0 at -10 dBsm to 1 at +10 dBsm, so weak clutter (vegetation, ground, kerbs)
@@ -86,6 +89,7 @@ def context_descriptors(xy: np.ndarray, rcs: np.ndarray, half: float = 12.0, cel
     function a trained network can represent and an untrained one does not pick.
     """
     from scipy.spatial import cKDTree
+
     n = int(2 * half / cell)
     w = np.clip((rcs + 10.0) / 20.0, 0.0, 1.0)
     out = np.zeros((len(xy), n * n))
@@ -100,6 +104,7 @@ def context_descriptors(xy: np.ndarray, rcs: np.ndarray, half: float = 12.0, cel
 def context_method(cfg: DiregConfig):
     """Learnability proxy: the hand-made context descriptor + the project's RANSAC."""
     from direg_core.voxelize import voxelize_scan
+
     tau = inlier_threshold(cfg)
 
     def run(pair: ScanPair) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -111,6 +116,7 @@ def context_method(cfg: DiregConfig):
         j = np.argmax(fs @ ft.T, axis=1)
         res = solve(sv.points, tv.points[j], 2, tau, cfg.ransac)
         return res.T @ pair.T_prior, sv.points, tv.points[j]
+
     return run
 
 
@@ -121,22 +127,30 @@ def untrained_method(cfg: DiregConfig, seed: int = 0):
     from direg_core.evaluation.evaluate import learned_method
     from direg_core.model.resunet import build_model
     from direg_core.registrar import Registrar
+
     torch.manual_seed(seed)
     model = build_model(cfg).eval()
     return learned_method(Registrar(cfg, model, "cpu"))
 
 
-def supervised_method(cfg: DiregConfig, train_pairs: list[ScanPair], val_pairs: list[ScanPair],
-                      minutes: float, out: Path):
+def supervised_method(
+    cfg: DiregConfig,
+    train_pairs: list[ScanPair],
+    val_pairs: list[ScanPair],
+    minutes: float,
+    out: Path,
+):
     """Train in supervised mode (GT poses) for ``minutes``; (the kept model's method, its step,
     the steps trained)."""
     from direg_core.evaluation.evaluate import learned_method
     from direg_core.registrar import Registrar
     from direg_core.training.trainer import Trainer
+
     cfg.train.mode = "supervised"
     cfg.train.time_budget_s = minutes * 60.0
     cfg.train.epochs = 1000
     from direg_core.training.checkpoint import load_model_for_inference
+
     result = Trainer(cfg, train_pairs, val_pairs, out).fit(progress=False)
     _, model = load_model_for_inference(result.best_checkpoint, "cpu")
     return learned_method(Registrar(cfg, model, "cpu")), result.best_step, result.steps
@@ -163,10 +177,12 @@ def main() -> int:
     scans = [s for d in drives for s in d.scans]
     labels = {id(s): det for d in drives for s, det in zip(d.scans, d.detections)}
     counts = np.array([len(s) for s in scans])
-    print(f"world: {world.length / 1000:.1f} km of road, {len(world.static)} static scatterers; "
-          f"{len(drives)} drives, {len(scans)} scans in {t_sim:.1f} s; detections per scan "
-          f"mean {counts.mean():.0f} (5-95 %: {np.percentile(counts, 5):.0f}-"
-          f"{np.percentile(counts, 95):.0f})")
+    print(
+        f"world: {world.length / 1000:.1f} km of road, {len(world.static)} static scatterers; "
+        f"{len(drives)} drives, {len(scans)} scans in {t_sim:.1f} s; detections per scan "
+        f"mean {counts.mean():.0f} (5-95 %: {np.percentile(counts, 5):.0f}-"
+        f"{np.percentile(counts, 95):.0f})"
+    )
     splits = mine_pairs(scans, cfg.data.mining)
     pair_stats = pair_statistics(splits, overlap_radius=1.0)
     print(format_pair_statistics(pair_stats))
@@ -174,18 +190,25 @@ def main() -> int:
     test = splits["test"]
     sample = sample_pairs(test, n_pairs, seed=0)
     kinds = [road_kind(world, p.source.T_map_from_sensor_gt[:2, 3]) for p in sample]
-    print(f"scoring {len(sample)} test pairs: " + ", ".join(
-        f"{k} {kinds.count(k)}" for k in ("city", "rural", "highway")))
+    print(
+        f"scoring {len(sample)} test pairs: "
+        + ", ".join(f"{k} {kinds.count(k)}" for k in ("city", "rural", "highway"))
+    )
 
     icp_name, icp_baseline = prior_icp_baseline(cfg)
-    methods = {"GNSS prior": prior_method(), icp_name: icp_baseline, "FPFH + RANSAC": fpfh_method(cfg)}
+    methods = {
+        "GNSS prior": prior_method(),
+        icp_name: icp_baseline,
+        "FPFH + RANSAC": fpfh_method(cfg),
+    }
     if not args.no_network:
         methods["untrained net + RANSAC"] = untrained_method(cfg)
     methods["context descriptor + RANSAC"] = context_method(cfg)
     methods["oracle ids + RANSAC"] = oracle_method(cfg, labels)
     if args.supervised > 0:
         method, best_step, steps = supervised_method(
-            cfg, splits["train"], splits["val"], args.supervised, args.out / "supervised")
+            cfg, splits["train"], splits["val"], args.supervised, args.out / "supervised"
+        )
         methods[f"supervised {args.supervised:g} min (step {best_step} of {steps})"] = method
     rows: dict[str, dict[str, float]] = {}
     for name, method in methods.items():
@@ -196,17 +219,32 @@ def main() -> int:
             ok = [r for r, k in zip(records, kinds) if k == kind]
             if ok:
                 from direg_core.evaluation.metrics import summarize
+
                 rows[f"  {name} / {kind}"] = summarize(ok, cfg.eval)
-        print(f"{name}: RR {summary['RR'] * 100:.1f} % ({time.perf_counter() - t0:.1f} s)",
-              flush=True)
+        print(
+            f"{name}: RR {summary['RR'] * 100:.1f} % ({time.perf_counter() - t0:.1f} s)", flush=True
+        )
     print(format_table(rows))
-    write_json(args, rows, config=config_label(args.config), world={
-        "road_km": world.length / 1000, "static_scatterers": len(world.static),
-        "drives": len(drives), "scans": len(scans), "sim_s": t_sim,
-        "detections_per_scan_mean": float(counts.mean()),
-        "detections_per_scan_p5_p95": [float(np.percentile(counts, 5)), float(np.percentile(counts, 95))]},
-        pair_statistics=pair_stats, test_pairs=len(sample),
-        road_kinds={k: kinds.count(k) for k in ("city", "rural", "highway")})
+    write_json(
+        args,
+        rows,
+        config=config_label(args.config),
+        world={
+            "road_km": world.length / 1000,
+            "static_scatterers": len(world.static),
+            "drives": len(drives),
+            "scans": len(scans),
+            "sim_s": t_sim,
+            "detections_per_scan_mean": float(counts.mean()),
+            "detections_per_scan_p5_p95": [
+                float(np.percentile(counts, 5)),
+                float(np.percentile(counts, 95)),
+            ],
+        },
+        pair_statistics=pair_stats,
+        test_pairs=len(sample),
+        road_kinds={k: kinds.count(k) for k in ("city", "rural", "highway")},
+    )
     return 0
 
 

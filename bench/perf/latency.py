@@ -25,6 +25,7 @@
 
 Figures: printed, and as JSON in ``--json`` (default runs/bench/latency.json).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -76,15 +77,27 @@ def latency(cfg: DiregConfig, pairs: list[ScanPair], reps: int = 1) -> dict:
         total = time.perf_counter() - t0
         split: dict[str, float] = {}
         t1 = time.perf_counter()
-        res = fpfh_register(p.source.points, p.target.points, cfg.voxel.dim, cfg.voxel.voxel_size,
-                            cfg.ransac, cfg.icp, T_prior=p.T_prior, top_k=cfg.matching.top_k,
-                            timings=split)
+        res = fpfh_register(
+            p.source.points,
+            p.target.points,
+            cfg.voxel.dim,
+            cfg.voxel.voxel_size,
+            cfg.ransac,
+            cfg.icp,
+            T_prior=p.T_prior,
+            top_k=cfg.matching.top_k,
+            timings=split,
+        )
         t_fpfh = time.perf_counter() - t1
         if k < WARMUP:
             continue
         net.append({**r.timings, "total": total, "iterations": float(r.ransac_iterations)})
         fpfh.append({**split, "total": t_fpfh, "iterations": float(res.iterations)})
-    return {"network + RANSAC (fresh model)": stats(net), "FPFH + RANSAC": stats(fpfh), "n": len(net)}
+    return {
+        "network + RANSAC (fresh model)": stats(net),
+        "FPFH + RANSAC": stats(fpfh),
+        "n": len(net),
+    }
 
 
 def oxford_500(data: Path, seed: int = 0) -> list[ScanPair] | None:
@@ -92,53 +105,96 @@ def oxford_500(data: Path, seed: int = 0) -> list[ScanPair] | None:
     if not data.is_dir():
         return None
     from direg_core.io.datasets.oxford import load_oxford_scans, oxford_pairs, sparsify_scan
-    scans = [sparsify_scan(s, method="random", num_points=500, seed=seed + k)
-             for k, s in enumerate(load_oxford_scans(data))]
+
+    scans = [
+        sparsify_scan(s, method="random", num_points=500, seed=seed + k)
+        for k, s in enumerate(load_oxford_scans(data))
+    ]
     return oxford_pairs(scans, max_gap=3)
 
 
 def describe(pairs: list[ScanPair], cfg: DiregConfig) -> str:
     npts = [len(s) for p in pairs for s in (p.source, p.target)]
     nvox = [len(voxelize_scan(s, cfg.voxel)) for p in pairs for s in (p.source, p.target)]
-    return (f"{len(pairs)} pairs, {np.mean(npts):.0f} points/scan ({min(npts)}-{max(npts)}), "
-            f"{np.mean(nvox):.0f} voxels/scan at {cfg.voxel.voxel_size} m")
+    return (
+        f"{len(pairs)} pairs, {np.mean(npts):.0f} points/scan ({min(npts)}-{max(npts)}), "
+        f"{np.mean(nvox):.0f} voxels/scan at {cfg.voxel.voxel_size} m"
+    )
 
 
-def throughput(cfg: DiregConfig, train: list[ScanPair], val: list[ScanPair], steps: int,
-               n_baseline: int, config: str | Path | None = None) -> dict:
-    tcfg = load_bench_config(config, {"train": {
-        "mode": "direg", "max_steps": steps, "val_pairs": len(val), "val_every_steps": 10 ** 6,
-        "checkpoint_every_steps": 10 ** 6, "num_threads": torch.get_num_threads()}})
+def throughput(
+    cfg: DiregConfig,
+    train: list[ScanPair],
+    val: list[ScanPair],
+    steps: int,
+    n_baseline: int,
+    config: str | Path | None = None,
+) -> dict:
+    tcfg = load_bench_config(
+        config,
+        {
+            "train": {
+                "mode": "direg",
+                "max_steps": steps,
+                "val_pairs": len(val),
+                "val_every_steps": 10**6,
+                "checkpoint_every_steps": 10**6,
+                "num_threads": torch.get_num_threads(),
+            }
+        },
+    )
     with tempfile.TemporaryDirectory() as tmp:
         torch.manual_seed(0)
         res = Trainer(tcfg, train, val, tmp).fit(progress=False)
     t = res.timings
     ms = {k: 1000 * t.get(k, 0.0) for k, _ in STAGES}
-    ms["teacher other"] = 1000 * (t.get("teacher", 0.0) - sum(
-        t.get(k, 0.0) for k in ("teacher_net", "teacher_nn", "teacher_ransac")))
+    ms["teacher other"] = 1000 * (
+        t.get("teacher", 0.0)
+        - sum(t.get(k, 0.0) for k in ("teacher_net", "teacher_nn", "teacher_ransac"))
+    )
     base = train[:n_baseline]
     t0 = time.perf_counter()
     for p in base:
-        fpfh_register(p.source.points, p.target.points, cfg.voxel.dim, cfg.voxel.voxel_size,
-                      cfg.ransac, cfg.icp, T_prior=p.T_prior, top_k=cfg.matching.top_k)
+        fpfh_register(
+            p.source.points,
+            p.target.points,
+            cfg.voxel.dim,
+            cfg.voxel.voxel_size,
+            cfg.ransac,
+            cfg.icp,
+            T_prior=p.T_prior,
+            top_k=cfg.matching.top_k,
+        )
     fpfh_pps = len(base) / (time.perf_counter() - t0)
     torch.manual_seed(0)
     reg = Registrar(cfg, build_model(cfg).eval(), "cpu")
     reg.register_many(base[:2])  # warm-up
     t0 = time.perf_counter()
     for s in range(0, len(base), 8):
-        reg.register_many(base[s:s + 8])
+        reg.register_many(base[s : s + 8])
     inf_pps = len(base) / (time.perf_counter() - t0)
-    return {"train_pairs_per_s": res.pairs_per_s, "steps": res.steps, "ms": ms,
-            "step_ms": sum(ms.values()), "fpfh_pairs_per_s": fpfh_pps, "inference_pairs_per_s": inf_pps,
-            "n_baseline": len(base)}
+    return {
+        "train_pairs_per_s": res.pairs_per_s,
+        "steps": res.steps,
+        "ms": ms,
+        "step_ms": sum(ms.values()),
+        "fpfh_pairs_per_s": fpfh_pps,
+        "inference_pairs_per_s": inf_pps,
+        "n_baseline": len(base),
+    }
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--quick", action="store_true", help="10 latency pairs, 3 training steps")
-    ap.add_argument("--pairs", type=int, default=40,
-                    help="simulated latency pairs (the first WARMUP not counted)")
+    ap.add_argument(
+        "--pairs",
+        type=int,
+        default=40,
+        help="simulated latency pairs (the first WARMUP not counted)",
+    )
     ap.add_argument("--steps", type=int, default=20, help="training steps (batch 8)")
     ap.add_argument("--reps", type=int, default=2, help="registrations per Oxford pair")
     ap.add_argument("--oxford", type=Path, default=SHARED_DATA / "oxford_radar_robotcar_tiny")
@@ -151,9 +207,12 @@ def main() -> None:
     reps = 1 if args.quick else args.reps
     cfg = load_bench_config(args.config)
     t_all = time.perf_counter()
-    print(f"CPU, torch threads {args.threads}, RANSAC up to {cfg.ransac.iterations} samples "
-          f"(confidence stop {cfg.ransac.confidence}), "
-          f"{WARMUP} warm-up registrations per set not counted", flush=True)
+    print(
+        f"CPU, torch threads {args.threads}, RANSAC up to {cfg.ransac.iterations} samples "
+        f"(confidence stop {cfg.ransac.confidence}), "
+        f"{WARMUP} warm-up registrations per set not counted",
+        flush=True,
+    )
     sets = []
     ox = oxford_500(args.oxford)
     if ox is not None:
@@ -167,45 +226,78 @@ def main() -> None:
     splits = training_pairs(cfg)
     t_sim = time.perf_counter() - t0
     test, train, val = splits["test"][:n_lat], splits["train"], splits["val"][:8]
-    print(f"simulated default world in {t_sim:.0f} s: {len(train)} train / "
-          f"{len(splits['val'])} val / "
-          f"{len(splits['test'])} test pairs; latency on the first {describe(test, cfg)}", flush=True)
+    print(
+        f"simulated default world in {t_sim:.0f} s: {len(train)} train / "
+        f"{len(splits['val'])} val / "
+        f"{len(splits['test'])} test pairs; latency on the first {describe(test, cfg)}",
+        flush=True,
+    )
     sets.append(("sim", cfg, test, 1))
 
     lat = {}
     print("\nregistration latency per pair, ms: median / p95")
-    print("| pairs | method | network or descriptor | matching | solver | total | RANSAC samples |\n"
-          "|---|---|---|---|---|---|---|")
+    print(
+        "| pairs | method | network or descriptor | matching | solver | total | RANSAC samples |\n"
+        "|---|---|---|---|---|---|---|"
+    )
     for label, c, ps, r in sets:
         lat[label] = latency(c, ps, r)
         for name, s in lat[label].items():
             if name == "n":
                 continue
-            cells = [f"{1000 * s[k][0]:.1f} / {1000 * s[k][1]:.1f}" if k in s else "-"
-                     for k in ("network", "matching", "solver", "total")]
-            it = f"{s['iterations'][0]:.0f} / {s['iterations'][1]:.0f}" if "iterations" in s else "-"
-            print(f"| {label} (n={lat[label]['n']}) | {name} | " + " | ".join(cells) + f" | {it} |",
-                  flush=True)
+            cells = [
+                f"{1000 * s[k][0]:.1f} / {1000 * s[k][1]:.1f}" if k in s else "-"
+                for k in ("network", "matching", "solver", "total")
+            ]
+            it = (
+                f"{s['iterations'][0]:.0f} / {s['iterations'][1]:.0f}" if "iterations" in s else "-"
+            )
+            print(
+                f"| {label} (n={lat[label]['n']}) | {name} | " + " | ".join(cells) + f" | {it} |",
+                flush=True,
+            )
 
-    thr = throughput(cfg, train, val, steps, n_baseline=min(len(train), 16 if args.quick else 40),
-                     config=args.config)
-    print(f"\nthroughput, pairs/s (training: {thr['steps']} direg steps of batch "
-          f"{cfg.train.batch_size} from random init; baselines on the first {thr['n_baseline']} "
-          f"training pairs)")
+    thr = throughput(
+        cfg,
+        train,
+        val,
+        steps,
+        n_baseline=min(len(train), 16 if args.quick else 40),
+        config=args.config,
+    )
+    print(
+        f"\nthroughput, pairs/s (training: {thr['steps']} direg steps of batch "
+        f"{cfg.train.batch_size} from random init; baselines on the first {thr['n_baseline']} "
+        f"training pairs)"
+    )
     print("| what | pairs/s |\n|---|---|")
-    print(f"| direg training (teacher registration + student step) | {thr['train_pairs_per_s']:.2f} |")
-    print("| network + RANSAC inference (register_many, batch 8) | "
-          f"{thr['inference_pairs_per_s']:.2f} |")
+    print(
+        f"| direg training (teacher registration + student step) | {thr['train_pairs_per_s']:.2f} |"
+    )
+    print(
+        "| network + RANSAC inference (register_many, batch 8) | "
+        f"{thr['inference_pairs_per_s']:.2f} |"
+    )
     print(f"| FPFH + RANSAC registration (fpfh_register) | {thr['fpfh_pairs_per_s']:.2f} |")
     print("\ndireg training step split, ms per step (batch 8):")
-    print("| " + " | ".join(n for _, n in STAGES) + " | teacher other | step |\n|"
-          + "---|" * (len(STAGES) + 2))
-    print("| " + " | ".join(f"{thr['ms'][k]:.0f}" for k, _ in STAGES)
-          + f" | {thr['ms']['teacher other']:.0f} | {thr['step_ms']:.0f} |")
+    print(
+        "| "
+        + " | ".join(n for _, n in STAGES)
+        + " | teacher other | step |\n|"
+        + "---|" * (len(STAGES) + 2)
+    )
+    print(
+        "| "
+        + " | ".join(f"{thr['ms'][k]:.0f}" for k, _ in STAGES)
+        + f" | {thr['ms']['teacher other']:.0f} | {thr['step_ms']:.0f} |"
+    )
     wall = time.perf_counter() - t_all
     print(f"wall time {wall:.0f} s (simulation {t_sim:.0f} s)")
-    write_json(args, {"latency_s": lat, "throughput": thr, "sim_s": t_sim, "wall_s": wall},
-               config=config_label(args.config))
+    write_json(
+        args,
+        {"latency_s": lat, "throughput": thr, "sim_s": t_sim, "wall_s": wall},
+        config=config_label(args.config),
+    )
 
 
 if __name__ == "__main__":

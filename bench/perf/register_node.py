@@ -15,6 +15,7 @@ and scans dropped (published, but neither a pose nor a counted failure). Without
 ``--checkpoint`` an untrained model of the default config is used: same network, same cost.
 Figures: printed, and as JSON in ``--json`` (default runs/bench/register_node.json).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -93,6 +94,7 @@ def synthetic_stream(n: int, seed: int = 0):
     """Scans of a straight road lined with scatterers, a car at 15 m/s, ~13 Hz."""
     from direg_core.cloud import Scan
     from direg_core.transforms import apply, invert, se2
+
     rng = np.random.default_rng(seed)
     length = 15.0 / 13.0 * n + 200
     m = int(8 * length)  # 8 scatterers per metre of road: ~300 detections per scan
@@ -103,10 +105,13 @@ def synthetic_stream(n: int, seed: int = 0):
         local = apply(invert(T), np.hstack([xy, np.zeros((len(xy), 1))]))
         r, az = np.hypot(local[:, 0], local[:, 1]), np.arctan2(local[:, 1], local[:, 0])
         keep = (r < 100) & (np.abs(az) < np.radians(60)) & (rng.random(len(xy)) < 0.5)
-        yield Scan(points=local[keep] + np.hstack([rng.normal(0, 0.1, (keep.sum(), 2)),
-                                                   np.zeros((keep.sum(), 1))]),
-                   features=np.stack([rcs[keep], np.zeros(keep.sum(), np.float32)], 1),
-                   feature_names=("rcs", "v_r"), frame_id="radar")
+        yield Scan(
+            points=local[keep]
+            + np.hstack([rng.normal(0, 0.1, (keep.sum(), 2)), np.zeros((keep.sum(), 1))]),
+            features=np.stack([rcs[keep], np.zeros(keep.sum(), np.float32)], 1),
+            feature_names=("rcs", "v_r"),
+            frame_id="radar",
+        )
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -117,11 +122,20 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--checkpoint", type=Path, default=None)
     ap.add_argument("--bag", type=Path, default=None, help="take the scans from this bag")
     ap.add_argument("--reliable", action="store_true", help="reliable QoS (default sensor data)")
-    ap.add_argument("--depth", type=int, default=None,
-                    help="register_node qos_depth (default: the node's default)")
+    ap.add_argument(
+        "--depth",
+        type=int,
+        default=None,
+        help="register_node qos_depth (default: the node's default)",
+    )
     ap.add_argument("--device", default="cpu")
-    ap.add_argument("--param", action="append", default=[], metavar="NAME:=VALUE",
-                    help="one more register_node parameter (repeatable), e.g. num_threads:=2")
+    ap.add_argument(
+        "--param",
+        action="append",
+        default=[],
+        metavar="NAME:=VALUE",
+        help="one more register_node parameter (repeatable), e.g. num_threads:=2",
+    )
     add_json_arg(ap, "register_node")
     args = ap.parse_args(argv)
     duration = 20.0 if args.quick else args.duration
@@ -144,11 +158,15 @@ def main(argv: list[str] | None = None) -> int:
         from direg_core.config import DiregConfig
         from direg_core.model import build_model
         from direg_core.training.checkpoint import Checkpoint, save_checkpoint
+
         torch.manual_seed(0)
         state = build_model(DiregConfig()).state_dict()
-        ckpt = save_checkpoint(tmp / "untrained.pt", Checkpoint(DiregConfig(), state, state, step=0))
+        ckpt = save_checkpoint(
+            tmp / "untrained.pt", Checkpoint(DiregConfig(), state, state, step=0)
+        )
     if args.bag is not None:
         from direg_core.io.bags import read_scans
+
         base = read_scans(args.bag)
         scans = [base[k % len(base)] for k in range(n)]
     else:
@@ -161,12 +179,27 @@ def main(argv: list[str] | None = None) -> int:
     qos_name = "reliable" if args.reliable else "sensor_data"
     log = open(tmp / "node.log", "w")
     node_proc = subprocess.Popen(
-        [sys.executable, "-m", "direg_ros.register_node", "--ros-args", "-p",
-         f"checkpoint:={ckpt}", "-p", f"qos_reliability:={qos_name}", "-p", f"device:={args.device}",
-         "-p", "keyframe_distance_m:=0.0",
-         *(["-p", f"qos_depth:={args.depth}"] if args.depth else []),
-         *[a for p in args.param for a in ("-p", p)]],
-        stdout=log, stderr=subprocess.STDOUT, cwd=REPO, env=dict(os.environ, PYTHONUNBUFFERED="1"))
+        [
+            sys.executable,
+            "-m",
+            "direg_ros.register_node",
+            "--ros-args",
+            "-p",
+            f"checkpoint:={ckpt}",
+            "-p",
+            f"qos_reliability:={qos_name}",
+            "-p",
+            f"device:={args.device}",
+            "-p",
+            "keyframe_distance_m:=0.0",
+            *(["-p", f"qos_depth:={args.depth}"] if args.depth else []),
+            *[a for p in args.param for a in ("-p", p)],
+        ],
+        stdout=log,
+        stderr=subprocess.STDOUT,
+        cwd=REPO,
+        env=dict(os.environ, PYTHONUNBUFFERED="1"),
+    )
     rclpy.init()
     node = rclpy.create_node("bench_register_node")
     sent: dict[int, float] = {}
@@ -191,15 +224,25 @@ def main(argv: list[str] | None = None) -> int:
                 except (KeyError, ValueError):
                     pass
 
-    node.create_subscription(PoseWithCovarianceStamped, "/register_node/relative_pose", on_pose,
-                             QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE))
+    node.create_subscription(
+        PoseWithCovarianceStamped,
+        "/register_node/relative_pose",
+        on_pose,
+        QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE),
+    )
     node.create_subscription(DiagnosticArray, "/diagnostics", on_diag, 100)
-    pub_qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE if args.reliable
-                         else qos_profile_sensor_data.reliability)
+    pub_qos = QoSProfile(
+        depth=10,
+        reliability=ReliabilityPolicy.RELIABLE
+        if args.reliable
+        else qos_profile_sensor_data.reliability,
+    )
     pub = node.create_publisher(PointCloud2, "/points", pub_qos)
     stop = threading.Event()
-    spinner = threading.Thread(target=lambda: [rclpy.spin_once(node, timeout_sec=0.05)
-                                               for _ in iter(stop.is_set, True)], daemon=True)
+    spinner = threading.Thread(
+        target=lambda: [rclpy.spin_once(node, timeout_sec=0.05) for _ in iter(stop.is_set, True)],
+        daemon=True,
+    )
     spinner.start()
     try:
         deadline = time.monotonic() + 60
@@ -245,27 +288,36 @@ def main(argv: list[str] | None = None) -> int:
 
     sampled_p50, sampled_p95 = median_p95(runtimes_s)
     result = {
-        "scans_published": n, "rate_hz": args.rate, "duration_s": duration, "qos": qos_name,
+        "scans_published": n,
+        "rate_hz": args.rate,
+        "duration_s": duration,
+        "qos": qos_name,
         "qos_depth": args.depth or "default",
-        "scans_received_by_node": received, "poses": poses,
-        "registrations_ok": int(diag.get("registrations_ok", 0)), "registrations_failed": failed,
+        "scans_received_by_node": received,
+        "poses": poses,
+        "registrations_ok": int(diag.get("registrations_ok", 0)),
+        "registrations_failed": failed,
         "inputs_rejected": int(diag.get("inputs_rejected", 0)),
         "last_diagnostic": diag.get("message", ""),
         # the first scan is the first keyframe: no pose for it by design
         "scans_dropped": n - 1 - poses - failed - int(diag.get("inputs_rejected", 0)),
-        "latency_ms_median": float(np.median(lat)), "latency_ms_p95": float(np.percentile(lat, 95)),
+        "latency_ms_median": float(np.median(lat)),
+        "latency_ms_p95": float(np.percentile(lat, 95)),
         "latency_ms_max": float(lat.max()),
         "poses_per_scan": poses / max(n - 1, 1),
         "node_registration_runtime_ms_p50": diag_ms("runtime_p50_s"),
         "node_registration_runtime_ms_p95": diag_ms("runtime_p95_s"),
         # the last registration's runtime at each diagnostics message (~1 Hz) over the run
-        "node_runtime_ms_sampled_p50": 1e3 * sampled_p50, "node_runtime_ms_sampled_p95": 1e3 * sampled_p95,
+        "node_runtime_ms_sampled_p50": 1e3 * sampled_p50,
+        "node_runtime_ms_sampled_p95": 1e3 * sampled_p95,
         "node_runtime_samples": len(runtimes_s),
         "node_cpu_percent": 100.0 * (cpu1 - cpu0) / (wall1 - wall0),
-        "node_rss_mb_start": rss0, "node_rss_mb_end": rss1,
+        "node_rss_mb_start": rss0,
+        "node_rss_mb_end": rss1,
         "node_rss_mb_per_h": rss_slope_mb_per_h(rss.samples),
         "node_rss_samples": [[round(t, 1), round(m, 2)] for t, m in rss.samples],
-        "model_version": diag.get("model_version", ""), "cpu_count": os.cpu_count(),
+        "model_version": diag.get("model_version", ""),
+        "cpu_count": os.cpu_count(),
     }
     print(json.dumps({k: v for k, v in result.items() if k != "node_rss_samples"}, indent=2))
     write_json(args, result)

@@ -8,6 +8,7 @@ synthetic stand-ins where the data folder is absent. Prints the median and min w
 min process CPU time of N runs, in ms (the CPU time of a 1-thread run discounts other tenants);
 as JSON too in ``--json`` (default runs/bench/sparse_conv.json).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -38,8 +39,10 @@ def cloud_3d(n_voxels: int = 20000) -> tuple[Voxels, str]:
     else:
         rng = np.random.default_rng(0)
         side = np.sqrt(n_voxels / 5) * 0.025
-        walls = [np.insert(rng.uniform(0, side, (n_voxels * 3, 2)), ax, off, axis=1)
-                 for ax, off in [(0, 0.0), (1, 0.0), (2, 0.0), (0, side), (1, side)]]
+        walls = [
+            np.insert(rng.uniform(0, side, (n_voxels * 3, 2)), ax, off, axis=1)
+            for ax, off in [(0, 0.0), (1, 0.0), (2, 0.0), (0, side), (1, side)]
+        ]
         p = np.concatenate(walls)
         src = "synthetic room @ 2.5 cm"
     v = voxelize_points(p, np.ones((len(p), 1), np.float32), 0.025)
@@ -120,20 +123,25 @@ def bench_conv(v: Voxels, reps: int, device: str, method: str) -> list[dict]:
 
     kmap, _ = conv.kernel_map(x)
     t_f, t_fb = timed(fwd, reps, device), timed(fwd_bwd, reps, device)
-    head = (f"conv 32->64 3^3, {len(base)} voxels, {kmap.num_pairs / len(base):.1f} neighbours/voxel, "
-            f"method={method}")
+    head = (
+        f"conv 32->64 3^3, {len(base)} voxels, {kmap.num_pairs / len(base):.1f} neighbours/voxel, "
+        f"method={method}"
+    )
     print(head)
     rows = []
-    for name, t in (("kernel map build (3^3, fresh cache)", timed(map_build, reps, device)),
-                    ("forward (cached map)", t_f),
-                    ("backward (fwd+bwd minus fwd)", tuple(b - f for b, f in zip(t_fb, t_f)))):
+    for name, t in (
+        ("kernel map build (3^3, fresh cache)", timed(map_build, reps, device)),
+        ("forward (cached map)", t_f),
+        ("backward (fwd+bwd minus fwd)", tuple(b - f for b, f in zip(t_fb, t_f))),
+    ):
         print(fmt("  " + name, t))
         rows.append({**as_row(f"{head}: {name}", t), "method": method})
     return rows
 
 
-def bench_resunet(v: Voxels, dim: int, reps: int, device: str, train: bool, batch: int = 1
-                  ) -> tuple[str, dict]:
+def bench_resunet(
+    v: Voxels, dim: int, reps: int, device: str, train: bool, batch: int = 1
+) -> tuple[str, dict]:
     cfg = DiregConfig()
     cfg.voxel.dim = dim
     cfg.voxel.feature_fields = []
@@ -165,8 +173,10 @@ def main() -> None:
     torch.manual_seed(0)
     reps = 3 if args.quick else 7
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
-    print(f"torch {torch.__version__}, device {args.device}, threads {torch.get_num_threads()}, "
-          f"load average {load:.1f} on {os.cpu_count()} cores")
+    print(
+        f"torch {torch.__version__}, device {args.device}, threads {torch.get_num_threads()}, "
+        f"load average {load:.1f} on {os.cpu_count()} cores"
+    )
     v3, src3 = cloud_3d()
     v2, src2 = cloud_2d()
     print(f"3-D cloud: {src3}, {len(v3)} voxels; 2-D cloud: {src2}, {len(v2)} voxels")
@@ -175,13 +185,25 @@ def main() -> None:
         rows += bench_conv(v3, reps, args.device, "im2col")
     cases = [(v2, 2, reps, False, 1), (v3, 3, reps, False, 1)]
     if not args.quick:
-        cases += [(v2, 2, reps, False, 16), (v2, 2, reps, True, 16), (v3, 3, max(1, reps // 2), True, 1)]
+        cases += [
+            (v2, 2, reps, False, 16),
+            (v2, 2, reps, True, 16),
+            (v3, 3, max(1, reps // 2), True, 1),
+        ]
     for v, dim, n, train, batch in cases:
         line, row = bench_resunet(v, dim, n, args.device, train=train, batch=batch)
         print(line, flush=True)
         rows.append(row)
-    write_json(args, rows, reps=reps, load_average=load,
-               clouds={"3d": {"source": src3, "voxels": len(v3)}, "2d": {"source": src2, "voxels": len(v2)}})
+    write_json(
+        args,
+        rows,
+        reps=reps,
+        load_average=load,
+        clouds={
+            "3d": {"source": src3, "voxels": len(v3)},
+            "2d": {"source": src2, "voxels": len(v2)},
+        },
+    )
 
 
 if __name__ == "__main__":

@@ -27,6 +27,7 @@ wall time less the trainer's elapsed time: simulation, pair mining, model build,
 paper's settings). Without ``--out`` the runs go to a temporary folder, removed afterwards. The
 figures are printed and written as JSON to ``--json`` (default runs/bench/threads.json).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -74,7 +75,11 @@ def describe_plan(rec: dict[str, Any] | None) -> str:
     if rec is None:
         return "n/a"
     known = [f"{k} {rec[k]}" for k in ("student", "labeller", "cores") if k in rec]
-    rest = {k: v for k, v in rec.items() if k not in ("kind", "step", "epoch", "student", "labeller", "cores")}
+    rest = {
+        k: v
+        for k, v in rec.items()
+        if k not in ("kind", "step", "epoch", "student", "labeller", "cores")
+    }
     return ", ".join(known + [f"{k} {v}" for k, v in rest.items()]) or "n/a"
 
 
@@ -89,6 +94,7 @@ def run_figures(out: Path, batch_fallback: int) -> dict[str, Any]:
     if last.is_file():
         from direg_core.errors import DiregError
         from direg_core.training.checkpoint import load_checkpoint
+
         try:
             ck = load_checkpoint(last)
             elapsed_s = ck.trainer_state.get("elapsed_s")
@@ -98,19 +104,35 @@ def run_figures(out: Path, batch_fallback: int) -> dict[str, Any]:
             print(f"  (cannot read {last}: {e})", flush=True)
     train_s = None if elapsed_s is None else max(float(elapsed_s) - val_s, 1e-9)
     return {
-        "steps": steps, "batch_size": batch, "elapsed_s": elapsed_s, "val_s": val_s, "train_s": train_s,
+        "steps": steps,
+        "batch_size": batch,
+        "elapsed_s": elapsed_s,
+        "val_s": val_s,
+        "train_s": train_s,
         "steps_per_min": None if steps is None or train_s is None else 60.0 * steps / train_s,
-        "steps_per_min_with_val": (None if steps is None or not elapsed_s
-                                   else 60.0 * steps / float(elapsed_s)),
+        "steps_per_min_with_val": (
+            None if steps is None or not elapsed_s else 60.0 * steps / float(elapsed_s)
+        ),
         "pairs_per_s": None if steps is None or train_s is None else steps * batch / train_s,
-        "thread_plan": plan, "thread_plan_text": describe_plan(plan),
+        "thread_plan": plan,
+        "thread_plan_text": describe_plan(plan),
         "metrics_records": len(records),
     }
 
 
-def train_command(out: Path, budget: float, threads: int | None, config: str | None,
-                  sets: list[str]) -> list[str]:
-    cmd = [sys.executable, "-m", "direg_core.cli", "train", "--budget", f"{budget:g}", "--out", str(out)]
+def train_command(
+    out: Path, budget: float, threads: int | None, config: str | None, sets: list[str]
+) -> list[str]:
+    cmd = [
+        sys.executable,
+        "-m",
+        "direg_core.cli",
+        "train",
+        "--budget",
+        f"{budget:g}",
+        "--out",
+        str(out),
+    ]
     resolved = config_path(config)
     if resolved is not None:
         cmd += ["--config", str(resolved)]
@@ -126,15 +148,31 @@ def fmt(v: Any, spec: str) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--budget", type=float, default=2.0, help="training minutes per run (default 2)")
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    ap.add_argument(
+        "--budget", type=float, default=2.0, help="training minutes per run (default 2)"
+    )
     ap.add_argument("--quick", action="store_true", help="0.5 training minutes per run")
-    ap.add_argument("--threads-list", type=int, nargs="+", default=[1, 2], metavar="K",
-                    help="hand-set train.num_threads values to run beside the default (default 1 2)")
-    ap.add_argument("--out", type=Path, default=None,
-                    help="keep the runs here (default: a temporary folder, removed afterwards)")
+    ap.add_argument(
+        "--threads-list",
+        type=int,
+        nargs="+",
+        default=[1, 2],
+        metavar="K",
+        help="hand-set train.num_threads values to run beside the default (default 1 2)",
+    )
+    ap.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        help="keep the runs here (default: a temporary folder, removed afterwards)",
+    )
     add_config_arg(ap)
-    add_set_arg(ap, "override an option for every run, e.g. --set sim.fleet.num_drives=2 (repeatable)")
+    add_set_arg(
+        ap, "override an option for every run, e.g. --set sim.fleet.num_drives=2 (repeatable)"
+    )
     add_json_arg(ap, "threads")
     args = ap.parse_args(argv)
     budget = 0.5 if args.quick else args.budget
@@ -142,12 +180,19 @@ def main(argv: list[str] | None = None) -> int:
     batch_fallback = load_bench_config(args.config, overrides).train.batch_size
     root = args.out or Path(tempfile.mkdtemp(prefix="bench_threads_"))
     root.mkdir(parents=True, exist_ok=True)
-    runs: list[tuple[str, int | None]] = [(DEFAULT_LABEL, None)] + [(f"threads_{k}", k) for k in args.threads_list]
+    runs: list[tuple[str, int | None]] = [(DEFAULT_LABEL, None)] + [
+        (f"threads_{k}", k) for k in args.threads_list
+    ]
     env = dict(os.environ, PYTHONUNBUFFERED="1")
-    thread_env = {k: os.environ[k] for k in ("OMP_NUM_THREADS", "MKL_NUM_THREADS") if k in os.environ}
-    print(f"direg train, {budget:g} training min per run, {config_label(args.config)}"
-          f"{' ' + ' '.join(args.set) if args.set else ''}; {os.cpu_count()} CPUs"
-          f"{f', {thread_env}' if thread_env else ''}; runs in {root}", flush=True)
+    thread_env = {
+        k: os.environ[k] for k in ("OMP_NUM_THREADS", "MKL_NUM_THREADS") if k in os.environ
+    }
+    print(
+        f"direg train, {budget:g} training min per run, {config_label(args.config)}"
+        f"{' ' + ' '.join(args.set) if args.set else ''}; {os.cpu_count()} CPUs"
+        f"{f', {thread_env}' if thread_env else ''}; runs in {root}",
+        flush=True,
+    )
     rows: dict[str, dict[str, Any]] = {}
     try:
         for label, k in runs:
@@ -158,18 +203,28 @@ def main(argv: list[str] | None = None) -> int:
             log = root / f"{label}.log"
             t0 = time.perf_counter()
             with log.open("w") as f:
-                rc = subprocess.run(cmd, cwd=REPO, env=env, stdout=f, stderr=subprocess.STDOUT).returncode
+                rc = subprocess.run(
+                    cmd, cwd=REPO, env=env, stdout=f, stderr=subprocess.STDOUT
+                ).returncode
             wall = time.perf_counter() - t0
             fig = run_figures(out, batch_fallback)
-            fig.update(label=label, num_threads=k, returncode=rc, wall_s=wall,
-                       setup_s=None if fig["elapsed_s"] is None else wall - float(fig["elapsed_s"]),
-                       command=" ".join(["python"] + cmd[1:]))
+            fig.update(
+                label=label,
+                num_threads=k,
+                returncode=rc,
+                wall_s=wall,
+                setup_s=None if fig["elapsed_s"] is None else wall - float(fig["elapsed_s"]),
+                command=" ".join(["python"] + cmd[1:]),
+            )
             if rc != 0:
                 fig["log_tail"] = log.read_text(errors="replace")[-2000:]
                 print(f"[{label}] exit code {rc}; log {log}:\n{fig['log_tail']}", flush=True)
-            print(f"[{label}] {fmt(fig['steps'], 'd')} steps, "
-                  f"{fmt(fig['steps_per_min'], '.1f')} steps/min, "
-                  f"wall {wall:.0f} s; threads: {fig['thread_plan_text']}", flush=True)
+            print(
+                f"[{label}] {fmt(fig['steps'], 'd')} steps, "
+                f"{fmt(fig['steps_per_min'], '.1f')} steps/min, "
+                f"wall {wall:.0f} s; threads: {fig['thread_plan_text']}",
+                flush=True,
+            )
             rows[label] = fig
     finally:
         if args.out is None:
@@ -177,30 +232,62 @@ def main(argv: list[str] | None = None) -> int:
 
     table = []
     for label, r in rows.items():
-        table.append((label if r["num_threads"] is None else f"train.num_threads={r['num_threads']}",
-                      fmt(r["steps"], "d"), fmt(r["train_s"], ".0f"), fmt(r["val_s"], ".0f"),
-                      fmt(r["steps_per_min"], ".1f"), fmt(r["pairs_per_s"], ".2f"),
-                      fmt(r["setup_s"], ".0f"), r["thread_plan_text"]))
-    print(f"\n`direg train` steps over the training budget ({budget:g} min per run; validation and "
-          "setup excluded), batch "
-          f"{', '.join(sorted({str(r['batch_size']) for r in rows.values()}))}")
-    print(markdown_table(["run", "steps", "train s", "val s", "steps/min", "pairs/s", "setup s",
-                          "thread plan (trainer's record)"], table))
+        table.append(
+            (
+                label if r["num_threads"] is None else f"train.num_threads={r['num_threads']}",
+                fmt(r["steps"], "d"),
+                fmt(r["train_s"], ".0f"),
+                fmt(r["val_s"], ".0f"),
+                fmt(r["steps_per_min"], ".1f"),
+                fmt(r["pairs_per_s"], ".2f"),
+                fmt(r["setup_s"], ".0f"),
+                r["thread_plan_text"],
+            )
+        )
+    print(
+        f"\n`direg train` steps over the training budget ({budget:g} min per run; validation and "
+        "setup excluded), batch "
+        f"{', '.join(sorted({str(r['batch_size']) for r in rows.values()}))}"
+    )
+    print(
+        markdown_table(
+            [
+                "run",
+                "steps",
+                "train s",
+                "val s",
+                "steps/min",
+                "pairs/s",
+                "setup s",
+                "thread plan (trainer's record)",
+            ],
+            table,
+        )
+    )
     hand = {lb: r for lb, r in rows.items() if r["num_threads"] is not None and r["steps_per_min"]}
     default = rows.get(DEFAULT_LABEL, {}).get("steps_per_min")
     ratio = best = None
     if hand and default:
         best = max(hand, key=lambda lb: hand[lb]["steps_per_min"])
         ratio = default / hand[best]["steps_per_min"]
-        print(f"default / best hand-set (train.num_threads={hand[best]['num_threads']}): {ratio:.2f} "
-              f"({default:.1f} / {hand[best]['steps_per_min']:.1f} steps/min)")
+        print(
+            f"default / best hand-set (train.num_threads={hand[best]['num_threads']}): {ratio:.2f} "
+            f"({default:.1f} / {hand[best]['steps_per_min']:.1f} steps/min)"
+        )
     else:
         print("default / best hand-set: n/a (a run failed or did no step)")
-    print("(setup s: each run's wall time outside its training budget: simulating the world, mining "
-          "pairs, building the model; `direg train` keeps no data cache, "
-          "so every run simulates again)")
-    write_json(args, {"runs": rows, "default_over_best": ratio, "best_hand_set": best},
-               budget_min=budget, config=config_label(args.config), thread_env=thread_env)
+    print(
+        "(setup s: each run's wall time outside its training budget: simulating the world, mining "
+        "pairs, building the model; `direg train` keeps no data cache, "
+        "so every run simulates again)"
+    )
+    write_json(
+        args,
+        {"runs": rows, "default_over_best": ratio, "best_hand_set": best},
+        budget_min=budget,
+        config=config_label(args.config),
+        thread_env=thread_env,
+    )
     return 0 if all(r["returncode"] == 0 for r in rows.values()) else 1
 
 

@@ -18,6 +18,7 @@ The config is ``--config`` (default: the built-in defaults; ``--config paper``: 
 settings) with ``--set`` overrides. Figures: printed, and as JSON in ``--json`` (default
 runs/bench/training.json). For the thread counts ``direg train`` picks, see bench.perf.threads.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -58,24 +59,35 @@ def radar_like_pairs(n: int, seed: int = 0, detect_prob: float = 0.8) -> list[Sc
     rng = np.random.default_rng(seed)
     length = 4.0 * n + 80
     posts = np.arange(-40, length, 2.0)
-    rails = np.concatenate([np.stack([posts, np.full_like(posts, -7.0)], 1),
-                            np.stack([posts + 1.0, np.full_like(posts, 7.0)], 1)])
+    rails = np.concatenate(
+        [
+            np.stack([posts, np.full_like(posts, -7.0)], 1),
+            np.stack([posts + 1.0, np.full_like(posts, 7.0)], 1),
+        ]
+    )
     m = int(0.05 * length * 50)
-    objects = np.stack([rng.uniform(-40, length, m), rng.choice([-1, 1], m) * rng.uniform(9, 25, m)], 1)
+    objects = np.stack(
+        [rng.uniform(-40, length, m), rng.choice([-1, 1], m) * rng.uniform(9, 25, m)], 1
+    )
     world = np.vstack([rails, objects])
     world = np.hstack([world, np.zeros((len(world), 1))])
     rcs = np.r_[rng.uniform(5, 15, len(rails)), rng.uniform(-5, 25, len(objects))]
 
     def scan(T_map: np.ndarray) -> Scan:
-        near = np.flatnonzero((np.linalg.norm(world[:, :2] - T_map[:2, 3], axis=1) < 40)
-                              & (rng.random(len(world)) < detect_prob))
+        near = np.flatnonzero(
+            (np.linalg.norm(world[:, :2] - T_map[:2, 3], axis=1) < 40)
+            & (rng.random(len(world)) < detect_prob)
+        )
         noise = np.c_[rng.normal(0, 0.1, (len(near), 2)), np.zeros(len(near))]
         pts = apply(invert(T_map), world[near]) + noise
         k = len(near) // 10
         clutter = np.c_[rng.uniform(-40, 40, (k, 2)), np.zeros(k)]
         feats = np.r_[rcs[near] + rng.normal(0, 3, len(near)), rng.uniform(-10, 10, k)]
-        return Scan(points=np.vstack([pts, clutter]), features=feats[:, None].astype(np.float32),
-                    feature_names=("rcs",))
+        return Scan(
+            points=np.vstack([pts, clutter]),
+            features=feats[:, None].astype(np.float32),
+            feature_names=("rcs",),
+        )
 
     pairs = []
     for k in range(n):
@@ -87,17 +99,38 @@ def radar_like_pairs(n: int, seed: int = 0, detect_prob: float = 0.8) -> list[Sc
     return pairs
 
 
-def bench_mode(mode: str, train: list[ScanPair], val: list[ScanPair], steps: int, out: Path,
-               overlap: str | None = None, overrides: dict | None = None,
-               config: str | Path | None = None) -> dict:
+def bench_mode(
+    mode: str,
+    train: list[ScanPair],
+    val: list[ScanPair],
+    steps: int,
+    out: Path,
+    overlap: str | None = None,
+    overrides: dict | None = None,
+    config: str | Path | None = None,
+) -> dict:
     """One short fit; ``overlap``: the overlapped teacher's worker ("thread" / "process");
     ``overrides``: options over ``config`` (``--set``; ``config`` None: the built-in defaults)."""
-    cfg = load_bench_config(config, merge(overrides or {}, {"train": {
-        "mode": mode, "max_steps": steps, "overlap_teacher": overlap is not None,
-        "overlap_worker": overlap or "process", "val_pairs": len(val),
-        "val_every_steps": 10 ** 6, "checkpoint_every_steps": 10 ** 6, "sgp_every_epochs": 1000,
-        # Throughput, not accuracy: every SGP label passes the verifier, so steps train.
-        "sgp_min_fitness": 0.0}}))
+    cfg = load_bench_config(
+        config,
+        merge(
+            overrides or {},
+            {
+                "train": {
+                    "mode": mode,
+                    "max_steps": steps,
+                    "overlap_teacher": overlap is not None,
+                    "overlap_worker": overlap or "process",
+                    "val_pairs": len(val),
+                    "val_every_steps": 10**6,
+                    "checkpoint_every_steps": 10**6,
+                    "sgp_every_epochs": 1000,
+                    # Throughput, not accuracy: every SGP label passes the verifier, so steps train.
+                    "sgp_min_fitness": 0.0,
+                }
+            },
+        ),
+    )
     torch.manual_seed(0)
     name = f"{mode}+overlap({overlap})" if overlap else mode
     tr = Trainer(cfg, train, val, out / name)
@@ -119,13 +152,19 @@ def bench_mode(mode: str, train: list[ScanPair], val: list[ScanPair], steps: int
     step_s = sum(t.get(k, 0.0) for k in ("data", "teacher", "student_fwd_loss", "backward_ema"))
     usable = [r["usable_labels"] for r in tr.log.read() if r["kind"] == "train"]
     steady = float(np.mean(walls[2:])) if len(walls) > 2 else float(np.mean(walls))
-    return {"mode": name, "pairs_per_s": cfg.train.batch_size / steady, "steps": res.steps,
-            "pairs_per_s_with_startup": res.pairs_per_s, "wall_step_ms": 1000 * steady,
-            "label_wait_ms": 1000 * t.get("label_wait", 0.0),
-            "usable_labels": float(np.mean(usable)) if usable else float("nan"),
-            "ms": {k: 1000 * t.get(k, 0.0) for k, _ in STAGES},
-            "teacher_other_ms": 1000 * (t.get("teacher", 0.0) - teacher_parts),
-            "step_ms": 1000 * step_s, "label_round_s": labels[0]["time_s"] if labels else None}
+    return {
+        "mode": name,
+        "pairs_per_s": cfg.train.batch_size / steady,
+        "steps": res.steps,
+        "pairs_per_s_with_startup": res.pairs_per_s,
+        "wall_step_ms": 1000 * steady,
+        "label_wait_ms": 1000 * t.get("label_wait", 0.0),
+        "usable_labels": float(np.mean(usable)) if usable else float("nan"),
+        "ms": {k: 1000 * t.get(k, 0.0) for k, _ in STAGES},
+        "teacher_other_ms": 1000 * (t.get("teacher", 0.0) - teacher_parts),
+        "step_ms": 1000 * step_s,
+        "label_round_s": labels[0]["time_s"] if labels else None,
+    }
 
 
 def bench_fpfh(pairs: list[ScanPair], config: str | Path | None = None) -> float:
@@ -138,14 +177,21 @@ def bench_fpfh(pairs: list[ScanPair], config: str | Path | None = None) -> float
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--quick", action="store_true", help="3 steps per mode, 16 training pairs")
     ap.add_argument("--steps", type=int, default=20)
     add_threads_arg(ap, default=2)
     ap.add_argument("--modes", nargs="+", default=MODES, choices=MODES)
-    ap.add_argument("--overlap", nargs="*", choices=["thread", "process"], default=None,
-                    help="also run direg and teacher_aug with train.overlap_teacher on these "
-                         "workers (no value: both)")
+    ap.add_argument(
+        "--overlap",
+        nargs="*",
+        choices=["thread", "process"],
+        default=None,
+        help="also run direg and teacher_aug with train.overlap_teacher on these "
+        "workers (no value: both)",
+    )
     add_set_arg(ap, "override an option of --config, e.g. --set matching.top_k=1")
     add_config_arg(ap)
     add_json_arg(ap, "training")
@@ -158,28 +204,54 @@ def main() -> None:
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for mode in args.modes:
-            rows.append(bench_mode(mode, train, val, steps, Path(tmp), overrides=overrides,
-                                   config=args.config))
+            rows.append(
+                bench_mode(
+                    mode, train, val, steps, Path(tmp), overrides=overrides, config=args.config
+                )
+            )
             if args.overlap is not None and mode in ("direg", "teacher_aug"):
                 for worker in args.overlap or ["thread", "process"]:
-                    rows.append(bench_mode(mode, train, val, steps, Path(tmp), overlap=worker,
-                                           overrides=overrides, config=args.config))
+                    rows.append(
+                        bench_mode(
+                            mode,
+                            train,
+                            val,
+                            steps,
+                            Path(tmp),
+                            overlap=worker,
+                            overrides=overrides,
+                            config=args.config,
+                        )
+                    )
     fpfh = bench_fpfh(train[:16], args.config)
     vox_cfg = load_bench_config(args.config).voxel
     vox = [len(voxelize_scan(p.source, vox_cfg)) for p in train]
-    print(f"device cpu, torch threads {args.threads}, batch 8, {steps} steps/mode, "
-          f"{config_label(args.config)}{' ' + ' '.join(args.set) if args.set else ''}, "
-          f"{np.mean(vox):.0f} voxels/scan (0.5 m), per-step means in ms")
-    print(f"{'mode':<26}{'pairs/s':>8}" + "".join(f"{name:>17}" for _, name in STAGES)
-          + f"{'teacher other':>15}{'stages':>9}{'label wait':>12}{'wall step':>11}{'labels ok':>11}")
+    print(
+        f"device cpu, torch threads {args.threads}, batch 8, {steps} steps/mode, "
+        f"{config_label(args.config)}{' ' + ' '.join(args.set) if args.set else ''}, "
+        f"{np.mean(vox):.0f} voxels/scan (0.5 m), per-step means in ms"
+    )
+    print(
+        f"{'mode':<26}{'pairs/s':>8}"
+        + "".join(f"{name:>17}" for _, name in STAGES)
+        + f"{'teacher other':>15}{'stages':>9}{'label wait':>12}{'wall step':>11}{'labels ok':>11}"
+    )
     for r in rows:
-        print(f"{r['mode']:<26}{r['pairs_per_s']:>8.2f}" + "".join(f"{r['ms'][k]:>17.1f}" for k, _ in STAGES)
-              + f"{r['teacher_other_ms']:>15.1f}{r['step_ms']:>9.1f}{r['label_wait_ms']:>12.1f}"
-              + f"{r['wall_step_ms']:>11.1f}{r['usable_labels']:>11.2f}"
-              + (f"   (+ FPFH label round {r['label_round_s']:.2f} s)" if r["label_round_s"] else ""))
+        print(
+            f"{r['mode']:<26}{r['pairs_per_s']:>8.2f}"
+            + "".join(f"{r['ms'][k]:>17.1f}" for k, _ in STAGES)
+            + f"{r['teacher_other_ms']:>15.1f}{r['step_ms']:>9.1f}{r['label_wait_ms']:>12.1f}"
+            + f"{r['wall_step_ms']:>11.1f}{r['usable_labels']:>11.2f}"
+            + (f"   (+ FPFH label round {r['label_round_s']:.2f} s)" if r["label_round_s"] else "")
+        )
     print(f"{'FPFH+RANSAC':<26}{fpfh:>8.2f}  registrations/s on the same pairs (no training)")
-    write_json(args, {"rows": rows, "fpfh_pairs_per_s": fpfh}, config=config_label(args.config),
-               steps_per_mode=steps, voxels_per_scan=float(np.mean(vox)))
+    write_json(
+        args,
+        {"rows": rows, "fpfh_pairs_per_s": fpfh},
+        config=config_label(args.config),
+        steps_per_mode=steps,
+        voxels_per_scan=float(np.mean(vox)),
+    )
 
 
 if __name__ == "__main__":

@@ -8,6 +8,7 @@ same measure chose ``matching.top_k`` for the radar protocol, and it ranks whole
 (rival weights, schedules) as their test RR does, where the validation FMR under the teacher's own
 poses does not (measured in ``python -m bench.accuracy.selection``).
 """
+
 from __future__ import annotations
 
 import math
@@ -24,14 +25,17 @@ def agrees(reg: Registration, max_m: float, max_deg: float) -> bool:
     """True when a checked registration succeeded and its cycle error is within both bounds;
     an unchecked (NaN) or failed registration does not agree."""
     if not (max_m > 0 and max_deg > 0):
-        raise DiregInputError(f"agreement bounds must be > 0, got max_m={max_m!r}, max_deg={max_deg!r}")
+        raise DiregInputError(
+            f"agreement bounds must be > 0, got max_m={max_m!r}, max_deg={max_deg!r}"
+        )
     if not reg.ok or math.isnan(reg.cycle_error_m) or math.isnan(reg.cycle_error_deg):
         return False
     return reg.cycle_error_m < max_m and reg.cycle_error_deg < max_deg
 
 
-def forward_backward_agreement(registrar: Registrar, pairs: Sequence[ScanPair], max_m: float,
-                               max_deg: float) -> float:
+def forward_backward_agreement(
+    registrar: Registrar, pairs: Sequence[ScanPair], max_m: float, max_deg: float
+) -> float:
     """Share of ``pairs`` whose forward and backward registrations agree (``agrees``); uses no
     ``T_gt``. Empty ``pairs`` raise ``DiregInputError``."""
     if len(pairs) == 0:

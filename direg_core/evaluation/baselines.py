@@ -3,6 +3,7 @@
 FPFH goes through exactly the same matching (``feature_correspondences``) and RANSAC (``solve``)
 as the learned features, so the comparison isolates the descriptor.
 """
+
 from __future__ import annotations
 
 import time
@@ -66,8 +67,12 @@ def _planar_normals(xy: np.ndarray, radius: float, viewpoint: np.ndarray | None)
     return np.hstack([n2, np.zeros((N, 1))])
 
 
-def fpfh_features(points: np.ndarray, voxel_size: float, dim: int,
-                  viewpoint: np.ndarray | tuple[float, ...] | None = (0.0, 0.0, 0.0)) -> np.ndarray:
+def fpfh_features(
+    points: np.ndarray,
+    voxel_size: float,
+    dim: int,
+    viewpoint: np.ndarray | tuple[float, ...] | None = (0.0, 0.0, 0.0),
+) -> np.ndarray:
     """(N, 33) float32 FPFH descriptors of (N, dim) points (normally voxel-downsampled ones).
 
     3-D: open3d normals (radius 2 voxels, 30 neighbours) and FPFH (radius 5 voxels, 100
@@ -92,47 +97,84 @@ def fpfh_features(points: np.ndarray, voxel_size: float, dim: int,
     pcd = o3d.geometry.PointCloud()
     if dim == 2:
         pcd.points = o3d.utility.Vector3dVector(np.hstack([P, np.zeros((len(P), 1))]))
-        pcd.normals = o3d.utility.Vector3dVector(_planar_normals(P, NORMAL_RADIUS_VOXELS[2] * vs, vp))
+        pcd.normals = o3d.utility.Vector3dVector(
+            _planar_normals(P, NORMAL_RADIUS_VOXELS[2] * vs, vp)
+        )
     else:
         pcd.points = o3d.utility.Vector3dVector(P)
-        pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(
-            radius=NORMAL_RADIUS_VOXELS[3] * vs, max_nn=NORMAL_MAX_NN))
+        pcd.estimate_normals(
+            o3d.geometry.KDTreeSearchParamHybrid(
+                radius=NORMAL_RADIUS_VOXELS[3] * vs, max_nn=NORMAL_MAX_NN
+            )
+        )
         if vp is not None:
             pcd.orient_normals_towards_camera_location(vp)
     # open3d's stub drops the default of ``indices`` (None: every point), which the binding has.
     f = o3d.pipelines.registration.compute_fpfh_feature(  # type: ignore[call-arg]
-        pcd, o3d.geometry.KDTreeSearchParamHybrid(radius=FPFH_RADIUS_VOXELS * vs, max_nn=FPFH_MAX_NN))
+        pcd,
+        o3d.geometry.KDTreeSearchParamHybrid(radius=FPFH_RADIUS_VOXELS * vs, max_nn=FPFH_MAX_NN),
+    )
     return np.ascontiguousarray(np.asarray(f.data).T, dtype=np.float32)
 
 
 @overload
-def fpfh_register(source_pts: np.ndarray, target_pts: np.ndarray, dim: int, voxel_size: float,
-                  ransac_cfg: RansacConfig, icp_cfg: IcpConfig, T_prior: np.ndarray | None = ...,
-                  return_correspondences: Literal[False] = ..., top_k: int = ...,
-                  timings: dict[str, float] | None = ...) -> SolverResult: ...
+def fpfh_register(
+    source_pts: np.ndarray,
+    target_pts: np.ndarray,
+    dim: int,
+    voxel_size: float,
+    ransac_cfg: RansacConfig,
+    icp_cfg: IcpConfig,
+    T_prior: np.ndarray | None = ...,
+    return_correspondences: Literal[False] = ...,
+    top_k: int = ...,
+    timings: dict[str, float] | None = ...,
+) -> SolverResult: ...
 
 
 @overload
-def fpfh_register(source_pts: np.ndarray, target_pts: np.ndarray, dim: int, voxel_size: float,
-                  ransac_cfg: RansacConfig, icp_cfg: IcpConfig, T_prior: np.ndarray | None = ...,
-                  *, return_correspondences: Literal[True], top_k: int = ...,
-                  timings: dict[str, float] | None = ...
-                  ) -> tuple[SolverResult, np.ndarray, np.ndarray]: ...
+def fpfh_register(
+    source_pts: np.ndarray,
+    target_pts: np.ndarray,
+    dim: int,
+    voxel_size: float,
+    ransac_cfg: RansacConfig,
+    icp_cfg: IcpConfig,
+    T_prior: np.ndarray | None = ...,
+    *,
+    return_correspondences: Literal[True],
+    top_k: int = ...,
+    timings: dict[str, float] | None = ...,
+) -> tuple[SolverResult, np.ndarray, np.ndarray]: ...
 
 
 @overload
-def fpfh_register(source_pts: np.ndarray, target_pts: np.ndarray, dim: int, voxel_size: float,
-                  ransac_cfg: RansacConfig, icp_cfg: IcpConfig, T_prior: np.ndarray | None = ...,
-                  return_correspondences: bool = ..., top_k: int = ...,
-                  timings: dict[str, float] | None = ...
-                  ) -> SolverResult | tuple[SolverResult, np.ndarray, np.ndarray]: ...
+def fpfh_register(
+    source_pts: np.ndarray,
+    target_pts: np.ndarray,
+    dim: int,
+    voxel_size: float,
+    ransac_cfg: RansacConfig,
+    icp_cfg: IcpConfig,
+    T_prior: np.ndarray | None = ...,
+    return_correspondences: bool = ...,
+    top_k: int = ...,
+    timings: dict[str, float] | None = ...,
+) -> SolverResult | tuple[SolverResult, np.ndarray, np.ndarray]: ...
 
 
-def fpfh_register(source_pts: np.ndarray, target_pts: np.ndarray, dim: int, voxel_size: float,
-                  ransac_cfg: RansacConfig, icp_cfg: IcpConfig, T_prior: np.ndarray | None = None,
-                  return_correspondences: bool = False, top_k: int = 1,
-                  timings: dict[str, float] | None = None
-                  ) -> SolverResult | tuple[SolverResult, np.ndarray, np.ndarray]:
+def fpfh_register(
+    source_pts: np.ndarray,
+    target_pts: np.ndarray,
+    dim: int,
+    voxel_size: float,
+    ransac_cfg: RansacConfig,
+    icp_cfg: IcpConfig,
+    T_prior: np.ndarray | None = None,
+    return_correspondences: bool = False,
+    top_k: int = 1,
+    timings: dict[str, float] | None = None,
+) -> SolverResult | tuple[SolverResult, np.ndarray, np.ndarray]:
     """Classical baseline: FPFH -> feature NN (source -> target) -> RANSAC (+ ICP if enabled).
 
     RANSAC sees the ``top_k`` nearest FPFH features of each source voxel (``matching.top_k``,
@@ -162,15 +204,20 @@ def fpfh_register(source_pts: np.ndarray, target_pts: np.ndarray, dim: int, voxe
         return (res, sc, tc) if return_correspondences else res
 
     if len(S) < 3 or len(Tt) < 3:
-        res = failed_result(0, f"fpfh_register needs >= 3 points per cloud, got {len(S)} and {len(Tt)}")
+        res = failed_result(
+            0, f"fpfh_register needs >= 3 points per cloud, got {len(S)} and {len(Tt)}"
+        )
         res.T = Tp.copy()
         return out(res)
     S = S @ Tp[:dim, :dim].T + Tp[:dim, 3]
     Sv = voxelize_points(S, np.zeros((len(S), 0), np.float32), vs).points
     Tv = voxelize_points(Tt, np.zeros((len(Tt), 0), np.float32), vs).points
     if len(Sv) < 3 or len(Tv) < 3:
-        res = failed_result(0, f"fpfh_register needs >= 3 voxels per cloud at voxel_size {vs}, "
-                               f"got {len(Sv)} and {len(Tv)}")
+        res = failed_result(
+            0,
+            f"fpfh_register needs >= 3 voxels per cloud at voxel_size {vs}, "
+            f"got {len(Sv)} and {len(Tv)}",
+        )
         res.T = Tp.copy()
         return out(res)
     # The source sensor sits at the prior's translation once the source is in the prior frame.
@@ -192,8 +239,15 @@ def fpfh_register(source_pts: np.ndarray, target_pts: np.ndarray, dim: int, voxe
         T_corr = icp(Sv, Tv, T_corr, icp_cfg, dim)
     inl = residual_inliers(src_c, tgt_c, T_corr, tau) if res.ok else res.inliers
     n = int(inl.sum())
-    full = SolverResult(T=T_corr @ Tp, inliers=inl, inlier_ratio=n / max(1, len(inl)), num_inliers=n,
-                        iterations=res.iterations, ok=res.ok, reason=res.reason)
+    full = SolverResult(
+        T=T_corr @ Tp,
+        inliers=inl,
+        inlier_ratio=n / max(1, len(inl)),
+        num_inliers=n,
+        iterations=res.iterations,
+        ok=res.ok,
+        reason=res.reason,
+    )
     if timings is not None:
         timings.update(network=t1 - t0, matching=t2 - t1, solver=time.perf_counter() - t2)
     return out(full, src_c, tgt_c)
@@ -204,5 +258,12 @@ def prior_only(T_prior: np.ndarray) -> SolverResult:
     T = np.asarray(T_prior, dtype=np.float64)
     if T.shape != (4, 4) or not np.all(np.isfinite(T)):
         raise DiregInputError(f"T_prior must be a finite 4x4 matrix, got shape {T.shape}")
-    return SolverResult(T=T.copy(), inliers=np.zeros(0, bool), inlier_ratio=0.0, num_inliers=0,
-                        iterations=0, ok=True, reason="prior only")
+    return SolverResult(
+        T=T.copy(),
+        inliers=np.zeros(0, bool),
+        inlier_ratio=0.0,
+        num_inliers=0,
+        iterations=0,
+        ok=True,
+        reason="prior only",
+    )

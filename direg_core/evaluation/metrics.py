@@ -8,6 +8,7 @@ Definitions follow FCGF (Choy et al. 2019) and DiReg:
   the papers), plus medians over all pairs (robust, and defined when nothing succeeds);
 - FMR: fraction of pairs whose GT inlier ratio exceeds ``fmr_inlier_ratio`` (FCGF: 5 %).
 """
+
 from __future__ import annotations
 
 import math
@@ -29,8 +30,9 @@ def _T(T: Any, name: str) -> np.ndarray:
     return a
 
 
-def inlier_ratio(src_corr_pts: np.ndarray, tgt_corr_pts: np.ndarray, T: np.ndarray,
-                 threshold: float) -> float:
+def inlier_ratio(
+    src_corr_pts: np.ndarray, tgt_corr_pts: np.ndarray, T: np.ndarray, threshold: float
+) -> float:
     """Fraction of rows with ``||T src_k - tgt_k|| < threshold`` (0.0 for no correspondences).
 
     Points are (K, D), D = 2 or 3 (D columns of ``T`` are used); ``T`` maps source into target.
@@ -38,8 +40,10 @@ def inlier_ratio(src_corr_pts: np.ndarray, tgt_corr_pts: np.ndarray, T: np.ndarr
     P = np.asarray(src_corr_pts, dtype=np.float64)
     Q = np.asarray(tgt_corr_pts, dtype=np.float64)
     if P.ndim != 2 or P.shape[1] not in (2, 3) or P.shape != Q.shape:
-        raise DiregInputError(f"src_corr_pts and tgt_corr_pts must both be (K, 2) or (K, 3), got "
-                              f"{P.shape} and {Q.shape}")
+        raise DiregInputError(
+            f"src_corr_pts and tgt_corr_pts must both be (K, 2) or (K, 3), got "
+            f"{P.shape} and {Q.shape}"
+        )
     if not threshold > 0:
         raise DiregInputError(f"threshold must be > 0, got {threshold!r}")
     T = _T(T, "T")

@@ -1,4 +1,5 @@
 """Figures a person would rather look at than read: training curves, tracks, example pairs."""
+
 from __future__ import annotations
 
 import json
@@ -20,14 +21,17 @@ def read_jsonl(path: Path) -> list[dict]:
     return [json.loads(line) for line in Path(path).read_text().splitlines() if line.strip()]
 
 
-def plot_run_comparison(logs: Mapping[str, Path], key: str, out_png: Path, title: str,
-                ylabel: str | None = None) -> Path:
+def plot_run_comparison(
+    logs: Mapping[str, Path], key: str, out_png: Path, title: str, ylabel: str | None = None
+) -> Path:
     """One line per run of ``key`` against training step, from each run's metrics.jsonl."""
     fig, ax = plt.subplots(figsize=(6.4, 4.0))
     for label, path in logs.items():
         rows = [r for r in read_jsonl(path) if key in r]
         if rows:
-            ax.plot([r["step"] for r in rows], [r[key] for r in rows], marker="o", ms=3, label=label)
+            ax.plot(
+                [r["step"] for r in rows], [r[key] for r in rows], marker="o", ms=3, label=label
+            )
     ax.set_xlabel("training step")
     ax.set_ylabel(ylabel or key)
     ax.set_title(title)
@@ -49,24 +53,43 @@ def plot_track_errors(tracks: Mapping[str, Mapping[str, Any]], out_png: Path, ti
     for row, (drive, t) in zip(axes, tracks.items()):
         ax = row[0]
         for kind in ("GT", "GNSS", "direg"):
-            ax.plot(t[kind][:, 0], t[kind][:, 1], color=colours[kind], label=kind,
-                    lw=1.8 if kind == "GT" else 1.1, ls="--" if kind == "GNSS" else "-")
+            ax.plot(
+                t[kind][:, 0],
+                t[kind][:, 1],
+                color=colours[kind],
+                label=kind,
+                lw=1.8 if kind == "GT" else 1.1,
+                ls="--" if kind == "GNSS" else "-",
+            )
         ax.set_aspect("equal", adjustable="datalim")
         ax.set(title=f"{drive}: paths", xlabel="x [m]", ylabel="y [m]")
         ax = row[1]
         d = t["distance_m"]
         for kind in ("GNSS", "direg"):
             ax.plot(d, t[f"error_{kind.lower()}_m"], color=colours[kind], label=kind)
-        ax.set(title="position error against GT", xlabel="distance along the drive [m]",
-               ylabel="error [m]")
+        ax.set(
+            title="position error against GT",
+            xlabel="distance along the drive [m]",
+            ylabel="error [m]",
+        )
         ax = row[2]
         mid = 0.5 * (d[1:] + d[:-1])
         for kind in ("GNSS", "direg"):
             e = np.maximum(t[f"step_error_{kind.lower()}_m"], 1e-3)  # log axis: floor at 1 mm
-            ax.semilogy(mid, e, color=colours[kind], marker=".", ms=3, lw=0.8,
-                        label=f"{kind} (median {np.median(e):.2f} m)")
-        ax.set(title="relative pose error per step (keyframe to keyframe)",
-               xlabel="distance along the drive [m]", ylabel="translation error [m]")
+            ax.semilogy(
+                mid,
+                e,
+                color=colours[kind],
+                marker=".",
+                ms=3,
+                lw=0.8,
+                label=f"{kind} (median {np.median(e):.2f} m)",
+            )
+        ax.set(
+            title="relative pose error per step (keyframe to keyframe)",
+            xlabel="distance along the drive [m]",
+            ylabel="translation error [m]",
+        )
         for ax in row:
             ax.grid(alpha=0.3)
             ax.legend(fontsize=8)
@@ -97,8 +120,14 @@ def plot_example_pairs(examples: Sequence[dict], out_png: Path) -> Path:
         segs = np.stack([si, ex["tgt_inl"]], axis=1)
         for s in segs[:200]:
             row[1].plot(s[:, 0], s[:, 1], c="tab:green", lw=0.6)
-        row[1].scatter(ex["tgt_inl"][:, 0], ex["tgt_inl"][:, 1], s=40, facecolors="none",
-                       edgecolors="tab:green", label=f"inliers ({len(segs)})")
+        row[1].scatter(
+            ex["tgt_inl"][:, 0],
+            ex["tgt_inl"][:, 1],
+            s=40,
+            facecolors="none",
+            edgecolors="tab:green",
+            label=f"inliers ({len(segs)})",
+        )
         row[1].legend(fontsize=7, loc="upper right")
     fig.tight_layout()
     fig.savefig(out_png, dpi=110)

@@ -3,6 +3,7 @@
 x, y, z + features), ``/gnss/odom`` and ``/ground_truth/odom`` (nav_msgs/Odometry of ``base_link``
 in ``map``), ``/tf_static`` (the mount ``base_link -> radar``, transient-local like a real static
 broadcaster), and optionally ``direg_meta.json`` beside ``metadata.yaml``."""
+
 from __future__ import annotations
 
 import heapq
@@ -39,15 +40,19 @@ def _odometry(ts: Any, stamp_ns: int, T: np.ndarray, frame: str, child: str) -> 
     q = quaternion_from_matrix(T[:3, :3])
     pose = t["geometry_msgs/msg/Pose"](
         position=t["geometry_msgs/msg/Point"](x=float(T[0, 3]), y=float(T[1, 3]), z=float(T[2, 3])),
-        orientation=t["geometry_msgs/msg/Quaternion"](x=float(q[0]), y=float(q[1]), z=float(q[2]),
-                                                      w=float(q[3])))
+        orientation=t["geometry_msgs/msg/Quaternion"](
+            x=float(q[0]), y=float(q[1]), z=float(q[2]), w=float(q[3])
+        ),
+    )
     zero = t["geometry_msgs/msg/Vector3"](x=0.0, y=0.0, z=0.0)
     return t[ODOMETRY](
         header=t["std_msgs/msg/Header"](stamp=_time(ts, stamp_ns), frame_id=frame),
         child_frame_id=child,
         pose=t["geometry_msgs/msg/PoseWithCovariance"](pose=pose, covariance=np.zeros(36)),
         twist=t["geometry_msgs/msg/TwistWithCovariance"](
-            twist=t["geometry_msgs/msg/Twist"](linear=zero, angular=zero), covariance=np.zeros(36)))
+            twist=t["geometry_msgs/msg/Twist"](linear=zero, angular=zero), covariance=np.zeros(36)
+        ),
+    )
 
 
 def _tf_static(ts: Any, stamp_ns: int, T: np.ndarray, parent: str, child: str) -> Any:
@@ -57,10 +62,14 @@ def _tf_static(ts: Any, stamp_ns: int, T: np.ndarray, parent: str, child: str) -
         header=t["std_msgs/msg/Header"](stamp=_time(ts, stamp_ns), frame_id=parent),
         child_frame_id=child,
         transform=t["geometry_msgs/msg/Transform"](
-            translation=t["geometry_msgs/msg/Vector3"](x=float(T[0, 3]), y=float(T[1, 3]),
-                                                       z=float(T[2, 3])),
-            rotation=t["geometry_msgs/msg/Quaternion"](x=float(q[0]), y=float(q[1]), z=float(q[2]),
-                                                       w=float(q[3]))))
+            translation=t["geometry_msgs/msg/Vector3"](
+                x=float(T[0, 3]), y=float(T[1, 3]), z=float(T[2, 3])
+            ),
+            rotation=t["geometry_msgs/msg/Quaternion"](
+                x=float(q[0]), y=float(q[1]), z=float(q[2]), w=float(q[3])
+            ),
+        ),
+    )
     return t[TFMESSAGE](transforms=[tf])
 
 
@@ -74,25 +83,43 @@ def _latched_qos() -> list[Any]:
         QosReliability,
         QosTime,
     )
+
     zero = QosTime(0, 0)
-    return [Qos(QosHistory.KEEP_LAST, 1, QosReliability.RELIABLE, QosDurability.TRANSIENT_LOCAL,
-                zero, zero, QosLiveliness.AUTOMATIC, zero, False)]
+    return [
+        Qos(
+            QosHistory.KEEP_LAST,
+            1,
+            QosReliability.RELIABLE,
+            QosDurability.TRANSIENT_LOCAL,
+            zero,
+            zero,
+            QosLiveliness.AUTOMATIC,
+            zero,
+            False,
+        )
+    ]
 
 
-def write_drive_bag(path: str | Path, scans: Iterable[Scan],
-                    coarse: Iterable[PoseSample | tuple[int, np.ndarray]] | None = None,
-                    gt: Iterable[PoseSample | tuple[int, np.ndarray]] | None = None,
-                    T_base_from_radar: np.ndarray | None = None, *,
-                    storage: Literal["mcap", "sqlite3"] = "mcap",
-                    points_topic: str = _DEFAULTS.points_topic,
-                    coarse_topic: str = _DEFAULTS.coarse_topic,
-                    gt_topic: str = _DEFAULTS.gt_topic,
-                    tf_static_topic: str = TF_STATIC_TOPIC,
-                    map_frame: str = "map", base_frame: str = "base_link",
-                    radar_frame: str = "radar",
-                    metadata: dict[str, Any] | None = None,
-                    overwrite: bool = False, version: Literal[8, 9] = 8,
-                    typestore: Any | None = None) -> Path:
+def write_drive_bag(
+    path: str | Path,
+    scans: Iterable[Scan],
+    coarse: Iterable[PoseSample | tuple[int, np.ndarray]] | None = None,
+    gt: Iterable[PoseSample | tuple[int, np.ndarray]] | None = None,
+    T_base_from_radar: np.ndarray | None = None,
+    *,
+    storage: Literal["mcap", "sqlite3"] = "mcap",
+    points_topic: str = _DEFAULTS.points_topic,
+    coarse_topic: str = _DEFAULTS.coarse_topic,
+    gt_topic: str = _DEFAULTS.gt_topic,
+    tf_static_topic: str = TF_STATIC_TOPIC,
+    map_frame: str = "map",
+    base_frame: str = "base_link",
+    radar_frame: str = "radar",
+    metadata: dict[str, Any] | None = None,
+    overwrite: bool = False,
+    version: Literal[8, 9] = 8,
+    typestore: Any | None = None,
+) -> Path:
     """Record one drive as a rosbag2 folder at ``path``; returns ``path``.
 
     ``scans`` (stamp-ordered; a generator is fine, nothing is held in memory) are written on
@@ -103,6 +130,7 @@ def write_drive_bag(path: str | Path, scans: Iterable[Scan],
     to ``/tf_static``. ``metadata`` (JSON-serialisable) is written as ``<path>/direg_meta.json``.
     """
     from rosbags.rosbag2 import StoragePlugin, Writer, WriterError
+
     path = Path(path)
     ts = typestore or default_typestore()
     if storage not in ("mcap", "sqlite3"):
@@ -119,9 +147,11 @@ def write_drive_bag(path: str | Path, scans: Iterable[Scan],
     path.parent.mkdir(parents=True, exist_ok=True)
 
     # Odometry given explicitly is merged in time order with the scan stream (heap on stamps).
-    explicit = {name: sorted(((int(t), np.asarray(T, float)) for t, T in samples),
-                             key=lambda r: r[0])
-                for name, samples in (("coarse", coarse), ("gt", gt)) if samples is not None}
+    explicit = {
+        name: sorted(((int(t), np.asarray(T, float)) for t, T in samples), key=lambda r: r[0])
+        for name, samples in (("coarse", coarse), ("gt", gt))
+        if samples is not None
+    }
     topics = {"coarse": coarse_topic, "gt": gt_topic}
     try:
         with Writer(path, version=version, storage_plugin=plugin) as writer:
@@ -145,12 +175,16 @@ def write_drive_bag(path: str | Path, scans: Iterable[Scan],
             last = -1
             for scan in scans:
                 if scan.frame_id and scan.frame_id != radar_frame:
-                    raise BagError(f"scan {scan.index} of drive '{scan.drive}' is in frame "
-                                   f"'{scan.frame_id}', the bag's radar_frame is '{radar_frame}'")
+                    raise BagError(
+                        f"scan {scan.index} of drive '{scan.drive}' is in frame "
+                        f"'{scan.frame_id}', the bag's radar_frame is '{radar_frame}'"
+                    )
                 stamp = int(scan.stamp_ns)
                 if stamp < last:
-                    raise BagError(f"scans must be in stamp order: scan {scan.index} at {stamp} ns "
-                                   f"follows {last} ns")
+                    raise BagError(
+                        f"scans must be in stamp order: scan {scan.index} at {stamp} ns "
+                        f"follows {last} ns"
+                    )
                 if last < 0:  # the mount first, stamped no later than anything else in the bag
                     t_tf = min(stamp, pending[0][0]) if pending else stamp
                     c = conn("tf", tf_static_topic, TFMESSAGE, offered_qos_profiles=_latched_qos())
@@ -160,8 +194,10 @@ def write_drive_bag(path: str | Path, scans: Iterable[Scan],
                 while pending and pending[0][0] <= stamp:
                     t, _, key, T = heapq.heappop(pending)
                     write_odom(key, t, T)
-                for key, T_sensor in (("coarse", scan.T_map_from_sensor_coarse),
-                                      ("gt", scan.T_map_from_sensor_gt)):
+                for key, T_sensor in (
+                    ("coarse", scan.T_map_from_sensor_coarse),
+                    ("gt", scan.T_map_from_sensor_gt),
+                ):
                     if key not in explicit and T_sensor is not None:
                         write_odom(key, stamp, T_sensor @ T_radar_from_base)
                 msg = scan_to_pointcloud2(scan, frame_id=radar_frame, typestore=ts)
@@ -213,4 +249,3 @@ def _json_default(obj: Any) -> Any:
     if isinstance(obj, Path):
         return str(obj)
     raise TypeError(f"{type(obj).__name__} is not JSON-serialisable")
-

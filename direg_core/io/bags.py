@@ -10,6 +10,7 @@ recorded).
 
 Writing is ``direg_core.io.bag_writer.write_drive_bag``; pose maths is ``direg_core.io.poses``.
 """
+
 from __future__ import annotations
 
 import warnings
@@ -80,11 +81,16 @@ def find_bags(paths: str | Path | Sequence[str | Path]) -> list[Path]:
             out.append(p)
             continue
         found = sorted(q.parent for q in p.rglob("metadata.yaml"))
-        inside = [q for q in sorted(p.rglob("*")) if q.suffix in BAG_SUFFIXES and q.is_file()
-                  and not any(d in q.parents for d in found)]
+        inside = [
+            q
+            for q in sorted(p.rglob("*"))
+            if q.suffix in BAG_SUFFIXES and q.is_file() and not any(d in q.parents for d in found)
+        ]
         if not found and not inside:
-            raise BagError(f"{p} is neither a bag nor a folder holding bags (no metadata.yaml, "
-                           f"{', '.join(BAG_SUFFIXES)})")
+            raise BagError(
+                f"{p} is neither a bag nor a folder holding bags (no metadata.yaml, "
+                f"{', '.join(BAG_SUFFIXES)})"
+            )
         out.extend(sorted(found + inside))
     return out
 
@@ -98,14 +104,18 @@ class BagReader:
     identity mount (``/tf_static``); a missing points topic is an error.
     """
 
-    def __init__(self, paths: str | Path | Sequence[str | Path], *,
-                 points_topic: str = _DEFAULTS.points_topic,
-                 coarse_topic: str | None = _DEFAULTS.coarse_topic,
-                 gt_topic: str | None = _DEFAULTS.gt_topic,
-                 tf_static_topic: str | None = TF_STATIC_TOPIC,
-                 feature_names: Sequence[str] | None = None,
-                 max_pose_gap_s: float = _DEFAULTS.max_pose_gap_s,
-                 skip_empty: bool = True) -> None:
+    def __init__(
+        self,
+        paths: str | Path | Sequence[str | Path],
+        *,
+        points_topic: str = _DEFAULTS.points_topic,
+        coarse_topic: str | None = _DEFAULTS.coarse_topic,
+        gt_topic: str | None = _DEFAULTS.gt_topic,
+        tf_static_topic: str | None = TF_STATIC_TOPIC,
+        feature_names: Sequence[str] | None = None,
+        max_pose_gap_s: float = _DEFAULTS.max_pose_gap_s,
+        skip_empty: bool = True,
+    ) -> None:
         """``max_pose_gap_s``: odometry samples further apart than this are not interpolated
         across (a GNSS outage must not become a straight-line pose). ``skip_empty``: scans with no
         finite point are skipped (``skipped_empty`` counts them) instead of raising."""
@@ -121,17 +131,24 @@ class BagReader:
         self._topics: dict[Path, dict[str, TopicSummary]] = {}
 
     @classmethod
-    def from_config(cls, cfg: DataConfig, paths: str | Path | Sequence[str | Path] | None = None,
-                    **kwargs: Any) -> BagReader:
+    def from_config(
+        cls, cfg: DataConfig, paths: str | Path | Sequence[str | Path] | None = None, **kwargs: Any
+    ) -> BagReader:
         """A reader on ``paths`` (default ``cfg.paths``) with the topics and pose gap of ``cfg``."""
-        return cls(paths if paths is not None else cfg.paths, points_topic=cfg.points_topic,
-                   coarse_topic=cfg.coarse_topic, gt_topic=cfg.gt_topic,
-                   tf_static_topic=cfg.tf_static_topic, max_pose_gap_s=cfg.max_pose_gap_s,
-                   **kwargs)
+        return cls(
+            paths if paths is not None else cfg.paths,
+            points_topic=cfg.points_topic,
+            coarse_topic=cfg.coarse_topic,
+            gt_topic=cfg.gt_topic,
+            tf_static_topic=cfg.tf_static_topic,
+            max_pose_gap_s=cfg.max_pose_gap_s,
+            **kwargs,
+        )
 
     # -- summaries ------------------------------------------------------------------------
     def _open(self, bag: Path) -> Any:
         from rosbags.highlevel import AnyReader, AnyReaderError
+
         try:
             reader = AnyReader([bag], default_typestore=default_typestore())
             reader.open()
@@ -144,8 +161,10 @@ class BagReader:
         if bag not in self._topics:
             reader = self._open(bag)
             try:
-                self._topics[bag] = {name: TopicSummary(info.msgtype or "", int(info.msgcount))
-                                     for name, info in reader.topics.items()}
+                self._topics[bag] = {
+                    name: TopicSummary(info.msgtype or "", int(info.msgcount))
+                    for name, info in reader.topics.items()
+                }
             finally:
                 reader.close()
         return self._topics[bag]
@@ -167,11 +186,14 @@ class BagReader:
         topics = self.bag_topics(bag)
         s = topics.get(self.points_topic)
         if s is None:
-            raise BagError(f"bag {bag} has no topic '{self.points_topic}' (topics: "
-                           f"{', '.join(sorted(topics)) or 'none'}); set data.points_topic")
+            raise BagError(
+                f"bag {bag} has no topic '{self.points_topic}' (topics: "
+                f"{', '.join(sorted(topics)) or 'none'}); set data.points_topic"
+            )
         if s.msgtype != POINTCLOUD2:
-            raise BagError(f"bag {bag}: topic '{self.points_topic}' holds {s.msgtype}, not "
-                           f"{POINTCLOUD2}")
+            raise BagError(
+                f"bag {bag}: topic '{self.points_topic}' holds {s.msgtype}, not {POINTCLOUD2}"
+            )
         return s
 
     # -- poses ------------------------------------------------------------------------------
@@ -186,28 +208,36 @@ class BagReader:
             try:
                 msg = reader.deserialize(raw, conn.msgtype)
             except Exception as e:  # noqa: BLE001 - rosbags raises several types; name the place
-                raise BagError(f"bag {bag}: cannot decode a {conn.msgtype} on {conn.topic} at "
-                               f"{t_bag} ns: {e}") from None
+                raise BagError(
+                    f"bag {bag}: cannot decode a {conn.msgtype} on {conn.topic} at {t_bag} ns: {e}"
+                ) from None
             if conn.topic == self.tf_static_topic:
                 if conn.msgtype != TFMESSAGE:
                     continue
                 has_tf = True
                 for tf in msg.transforms:
-                    static.add(tf.header.frame_id, tf.child_frame_id,
-                               _transform_matrix(tf.transform.translation, tf.transform.rotation))
+                    static.add(
+                        tf.header.frame_id,
+                        tf.child_frame_id,
+                        _transform_matrix(tf.transform.translation, tf.transform.rotation),
+                    )
             elif conn.msgtype == ODOMETRY:
                 p = msg.pose.pose
                 T = _transform_matrix(p.position, p.orientation)
-                samples.setdefault(conn.topic, []).append(PoseSample(_stamp_ns(msg.header, t_bag), T))
+                samples.setdefault(conn.topic, []).append(
+                    PoseSample(_stamp_ns(msg.header, t_bag), T)
+                )
                 child.setdefault(conn.topic, msg.child_frame_id)
             else:
-                raise BagError(f"bag {bag}: topic '{conn.topic}' holds {conn.msgtype}, not "
-                               f"{ODOMETRY}")
+                raise BagError(
+                    f"bag {bag}: topic '{conn.topic}' holds {conn.msgtype}, not {ODOMETRY}"
+                )
 
         def track(topic: str | None) -> PoseTrack | None:
             if not topic or topic not in samples:
                 return None
             return PoseTrack(samples[topic], child.get(topic, ""))
+
         return DrivePoses(track(self.coarse_topic), track(self.gt_topic), static, has_tf)
 
     def read_poses(self, bag: str | Path) -> DrivePoses:
@@ -238,14 +268,23 @@ class BagReader:
             def mount(track: PoseTrack, sensor: str) -> np.ndarray:
                 key = (track.child_frame_id, sensor)
                 if key not in mounts:
-                    T = poses.static.lookup(track.child_frame_id, sensor) if track.child_frame_id \
+                    T = (
+                        poses.static.lookup(track.child_frame_id, sensor)
+                        if track.child_frame_id
                         else None
+                    )
                     if T is None:
-                        if poses.has_tf_static and sensor and track.child_frame_id \
-                                and sensor != track.child_frame_id:
-                            warnings.warn(f"bag {bag}: /tf_static has no chain from '{sensor}' to "
-                                          f"'{track.child_frame_id}'; using an identity mount",
-                                          stacklevel=3)
+                        if (
+                            poses.has_tf_static
+                            and sensor
+                            and track.child_frame_id
+                            and sensor != track.child_frame_id
+                        ):
+                            warnings.warn(
+                                f"bag {bag}: /tf_static has no chain from '{sensor}' to "
+                                f"'{track.child_frame_id}'; using an identity mount",
+                                stacklevel=3,
+                            )
                         T = np.eye(4)
                     mounts[key] = T
                 return mounts[key]
@@ -255,21 +294,31 @@ class BagReader:
             for k, (conn, t_bag, raw) in enumerate(reader.messages(connections=conns)):
                 try:
                     msg = reader.deserialize(raw, conn.msgtype)
-                    scan = pointcloud2_to_scan(msg, self.feature_names, allow_empty=self.skip_empty,
-                                               drive=drive, index=index)
+                    scan = pointcloud2_to_scan(
+                        msg,
+                        self.feature_names,
+                        allow_empty=self.skip_empty,
+                        drive=drive,
+                        index=index,
+                    )
                 except PointCloud2Error as e:
-                    raise BagError(f"bag {bag}: message {k} on {self.points_topic} (t = {t_bag} ns): "
-                                   f"{e}") from None
+                    raise BagError(
+                        f"bag {bag}: message {k} on {self.points_topic} (t = {t_bag} ns): {e}"
+                    ) from None
                 except Exception as e:  # noqa: BLE001 - deserialisation errors of any kind
-                    raise BagError(f"bag {bag}: cannot decode message {k} on {self.points_topic} "
-                                   f"(t = {t_bag} ns): {e}") from None
+                    raise BagError(
+                        f"bag {bag}: cannot decode message {k} on {self.points_topic} "
+                        f"(t = {t_bag} ns): {e}"
+                    ) from None
                 if len(scan) == 0:
                     self.skipped_empty += 1
                     continue
                 if scan.stamp_ns == 0:
                     scan.stamp_ns = t_bag
-                for track, attr in ((poses.coarse, "T_map_from_sensor_coarse"),
-                                    (poses.gt, "T_map_from_sensor_gt")):
+                for track, attr in (
+                    (poses.coarse, "T_map_from_sensor_coarse"),
+                    (poses.gt, "T_map_from_sensor_gt"),
+                ):
                     if track is None:
                         continue
                     T_map_from_base = track.at(scan.stamp_ns, self.max_pose_gap_ns)
@@ -281,9 +330,8 @@ class BagReader:
             reader.close()
 
 
-def read_scans(paths: str | Path | Sequence[str | Path], cfg: DataConfig | None = None,
-               **kwargs: Any) -> list[Scan]:
+def read_scans(
+    paths: str | Path | Sequence[str | Path], cfg: DataConfig | None = None, **kwargs: Any
+) -> list[Scan]:
     """Every scan of the bags, with the topic names of ``cfg`` (default ``DataConfig()``)."""
     return list(BagReader.from_config(cfg or DataConfig(), paths, **kwargs))
-
-

@@ -5,6 +5,7 @@ structured .npy) give features by name with the same aliases as PointCloud2 (ask
 reads an 'intensity' field), plain .npy arrays by column position. Every error names the file and
 says what was expected.
 """
+
 from __future__ import annotations
 
 import csv
@@ -26,8 +27,13 @@ CLOUD_SUFFIXES = (".npy", ".pcd", ".ply")
 # ---------------------------------------------------------------------------------------------
 # Clouds
 # ---------------------------------------------------------------------------------------------
-def load_cloud(path: str | Path, feature_names: Sequence[str] = (), *, dim: int | None = None,
-               expected_by: str = "the model") -> Scan:
+def load_cloud(
+    path: str | Path,
+    feature_names: Sequence[str] = (),
+    *,
+    dim: int | None = None,
+    expected_by: str = "the model",
+) -> Scan:
     """Read a cloud file into a ``Scan`` (``frame_id`` = the file's stem).
 
     ``feature_names``: the per-point channels wanted, by name. A plain N x K ``.npy`` array is read
@@ -62,8 +68,9 @@ def _read_cloud(p: Path, feature_names: Sequence[str], dim: int | None, expected
         return _scan_from_fields(p, read_pcd(p), feature_names)
     if suffix == ".ply":
         return _scan_from_fields(p, read_ply(p), feature_names)
-    raise DiregInputError(f"{p}: unsupported cloud format '{p.suffix}' (supported: "
-                          f"{', '.join(CLOUD_SUFFIXES)})")
+    raise DiregInputError(
+        f"{p}: unsupported cloud format '{p.suffix}' (supported: {', '.join(CLOUD_SUFFIXES)})"
+    )
 
 
 def _layouts(dim: int | None, feats: Sequence[str]) -> list[tuple[str, ...]]:
@@ -71,19 +78,22 @@ def _layouts(dim: int | None, feats: Sequence[str]) -> list[tuple[str, ...]]:
     return [c + tuple(feats) for c in coords]
 
 
-def _scan_from_matrix(p: Path, arr: np.ndarray, feats: Sequence[str], dim: int | None,
-                      expected_by: str) -> Scan:
+def _scan_from_matrix(
+    p: Path, arr: np.ndarray, feats: Sequence[str], dim: int | None, expected_by: str
+) -> Scan:
     if dim not in (2, 3, None):
         raise DiregInputError(f"dim must be 2 or 3, got {dim}")
     if arr.ndim != 2 or arr.dtype.kind not in "iuf":
-        raise DiregInputError(f"{p.name} holds a {arr.dtype} array of shape {arr.shape}; expected "
-                              f"an N x K numeric array")
+        raise DiregInputError(
+            f"{p.name} holds a {arr.dtype} array of shape {arr.shape}; expected "
+            f"an N x K numeric array"
+        )
     layouts = _layouts(dim, feats)
     layout = next((lay for lay in layouts if len(lay) == arr.shape[1]), None)
     if layout is None:
         want = " or ".join(f"{len(lay)} ({', '.join(lay)})" for lay in layouts)
         raise DiregInputError(f"{p.name} has {arr.shape[1]} columns; {expected_by} expects {want}")
-    fields = {name: arr[:, k:k + 1] for k, name in enumerate(layout)}
+    fields = {name: arr[:, k : k + 1] for k, name in enumerate(layout)}
     return _scan_from_fields(p, fields, feats)
 
 
@@ -102,18 +112,29 @@ def _scan_from_fields(p: Path, fields: dict[str, np.ndarray], feats: Sequence[st
     for f in feats:
         src = resolve_feature_field(f, names)
         if src is None:
-            raise DiregInputError(f"{p.name} has no field for feature '{f}' (looked for "
-                                  f"{', '.join(alias_group(f))}; fields: {', '.join(names)})")
+            raise DiregInputError(
+                f"{p.name} has no field for feature '{f}' (looked for "
+                f"{', '.join(alias_group(f))}; fields: {', '.join(names)})"
+            )
         cols.append(fields[src][:, 0].astype(np.float32))
     feat = np.stack(cols, axis=1) if cols else np.zeros((n, 0), np.float32)
     keep = np.isfinite(pts).all(axis=1) & np.isfinite(feat).all(axis=1)
-    return Scan(points=pts[keep], features=feat[keep], feature_names=tuple(feats),
-                frame_id=p.stem)
+    return Scan(points=pts[keep], features=feat[keep], feature_names=tuple(feats), frame_id=p.stem)
 
 
 # -- PCD ------------------------------------------------------------------------------------
-_PCD_TYPES = {("F", 4): "f4", ("F", 8): "f8", ("I", 1): "i1", ("I", 2): "i2", ("I", 4): "i4",
-              ("I", 8): "i8", ("U", 1): "u1", ("U", 2): "u2", ("U", 4): "u4", ("U", 8): "u8"}
+_PCD_TYPES = {
+    ("F", 4): "f4",
+    ("F", 8): "f8",
+    ("I", 1): "i1",
+    ("I", 2): "i2",
+    ("I", 4): "i4",
+    ("I", 8): "i8",
+    ("U", 1): "u1",
+    ("U", 2): "u2",
+    ("U", 4): "u4",
+    ("U", 8): "u8",
+}
 
 
 def read_pcd(path: str | Path) -> dict[str, np.ndarray]:
@@ -141,11 +162,14 @@ def read_pcd(path: str | Path) -> dict[str, np.ndarray]:
         types = [t.upper() for t in header["TYPE"]]
         counts = [int(c) for c in header.get("COUNT", ["1"] * len(names))]
         n = int(header.get("POINTS", [0])[0]) or int(header["WIDTH"][0]) * int(
-            header.get("HEIGHT", ["1"])[0])
+            header.get("HEIGHT", ["1"])[0]
+        )
         mode = header["DATA"][0].lower()
     except (KeyError, ValueError, IndexError) as e:
-        raise DiregInputError(f"{p.name}: malformed PCD header ({e}); expected FIELDS, SIZE, "
-                              f"TYPE, [COUNT], WIDTH, [HEIGHT], POINTS, DATA") from None
+        raise DiregInputError(
+            f"{p.name}: malformed PCD header ({e}); expected FIELDS, SIZE, "
+            f"TYPE, [COUNT], WIDTH, [HEIGHT], POINTS, DATA"
+        ) from None
     if not len(names) == len(sizes) == len(types) == len(counts):
         raise DiregInputError(f"{p.name}: FIELDS, SIZE, TYPE and COUNT have different lengths")
     fmts = []
@@ -157,27 +181,30 @@ def read_pcd(path: str | Path) -> dict[str, np.ndarray]:
         text = raw[pos:].decode("ascii", errors="replace").split()
         width = sum(counts)
         if len(text) < n * width:
-            raise DiregInputError(f"{p.name}: {len(text)} values in DATA ascii, expected "
-                                  f"{n} points x {width}")
+            raise DiregInputError(
+                f"{p.name}: {len(text)} values in DATA ascii, expected {n} points x {width}"
+            )
         table = np.array(text[: n * width], dtype=np.float64).reshape(n, width)
         out, col = {}, 0
         for name, fmt, c in zip(names, fmts, counts):
             if name != "_":
-                out[name] = table[:, col:col + c].astype(fmt)
+                out[name] = table[:, col : col + c].astype(fmt)
             col += c
         return out
     if mode == "binary":
         dtype = np.dtype([(f"f{k}", fmt, (c,)) for k, (fmt, c) in enumerate(zip(fmts, counts))])
         if len(raw) - pos < n * dtype.itemsize:
-            raise DiregInputError(f"{p.name}: DATA binary holds {len(raw) - pos} bytes, expected "
-                                  f"{n} points x {dtype.itemsize} bytes")
+            raise DiregInputError(
+                f"{p.name}: DATA binary holds {len(raw) - pos} bytes, expected "
+                f"{n} points x {dtype.itemsize} bytes"
+            )
         arr = np.frombuffer(raw, dtype, count=n, offset=pos)
         return {name: arr[f"f{k}"].reshape(n, -1) for k, name in enumerate(names) if name != "_"}
     if mode == "binary_compressed":
         if len(raw) - pos < 8:
             raise DiregInputError(f"{p.name}: DATA binary_compressed has no size words")
         csize, usize = np.frombuffer(raw, "<u4", count=2, offset=pos)
-        data = lzf_decompress(raw[pos + 8: pos + 8 + int(csize)], int(usize))
+        data = lzf_decompress(raw[pos + 8 : pos + 8 + int(csize)], int(usize))
         out, off = {}, 0
         for name, fmt, c in zip(names, fmts, counts):  # column-major: one block per field
             nbytes = n * c * fmt.itemsize
@@ -187,8 +214,9 @@ def read_pcd(path: str | Path) -> dict[str, np.ndarray]:
                 out[name] = np.frombuffer(data, fmt, count=n * c, offset=off).reshape(n, c)
             off += nbytes
         return out
-    raise DiregInputError(f"{p.name}: unknown PCD DATA mode '{mode}' (ascii, binary, "
-                          f"binary_compressed)")
+    raise DiregInputError(
+        f"{p.name}: unknown PCD DATA mode '{mode}' (ascii, binary, binary_compressed)"
+    )
 
 
 def lzf_decompress(src: bytes, size: int) -> bytes:
@@ -200,7 +228,7 @@ def lzf_decompress(src: bytes, size: int) -> bytes:
             ctrl = src[i]
             i += 1
             if ctrl < 32:  # literal run of ctrl + 1 bytes
-                out += src[i:i + ctrl + 1]
+                out += src[i : i + ctrl + 1]
                 i += ctrl + 1
             else:  # back reference: length (3 bits, extended), distance (13 bits)
                 length = ctrl >> 5
@@ -221,10 +249,24 @@ def lzf_decompress(src: bytes, size: int) -> bytes:
 
 
 # -- PLY ------------------------------------------------------------------------------------
-_PLY_TYPES = {"char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2",
-              "int16": "i2", "ushort": "u2", "uint16": "u2", "int": "i4", "int32": "i4",
-              "uint": "u4", "uint32": "u4", "float": "f4", "float32": "f4", "double": "f8",
-              "float64": "f8"}
+_PLY_TYPES = {
+    "char": "i1",
+    "int8": "i1",
+    "uchar": "u1",
+    "uint8": "u1",
+    "short": "i2",
+    "int16": "i2",
+    "ushort": "u2",
+    "uint16": "u2",
+    "int": "i4",
+    "int32": "i4",
+    "uint": "u4",
+    "uint32": "u4",
+    "float": "f4",
+    "float32": "f4",
+    "double": "f8",
+    "float64": "f8",
+}
 
 
 def read_ply(path: str | Path) -> dict[str, np.ndarray]:
@@ -271,25 +313,32 @@ def read_ply(path: str | Path) -> dict[str, np.ndarray]:
                 raise DiregInputError(f"{p.name}: vertex list properties {lists} are not supported")
             if order == "=":
                 lines = raw[body:].decode("ascii", errors="replace").splitlines()
-                rows = [ln.split() for ln in lines[line_skip:line_skip + count]]
+                rows = [ln.split() for ln in lines[line_skip : line_skip + count]]
                 try:
                     vals = np.array(rows, dtype=np.float64).reshape(count, len(props))
                 except ValueError:
-                    raise DiregInputError(f"{p.name}: vertex rows do not hold {len(props)} "
-                                          f"numbers each") from None
-                return {pn: vals[:, k:k + 1].astype(str(t)) for k, (pn, t) in enumerate(props)}
+                    raise DiregInputError(
+                        f"{p.name}: vertex rows do not hold {len(props)} numbers each"
+                    ) from None
+                return {pn: vals[:, k : k + 1].astype(str(t)) for k, (pn, t) in enumerate(props)}
             dtype = np.dtype([(pn, order + str(t)) for pn, t in props])
             if len(raw) - offset < count * dtype.itemsize:
-                raise DiregInputError(f"{p.name}: vertex data truncated ({len(raw) - offset} "
-                                      f"bytes, expected {count * dtype.itemsize})")
+                raise DiregInputError(
+                    f"{p.name}: vertex data truncated ({len(raw) - offset} "
+                    f"bytes, expected {count * dtype.itemsize})"
+                )
             arr = np.frombuffer(raw, dtype, count=count, offset=offset)
-            return {pn: arr[pn].astype(arr[pn].dtype.newbyteorder("=")).reshape(-1, 1)
-                    for pn, _ in props}
+            return {
+                pn: arr[pn].astype(arr[pn].dtype.newbyteorder("=")).reshape(-1, 1)
+                for pn, _ in props
+            }
         # An element stored before the vertices: skip its lines (ascii) or bytes (binary, which
         # needs a fixed size, i.e. no list properties).
         if lists and order != "=":
-            raise DiregInputError(f"{p.name}: element '{name}' with list properties precedes the "
-                                  f"vertices in a binary PLY; not supported")
+            raise DiregInputError(
+                f"{p.name}: element '{name}' with list properties precedes the "
+                f"vertices in a binary PLY; not supported"
+            )
         line_skip += count
         if order != "=":
             offset += count * np.dtype([(pn, "<" + str(t)) for pn, t in props]).itemsize
@@ -307,21 +356,33 @@ def save_cloud(path: str | Path, scan: Scan, *, binary: bool = True) -> Path:
         return p
     data = cols.astype("<f4")
     if suffix == ".pcd":
-        head = (f"# .PCD v0.7 - Point Cloud Data file format\nVERSION 0.7\nFIELDS {' '.join(names)}\n"
-                f"SIZE {' '.join(['4'] * len(names))}\nTYPE {' '.join(['F'] * len(names))}\n"
-                f"COUNT {' '.join(['1'] * len(names))}\nWIDTH {len(data)}\nHEIGHT 1\n"
-                f"VIEWPOINT 0 0 0 1 0 0 0\nPOINTS {len(data)}\nDATA {'binary' if binary else 'ascii'}\n")
-        body = data.tobytes() if binary else "".join(
-            " ".join(repr(float(v)) for v in row) + "\n" for row in data).encode()
+        head = (
+            f"# .PCD v0.7 - Point Cloud Data file format\nVERSION 0.7\nFIELDS {' '.join(names)}\n"
+            f"SIZE {' '.join(['4'] * len(names))}\nTYPE {' '.join(['F'] * len(names))}\n"
+            f"COUNT {' '.join(['1'] * len(names))}\nWIDTH {len(data)}\nHEIGHT 1\n"
+            f"VIEWPOINT 0 0 0 1 0 0 0\nPOINTS {len(data)}\nDATA {'binary' if binary else 'ascii'}\n"
+        )
+        body = (
+            data.tobytes()
+            if binary
+            else "".join(" ".join(repr(float(v)) for v in row) + "\n" for row in data).encode()
+        )
     elif suffix == ".ply":
         fmt = "binary_little_endian" if binary else "ascii"
-        head = (f"ply\nformat {fmt} 1.0\nelement vertex {len(data)}\n"
-                + "".join(f"property float {n}\n" for n in names) + "end_header\n")
-        body = data.tobytes() if binary else "".join(
-            " ".join(repr(float(v)) for v in row) + "\n" for row in data).encode()
+        head = (
+            f"ply\nformat {fmt} 1.0\nelement vertex {len(data)}\n"
+            + "".join(f"property float {n}\n" for n in names)
+            + "end_header\n"
+        )
+        body = (
+            data.tobytes()
+            if binary
+            else "".join(" ".join(repr(float(v)) for v in row) + "\n" for row in data).encode()
+        )
     else:
-        raise DiregInputError(f"{p}: cannot write '{p.suffix}' (supported: "
-                              f"{', '.join(CLOUD_SUFFIXES)})")
+        raise DiregInputError(
+            f"{p}: cannot write '{p.suffix}' (supported: {', '.join(CLOUD_SUFFIXES)})"
+        )
     p.write_bytes(head.encode() + body)
     return p
 
@@ -339,16 +400,20 @@ def matrix_from_numbers(values: Sequence[float] | np.ndarray, where: str) -> np.
     elif v.size == 9:
         M = v.reshape(3, 3)
         if not np.allclose(M[2], [0, 0, 1], atol=1e-6):
-            raise DiregInputError(f"{where}: a 3x3 matrix must be SE(2) with last row 0 0 1, got "
-                                  f"{M[2].tolist()}")
+            raise DiregInputError(
+                f"{where}: a 3x3 matrix must be SE(2) with last row 0 0 1, got {M[2].tolist()}"
+            )
         T = np.eye(4)
         T[:2, :2], T[:2, 3] = M[:2, :2], M[:2, 2]
     else:
-        raise DiregInputError(f"{where}: expected 16 numbers (4x4), 12 (3x4) or 9 (3x3 SE(2)), "
-                              f"got {v.size}")
+        raise DiregInputError(
+            f"{where}: expected 16 numbers (4x4), 12 (3x4) or 9 (3x3 SE(2)), got {v.size}"
+        )
     if not is_rigid(T, atol=1e-3):
-        raise DiregInputError(f"{where}: not a rigid transform (rotation not orthonormal, or last "
-                              f"row not 0 0 0 1): {T.tolist()}")
+        raise DiregInputError(
+            f"{where}: not a rigid transform (rotation not orthonormal, or last "
+            f"row not 0 0 0 1): {T.tolist()}"
+        )
     return T
 
 
@@ -392,11 +457,14 @@ def read_pairs_csv(path: str | Path) -> list[PairEntry]:
     with p.open(newline="") as fh:
         rows = list(csv.reader(fh))
     if not rows:
-        raise DiregInputError(f"{p} is empty; expected a header {','.join(PAIRS_HEADER[:3])}[,prior]")
+        raise DiregInputError(
+            f"{p} is empty; expected a header {','.join(PAIRS_HEADER[:3])}[,prior]"
+        )
     head = tuple(c.strip() for c in rows[0])
     if head not in (PAIRS_HEADER[:3], PAIRS_HEADER):
-        raise DiregInputError(f"{p}: header is {','.join(head)}; expected "
-                              f"{','.join(PAIRS_HEADER[:3])}[,prior]")
+        raise DiregInputError(
+            f"{p}: header is {','.join(head)}; expected {','.join(PAIRS_HEADER[:3])}[,prior]"
+        )
     out = []
     for k, row in enumerate(rows[1:], start=2):
         if not any(c.strip() for c in row):
@@ -411,12 +479,19 @@ def read_pairs_csv(path: str | Path) -> list[PairEntry]:
             try:
                 nums = [float(v) for v in cell.split()]
             except ValueError:
-                raise DiregInputError(f"{p}:{line}: {col} is not a list of numbers: "
-                                      f"{cell!r}") from None
+                raise DiregInputError(
+                    f"{p}:{line}: {col} is not a list of numbers: {cell!r}"
+                ) from None
             return matrix_from_numbers(nums, f"{p}:{line} {col}")
-        out.append(PairEntry(p.parent / row[0].strip(), p.parent / row[1].strip(),
-                             matrix(row[2], "T_target_from_source"),
-                             matrix(row[3], "prior") if len(head) == 4 else None))
+
+        out.append(
+            PairEntry(
+                p.parent / row[0].strip(),
+                p.parent / row[1].strip(),
+                matrix(row[2], "T_target_from_source"),
+                matrix(row[3], "prior") if len(head) == 4 else None,
+            )
+        )
     return out
 
 
@@ -434,17 +509,25 @@ def write_pairs_csv(path: str | Path, entries: Iterable[PairEntry | tuple]) -> P
 
     def cell(T: np.ndarray | None) -> str:
         return "" if T is None else " ".join(f"{v:.17g}" for v in np.asarray(T).reshape(-1))
+
     with p.open("w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(PAIRS_HEADER if with_prior else PAIRS_HEADER[:3])
         for e in rows:
-            w.writerow([rel(e.source), rel(e.target), cell(e.T_target_from_source)]
-                       + ([cell(e.prior)] if with_prior else []))
+            w.writerow(
+                [rel(e.source), rel(e.target), cell(e.T_target_from_source)]
+                + ([cell(e.prior)] if with_prior else [])
+            )
     return p
 
 
-def load_pairs_csv(path: str | Path, feature_names: Sequence[str] = (), *, dim: int | None = None,
-                   expected_by: str = "the model") -> list[ScanPair]:
+def load_pairs_csv(
+    path: str | Path,
+    feature_names: Sequence[str] = (),
+    *,
+    dim: int | None = None,
+    expected_by: str = "the model",
+) -> list[ScanPair]:
     """The pairs of a pairs CSV with their clouds loaded (``load_cloud``; a cloud named by several
     rows is read once and shared): ``T_gt`` from the T column, ``T_prior`` from the prior column
     (identity and ``prior_known`` False where empty)."""
@@ -454,8 +537,15 @@ def load_pairs_csv(path: str | Path, feature_names: Sequence[str] = (), *, dim: 
         if q not in cache:
             cache[q] = load_cloud(q, feature_names, dim=dim, expected_by=expected_by)
         return cache[q]
-    return [ScanPair(source=cloud(e.source), target=cloud(e.target),
-                     T_prior=np.eye(4) if e.prior is None else e.prior,
-                     T_gt=e.T_target_from_source, name=f"{e.source.name}->{e.target.name}",
-                     prior_known=e.prior is not None)
-            for e in read_pairs_csv(path)]
+
+    return [
+        ScanPair(
+            source=cloud(e.source),
+            target=cloud(e.target),
+            T_prior=np.eye(4) if e.prior is None else e.prior,
+            T_gt=e.T_target_from_source,
+            name=f"{e.source.name}->{e.target.name}",
+            prior_known=e.prior is not None,
+        )
+        for e in read_pairs_csv(path)
+    ]

@@ -12,6 +12,7 @@ scans have one. Places are split into train / val / test by square tiles of ``ti
 a pair is kept only when both scans lie in tiles of the same split, so no place is seen in two
 splits.
 """
+
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
@@ -35,8 +36,9 @@ def _check(cfg: PairMiningConfig) -> None:
     if cfg.cross_drive_radius < 0:
         raise ConfigError(f"{where}.cross_drive_radius must be >= 0, got {cfg.cross_drive_radius}")
     if not 0 <= cfg.max_heading_diff_deg <= 180:
-        raise ConfigError(f"{where}.max_heading_diff_deg must lie in [0, 180], got "
-                          f"{cfg.max_heading_diff_deg}")
+        raise ConfigError(
+            f"{where}.max_heading_diff_deg must lie in [0, 180], got {cfg.max_heading_diff_deg}"
+        )
     if cfg.max_pairs_per_scan < 0:
         raise ConfigError(f"{where}.max_pairs_per_scan must be >= 0, got {cfg.max_pairs_per_scan}")
     if any(g < 1 for g in cfg.within_drive_gaps):
@@ -45,8 +47,10 @@ def _check(cfg: PairMiningConfig) -> None:
         raise ConfigError(f"{where}.tile_size must be > 0, got {cfg.tile_size}")
     f = cfg.split_fractions
     if len(f) != len(SPLITS) or any(x < 0 for x in f) or sum(f) <= 0:
-        raise ConfigError(f"{where}.split_fractions needs {len(SPLITS)} non-negative numbers "
-                          f"({', '.join(SPLITS)}) with a positive sum, got {f}")
+        raise ConfigError(
+            f"{where}.split_fractions needs {len(SPLITS)} non-negative numbers "
+            f"({', '.join(SPLITS)}) with a positive sum, got {f}"
+        )
 
 
 # ---------------------------------------------------------------------------------------------
@@ -58,8 +62,13 @@ def make_pair(source: Scan, target: Scan) -> ScanPair:
     gs, gt = source.T_map_from_sensor_gt, target.T_map_from_sensor_gt
     T_prior = invert(ct) @ cs if cs is not None and ct is not None else np.eye(4)
     T_gt = invert(gt) @ gs if gs is not None and gt is not None else None
-    return ScanPair(source=source, target=target, T_prior=T_prior, T_gt=T_gt,
-                    name=f"{source.drive}:{source.index}->{target.drive}:{target.index}")
+    return ScanPair(
+        source=source,
+        target=target,
+        T_prior=T_prior,
+        T_gt=T_gt,
+        name=f"{source.drive}:{source.index}->{target.drive}:{target.index}",
+    )
 
 
 def scan_position(scan: Scan) -> np.ndarray | None:
@@ -69,8 +78,9 @@ def scan_position(scan: Scan) -> np.ndarray | None:
     return None if T is None else T[:2, 3]
 
 
-def mine_cross_drive_pairs(scans: Sequence[Scan], cfg: PairMiningConfig,
-                           splits: Sequence[str | None] | None = None) -> list[ScanPair]:
+def mine_cross_drive_pairs(
+    scans: Sequence[Scan], cfg: PairMiningConfig, splits: Sequence[str | None] | None = None
+) -> list[ScanPair]:
     """Pairs of scans from different drives that GNSS says are close and similarly headed.
 
     Each scan is the source of at most ``cfg.max_pairs_per_scan`` pairs, drawn (seeded) among its
@@ -92,11 +102,16 @@ def mine_cross_drive_pairs(scans: Sequence[Scan], cfg: PairMiningConfig,
     pairs: list[ScanPair] = []
     for a, cand in enumerate(neighbours):
         dyaw = np.abs(np.angle(np.exp(1j * (yaw[cand] - yaw[a])))) if cand else np.zeros(0)
-        ok = [b for b, d in zip(cand, dyaw)
-              if drive[b] != drive[a] and d <= max_dyaw + 1e-12
-              and (min(a, b), max(a, b)) not in taken
-              and (splits is None or (splits[idx[a]] is not None
-                                      and splits[idx[a]] == splits[idx[b]]))]
+        ok = [
+            b
+            for b, d in zip(cand, dyaw)
+            if drive[b] != drive[a]
+            and d <= max_dyaw + 1e-12
+            and (min(a, b), max(a, b)) not in taken
+            and (
+                splits is None or (splits[idx[a]] is not None and splits[idx[a]] == splits[idx[b]])
+            )
+        ]
         if not ok:
             continue
         ok.sort()  # query_ball_point's order is not part of its contract; the draw must be
@@ -108,8 +123,9 @@ def mine_cross_drive_pairs(scans: Sequence[Scan], cfg: PairMiningConfig,
     return pairs
 
 
-def mine_within_drive_pairs(scans: Sequence[Scan], cfg: PairMiningConfig,
-                            splits: Sequence[str | None] | None = None) -> list[ScanPair]:
+def mine_within_drive_pairs(
+    scans: Sequence[Scan], cfg: PairMiningConfig, splits: Sequence[str | None] | None = None
+) -> list[ScanPair]:
     """Scan ``i + gap`` (source) against scan ``i`` (target) of the same drive, per gap."""
     _check(cfg)
     by_drive: dict[str, list[int]] = {}
@@ -184,7 +200,9 @@ def mine_pairs(scans: Sequence[Scan], cfg: PairMiningConfig) -> dict[str, list[S
     splits = scan_splits(scans, cfg)
     index = {id(s): k for k, s in enumerate(scans)}
     out: dict[str, list[ScanPair]] = {name: [] for name in SPLITS}
-    for p in mine_cross_drive_pairs(scans, cfg, splits) + mine_within_drive_pairs(scans, cfg, splits):
+    for p in mine_cross_drive_pairs(scans, cfg, splits) + mine_within_drive_pairs(
+        scans, cfg, splits
+    ):
         split = splits[index[id(p.source)]]
         assert split is not None and split == splits[index[id(p.target)]]
         out[split].append(p)
@@ -222,16 +240,18 @@ def overlap_ratio(pair: ScanPair, radius: float, dim: int = 2) -> float:
     return float(np.mean(np.isfinite(d)))
 
 
-def pair_statistics(splits: dict[str, list[ScanPair]], overlap_radius: float | None = None,
-                    dim: int = 2) -> dict[str, PairStats]:
+def pair_statistics(
+    splits: dict[str, list[ScanPair]], overlap_radius: float | None = None, dim: int = 2
+) -> dict[str, PairStats]:
     """Per split: pair count, distance between the two scans (GT, else prior), GNSS prior error vs
     GT (translation m, rotation deg), and optionally the mean overlap ratio at
     ``overlap_radius``."""
     nan = float("nan")
     out: dict[str, PairStats] = {}
     for name, pairs in splits.items():
-        dist = np.array([np.linalg.norm((p.T_gt if p.T_gt is not None else p.T_prior)[:3, 3])
-                         for p in pairs])
+        dist = np.array(
+            [np.linalg.norm((p.T_gt if p.T_gt is not None else p.T_prior)[:3, 3]) for p in pairs]
+        )
         with_gt = [(p.T_prior, p.T_gt) for p in pairs if p.T_gt is not None]
         te = np.array([translation_error(T_prior, T_gt) for T_prior, T_gt in with_gt])
         re = np.array([rotation_error_deg(T_prior, T_gt) for T_prior, T_gt in with_gt])
@@ -239,30 +259,37 @@ def pair_statistics(splits: dict[str, list[ScanPair]], overlap_radius: float | N
         def stat(a: np.ndarray, f: str) -> float:
             if len(a) == 0:
                 return nan
-            average: dict[str, Callable[[np.ndarray], Any]] = {"mean": np.mean,
-                                                               "median": np.median}
+            average: dict[str, Callable[[np.ndarray], Any]] = {"mean": np.mean, "median": np.median}
             return float(average[f](a)) if f != "p90" else float(np.percentile(a, 90))
+
         overlap = None
         if overlap_radius is not None and pairs:
             overlap = float(np.mean([overlap_ratio(p, overlap_radius, dim) for p in pairs]))
         drives = {p.source.drive for p in pairs} | {p.target.drive for p in pairs}
         out[name] = PairStats(
-            n_pairs=len(pairs), n_with_gt=len(with_gt), n_drives=len(drives),
-            distance_mean=stat(dist, "mean"), distance_median=stat(dist, "median"),
+            n_pairs=len(pairs),
+            n_with_gt=len(with_gt),
+            n_drives=len(drives),
+            distance_mean=stat(dist, "mean"),
+            distance_median=stat(dist, "median"),
             prior_translation_error_mean=stat(te, "mean"),
             prior_translation_error_median=stat(te, "median"),
             prior_translation_error_p90=stat(te, "p90"),
             prior_rotation_error_deg_mean=stat(re, "mean"),
             prior_rotation_error_deg_median=stat(re, "median"),
-            prior_rotation_error_deg_p90=stat(re, "p90"), overlap_mean=overlap)
+            prior_rotation_error_deg_p90=stat(re, "p90"),
+            overlap_mean=overlap,
+        )
     return out
 
 
 def format_pair_statistics(stats: dict[str, PairStats]) -> str:
     """A small fixed-width table of ``pair_statistics`` for logs and ``direg simulate``."""
-    head = (f"{'split':<6} {'pairs':>6} {'w/ GT':>6} {'drives':>6} {'dist mean/med (m)':>18} "
-            f"{'prior err t mean/med/p90 (m)':>29} {'prior err R mean/med/p90 (deg)':>31} "
-            f"{'overlap':>8}")
+    head = (
+        f"{'split':<6} {'pairs':>6} {'w/ GT':>6} {'drives':>6} {'dist mean/med (m)':>18} "
+        f"{'prior err t mean/med/p90 (m)':>29} {'prior err R mean/med/p90 (deg)':>31} "
+        f"{'overlap':>8}"
+    )
     lines = [head]
     for name, s in stats.items():
         ov = "-" if s.overlap_mean is None else f"{s.overlap_mean:.2f}"
@@ -272,5 +299,6 @@ def format_pair_statistics(stats: dict[str, PairStats]) -> str:
             f"{s.prior_translation_error_mean:>11.2f}/{s.prior_translation_error_median:.2f}/"
             f"{s.prior_translation_error_p90:<7.2f} "
             f"{s.prior_rotation_error_deg_mean:>12.2f}/{s.prior_rotation_error_deg_median:.2f}/"
-            f"{s.prior_rotation_error_deg_p90:<7.2f} {ov:>8}")
+            f"{s.prior_rotation_error_deg_p90:<7.2f} {ov:>8}"
+        )
     return "\n".join(lines)

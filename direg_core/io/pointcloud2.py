@@ -11,6 +11,7 @@ big-endian data and organised (height > 1) clouds are read in place, without a p
 Every layout problem raises ``PointCloud2Error`` naming the field or size that is wrong; the
 decoder never returns values other than those encoded.
 """
+
 from __future__ import annotations
 
 import array
@@ -27,13 +28,28 @@ from direg_core.errors import PointCloud2Error
 
 # sensor_msgs/PointField datatype constants -> numpy scalar type (byte order applied later).
 DATATYPES: dict[int, np.dtype] = {
-    1: np.dtype(np.int8), 2: np.dtype(np.uint8), 3: np.dtype(np.int16), 4: np.dtype(np.uint16),
-    5: np.dtype(np.int32), 6: np.dtype(np.uint32), 7: np.dtype(np.float32), 8: np.dtype(np.float64),
+    1: np.dtype(np.int8),
+    2: np.dtype(np.uint8),
+    3: np.dtype(np.int16),
+    4: np.dtype(np.uint16),
+    5: np.dtype(np.int32),
+    6: np.dtype(np.uint32),
+    7: np.dtype(np.float32),
+    8: np.dtype(np.float64),
 }
-DATATYPE_NAMES: dict[int, str] = {1: "INT8", 2: "UINT8", 3: "INT16", 4: "UINT16", 5: "INT32",
-                                  6: "UINT32", 7: "FLOAT32", 8: "FLOAT64"}
-_DATATYPE_OF: dict[tuple[str, int], int] = {(dt.kind, dt.itemsize): code
-                                            for code, dt in DATATYPES.items()}
+DATATYPE_NAMES: dict[int, str] = {
+    1: "INT8",
+    2: "UINT8",
+    3: "INT16",
+    4: "UINT16",
+    5: "INT32",
+    6: "UINT32",
+    7: "FLOAT32",
+    8: "FLOAT64",
+}
+_DATATYPE_OF: dict[tuple[str, int], int] = {
+    (dt.kind, dt.itemsize): code for code, dt in DATATYPES.items()
+}
 
 # Vendors name the same channel differently; the first alias present (in this order) is read as
 # the canonical name. Strength: ARS408 'rcs', Continental/Bosch 'amplitude', TI mmWave 'snr',
@@ -52,8 +68,10 @@ def _attr(msg: Any, name: str) -> Any:
     try:
         return getattr(msg, name)
     except AttributeError:
-        raise PointCloud2Error(f"message has no attribute '{name}'; not a sensor_msgs/PointCloud2 "
-                               f"({type(msg).__name__})") from None
+        raise PointCloud2Error(
+            f"message has no attribute '{name}'; not a sensor_msgs/PointCloud2 "
+            f"({type(msg).__name__})"
+        ) from None
 
 
 def _uint(value: Any, what: str) -> int:
@@ -91,10 +109,15 @@ def message_dtype(fields: Sequence[Any], point_step: int, big_endian: bool) -> n
         if name in names:
             raise PointCloud2Error(f"field '{name}' appears twice")
         datatype = _attr(f, "datatype")
-        if isinstance(datatype, bool) or not isinstance(datatype, (int, np.integer)) \
-                or int(datatype) not in DATATYPES:
+        if (
+            isinstance(datatype, bool)
+            or not isinstance(datatype, (int, np.integer))
+            or int(datatype) not in DATATYPES
+        ):
             valid = ", ".join(f"{k}={v}" for k, v in DATATYPE_NAMES.items())
-            raise PointCloud2Error(f"field '{name}' has unknown datatype {datatype!r} (valid: {valid})")
+            raise PointCloud2Error(
+                f"field '{name}' has unknown datatype {datatype!r} (valid: {valid})"
+            )
         count = _uint(_attr(f, "count"), f"field '{name}' count")
         if count == 0:
             raise PointCloud2Error(f"field '{name}' has count 0")
@@ -102,18 +125,22 @@ def message_dtype(fields: Sequence[Any], point_step: int, big_endian: bool) -> n
         base = DATATYPES[int(datatype)]
         size = base.itemsize * count
         if offset + size > point_step:
-            raise PointCloud2Error(f"field '{name}' (offset {offset}, {size} bytes) extends past "
-                                   f"point_step {point_step}")
+            raise PointCloud2Error(
+                f"field '{name}' (offset {offset}, {size} bytes) extends past "
+                f"point_step {point_step}"
+            )
         fmt = base.newbyteorder(order)
         names.append(name)
         formats.append((fmt, (count,)) if count > 1 else fmt)
         offsets.append(offset)
     try:
-        return np.dtype({"names": names, "formats": formats, "offsets": offsets,
-                         "itemsize": point_step})
+        return np.dtype(
+            {"names": names, "formats": formats, "offsets": offsets, "itemsize": point_step}
+        )
     except (ValueError, TypeError, OverflowError) as e:
-        raise PointCloud2Error(f"point layout (point_step {point_step}) is not representable: "
-                               f"{e}") from None
+        raise PointCloud2Error(
+            f"point layout (point_step {point_step}) is not representable: {e}"
+        ) from None
 
 
 def _buffer(data: Any) -> np.ndarray:
@@ -152,29 +179,38 @@ def _layout_view(msg: Any, allow_empty: bool) -> np.ndarray:
             raise PointCloud2Error(f"cloud has no '{c}' field (fields: {', '.join(names)})")
     for c in COORDINATES:
         if c in names and dtype[c].shape != ():
-            raise PointCloud2Error(f"coordinate field '{c}' has count {dtype[c].shape[0]}; "
-                                   f"expected 1")
+            raise PointCloud2Error(
+                f"coordinate field '{c}' has count {dtype[c].shape[0]}; expected 1"
+            )
     if width * height == 0 and not allow_empty:
         raise PointCloud2Error(f"empty cloud (width {width} x height {height})")
     if row_step < point_step * width:
-        raise PointCloud2Error(f"row_step {row_step} is smaller than point_step * width = "
-                               f"{point_step} * {width}")
+        raise PointCloud2Error(
+            f"row_step {row_step} is smaller than point_step * width = {point_step} * {width}"
+        )
     buf = _buffer(_attr(msg, "data"))
     if len(buf) < row_step * height:
-        raise PointCloud2Error(f"data has {len(buf)} bytes; row_step * height = {row_step} * "
-                               f"{height} = {row_step * height} expected")
+        raise PointCloud2Error(
+            f"data has {len(buf)} bytes; row_step * height = {row_step} * "
+            f"{height} = {row_step * height} expected"
+        )
     if width * height == 0:
         return np.zeros((height, width), dtype)
     try:
-        return np.ndarray(shape=(height, width), dtype=dtype, buffer=buf, offset=0,
-                          strides=(row_step, point_step))
+        return np.ndarray(
+            shape=(height, width), dtype=dtype, buffer=buf, offset=0, strides=(row_step, point_step)
+        )
     except (ValueError, TypeError, OverflowError) as e:
-        raise PointCloud2Error(f"cannot lay out {height} x {width} points of {point_step} bytes "
-                               f"(row_step {row_step}) over {len(buf)} bytes: {e}") from None
+        raise PointCloud2Error(
+            f"cannot lay out {height} x {width} points of {point_step} bytes "
+            f"(row_step {row_step}) over {len(buf)} bytes: {e}"
+        ) from None
 
 
 def _native(dt: np.dtype) -> np.dtype:
-    return dt.newbyteorder("=") if dt.shape == () else np.dtype((dt.base.newbyteorder("="), dt.shape))
+    return (
+        dt.newbyteorder("=") if dt.shape == () else np.dtype((dt.base.newbyteorder("="), dt.shape))
+    )
 
 
 def pointcloud2_to_array(msg: Any, *, allow_empty: bool = False) -> np.ndarray:
@@ -240,13 +276,21 @@ def _stamp_and_frame(msg: Any) -> tuple[int, str]:
     try:
         stamp_ns = int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec) if stamp is not None else 0
     except (AttributeError, TypeError, ValueError):
-        raise PointCloud2Error(f"header.stamp is not a builtin_interfaces/Time: {stamp!r}") from None
+        raise PointCloud2Error(
+            f"header.stamp is not a builtin_interfaces/Time: {stamp!r}"
+        ) from None
     frame = getattr(header, "frame_id", "")
     return stamp_ns, frame if isinstance(frame, str) else str(frame)
 
 
-def pointcloud2_to_scan(msg: Any, feature_names: Sequence[str] | None = None, *,
-                        allow_empty: bool = False, drive: str = "", index: int = 0) -> Scan:
+def pointcloud2_to_scan(
+    msg: Any,
+    feature_names: Sequence[str] | None = None,
+    *,
+    allow_empty: bool = False,
+    drive: str = "",
+    index: int = 0,
+) -> Scan:
     """Decode a PointCloud2 into a ``Scan`` (points x, y, z float64 with z = 0 when absent).
 
     ``feature_names`` picks the per-point channels by name, aliases resolved (asking for 'rcs'
@@ -264,8 +308,10 @@ def pointcloud2_to_scan(msg: Any, feature_names: Sequence[str] | None = None, *,
         for req in feature_names:
             field = resolve_feature_field(req, names)
             if field is None:
-                raise PointCloud2Error(f"cloud has no field for feature '{req}' (looked for "
-                                       f"{', '.join(alias_group(req))}; fields: {', '.join(names)})")
+                raise PointCloud2Error(
+                    f"cloud has no field for feature '{req}' (looked for "
+                    f"{', '.join(alias_group(req))}; fields: {', '.join(names)})"
+                )
             fmap[req] = field
     n = view.shape[0]
     points = np.zeros((n, 3), np.float64)
@@ -296,8 +342,15 @@ def pointcloud2_to_scan(msg: Any, feature_names: Sequence[str] | None = None, *,
     if len(points) == 0 and not allow_empty:
         raise PointCloud2Error(f"cloud has no finite points ({n} stored)")
     stamp_ns, frame = _stamp_and_frame(msg)
-    return Scan(points=points, features=features, feature_names=tuple(out_names),
-                stamp_ns=stamp_ns, frame_id=frame, drive=drive, index=index)
+    return Scan(
+        points=points,
+        features=features,
+        feature_names=tuple(out_names),
+        stamp_ns=stamp_ns,
+        frame_id=frame,
+        drive=drive,
+        index=index,
+    )
 
 
 # ---------------------------------------------------------------------------------------------
@@ -307,6 +360,7 @@ def pointcloud2_to_scan(msg: Any, feature_names: Sequence[str] | None = None, *,
 def default_typestore() -> Any:
     """The rosbags typestore direg writes with (ROS 2 Humble definitions; built once, ~0.2 ms)."""
     from rosbags.typesys import Stores, get_typestore
+
     return get_typestore(Stores.ROS2_HUMBLE)
 
 
@@ -318,9 +372,13 @@ def _rosbags_types(msg_cls: type, typestore: Any | None) -> tuple[type, type, ty
 
     def pick(short: str, full: str) -> type:
         return getattr(mod, short, None) or types[full]
-    return (msg_cls, pick("sensor_msgs__msg__PointField", "sensor_msgs/msg/PointField"),
-            pick("std_msgs__msg__Header", "std_msgs/msg/Header"),
-            pick("builtin_interfaces__msg__Time", "builtin_interfaces/msg/Time"))
+
+    return (
+        msg_cls,
+        pick("sensor_msgs__msg__PointField", "sensor_msgs/msg/PointField"),
+        pick("std_msgs__msg__Header", "std_msgs/msg/Header"),
+        pick("builtin_interfaces__msg__Time", "builtin_interfaces/msg/Time"),
+    )
 
 
 def _resolve_msg_cls(msg_cls: Any) -> tuple[str, type]:
@@ -329,28 +387,42 @@ def _resolve_msg_cls(msg_cls: Any) -> tuple[str, type]:
         return "rosbags", default_typestore().types["sensor_msgs/msg/PointCloud2"]
     if msg_cls == "rclpy":
         from sensor_msgs.msg import PointCloud2
+
         return "rclpy", PointCloud2
     if isinstance(msg_cls, type):
         return ("rosbags" if hasattr(msg_cls, "__msgtype__") else "rclpy"), msg_cls
-    raise PointCloud2Error(f"msg_cls must be a PointCloud2 class, 'rclpy' or 'rosbags', got "
-                           f"{msg_cls!r}")
+    raise PointCloud2Error(
+        f"msg_cls must be a PointCloud2 class, 'rclpy' or 'rosbags', got {msg_cls!r}"
+    )
 
 
 def _field_datatype(name: str, dt: np.dtype) -> tuple[int, int]:
     """(PointField datatype, count) of one numpy field."""
     base, shape = (dt.base, dt.shape) if dt.shape else (dt, ())
     if len(shape) > 1:
-        raise PointCloud2Error(f"field '{name}' has shape {shape}; PointCloud2 holds 1-D counts only")
+        raise PointCloud2Error(
+            f"field '{name}' has shape {shape}; PointCloud2 holds 1-D counts only"
+        )
     code = _DATATYPE_OF.get((base.kind, base.itemsize))
     if code is None:
-        raise PointCloud2Error(f"field '{name}' has dtype {base}, which PointCloud2 cannot hold "
-                               f"(int8..uint32, float32, float64)")
+        raise PointCloud2Error(
+            f"field '{name}' has dtype {base}, which PointCloud2 cannot hold "
+            f"(int8..uint32, float32, float64)"
+        )
     return code, int(shape[0]) if shape else 1
 
 
-def array_to_pointcloud2(points: np.ndarray, *, frame_id: str = "", stamp_ns: int = 0,
-                         msg_cls: Any = None, big_endian: bool = False, row_step: int | None = None,
-                         is_dense: bool | None = None, typestore: Any | None = None) -> Any:
+def array_to_pointcloud2(
+    points: np.ndarray,
+    *,
+    frame_id: str = "",
+    stamp_ns: int = 0,
+    msg_cls: Any = None,
+    big_endian: bool = False,
+    row_step: int | None = None,
+    is_dense: bool | None = None,
+    typestore: Any | None = None,
+) -> Any:
     """Encode a structured array as a PointCloud2 of the given flavour.
 
     The array's dtype is the point layout: its offsets and ``itemsize`` become the field offsets
@@ -381,8 +453,14 @@ def array_to_pointcloud2(points: np.ndarray, *, frame_id: str = "", stamp_ns: in
         base = DATATYPES[code].newbyteorder(order)
         formats.append((base, (count,)) if dt.shape else base)
     point_step = points.dtype.itemsize
-    out_dtype = np.dtype({"names": names, "formats": formats,
-                          "offsets": [f[1] for f in fields_spec], "itemsize": point_step})
+    out_dtype = np.dtype(
+        {
+            "names": names,
+            "formats": formats,
+            "offsets": [f[1] for f in fields_spec],
+            "itemsize": point_step,
+        }
+    )
     packed = np.zeros(grid.shape, out_dtype)  # zeros: padding bytes are deterministic
     for n in names:
         packed[n] = grid[n]
@@ -395,28 +473,43 @@ def array_to_pointcloud2(points: np.ndarray, *, frame_id: str = "", stamp_ns: in
         raw = np.concatenate([raw, np.zeros((height, row_step - row), np.uint8)], axis=1)
     data = np.ascontiguousarray(raw).reshape(-1)
     if is_dense is None:
-        is_dense = all(bool(np.isfinite(grid[n]).all()) for n in names
-                       if fields[n][0].base.kind == "f")
+        is_dense = all(
+            bool(np.isfinite(grid[n]).all()) for n in names if fields[n][0].base.kind == "f"
+        )
     sec, nanosec = divmod(int(stamp_ns), 1_000_000_000)
     flavour, cls = _resolve_msg_cls(msg_cls)
     if flavour == "rosbags":
         PC, PF, Header, Time = _rosbags_types(cls, typestore)
-        return PC(header=Header(stamp=Time(sec=sec, nanosec=nanosec), frame_id=frame_id),
-                  height=height, width=width,
-                  fields=[PF(name=n, offset=o, datatype=d, count=c) for n, o, d, c in fields_spec],
-                  is_bigendian=big_endian, point_step=point_step, row_step=row_step,
-                  data=data, is_dense=bool(is_dense))
+        return PC(
+            header=Header(stamp=Time(sec=sec, nanosec=nanosec), frame_id=frame_id),
+            height=height,
+            width=width,
+            fields=[PF(name=n, offset=o, datatype=d, count=c) for n, o, d, c in fields_spec],
+            is_bigendian=big_endian,
+            point_step=point_step,
+            row_step=row_step,
+            data=data,
+            is_dense=bool(is_dense),
+        )
     from builtin_interfaces.msg import Time as RTime
     from sensor_msgs.msg import PointField as RPointField
     from std_msgs.msg import Header as RHeader
+
     buf = array.array("B")
     buf.frombytes(data.tobytes())  # rclpy's fast path: an array('B') is taken as is
-    return cls(header=RHeader(stamp=RTime(sec=sec, nanosec=nanosec), frame_id=frame_id),
-               height=height, width=width,
-               fields=[RPointField(name=n, offset=int(o), datatype=d, count=c)
-                       for n, o, d, c in fields_spec],
-               is_bigendian=bool(big_endian), point_step=int(point_step), row_step=int(row_step),
-               data=buf, is_dense=bool(is_dense))
+    return cls(
+        header=RHeader(stamp=RTime(sec=sec, nanosec=nanosec), frame_id=frame_id),
+        height=height,
+        width=width,
+        fields=[
+            RPointField(name=n, offset=int(o), datatype=d, count=c) for n, o, d, c in fields_spec
+        ],
+        is_bigendian=bool(big_endian),
+        point_step=int(point_step),
+        row_step=int(row_step),
+        data=buf,
+        is_dense=bool(is_dense),
+    )
 
 
 def scan_to_array(scan: Scan) -> np.ndarray:
@@ -430,12 +523,21 @@ def scan_to_array(scan: Scan) -> np.ndarray:
     return out
 
 
-def scan_to_pointcloud2(scan: Scan, *, msg_cls: Any = None, frame_id: str | None = None,
-                        stamp_ns: int | None = None, typestore: Any | None = None) -> Any:
+def scan_to_pointcloud2(
+    scan: Scan,
+    *,
+    msg_cls: Any = None,
+    frame_id: str | None = None,
+    stamp_ns: int | None = None,
+    typestore: Any | None = None,
+) -> Any:
     """Encode a ``Scan`` as PointCloud2 (float32 x, y, z + features) with its stamp and frame."""
     if len(set(scan.feature_names) | set(COORDINATES)) != len(scan.feature_names) + 3:
         raise PointCloud2Error(f"feature names {scan.feature_names} repeat or shadow x, y, z")
     return array_to_pointcloud2(
-        scan_to_array(scan), frame_id=scan.frame_id if frame_id is None else frame_id,
-        stamp_ns=scan.stamp_ns if stamp_ns is None else stamp_ns, msg_cls=msg_cls,
-        typestore=typestore)
+        scan_to_array(scan),
+        frame_id=scan.frame_id if frame_id is None else frame_id,
+        stamp_ns=scan.stamp_ns if stamp_ns is None else stamp_ns,
+        msg_cls=msg_cls,
+        typestore=typestore,
+    )

@@ -1,5 +1,6 @@
 """Poses from recordings: quaternions, slerp, odometry tracks interpolated to a stamp, and the
 static transform tree (``/tf_static``)."""
+
 from __future__ import annotations
 
 from collections.abc import Iterable
@@ -32,9 +33,13 @@ def quaternion_from_matrix(R: np.ndarray) -> np.ndarray:
 def matrix_from_quaternion(q: np.ndarray) -> np.ndarray:
     """3x3 rotation of a quaternion (x, y, z, w); normalised first (bags hold rounded ones)."""
     x, y, z, w = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
 
 
 def slerp(q0: np.ndarray, q1: np.ndarray, u: float) -> np.ndarray:
@@ -64,14 +69,18 @@ class PoseTrack:
     on an invented pose would teach the network the invention.
     """
 
-    def __init__(self, samples: Iterable[PoseSample | tuple[int, np.ndarray]],
-                 child_frame_id: str = "") -> None:
-        rows = sorted(((int(t), np.asarray(T, dtype=np.float64)) for t, T in samples),
-                      key=lambda r: r[0])
+    def __init__(
+        self, samples: Iterable[PoseSample | tuple[int, np.ndarray]], child_frame_id: str = ""
+    ) -> None:
+        rows = sorted(
+            ((int(t), np.asarray(T, dtype=np.float64)) for t, T in samples), key=lambda r: r[0]
+        )
         self.child_frame_id = child_frame_id
         self.stamps_ns = np.array([t for t, _ in rows], dtype=np.int64)
         self.translations = np.array([T[:3, 3] for _, T in rows]).reshape(-1, 3)
-        self.quaternions = np.array([quaternion_from_matrix(T[:3, :3]) for _, T in rows]).reshape(-1, 4)
+        self.quaternions = np.array([quaternion_from_matrix(T[:3, :3]) for _, T in rows]).reshape(
+            -1, 4
+        )
 
     def __len__(self) -> int:
         return len(self.stamps_ns)
@@ -139,5 +148,3 @@ class StaticTransforms:
             parent, T_pf = self.edges[f]
             T, f = T_pf @ T, parent
         return None  # a cycle
-
-

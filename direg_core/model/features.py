@@ -1,4 +1,5 @@
 """Per-voxel descriptors of clouds: one batched network forward, split back per cloud."""
+
 from __future__ import annotations
 
 from collections.abc import Sequence
@@ -10,8 +11,9 @@ from direg_core.sparse.tensor import batch_voxels, split_rows
 from direg_core.voxelize import Voxels
 
 
-def extract_features(model: nn.Module, voxels: Sequence[Voxels], device: torch.device | str,
-                     grad: bool = False) -> list[Tensor]:
+def extract_features(
+    model: nn.Module, voxels: Sequence[Voxels], device: torch.device | str, grad: bool = False
+) -> list[Tensor]:
     """Descriptors (M_i, out) of each cloud, row-aligned with its ``Voxels``, on ``device``.
 
     One forward over the whole batch. Autograd is off unless ``grad``; the model's train/eval

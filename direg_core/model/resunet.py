@@ -11,6 +11,7 @@ Layout (FCGF ``ResUNet2`` with BN, channels from ``ModelConfig``; E = encoder, T
   conv1_tr k1 (T2+E1)->T1, ReLU; final k1 T1->out (bias); L2-normalise.
 Every block is a BasicBlock (conv-BN-ReLU-conv-BN + identity, ReLU).
 """
+
 from __future__ import annotations
 
 from torch import Tensor, nn
@@ -39,8 +40,16 @@ class BasicBlock(nn.Module):
 class _Stage(nn.Module):
     """conv (strided, transposed or submanifold) -> BN -> BasicBlock."""
 
-    def __init__(self, cin: int, cout: int, kernel: int, stride: int, transposed: bool, dim: int,
-                 bn_momentum: float) -> None:
+    def __init__(
+        self,
+        cin: int,
+        cout: int,
+        kernel: int,
+        stride: int,
+        transposed: bool,
+        dim: int,
+        bn_momentum: float,
+    ) -> None:
         super().__init__()
         self.conv = SparseConv(cin, cout, kernel, stride=stride, dim=dim, transposed=transposed)
         self.norm = BatchNorm(cout, momentum=bn_momentum)
@@ -58,8 +67,10 @@ class ResUNet(nn.Module):
         if dim not in (2, 3):
             raise DiregInputError(f"ResUNet dim must be 2 or 3, got {dim}")
         if len(cfg.encoder_channels) != 4 or len(cfg.decoder_channels) != 4:
-            raise DiregInputError("model.encoder_channels and model.decoder_channels need 4 entries "
-                                  f"each, got {cfg.encoder_channels} and {cfg.decoder_channels}")
+            raise DiregInputError(
+                "model.encoder_channels and model.decoder_channels need 4 entries "
+                f"each, got {cfg.encoder_channels} and {cfg.decoder_channels}"
+            )
         e1, e2, e3, e4 = cfg.encoder_channels
         t1, t2, t3, t4 = cfg.decoder_channels
         m = cfg.bn_momentum

@@ -3,6 +3,7 @@
 ``simulate_world(cfg) -> World``, ``simulate_drives(cfg, world) -> list[list[Scan]]`` (in memory),
 ``simulate(cfg, out_dir, storage) -> SimSummary`` (bags, metadata, PNG; ``direg simulate``).
 """
+
 from direg_core.sim.config import SimConfig
 from direg_core.sim.drives import SimDrive, simulate_drives, simulate_fleet
 from direg_core.sim.scene import World

@@ -11,6 +11,7 @@ strongest knob is ``radar.ground_clutter``, then ``world.vegetation_p_point``; t
 default (92 dB, posts every 2 m, fewer signs and street furniture: 176 detections per scan) gave
 22.5 / 60.5 / 98 % and taught no model anything within 30 min of CPU.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field

@@ -5,6 +5,7 @@ the city grid (no U-turns), keep to a lane of their own choice with lane changes
 roads, and follow a speed profile bounded by road speed, lateral acceleration in turns and red
 lights. The ground-truth pose of each scan is exact; the coarse pose carries GNSS error.
 """
+
 from __future__ import annotations
 
 import heapq
@@ -62,8 +63,9 @@ class SimDrive:
     epoch_ns: int
 
 
-def _no_uturn_path(world: World, start: int, prev_edge: int | None, goal: int,
-                   weight: np.ndarray) -> list[tuple[int, bool]]:
+def _no_uturn_path(
+    world: World, start: int, prev_edge: int | None, goal: int, weight: np.ndarray
+) -> list[tuple[int, bool]]:
     """Cheapest (edge, forward) sequence from start to goal that never turns back on an edge."""
     first = -1 if prev_edge is None else prev_edge
     heap: list[tuple[float, int, int, tuple]] = [(0.0, start, first, ())]
@@ -85,12 +87,21 @@ def _no_uturn_path(world: World, start: int, prev_edge: int | None, goal: int,
     raise RuntimeError(f"no route from node {start} to node {goal}")
 
 
-def _random_walk(world: World, node: int, prev_edge: int | None, steps: int, city_only: bool,
-                 rng: np.random.Generator) -> list[tuple[int, bool]]:
+def _random_walk(
+    world: World,
+    node: int,
+    prev_edge: int | None,
+    steps: int,
+    city_only: bool,
+    rng: np.random.Generator,
+) -> list[tuple[int, bool]]:
     out: list[tuple[int, bool]] = []
     for _ in range(steps):
-        opts = [e for e in world.edges_of(node) if e != prev_edge
-                and (not city_only or world.roads[e].kind == "city")]
+        opts = [
+            e
+            for e in world.edges_of(node)
+            if e != prev_edge and (not city_only or world.roads[e].kind == "city")
+        ]
         e = int(rng.choice(opts))
         road = world.roads[e]
         fwd = road.node_a == node
@@ -108,19 +119,22 @@ def plan_route(world: World, drive: int, rng: np.random.Generator) -> list[tuple
     weight = np.array([r.length for r in world.roads]) * rng.uniform(1.0, 1.6, len(world.roads))
     weight[[rural, hw]] = 1e9  # the city part of a route stays in the city
     if drive % 2 == 0:
-        walk = _random_walk(world, int(rng.choice(city_nodes)), None, int(rng.integers(1, 4)), True,
-                            rng)
+        walk = _random_walk(
+            world, int(rng.choice(city_nodes)), None, int(rng.integers(1, 4)), True, rng
+        )
         last_e, last_f = walk[-1]
         end = world.roads[last_e].node_b if last_f else world.roads[last_e].node_a
-        city = walk + (_no_uturn_path(world, end, last_e, junction, weight) if end != junction
-                       else [])
+        city = walk + (
+            _no_uturn_path(world, end, last_e, junction, weight) if end != junction else []
+        )
         return city + [(rural, True), (hw, True)]
     walk = _random_walk(world, junction, rural, int(rng.integers(3, 6)), True, rng)
     return [(hw, False), (rural, False)] + walk
 
 
-def build_path(world: World, route: list[tuple[int, bool]], fcfg: FleetConfig,
-               rng: np.random.Generator) -> Path:
+def build_path(
+    world: World, route: list[tuple[int, bool]], fcfg: FleetConfig, rng: np.random.Generator
+) -> Path:
     """The route's driven path: lanes, lane changes, rounded corners, speed limits and stops."""
     pts: list[np.ndarray]
     d_target: list[np.ndarray]
@@ -130,8 +144,11 @@ def build_path(world: World, route: list[tuple[int, bool]], fcfg: FleetConfig,
     s_acc = 0.0
     for e, fwd in route:
         road = world.roads[e]
-        line, sl = ((road.centerline, road.s) if fwd else
-                    (road.centerline[::-1], road.length - road.s[::-1]))
+        line, sl = (
+            (road.centerline, road.s)
+            if fwd
+            else (road.centerline[::-1], road.length - road.s[::-1])
+        )
         n = max(2, int(road.length / _DS) + 1)
         u = np.linspace(0, road.length, n)
         seg = np.stack([np.interp(u, sl, line[:, 0]), np.interp(u, sl, line[:, 1])], axis=1)
@@ -159,10 +176,12 @@ def build_path(world: World, route: list[tuple[int, bool]], fcfg: FleetConfig,
     g = np.gradient(P, axis=0)
     yaw = np.unwrap(np.arctan2(g[:, 1], g[:, 0]))
     kappa = gaussian_filter1d(np.gradient(yaw) / np.maximum(np.gradient(s), 1e-6), 4.0)
-    wobble = 1.0 + 0.05 * gaussian_filter1d(rng.standard_normal(len(s)), 200.0 / _DS) * \
-        np.sqrt(200.0 / _DS)
-    v_lim = np.minimum(np.concatenate(v_road) * wobble,
-                       np.sqrt(_A_LAT / np.maximum(np.abs(kappa), 1e-6)))
+    wobble = 1.0 + 0.05 * gaussian_filter1d(rng.standard_normal(len(s)), 200.0 / _DS) * np.sqrt(
+        200.0 / _DS
+    )
+    v_lim = np.minimum(
+        np.concatenate(v_road) * wobble, np.sqrt(_A_LAT / np.maximum(np.abs(kappa), 1e-6))
+    )
     stops = []
     frac = s[-1] / max(s_acc, 1e-9)  # corners cut by the smoothing shorten the path a little
     for sn, kind in node_s[1:]:
@@ -186,12 +205,15 @@ def speed_profile(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     t = np.concatenate([[0.0], np.cumsum(dt)])
     shift = np.zeros(len(t))
     for i, dwell in sorted(stop_idx.items()):  # hold still at a red light
-        shift[i + 1:] += dwell
+        shift[i + 1 :] += dwell
     t = t + shift
     extra_t = [t[i] + dwell for i, dwell in stop_idx.items() if i + 1 < len(t)]
     extra_s = [path.s[i] for i in stop_idx if i + 1 < len(t)]
-    T, S, V = np.concatenate([t, extra_t]), np.concatenate([path.s, extra_s]), \
-        np.concatenate([v, np.zeros(len(extra_t))])
+    T, S, V = (
+        np.concatenate([t, extra_t]),
+        np.concatenate([path.s, extra_s]),
+        np.concatenate([v, np.zeros(len(extra_t))]),
+    )
     order = np.argsort(T, kind="stable")
     return T[order], S[order], V[order]
 
@@ -199,8 +221,11 @@ def speed_profile(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 def _mount(seed: int, car: int, fcfg: FleetConfig) -> np.ndarray:
     """T_base_from_radar of a car: front bumper, a little off-centre, a small yaw (calibrated)."""
     rng = np.random.default_rng([seed, 6, car])
-    return se2(fcfg.mount_x + rng.uniform(-fcfg.mount_jitter, fcfg.mount_jitter),
-               rng.uniform(-0.3, 0.3), np.radians(rng.uniform(-1.0, 1.0)))
+    return se2(
+        fcfg.mount_x + rng.uniform(-fcfg.mount_jitter, fcfg.mount_jitter),
+        rng.uniform(-0.3, 0.3),
+        np.radians(rng.uniform(-1.0, 1.0)),
+    )
 
 
 def simulate_drive(cfg: SimConfig, world: World, drive: int) -> SimDrive:
@@ -237,17 +262,35 @@ def simulate_drive(cfg: SimConfig, world: World, drive: int) -> SimDrive:
         det = simulate_scan(scene, float(t[k]), pose, v_s, cfg.radar, radar_rng)
         pts = np.zeros((len(det), 3))
         pts[:, :2] = det.xy
-        scans.append(Scan(
-            points=pts, features=np.stack([det.rcs, det.v_r], axis=1),
-            feature_names=FEATURE_NAMES, stamp_ns=epoch_ns + int(round(t[k] * 1e9)),
-            frame_id=SENSOR_FRAME,
-            T_map_from_sensor_coarse=se2(*base_coarse[k]) @ T_br,
-            T_map_from_sensor_gt=se2(*base_gt[k]) @ T_br, drive=name, index=k))
+        scans.append(
+            Scan(
+                points=pts,
+                features=np.stack([det.rcs, det.v_r], axis=1),
+                feature_names=FEATURE_NAMES,
+                stamp_ns=epoch_ns + int(round(t[k] * 1e9)),
+                frame_id=SENSOR_FRAME,
+                T_map_from_sensor_coarse=se2(*base_coarse[k]) @ T_br,
+                T_map_from_sensor_gt=se2(*base_gt[k]) @ T_br,
+                drive=name,
+                index=k,
+            )
+        )
         dets.append(det)
     route_names = [world.roads[e].name + ("" if f else " (reverse)") for e, f in route]
-    return SimDrive(name=name, car=car, route=route_names, scans=scans, detections=dets, t=t,
-                    base_gt=base_gt, base_coarse=base_coarse, speed=speed, yaw_rate=yaw_rate,
-                    T_base_from_radar=T_br, epoch_ns=epoch_ns)
+    return SimDrive(
+        name=name,
+        car=car,
+        route=route_names,
+        scans=scans,
+        detections=dets,
+        t=t,
+        base_gt=base_gt,
+        base_coarse=base_coarse,
+        speed=speed,
+        yaw_rate=yaw_rate,
+        T_base_from_radar=T_br,
+        epoch_ns=epoch_ns,
+    )
 
 
 def simulate_fleet(cfg: SimConfig, world: World) -> list[SimDrive]:

@@ -5,6 +5,7 @@ is the usual model of slowly varying GNSS error: errors a few metres large, corr
 of seconds, so neighbouring scans of one drive share most of their error while two drives that
 pass the same place disagree by metres and degrees.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -29,15 +30,22 @@ def gauss_markov(t: np.ndarray, sigma: float, tau: float, rng: np.random.Generat
 def gnss_errors(t: np.ndarray, cfg: GnssConfig, rng: np.random.Generator) -> np.ndarray:
     """(N, 3) errors (dx m, dy m, dyaw rad) of the coarse base pose at times ``t`` (s)."""
     bias = rng.standard_normal(3) * np.array(
-        [cfg.position_bias, cfg.position_bias, np.radians(cfg.heading_bias_deg)])
-    walk = np.stack([gauss_markov(t, cfg.position_sigma, cfg.position_tau, rng),
-                     gauss_markov(t, cfg.position_sigma, cfg.position_tau, rng),
-                     gauss_markov(t, np.radians(cfg.heading_sigma_deg), cfg.heading_tau, rng)],
-                    axis=1)
+        [cfg.position_bias, cfg.position_bias, np.radians(cfg.heading_bias_deg)]
+    )
+    walk = np.stack(
+        [
+            gauss_markov(t, cfg.position_sigma, cfg.position_tau, rng),
+            gauss_markov(t, cfg.position_sigma, cfg.position_tau, rng),
+            gauss_markov(t, np.radians(cfg.heading_sigma_deg), cfg.heading_tau, rng),
+        ],
+        axis=1,
+    )
     return walk + bias
 
 
 def expected_error_std(cfg: GnssConfig) -> tuple[float, float]:
     """Expected per-axis position std (m) and heading std (deg) over many drives."""
-    return (float(np.hypot(cfg.position_bias, cfg.position_sigma)),
-            float(np.hypot(cfg.heading_bias_deg, cfg.heading_sigma_deg)))
+    return (
+        float(np.hypot(cfg.position_bias, cfg.position_sigma)),
+        float(np.hypot(cfg.heading_bias_deg, cfg.heading_sigma_deg)),
+    )

@@ -1,4 +1,5 @@
 """PNG of the simulated world: scatterers by class, and each drive's GT and GNSS tracks."""
+
 from __future__ import annotations
 
 from collections.abc import Sequence
@@ -13,14 +14,21 @@ from direg_core.sim.drives import SimDrive  # noqa: E402
 from direg_core.sim.scene import Cls, World  # noqa: E402
 
 _COLOURS = {
-    Cls.POLE: "red", Cls.SIGN: "magenta", Cls.GUARDRAIL: "0.55", Cls.GUARDRAIL_POST: "0.3",
-    Cls.FACADE: "saddlebrown", Cls.CORNER: "orange", Cls.KERB: "0.75",
-    Cls.VEGETATION: "yellowgreen", Cls.TRUNK: "darkgreen",
+    Cls.POLE: "red",
+    Cls.SIGN: "magenta",
+    Cls.GUARDRAIL: "0.55",
+    Cls.GUARDRAIL_POST: "0.3",
+    Cls.FACADE: "saddlebrown",
+    Cls.CORNER: "orange",
+    Cls.KERB: "0.75",
+    Cls.VEGETATION: "yellowgreen",
+    Cls.TRUNK: "darkgreen",
 }
 
 
-def plot_world(world: World, drives: Sequence[SimDrive], path: str | Path,
-               scan: tuple[int, int] | None = None) -> Path:
+def plot_world(
+    world: World, drives: Sequence[SimDrive], path: str | Path, scan: tuple[int, int] | None = None
+) -> Path:
     """Write the world map with tracks (and optionally one scan's detections) to ``path``.
 
     ``scan`` = (drive index, scan index) overlays that scan's detections under GT in black.
@@ -34,8 +42,14 @@ def plot_world(world: World, drives: Sequence[SimDrive], path: str | Path,
             size = 4.0 if c in (Cls.POLE, Cls.SIGN, Cls.TRUNK) else 0.3
             ax.scatter(st.xy[m, 0], st.xy[m, 1], s=size, c=colour, lw=0, label=c.name.lower())
     if len(world.parking_xy):
-        ax.scatter(world.parking_xy[:, 0], world.parking_xy[:, 1], s=0.5, c="cyan", lw=0,
-                   label="parking slot")
+        ax.scatter(
+            world.parking_xy[:, 0],
+            world.parking_xy[:, 1],
+            s=0.5,
+            c="cyan",
+            lw=0,
+            label="parking slot",
+        )
     colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     for i, d in enumerate(drives):
         col = colours[i % len(colours)]
@@ -51,8 +65,10 @@ def plot_world(world: World, drives: Sequence[SimDrive], path: str | Path,
     ax.set_aspect("equal")
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
-    ax.set_title(f"direg sim world (seed {world.seed}): {world.length / 1000:.1f} km of road, "
-                 f"{len(drives)} drives (solid GT, dotted GNSS)")
+    ax.set_title(
+        f"direg sim world (seed {world.seed}): {world.length / 1000:.1f} km of road, "
+        f"{len(drives)} drives (solid GT, dotted GNSS)"
+    )
     ax.legend(loc="upper left", fontsize=6, markerscale=4, ncol=2)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -7,6 +7,7 @@ range/azimuth resolution cell -> range/azimuth noise growing with range -> radia
 ego and target motion -> the ego-motion-compensated Doppler check that drops moving targets.
 All steps are vectorised over the scan's candidates.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -46,8 +47,9 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
 
 
-def _occlusion(A: np.ndarray, B: np.ndarray, wall: np.ndarray, half_fov: float,
-               bin_w: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+def _occlusion(
+    A: np.ndarray, B: np.ndarray, wall: np.ndarray, half_fov: float, bin_w: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
     """Per azimuth bin: nearest wall range r1, its wall id g1, nearest range r2 of any other wall.
 
     ``A``, ``B`` are wall endpoints in the sensor frame. Keeping the second wall lets a point
@@ -96,16 +98,24 @@ def _occlusion(A: np.ndarray, B: np.ndarray, wall: np.ndarray, half_fov: float,
     return r1, g1, r2, span
 
 
-def _visible(r: np.ndarray, az: np.ndarray, wall: np.ndarray, occ: tuple, bin_w: float
-             ) -> np.ndarray:
+def _visible(
+    r: np.ndarray, az: np.ndarray, wall: np.ndarray, occ: tuple, bin_w: float
+) -> np.ndarray:
     r1, g1, r2, span = occ
     b = np.clip(np.floor((az + span) / bin_w).astype(np.int64), 0, len(r1) - 1)
     limit = np.where(wall == g1[b], r2[b], r1[b])
     return r <= limit + _OCCLUSION_TOLERANCE
 
 
-def _traffic_candidates(scene: Scene, t: float, origin: np.ndarray, R: np.ndarray,
-                        ego_speed: float, reach: float, rng: np.random.Generator) -> dict | None:
+def _traffic_candidates(
+    scene: Scene,
+    t: float,
+    origin: np.ndarray,
+    R: np.ndarray,
+    ego_speed: float,
+    reach: float,
+    rng: np.random.Generator,
+) -> dict | None:
     """Scattering centres, velocities, ids and box walls of the vehicles near the sensor."""
     tr = scene.traffic
     if len(tr) == 0:
@@ -114,8 +124,9 @@ def _traffic_candidates(scene: Scene, t: float, origin: np.ndarray, R: np.ndarra
     loc = (centre - origin) @ R
     # traffic does not see the ego car: drop vehicles that would overlap it or tailgate in its
     # lane closer than a 1.5 s gap (they would hide the whole field of view)
-    in_lane = (np.abs(loc[:, 1]) < 2.2) & (loc[:, 0] > -9.0) & (loc[:, 0] < max(10.0,
-                                                                              1.5 * ego_speed))
+    in_lane = (
+        (np.abs(loc[:, 1]) < 2.2) & (loc[:, 0] > -9.0) & (loc[:, 0] < max(10.0, 1.5 * ego_speed))
+    )
     near = np.flatnonzero((np.linalg.norm(loc, axis=1) < reach + 3.0) & ~in_lane)
     if len(near) == 0:
         return None
@@ -127,22 +138,36 @@ def _traffic_candidates(scene: Scene, t: float, origin: np.ndarray, R: np.ndarra
     fy = _VEHICLE_POINTS[None, :, 1] * hw[:, None]
     pts = c[:, None] + fx[..., None] * h[:, None] + fy[..., None] * left[:, None]
     mean, std, _ = RCS_TABLE[Cls.TRAFFIC]
-    corners = np.stack([c + sx * hl[:, None] * h + sy * hw[:, None] * left
-                        for sx, sy in ((1, 1), (-1, 1), (-1, -1), (1, -1))], axis=1)
+    corners = np.stack(
+        [
+            c + sx * hl[:, None] * h + sy * hw[:, None] * left
+            for sx, sy in ((1, 1), (-1, 1), (-1, -1), (1, -1))
+        ],
+        axis=1,
+    )
     wall_ids = scene.next_wall_id + near[:, None] * 4 + np.arange(4)[None]
     # each scattering centre belongs to the box side it sits on (rear / front / left / right)
     side = np.array([1, 1, 1, 3, 3, 0, 2])
-    return dict(xy=pts.reshape(-1, 2), vel=np.repeat(v, k, axis=0),
-                rcs=(mean + std * rng.standard_normal(len(near) * k)).astype(np.float32),
-                ids=(_TRAFFIC_ID_BASE + near[:, None] * k + np.arange(k)[None]).reshape(-1),
-                wall=wall_ids[:, side].reshape(-1),
-                wall_a=corners.reshape(-1, 2),
-                wall_b=np.roll(corners, -1, axis=1).reshape(-1, 2),
-                wall_id=wall_ids.reshape(-1))
+    return dict(
+        xy=pts.reshape(-1, 2),
+        vel=np.repeat(v, k, axis=0),
+        rcs=(mean + std * rng.standard_normal(len(near) * k)).astype(np.float32),
+        ids=(_TRAFFIC_ID_BASE + near[:, None] * k + np.arange(k)[None]).reshape(-1),
+        wall=wall_ids[:, side].reshape(-1),
+        wall_a=corners.reshape(-1, 2),
+        wall_b=np.roll(corners, -1, axis=1).reshape(-1, 2),
+        wall_id=wall_ids.reshape(-1),
+    )
 
 
-def simulate_scan(scene: Scene, t: float, pose: np.ndarray, v_sensor: np.ndarray,
-                  cfg: RadarConfig, rng: np.random.Generator) -> Detections:
+def simulate_scan(
+    scene: Scene,
+    t: float,
+    pose: np.ndarray,
+    v_sensor: np.ndarray,
+    cfg: RadarConfig,
+    rng: np.random.Generator,
+) -> Detections:
     """Detections of one scan at time ``t`` (s) from the sensor pose (x, y, yaw) in the map.
 
     ``v_sensor`` is the sensor's velocity (2,) in the map frame (ego motion, including the
@@ -160,13 +185,15 @@ def simulate_scan(scene: Scene, t: float, pose: np.ndarray, v_sensor: np.ndarray
     xy, rcs, cls, ids = sc.xy[idx], sc.rcs[idx], sc.cls[idx], sc.ids[idx]
     normal, aspect, wall = sc.normal[idx], sc.aspect[idx], sc.wall[idx].astype(np.int64)
     vel = np.zeros((len(idx), 2))
-    widx = np.asarray(scene.wall_tree.query_ball_point(origin, cfg.max_range + scene.wall_reach),
-                      dtype=np.int64)
+    widx = np.asarray(
+        scene.wall_tree.query_ball_point(origin, cfg.max_range + scene.wall_reach), dtype=np.int64
+    )
     W = scene.walls
     occl = widx[W.occludes[widx]]
     wa, wb, wid = W.a[occl], W.b[occl], W.wall[occl].astype(np.int64)
-    trf = _traffic_candidates(scene, t, origin, R, float(np.linalg.norm(v_sensor)), cfg.max_range,
-                              rng)
+    trf = _traffic_candidates(
+        scene, t, origin, R, float(np.linalg.norm(v_sensor)), cfg.max_range, rng
+    )
     if trf is not None:
         n = len(trf["xy"])
         xy = np.concatenate([xy, trf["xy"]])
@@ -205,10 +232,21 @@ def simulate_scan(scene: Scene, t: float, pose: np.ndarray, v_sensor: np.ndarray
     cls, ids, vel = cls[det], ids[det], vel[det]
     static = np.linalg.norm(vel, axis=1) == 0
 
-    parts = [dict(r=r, az=az, snr=snr, rcs=rcs_meas, cls=cls, src=ids, vel=vel,
-                  random_doppler=np.zeros(len(r), bool))]
-    ghosts = _ghosts(origin, R, r[static], az[static], snr[static], rcs_meas[static], scene,
-                     widx, cfg, rng)
+    parts = [
+        dict(
+            r=r,
+            az=az,
+            snr=snr,
+            rcs=rcs_meas,
+            cls=cls,
+            src=ids,
+            vel=vel,
+            random_doppler=np.zeros(len(r), bool),
+        )
+    ]
+    ghosts = _ghosts(
+        origin, R, r[static], az[static], snr[static], rcs_meas[static], scene, widx, cfg, rng
+    )
     if ghosts is not None:
         parts.append(ghosts)
     parts.append(_clutter(occ, cfg, bin_w, rng))
@@ -228,35 +266,59 @@ def simulate_scan(scene: Scene, t: float, pose: np.ndarray, v_sensor: np.ndarray
     n = len(d["r"])
     grow = 1.0 + d["r"] / cfg.noise_range_scale
     r_m = d["r"] + cfg.range_noise * grow * rng.standard_normal(n)
-    az_m = d["az"] + (np.radians(cfg.azimuth_noise_deg) * grow / np.maximum(np.cos(d["az"]), 0.5)
-                      * rng.standard_normal(n))
+    az_m = d["az"] + (
+        np.radians(cfg.azimuth_noise_deg)
+        * grow
+        / np.maximum(np.cos(d["az"]), 0.5)
+        * rng.standard_normal(n)
+    )
     u_true = np.stack([np.cos(d["az"]), np.sin(d["az"])], axis=1) @ R.T
     u_meas = np.stack([np.cos(az_m), np.sin(az_m)], axis=1) @ R.T
-    v_r = (-(u_true @ v_sensor) + np.sum(d["vel"] * u_true, axis=1)
-           + cfg.velocity_noise * rng.standard_normal(n))
+    v_r = (
+        -(u_true @ v_sensor)
+        + np.sum(d["vel"] * u_true, axis=1)
+        + cfg.velocity_noise * rng.standard_normal(n)
+    )
     v_r = np.where(d["random_doppler"], rng.uniform(-40.0, 40.0, n), v_r)
     # ego-motion compensation with the car's own (slightly wrong) speed estimate
-    v_est = v_sensor * (1.0 + 0.005 * rng.standard_normal()) + cfg.ego_speed_noise * \
-        rng.standard_normal(2)
+    v_est = v_sensor * (
+        1.0 + 0.005 * rng.standard_normal()
+    ) + cfg.ego_speed_noise * rng.standard_normal(2)
     moving = np.abs(v_r + u_meas @ v_est) > cfg.doppler_threshold
     keep = np.ones(n, bool) if cfg.keep_moving else ~moving
     xy_s = np.stack([r_m * np.cos(az_m), r_m * np.sin(az_m)], axis=1)
-    return Detections(xy=xy_s[keep], rcs=d["rcs"][keep].astype(np.float32),
-                      v_r=v_r[keep].astype(np.float32), cls=d["cls"][keep].astype(np.int8),
-                      source=d["src"][keep].astype(np.int64), snr=d["snr"][keep].astype(np.float32),
-                      moving=moving[keep])
+    return Detections(
+        xy=xy_s[keep],
+        rcs=d["rcs"][keep].astype(np.float32),
+        v_r=v_r[keep].astype(np.float32),
+        cls=d["cls"][keep].astype(np.int8),
+        source=d["src"][keep].astype(np.int64),
+        snr=d["snr"][keep].astype(np.float32),
+        moving=moving[keep],
+    )
 
 
-def _ghosts(origin: np.ndarray, R: np.ndarray, r: np.ndarray, az: np.ndarray, snr: np.ndarray,
-            rcs: np.ndarray, scene: Scene, widx: np.ndarray, cfg: RadarConfig,
-            rng: np.random.Generator) -> dict | None:
+def _ghosts(
+    origin: np.ndarray,
+    R: np.ndarray,
+    r: np.ndarray,
+    az: np.ndarray,
+    snr: np.ndarray,
+    rcs: np.ndarray,
+    scene: Scene,
+    widx: np.ndarray,
+    cfg: RadarConfig,
+    rng: np.random.Generator,
+) -> dict | None:
     """Mirror ghosts: a strong static target seen via a reflecting wall or rail.
 
     For a planar reflector the ghost sits at the target's mirror image, a virtual static point
     (so it passes the Doppler check), but only where the specular point lies on the wall.
     """
-    strong = np.flatnonzero((snr > cfg.detection_threshold_db + 8.0)
-                            & (rng.uniform(size=len(r)) < cfg.ghost_probability))
+    strong = np.flatnonzero(
+        (snr > cfg.detection_threshold_db + 8.0)
+        & (rng.uniform(size=len(r)) < cfg.ghost_probability)
+    )
     W = scene.walls
     refl = widx[W.reflects[widx]]
     if len(strong) == 0 or len(refl) == 0:
@@ -289,9 +351,16 @@ def _ghosts(origin: np.ndarray, R: np.ndarray, r: np.ndarray, az: np.ndarray, sn
     snr_g = rcs_g + cfg.snr_at_1m_db - 40.0 * np.log10(rg)
     det = snr_g > cfg.detection_threshold_db
     m = int(det.sum())
-    return dict(r=rg[det], az=ag[det], snr=snr_g[det], rcs=rcs_g[det],
-                cls=np.full(m, int(Cls.GHOST), np.int8), src=np.full(m, -1, np.int64),
-                vel=np.zeros((m, 2)), random_doppler=np.zeros(m, bool))
+    return dict(
+        r=rg[det],
+        az=ag[det],
+        snr=snr_g[det],
+        rcs=rcs_g[det],
+        cls=np.full(m, int(Cls.GHOST), np.int8),
+        src=np.full(m, -1, np.int64),
+        vel=np.zeros((m, 2)),
+        random_doppler=np.zeros(m, bool),
+    )
 
 
 def _clutter(occ: tuple, cfg: RadarConfig, bin_w: float, rng: np.random.Generator) -> dict:
@@ -312,6 +381,13 @@ def _clutter(occ: tuple, cfg: RadarConfig, bin_w: float, rng: np.random.Generato
     rcs = snr - cfg.snr_at_1m_db + 40.0 * np.log10(r)
     cls = np.concatenate([np.full(ng, int(Cls.GROUND_CLUTTER)), np.full(nf, int(Cls.FALSE_ALARM))])
     rand = np.concatenate([np.zeros(ng, bool), np.ones(nf, bool)])
-    return dict(r=r[ok], az=az[ok], snr=snr[ok], rcs=rcs[ok], cls=cls[ok].astype(np.int8),
-                src=np.full(int(ok.sum()), -1, np.int64), vel=np.zeros((int(ok.sum()), 2)),
-                random_doppler=rand[ok])
+    return dict(
+        r=r[ok],
+        az=az[ok],
+        snr=snr[ok],
+        rcs=rcs[ok],
+        cls=cls[ok].astype(np.int8),
+        src=np.full(int(ok.sum()), -1, np.int64),
+        vel=np.zeros((int(ok.sum()), 2)),
+        random_doppler=rand[ok],
+    )

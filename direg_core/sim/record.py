@@ -4,6 +4,7 @@ Bags hold /radar/points (PointCloud2 x, y, z, rcs, v_r in frame 'radar'), /gnss/
 pose), /ground_truth/odom (evaluation only) and the radar mount on /tf_static; they are written
 by the project's one bag writer (``direg_core.io.bag_writer.write_drive_bag``).
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -44,11 +45,14 @@ class SimSummary:
     def __str__(self) -> str:
         lines = [f"simulated {len(self.drives)} drives -> {self.out_dir}"]
         for d in self.drives:
-            lines.append(f"  {d['name']}: {d['scans']} scans, {d['length_km']:.2f} km, "
-                         f"{d['duration_s']:.0f} s, route {' > '.join(d['route'])}")
+            lines.append(
+                f"  {d['name']}: {d['scans']} scans, {d['length_km']:.2f} km, "
+                f"{d['duration_s']:.0f} s, route {' > '.join(d['route'])}"
+            )
         dps = self.detections_per_scan
-        lines.append(f"detections per scan: mean {dps['mean']:.0f}, 5-95 % "
-                     f"{dps['p5']:.0f}-{dps['p95']:.0f}")
+        lines.append(
+            f"detections per scan: mean {dps['mean']:.0f}, 5-95 % {dps['p5']:.0f}-{dps['p95']:.0f}"
+        )
         lines.append("time (s): " + ", ".join(f"{k} {v:.1f}" for k, v in self.timings_s.items()))
         lines.append(f"world plot: {self.png}")
         if self.pair_table:
@@ -57,34 +61,51 @@ class SimSummary:
         return "\n".join(lines)
 
 
-def write_drive(path: Path, drive: SimDrive, metadata: dict[str, Any],
-                storage: Literal["mcap", "sqlite3"]) -> Path:
+def write_drive(
+    path: Path, drive: SimDrive, metadata: dict[str, Any], storage: Literal["mcap", "sqlite3"]
+) -> Path:
     """One drive as a bag, through the io module's writer (the project's only bag writer)."""
     from direg_core.io.bag_writer import write_drive_bag
-    return write_drive_bag(path, drive.scans, T_base_from_radar=drive.T_base_from_radar,
-                           storage=storage, metadata=metadata, overwrite=True)
+
+    return write_drive_bag(
+        path,
+        drive.scans,
+        T_base_from_radar=drive.T_base_from_radar,
+        storage=storage,
+        metadata=metadata,
+        overwrite=True,
+    )
 
 
 def drive_info(drive: SimDrive) -> dict[str, Any]:
     """Name, car, route, scan count, length and duration of a drive (for metadata and reports)."""
     xy = drive.base_gt[:, :2]
-    return dict(name=drive.name, car=drive.car, route=drive.route, scans=len(drive.scans),
-                length_km=float(np.linalg.norm(np.diff(xy, axis=0), axis=1).sum() / 1000.0),
-                duration_s=float(drive.t[-1] - drive.t[0]) if len(drive.t) else 0.0,
-                T_base_from_radar=drive.T_base_from_radar.tolist())
+    return dict(
+        name=drive.name,
+        car=drive.car,
+        route=drive.route,
+        scans=len(drive.scans),
+        length_km=float(np.linalg.norm(np.diff(xy, axis=0), axis=1).sum() / 1000.0),
+        duration_s=float(drive.t[-1] - drive.t[0]) if len(drive.t) else 0.0,
+        T_base_from_radar=drive.T_base_from_radar.tolist(),
+    )
 
 
 def pair_report(drives: list[SimDrive], mining: PairMiningConfig) -> tuple[str, dict[str, Any]]:
     """Pair statistics per split (pairs, distances, GNSS prior error, overlap at 1 m)."""
     from direg_core.io.pairs import format_pair_statistics, mine_pairs, pair_statistics
+
     scans = [s for d in drives for s in d.scans]
     stats = pair_statistics(mine_pairs(scans, mining), overlap_radius=1.0)
     return format_pair_statistics(stats), {k: dataclasses.asdict(v) for k, v in stats.items()}
 
 
-def simulate(cfg: DiregConfig | SimConfig, out_dir: str | Path,
-             storage: Literal["mcap", "sqlite3"] | None = None,
-             world: World | None = None) -> SimSummary:
+def simulate(
+    cfg: DiregConfig | SimConfig,
+    out_dir: str | Path,
+    storage: Literal["mcap", "sqlite3"] | None = None,
+    world: World | None = None,
+) -> SimSummary:
     """Simulate the world and every drive of ``cfg`` and record them under ``out_dir``.
 
     Writes ``<out_dir>/<drive>/`` (one rosbag2 per drive), ``<out_dir>/sim_meta.json`` (seed,
@@ -121,16 +142,43 @@ def simulate(cfg: DiregConfig | SimConfig, out_dir: str | Path,
     timings["pairs"] = time.perf_counter() - t0
 
     counts = np.array([len(s) for d in drives for s in d.scans])
-    dps = dict(mean=float(counts.mean()), p5=float(np.percentile(counts, 5)),
-               p95=float(np.percentile(counts, 95)))
+    dps = dict(
+        mean=float(counts.mean()),
+        p5=float(np.percentile(counts, 5)),
+        p95=float(np.percentile(counts, 95)),
+    )
     infos = [drive_info(d) for d in drives]
     meta_path = out / META_FILE
-    meta_path.write_text(json.dumps(dict(
-        generator="direg simulate", seed=sim.seed, storage=storage, sim=config,
-        world=dict(road_km=world.length / 1000.0, scatterers=len(world.static),
-                   roads=[dict(name=r.name, kind=r.kind, length_m=r.length) for r in world.roads]),
-        drives=infos, bags=[str(b.relative_to(out)) for b in bags],
-        detections_per_scan=dps, pair_stats=stats, timings_s=timings), indent=2, default=str))
-    return SimSummary(out_dir=out, bags=bags, png=png, metadata=meta_path, drives=infos,
-                      timings_s=timings, detections_per_scan=dps, pair_table=table,
-                      pair_stats=stats)
+    meta_path.write_text(
+        json.dumps(
+            dict(
+                generator="direg simulate",
+                seed=sim.seed,
+                storage=storage,
+                sim=config,
+                world=dict(
+                    road_km=world.length / 1000.0,
+                    scatterers=len(world.static),
+                    roads=[dict(name=r.name, kind=r.kind, length_m=r.length) for r in world.roads],
+                ),
+                drives=infos,
+                bags=[str(b.relative_to(out)) for b in bags],
+                detections_per_scan=dps,
+                pair_stats=stats,
+                timings_s=timings,
+            ),
+            indent=2,
+            default=str,
+        )
+    )
+    return SimSummary(
+        out_dir=out,
+        bags=bags,
+        png=png,
+        metadata=meta_path,
+        drives=infos,
+        timings_s=timings,
+        detections_per_scan=dps,
+        pair_table=table,
+        pair_stats=stats,
+    )

@@ -1,6 +1,7 @@
 """What a simulated world and one drive's scene are made of: scatterer classes and their RCS,
 roads, scatterers, walls, the world, moving traffic and the per-drive scene (types only; built by
 ``direg_core.sim.world``)."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -98,10 +99,17 @@ class Road:
     def frame_at(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Centreline points, unit tangents and right normals at arc lengths ``s``."""
         s = np.clip(s, 0.0, self.length)
-        p = np.stack([np.interp(s, self.s, self.centerline[:, 0]),
-                      np.interp(s, self.s, self.centerline[:, 1])], axis=1)
-        t = np.stack([np.interp(s, self.s, self.tangent[:, 0]),
-                      np.interp(s, self.s, self.tangent[:, 1])], axis=1)
+        p = np.stack(
+            [
+                np.interp(s, self.s, self.centerline[:, 0]),
+                np.interp(s, self.s, self.centerline[:, 1]),
+            ],
+            axis=1,
+        )
+        t = np.stack(
+            [np.interp(s, self.s, self.tangent[:, 0]), np.interp(s, self.s, self.tangent[:, 1])],
+            axis=1,
+        )
         t /= np.linalg.norm(t, axis=1, keepdims=True)
         right = np.stack([t[:, 1], -t[:, 0]], axis=1)
         return p, t, right
@@ -138,8 +146,9 @@ class Scatterers:
 
     @staticmethod
     def concat(parts: list[Scatterers]) -> Scatterers:
-        return Scatterers(*(np.concatenate([getattr(p, f) for p in parts]) for f in
-                            _SCATTERER_FIELDS))
+        return Scatterers(
+            *(np.concatenate([getattr(p, f) for p in parts]) for f in _SCATTERER_FIELDS)
+        )
 
 
 _SCATTERER_FIELDS = ("xy", "rcs", "cls", "normal", "aspect", "wall", "group", "p_point", "ids")
@@ -160,8 +169,12 @@ class Walls:
 
     @staticmethod
     def concat(parts: list[Walls]) -> Walls:
-        return Walls(*(np.concatenate([getattr(p, f) for p in parts]) for f in
-                       ("a", "b", "wall", "occludes", "reflects")))
+        return Walls(
+            *(
+                np.concatenate([getattr(p, f) for p in parts])
+                for f in ("a", "b", "wall", "occludes", "reflects")
+            )
+        )
 
 
 @dataclass
@@ -229,5 +242,3 @@ class Scene:
     traffic: Traffic
     roads: list[Road]
     next_wall_id: int
-
-

@@ -5,6 +5,7 @@ scatterers (poles, signs, guardrails, facades, kerbs, trunks, vegetation), walls
 that occlude and reflect) and parking slots. ``drive_scene`` instantiates what changes between
 drives: which parking slots hold which car, which vegetation is there, and the moving traffic.
 """
+
 from __future__ import annotations
 
 from typing import Any
@@ -28,8 +29,9 @@ from direg_core.sim.scene import (
 )
 
 
-def _curvy_road(start: np.ndarray, yaw0: float, length: float, min_radius: float,
-                rng: np.random.Generator) -> np.ndarray:
+def _curvy_road(
+    start: np.ndarray, yaw0: float, length: float, min_radius: float, rng: np.random.Generator
+) -> np.ndarray:
     """A smooth road: heading = yaw0 + a few random sinusoids, curvature bounded by min_radius."""
     s = np.arange(0.0, length + 1.0, 1.0)
     kappa = np.zeros_like(s)
@@ -39,42 +41,63 @@ def _curvy_road(start: np.ndarray, yaw0: float, length: float, min_radius: float
     kappa *= (1.0 / min_radius) / max(np.abs(kappa).max(), 1e-9)
     yaw = yaw0 + np.concatenate([[0.0], np.cumsum(kappa[1:])])
     yaw -= np.linspace(0.0, yaw[-1] - yaw0, len(s)) * 0.7  # keep the general direction
-    xy = start + np.concatenate([[[0.0, 0.0]], np.cumsum(
-        np.stack([np.cos(yaw[1:]), np.sin(yaw[1:])], axis=1), axis=0)])
+    xy = start + np.concatenate(
+        [[[0.0, 0.0]], np.cumsum(np.stack([np.cos(yaw[1:]), np.sin(yaw[1:])], axis=1), axis=0)]
+    )
     return xy
 
 
 class _Builder:
     """Accumulates scatterers and walls while the world (or a drive's scene) is laid out."""
 
-    def __init__(self, rng: np.random.Generator, first_id: int = 0, first_wall: int = 0,
-                 first_group: int = 0) -> None:
+    def __init__(
+        self, rng: np.random.Generator, first_id: int = 0, first_wall: int = 0, first_group: int = 0
+    ) -> None:
         self.rng = rng
         self.parts: list[dict[str, np.ndarray]] = []
         self.walls: list[tuple[np.ndarray, np.ndarray, int, bool, bool]] = []
         self.next_id, self.next_wall, self.next_group = first_id, first_wall, first_group
         self.group_p: list[float] = []
 
-    def points(self, xy: np.ndarray, cls: Cls, normal: np.ndarray | None = None,
-               wall: int = -1, group: int = -1, p_point: float = 1.0,
-               rcs_shift: float = 0.0) -> None:
+    def points(
+        self,
+        xy: np.ndarray,
+        cls: Cls,
+        normal: np.ndarray | None = None,
+        wall: int = -1,
+        group: int = -1,
+        p_point: float = 1.0,
+        rcs_shift: float = 0.0,
+    ) -> None:
         xy = np.atleast_2d(np.asarray(xy, float))
         n = len(xy)
         if n == 0:
             return
         mean, std, aspect = RCS_TABLE[cls]
         nrm = np.zeros((n, 2)) if normal is None else np.broadcast_to(normal, (n, 2))
-        self.parts.append(dict(
-            xy=xy, rcs=(mean + rcs_shift + std * self.rng.standard_normal(n)).astype(np.float32),
-            cls=np.full(n, int(cls), np.int8), normal=np.asarray(nrm, np.float32),
-            aspect=np.full(n, aspect if normal is not None else 0.0, np.float32),
-            wall=np.full(n, wall, np.int32), group=np.full(n, group, np.int32),
-            p_point=np.full(n, p_point, np.float32),
-            ids=np.arange(self.next_id, self.next_id + n, dtype=np.int64)))
+        self.parts.append(
+            dict(
+                xy=xy,
+                rcs=(mean + rcs_shift + std * self.rng.standard_normal(n)).astype(np.float32),
+                cls=np.full(n, int(cls), np.int8),
+                normal=np.asarray(nrm, np.float32),
+                aspect=np.full(n, aspect if normal is not None else 0.0, np.float32),
+                wall=np.full(n, wall, np.int32),
+                group=np.full(n, group, np.int32),
+                p_point=np.full(n, p_point, np.float32),
+                ids=np.arange(self.next_id, self.next_id + n, dtype=np.int64),
+            )
+        )
         self.next_id += n
 
-    def wall(self, a: np.ndarray, b: np.ndarray, occludes: bool = True, reflects: bool = True,
-             piece: float = 10.0) -> int:
+    def wall(
+        self,
+        a: np.ndarray,
+        b: np.ndarray,
+        occludes: bool = True,
+        reflects: bool = True,
+        piece: float = 10.0,
+    ) -> int:
         """A straight wall from a to b, split into pieces of at most ``piece`` m; its id."""
         wid = self.next_wall
         self.next_wall += 1
@@ -98,21 +121,34 @@ class _Builder:
 
     def wall_set(self) -> Walls:
         if not self.walls:
-            return Walls(np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0, np.int32),
-                         np.zeros(0, bool), np.zeros(0, bool))
+            return Walls(
+                np.zeros((0, 2)),
+                np.zeros((0, 2)),
+                np.zeros(0, np.int32),
+                np.zeros(0, bool),
+                np.zeros(0, bool),
+            )
         a, b, w, o, r = zip(*self.walls)
         return Walls(np.array(a), np.array(b), np.array(w, np.int32), np.array(o), np.array(r))
 
 
 def _empty_scatterers() -> Scatterers:
-    return Scatterers(np.zeros((0, 2)), np.zeros(0, np.float32), np.zeros(0, np.int8),
-                      np.zeros((0, 2), np.float32), np.zeros(0, np.float32),
-                      np.zeros(0, np.int32), np.zeros(0, np.int32), np.zeros(0, np.float32),
-                      np.zeros(0, np.int64))
+    return Scatterers(
+        np.zeros((0, 2)),
+        np.zeros(0, np.float32),
+        np.zeros(0, np.int8),
+        np.zeros((0, 2), np.float32),
+        np.zeros(0, np.float32),
+        np.zeros(0, np.int32),
+        np.zeros(0, np.int32),
+        np.zeros(0, np.float32),
+        np.zeros(0, np.int64),
+    )
 
 
-def _regular(s0: float, s1: float, spacing: float, jitter: float,
-             rng: np.random.Generator) -> np.ndarray:
+def _regular(
+    s0: float, s1: float, spacing: float, jitter: float, rng: np.random.Generator
+) -> np.ndarray:
     """Positions every ``spacing`` from a random phase in [s0, s1], each moved by +-jitter."""
     if s1 <= s0:
         return np.zeros(0)
@@ -120,8 +156,17 @@ def _regular(s0: float, s1: float, spacing: float, jitter: float,
     return s + rng.uniform(-jitter, jitter, len(s)) if jitter > 0 else s
 
 
-def _line(b: _Builder, road: Road, s0: float, s1: float, d: float, spacing: float, cls: Cls,
-          jitter: float = 0.0, **kw: Any) -> np.ndarray:
+def _line(
+    b: _Builder,
+    road: Road,
+    s0: float,
+    s1: float,
+    d: float,
+    spacing: float,
+    cls: Cls,
+    jitter: float = 0.0,
+    **kw: Any,
+) -> np.ndarray:
     """Scatterers along the road at offset d; returns their arc lengths."""
     s = _regular(s0, s1, spacing, jitter, b.rng)
     if len(s):
@@ -134,12 +179,17 @@ def _vegetation(b: _Builder, centre: np.ndarray, radius: float, n: int, cfg: Wor
     g = b.group(cfg.vegetation_p_cluster)
     r = radius * np.sqrt(b.rng.uniform(0, 1, n))
     a = b.rng.uniform(0, 2 * np.pi, n)
-    b.points(centre + np.stack([r * np.cos(a), r * np.sin(a)], axis=1), Cls.VEGETATION,
-             group=g, p_point=cfg.vegetation_p_point)
+    b.points(
+        centre + np.stack([r * np.cos(a), r * np.sin(a)], axis=1),
+        Cls.VEGETATION,
+        group=g,
+        p_point=cfg.vegetation_p_point,
+    )
 
 
-def _building(b: _Builder, road: Road, s0: float, s1: float, d: float, cfg: WorldConfig,
-              depth: float = 12.0) -> None:
+def _building(
+    b: _Builder, road: Road, s0: float, s1: float, d: float, cfg: WorldConfig, depth: float = 12.0
+) -> None:
     """A building along the road: a facade wall with periodic windows and strong corners."""
     pa, pb = road.at(np.array([s0, s1]), np.array([d, d]))
     _, _, right = road.frame_at(np.array([0.5 * (s0 + s1)]))
@@ -160,8 +210,9 @@ def _building(b: _Builder, road: Road, s0: float, s1: float, d: float, cfg: Worl
         b.points(p + fs[:, None] * away, Cls.FACADE, normal=np.array([-nrm[1], nrm[0]]), wall=sid)
 
 
-def _city_street(b: _Builder, road: Road, cfg: WorldConfig, parking: list[np.ndarray],
-                 clear: float = 12.0) -> None:
+def _city_street(
+    b: _Builder, road: Road, cfg: WorldConfig, parking: list[np.ndarray], clear: float = 12.0
+) -> None:
     rng = b.rng
     L = road.length
     hw = road.lanes_per_direction * road.lane_width
@@ -170,8 +221,16 @@ def _city_street(b: _Builder, road: Road, cfg: WorldConfig, parking: list[np.nda
     trees = rng.uniform() < 0.5
     for side in (-1.0, 1.0):
         _line(b, road, s0, s1, side * kerb, 1.0, Cls.KERB)
-        _line(b, road, s0, s1, side * (kerb + 0.6), cfg.city_pole_spacing, Cls.POLE,
-              jitter=cfg.city_pole_jitter)
+        _line(
+            b,
+            road,
+            s0,
+            s1,
+            side * (kerb + 0.6),
+            cfg.city_pole_spacing,
+            Cls.POLE,
+            jitter=cfg.city_pole_jitter,
+        )
         if trees:
             st = _line(b, road, s0 + 3, s1 - 3, side * (kerb + 1.6), 9.0, Cls.TRUNK, jitter=0.8)
             for c in road.at(st, side * (kerb + 1.6)):
@@ -185,13 +244,17 @@ def _city_street(b: _Builder, road: Road, cfg: WorldConfig, parking: list[np.nda
         # but stable point targets that make a street recognisable between the regular lamps
         nf = rng.poisson((s1 - s0) / cfg.city_furniture_spacing)
         if nf:
-            b.points(road.at(rng.uniform(s0, s1, nf), side * (kerb + rng.uniform(0.3, 1.5, nf))),
-                     Cls.POLE, rcs_shift=-6.0)
+            b.points(
+                road.at(rng.uniform(s0, s1, nf), side * (kerb + rng.uniform(0.3, 1.5, nf))),
+                Cls.POLE,
+                rcs_shift=-6.0,
+            )
         if rng.uniform() < 0.75:
             sp = _regular(s0 + 3, s1 - 3, cfg.parking_slot, 0.0, rng)
             _, tan, _ = road.frame_at(sp)
-            parking.append(np.column_stack([road.at(sp, side * (hw + 1.1)),
-                                            np.arctan2(tan[:, 1], tan[:, 0])]))
+            parking.append(
+                np.column_stack([road.at(sp, side * (hw + 1.1)), np.arctan2(tan[:, 1], tan[:, 0])])
+            )
         # buildings with gaps
         s = s0
         while s < s1 - 8:
@@ -227,8 +290,7 @@ def _rural_road(b: _Builder, road: Road, cfg: WorldConfig) -> None:
         side = rng.choice([-1.0, 1.0])
         _guardrail(b, road, g0, g1, side * 5.0, 4.0)
     g0 = rng.uniform(0, L - 300)  # a fence with posts every 3 m
-    _line(b, road, g0, g0 + 300, rng.choice([-10.0, 10.0]), 3.0, Cls.GUARDRAIL_POST,
-          rcs_shift=-5.0)
+    _line(b, road, g0, g0 + 300, rng.choice([-10.0, 10.0]), 3.0, Cls.GUARDRAIL_POST, rcs_shift=-5.0)
     for _ in range(3):  # isolated farm buildings
         s = rng.uniform(20, L - 40)
         d = rng.choice([-1, 1]) * rng.uniform(20, 40)
@@ -272,12 +334,20 @@ def _highway(b: _Builder, road: Road, cfg: WorldConfig) -> None:
         for c in road.at(sv, side * rng.uniform(outer + 3, outer + 20, n_veg)):
             _vegetation(b, c, rng.uniform(1.0, 3.0), int(rng.integers(6, 18)), cfg)
     for sg in _regular(100, L - 100, 400.0, 100.0, rng):  # sign gantries: strong legs
-        b.points(road.at(np.array([sg, sg]), np.array([-(outer + 1.5), outer + 1.5])), Cls.POLE,
-                 rcs_shift=7.0)
+        b.points(
+            road.at(np.array([sg, sg]), np.array([-(outer + 1.5), outer + 1.5])),
+            Cls.POLE,
+            rcs_shift=7.0,
+        )
     sb = rng.uniform(200, L - 200)  # an overpass: pillars beside and between the carriageways
-    b.points(road.at(np.full(6, sb) + np.array([0, 1, 0, 1, 0, 1]),
-                     np.array([-outer - 2, -outer - 2, 0, 0, outer + 2, outer + 2])),
-             Cls.POLE, rcs_shift=7.0)
+    b.points(
+        road.at(
+            np.full(6, sb) + np.array([0, 1, 0, 1, 0, 1]),
+            np.array([-outer - 2, -outer - 2, 0, 0, outer + 2, outer + 2]),
+        ),
+        Cls.POLE,
+        rcs_shift=7.0,
+    )
     s0 = rng.uniform(0, L - 300)  # a noise barrier on one side
     side = rng.choice([-1.0, 1.0])
     ss = np.arange(s0, s0 + 300, 10.0)
@@ -289,10 +359,20 @@ def _highway(b: _Builder, road: Road, cfg: WorldConfig) -> None:
         b.walls.append((p, q, wid, True, True))
     f = np.arange(0.25, 300, 0.5)
     _, _, rf = road.frame_at(s0 + f)
-    b.points(road.at(s0 + f, np.full(len(f), side * (outer + 2.0))), Cls.FACADE, normal=rf,
-             wall=wid)
-    _line(b, road, s0, s0 + 300, side * (outer + 1.9), 4.0, Cls.GUARDRAIL_POST, rcs_shift=4.0,
-          wall=wid)
+    b.points(
+        road.at(s0 + f, np.full(len(f), side * (outer + 2.0))), Cls.FACADE, normal=rf, wall=wid
+    )
+    _line(
+        b,
+        road,
+        s0,
+        s0 + 300,
+        side * (outer + 1.9),
+        4.0,
+        Cls.GUARDRAIL_POST,
+        rcs_shift=4.0,
+        wall=wid,
+    )
 
 
 def _intersection(b: _Builder, centre: np.ndarray) -> None:
@@ -315,13 +395,31 @@ def _roads(cfg: WorldConfig, rng: np.random.Generator) -> tuple[list[Road], np.n
         for i in range(n):
             if i + 1 < n:  # horizontal streets; the middle row is a 2-lane avenue
                 lanes = 2 if j == mid else 1
-                roads.append(Road(f"street_h{j}_{i}", "city", nid(i, j), nid(i + 1, j),
-                                  np.stack([nodes[nid(i, j)], nodes[nid(i + 1, j)]]),
-                                  lanes, 3.25, 0.0))
+                roads.append(
+                    Road(
+                        f"street_h{j}_{i}",
+                        "city",
+                        nid(i, j),
+                        nid(i + 1, j),
+                        np.stack([nodes[nid(i, j)], nodes[nid(i + 1, j)]]),
+                        lanes,
+                        3.25,
+                        0.0,
+                    )
+                )
             if j + 1 < n:
-                roads.append(Road(f"street_v{i}_{j}", "city", nid(i, j), nid(i, j + 1),
-                                  np.stack([nodes[nid(i, j)], nodes[nid(i, j + 1)]]),
-                                  1, 3.25, 0.0))
+                roads.append(
+                    Road(
+                        f"street_v{i}_{j}",
+                        "city",
+                        nid(i, j),
+                        nid(i, j + 1),
+                        np.stack([nodes[nid(i, j)], nodes[nid(i, j + 1)]]),
+                        1,
+                        3.25,
+                        0.0,
+                    )
+                )
     junction = nid(n - 1, mid)
     rural = _curvy_road(nodes[junction], 0.0, cfg.rural_length, 150.0, rng)
     nodes.append(rural[-1])
@@ -337,9 +435,12 @@ def _roads(cfg: WorldConfig, rng: np.random.Generator) -> tuple[list[Road], np.n
 
 def _check(cfg: WorldConfig) -> None:
     # the layout places guardrail stretches, fences, barriers and an overpass along the roads
-    for name, value, low in (("city_grid", cfg.city_grid, 2), ("city_block", cfg.city_block, 80.0),
-                             ("rural_length", cfg.rural_length, 400.0),
-                             ("highway_length", cfg.highway_length, 600.0)):
+    for name, value, low in (
+        ("city_grid", cfg.city_grid, 2),
+        ("city_block", cfg.city_block, 80.0),
+        ("rural_length", cfg.rural_length, 400.0),
+        ("highway_length", cfg.highway_length, 600.0),
+    ):
         if value < low:
             raise DiregInputError(f"sim.world.{name} must be >= {low}, got {value}")
     for name in ("parking_occupancy", "vegetation_p_cluster", "vegetation_p_point"):
@@ -366,9 +467,18 @@ def simulate_world(cfg: SimConfig) -> World:
         if kind == "city":
             _intersection(b, nodes[k])
     pk = np.concatenate(parking) if parking else np.zeros((0, 3))
-    return World(roads=roads, nodes=nodes, node_kind=kinds, static=b.scatterers(),
-                 walls=b.wall_set(), parking_xy=pk[:, :2], parking_yaw=pk[:, 2],
-                 group_p=np.array(b.group_p), cfg=wcfg, seed=cfg.seed)
+    return World(
+        roads=roads,
+        nodes=nodes,
+        node_kind=kinds,
+        static=b.scatterers(),
+        walls=b.wall_set(),
+        parking_xy=pk[:, :2],
+        parking_yaw=pk[:, 2],
+        group_p=np.array(b.group_p),
+        cfg=wcfg,
+        seed=cfg.seed,
+    )
 
 
 def _parked_cars(world: World, b: _Builder) -> None:
@@ -382,8 +492,10 @@ def _parked_cars(world: World, b: _Builder) -> None:
         fwd, left = np.array([c, s]), np.array([-s, c])
         centre = world.parking_xy[k] + fwd * rng.uniform(-0.7, 0.7) + left * rng.normal(0, 0.15)
         hl, hw = rng.uniform(2.0, 2.5), rng.uniform(0.85, 0.95)
-        corners = [centre + fwd * sx * hl + left * sy * hw for sx, sy in
-                   ((1, 1), (-1, 1), (-1, -1), (1, -1))]
+        corners = [
+            centre + fwd * sx * hl + left * sy * hw
+            for sx, sy in ((1, 1), (-1, 1), (-1, -1), (1, -1))
+        ]
         walls = [b.wall(corners[i], corners[(i + 1) % 4], reflects=False) for i in range(4)]
         # side 0: left (front-left -> rear-left), 1: rear, 2: right, 3: front
         for i in range(4):
@@ -391,8 +503,9 @@ def _parked_cars(world: World, b: _Builder) -> None:
             nrm = np.array([-(q - p)[1], (q - p)[0]]) / np.linalg.norm(q - p)
             b.points(p, Cls.PARKED_CAR, wall=walls[i], rcs_shift=2.0)
             f = np.array([0.3, 0.5, 0.7]) if i % 2 == 0 else np.array([0.5])
-            b.points(p + f[:, None] * (q - p), Cls.PARKED_CAR, normal=nrm, wall=walls[i],
-                     rcs_shift=-3.0)
+            b.points(
+                p + f[:, None] * (q - p), Cls.PARKED_CAR, normal=nrm, wall=walls[i], rcs_shift=-3.0
+            )
 
 
 def _traffic(world: World, rng: np.random.Generator) -> Traffic:
@@ -407,9 +520,14 @@ def _traffic(world: World, rng: np.random.Generator) -> Traffic:
                 cols["speed"] += list(direction * speed * rng.uniform(0.8, 1.15, n))
                 cols["offset"] += [direction * road.lane_offset(lane)] * n
     n = len(cols["road"])
-    return Traffic(road=np.array(cols["road"], int), s0=np.array(cols["s0"]),
-                   speed=np.array(cols["speed"]), offset=np.array(cols["offset"]),
-                   length=rng.uniform(4.0, 5.0, n), width=rng.uniform(1.7, 1.9, n))
+    return Traffic(
+        road=np.array(cols["road"], int),
+        s0=np.array(cols["s0"]),
+        speed=np.array(cols["speed"]),
+        offset=np.array(cols["offset"]),
+        length=rng.uniform(4.0, 5.0, n),
+        width=rng.uniform(1.7, 1.9, n),
+    )
 
 
 def drive_scene(world: World, drive: int, seed: int) -> Scene:
@@ -419,13 +537,22 @@ def drive_scene(world: World, drive: int, seed: int) -> Scene:
     present = rng.uniform(size=len(st)) < st.p_point
     grp_ok = rng.uniform(size=len(world.group_p)) < world.group_p
     present &= (st.group < 0) | grp_ok[np.maximum(st.group, 0)]
-    b = _Builder(rng, first_id=DRIVE_ID_BASE * (drive + 1),
-                 first_wall=int(world.walls.wall.max(initial=-1)) + 1)
+    b = _Builder(
+        rng,
+        first_id=DRIVE_ID_BASE * (drive + 1),
+        first_wall=int(world.walls.wall.max(initial=-1)) + 1,
+    )
     _parked_cars(world, b)
     sc = Scatterers.concat([st.subset(present), b.scatterers()])
     walls = Walls.concat([world.walls, b.wall_set()])
     reach = 0.5 * float(np.max(np.linalg.norm(walls.b - walls.a, axis=1), initial=0.0))
-    return Scene(scatterers=sc, tree=cKDTree(sc.xy), walls=walls,
-                 wall_tree=cKDTree(0.5 * (walls.a + walls.b)), wall_reach=reach,
-                 traffic=_traffic(world, rng), roads=world.roads, next_wall_id=b.next_wall)
-
+    return Scene(
+        scatterers=sc,
+        tree=cKDTree(sc.xy),
+        walls=walls,
+        wall_tree=cKDTree(0.5 * (walls.a + walls.b)),
+        wall_reach=reach,
+        traffic=_traffic(world, rng),
+        roads=world.roads,
+        next_wall_id=b.next_wall,
+    )

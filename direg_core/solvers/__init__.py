@@ -1,4 +1,5 @@
 """Pose solvers over putative correspondences: RANSAC (2-D SE(2), 3-D open3d), rigid fit, ICP."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -14,8 +15,14 @@ from direg_core.solvers.rigid_fit import rigid_fit
 __all__ = ["SolverResult", "icp", "ransac_2d", "ransac_3d", "rigid_fit", "solve"]
 
 
-def solve(src_corr_pts: np.ndarray, tgt_corr_pts: np.ndarray, dim: int, threshold: float,
-          cfg: RansacConfig, anchor: np.ndarray | None = None) -> SolverResult:
+def solve(
+    src_corr_pts: np.ndarray,
+    tgt_corr_pts: np.ndarray,
+    dim: int,
+    threshold: float,
+    cfg: RansacConfig,
+    anchor: np.ndarray | None = None,
+) -> SolverResult:
     """RANSAC pose ``T_target_from_source`` of row-aligned correspondences, dispatching on ``dim``.
 
     dim = 2: ``ransac_2d`` (2-point SE(2), numpy); dim = 3: ``ransac_3d`` (open3d, 3-point).

@@ -1,4 +1,5 @@
 """Point-to-point ICP refinement: open3d in 3-D, a small cKDTree implementation in 2-D."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -23,8 +24,9 @@ def _check_T(T: np.ndarray, name: str) -> np.ndarray:
     return T
 
 
-def icp(src_pts: np.ndarray, tgt_pts: np.ndarray, T_init: np.ndarray, cfg: IcpConfig,
-        dim: int) -> np.ndarray:
+def icp(
+    src_pts: np.ndarray, tgt_pts: np.ndarray, T_init: np.ndarray, cfg: IcpConfig, dim: int
+) -> np.ndarray:
     """Refine ``T_init`` (4x4 ``T_target_from_source``) by point-to-point ICP.
 
     ``src_pts`` (N, dim), ``tgt_pts`` (M, dim) (dim = 2 also accepts (N, 3), z ignored). Pairs are
@@ -43,8 +45,14 @@ def icp(src_pts: np.ndarray, tgt_pts: np.ndarray, T_init: np.ndarray, cfg: IcpCo
         s, t = o3d.geometry.PointCloud(), o3d.geometry.PointCloud()
         s.points = o3d.utility.Vector3dVector(P)
         t.points = o3d.utility.Vector3dVector(Q)
-        res = _reg.registration_icp(s, t, dmax, T, _reg.TransformationEstimationPointToPoint(False),
-                                    _reg.ICPConvergenceCriteria(max_iteration=int(cfg.iterations)))
+        res = _reg.registration_icp(
+            s,
+            t,
+            dmax,
+            T,
+            _reg.TransformationEstimationPointToPoint(False),
+            _reg.ICPConvergenceCriteria(max_iteration=int(cfg.iterations)),
+        )
         return np.asarray(res.transformation, dtype=np.float64).copy()
     tree = cKDTree(Q)
     for _ in range(int(cfg.iterations)):

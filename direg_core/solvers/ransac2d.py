@@ -4,6 +4,7 @@ Why not open3d in 2-D: its 3-point samples waste draws on a planar problem with 
 2-point sample fixes an SE(2) pose exactly, so the same number of draws hits an all-inlier sample
 far more often (probability w^2 instead of w^3).
 """
+
 from __future__ import annotations
 
 import math
@@ -33,8 +34,14 @@ PREEMPT_SUBSET = 512
 PREEMPT_KEEP = 0.05
 
 
-def _inlier_counts(hyp: tuple[np.ndarray, ...], px: np.ndarray, py: np.ndarray, qx: np.ndarray,
-                   qy: np.ndarray, tau2: np.float32) -> np.ndarray:
+def _inlier_counts(
+    hyp: tuple[np.ndarray, ...],
+    px: np.ndarray,
+    py: np.ndarray,
+    qx: np.ndarray,
+    qy: np.ndarray,
+    tau2: np.float32,
+) -> np.ndarray:
     """Correspondences within tau of each hypothesis ``(cos, sin, tx, ty)`` (float32, (B,))."""
     c, s, tx, ty = (h[:, None] for h in hyp)
     ex = c * px - s * py + tx - qx
@@ -49,7 +56,7 @@ def _required_iterations(inlier_fraction: float, confidence: float, sample_size:
     """Standard RANSAC bound: draws needed to hit one all-inlier sample with ``confidence``."""
     if not 0.0 < confidence < 1.0:
         return math.inf
-    p = inlier_fraction ** sample_size
+    p = inlier_fraction**sample_size
     if p <= 0.0:
         return math.inf
     if p >= 1.0:
@@ -57,8 +64,9 @@ def _required_iterations(inlier_fraction: float, confidence: float, sample_size:
     return math.log(1.0 - confidence) / math.log(1.0 - p)
 
 
-def _prior_cost(hyp: tuple[np.ndarray, ...], anchor: np.ndarray, cp: np.ndarray, cq: np.ndarray,
-                sigma: float) -> np.ndarray:
+def _prior_cost(
+    hyp: tuple[np.ndarray, ...], anchor: np.ndarray, cp: np.ndarray, cq: np.ndarray, sigma: float
+) -> np.ndarray:
     """0.5 (d / sigma)^2 per centred hypothesis (``cp``, ``cq``: the centroids), d how far it
     moves the input-frame point ``anchor``: a -> R (a - cp) + t + cq."""
     c, s, tx, ty = hyp
@@ -68,8 +76,13 @@ def _prior_cost(hyp: tuple[np.ndarray, ...], anchor: np.ndarray, cp: np.ndarray,
     return (0.5 / (sigma * sigma)) * (dx * dx + dy * dy)
 
 
-def ransac_2d(src: np.ndarray, tgt: np.ndarray, threshold: float, cfg: RansacConfig,
-              anchor: np.ndarray | None = None) -> SolverResult:
+def ransac_2d(
+    src: np.ndarray,
+    tgt: np.ndarray,
+    threshold: float,
+    cfg: RansacConfig,
+    anchor: np.ndarray | None = None,
+) -> SolverResult:
     """Robust SE(2) pose from putative correspondences ``src[k] <-> tgt[k]``.
 
     ``src``, ``tgt``: (K, 2) (or (K, 3) with z ignored) row-aligned points; ``threshold``: inlier
@@ -148,13 +161,21 @@ def ransac_2d(src: np.ndarray, tgt: np.ndarray, threshold: float, cfg: RansacCon
             if gate_r > 0:
                 keep &= np.abs(ang) <= gate_r
             if gate_t > 0:
-                keep &= np.hypot(tx + cq[0] - (c * cp[0] - s * cp[1]),
-                                 ty + cq[1] - (s * cp[0] + c * cp[1])) <= gate_t
+                keep &= (
+                    np.hypot(
+                        tx + cq[0] - (c * cp[0] - s * cp[1]), ty + cq[1] - (s * cp[0] + c * cp[1])
+                    )
+                    <= gate_t
+                )
             if not keep.any():
                 continue
             ang, c, s, tx, ty = ang[keep], c[keep], s[keep], tx[keep], ty[keep]
-        hyp = (c.astype(np.float32), s.astype(np.float32), tx.astype(np.float32),
-               ty.astype(np.float32))
+        hyp = (
+            c.astype(np.float32),
+            s.astype(np.float32),
+            tx.astype(np.float32),
+            ty.astype(np.float32),
+        )
         cost = 0.0 if a_in is None else _prior_cost(hyp, a_in, cp, cq, sigma)
         if sub is None:
             counts = _inlier_counts(hyp, px, py, qx, qy, tau2)
@@ -179,17 +200,28 @@ def ransac_2d(src: np.ndarray, tgt: np.ndarray, threshold: float, cfg: RansacCon
             break
 
     if best is None:
-        return failed_result(K, f"ransac_2d: no valid 2-point sample in {drawn} draws (all "
-                                f"pairs closer than ransac.min_sample_distance={min_d} m or with "
-                                f"segment lengths differing by > 2*threshold, or correcting the prior by more "
-                                f"than ransac.max_correction_m / max_correction_deg)", drawn)
+        return failed_result(
+            K,
+            f"ransac_2d: no valid 2-point sample in {drawn} draws (all "
+            f"pairs closer than ransac.min_sample_distance={min_d} m or with "
+            f"segment lengths differing by > 2*threshold, or correcting the prior by more "
+            f"than ransac.max_correction_m / max_correction_deg)",
+            drawn,
+        )
     ambiguity, rivals = _rivals(scored, best, best_score, cfg)
     T, inl = refine_staged(P, Q, _input_frame(best, cp, cq), tau, cfg)
     n = int(inl.sum())
-    return SolverResult(T=T, inliers=inl, inlier_ratio=n / K, num_inliers=n, iterations=drawn,
-                        ok=n >= 2, reason="" if n >= 2 else "fewer than 2 inliers",
-                        ambiguity=ambiguity,
-                        T_rivals=tuple(_input_frame(r, cp, cq) for r in rivals))
+    return SolverResult(
+        T=T,
+        inliers=inl,
+        inlier_ratio=n / K,
+        num_inliers=n,
+        iterations=drawn,
+        ok=n >= 2,
+        reason="" if n >= 2 else "fewer than 2 inliers",
+        ambiguity=ambiguity,
+        T_rivals=tuple(_input_frame(r, cp, cq) for r in rivals),
+    )
 
 
 def _input_frame(hyp: tuple, cp: np.ndarray, cq: np.ndarray) -> np.ndarray:
@@ -200,8 +232,12 @@ def _input_frame(hyp: tuple, cp: np.ndarray, cq: np.ndarray) -> np.ndarray:
     return T
 
 
-def _rivals(scored: list[tuple[tuple[np.ndarray, ...], np.ndarray]], best: tuple,
-            best_score: float, cfg: RansacConfig) -> tuple[float, list[tuple]]:
+def _rivals(
+    scored: list[tuple[tuple[np.ndarray, ...], np.ndarray]],
+    best: tuple,
+    best_score: float,
+    cfg: RansacConfig,
+) -> tuple[float, list[tuple]]:
     """(score (inliers, less any prior cost) of the best hypothesis that is another pose over
     the chosen one's, up to
     ``cfg.num_rivals`` rival hypotheses, best first); (0, []) without a rival.
@@ -235,4 +271,4 @@ def _rivals(scored: list[tuple[tuple[np.ndarray, ...], np.ndarray]], best: tuple
             support = max(0.0, float(scores[k]) / best_score)
         rivals.append((c[k], s[k], tx[k], ty[k]))
         candidate &= distinct(rivals[-1])
-    return support, rivals[:cfg.num_rivals]
+    return support, rivals[: cfg.num_rivals]

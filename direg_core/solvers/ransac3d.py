@@ -1,4 +1,5 @@
 """SE(3) RANSAC over putative correspondences with open3d (3-point samples), as FCGF / DiReg do."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -23,7 +24,9 @@ def _cloud(points: np.ndarray) -> o3d.geometry.PointCloud:
     return pc
 
 
-def ransac_3d(src: np.ndarray, tgt: np.ndarray, threshold: float, cfg: RansacConfig) -> SolverResult:
+def ransac_3d(
+    src: np.ndarray, tgt: np.ndarray, threshold: float, cfg: RansacConfig
+) -> SolverResult:
     """Robust SE(3) pose from putative correspondences ``src[k] <-> tgt[k]`` ((K, 3) each).
 
     open3d ``registration_ransac_based_on_correspondence``: 3-point samples, inlier distance
@@ -48,20 +51,30 @@ def ransac_3d(src: np.ndarray, tgt: np.ndarray, threshold: float, cfg: RansacCon
     cp, cq = P.mean(0), Q.mean(0)
     idx = np.arange(K, dtype=np.int32)
     corres = o3d.utility.Vector2iVector(np.stack([idx, idx], axis=1))
-    checkers = [_reg.CorrespondenceCheckerBasedOnEdgeLength(cfg.edge_length_ratio),
-                _reg.CorrespondenceCheckerBasedOnDistance(tau)]
+    checkers = [
+        _reg.CorrespondenceCheckerBasedOnEdgeLength(cfg.edge_length_ratio),
+        _reg.CorrespondenceCheckerBasedOnDistance(tau),
+    ]
     o3d.utility.random.seed(int(cfg.seed))
     res = _reg.registration_ransac_based_on_correspondence(
-        _cloud(P - cp), _cloud(Q - cq), corres, tau,
-        _reg.TransformationEstimationPointToPoint(False), 3, checkers,
-        _reg.RANSACConvergenceCriteria(int(cfg.iterations), float(cfg.confidence)))
+        _cloud(P - cp),
+        _cloud(Q - cq),
+        corres,
+        tau,
+        _reg.TransformationEstimationPointToPoint(False),
+        3,
+        checkers,
+        _reg.RANSACConvergenceCriteria(int(cfg.iterations), float(cfg.confidence)),
+    )
     Tc = np.asarray(res.transformation, dtype=np.float64)
     T = Tc.copy()
     T[:3, 3] = Tc[:3, 3] + cq - Tc[:3, :3] @ cp
     T, inl = refine_staged(P, Q, T, tau, cfg)
     n = int(inl.sum())
     if n < 3:
-        return failed_result(K, f"ransac_3d found no pose with >= 3 inliers within {tau} m",
-                             int(cfg.iterations))
-    return SolverResult(T=T, inliers=inl, inlier_ratio=n / K, num_inliers=n,
-                        iterations=int(cfg.iterations))
+        return failed_result(
+            K, f"ransac_3d found no pose with >= 3 inliers within {tau} m", int(cfg.iterations)
+        )
+    return SolverResult(
+        T=T, inliers=inl, inlier_ratio=n / K, num_inliers=n, iterations=int(cfg.iterations)
+    )

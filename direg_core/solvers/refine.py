@@ -1,4 +1,5 @@
 """The solvers' last stage: least-squares refits of a RANSAC pose on its inliers."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -10,8 +11,9 @@ from direg_core.solvers.rigid_fit import rigid_fit
 REFINE_ROUNDS = 3
 
 
-def refine_staged(P: np.ndarray, Q: np.ndarray, T: np.ndarray, tau: float,
-                  cfg: RansacConfig) -> tuple[np.ndarray, np.ndarray]:
+def refine_staged(
+    P: np.ndarray, Q: np.ndarray, T: np.ndarray, tau: float, cfg: RansacConfig
+) -> tuple[np.ndarray, np.ndarray]:
     """The solvers' last stage: ``refine`` at each ``cfg.refine_thresholds`` multiple of ``tau``
     in turn (nothing when ``cfg.refine`` is off); returns the pose and its inliers within ``tau``
     (the inlier ratio is defined at tau_1 whatever the stages were)."""
@@ -21,8 +23,14 @@ def refine_staged(P: np.ndarray, Q: np.ndarray, T: np.ndarray, tau: float,
     return T, residual_inliers(P, Q, T, tau)
 
 
-def refine(P: np.ndarray, Q: np.ndarray, T: np.ndarray, inliers: np.ndarray, tau: float,
-           rounds: int = REFINE_ROUNDS) -> tuple[np.ndarray, np.ndarray]:
+def refine(
+    P: np.ndarray,
+    Q: np.ndarray,
+    T: np.ndarray,
+    inliers: np.ndarray,
+    tau: float,
+    rounds: int = REFINE_ROUNDS,
+) -> tuple[np.ndarray, np.ndarray]:
     """Least-squares refit on the inliers, then recompute them; repeated up to ``rounds`` times.
 
     A minimal sample's pose carries the noise of 2-3 points; the refit averages it over all

@@ -1,4 +1,5 @@
 """The one result type of every pose solver, plus the input checks the solvers share."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -43,8 +44,15 @@ class SolverResult:
 
 def failed_result(num_correspondences: int, reason: str, iterations: int = 0) -> SolverResult:
     """Identity pose, no inliers, ``ok=False`` with ``reason``."""
-    return SolverResult(T=np.eye(4), inliers=np.zeros(num_correspondences, bool), inlier_ratio=0.0,
-                        num_inliers=0, iterations=iterations, ok=False, reason=reason)
+    return SolverResult(
+        T=np.eye(4),
+        inliers=np.zeros(num_correspondences, bool),
+        inlier_ratio=0.0,
+        num_inliers=0,
+        iterations=iterations,
+        ok=False,
+        reason=reason,
+    )
 
 
 def as_points(arr: object, name: str, dim: int, allow_extra_z: bool = False) -> np.ndarray:
@@ -67,14 +75,21 @@ def as_points(arr: object, name: str, dim: int, allow_extra_z: bool = False) -> 
     return a[:, :dim]
 
 
-def check_pair(src: object, tgt: object, dim: int, src_name: str = "src_corr_pts",
-               tgt_name: str = "tgt_corr_pts") -> tuple[np.ndarray, np.ndarray]:
+def check_pair(
+    src: object,
+    tgt: object,
+    dim: int,
+    src_name: str = "src_corr_pts",
+    tgt_name: str = "tgt_corr_pts",
+) -> tuple[np.ndarray, np.ndarray]:
     """Validate row-aligned correspondence points (same K, D = dim columns)."""
     P = as_points(src, src_name, dim, allow_extra_z=True)
     Q = as_points(tgt, tgt_name, dim, allow_extra_z=True)
     if len(P) != len(Q):
-        raise DiregInputError(f"{src_name} and {tgt_name} must be row-aligned correspondences; "
-                              f"got {len(P)} and {len(Q)} rows")
+        raise DiregInputError(
+            f"{src_name} and {tgt_name} must be row-aligned correspondences; "
+            f"got {len(P)} and {len(Q)} rows"
+        )
     return P, Q
 
 

@@ -1,4 +1,5 @@
 """Weighted least-squares rigid fit (Kabsch / Umeyama without scale) in 2-D or 3-D."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -23,7 +24,9 @@ def rigid_fit(src: np.ndarray, tgt: np.ndarray, weights: np.ndarray | None = Non
     P = as_points(src, "src", D)
     Q = as_points(tgt, "tgt", D)
     if len(P) != len(Q):
-        raise DiregInputError(f"rigid_fit: src and tgt must have the same rows, got {len(P)} and {len(Q)}")
+        raise DiregInputError(
+            f"rigid_fit: src and tgt must have the same rows, got {len(P)} and {len(Q)}"
+        )
     if weights is None:
         w = np.ones(len(P))
     else:
@@ -32,8 +35,9 @@ def rigid_fit(src: np.ndarray, tgt: np.ndarray, weights: np.ndarray | None = Non
             raise DiregInputError(f"rigid_fit: weights must be {len(P)} finite non-negative values")
     wsum = float(w.sum())
     if np.count_nonzero(w) < 2 or wsum <= 0:
-        raise DiregInputError(f"rigid_fit needs at least 2 points with positive weight, got "
-                              f"{np.count_nonzero(w)}")
+        raise DiregInputError(
+            f"rigid_fit needs at least 2 points with positive weight, got {np.count_nonzero(w)}"
+        )
     w = w / wsum
     pc, qc = w @ P, w @ Q
     H = ((P - pc) * w[:, None]).T @ (Q - qc)  # cross-covariance, D x D

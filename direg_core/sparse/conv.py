@@ -5,6 +5,7 @@ kernel (see ``kernel_map.kernel_offsets``), so
 ``dense.permute(2, ..., 1, 0).reshape(K^D, Cin, Cout)`` converts a dense conv weight (and
 ``permute(2, ..., 0, 1)`` a dense transposed-conv weight).
 """
+
 from __future__ import annotations
 
 import math
@@ -157,20 +158,30 @@ class SparseConv(nn.Module):
     ``method`` picks the kernel (see :func:`sparse_conv`); results agree to float rounding.
     """
 
-    def __init__(self, in_channels: int, out_channels: int, kernel_size: int = 3, stride: int = 1,
-                 dilation: int = 1, dim: int = 3, transposed: bool = False, bias: bool = False,
-                 method: str = "auto") -> None:
+    def __init__(
+        self,
+        in_channels: int,
+        out_channels: int,
+        kernel_size: int = 3,
+        stride: int = 1,
+        dilation: int = 1,
+        dim: int = 3,
+        transposed: bool = False,
+        bias: bool = False,
+        method: str = "auto",
+    ) -> None:
         super().__init__()
         if kernel_size < 1 or kernel_size % 2 == 0:
             raise DiregInputError(f"SparseConv kernel_size must be odd, got {kernel_size}")
         if stride < 1 or dilation < 1 or dim < 1:
-            raise DiregInputError(f"SparseConv needs stride, dilation, dim >= 1 "
-                                  f"(got {stride}, {dilation}, {dim})")
+            raise DiregInputError(
+                f"SparseConv needs stride, dilation, dim >= 1 (got {stride}, {dilation}, {dim})"
+            )
         self.in_channels, self.out_channels = in_channels, out_channels
         self.kernel_size, self.stride, self.dilation = kernel_size, stride, dilation
         self.dim, self.transposed = dim, transposed
         self.method = method  # see sparse_conv; "auto" picks by size
-        self.weight = nn.Parameter(torch.empty(kernel_size ** dim, in_channels, out_channels))
+        self.weight = nn.Parameter(torch.empty(kernel_size**dim, in_channels, out_channels))
         self.bias = nn.Parameter(torch.empty(out_channels)) if bias else None
         self.reset_parameters()
 
@@ -189,8 +200,9 @@ class SparseConv(nn.Module):
             if s == 1:
                 return transposed_submanifold_map(x.cache, x.stride, k, d), x.stride
             if x.stride % s:
-                raise DiregInputError(f"transposed conv with stride {s} cannot run on a tensor "
-                                      f"of stride {x.stride}")
+                raise DiregInputError(
+                    f"transposed conv with stride {s} cannot run on a tensor of stride {x.stride}"
+                )
             return transposed_map(x.cache, x.stride, k, s, d), x.stride // s
         if s == 1:
             return submanifold_map(x.cache, x.stride, k, d), x.stride
@@ -198,8 +210,10 @@ class SparseConv(nn.Module):
 
     def forward(self, x: SparseTensor) -> SparseTensor:
         if x.dim != self.dim or x.feats.shape[1] != self.in_channels:
-            raise DiregInputError(f"SparseConv(dim={self.dim}, in={self.in_channels}) got a "
-                                  f"tensor of dim {x.dim} with {x.feats.shape[1]} channels")
+            raise DiregInputError(
+                f"SparseConv(dim={self.dim}, in={self.in_channels}) got a "
+                f"tensor of dim {x.dim} with {x.feats.shape[1]} channels"
+            )
         kmap, out_stride = self.kernel_map(x)
         # A transposed map already runs coarse -> fine and tap k keeps weight k (ME convention),
         # so one code path serves every kind.
@@ -209,6 +223,8 @@ class SparseConv(nn.Module):
         return SparseTensor(x.cache.coords[out_stride], out, out_stride, x.cache)
 
     def extra_repr(self) -> str:
-        return (f"{self.in_channels}, {self.out_channels}, kernel_size={self.kernel_size}, "
-                f"stride={self.stride}, dilation={self.dilation}, dim={self.dim}, "
-                f"transposed={self.transposed}, bias={self.bias is not None}")
+        return (
+            f"{self.in_channels}, {self.out_channels}, kernel_size={self.kernel_size}, "
+            f"stride={self.stride}, dilation={self.dilation}, dim={self.dim}, "
+            f"transposed={self.transposed}, bias={self.bias is not None}"
+        )

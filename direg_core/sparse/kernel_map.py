@@ -15,6 +15,7 @@ Semantics follow MinkowskiEngine (hypercube kernels, cross-correlation like ``to
   at the occupied sites);
 - transposed: the strided map from the finer cached set, with in and out swapped.
 """
+
 from __future__ import annotations
 
 import itertools
@@ -58,9 +59,11 @@ class _Packer:
         total = 1
         for e in ext:
             total *= int(e)
-        if total >= 2 ** 62:
-            raise DiregInputError(f"voxel coordinate range {ext} is too large to hash into int64; "
-                                  "use a larger voxel size or crop the cloud")
+        if total >= 2**62:
+            raise DiregInputError(
+                f"voxel coordinate range {ext} is too large to hash into int64; "
+                "use a larger voxel size or crop the cloud"
+            )
         mult = [1] * len(ext)
         for d in range(len(ext) - 2, -1, -1):
             mult[d] = mult[d + 1] * int(ext[d + 1])
@@ -80,8 +83,10 @@ class _Packer:
 
 
 def _duplicate_error() -> DiregInputError:
-    return DiregInputError("sparse tensor has duplicate coordinates (the same voxel twice in one "
-                           "cloud); voxelise before batching")
+    return DiregInputError(
+        "sparse tensor has duplicate coordinates (the same voxel twice in one "
+        "cloud); voxelise before batching"
+    )
 
 
 @dataclass(eq=False)
@@ -113,8 +118,9 @@ class KernelMap:
         if self._split is None:
             ins = torch.split(self.in_idx, self.counts)
             outs = torch.split(self.out_idx, self.counts)
-            self._split = [(k, i, o) for k, (i, o) in enumerate(zip(ins, outs))
-                           if self.counts[k] > 0]
+            self._split = [
+                (k, i, o) for k, (i, o) in enumerate(zip(ins, outs)) if self.counts[k] > 0
+            ]
         return self._split
 
     def neighbour_table(self) -> Tensor:
@@ -125,8 +131,9 @@ class KernelMap:
         if self._table is None:
             dev = self.in_idx.device
             table = torch.full((self.n_out, self.volume), self.n_in, dtype=torch.int64, device=dev)
-            taps = torch.repeat_interleave(torch.arange(self.volume, device=dev),
-                                           torch.tensor(self.counts, device=dev))
+            taps = torch.repeat_interleave(
+                torch.arange(self.volume, device=dev), torch.tensor(self.counts, device=dev)
+            )
             table.view(-1).index_copy_(0, self.out_idx * self.volume + taps, self.in_idx)
             if self.identity is not None:
                 table[:, self.identity] = torch.arange(self.n_out, device=dev)
@@ -140,8 +147,9 @@ class KernelMap:
 
     def transposed(self) -> KernelMap:
         """The same taps seen from the other side (for a transposed conv)."""
-        return KernelMap(self.out_idx, self.in_idx, self.counts, self.n_out, self.n_in,
-                         self.identity)
+        return KernelMap(
+            self.out_idx, self.in_idx, self.counts, self.n_out, self.n_in, self.identity
+        )
 
 
 class _KeyTable:
@@ -239,7 +247,9 @@ class _CoordIndex:
         keys = self.packer.keys(coords)
         cells = self.packer.cells
         # Dense keys fit int32: half the memory traffic of every query pass.
-        self.dense = cells <= _DENSE_MAX_CELLS and cells <= _DENSE_MAX_CELLS_PER_ROW * max(1, len(coords))
+        self.dense = cells <= _DENSE_MAX_CELLS and cells <= _DENSE_MAX_CELLS_PER_ROW * max(
+            1, len(coords)
+        )
         if self.dense:
             self.table: _DenseTable | _KeyTable = _DenseTable(keys.int(), cells)
         else:
@@ -254,7 +264,9 @@ class _CoordIndex:
         return keys.int() if self.dense else keys
 
 
-def _coord_index(cache: CoordinateCache, stride: int, need_lo: Tensor, need_hi: Tensor) -> _CoordIndex:
+def _coord_index(
+    cache: CoordinateCache, stride: int, need_lo: Tensor, need_hi: Tensor
+) -> _CoordIndex:
     """The cached index of the set at ``stride`` whose box covers [need_lo, need_hi] (rebuilt,
     larger, if an earlier one does not: several maps at one stride share one table)."""
     key = ("index", stride)
@@ -271,8 +283,9 @@ def _coord_index(cache: CoordinateCache, stride: int, need_lo: Tensor, need_hi: 
     return index
 
 
-def _find_pairs(cache: CoordinateCache, in_stride: int, out_coords: Tensor,
-                offsets: Tensor) -> tuple[Tensor, Tensor, list[int]]:
+def _find_pairs(
+    cache: CoordinateCache, in_stride: int, out_coords: Tensor, offsets: Tensor
+) -> tuple[Tensor, Tensor, list[int]]:
     """All (in_row, out_row) with coord_in = coord_out + offset, grouped by offset, where the
     input set is the cached set at ``in_stride``."""
     if len(offsets) == 0 or len(out_coords) == 0:
@@ -290,8 +303,8 @@ def _find_pairs(cache: CoordinateCache, in_stride: int, out_coords: Tensor,
     outs: list[Tensor] = []
     counts: list[Tensor] = []
     for k0 in range(0, len(off_keys), step):
-        nk = len(off_keys[k0:k0 + step])
-        rows = index.table.lookup((out_keys[None, :] + off_keys[k0:k0 + step, None]).reshape(-1))
+        nk = len(off_keys[k0 : k0 + step])
+        rows = index.table.lookup((out_keys[None, :] + off_keys[k0 : k0 + step, None]).reshape(-1))
         hit = rows >= 0
         flat = hit.nonzero().squeeze(1)  # ascending: grouped by offset, outputs ascending
         ins.append(rows.index_select(0, flat).long())
@@ -310,8 +323,10 @@ def coords_at(cache: CoordinateCache, stride: int, from_stride: int) -> Tensor:
     if stride in cache.coords:
         return cache.coords[stride]
     if from_stride not in cache.coords or stride % from_stride:
-        raise DiregInputError(f"cannot derive stride {stride} coordinates from stride {from_stride} "
-                              f"(cached strides: {sorted(cache.coords)})")
+        raise DiregInputError(
+            f"cannot derive stride {stride} coordinates from stride {from_stride} "
+            f"(cached strides: {sorted(cache.coords)})"
+        )
     fine = cache.coords[from_stride]
     coarse = fine.clone()
     coarse[:, 1:] = torch.div(fine[:, 1:], stride, rounding_mode="floor") * stride
@@ -323,7 +338,9 @@ def coords_at(cache: CoordinateCache, stride: int, from_stride: int) -> Tensor:
     return out
 
 
-def submanifold_map(cache: CoordinateCache, stride: int, kernel_size: int, dilation: int = 1) -> KernelMap:
+def submanifold_map(
+    cache: CoordinateCache, stride: int, kernel_size: int, dilation: int = 1
+) -> KernelMap:
     """Kernel map of a stride-1 conv on the set at ``stride`` (output set = input set)."""
     key = (stride, kernel_size, dilation, "sub")
     if key not in cache.kernel_maps:
@@ -332,8 +349,9 @@ def submanifold_map(cache: CoordinateCache, stride: int, kernel_size: int, dilat
         centre = len(offsets) // 2
         # Offsets are symmetric (offset K-1-j = -offset j) and both sides are one set, so the
         # pairs of -o are those of o swapped: query only the first half of the taps.
-        half_in, half_out, counts = _find_pairs(cache, stride, coords,
-                                                offsets[:centre] * (stride * dilation))
+        half_in, half_out, counts = _find_pairs(
+            cache, stride, coords, offsets[:centre] * (stride * dilation)
+        )
         # Flipping the concatenation reverses the offset groups too: group j becomes K-1-j.
         i = torch.cat([half_in, half_out.flip(0)])
         o = torch.cat([half_out, half_in.flip(0)])
@@ -342,8 +360,9 @@ def submanifold_map(cache: CoordinateCache, stride: int, kernel_size: int, dilat
     return cache.kernel_maps[key]
 
 
-def transposed_submanifold_map(cache: CoordinateCache, stride: int, kernel_size: int,
-                               dilation: int = 1) -> KernelMap:
+def transposed_submanifold_map(
+    cache: CoordinateCache, stride: int, kernel_size: int, dilation: int = 1
+) -> KernelMap:
     """A stride-1 transposed conv's map: the submanifold map with its pairs swapped."""
     key = (stride, kernel_size, dilation, "sub_tr")
     if key not in cache.kernel_maps:
@@ -351,8 +370,9 @@ def transposed_submanifold_map(cache: CoordinateCache, stride: int, kernel_size:
     return cache.kernel_maps[key]
 
 
-def strided_map(cache: CoordinateCache, stride: int, kernel_size: int, conv_stride: int,
-                dilation: int = 1) -> KernelMap:
+def strided_map(
+    cache: CoordinateCache, stride: int, kernel_size: int, conv_stride: int, dilation: int = 1
+) -> KernelMap:
     """Kernel map of a conv from the set at ``stride`` down to the set at
     ``stride * conv_stride``."""
     key = (stride, kernel_size, dilation, "down", conv_stride)
@@ -365,14 +385,17 @@ def strided_map(cache: CoordinateCache, stride: int, kernel_size: int, conv_stri
     return cache.kernel_maps[key]
 
 
-def transposed_map(cache: CoordinateCache, stride: int, kernel_size: int, conv_stride: int,
-                   dilation: int = 1) -> KernelMap:
+def transposed_map(
+    cache: CoordinateCache, stride: int, kernel_size: int, conv_stride: int, dilation: int = 1
+) -> KernelMap:
     """Kernel map of a transposed conv from ``stride`` up onto the cached set at
     ``stride / conv_stride``."""
     if stride % conv_stride or (stride // conv_stride) not in cache.coords:
-        raise DiregInputError(f"transposed conv from stride {stride} needs the stride "
-                              f"{stride // conv_stride} coordinates of the encoder in the cache "
-                              f"(cached strides: {sorted(cache.coords)})")
+        raise DiregInputError(
+            f"transposed conv from stride {stride} needs the stride "
+            f"{stride // conv_stride} coordinates of the encoder in the cache "
+            f"(cached strides: {sorted(cache.coords)})"
+        )
     key = (stride, kernel_size, dilation, "up", conv_stride)
     if key not in cache.kernel_maps:
         down = strided_map(cache, stride // conv_stride, kernel_size, conv_stride, dilation)

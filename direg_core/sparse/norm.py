@@ -1,4 +1,5 @@
 """Point-wise layers on a SparseTensor: they transform ``feats`` and keep coords and cache."""
+
 from __future__ import annotations
 
 import torch
@@ -24,8 +25,11 @@ class BatchNorm(nn.Module):
             # Batch statistics of a single voxel are undefined (torch raises); a coarse level of
             # a tiny cloud can have one voxel, so use the running statistics, without updating them.
             bn = self.bn
-            return x.replace(F.batch_norm(x.feats, bn.running_mean, bn.running_var, bn.weight,
-                                          bn.bias, False, 0.0, bn.eps))
+            return x.replace(
+                F.batch_norm(
+                    x.feats, bn.running_mean, bn.running_var, bn.weight, bn.bias, False, 0.0, bn.eps
+                )
+            )
         return x.replace(self.bn(x.feats))
 
 

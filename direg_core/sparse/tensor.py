@@ -5,6 +5,7 @@ stride-1 voxel units, and a tensor at stride ``s`` has spatial coordinates that 
 ``s``. Every tensor derived from one input batch shares one :class:`CoordinateCache`, so the decoder
 finds the encoder's coordinate sets and kernel maps instead of rebuilding them.
 """
+
 from __future__ import annotations
 
 from collections.abc import Sequence
@@ -55,16 +56,22 @@ class SparseTensor:
 
     def __post_init__(self) -> None:
         if self.coords.ndim != 2 or self.coords.dtype != torch.int64:
-            raise DiregInputError(f"SparseTensor coords must be a (M, 1+D) int64 tensor, got "
-                                  f"{tuple(self.coords.shape)} {self.coords.dtype}")
+            raise DiregInputError(
+                f"SparseTensor coords must be a (M, 1+D) int64 tensor, got "
+                f"{tuple(self.coords.shape)} {self.coords.dtype}"
+            )
         if self.feats.ndim != 2 or len(self.feats) != len(self.coords):
-            raise DiregInputError(f"SparseTensor feats must be (M={len(self.coords)}, C), got "
-                                  f"{tuple(self.feats.shape)}")
+            raise DiregInputError(
+                f"SparseTensor feats must be (M={len(self.coords)}, C), got "
+                f"{tuple(self.feats.shape)}"
+            )
         # A fresh tensor registers its own coordinates; derived tensors arrive with them cached.
         cached = self.cache.coords.setdefault(self.stride, self.coords)
         if cached is not self.coords and cached.shape != self.coords.shape:
-            raise DiregInputError(f"coords at stride {self.stride} do not match the cache's "
-                                  f"({tuple(self.coords.shape)} vs {tuple(cached.shape)})")
+            raise DiregInputError(
+                f"coords at stride {self.stride} do not match the cache's "
+                f"({tuple(self.coords.shape)} vs {tuple(cached.shape)})"
+            )
 
     @property
     def dim(self) -> int:
@@ -88,8 +95,10 @@ def cat(*tensors: SparseTensor) -> SparseTensor:
     first = tensors[0]
     for t in tensors[1:]:
         if t.cache is not first.cache or t.stride != first.stride:
-            raise DiregInputError("cat needs tensors of one batch at one stride "
-                                  f"(strides {[x.stride for x in tensors]})")
+            raise DiregInputError(
+                "cat needs tensors of one batch at one stride "
+                f"(strides {[x.stride for x in tensors]})"
+            )
     return first.replace(torch.cat([t.feats for t in tensors], dim=1))
 
 
@@ -104,8 +113,9 @@ def batch_voxels(voxels: Sequence[Voxels], device: torch.device | str = "cpu") -
     dims = {v.coords.shape[1] for v in voxels}
     chans = {v.features.shape[1] for v in voxels}
     if len(dims) != 1 or len(chans) != 1:
-        raise DiregInputError(f"clouds in one batch must share D and C; got D {sorted(dims)}, "
-                              f"C {sorted(chans)}")
+        raise DiregInputError(
+            f"clouds in one batch must share D and C; got D {sorted(dims)}, C {sorted(chans)}"
+        )
     sizes = tuple(len(v) for v in voxels)
     if 0 in sizes:
         raise DiregInputError(f"cloud {sizes.index(0)} of the batch has no voxels")
@@ -113,8 +123,12 @@ def batch_voxels(voxels: Sequence[Voxels], device: torch.device | str = "cpu") -
     coords = np.concatenate([batch[:, None], np.concatenate([v.coords for v in voxels])], axis=1)
     feats = np.concatenate([v.features for v in voxels]).astype(np.float32, copy=False)
     cache = CoordinateCache(batch_sizes=sizes)
-    return SparseTensor(torch.as_tensor(coords, dtype=torch.int64, device=device),
-                        torch.as_tensor(feats, device=device), 1, cache)
+    return SparseTensor(
+        torch.as_tensor(coords, dtype=torch.int64, device=device),
+        torch.as_tensor(feats, device=device),
+        1,
+        cache,
+    )
 
 
 def split_rows(rows: Tensor, sizes: Sequence[int]) -> list[Tensor]:

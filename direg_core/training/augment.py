@@ -6,6 +6,7 @@ angle uniform in ``[-max_rotation_deg, max_rotation_deg]`` (360 gives a uniform 
 planar scan stays at z = 0). The 4x4 is kept so that pseudo-poses found in the original frames can
 be mapped into the augmented ones (and back, for the ``teacher_aug`` mode).
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -27,8 +28,9 @@ def random_rotation(dim: int, max_rotation_deg: float, rng: np.random.Generator)
     return rotation_about_axis(axis, angle)
 
 
-def augmentation_transform(points: np.ndarray, dim: int, cfg: AugmentConfig,
-                           rng: np.random.Generator) -> np.ndarray:
+def augmentation_transform(
+    points: np.ndarray, dim: int, cfg: AugmentConfig, rng: np.random.Generator
+) -> np.ndarray:
     """Draw ``T_aug_from_orig`` (4x4) for an (N, 3) cloud: rotate, then centre the rotated cloud."""
     T = np.eye(4)
     T[:3, :3] = random_rotation(dim, cfg.max_rotation_deg, rng)
@@ -38,8 +40,9 @@ def augmentation_transform(points: np.ndarray, dim: int, cfg: AugmentConfig,
     return T
 
 
-def augment_points(points: np.ndarray, dim: int, cfg: AugmentConfig,
-                   rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+def augment_points(
+    points: np.ndarray, dim: int, cfg: AugmentConfig, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
     """Augmented (N, 3) points and the ``T_aug_from_orig`` that produced them."""
     T = augmentation_transform(points, dim, cfg, rng)
     return points @ T[:3, :3].T + T[:3, 3], T
@@ -49,6 +52,12 @@ def transformed_scan(scan: Scan, T: np.ndarray) -> Scan:
     """A copy of ``scan`` moved by the 4x4 ``T`` (the arithmetic of :func:`augment_points`, so a
     scan rebuilt from a stored ``T_aug_from_orig`` has exactly the augmented points: the
     ``teacher_aug`` teacher registers these copies)."""
-    return Scan(points=scan.points @ T[:3, :3].T + T[:3, 3], features=scan.features,
-                feature_names=scan.feature_names, stamp_ns=scan.stamp_ns, frame_id=scan.frame_id,
-                drive=scan.drive, index=scan.index)
+    return Scan(
+        points=scan.points @ T[:3, :3].T + T[:3, 3],
+        features=scan.features,
+        feature_names=scan.feature_names,
+        stamp_ns=scan.stamp_ns,
+        frame_id=scan.frame_id,
+        drive=scan.drive,
+        index=scan.index,
+    )

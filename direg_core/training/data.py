@@ -9,6 +9,7 @@ point so pseudo-labels are exact).
 Data order and randomness are functions of (seed, epoch) and (seed, step) only, so a run resumed
 at any step draws the same batches, augmentations and loss samples as the run it continues.
 """
+
 from __future__ import annotations
 
 from collections import OrderedDict
@@ -54,7 +55,7 @@ def batch_indices(step: int, num_pairs: int, batch_size: int, seed: int) -> np.n
     spe = steps_per_epoch(num_pairs, batch_size)
     epoch, k = divmod(step, spe)
     order = epoch_order(num_pairs, seed, epoch)
-    return order[k * batch_size:(k + 1) * batch_size]
+    return order[k * batch_size : (k + 1) * batch_size]
 
 
 def step_rng(seed: int, step: int) -> np.random.Generator:
@@ -69,8 +70,13 @@ class PairData:
     small, but 3DMatch fragments are ~30k voxels each.
     """
 
-    def __init__(self, pairs: Sequence[ScanPair], cfg: DiregConfig, max_cached_pairs: int = 4096,
-                 voxelize_pair: Callable[[ScanPair], tuple[Voxels, Voxels]] | None = None):
+    def __init__(
+        self,
+        pairs: Sequence[ScanPair],
+        cfg: DiregConfig,
+        max_cached_pairs: int = 4096,
+        voxelize_pair: Callable[[ScanPair], tuple[Voxels, Voxels]] | None = None,
+    ):
         self.pairs = list(pairs)
         self.cfg = cfg
         self.dim = cfg.voxel.dim
@@ -92,7 +98,9 @@ class PairData:
         return f
 
     def _prior_frame_voxels(self, p: ScanPair) -> tuple[Voxels, Voxels]:
-        return voxelize_scan(p.source, self.cfg.voxel, p.T_prior), voxelize_scan(p.target, self.cfg.voxel)
+        return voxelize_scan(p.source, self.cfg.voxel, p.T_prior), voxelize_scan(
+            p.target, self.cfg.voxel
+        )
 
     def teacher_voxels(self, idx: int) -> tuple[Voxels, Voxels]:
         """Source voxelised after ``T_prior`` and target as is (``Registrar.voxelize_pair``'s)."""
@@ -106,8 +114,9 @@ class PairData:
             self._teacher.popitem(last=False)
         return vox
 
-    def _student_cloud(self, scan: Scan, rng: np.random.Generator
-                       ) -> tuple[Voxels, np.ndarray, np.ndarray]:
+    def _student_cloud(
+        self, scan: Scan, rng: np.random.Generator
+    ) -> tuple[Voxels, np.ndarray, np.ndarray]:
         pts, T = augment_points(scan.points, self.dim, self.cfg.train.augment, rng)
         vox = voxelize_points(pts[:, : self.dim], self.features(scan), self.cfg.voxel.voxel_size)
         return vox, T, scan.points[vox.kept, : self.dim]

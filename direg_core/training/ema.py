@@ -8,6 +8,7 @@ quickly at first and freezes towards the end.
 The update covers BatchNorm's running statistics too (DiReg averages the whole ``state_dict``):
 a teacher with the student's weights but stale statistics would normalise wrongly.
 """
+
 from __future__ import annotations
 
 import copy

@@ -29,6 +29,7 @@ difference, which on CPU would allocate gigabytes per step), and its distance is
 with grad for the chosen pairs only -- the gradient of a minimum reaches its arg-min alone, so
 value and gradient are FCGF's while the backward pass skips the (P, H) matrix.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -79,8 +80,13 @@ def pair_keys(i: np.ndarray, j: np.ndarray, n: int) -> np.ndarray:
     return np.asarray(i, np.int64) + np.asarray(j, np.int64) * n
 
 
-def _excluded(anchor_rows: np.ndarray, cand_rows: np.ndarray, points: np.ndarray,
-              cloud: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
+def _excluded(
+    anchor_rows: np.ndarray,
+    cand_rows: np.ndarray,
+    points: np.ndarray,
+    cloud: np.ndarray,
+    radius: float,
+) -> tuple[np.ndarray, np.ndarray]:
     """(anchor k, candidate h) index pairs with candidate h in the cloud of anchor k's matched
     point, closer than ``radius`` to it. A KD-tree keeps this O(P k) instead of a (P, H) matrix."""
     pts = np.asarray(points, np.float64)
@@ -89,14 +95,16 @@ def _excluded(anchor_rows: np.ndarray, cand_rows: np.ndarray, points: np.ndarray
     shifted = pts.copy()
     shifted[:, 0] += np.asarray(cloud, np.float64) * span
     rec = cKDTree(shifted[anchor_rows]).sparse_distance_matrix(
-        cKDTree(shifted[cand_rows]), radius, output_type="ndarray")
+        cKDTree(shifted[cand_rows]), radius, output_type="ndarray"
+    )
     keep = rec["v"] < radius  # the tree includes the boundary, the exclusion is strict
     return rec["i"][keep].astype(np.int64), rec["j"][keep].astype(np.int64)
 
 
 @torch.no_grad()
-def _hardest(anchors: Tensor, cands: Tensor,
-             excluded: tuple[np.ndarray, np.ndarray] | None) -> tuple[np.ndarray, np.ndarray]:
+def _hardest(
+    anchors: Tensor, cands: Tensor, excluded: tuple[np.ndarray, np.ndarray] | None
+) -> tuple[np.ndarray, np.ndarray]:
     """Nearest allowed candidate of every anchor: (column per row, rows that have one).
 
     Only the arg-min is needed here: the minimum's gradient reaches its arg-min alone, so the
@@ -117,12 +125,19 @@ def _mean_or_zero(x: Tensor, like: Tensor) -> Tensor:
     return x.mean() if x.numel() else like.sum() * 0.0
 
 
-def hardest_contrastive_loss(F0: Tensor, F1: Tensor, positives: np.ndarray,
-                             rng: np.random.Generator, num_pos: int = 1024, num_hn: int = 256,
-                             pos_margin: float = 0.1, neg_margin: float = 1.4,
-                             exclusion: NegativeExclusion | None = None,
-                             negatives: np.ndarray | None = None,
-                             rival_weight: float = 1.0) -> LossOutput:
+def hardest_contrastive_loss(
+    F0: Tensor,
+    F1: Tensor,
+    positives: np.ndarray,
+    rng: np.random.Generator,
+    num_pos: int = 1024,
+    num_hn: int = 256,
+    pos_margin: float = 0.1,
+    neg_margin: float = 1.4,
+    exclusion: NegativeExclusion | None = None,
+    negatives: np.ndarray | None = None,
+    rival_weight: float = 1.0,
+) -> LossOutput:
     """FCGF's ``contrastive_hardest_negative_loss`` (pos + neg, neg weight 1).
 
     ``F0`` (N0, C) / ``F1`` (N1, C) features, ``positives`` (P, 2) int64 rows of (F0 row, F1 row),
@@ -137,8 +152,11 @@ def hardest_contrastive_loss(F0: Tensor, F1: Tensor, positives: np.ndarray,
         return LossOutput(zero, zero, zero, 0, 0, 0)
     sel0 = rng.choice(N0, min(N0, num_hn), replace=False)
     sel1 = rng.choice(N1, min(N1, num_hn), replace=False)
-    sampled = (positives[rng.choice(len(positives), num_pos, replace=False)]
-               if len(positives) > num_pos else positives)
+    sampled = (
+        positives[rng.choice(len(positives), num_pos, replace=False)]
+        if len(positives) > num_pos
+        else positives
+    )
     pos0, pos1 = sampled[:, 0], sampled[:, 1]
     dev = F0.device
 
@@ -175,5 +193,13 @@ def hardest_contrastive_loss(F0: Tensor, F1: Tensor, positives: np.ndarray,
         d = feature_distances(F0[rows(negatives[:, 0])], F1[rows(negatives[:, 1])])
         rival_loss, num_rival = _mean_or_zero(F.relu(neg_margin - d).pow(2), F0), len(negatives)
         loss = loss + rival_weight * rival_loss
-    return LossOutput(loss, pos_loss, neg_loss, len(sampled), int(mask0.sum()), int(mask1.sum()),
-                      rival_loss, num_rival)
+    return LossOutput(
+        loss,
+        pos_loss,
+        neg_loss,
+        len(sampled),
+        int(mask0.sum()),
+        int(mask1.sum()),
+        rival_loss,
+        num_rival,
+    )

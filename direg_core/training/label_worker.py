@@ -9,6 +9,7 @@ pickled (a few hundred kB of numpy arrays per step).
 
 Both take one step at a time: ``submit(step)``, then ``result()`` before the next ``submit``.
 """
+
 from __future__ import annotations
 
 import os
@@ -39,8 +40,12 @@ class ThreadWorker:
     def __init__(self, label: Callable[[int, Any], Any], registrar: Any, threads: int) -> None:
         self._label, self._registrar = label, registrar
         # torch's intra-op pool is per thread: the labeller's share of the cores (threads.py).
-        self._pool = ThreadPoolExecutor(1, thread_name_prefix=THREAD_NAME,
-                                        initializer=torch.set_num_threads, initargs=(threads,))
+        self._pool = ThreadPoolExecutor(
+            1,
+            thread_name_prefix=THREAD_NAME,
+            initializer=torch.set_num_threads,
+            initargs=(threads,),
+        )
         self._future: Future | None = None
 
     def submit(self, step: int) -> None:
@@ -68,8 +73,9 @@ class ProcessWorker:
         # context pickles the shared tensors as handles, not copies.
         ctx = torch.multiprocessing.get_context("spawn")
         self._conn, child = ctx.Pipe()
-        self._proc = ctx.Process(target=_serve, args=(child, spec, model, threads),
-                                 name=THREAD_NAME, daemon=True)
+        self._proc = ctx.Process(
+            target=_serve, args=(child, spec, model, threads), name=THREAD_NAME, daemon=True
+        )
         try:
             with _sigint_ignored(), _pool_environment(threads):
                 self._proc.start()
@@ -79,7 +85,8 @@ class ProcessWorker:
             raise DiregInputError(
                 f"train.overlap_worker=process pickles the labeller for its process and could not: "
                 f"{e}; use train.overlap_worker=thread (e.g. with a locally defined registrar "
-                f"factory)") from e
+                f"factory)"
+            ) from e
         child.close()  # so a worker that dies shows as EOF here
         self._submitted = False
 
@@ -104,9 +111,11 @@ class ProcessWorker:
 
     def _dead(self) -> RuntimeError:
         self._proc.join(JOIN_TIMEOUT_S)
-        return RuntimeError(f"the labeller process (pid {self._proc.pid}) exited with code "
-                            f"{self._proc.exitcode} before returning its step (a traceback of its "
-                            f"own, if any, is on stderr)")
+        return RuntimeError(
+            f"the labeller process (pid {self._proc.pid}) exited with code "
+            f"{self._proc.exitcode} before returning its step (a traceback of its "
+            f"own, if any, is on stderr)"
+        )
 
     def shutdown(self) -> None:
         try:

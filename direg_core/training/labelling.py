@@ -5,6 +5,7 @@ A pure function of (step, the registrar's weights): everything random comes from
 another thread or process by a registrar holding the same weights gives the same batch. That is
 what lets ``overlap.py`` label the next step beside the student's half of this one.
 """
+
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
@@ -62,7 +63,7 @@ class StepLabeller:
         # The pool is labelled a batch at a time and stops once the batch is full: the same pairs
         # as labelling all of it and keeping the first usable ones, for less teacher time.
         for start in range(0, len(idx), tc.batch_size):
-            chunk = idx[start:start + tc.batch_size]
+            chunk = idx[start : start + tc.batch_size]
             with stats.timer("data"):
                 chunk_students = [self.data.student_pair(int(i), rng) for i in chunk]
             chunk_labels = self.labels(chunk, chunk_students, stats, registrar)
@@ -74,22 +75,39 @@ class StepLabeller:
             if len(labels) == tc.batch_size:
                 break
         with stats.timer("data"):
-            positives = [pl.positive_pairs(s.source_orig, s.target_orig, lab.T_target_from_source,
-                                           self.tau2, tc.max_positives_per_voxel)
-                         if lab.usable else np.zeros((0, 2), np.int64)
-                         for s, lab in zip(students, labels)]
-            negatives = [pl.rival_negatives(s.source_orig, s.target_orig, lab.T_target_from_source,
-                                            lab.T_rivals, self.tau2, self.excl)
-                         if tc.rival_negatives and lab.usable and lab.T_rivals
-                         else np.zeros((0, 2), np.int64)
-                         for s, lab in zip(students, labels)]
+            positives = [
+                pl.positive_pairs(
+                    s.source_orig,
+                    s.target_orig,
+                    lab.T_target_from_source,
+                    self.tau2,
+                    tc.max_positives_per_voxel,
+                )
+                if lab.usable
+                else np.zeros((0, 2), np.int64)
+                for s, lab in zip(students, labels)
+            ]
+            negatives = [
+                pl.rival_negatives(
+                    s.source_orig,
+                    s.target_orig,
+                    lab.T_target_from_source,
+                    lab.T_rivals,
+                    self.tau2,
+                    self.excl,
+                )
+                if tc.rival_negatives and lab.usable and lab.T_rivals
+                else np.zeros((0, 2), np.int64)
+                for s, lab in zip(students, labels)
+            ]
         stats.record_labels(candidates, labels, positives)
         if tc.rival_negatives:
             stats.values["rival_negatives_per_pair"] = float(np.mean([len(n) for n in negatives]))
         return LabelledBatch(students, positives, negatives, rng, stats)
 
-    def labels(self, idx: np.ndarray, students: Sequence[StudentPair], stats: StepStats,
-               registrar: Any) -> list[pl.PoseLabel]:
+    def labels(
+        self, idx: np.ndarray, students: Sequence[StudentPair], stats: StepStats, registrar: Any
+    ) -> list[pl.PoseLabel]:
         """Pseudo-poses (original frames) of the pairs ``idx``, from this mode's label source."""
         pairs = [self.data.pairs[i] for i in idx]
         if self.mode == "supervised":
@@ -105,27 +123,49 @@ class StepLabeller:
         with stats.timer("teacher"):
             if self.mode == "teacher_aug":
                 # Each augmented cloud is rotated and centred on its own: no prior relates them.
-                aug = [ScanPair(transformed_scan(p.source, s.T_aug_source),
-                                transformed_scan(p.target, s.T_aug_target), np.eye(4),
-                                prior_known=False)
-                       for p, s in zip(pairs, students)]
-                regs = registrar.register_many(aug, voxels=[(s.source, s.target) for s in students],
-                                               check_cycle=cycle, ambiguity_cutoff=amb)
+                aug = [
+                    ScanPair(
+                        transformed_scan(p.source, s.T_aug_source),
+                        transformed_scan(p.target, s.T_aug_target),
+                        np.eye(4),
+                        prior_known=False,
+                    )
+                    for p, s in zip(pairs, students)
+                ]
+                regs = registrar.register_many(
+                    aug,
+                    voxels=[(s.source, s.target) for s in students],
+                    check_cycle=cycle,
+                    ambiguity_cutoff=amb,
+                )
                 labels = pl.registration_labels(regs)
                 for lab, s in zip(labels, students):
                     lab.T_target_from_source = pl.map_pose_from_augmented(
-                        lab.T_target_from_source, s.T_aug_source, s.T_aug_target)
-                    lab.T_rivals = tuple(pl.map_pose_from_augmented(T, s.T_aug_source,
-                                                                    s.T_aug_target)
-                                         for T in lab.T_rivals)
+                        lab.T_target_from_source, s.T_aug_source, s.T_aug_target
+                    )
+                    lab.T_rivals = tuple(
+                        pl.map_pose_from_augmented(T, s.T_aug_source, s.T_aug_target)
+                        for T in lab.T_rivals
+                    )
             else:
                 regs = registrar.register_many(
-                    pairs, voxels=[self.data.teacher_voxels(i) for i in idx], check_cycle=cycle,
-                    ambiguity_cutoff=amb)
+                    pairs,
+                    voxels=[self.data.teacher_voxels(i) for i in idx],
+                    check_cycle=cycle,
+                    ambiguity_cutoff=amb,
+                )
                 labels = pl.registration_labels(regs)
         stats.add_registrations(regs)
-        return [pl.gate_label(lab, tc.min_label_inlier_ratio, tc.label_max_cycle_m,
-                              tc.label_max_cycle_deg, tc.label_max_ambiguity) for lab in labels]
+        return [
+            pl.gate_label(
+                lab,
+                tc.min_label_inlier_ratio,
+                tc.label_max_cycle_m,
+                tc.label_max_cycle_deg,
+                tc.label_max_ambiguity,
+            )
+            for lab in labels
+        ]
 
 
 @dataclass
@@ -143,5 +183,7 @@ class LabellerSpec:
     def build(self, model: nn.Module) -> tuple[StepLabeller, Any]:
         """(labeller, registrar around ``model``), caching voxels as the trainer's do."""
         registrar = self.registrar_factory(self.cfg, model, self.device)
-        data = PairData(self.pairs, self.cfg, voxelize_pair=getattr(registrar, "voxelize_pair", None))
+        data = PairData(
+            self.pairs, self.cfg, voxelize_pair=getattr(registrar, "voxelize_pair", None)
+        )
         return StepLabeller(self.cfg, self.mode, data, self.pool), registrar

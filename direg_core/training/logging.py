@@ -5,6 +5,7 @@ Records carry ``kind`` (``train``: losses and timings averaged since the previou
 ``epoch``. On resume the records past the checkpoint's step are dropped, so the file reads as one
 run.
 """
+
 from __future__ import annotations
 
 import json
@@ -60,6 +61,7 @@ def plot_curves(records: list[dict[str, Any]], png_path: str | Path) -> Path | N
     if not train and not val:
         return None
     import matplotlib
+
     matplotlib.use("Agg")  # headless: training runs on servers and in nodes
     import matplotlib.pyplot as plt
 
@@ -106,13 +108,18 @@ class StepStats:
     def add_registrations(self, regs: Sequence[Any]) -> None:
         """Split the teacher's time into network / matching / solver, from the Registrar's
         timings."""
-        for key, stage in (("network", "teacher_net"), ("matching", "teacher_nn"),
-                           ("solver", "teacher_ransac")):
+        for key, stage in (
+            ("network", "teacher_net"),
+            ("matching", "teacher_nn"),
+            ("solver", "teacher_ransac"),
+        ):
             self.times[stage] = self.times.get(stage, 0.0) + sum(
-                getattr(r, "timings", {}).get(key, 0.0) for r in regs)
+                getattr(r, "timings", {}).get(key, 0.0) for r in regs
+            )
 
-    def record_labels(self, candidates: Sequence[Any], labels: Sequence[Any],
-                      positives: Sequence[Any]) -> None:
+    def record_labels(
+        self, candidates: Sequence[Any], labels: Sequence[Any], positives: Sequence[Any]
+    ) -> None:
         """Label statistics: the usable fraction of the ``candidates`` the label source labelled;
         the inlier ratio and positives per pair of the ``labels`` kept for the student."""
         self.values["usable_labels"] = float(np.mean([lab.usable for lab in candidates]))

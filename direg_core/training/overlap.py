@@ -12,6 +12,7 @@ a step's labels are is a function of the run, not of thread timing: a run resume
 checkpoint (which stores the copy) continues bit-identically, and a worker process (the default
 on CPU: it escapes the GIL) labels exactly as a worker thread would.
 """
+
 from __future__ import annotations
 
 import copy
@@ -38,9 +39,14 @@ class OverlappedLabeller(Generic[T]):
     reads it (and so may a checkpoint's ``state_dict``).
     """
 
-    def __init__(self, teacher: nn.Module, make_registrar: Callable[[nn.Module], Any],
-                 label: Callable[[int, Any], T], spec: LabellerSpec | None = None,
-                 threads: int = 1) -> None:
+    def __init__(
+        self,
+        teacher: nn.Module,
+        make_registrar: Callable[[nn.Module], Any],
+        label: Callable[[int, Any], T],
+        spec: LabellerSpec | None = None,
+        threads: int = 1,
+    ) -> None:
         self.teacher = teacher
         self.model = copy.deepcopy(teacher).eval()
         for p in self.model.parameters():
@@ -79,9 +85,11 @@ class OverlappedLabeller(Generic[T]):
         """Start the worker now (a process takes seconds to import torch: the trainer starts it
         before its first validation, which hides that); ``take`` starts it otherwise."""
         if self._worker is None:
-            self._worker = (ThreadWorker(self._label, self.registrar, self._threads)
-                            if self._spec is None
-                            else ProcessWorker(self._spec, self.model, self._threads))
+            self._worker = (
+                ThreadWorker(self._label, self.registrar, self._threads)
+                if self._spec is None
+                else ProcessWorker(self._spec, self.model, self._threads)
+            )
 
     def discard(self) -> None:
         """Wait for a pending step and drop it (a later ``take`` recomputes it identically)."""
@@ -102,7 +110,9 @@ class OverlappedLabeller(Generic[T]):
 
     def _sync(self) -> None:
         with torch.no_grad():
-            for dst, src in zip(self.model.state_dict().values(), self.teacher.state_dict().values()):
+            for dst, src in zip(
+                self.model.state_dict().values(), self.teacher.state_dict().values()
+            ):
                 dst.copy_(src)
 
     def state_dict(self) -> dict[str, torch.Tensor]:

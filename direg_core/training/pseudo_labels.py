@@ -10,6 +10,7 @@ frames) never needs approximating in the augmented ones.
 On dense lines (guardrails) "every pair within tau_2" is many-to-many; an
 optional cap keeps, for every voxel on either side, only its ``max_per_voxel`` nearest partners.
 """
+
 from __future__ import annotations
 
 import math
@@ -48,8 +49,13 @@ class PoseLabel:
     T_rivals: tuple[np.ndarray, ...] = ()
 
 
-def gate_label(label: PoseLabel, min_inlier_ratio: float, max_cycle_m: float = 0.0,
-               max_cycle_deg: float = 0.0, max_ambiguity: float = 0.0) -> PoseLabel:
+def gate_label(
+    label: PoseLabel,
+    min_inlier_ratio: float,
+    max_cycle_m: float = 0.0,
+    max_cycle_deg: float = 0.0,
+    max_ambiguity: float = 0.0,
+) -> PoseLabel:
     """Mark a label unusable when its inlier ratio is below ``min_inlier_ratio``, its
     forward-backward disagreement above ``max_cycle_m`` / ``max_cycle_deg`` or its ambiguity at
     or above ``max_ambiguity`` (0 disables each).
@@ -63,8 +69,10 @@ def gate_label(label: PoseLabel, min_inlier_ratio: float, max_cycle_m: float = 0
     if min_inlier_ratio > 0 and label.inlier_ratio < min_inlier_ratio:
         why.append(f"inlier ratio {label.inlier_ratio:.3f} < gate {min_inlier_ratio}")
     rival = max_ambiguity > 0 and not label.ambiguity < max_ambiguity  # NaN fails
-    for value, limit, unit in ((label.cycle_error_m, max_cycle_m, "m"),
-                               (label.cycle_error_deg, max_cycle_deg, "deg")):
+    for value, limit, unit in (
+        (label.cycle_error_m, max_cycle_m, "m"),
+        (label.cycle_error_deg, max_cycle_deg, "deg"),
+    ):
         # NaN fails, except where the teacher skipped the check because the pose has a rival
         if limit > 0 and not value <= limit and not (rival and math.isnan(value)):
             why.append(f"forward-backward disagreement {value:.2f} {unit} > gate {limit}")
@@ -77,15 +85,19 @@ def gate_label(label: PoseLabel, min_inlier_ratio: float, max_cycle_m: float = 0
 
 def labels_to_state(labels: Sequence[PoseLabel]) -> dict[str, torch.Tensor]:
     """Labels as tensors (checkpointable with ``weights_only`` loading)."""
-    return {"T": torch.from_numpy(np.stack([x.T_target_from_source for x in labels])),
-            "inlier_ratio": torch.tensor([x.inlier_ratio for x in labels], dtype=torch.float64),
-            "usable": torch.tensor([x.usable for x in labels])}
+    return {
+        "T": torch.from_numpy(np.stack([x.T_target_from_source for x in labels])),
+        "inlier_ratio": torch.tensor([x.inlier_ratio for x in labels], dtype=torch.float64),
+        "usable": torch.tensor([x.usable for x in labels]),
+    }
 
 
 def labels_from_state(state: dict[str, torch.Tensor]) -> list[PoseLabel]:
     """Inverse of :func:`labels_to_state` (reasons are not kept)."""
-    return [PoseLabel(T.numpy().copy(), float(r), bool(u))
-            for T, r, u in zip(state["T"], state["inlier_ratio"], state["usable"])]
+    return [
+        PoseLabel(T.numpy().copy(), float(r), bool(u))
+        for T, r, u in zip(state["T"], state["inlier_ratio"], state["usable"])
+    ]
 
 
 def _rank_within_groups(groups: np.ndarray, dist: np.ndarray) -> np.ndarray:
@@ -99,8 +111,13 @@ def _rank_within_groups(groups: np.ndarray, dist: np.ndarray) -> np.ndarray:
     return rank
 
 
-def positive_pairs(src_points: np.ndarray, tgt_points: np.ndarray, T_target_from_source: np.ndarray,
-                   radius: float, max_per_voxel: int = 0) -> np.ndarray:
+def positive_pairs(
+    src_points: np.ndarray,
+    tgt_points: np.ndarray,
+    T_target_from_source: np.ndarray,
+    radius: float,
+    max_per_voxel: int = 0,
+) -> np.ndarray:
     """(P, 2) int64 ``[i_src, j_tgt]`` with ``||T p_src(i) - p_tgt(j)|| < radius``, sorted.
 
     ``src_points`` (M, D), ``tgt_points`` (K, D), D = 2 or 3, in their own frames. With
@@ -116,15 +133,22 @@ def positive_pairs(src_points: np.ndarray, tgt_points: np.ndarray, T_target_from
     keep = d < radius
     i, j, d = i[keep], j[keep], d[keep]
     if max_per_voxel > 0 and len(i):
-        keep = ((_rank_within_groups(i, d) < max_per_voxel)
-                & (_rank_within_groups(j, d) < max_per_voxel))
+        keep = (_rank_within_groups(i, d) < max_per_voxel) & (
+            _rank_within_groups(j, d) < max_per_voxel
+        )
         i, j = i[keep], j[keep]
     pairs = np.stack([i, j], axis=1)
     return pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))]
 
 
-def rival_negatives(src_points: np.ndarray, tgt_points: np.ndarray, T_target_from_source: np.ndarray,
-                    T_rivals: Sequence[np.ndarray], radius: float, exclusion: float) -> np.ndarray:
+def rival_negatives(
+    src_points: np.ndarray,
+    tgt_points: np.ndarray,
+    T_target_from_source: np.ndarray,
+    T_rivals: Sequence[np.ndarray],
+    radius: float,
+    exclusion: float,
+) -> np.ndarray:
     """(M, 2) int64 ``[i_src, j_tgt]``: the pairs rival poses would make positives, as negatives.
 
     A slide along periodic posts pairs each post with its neighbour; under the label's pose those
@@ -142,28 +166,40 @@ def rival_negatives(src_points: np.ndarray, tgt_points: np.ndarray, T_target_fro
     return pairs[far]
 
 
-def map_pose_to_augmented(T_target_from_source: np.ndarray, T_aug_src: np.ndarray,
-                          T_aug_tgt: np.ndarray) -> np.ndarray:
+def map_pose_to_augmented(
+    T_target_from_source: np.ndarray, T_aug_src: np.ndarray, T_aug_tgt: np.ndarray
+) -> np.ndarray:
     """The same pose between the augmented frames: ``T_aug_tgt @ T @ inv(T_aug_src)``."""
     return T_aug_tgt @ T_target_from_source @ np.linalg.inv(T_aug_src)
 
 
-def map_pose_from_augmented(T_augt_from_augs: np.ndarray, T_aug_src: np.ndarray,
-                            T_aug_tgt: np.ndarray) -> np.ndarray:
+def map_pose_from_augmented(
+    T_augt_from_augs: np.ndarray, T_aug_src: np.ndarray, T_aug_tgt: np.ndarray
+) -> np.ndarray:
     """A pose found between augmented frames, back in the original frames (``teacher_aug``)."""
     return np.linalg.inv(T_aug_tgt) @ T_augt_from_augs @ T_aug_src
 
 
 def registration_labels(regs: Sequence[Any]) -> list[PoseLabel]:
     """Labels from ``Registrar`` results (the teacher): its pose, its unsupervised inlier ratio."""
-    return [PoseLabel(r.T_target_from_source, float(r.inlier_ratio), bool(r.ok), r.reason,
-                      float(r.cycle_error_m), float(r.cycle_error_deg), float(r.ambiguity),
-                      r.T_rivals_target_from_source)
-            for r in regs]
+    return [
+        PoseLabel(
+            r.T_target_from_source,
+            float(r.inlier_ratio),
+            bool(r.ok),
+            r.reason,
+            float(r.cycle_error_m),
+            float(r.cycle_error_deg),
+            float(r.ambiguity),
+            r.T_rivals_target_from_source,
+        )
+        for r in regs
+    ]
 
 
-def fpfh_label(T_prior: np.ndarray, source_voxels: Voxels, target_voxels: Voxels,
-               cfg: DiregConfig) -> PoseLabel:
+def fpfh_label(
+    T_prior: np.ndarray, source_voxels: Voxels, target_voxels: Voxels, cfg: DiregConfig
+) -> PoseLabel:
     """SGP's bootstrap label: FPFH + the same RANSAC on the prior-frame voxels of one pair.
 
     Its confidence is the FPFH correspondences' inlier ratio under the RANSAC pose (SGP's
@@ -171,6 +207,13 @@ def fpfh_label(T_prior: np.ndarray, source_voxels: Voxels, target_voxels: Voxels
     """
     from direg_core.evaluation.baselines import fpfh_register  # late: pulls in open3d
 
-    res = fpfh_register(source_voxels.points, target_voxels.points, cfg.voxel.dim,
-                        cfg.voxel.voxel_size, cfg.ransac, cfg.icp, top_k=cfg.matching.top_k)
+    res = fpfh_register(
+        source_voxels.points,
+        target_voxels.points,
+        cfg.voxel.dim,
+        cfg.voxel.voxel_size,
+        cfg.ransac,
+        cfg.icp,
+        top_k=cfg.matching.top_k,
+    )
     return PoseLabel(res.T @ T_prior, float(res.inlier_ratio), bool(res.ok), res.reason)

@@ -1,4 +1,5 @@
 """The student's half of a training step: forward, hardest-contrastive loss, SGD, EMA."""
+
 from __future__ import annotations
 
 from collections.abc import Sequence
@@ -14,10 +15,19 @@ from direg_core.training.hardest_contrastive import NegativeExclusion, hardest_c
 from direg_core.training.logging import StepStats
 
 
-def student_step(student: nn.Module, teacher: nn.Module | None, optimizer: torch.optim.Optimizer,
-                 students: Sequence[StudentPair], positives: Sequence[np.ndarray],
-                 rng: np.random.Generator, cfg: DiregConfig, device: str, alpha: float,
-                 stats: StepStats, negatives: Sequence[np.ndarray] | None = None) -> None:
+def student_step(
+    student: nn.Module,
+    teacher: nn.Module | None,
+    optimizer: torch.optim.Optimizer,
+    students: Sequence[StudentPair],
+    positives: Sequence[np.ndarray],
+    rng: np.random.Generator,
+    cfg: DiregConfig,
+    device: str,
+    alpha: float,
+    stats: StepStats,
+    negatives: Sequence[np.ndarray] | None = None,
+) -> None:
     """Student forward on the labelled pairs, hardest-contrastive loss, SGD step, EMA update.
 
     Sources and targets go through two forwards, as FCGF's trainer does (BatchNorm statistics
@@ -37,26 +47,46 @@ def student_step(student: nn.Module, teacher: nn.Module | None, optimizer: torch
         o0, o1 = np.cumsum([0] + n0[:-1]), np.cumsum([0] + n1[:-1])
         pos = np.concatenate([positives[k] + [a, b] for k, a, b in zip(keep, o0, o1)])
         # Rival negatives (train.rival_negatives) offset like the positives; None: the paper's loss.
-        neg = (np.concatenate([negatives[k] + [a, b] for k, a, b in zip(keep, o0, o1)])
-               if negatives is not None and cfg.train.rival_negatives else None)
+        neg = (
+            np.concatenate([negatives[k] + [a, b] for k, a, b in zip(keep, o0, o1)])
+            if negatives is not None and cfg.train.rival_negatives
+            else None
+        )
         excl = NegativeExclusion(
             points0=np.concatenate([s.source.points for s in sp]),
             points1=np.concatenate([s.target.points for s in sp]),
-            cloud0=np.repeat(np.arange(len(sp)), n0), cloud1=np.repeat(np.arange(len(sp)), n1),
-            radius=tc.neg_exclusion_voxels * cfg.voxel.voxel_size)
+            cloud0=np.repeat(np.arange(len(sp)), n0),
+            cloud1=np.repeat(np.arange(len(sp)), n1),
+            radius=tc.neg_exclusion_voxels * cfg.voxel.voxel_size,
+        )
     with stats.timer("student_fwd_loss"):
         student.train()
         f0 = torch.cat(extract_features(student, [s.source for s in sp], device, grad=True))
         f1 = torch.cat(extract_features(student, [s.target for s in sp], device, grad=True))
-        out = hardest_contrastive_loss(f0, f1, pos, rng, tc.num_pos_per_batch, tc.num_neg_per_batch,
-                                       tc.pos_margin, tc.neg_margin, excl, neg, tc.rival_weight)
+        out = hardest_contrastive_loss(
+            f0,
+            f1,
+            pos,
+            rng,
+            tc.num_pos_per_batch,
+            tc.num_neg_per_batch,
+            tc.pos_margin,
+            tc.neg_margin,
+            excl,
+            neg,
+            tc.rival_weight,
+        )
     with stats.timer("backward_ema"):
         optimizer.zero_grad(set_to_none=True)
         out.loss.backward()
         optimizer.step()
         if teacher is not None:
             update_teacher(teacher, student, alpha)
-    stats.values.update(loss=out.loss.item(), pos_loss=out.pos_loss.item(),
-                        neg_loss=out.neg_loss.item(), sampled_positives=float(out.num_pos))
+    stats.values.update(
+        loss=out.loss.item(),
+        pos_loss=out.pos_loss.item(),
+        neg_loss=out.neg_loss.item(),
+        sampled_positives=float(out.num_pos),
+    )
     if out.rival_loss is not None:
         stats.values.update(rival_loss=out.rival_loss.item(), rival_negatives=float(out.num_rival))

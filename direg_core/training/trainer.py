@@ -12,6 +12,7 @@ Modes: ``direg``; ``shared`` (the teacher *is* the student, used in eval mode wi
 verifier, the first round from FPFH + RANSAC). Model selection uses the unsupervised validation
 FMR (``validation.py``), so no mode but ``supervised`` ever sees ``T_gt``.
 """
+
 from __future__ import annotations
 
 import signal
@@ -76,18 +77,27 @@ class Trainer:
     ``out_dir/last.pt``).
     """
 
-    def __init__(self, cfg: DiregConfig, train_pairs: Sequence[ScanPair],
-                 val_pairs: Sequence[ScanPair], out_dir: str | Path, *,
-                 model: nn.Module | None = None, registrar_factory: RegistrarFactory | None = None,
-                 resume_from: str | Path | bool | None = None) -> None:
+    def __init__(
+        self,
+        cfg: DiregConfig,
+        train_pairs: Sequence[ScanPair],
+        val_pairs: Sequence[ScanPair],
+        out_dir: str | Path,
+        *,
+        model: nn.Module | None = None,
+        registrar_factory: RegistrarFactory | None = None,
+        resume_from: str | Path | bool | None = None,
+    ) -> None:
         tc = cfg.train
         if len(train_pairs) == 0:
             raise DiregInputError("no training pairs (check data.paths and data.mining)")
         if tc.mode == "supervised":
             missing = [p.name or str(i) for i, p in enumerate(train_pairs) if p.T_gt is None]
             if missing:
-                raise DiregInputError(f"train.mode=supervised needs T_gt on every training pair; "
-                                      f"{len(missing)} lack it (first: {missing[:3]})")
+                raise DiregInputError(
+                    f"train.mode=supervised needs T_gt on every training pair; "
+                    f"{len(missing)} lack it (first: {missing[:3]})"
+                )
         self.cfg, self.mode, self.out_dir = cfg, tc.mode, Path(out_dir)
         self.out_dir.mkdir(parents=True, exist_ok=True)
         self.device = tc.device
@@ -99,14 +109,17 @@ class Trainer:
         torch.manual_seed(tc.seed)
         if model is None:
             from direg_core.model import build_model  # late: the model package is heavy
+
             model = build_model(cfg)
         self.student = model.to(self.device)
         self.teacher = make_teacher(self.student) if self.mode in EMA_MODES else self.student
-        self.optimizer = torch.optim.SGD(self.student.parameters(), lr=tc.lr, momentum=tc.momentum,
-                                         weight_decay=tc.weight_decay)
+        self.optimizer = torch.optim.SGD(
+            self.student.parameters(), lr=tc.lr, momentum=tc.momentum, weight_decay=tc.weight_decay
+        )
         self.scheduler = torch.optim.lr_scheduler.ExponentialLR(self.optimizer, tc.lr_decay)
         if registrar_factory is None:
             from direg_core.registrar import Registrar  # late: pulls in matching, solvers, open3d
+
             registrar_factory = Registrar
         # One Registrar holds the teacher (the student in shared / supervised / sgp modes): its
         # poses label training pairs and score validation pairs, with the teacher's matching.
@@ -124,11 +137,16 @@ class Trainer:
         if overlapped:
             spec = None
             if tc.overlap_worker == "process" and torch.device(self.device).type == "cpu":
-                spec = LabellerSpec(tcfg, self.mode, self.train_data.pairs, pool, registrar_factory,
-                                    self.device)
+                spec = LabellerSpec(
+                    tcfg, self.mode, self.train_data.pairs, pool, registrar_factory, self.device
+                )
             self.labeller = OverlappedLabeller(
-                self.teacher, lambda m: registrar_factory(tcfg, m, self.device), self.labelling, spec,
-                threads=self.threads.labeller)
+                self.teacher,
+                lambda m: registrar_factory(tcfg, m, self.device),
+                self.labelling,
+                spec,
+                threads=self.threads.labeller,
+            )
         self.spe = steps_per_epoch(len(train_pairs), self.draw)
         self.planned_steps = tc.max_steps if tc.max_steps > 0 else tc.epochs * self.spe
         self.val_interval = tc.val_every_steps if tc.val_every_steps > 0 else self.spe
@@ -152,23 +170,37 @@ class Trainer:
         """Relabel every training pair (FPFH first, then the current model) behind a verifier."""
         t0, data, n = time.perf_counter(), self.train_data, len(self.train_data)
         if self.sgp_round_epoch < 0:
-            labels = [pl.fpfh_label(data.pairs[i].T_prior, *data.teacher_voxels(i), self.cfg)
-                      for i in range(n)]
+            labels = [
+                pl.fpfh_label(data.pairs[i].T_prior, *data.teacher_voxels(i), self.cfg)
+                for i in range(n)
+            ]
             source = "fpfh"
         else:
             self.teacher.eval()
             labels, B = [], self.cfg.train.batch_size
             for s in range(0, n, B):
                 ids = range(s, min(n, s + B))
-                labels += pl.registration_labels(self.registrar.register_many(
-                    [data.pairs[i] for i in ids], voxels=[data.teacher_voxels(i) for i in ids]))
+                labels += pl.registration_labels(
+                    self.registrar.register_many(
+                        [data.pairs[i] for i in ids], voxels=[data.teacher_voxels(i) for i in ids]
+                    )
+                )
             source = "model"
-        self.labelling.sgp_labels = [pl.gate_label(lab, self.cfg.train.sgp_min_fitness) for lab in labels]
+        self.labelling.sgp_labels = [
+            pl.gate_label(lab, self.cfg.train.sgp_min_fitness) for lab in labels
+        ]
         self.sgp_round_epoch = epoch
-        self.log.write({"kind": "labels", "step": self.step, "epoch": epoch, "source": source,
-                        "usable": float(np.mean([lab.usable for lab in self.labelling.sgp_labels])),
-                        "mean_fitness": float(np.mean([lab.inlier_ratio for lab in labels])),
-                        "time_s": time.perf_counter() - t0})
+        self.log.write(
+            {
+                "kind": "labels",
+                "step": self.step,
+                "epoch": epoch,
+                "source": source,
+                "usable": float(np.mean([lab.usable for lab in self.labelling.sgp_labels])),
+                "mean_fitness": float(np.mean([lab.inlier_ratio for lab in labels])),
+                "time_s": time.perf_counter() - t0,
+            }
+        )
 
     def _train_step(self, prefetch: bool = False) -> StepStats:
         """One step; with the overlapped labeller, ``prefetch`` starts labelling the next one."""
@@ -182,8 +214,19 @@ class Trainer:
         tc, stats = self.cfg.train, batch.stats
         alpha = ema_momentum(self.step, self.total_steps, tc.ema_start, tc.ema_end)
         teacher = self.teacher if self.mode in EMA_MODES else None
-        student_step(self.student, teacher, self.optimizer, batch.students, batch.positives,
-                     batch.rng, self.cfg, self.device, alpha, stats, batch.negatives)
+        student_step(
+            self.student,
+            teacher,
+            self.optimizer,
+            batch.students,
+            batch.positives,
+            batch.rng,
+            self.cfg,
+            self.device,
+            alpha,
+            stats,
+            batch.negatives,
+        )
         stats.values["alpha"] = alpha
         stats.values["lr"] = self.optimizer.param_groups[0]["lr"]
         return stats
@@ -199,27 +242,45 @@ class Trainer:
         if improved:
             self.best_key, self.best_step = res.selection_key(), self.step
             self._save("best.pt")
-        self.log.write({"kind": "val", "step": self.step, "epoch": self.step / self.spe,
-                        **res.as_record(), "best": improved})
+        self.log.write(
+            {
+                "kind": "val",
+                "step": self.step,
+                "epoch": self.step / self.spe,
+                **res.as_record(),
+                "best": improved,
+            }
+        )
         return res
 
     def _state(self) -> ckpt_io.Checkpoint:
-        ts: dict[str, Any] = {"total_steps": self.total_steps, "elapsed_s": self.elapsed_s,
-                              "best_key": list(self.best_key) if self.best_key else None,
-                              "best_step": self.best_step, "last_val_step": self.last_val_step,
-                              "mode": self.mode, "mid_step": self._in_step,
-                              "sgp_round_epoch": self.sgp_round_epoch,
-                              "last_val": asdict(self.last_val) if self.last_val else None}
+        ts: dict[str, Any] = {
+            "total_steps": self.total_steps,
+            "elapsed_s": self.elapsed_s,
+            "best_key": list(self.best_key) if self.best_key else None,
+            "best_step": self.best_step,
+            "last_val_step": self.last_val_step,
+            "mode": self.mode,
+            "mid_step": self._in_step,
+            "sgp_round_epoch": self.sgp_round_epoch,
+            "last_val": asdict(self.last_val) if self.last_val else None,
+        }
         if self.labelling.sgp_labels is not None:
             ts["sgp_labels"] = pl.labels_to_state(self.labelling.sgp_labels)
         if self.labeller is not None:
             ts["label_teacher"] = self.labeller.state_dict()
         return ckpt_io.Checkpoint(
-            config=self.cfg, model=self.student.state_dict(), teacher=self.teacher.state_dict(),
-            optimizer=self.optimizer.state_dict(), scheduler=self.scheduler.state_dict(),
-            step=self.step, epoch=self.step // self.spe,
+            config=self.cfg,
+            model=self.student.state_dict(),
+            teacher=self.teacher.state_dict(),
+            optimizer=self.optimizer.state_dict(),
+            scheduler=self.scheduler.state_dict(),
+            step=self.step,
+            epoch=self.step // self.spe,
             best_metric=self.best_key[0] if self.best_key else None,
-            rng=ckpt_io.rng_states(), trainer_state=ts)
+            rng=ckpt_io.rng_states(),
+            trainer_state=ts,
+        )
 
     def _save(self, name: str) -> Path:
         return ckpt_io.save_checkpoint(self.out_dir / name, self._state())
@@ -234,7 +295,11 @@ class Trainer:
         self.optimizer.load_state_dict(cast(dict[str, Any], ck.optimizer))
         self.scheduler.load_state_dict(cast(dict[str, Any], ck.scheduler))
         ckpt_io.set_rng_states(ck.rng)
-        self.step, self.total_steps, self.elapsed_s = ck.step, int(ts["total_steps"]), ts["elapsed_s"]
+        self.step, self.total_steps, self.elapsed_s = (
+            ck.step,
+            int(ts["total_steps"]),
+            ts["elapsed_s"],
+        )
         self.best_key = tuple(ts["best_key"]) if ts.get("best_key") else None
         self.best_step, self.last_val_step = ts.get("best_step"), int(ts.get("last_val_step", -1))
         self.sgp_round_epoch = int(ts.get("sgp_round_epoch", -1))
@@ -285,8 +350,9 @@ class Trainer:
         budget = self.cfg.train.time_budget_s
         return "time_budget" if budget > 0 and self.elapsed_s >= budget else None
 
-    def fit(self, progress: bool = True, until_step: int | None = None,
-            keep_labeller: bool = False) -> TrainResult:
+    def fit(
+        self, progress: bool = True, until_step: int | None = None, keep_labeller: bool = False
+    ) -> TrainResult:
         """Train until the planned steps, the time budget or ``until_step`` (which keeps the plan
         and so the EMA schedule: a later resume continues the same run). Ctrl-C finishes the
         current step, writes ``last.pt`` and re-raises ``KeyboardInterrupt``.
@@ -300,8 +366,13 @@ class Trainer:
             old_handler = signal.signal(signal.SIGINT, self._on_sigint)
         t_start, elapsed0, run_steps, step_time = time.perf_counter(), self.elapsed_s, 0, 0.0
         window = Window()
-        bar = tqdm(total=self.total_steps, initial=self.step, disable=not progress,
-                   desc=f"train[{self.mode}]", dynamic_ncols=True)
+        bar = tqdm(
+            total=self.total_steps,
+            initial=self.step,
+            disable=not progress,
+            desc=f"train[{self.mode}]",
+            dynamic_ncols=True,
+        )
         try:
             if self.labeller is not None and self.step + 1 < self._last_step(until_step):
                 self.labeller.start()
@@ -310,7 +381,11 @@ class Trainer:
                 self._validate()
             while (stopped_by := self._stop_reason(until_step)) is None:
                 epoch = self.step // self.spe
-                if self.mode == "sgp" and epoch % tc.sgp_every_epochs == 0 and self.sgp_round_epoch != epoch:
+                if (
+                    self.mode == "sgp"
+                    and epoch % tc.sgp_every_epochs == 0
+                    and self.sgp_round_epoch != epoch
+                ):
                     bar.set_postfix_str("stage=label")
                     self._sgp_round(epoch)
                 t0 = time.perf_counter()
@@ -330,15 +405,19 @@ class Trainer:
                 if validate_now:
                     bar.set_postfix_str("stage=validate")
                     self._validate()
-                if budget > 0 and (run_steps == PROBE_STEPS or (validate_now and run_steps > PROBE_STEPS)):
+                if budget > 0 and (
+                    run_steps == PROBE_STEPS or (validate_now and run_steps > PROBE_STEPS)
+                ):
                     self._fit_budget(step_time / run_steps)
                     bar.total = self.total_steps
                 if self.step % tc.checkpoint_every_steps == 0:
                     self._save("last.pt")
                 bar.update(1)
                 fmr = self.last_val.fmr if self.last_val else float("nan")
-                bar.set_postfix_str(f"stage=train epoch={self.step / self.spe:.2f} "
-                                    f"loss={stats.values.get('loss', float('nan')):.3f} fmr={fmr:.2f}")
+                bar.set_postfix_str(
+                    f"stage=train epoch={self.step / self.spe:.2f} "
+                    f"loss={stats.values.get('loss', float('nan')):.3f} fmr={fmr:.2f}"
+                )
                 if self._stop_requested:
                     self._stop_requested = False
                     raise KeyboardInterrupt
@@ -360,12 +439,19 @@ class Trainer:
         last = self._finish(window, elapsed0, t_start)
         best = self.out_dir / "best.pt"
         return TrainResult(
-            steps=self.step, total_steps=self.total_steps, epochs=self.step / self.spe,
-            stopped_by=stopped_by, elapsed_s=self.elapsed_s,
+            steps=self.step,
+            total_steps=self.total_steps,
+            epochs=self.step / self.spe,
+            stopped_by=stopped_by,
+            elapsed_s=self.elapsed_s,
             pairs_per_s=run_steps * tc.batch_size / max(step_time, 1e-9),
-            best_fmr=self.best_key[0] if self.best_key else None, best_step=self.best_step,
-            last_validation=self.last_val, last_checkpoint=last,
-            best_checkpoint=best if best.is_file() else None, timings=window.total_means())
+            best_fmr=self.best_key[0] if self.best_key else None,
+            best_step=self.best_step,
+            last_validation=self.last_val,
+            last_checkpoint=last,
+            best_checkpoint=best if best.is_file() else None,
+            timings=window.total_means(),
+        )
 
     def _finish(self, window: Window, elapsed0: float, t_start: float) -> Path:
         self.elapsed_s = elapsed0 + time.perf_counter() - t_start
@@ -377,4 +463,6 @@ class Trainer:
     def _flush(self, window: Window) -> None:
         rec = window.flush()
         if rec:
-            self.log.write({"kind": "train", "step": self.step, "epoch": self.step / self.spe, **rec})
+            self.log.write(
+                {"kind": "train", "step": self.step, "epoch": self.step / self.spe, **rec}
+            )

@@ -7,6 +7,7 @@ paper's). FMR is the fraction of pairs whose ratio exceeds ``cfg.eval.fmr_inlier
 threshold ``evaluation.metrics.summarize`` applies to the GT inlier ratio, applied here to the
 unsupervised one. ``T_gt`` is never read.
 """
+
 from __future__ import annotations
 
 import time
@@ -35,9 +36,13 @@ class ValidationResult:
         return (self.fmr, self.mean_inlier_ratio)
 
     def as_record(self) -> dict[str, Any]:
-        return {"val_fmr": self.fmr, "val_inlier_ratio": self.mean_inlier_ratio,
-                "val_pairs": self.num_pairs, "val_failed": self.num_failed,
-                "val_time_s": self.runtime_s}
+        return {
+            "val_fmr": self.fmr,
+            "val_inlier_ratio": self.mean_inlier_ratio,
+            "val_pairs": self.num_pairs,
+            "val_failed": self.num_failed,
+            "val_time_s": self.runtime_s,
+        }
 
 
 def unsupervised_fmr(inlier_ratios: np.ndarray, min_ratio: float) -> float:
@@ -46,7 +51,9 @@ def unsupervised_fmr(inlier_ratios: np.ndarray, min_ratio: float) -> float:
     return float(np.mean(r > min_ratio)) if len(r) else float("nan")
 
 
-def validate(registrar: Any, data: PairData, cfg: DiregConfig, batch_size: int = 8) -> ValidationResult:
+def validate(
+    registrar: Any, data: PairData, cfg: DiregConfig, batch_size: int = 8
+) -> ValidationResult:
     """Register the first ``cfg.train.val_pairs`` pairs of ``data`` (0: all) and score them.
 
     ``registrar`` is a ``Registrar`` holding the model to judge; it is put in eval mode by the
@@ -57,12 +64,17 @@ def validate(registrar: Any, data: PairData, cfg: DiregConfig, batch_size: int =
     ratios, failed = [], 0
     for start in range(0, n, batch_size):
         idx = range(start, min(n, start + batch_size))
-        regs = registrar.register_many([data.pairs[i] for i in idx],
-                                       voxels=[data.teacher_voxels(i) for i in idx])
+        regs = registrar.register_many(
+            [data.pairs[i] for i in idx], voxels=[data.teacher_voxels(i) for i in idx]
+        )
         for r in regs:
             failed += int(not r.ok)
             ratios.append(r.inlier_ratio if r.source_voxels is not None else 0.0)
     ratios_a = np.asarray(ratios)
-    return ValidationResult(fmr=unsupervised_fmr(ratios_a, cfg.eval.fmr_inlier_ratio),
-                            mean_inlier_ratio=float(ratios_a.mean()) if n else float("nan"),
-                            num_pairs=n, num_failed=failed, runtime_s=time.perf_counter() - t0)
+    return ValidationResult(
+        fmr=unsupervised_fmr(ratios_a, cfg.eval.fmr_inlier_ratio),
+        mean_inlier_ratio=float(ratios_a.mean()) if n else float("nan"),
+        num_pairs=n,
+        num_failed=failed,
+        runtime_s=time.perf_counter() - t0,
+    )

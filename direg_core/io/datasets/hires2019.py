@@ -7,6 +7,7 @@ Data: ``astyx_hires2019_radar/`` (see its PROVENANCE.md): ``astyx_hires2019_rada
 Without poses there is no GT between frames; ``astyx_synthetic_pairs`` makes pairs with a known
 transform from single real frames, for pipeline tests (not a registration benchmark).
 """
+
 from __future__ import annotations
 
 from collections.abc import Sequence
@@ -25,8 +26,14 @@ FEATURES = ("rcs", "v_r")
 def _scan(arr: np.ndarray, index: int, where: str) -> Scan:
     if arr.ndim != 2 or arr.shape[1] != 5:
         raise DiregInputError(f"{where}: expected (N, 5) columns X Y Z V_r Mag, got {arr.shape}")
-    return Scan(points=arr[:, :3], features=arr[:, [4, 3]].astype(np.float32),
-                feature_names=FEATURES, frame_id="radar", drive="astyx", index=index)
+    return Scan(
+        points=arr[:, :3],
+        features=arr[:, [4, 3]].astype(np.float32),
+        feature_names=FEATURES,
+        frame_id="radar",
+        drive="astyx",
+        index=index,
+    )
 
 
 def load_astyx_frames(root: str | Path, indices: Sequence[int] | None = None) -> list[Scan]:
@@ -58,9 +65,14 @@ def load_astyx_txt(path: str | Path) -> Scan:
     return _scan(arr, int(p.stem) if p.stem.isdigit() else 0, str(p))
 
 
-def astyx_synthetic_pairs(scans: Sequence[Scan], *, max_translation: float = 5.0,
-                          max_yaw_deg: float = 10.0, keep_fraction: float = 0.8,
-                          seed: int = 0) -> list[ScanPair]:
+def astyx_synthetic_pairs(
+    scans: Sequence[Scan],
+    *,
+    max_translation: float = 5.0,
+    max_yaw_deg: float = 10.0,
+    keep_fraction: float = 0.8,
+    seed: int = 0,
+) -> list[ScanPair]:
     """One pair per frame: target = the frame, source = a random planar motion of a random
     ``keep_fraction`` of its points, so ``T_gt`` (= T_target_from_source) is known exactly."""
     rng = np.random.default_rng(seed)
@@ -69,9 +81,17 @@ def astyx_synthetic_pairs(scans: Sequence[Scan], *, max_translation: float = 5.0
         tx, ty = rng.uniform(-max_translation, max_translation, 2)
         T = se2(tx, ty, np.radians(rng.uniform(-max_yaw_deg, max_yaw_deg)))
         keep = np.sort(rng.choice(len(s), size=max(1, int(keep_fraction * len(s))), replace=False))
-        src = Scan(points=apply(invert(T), s.points[keep]), features=s.features[keep],
-                   feature_names=s.feature_names, frame_id=s.frame_id, drive=s.drive,
-                   index=s.index)
-        pairs.append(ScanPair(source=src, target=s, T_prior=np.eye(4), T_gt=T,
-                              name=f"astyx:{s.index}:synthetic"))
+        src = Scan(
+            points=apply(invert(T), s.points[keep]),
+            features=s.features[keep],
+            feature_names=s.feature_names,
+            frame_id=s.frame_id,
+            drive=s.drive,
+            index=s.index,
+        )
+        pairs.append(
+            ScanPair(
+                source=src, target=s, T_prior=np.eye(4), T_gt=T, name=f"astyx:{s.index}:synthetic"
+            )
+        )
     return pairs

@@ -7,6 +7,7 @@ holds one (N, 3) float32 ``[x, y, power]`` array per scan (key ``t<timestamp_us>
 ``T_map_from_sensor_gt`` by composing those rows from the first scan (map = scan 0's frame), so any
 two scans' GT is ``inv(T_map_from_D) @ T_map_from_S``. There are no GNSS poses: priors are identity.
 """
+
 from __future__ import annotations
 
 from dataclasses import replace
@@ -34,7 +35,9 @@ def read_consecutive_gt(path: str | Path) -> dict[tuple[int, int], np.ndarray]:
         raise DiregInputError(f"Oxford GT file {p} not found")
     rows = np.loadtxt(p, comments="#", ndmin=2, dtype=np.float64)
     if rows.shape[1] != 5:
-        raise DiregInputError(f"{p}: expected 5 columns (dst_ts src_ts x y yaw), got {rows.shape[1]}")
+        raise DiregInputError(
+            f"{p}: expected 5 columns (dst_ts src_ts x y yaw), got {rows.shape[1]}"
+        )
     # stamps are 16 digits: re-read them as integers, float64 would round the last one
     ints = np.loadtxt(p, comments="#", ndmin=2, dtype=np.int64, usecols=(0, 1))
     return {(int(d), int(s)): se2(x, y, yaw) for (d, s), (_, _, x, y, yaw) in zip(ints, rows)}
@@ -50,8 +53,11 @@ def load_oxford_scans(root: str | Path, feature_name: str = "rcs") -> list[Scan]
     for f in (npz_path, ts_path):
         if not f.is_file():
             raise DiregInputError(f"Oxford data file {f} not found (root {root})")
-    stamps = [int(line.split()[0]) for line in ts_path.read_text().splitlines()
-              if line.strip() and (len(line.split()) < 2 or line.split()[1] == "1")]
+    stamps = [
+        int(line.split()[0])
+        for line in ts_path.read_text().splitlines()
+        if line.strip() and (len(line.split()) < 2 or line.split()[1] == "1")
+    ]
     gt = read_consecutive_gt(root / PAIRS_GT)
     scans: list[Scan] = []
     T_map: np.ndarray | None = np.eye(4)
@@ -64,10 +70,18 @@ def load_oxford_scans(root: str | Path, feature_name: str = "rcs") -> list[Scan]
             if k > 0:
                 step = gt.get((stamps[k - 1], ts))
                 T_map = None if T_map is None or step is None else T_map @ step
-            scans.append(Scan(points=arr[:, :2].astype(np.float64), features=arr[:, 2:3],
-                              feature_names=(feature_name,), stamp_ns=ts * 1000, frame_id="radar",
-                              T_map_from_sensor_gt=None if T_map is None else T_map.copy(),
-                              drive=DRIVE, index=k))
+            scans.append(
+                Scan(
+                    points=arr[:, :2].astype(np.float64),
+                    features=arr[:, 2:3],
+                    feature_names=(feature_name,),
+                    stamp_ns=ts * 1000,
+                    frame_id="radar",
+                    T_map_from_sensor_gt=None if T_map is None else T_map.copy(),
+                    drive=DRIVE,
+                    index=k,
+                )
+            )
     return scans
 
 
@@ -75,13 +89,23 @@ def oxford_pairs(scans: list[Scan], max_gap: int = 1) -> list[ScanPair]:
     """All pairs (source = scan i + gap, target = scan i) for gap 1..max_gap, GT composed."""
     if max_gap < 1:
         raise DiregInputError(f"max_gap must be >= 1, got {max_gap}")
-    return [make_pair(scans[i + g], scans[i]) for g in range(1, max_gap + 1)
-            for i in range(len(scans) - g)]
+    return [
+        make_pair(scans[i + g], scans[i])
+        for g in range(1, max_gap + 1)
+        for i in range(len(scans) - g)
+    ]
 
 
-def sparsify_scan(scan: Scan, *, method: Literal["kstrongest", "random"] = "kstrongest",
-                  k: int = 1, azimuth_bins: int = NAVTECH_AZIMUTHS, num_points: int = 300,
-                  feature: str = "rcs", seed: int = 0) -> Scan:
+def sparsify_scan(
+    scan: Scan,
+    *,
+    method: Literal["kstrongest", "random"] = "kstrongest",
+    k: int = 1,
+    azimuth_bins: int = NAVTECH_AZIMUTHS,
+    num_points: int = 300,
+    feature: str = "rcs",
+    seed: int = 0,
+) -> Scan:
     """An automotive-like sparse copy: the ``k`` strongest points per azimuth bin (by
     ``feature``; k = 1 over 400 bins leaves <= 400 points), or ``num_points`` random ones (seeded).
     """

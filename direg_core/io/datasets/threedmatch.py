@@ -5,6 +5,7 @@ row-major matrix that **maps fragment j into the frame of fragment i** (``p_i = 
 ``T_i_from_j``. As a ``ScanPair`` fragment j is the source and fragment i the target, so
 ``T_gt = T_i_from_j`` is ``T_target_from_source`` with no inversion.
 """
+
 from __future__ import annotations
 
 from collections.abc import Iterable
@@ -35,16 +36,19 @@ def read_gt_log(path: str | Path) -> list[GtLogEntry]:
         raise DiregInputError(f"gt.log {p} not found")
     lines = [ln.split() for ln in p.read_text().splitlines() if ln.strip()]
     if len(lines) % 5:
-        raise DiregInputError(f"{p}: {len(lines)} non-empty lines, not a multiple of 5 "
-                              f"(header 'i j N' + 4 matrix rows per pair)")
+        raise DiregInputError(
+            f"{p}: {len(lines)} non-empty lines, not a multiple of 5 "
+            f"(header 'i j N' + 4 matrix rows per pair)"
+        )
     out = []
     for b in range(0, len(lines), 5):
         try:
             i, j, n = (int(v) for v in lines[b])
-            T = np.array([[float(v) for v in row] for row in lines[b + 1:b + 5]])
+            T = np.array([[float(v) for v in row] for row in lines[b + 1 : b + 5]])
         except ValueError:
-            raise DiregInputError(f"{p}:{b + 1}: malformed block (expected 'i j N' and a 4x4 "
-                                  f"matrix)") from None
+            raise DiregInputError(
+                f"{p}:{b + 1}: malformed block (expected 'i j N' and a 4x4 matrix)"
+            ) from None
         if T.shape != (4, 4):
             raise DiregInputError(f"{p}:{b + 2}: matrix rows must have 4 numbers each")
         out.append(GtLogEntry(i, j, n, T))
@@ -70,7 +74,13 @@ def gt_log_dict(entries: Iterable[GtLogEntry]) -> dict[tuple[int, int], np.ndarr
 # folder -> (target file, source file, T file, target fragment, source fragment)
 DEMO_PAIRS = {
     "geotransformer_redkitchen_0_6": ("ref.npy", "src.npy", "T_0_from_6.txt", 0, 6),
-    "predator_redkitchen_21_34": ("cloud_bin_21.npy", "cloud_bin_34.npy", "T_21_from_34.txt", 21, 34),
+    "predator_redkitchen_21_34": (
+        "cloud_bin_21.npy",
+        "cloud_bin_34.npy",
+        "T_21_from_34.txt",
+        21,
+        34,
+    ),
     "mac_redkitchen_0_7_fullres": ("des.pcd", "src.pcd", "T_0_from_7.txt", 0, 7),
 }
 SCENE = "7-scenes-redkitchen"
@@ -90,6 +100,13 @@ def load_demo_pairs(root: str | Path, names: Iterable[str] | None = None) -> lis
         target, source = load_cloud(folder / tgt_file), load_cloud(folder / src_file)
         for scan, frag in ((target, i), (source, j)):
             scan.drive, scan.index, scan.frame_id = SCENE, frag, f"cloud_bin_{frag}"
-        out.append(ScanPair(source=source, target=target, T_prior=np.eye(4),
-                            T_gt=load_matrix_txt(folder / T_file), name=f"{name}:{j}->{i}"))
+        out.append(
+            ScanPair(
+                source=source,
+                target=target,
+                T_prior=np.eye(4),
+                T_gt=load_matrix_txt(folder / T_file),
+                name=f"{name}:{j}->{i}",
+            )
+        )
     return out
