@@ -3,8 +3,9 @@
 A ``direg`` step runs in two processes: the student in the training process and the overlapped
 teacher in a labeller process (``training/overlap.py``). Each links several OpenMP and BLAS pools
 (torch's libgomp, faiss's libgomp and OpenBLAS, numpy's OpenBLAS), each sized to every core by
-default. On 2 cores that is 2 spinning OpenMP teams per process on 2 cores: ``direg train`` ran 8
-steps in 2 min against 245 with one thread each (``bench/perf/threads.py``). So the available
+default. On 2 cores that is 2 spinning OpenMP teams per process on 2 cores: ``direg train`` made
+38 steps/min with 2 threads each against 137 with this split (``python -m bench.perf.threads``,
+2026-12-18). So the available
 cores (the affinity mask, not the machine's count: containers and ``taskset`` shrink it) are split
 between the processes, and every pool of a process is capped at its share.
 """
