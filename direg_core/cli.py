@@ -141,7 +141,10 @@ def cmd_train(args: argparse.Namespace) -> int:
     if args.budget is not None:
         cfg.train.time_budget_s = args.budget * 60.0
     if args.data:
-        cfg.data.source, cfg.data.paths = "bags", [str(p) for p in args.data]
+        from direg_core.store.scan_store import is_store
+
+        store = len(args.data) == 1 and is_store(args.data[0])
+        cfg.data.source, cfg.data.paths = "store" if store else "bags", [str(p) for p in args.data]
     splits = training_pairs(cfg)
     trainer = Trainer(
         cfg,
@@ -172,6 +175,24 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     cfg = _config(args)
     summary = simulate(cfg, Path(args.out), storage=args.storage)
     print(summary)
+    return 0
+
+
+def cmd_index(args: argparse.Namespace) -> int:
+    from direg_core.store.index import index_recordings
+
+    cfg = _config(args)
+    summary = index_recordings(
+        args.recordings, args.out, cfg.data, workers=args.workers, strict=args.strict
+    )
+    print(summary)
+    if args.strict and summary.problems:
+        print(
+            f"direg index: error: --strict and {summary.problems} recordings or messages "
+            f"skipped (see {summary.store / 'report.json'})",
+            file=sys.stderr,
+        )
+        return 2
     return 0
 
 
@@ -243,7 +264,10 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("train", help="train a model (default mode: unsupervised direg)")
     _add_config_args(p)
     p.add_argument(
-        "--data", type=Path, nargs="*", help="bag files or folders (default: config data)"
+        "--data",
+        type=Path,
+        nargs="*",
+        help="a scan store (`direg index`), or bag files or folders (default: config data)",
     )
     p.add_argument("--mode", choices=["direg", "shared", "teacher_aug", "supervised", "sgp"])
     p.add_argument("--budget", type=float, help="time budget in minutes")
@@ -256,6 +280,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--storage", choices=["mcap", "sqlite3"], default="mcap")
     p.set_defaults(func=cmd_simulate)
+
+    p = sub.add_parser(
+        "index",
+        help="index recordings (rosbag2 MCAP / sqlite3, rosbag1) into a scan store for training",
+    )
+    _add_config_args(p)
+    p.add_argument("recordings", type=Path, nargs="+", help="bags, or folders holding bags")
+    p.add_argument("--out", type=Path, required=True, help="the store's folder (made if new)")
+    p.add_argument(
+        "--workers", type=int, default=0, help="worker processes (default 0: one per core)"
+    )
+    p.add_argument(
+        "--strict",
+        action="store_true",
+        help="exit 2 if any recording or message is skipped (a recording is then not stored)",
+    )
+    p.set_defaults(func=cmd_index)
 
     p = sub.add_parser("demo", help="simulate, train direg from scratch, evaluate, write a report")
     _add_config_args(p)

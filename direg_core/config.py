@@ -130,6 +130,9 @@ class PairMiningConfig:
     max_heading_diff_deg: float = 60.0
     within_drive_gaps: list[int] = field(default_factory=lambda: [])
     max_pairs_per_scan: int = 2
+    # Nearest scans a scan draws its pairs among (within the radius): bounds mining at
+    # O(n log n) however many drives pass a place; 64 covers every candidate of the default fleet.
+    candidates_per_scan: int = 64
     tile_size: float = 250.0
     split_fractions: list[float] = field(default_factory=lambda: [0.7, 0.1, 0.2])
     seed: int = 0
@@ -243,7 +246,8 @@ class EvalConfig:
 class DataConfig:
     """Where training data comes from."""
 
-    source: Literal["sim", "bags", "oxford", "threedmatch"] = "sim"
+    # store: a folder made by `direg index` (scans read from disk as training asks for them)
+    source: Literal["sim", "bags", "store", "oxford", "threedmatch"] = "sim"
     paths: list[str] = field(default_factory=list)
     points_topic: str = "/radar/points"
     coarse_topic: str = "/gnss/odom"

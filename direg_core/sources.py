@@ -1,19 +1,23 @@
-"""Where pairs come from: the simulator, recorded bags, or the real data sets, by ``cfg.data``.
+"""Where pairs come from: the simulator, recorded bags, a scan store, or the real data sets, by
+``cfg.data``.
 
-Each source ends in the same thing, ``{'train': [...], 'val': [...], 'test': [...]}`` of
-``ScanPair``; training reads only coarse priors from them (``T_gt`` is for evaluation and the
+Each source ends in the same thing, ``{'train': [...], 'val': [...], 'test': [...]}``: sequences
+of ``ScanPair`` (lists in memory; for a store, ``StorePairs`` that read scans from disk when
+asked); training reads only coarse priors from them (``T_gt`` is for evaluation and the
 supervised baseline).
 """
 
 from __future__ import annotations
 
+import sys
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 from direg_core.cloud import Scan, ScanPair
 from direg_core.config import DiregConfig
 from direg_core.errors import DiregInputError
 
-Splits = dict[str, list[ScanPair]]
+Splits = Mapping[str, Sequence[ScanPair]]
 
 
 def simulated_scans(cfg: DiregConfig) -> list[Scan]:
@@ -26,12 +30,19 @@ def simulated_scans(cfg: DiregConfig) -> list[Scan]:
 
 
 def recorded_scans(cfg: DiregConfig) -> list[Scan]:
-    """Every scan of the bags named by ``cfg.data.paths``."""
-    from direg_core.io.bags import BagReader
+    """Every scan of the bags named by ``cfg.data.paths``, read as ``direg index`` reads them
+    (malformed messages skipped and counted, recordings without the topics skipped); what was
+    skipped is printed to stderr."""
+    from direg_core.io.bags import BagReader, format_reports
 
     if not cfg.data.paths:
         raise DiregInputError("data.source=bags needs data.paths (bag files or folders)")
-    return list(BagReader.from_config(cfg.data))
+    reader = BagReader.from_config(cfg.data, require_coarse=True)
+    scans = list(reader)
+    problems = format_reports(reader.reports.values(), only_problems=True)
+    if problems:
+        print(problems, file=sys.stderr)
+    return scans
 
 
 def training_pairs(cfg: DiregConfig) -> Splits:
@@ -43,6 +54,14 @@ def training_pairs(cfg: DiregConfig) -> Splits:
         return mine_pairs(simulated_scans(cfg), cfg.data.mining)
     if src == "bags":
         return mine_pairs(recorded_scans(cfg), cfg.data.mining)
+    if src == "store":
+        from direg_core.store.pairs import store_splits
+
+        if len(cfg.data.paths) != 1:
+            raise DiregInputError(
+                f"data.source=store needs data.paths: [STORE] (one store), got {cfg.data.paths}"
+            )
+        return dict(store_splits(cfg.data.paths[0], cfg.data.mining))
     if src == "oxford":
         from direg_core.io.datasets.oxford import load_oxford_scans, oxford_pairs
 

@@ -13,6 +13,7 @@ between the processes, and every pool of a process is capped at its share.
 from __future__ import annotations
 
 import os
+import sys
 from dataclasses import asdict, dataclass
 from typing import Any
 
@@ -59,11 +60,20 @@ def limit_threads(n: int) -> None:
     """Cap every thread pool of this process at ``n``: torch's intra-op pool, the OpenMP and BLAS
     pools already loaded (threadpoolctl) and, through the environment, those loaded later and
     those of child processes."""
-    import torch
     from threadpoolctl import threadpool_limits
 
     n = max(1, int(n))
     for var in POOL_VARIABLES:
         os.environ[var] = str(n)
-    torch.set_num_threads(n)
+    torch = sys.modules.get("torch")  # not imported yet: it reads OMP_NUM_THREADS when it is
+    if torch is not None:
+        torch.set_num_threads(n)
     threadpool_limits(limits=n)
+
+
+def plan_workers(workers: int, jobs: int, cores: int | None = None) -> int:
+    """Worker processes for ``jobs`` independent jobs of one thread each (``direg index``,
+    ``direg simulate``): ``workers`` > 0 is the user's choice; 0 gives one per available core.
+    Never more than there are jobs."""
+    n = (available_cores() if cores is None else max(1, cores)) if workers <= 0 else workers
+    return max(1, min(n, jobs))

@@ -129,12 +129,18 @@ def test_many_bags_folder_and_bare_files(tmp_path: Path, storage: str) -> None:
 
 def test_errors_name_the_bag(tmp_path: Path) -> None:
     bag = write_drive_bag(tmp_path / "d", make_scans(2))
-    with pytest.raises(BagError, match=r"bag .*d has no topic '/lidar'.*topics: /ground_truth"):
-        len(BagReader(bag, points_topic="/lidar"))
+    with pytest.raises(
+        BagError, match=r"bag .*d has no points topic '/lidar'; closest: '/radar/points'.*topics: /gr"
+    ):
+        len(BagReader(bag, points_topic="/lidar", strict=True))
     bad = tmp_path / "junk.mcap"
     bad.write_bytes(b"not an mcap file at all")
     with pytest.raises(BagError, match="junk.mcap"):
-        list(BagReader(bad))
+        list(BagReader(bad, strict=True))
+    reader = BagReader(bad)  # a fleet read skips it and says why
+    assert list(reader) == []
+    assert reader.reports[str(bad)].status == "skipped"
+    assert "junk.mcap" in reader.reports[str(bad)].reason
     with pytest.raises(BagError, match="does not exist"):
         BagReader(tmp_path / "missing")
     with pytest.raises(BagError, match="neither a bag"):

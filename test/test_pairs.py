@@ -107,7 +107,7 @@ def test_cross_drive_radius_heading_cap_and_completeness() -> None:
     # opposite directions (d0 vs d1) are never paired at 60 degrees
     assert not any({p.source.drive, p.target.drive} == {"d0", "d1"} for p in pairs)
     # with no cap, exactly the brute-force set of valid unordered pairs comes out, once each
-    big = replace(CFG, max_pairs_per_scan=10_000)
+    big = replace(CFG, max_pairs_per_scan=10_000, candidates_per_scan=10_000)
     got = [frozenset((id(p.source), id(p.target))) for p in mine_cross_drive_pairs(scans, big)]
     want = {
         frozenset((id(a), id(b)))

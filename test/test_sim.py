@@ -6,16 +6,19 @@ A small world (one city block, short rural road and highway, three drives) keeps
 from __future__ import annotations
 
 import dataclasses
+import json
+from pathlib import Path
 
 import numpy as np
 import pytest
 
-from direg_core.config import DiregConfig, load_config
+from direg_core.config import DiregConfig, PairMiningConfig, load_config
 from direg_core.errors import ConfigError, DiregInputError
 from direg_core.sim.config import SimConfig
 from direg_core.sim.drives import FEATURE_NAMES, SimDrive, simulate_drive, simulate_fleet
 from direg_core.sim.gnss import expected_error_std, gauss_markov, gnss_errors
 from direg_core.sim.radar import _occlusion, _visible
+from direg_core.sim.record import META_FILE, DriveJob, pair_report, run_drive, simulate
 from direg_core.sim.scene import DRIVE_ID_BASE, Cls
 from direg_core.sim.world import simulate_world
 from direg_core.transforms import apply, invert, is_rigid
@@ -182,7 +185,6 @@ def test_sim_options_load_from_yaml_overrides() -> None:
 
 def test_simulate_writes_readable_bags_metadata_and_png(sim, tmp_path) -> None:
     bags = pytest.importorskip("direg_core.io.bags")
-    from direg_core.sim.record import simulate
 
     cfg = small_config()
     cfg.fleet.num_drives = 2
@@ -198,6 +200,69 @@ def test_simulate_writes_readable_bags_metadata_and_png(sim, tmp_path) -> None:
     np.testing.assert_allclose(a.feature("rcs"), b.feature("rcs"), atol=1e-5)
     np.testing.assert_allclose(a.T_map_from_sensor_gt, b.T_map_from_sensor_gt, atol=1e-6)
     np.testing.assert_allclose(a.T_map_from_sensor_coarse, b.T_map_from_sensor_coarse, atol=1e-6)
+    # pairs mined on the pose-only scans the workers hand back are the pairs of the full drives;
+    # the overlap of the sampled pairs, on points read back from the bags, is the in-memory one
+    full = pair_report([s for d in sim[2][:2] for s in d.scans], PairMiningConfig())[1]
+    assert summary.pair_stats["train"]["n_pairs"] > 0
+    for split, st in summary.pair_stats.items():
+        ref = full[split]
+        assert st["n_pairs"] == ref["n_pairs"] and st["n_drives"] == ref["n_drives"]
+        if st["n_pairs"]:
+            assert st["distance_mean"] == pytest.approx(ref["distance_mean"])
+            assert st["prior_translation_error_p90"] == pytest.approx(
+                ref["prior_translation_error_p90"]
+            )
+            assert 0 < st["overlap_mean"] <= 1
+            assert st["overlap_mean"] == pytest.approx(ref["overlap_mean"], abs=0.02)
     cfg.fleet.num_drives = 1
     sq = simulate(cfg, tmp_path / "sqlite", storage="sqlite3")
     assert len(bags.read_scans(sq.bags[0])) == len(mem[0])
+
+
+def _files(root: Path) -> dict[str, bytes]:
+    return {
+        str(f.relative_to(root)): f.read_bytes()
+        for f in sorted(root.rglob("*"))
+        if f.is_file() and f.name != META_FILE  # sim_meta.json holds timings and the worker count
+    }
+
+
+def test_simulate_gives_the_same_bags_with_one_or_two_workers(tmp_path) -> None:
+    bags = pytest.importorskip("direg_core.io.bags")
+
+    cfg = small_config()
+    cfg.fleet.num_drives = 2
+    cfg.fleet.record_every = 16  # fewer scans: a fast test
+    one = simulate(cfg, tmp_path / "one", workers=1)
+    two = simulate(cfg, tmp_path / "two", workers=2)
+    assert json.loads(two.metadata.read_text())["workers"] == 2
+    names = [d["name"] for d in one.drives]
+    assert [b.name for b in one.bags] == [b.name for b in two.bags] == names
+    assert one.drives == two.drives and one.detections_per_scan == two.detections_per_scan
+    assert json.dumps(one.pair_stats) == json.dumps(two.pair_stats)  # NaN == NaN as text
+    a, b = _files(one.out_dir), _files(two.out_dir)
+    assert a.keys() == b.keys() and all(a[k] == b[k] for k in a)  # byte for byte
+    for p, q in zip(one.bags, two.bags):
+        sa, sb = bags.read_scans(p), bags.read_scans(q)
+        assert len(sa) == len(sb) > 0
+        for x, y in zip(sa, sb):
+            assert x.stamp_ns == y.stamp_ns
+            np.testing.assert_array_equal(x.points, y.points)
+            np.testing.assert_array_equal(x.features, y.features)
+            np.testing.assert_array_equal(x.T_map_from_sensor_gt, y.T_map_from_sensor_gt)
+            np.testing.assert_array_equal(x.T_map_from_sensor_coarse, y.T_map_from_sensor_coarse)
+
+
+def test_drive_job_hands_back_poses_without_points(sim, tmp_path) -> None:
+    pytest.importorskip("direg_core.io.bags")
+    cfg, world, drives = sim
+    r = run_drive(DriveJob(cfg, world, tmp_path, "mcap"), 1)
+    full = drives[1]
+    assert r.bag == tmp_path / full.name and r.info["scans"] == len(full.scans)
+    assert r.detections_per_scan.tolist() == [len(s) for s in full.scans]
+    assert r.drive.detections == [] and all(s.points.shape == (0, 3) for s in r.drive.scans)
+    np.testing.assert_array_equal(r.drive.base_coarse, full.base_coarse)
+    for a, b in zip(r.drive.scans, full.scans):
+        assert (a.stamp_ns, a.drive, a.index) == (b.stamp_ns, b.drive, b.index)
+        np.testing.assert_array_equal(a.T_map_from_sensor_gt, b.T_map_from_sensor_gt)
+        np.testing.assert_array_equal(a.T_map_from_sensor_coarse, b.T_map_from_sensor_coarse)

@@ -10,47 +10,31 @@ Every pair gets ``T_prior = inv(T_map_from_tgt_coarse) @ T_map_from_src_coarse``
 ``T_target_from_source``; identity without coarse poses) and ``T_gt`` from the GT poses where both
 scans have one. Places are split into train / val / test by square tiles of ``tile_size`` metres;
 a pair is kept only when both scans lie in tiles of the same split, so no place is seen in two
-splits.
+splits. The rules run on arrays in ``mining.py`` (O(n log n)), which a scan store mines with too.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any, cast
+from typing import Any
 
 import numpy as np
 from scipy.spatial import cKDTree
 
 from direg_core.cloud import Scan, ScanPair
 from direg_core.config import PairMiningConfig
-from direg_core.errors import ConfigError
+from direg_core.io.mining import (
+    SPLITS,
+    ScanTable,
+    cross_drive_ids,
+    mine_ids,
+    tile_splits,
+    within_drive_ids,
+)
 from direg_core.transforms import apply, invert, rotation_error_deg, translation_error, yaw_of
 
-SPLITS = ("train", "val", "test")
 Tile = tuple[int, int]
-
-
-def _check(cfg: PairMiningConfig) -> None:
-    where = "data.mining"
-    if cfg.cross_drive_radius < 0:
-        raise ConfigError(f"{where}.cross_drive_radius must be >= 0, got {cfg.cross_drive_radius}")
-    if not 0 <= cfg.max_heading_diff_deg <= 180:
-        raise ConfigError(
-            f"{where}.max_heading_diff_deg must lie in [0, 180], got {cfg.max_heading_diff_deg}"
-        )
-    if cfg.max_pairs_per_scan < 0:
-        raise ConfigError(f"{where}.max_pairs_per_scan must be >= 0, got {cfg.max_pairs_per_scan}")
-    if any(g < 1 for g in cfg.within_drive_gaps):
-        raise ConfigError(f"{where}.within_drive_gaps must be >= 1, got {cfg.within_drive_gaps}")
-    if cfg.tile_size <= 0:
-        raise ConfigError(f"{where}.tile_size must be > 0, got {cfg.tile_size}")
-    f = cfg.split_fractions
-    if len(f) != len(SPLITS) or any(x < 0 for x in f) or sum(f) <= 0:
-        raise ConfigError(
-            f"{where}.split_fractions needs {len(SPLITS)} non-negative numbers "
-            f"({', '.join(SPLITS)}) with a positive sum, got {f}"
-        )
 
 
 # ---------------------------------------------------------------------------------------------
@@ -78,68 +62,46 @@ def scan_position(scan: Scan) -> np.ndarray | None:
     return None if T is None else T[:2, 3]
 
 
+def scan_table(scans: Sequence[Scan]) -> ScanTable:
+    """The mining view of in-memory scans (rows in the order given)."""
+    names: dict[str, int] = {}
+    n = len(scans)
+    drive, index, stamp = np.zeros(n, np.int64), np.zeros(n, np.int64), np.zeros(n, np.int64)
+    xy, yaw, place = np.full((n, 2), np.nan), np.full(n, np.nan), np.full((n, 2), np.nan)
+    for i, s in enumerate(scans):
+        drive[i] = names.setdefault(s.drive, len(names))
+        index[i], stamp[i] = s.index, s.stamp_ns
+        if s.T_map_from_sensor_coarse is not None:
+            xy[i], yaw[i] = s.T_map_from_sensor_coarse[:2, 3], yaw_of(s.T_map_from_sensor_coarse)
+        p = scan_position(s)
+        if p is not None:
+            place[i] = p
+    return ScanTable(list(names), drive, index, stamp, xy, yaw, place)
+
+
+def _split_codes(splits: Sequence[str | None] | None) -> np.ndarray | None:
+    if splits is None:
+        return None
+    return np.array([-1 if s is None else SPLITS.index(s) for s in splits], np.int64)
+
+
+def _pairs_of(scans: Sequence[Scan], ids: np.ndarray) -> list[ScanPair]:
+    return [make_pair(scans[a], scans[b]) for a, b in ids.tolist()]
+
+
 def mine_cross_drive_pairs(
     scans: Sequence[Scan], cfg: PairMiningConfig, splits: Sequence[str | None] | None = None
 ) -> list[ScanPair]:
-    """Pairs of scans from different drives that GNSS says are close and similarly headed.
-
-    Each scan is the source of at most ``cfg.max_pairs_per_scan`` pairs, drawn (seeded) among its
-    candidates; an unordered pair is mined once. With ``splits`` (one per scan), candidates must
-    share the source's split.
-    """
-    _check(cfg)
-    idx = [i for i, s in enumerate(scans) if s.T_map_from_sensor_coarse is not None]
-    if len(idx) < 2 or cfg.max_pairs_per_scan == 0:
-        return []
-    coarse = [cast(np.ndarray, scans[i].T_map_from_sensor_coarse) for i in idx]  # not None: idx
-    xy = np.array([T[:2, 3] for T in coarse])
-    yaw = np.array([yaw_of(T) for T in coarse])
-    drive = [scans[i].drive for i in idx]
-    neighbours = cKDTree(xy).query_ball_point(xy, r=cfg.cross_drive_radius)
-    max_dyaw = np.radians(cfg.max_heading_diff_deg)
-    rng = np.random.default_rng(cfg.seed)
-    taken: set[tuple[int, int]] = set()
-    pairs: list[ScanPair] = []
-    for a, cand in enumerate(neighbours):
-        dyaw = np.abs(np.angle(np.exp(1j * (yaw[cand] - yaw[a])))) if cand else np.zeros(0)
-        ok = [
-            b
-            for b, d in zip(cand, dyaw)
-            if drive[b] != drive[a]
-            and d <= max_dyaw + 1e-12
-            and (min(a, b), max(a, b)) not in taken
-            and (
-                splits is None or (splits[idx[a]] is not None and splits[idx[a]] == splits[idx[b]])
-            )
-        ]
-        if not ok:
-            continue
-        ok.sort()  # query_ball_point's order is not part of its contract; the draw must be
-        chosen = rng.choice(len(ok), size=min(cfg.max_pairs_per_scan, len(ok)), replace=False)
-        for c in sorted(chosen.tolist()):
-            b = ok[c]
-            taken.add((min(a, b), max(a, b)))
-            pairs.append(make_pair(scans[idx[a]], scans[idx[b]]))
-    return pairs
+    """Pairs of scans from different drives that GNSS says are close and similarly headed
+    (``mining.cross_drive_ids``); with ``splits`` (one per scan), within one split."""
+    return _pairs_of(scans, cross_drive_ids(scan_table(scans), cfg, _split_codes(splits)))
 
 
 def mine_within_drive_pairs(
     scans: Sequence[Scan], cfg: PairMiningConfig, splits: Sequence[str | None] | None = None
 ) -> list[ScanPair]:
     """Scan ``i + gap`` (source) against scan ``i`` (target) of the same drive, per gap."""
-    _check(cfg)
-    by_drive: dict[str, list[int]] = {}
-    for i, scan in enumerate(scans):
-        by_drive.setdefault(scan.drive, []).append(i)
-    pairs: list[ScanPair] = []
-    for members in by_drive.values():
-        members.sort(key=lambda i: (scans[i].stamp_ns, scans[i].index))
-        for gap in cfg.within_drive_gaps:
-            for k in range(len(members) - gap):
-                t, s = members[k], members[k + gap]
-                if splits is None or (splits[s] is not None and splits[s] == splits[t]):
-                    pairs.append(make_pair(scans[s], scans[t]))
-    return pairs
+    return _pairs_of(scans, within_drive_ids(scan_table(scans), cfg, _split_codes(splits)))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -151,62 +113,20 @@ def tile_of(xy: np.ndarray, tile_size: float) -> Tile:
 
 
 def assign_tile_splits(scans: Sequence[Scan], cfg: PairMiningConfig) -> dict[Tile, str]:
-    """Tile -> split: tiles in a seeded random order take splits by cumulative scan count.
-
-    Weighting by scans (not tiles) makes ``split_fractions`` hold for the data rather than for
-    empty countryside; a tile goes to the split in whose share the middle of its scans falls.
-    """
-    _check(cfg)
-    counts: dict[Tile, int] = {}
-    for s in scans:
-        p = scan_position(s)
-        if p is not None:
-            t = tile_of(p, cfg.tile_size)
-            counts[t] = counts.get(t, 0) + 1
-    tiles = sorted(counts)
-    if not tiles:
-        return {}
-    order = np.random.default_rng(cfg.seed).permutation(len(tiles))
-    bounds = np.cumsum(cfg.split_fractions) / sum(cfg.split_fractions)
-    total = sum(counts.values())
-    out: dict[Tile, str] = {}
-    seen = 0
-    for k in order:
-        tile = tiles[k]
-        middle = (seen + counts[tile] / 2) / total
-        split = int(np.searchsorted(bounds, middle, side="right"))
-        out[tile] = SPLITS[min(split, len(SPLITS) - 1)]
-        seen += counts[tile]
-    return out
+    """Tile -> split (``mining.tile_splits``)."""
+    return tile_splits(scan_table(scans).place, cfg)[1]
 
 
 def scan_splits(scans: Sequence[Scan], cfg: PairMiningConfig) -> list[str | None]:
     """The split of every scan's tile (None for a scan with no pose to place it by)."""
-    tiles = assign_tile_splits(scans, cfg)
-    out: list[str | None] = []
-    for s in scans:
-        p = scan_position(s)
-        out.append(None if p is None else tiles[tile_of(p, cfg.tile_size)])
-    return out
+    code, _ = tile_splits(scan_table(scans).place, cfg)
+    return [None if c < 0 else SPLITS[c] for c in code.tolist()]
 
 
 def mine_pairs(scans: Sequence[Scan], cfg: PairMiningConfig) -> dict[str, list[ScanPair]]:
     """Cross-drive and within-drive pairs, by split:
-    ``{'train': [...], 'val': [...], 'test': [...]}``.
-
-    Splits are fixed per scan first, so a scan near a tile border keeps its pair quota among the
-    scans of its own split instead of losing pairs that would be dropped afterwards.
-    """
-    splits = scan_splits(scans, cfg)
-    index = {id(s): k for k, s in enumerate(scans)}
-    out: dict[str, list[ScanPair]] = {name: [] for name in SPLITS}
-    for p in mine_cross_drive_pairs(scans, cfg, splits) + mine_within_drive_pairs(
-        scans, cfg, splits
-    ):
-        split = splits[index[id(p.source)]]
-        assert split is not None and split == splits[index[id(p.target)]]
-        out[split].append(p)
-    return out
+    ``{'train': [...], 'val': [...], 'test': [...]}`` (``mining.mine_ids``)."""
+    return {name: _pairs_of(scans, ids) for name, ids in mine_ids(scan_table(scans), cfg).items()}
 
 
 # ---------------------------------------------------------------------------------------------

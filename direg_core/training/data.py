@@ -67,7 +67,8 @@ class PairData:
     """Training or validation pairs with their augmentation-independent inputs cached.
 
     ``max_cached_pairs`` bounds the teacher-voxel cache (least recently used out): radar pairs are
-    small, but 3DMatch fragments are ~30k voxels each.
+    small, but 3DMatch fragments are ~30k voxels each. ``pairs``: a list, or a sequence that
+    reads its pairs when indexed (``StorePairs``).
     """
 
     def __init__(
@@ -77,7 +78,10 @@ class PairData:
         max_cached_pairs: int = 4096,
         voxelize_pair: Callable[[ScanPair], tuple[Voxels, Voxels]] | None = None,
     ):
-        self.pairs = list(pairs)
+        # A list is copied; any other sequence (a store's ``StorePairs``) is kept as it is, so
+        # its scans are read when a step asks for them and never all held at once.
+        self.pairs: Sequence[ScanPair] = list(pairs) if isinstance(pairs, list) else pairs
+        self._cache_features = isinstance(pairs, list)
         self.cfg = cfg
         self.dim = cfg.voxel.dim
         self.max_cached_pairs = max_cached_pairs
@@ -90,7 +94,10 @@ class PairData:
         return len(self.pairs)
 
     def features(self, scan: Scan) -> np.ndarray:
-        """The scan's (N, C) network input channels (scans are shared by pairs: keyed by object)."""
+        """The scan's (N, C) network input channels (scans are shared by pairs: cached by object
+        where the scans live as long as the pairs, computed afresh for scans read from disk)."""
+        if not self._cache_features:
+            return input_features(scan, self.cfg.voxel)
         key = id(scan)
         f = self._features.get(key)
         if f is None:

@@ -175,7 +175,7 @@ class LabellerSpec:
 
     cfg: DiregConfig
     mode: str
-    pairs: list[ScanPair]
+    pairs: Sequence[ScanPair]  # a list, or StorePairs (pickled as its store path)
     pool: int
     registrar_factory: RegistrarFactory
     device: str
