@@ -28,6 +28,7 @@
   <exec_depend>python3-torch</exec_depend>
   <exec_depend>python3-open3d-pip</exec_depend>
   <exec_depend>python3-rosbags-pip</exec_depend>
+  <exec_depend>python3-mcap-pip</exec_depend>
 
   <!-- Lint and types: ruff and mypy (pyproject.toml, run by scripts/test.sh), not ament_flake8. -->
   <test_depend>python3-pytest</test_depend>

@@ -173,7 +173,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     from direg_core.sim.record import simulate
 
     cfg = _config(args)
-    summary = simulate(cfg, Path(args.out), storage=args.storage)
+    summary = simulate(cfg, Path(args.out), storage=args.storage, workers=args.workers)
     print(summary)
     return 0
 
@@ -279,6 +279,9 @@ def build_parser() -> argparse.ArgumentParser:
     _add_config_args(p)
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--storage", choices=["mcap", "sqlite3"], default="mcap")
+    p.add_argument(
+        "--workers", type=int, default=0, help="worker processes (default 0: one per core)"
+    )
     p.set_defaults(func=cmd_simulate)
 
     p = sub.add_parser(

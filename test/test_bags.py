@@ -130,7 +130,8 @@ def test_many_bags_folder_and_bare_files(tmp_path: Path, storage: str) -> None:
 def test_errors_name_the_bag(tmp_path: Path) -> None:
     bag = write_drive_bag(tmp_path / "d", make_scans(2))
     with pytest.raises(
-        BagError, match=r"bag .*d has no points topic '/lidar'; closest: '/radar/points'.*topics: /gr"
+        BagError,
+        match=r"bag .*d has no points topic '/lidar'; closest: '/radar/points'.*topics: /gr",
     ):
         len(BagReader(bag, points_topic="/lidar", strict=True))
     bad = tmp_path / "junk.mcap"

@@ -331,7 +331,9 @@ def simulate(
     their overlap column is measured on a sample of pairs (``pair_report``).
 
     ``workers``: processes that simulate and write the drives (at most one per drive); 1 runs them
-    in this process, < 1 one per available core. The output is the same for any count.
+    in this process, < 1 one per available core. The output is the same for any count. Workers
+    start by forkserver (else spawn), so a script calling this with ``workers`` > 1 needs the
+    usual ``if __name__ == "__main__":`` guard.
     """
     from direg_core.sim.plot import plot_world  # matplotlib: not for the workers' imports
     from direg_core.threads import available_cores
