@@ -132,6 +132,11 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
 
 def cmd_train(args: argparse.Namespace) -> int:
+    from direg_core.training.distributed import Dist, launch, leave, restart_count
+
+    if args.nproc > 1 and Dist.from_env() is None:  # start the ranks; each runs this verb
+        argv = _without(args.argv, "--nproc", "--max-restarts")
+        return launch(args.nproc, argv, args.max_restarts)
     from direg_core.sources import training_pairs
     from direg_core.training.trainer import Trainer
 
@@ -146,16 +151,30 @@ def cmd_train(args: argparse.Namespace) -> int:
         store = len(args.data) == 1 and is_store(args.data[0])
         cfg.data.source, cfg.data.paths = "store" if store else "bags", [str(p) for p in args.data]
     splits = training_pairs(cfg)
+    out = Path(args.out)
+    # torchrun restarted the group after a rank failed (--max-restarts): continue the run.
+    resume = args.resume or (restart_count() > 0 and (out / "last.pt").is_file())
     trainer = Trainer(
-        cfg,
-        splits["train"],
-        splits["val"],
-        Path(args.out),
-        resume_from=True if args.resume else None,
+        cfg, splits["train"], splits["val"], out, resume_from=True if resume else None
     )
     result = trainer.fit(progress=True)
-    print(f"best checkpoint: {result.best_checkpoint}")
+    leave()
+    if trainer.is_main:
+        print(f"best checkpoint: {result.best_checkpoint}")
     return 0
+
+
+def _without(argv: list[str], *options: str) -> list[str]:
+    """``argv`` less each of ``options`` and its value (``--opt V`` or ``--opt=V``)."""
+    out, skip = [], False
+    for a in argv:
+        if skip:
+            skip = False
+        elif a in options:
+            skip = True
+        elif not any(a.startswith(o + "=") for o in options):
+            out.append(a)
+    return out
 
 
 def cmd_config(args: argparse.Namespace) -> int:
@@ -273,6 +292,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--budget", type=float, help="time budget in minutes")
     p.add_argument("--out", type=Path, default=Path("runs/train"))
     p.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
+    p.add_argument(
+        "--nproc",
+        type=int,
+        default=1,
+        help="ranks on this machine, started by torchrun (torch.distributed, DDP); "
+        "for several machines run torchrun yourself (docs/DISTRIBUTED.md)",
+    )
+    p.add_argument(
+        "--max-restarts",
+        type=int,
+        default=0,
+        help="with --nproc: restart the ranks from OUT/last.pt this often after a failure",
+    )
     p.set_defaults(func=cmd_train)
 
     p = sub.add_parser("simulate", help="simulate a radar world and a fleet's drives as ROS 2 bags")
@@ -338,6 +370,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if argv[:1] == ["play"]:
         return run_play(argv[1:])
     args = build_parser().parse_args(argv)
+    args.argv = argv
     try:
         return int(args.func(args) or 0)
     except DiregError as e:

@@ -173,6 +173,9 @@ class TrainConfig:
     # Threads per process (student, labeller); 0: split the available cores between them so they
     # never oversubscribe (direg_core/threads.py).
     num_threads: int = 0
+    # Under torchrun (several ranks): BatchNorm statistics per rank, averaged over the ranks
+    # after every step, or (True, CUDA only) synchronised in every forward by SyncBatchNorm.
+    sync_batchnorm: bool = False
     # ---- Research options: the method's internals, each measured (docs/DEPARTURES.md); a
     # user seldom sets them. EMA, loss sampling, label gates, rivals, overlap, SGP. ----
     ema_start: float = 0.9

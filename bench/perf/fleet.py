@@ -44,41 +44,71 @@ import numpy as np
 from bench.common import REPO, add_json_arg, markdown_table, write_json
 
 RSS_WRAPPER = """
-import json, resource, sys
+import json, sys
 from direg_core.cli import main
-rc = main(sys.argv[1:])
-kb = lambda who: resource.getrusage(who).ru_maxrss
-print("RSS_JSON " + json.dumps({"rc": rc, "self_mb": kb(resource.RUSAGE_SELF) / 1024,
-      "children_mb": kb(resource.RUSAGE_CHILDREN) / 1024}))
+print("RSS_JSON " + json.dumps({"rc": main(sys.argv[1:])}))
 """
 
 MEMORY_PATH = """
-import json, resource, sys, time
+import json, sys, time
 from direg_core.config import DiregConfig
 from direg_core.io.bags import BagReader
 from direg_core.io.pairs import mine_pairs
 cfg = DiregConfig()
 t0 = time.perf_counter(); scans = list(BagReader.from_config(cfg.data, sys.argv[1:]))
 t1 = time.perf_counter(); pairs = mine_pairs(scans, cfg.data.mining); t2 = time.perf_counter()
-print("RSS_JSON " + json.dumps({"read_s": t1 - t0, "mine_s": t2 - t1, "scans": len(scans),
-      "self_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
+print("RSS_JSON " + json.dumps({"read_s": t1 - t0, "mine_s": t2 - t1, "scans": len(scans)}))
 """
 
 
+def _rss_mb(pid: int) -> float:
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return 0.0
+
+
+def _descendants(pid: int) -> list[int]:
+    out, todo = [], [pid]
+    while todo:
+        p = todo.pop()
+        for task in Path(f"/proc/{p}/task").glob("*/children"):
+            try:
+                kids = [int(k) for k in task.read_text().split()]
+            except OSError:
+                continue
+            out += kids
+            todo += kids
+    return out
+
+
 def _run(code: str, args: list[str]) -> tuple[dict[str, Any], float]:
+    """Run ``code`` in a fresh interpreter; its result, wall time and peak RSS (MB) of the
+    process and of its largest descendant, sampled from /proc every 50 ms (ru_maxrss would
+    count the memory of the bench process it was forked from)."""
     t0 = time.perf_counter()
-    out = subprocess.run(
+    proc = subprocess.Popen(
         [sys.executable, "-c", code, *args],
         cwd=REPO,
-        capture_output=True,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
         text=True,
-        check=False,
     )
+    peak_main = peak_child = 0.0
+    while proc.poll() is None:
+        peak_main = max(peak_main, _rss_mb(proc.pid))
+        for kid in _descendants(proc.pid):
+            peak_child = max(peak_child, _rss_mb(kid))
+        time.sleep(0.05)
+    stdout, stderr = proc.communicate()
     wall = time.perf_counter() - t0
-    line = [ln for ln in out.stdout.splitlines() if ln.startswith("RSS_JSON ")]
-    if out.returncode != 0 or not line or json.loads(line[-1][9:]).get("rc", 0) != 0:
-        raise SystemExit(f"failed: {args}\n{out.stdout[-2000:]}\n{out.stderr[-3000:]}")
-    return json.loads(line[-1][len("RSS_JSON ") :]), wall
+    line = [ln for ln in stdout.splitlines() if ln.startswith("RSS_JSON ")]
+    if proc.returncode != 0 or not line or json.loads(line[-1][9:]).get("rc", 0) != 0:
+        raise SystemExit(f"failed: {args}\n{stdout[-2000:]}\n{stderr[-3000:]}")
+    return {**json.loads(line[-1][9:]), "self_mb": peak_main, "children_mb": peak_child}, wall
 
 
 def simulate_fleet(n: int, out: Path, workers: int) -> tuple[int, float]:
@@ -88,6 +118,11 @@ def simulate_fleet(n: int, out: Path, workers: int) -> tuple[int, float]:
     from direg_core.sim.record import simulate
 
     cfg = load_config(None, parse_overrides([f"sim.fleet.num_drives={n}"]))
+    meta = out / "sim_meta.json"
+    if meta.is_file():  # simulated by an earlier run into the same --work
+        m = json.loads(meta.read_text())
+        t = m["timings_s"]
+        return sum(d["scans"] for d in m["drives"]), float(t["world"] + t["drives"] + t["plot"])
     t0 = time.perf_counter()
     kw = {"workers": workers} if "workers" in inspect.signature(simulate).parameters else {}
     summary = simulate(cfg, out, **kw)

@@ -29,7 +29,7 @@ from direg_core.config import PairMiningConfig
 from direg_core.errors import ConfigError
 
 SPLITS = ("train", "val", "test")
-CHUNK = 65_536  # scans per k-d tree query: bounds the (chunk, k) candidate arrays
+CHUNK = 4096  # scans per k-d tree query: bounds the (chunk, k) candidate arrays to ~2 MB each
 _NONE = -1  # split code of a scan with no place
 
 

@@ -50,17 +50,29 @@ def epoch_order(num_pairs: int, seed: int, epoch: int) -> np.ndarray:
     return np.random.default_rng([seed, epoch, 0xDA7A]).permutation(num_pairs)
 
 
-def batch_indices(step: int, num_pairs: int, batch_size: int, seed: int) -> np.ndarray:
-    """Pair indices of global ``step`` (epoch = step // steps_per_epoch)."""
-    spe = steps_per_epoch(num_pairs, batch_size)
+def batch_indices(
+    step: int, num_pairs: int, batch_size: int, seed: int, rank: int = 0, world_size: int = 1
+) -> np.ndarray:
+    """Pair indices of global ``step`` for ``rank`` of ``world_size``: rows
+    ``rank * B : (rank + 1) * B`` of the step's global batch of ``world_size * B`` pairs (epoch =
+    step // steps_per_epoch over the global batch). One rank with batch 2B draws exactly the pairs
+    two ranks with batch B draw together."""
+    total = batch_size * world_size
+    spe = steps_per_epoch(num_pairs, total)
     epoch, k = divmod(step, spe)
     order = epoch_order(num_pairs, seed, epoch)
-    return order[k * batch_size : (k + 1) * batch_size]
+    return order[k * total : (k + 1) * total][rank * batch_size : (rank + 1) * batch_size]
 
 
-def step_rng(seed: int, step: int) -> np.random.Generator:
-    """The generator of everything random in one step (augmentation, loss sampling)."""
-    return np.random.default_rng([seed, step, 0x57E9])
+def step_rng(seed: int, step: int, rank: int = 0) -> np.random.Generator:
+    """The generator of the loss sampling of one step (one per rank)."""
+    return np.random.default_rng([seed, step, 0x57E9] + ([rank] if rank else []))
+
+
+def pair_rng(seed: int, step: int, pair: int) -> np.random.Generator:
+    """The generator of one pair's augmentation at one step: the same whichever rank, batch
+    position or labelling process draws it."""
+    return np.random.default_rng([seed, step, 0xA06, pair])
 
 
 class PairData:

@@ -1,7 +1,7 @@
 """The teacher's half of a training step: draw the pairs, augment them, label them, find positives.
 
 A pure function of (step, the registrar's weights): everything random comes from
-``step_rng(seed, step)`` and the pair order from ``batch_indices``, so the same step labelled in
+``step_rng`` / ``pair_rng`` and the pair order from ``batch_indices``, so the same step labelled in
 another thread or process by a registrar holding the same weights gives the same batch. That is
 what lets ``overlap.py`` label the next step beside the student's half of this one.
 """
@@ -19,7 +19,7 @@ from direg_core.cloud import ScanPair
 from direg_core.config import DiregConfig
 from direg_core.training import pseudo_labels as pl
 from direg_core.training.augment import transformed_scan
-from direg_core.training.data import PairData, StudentPair, batch_indices, step_rng
+from direg_core.training.data import PairData, StudentPair, batch_indices, pair_rng, step_rng
 from direg_core.training.logging import StepStats
 
 RegistrarFactory = Callable[[DiregConfig, nn.Module, str], Any]
@@ -45,8 +45,17 @@ class StepLabeller:
     trainer).
     """
 
-    def __init__(self, cfg: DiregConfig, mode: str, data: PairData, pool: int) -> None:
+    def __init__(
+        self,
+        cfg: DiregConfig,
+        mode: str,
+        data: PairData,
+        pool: int,
+        rank: int = 0,
+        world_size: int = 1,
+    ) -> None:
         self.cfg, self.mode, self.data, self.pool = cfg, mode, data, pool
+        self.rank, self.world_size = rank, world_size
         self.draw = cfg.train.batch_size * pool
         self.tau2 = cfg.train.positive_threshold_voxels * cfg.voxel.voxel_size
         self.excl = cfg.train.neg_exclusion_voxels * cfg.voxel.voxel_size
@@ -55,8 +64,8 @@ class StepLabeller:
     def __call__(self, step: int, registrar: Any) -> LabelledBatch:
         tc = self.cfg.train
         stats = StepStats()
-        idx = batch_indices(step, len(self.data), self.draw, tc.seed)
-        rng = step_rng(tc.seed, step)
+        idx = batch_indices(step, len(self.data), self.draw, tc.seed, self.rank, self.world_size)
+        rng = step_rng(tc.seed, step, self.rank)
         students: list[StudentPair] = []
         labels: list[pl.PoseLabel] = []
         candidates: list[pl.PoseLabel] = []
@@ -65,7 +74,9 @@ class StepLabeller:
         for start in range(0, len(idx), tc.batch_size):
             chunk = idx[start : start + tc.batch_size]
             with stats.timer("data"):
-                chunk_students = [self.data.student_pair(int(i), rng) for i in chunk]
+                chunk_students = [
+                    self.data.student_pair(int(i), pair_rng(tc.seed, step, int(i))) for i in chunk
+                ]
             chunk_labels = self.labels(chunk, chunk_students, stats, registrar)
             candidates += chunk_labels
             for s, lab in zip(chunk_students, chunk_labels):
@@ -179,6 +190,8 @@ class LabellerSpec:
     pool: int
     registrar_factory: RegistrarFactory
     device: str
+    rank: int = 0
+    world_size: int = 1
 
     def build(self, model: nn.Module) -> tuple[StepLabeller, Any]:
         """(labeller, registrar around ``model``), caching voxels as the trainer's do."""
@@ -186,4 +199,28 @@ class LabellerSpec:
         data = PairData(
             self.pairs, self.cfg, voxelize_pair=getattr(registrar, "voxelize_pair", None)
         )
-        return StepLabeller(self.cfg, self.mode, data, self.pool), registrar
+        labeller = StepLabeller(self.cfg, self.mode, data, self.pool, self.rank, self.world_size)
+        return labeller, registrar
+
+
+def sgp_round_labels(
+    data: PairData, registrar: Any, teacher: nn.Module, cfg: DiregConfig, first: bool
+) -> list[pl.PoseLabel]:
+    """One SGP labelling round over every training pair: FPFH + RANSAC the first time, then the
+    current model through ``registrar``, a batch at a time."""
+    n = len(data)
+    if first:
+        return [
+            pl.fpfh_label(data.pairs[i].T_prior, *data.teacher_voxels(i), cfg) for i in range(n)
+        ]
+    teacher.eval()
+    labels: list[pl.PoseLabel] = []
+    B = cfg.train.batch_size
+    for s in range(0, n, B):
+        ids = range(s, min(n, s + B))
+        labels += pl.registration_labels(
+            registrar.register_many(
+                [data.pairs[i] for i in ids], voxels=[data.teacher_voxels(i) for i in ids]
+            )
+        )
+    return labels

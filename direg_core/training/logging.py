@@ -29,14 +29,16 @@ def _clean(v: Any) -> Any:
 
 
 class MetricsLog:
-    """Append-only JSONL metrics file."""
+    """Append-only JSONL metrics file (``enabled=False``: writes nothing, as on ranks > 0)."""
 
-    def __init__(self, path: str | Path) -> None:
-        self.path = Path(path)
+    def __init__(self, path: str | Path, enabled: bool = True) -> None:
+        self.path, self.enabled = Path(path), enabled
         self.path.parent.mkdir(parents=True, exist_ok=True)
 
     def write(self, record: dict[str, Any]) -> None:
         """Append one record (flushed at once, so a killed run keeps its log)."""
+        if not self.enabled:
+            return
         with self.path.open("a") as f:
             f.write(json.dumps({k: _clean(v) for k, v in record.items()}) + "\n")
 
@@ -48,6 +50,8 @@ class MetricsLog:
 
     def truncate_after(self, step: int) -> None:
         """Drop records with ``step`` greater than ``step`` (a resumed run rewrites them)."""
+        if not self.enabled:
+            return
         keep = [r for r in self.read() if r.get("step", 0) <= step]
         tmp = self.path.with_suffix(".jsonl.tmp")
         tmp.write_text("".join(json.dumps(r) + "\n" for r in keep))

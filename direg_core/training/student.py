@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 import torch
@@ -27,12 +27,18 @@ def student_step(
     alpha: float,
     stats: StepStats,
     negatives: Sequence[np.ndarray] | None = None,
+    ema_student: nn.Module | None = None,
+    after_step: Callable[[nn.Module], None] | None = None,
 ) -> None:
     """Student forward on the labelled pairs, hardest-contrastive loss, SGD step, EMA update.
 
     Sources and targets go through two forwards, as FCGF's trainer does (BatchNorm statistics
     per side); their rows are concatenated and positives offset, so negatives come from the whole
     batch. A batch without a single positive skips the update (and the EMA step).
+
+    ``student`` is what runs the forward (a DDP wrapper under torchrun); ``ema_student`` the bare
+    module the teacher follows (default ``student``); ``after_step(ema_student)`` runs between the
+    SGD step and the EMA (the ranks' BatchNorm statistics are averaged there).
     """
     from direg_core.model.features import extract_features  # late: the model package is heavy
 
@@ -80,8 +86,12 @@ def student_step(
         optimizer.zero_grad(set_to_none=True)
         out.loss.backward()
         optimizer.step()
+        bare = student if ema_student is None else ema_student
+        if after_step is not None:
+            with stats.timer("sync"):
+                after_step(bare)
         if teacher is not None:
-            update_teacher(teacher, student, alpha)
+            update_teacher(teacher, bare, alpha)
     stats.values.update(
         loss=out.loss.item(),
         pos_loss=out.pos_loss.item(),

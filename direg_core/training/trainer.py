@@ -19,9 +19,8 @@ import signal
 import threading
 import time
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, cast
+from typing import Any
 
 import numpy as np
 import torch
@@ -31,42 +30,34 @@ from tqdm import tqdm
 from direg_core.cloud import ScanPair
 from direg_core.config import DiregConfig, teacher_config
 from direg_core.errors import DiregInputError
-from direg_core.threads import limit_threads, plan_threads
+from direg_core.threads import available_cores, limit_threads, plan_threads
 from direg_core.training import checkpoint as ckpt_io
 from direg_core.training import pseudo_labels as pl
 from direg_core.training.data import PairData, steps_per_epoch
+from direg_core.training.distributed import (
+    Dist,
+    any_rank,
+    from_main,
+    ranks_record,
+    sync_buffers,
+    wrap,
+)
 from direg_core.training.ema import ema_momentum, make_teacher
 from direg_core.training.labelling import (
     LabelledBatch,
     LabellerSpec,
     RegistrarFactory,
     StepLabeller,
+    sgp_round_labels,
 )
 from direg_core.training.logging import MetricsLog, StepStats, Window, plot_curves
 from direg_core.training.overlap import OverlappedLabeller
+from direg_core.training.run_state import TrainResult, restore_trainer, trainer_checkpoint
 from direg_core.training.student import student_step
 from direg_core.training.validation import ValidationResult, validate
 
 EMA_MODES = ("direg", "teacher_aug")
 PROBE_STEPS = 5  # steps timed before the step count is fitted to a time budget
-
-
-@dataclass
-class TrainResult:
-    """What one ``fit`` did; paths point at checkpoints loadable by ``load_model_for_inference``."""
-
-    steps: int
-    total_steps: int
-    epochs: float
-    stopped_by: str  # "steps", "time_budget" or "until_step" (Ctrl-C re-raises instead)
-    elapsed_s: float
-    pairs_per_s: float
-    best_fmr: float | None
-    best_step: int | None
-    last_validation: ValidationResult | None
-    last_checkpoint: Path
-    best_checkpoint: Path | None
-    timings: dict[str, float] = field(default_factory=dict)
 
 
 class Trainer:
@@ -100,18 +91,33 @@ class Trainer:
                 )
         self.cfg, self.mode, self.out_dir = cfg, tc.mode, Path(out_dir)
         self.out_dir.mkdir(parents=True, exist_ok=True)
-        self.device = tc.device
+        # Under torchrun: one rank of a group (distributed.py); else the whole run.
+        self.dist = Dist.from_env()
+        self.device = self.dist.join(tc.device) if self.dist else tc.device
+        self.rank, self.world = (self.dist.rank, self.dist.world_size) if self.dist else (0, 1)
+        self.is_main = self.rank == 0
         # The overlapped labeller is a process of its own on CPU, a thread otherwise: either way
-        # it takes its share of the cores (threads.py).
+        # it takes its share of the cores (threads.py), which this machine's ranks split.
         overlapped = tc.overlap_teacher and self.mode in EMA_MODES
-        self.threads = plan_threads(tc.num_threads, overlapped)
+        per_rank = available_cores() // (self.dist.local_world_size if self.dist else 1)
+        self.threads = plan_threads(tc.num_threads, overlapped, cores=max(1, per_rank))
         limit_threads(self.threads.student)
         torch.manual_seed(tc.seed)
         if model is None:
             from direg_core.model import build_model  # late: the model package is heavy
 
             model = build_model(cfg)
+        if self.dist and tc.sync_batchnorm:
+            if torch.device(self.device).type != "cuda":
+                raise DiregInputError(
+                    "train.sync_batchnorm needs CUDA (torch's SyncBatchNorm runs on GPUs only); "
+                    "on CPU the ranks' BatchNorm statistics are averaged after every step"
+                )
+            model = nn.SyncBatchNorm.convert_sync_batchnorm(model)
         self.student = model.to(self.device)
+        # DDP's wrapper for the forward (it starts every rank from rank 0's weights), the bare
+        # student for everything else; the teacher is copied after, so it starts equal too.
+        self.forward_model = wrap(self.student, self.device) if self.dist else self.student
         self.teacher = make_teacher(self.student) if self.mode in EMA_MODES else self.student
         self.optimizer = torch.optim.SGD(
             self.student.parameters(), lr=tc.lr, momentum=tc.momentum, weight_decay=tc.weight_decay
@@ -130,7 +136,12 @@ class Trainer:
         self.val_data = PairData(val_pairs, cfg, voxelize_pair=vox)
         # Candidates labelled per step; ground truth refuses no label, so supervised needs no pool.
         pool = 1 if tc.mode == "supervised" else tc.label_pool
-        self.labelling = StepLabeller(cfg, self.mode, self.train_data, pool)
+        if self.dist and len(train_pairs) < tc.batch_size * pool * self.world:
+            raise DiregInputError(
+                f"{len(train_pairs)} training pairs are fewer than one global batch "
+                f"(train.batch_size {tc.batch_size} x label_pool {pool} x {self.world} ranks)"
+            )
+        self.labelling = StepLabeller(cfg, self.mode, self.train_data, pool, self.rank, self.world)
         self.draw = self.labelling.draw
         # Only an EMA teacher can lag a step; shared keeps theta_t = theta_s exactly.
         self.labeller: OverlappedLabeller[LabelledBatch] | None = None
@@ -138,7 +149,14 @@ class Trainer:
             spec = None
             if tc.overlap_worker == "process" and torch.device(self.device).type == "cpu":
                 spec = LabellerSpec(
-                    tcfg, self.mode, self.train_data.pairs, pool, registrar_factory, self.device
+                    tcfg,
+                    self.mode,
+                    self.train_data.pairs,
+                    pool,
+                    registrar_factory,
+                    self.device,
+                    self.rank,
+                    self.world,
                 )
             self.labeller = OverlappedLabeller(
                 self.teacher,
@@ -147,10 +165,10 @@ class Trainer:
                 spec,
                 threads=self.threads.labeller,
             )
-        self.spe = steps_per_epoch(len(train_pairs), self.draw)
+        self.spe = steps_per_epoch(len(train_pairs), self.draw * self.world)
         self.planned_steps = tc.max_steps if tc.max_steps > 0 else tc.epochs * self.spe
         self.val_interval = tc.val_every_steps if tc.val_every_steps > 0 else self.spe
-        self.log = MetricsLog(self.out_dir / "metrics.jsonl")
+        self.log = MetricsLog(self.out_dir / "metrics.jsonl", enabled=self.is_main)
         # Run state (all of it checkpointed).
         self.step, self.total_steps, self.elapsed_s = 0, self.planned_steps, 0.0
         self.best_key: tuple[float, float] | None = None
@@ -162,30 +180,16 @@ class Trainer:
             resume_from = self.out_dir / "last.pt"
         if resume_from is not None and resume_from is not False:
             self._restore(Path(resume_from))
-        else:
+        elif self.is_main:
             self.log.path.unlink(missing_ok=True)
         self.log.write({**self.threads.as_record(), "step": self.step})
 
     def _sgp_round(self, epoch: int) -> None:
         """Relabel every training pair (FPFH first, then the current model) behind a verifier."""
-        t0, data, n = time.perf_counter(), self.train_data, len(self.train_data)
-        if self.sgp_round_epoch < 0:
-            labels = [
-                pl.fpfh_label(data.pairs[i].T_prior, *data.teacher_voxels(i), self.cfg)
-                for i in range(n)
-            ]
-            source = "fpfh"
-        else:
-            self.teacher.eval()
-            labels, B = [], self.cfg.train.batch_size
-            for s in range(0, n, B):
-                ids = range(s, min(n, s + B))
-                labels += pl.registration_labels(
-                    self.registrar.register_many(
-                        [data.pairs[i] for i in ids], voxels=[data.teacher_voxels(i) for i in ids]
-                    )
-                )
-            source = "model"
+        t0 = time.perf_counter()
+        first = self.sgp_round_epoch < 0
+        labels = sgp_round_labels(self.train_data, self.registrar, self.teacher, self.cfg, first)
+        source = "fpfh" if first else "model"
         self.labelling.sgp_labels = [
             pl.gate_label(lab, self.cfg.train.sgp_min_fitness) for lab in labels
         ]
@@ -214,8 +218,12 @@ class Trainer:
         tc, stats = self.cfg.train, batch.stats
         alpha = ema_momentum(self.step, self.total_steps, tc.ema_start, tc.ema_end)
         teacher = self.teacher if self.mode in EMA_MODES else None
+        if self.dist and any_rank(not any(len(p) for p in batch.positives), self.device):
+            # A rank without one positive: every rank skips the step, as one process would.
+            stats.values.update(labelled_pairs=0.0, alpha=alpha)
+            return stats
         student_step(
-            self.student,
+            self.forward_model,
             teacher,
             self.optimizer,
             batch.students,
@@ -226,13 +234,15 @@ class Trainer:
             alpha,
             stats,
             batch.negatives,
+            ema_student=self.student,
+            after_step=sync_buffers if self.dist else None,
         )
         stats.values["alpha"] = alpha
         stats.values["lr"] = self.optimizer.param_groups[0]["lr"]
         return stats
 
     def _validate(self) -> ValidationResult | None:
-        if len(self.val_data) == 0:
+        if len(self.val_data) == 0 or not self.is_main:  # rank 0 validates and selects
             return None
         self.teacher.eval()
         res = validate(self.registrar, self.val_data, self.cfg, self.cfg.train.batch_size)
@@ -253,64 +263,16 @@ class Trainer:
         )
         return res
 
-    def _state(self) -> ckpt_io.Checkpoint:
-        ts: dict[str, Any] = {
-            "total_steps": self.total_steps,
-            "elapsed_s": self.elapsed_s,
-            "best_key": list(self.best_key) if self.best_key else None,
-            "best_step": self.best_step,
-            "last_val_step": self.last_val_step,
-            "mode": self.mode,
-            "mid_step": self._in_step,
-            "sgp_round_epoch": self.sgp_round_epoch,
-            "last_val": asdict(self.last_val) if self.last_val else None,
-        }
-        if self.labelling.sgp_labels is not None:
-            ts["sgp_labels"] = pl.labels_to_state(self.labelling.sgp_labels)
-        if self.labeller is not None:
-            ts["label_teacher"] = self.labeller.state_dict()
-        return ckpt_io.Checkpoint(
-            config=self.cfg,
-            model=self.student.state_dict(),
-            teacher=self.teacher.state_dict(),
-            optimizer=self.optimizer.state_dict(),
-            scheduler=self.scheduler.state_dict(),
-            step=self.step,
-            epoch=self.step // self.spe,
-            best_metric=self.best_key[0] if self.best_key else None,
-            rng=ckpt_io.rng_states(),
-            trainer_state=ts,
-        )
-
     def _save(self, name: str) -> Path:
+        if not self.is_main:  # every rank holds the same state; rank 0 writes it
+            return self.out_dir / name
         return ckpt_io.save_checkpoint(self.out_dir / name, self._state())
 
+    def _state(self) -> ckpt_io.Checkpoint:
+        return trainer_checkpoint(self)
+
     def _restore(self, path: Path) -> None:
-        ck = ckpt_io.load_resumable(path, self.cfg)
-        ts = ck.trainer_state
-        ckpt_io.load_state(self.student, ck.model, path, "student")
-        if self.teacher is not self.student:
-            ckpt_io.load_state(self.teacher, ck.teacher, path, "teacher")
-        # A checkpoint saved by a Trainer holds both; load_resumable does not check it.
-        self.optimizer.load_state_dict(cast(dict[str, Any], ck.optimizer))
-        self.scheduler.load_state_dict(cast(dict[str, Any], ck.scheduler))
-        ckpt_io.set_rng_states(ck.rng)
-        self.step, self.total_steps, self.elapsed_s = (
-            ck.step,
-            int(ts["total_steps"]),
-            ts["elapsed_s"],
-        )
-        self.best_key = tuple(ts["best_key"]) if ts.get("best_key") else None
-        self.best_step, self.last_val_step = ts.get("best_step"), int(ts.get("last_val_step", -1))
-        self.sgp_round_epoch = int(ts.get("sgp_round_epoch", -1))
-        self.last_val = ValidationResult(**ts["last_val"]) if ts.get("last_val") else None
-        if "sgp_labels" in ts:
-            self.labelling.sgp_labels = pl.labels_from_state(ts["sgp_labels"])
-        if self.labeller is not None:
-            # A checkpoint of a run without the overlap: its teacher labels the next step.
-            state = ts.get("label_teacher") or ck.teacher
-            ckpt_io.load_state(self.labeller.model, state, path, "label teacher")
-        self.log.truncate_after(self.step)
+        restore_trainer(self, path)
 
     def _fit_budget(self, step_time: float) -> None:
         """Fit the planned step count (and so the EMA schedule) into ``time_budget_s``."""
@@ -348,7 +310,10 @@ class Trainer:
         if until_step is not None and self.step >= until_step:
             return "until_step"
         budget = self.cfg.train.time_budget_s
-        return "time_budget" if budget > 0 and self.elapsed_s >= budget else None
+        out_of_time = budget > 0 and self.elapsed_s >= budget
+        if self.dist and budget > 0:  # rank 0's clock decides for every rank
+            out_of_time = bool(from_main(int(out_of_time), self.device))
+        return "time_budget" if out_of_time else None
 
     def fit(
         self, progress: bool = True, until_step: int | None = None, keep_labeller: bool = False
@@ -369,7 +334,7 @@ class Trainer:
         bar = tqdm(
             total=self.total_steps,
             initial=self.step,
-            disable=not progress,
+            disable=not progress or not self.is_main,
             desc=f"train[{self.mode}]",
             dynamic_ncols=True,
         )
@@ -409,8 +374,11 @@ class Trainer:
                     run_steps == PROBE_STEPS or (validate_now and run_steps > PROBE_STEPS)
                 ):
                     self._fit_budget(step_time / run_steps)
+                    if self.dist:  # one plan (and EMA schedule) for every rank: rank 0's
+                        self.total_steps = from_main(self.total_steps, self.device)
                     bar.total = self.total_steps
                 if self.step % tc.checkpoint_every_steps == 0:
+                    self._check_ranks()
                     self._save("last.pt")
                 bar.update(1)
                 fmr = self.last_val.fmr if self.last_val else float("nan")
@@ -418,11 +386,15 @@ class Trainer:
                     f"stage=train epoch={self.step / self.spe:.2f} "
                     f"loss={stats.values.get('loss', float('nan')):.3f} fmr={fmr:.2f}"
                 )
-                if self._stop_requested:
+                stop = self._stop_requested
+                if self.dist:  # a stop on any rank stops every rank after the same step
+                    stop = any_rank(stop, self.device)
+                if stop:
                     self._stop_requested = False
                     raise KeyboardInterrupt
             if stopped_by != "until_step" and self.last_val_step != self.step:
                 self._validate()
+            self._check_ranks()
         except BaseException as e:
             keep_labeller = False  # a failed or interrupted fit leaves no worker behind
             if isinstance(e, KeyboardInterrupt):
@@ -457,8 +429,13 @@ class Trainer:
         self.elapsed_s = elapsed0 + time.perf_counter() - t_start
         self._flush(window)
         last = self._save("last.pt")
-        plot_curves(self.log.read(), self.out_dir / "curves.png")
+        if self.is_main:
+            plot_curves(self.log.read(), self.out_dir / "curves.png")
         return last
+
+    def _check_ranks(self) -> None:
+        if self.dist:  # every rank's student and teacher must be bitwise equal: log whether
+            self.log.write(ranks_record(self.step, self.world, self.student, self.teacher))
 
     def _flush(self, window: Window) -> None:
         rec = window.flush()
