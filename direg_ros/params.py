@@ -204,7 +204,9 @@ class TrainerNodeParams:
         read_only=True,
     )
     bags: list[str] = _param(
-        [], "offline: bag files or folders (rosbags: MCAP or sqlite3)", read_only=True
+        [],
+        "offline: bag files or folders (rosbags: MCAP or sqlite3), or one scan store (direg index)",
+        read_only=True,
     )
     config: str = _param(
         "",

@@ -211,12 +211,25 @@ class TrainerNode(Node):
                 self.trainer.close()  # a labeller process kept between chunks ends with the work
             self._release_waiters()
 
-    def _offline_pairs(self) -> tuple[list[ScanPair], list[ScanPair]]:
+    def _offline_pairs(self) -> tuple[Sequence[ScanPair], Sequence[ScanPair]]:
         from direg_core.io.bags import read_scans
         from direg_core.io.pairs import mine_pairs
+        from direg_core.store.scan_store import is_store
 
         if not self.p.bags:
-            raise DiregInputError("mode offline needs the 'bags' parameter (bag files or folders)")
+            raise DiregInputError(
+                "mode offline needs the 'bags' parameter (bag files or folders, or one scan store)"
+            )
+        if len(self.p.bags) == 1 and is_store(self.p.bags[0]):  # read lazily, as direg train does
+            from direg_core.store.pairs import store_splits
+
+            self.state = "mining pairs"
+            store = store_splits(self.p.bags[0], self.cfg.data.mining)
+            self.get_logger().info(
+                f"scan store {self.p.bags[0]}: {len(store['train'])} train / "
+                f"{len(store['val'])} val pairs"
+            )
+            return store["train"], store["val"]
         scans = read_scans(self.p.bags, self.cfg.data, feature_names=self.cfg.voxel.feature_fields)
         self.state = "mining pairs"
         splits = mine_pairs(scans, self.cfg.data.mining)
@@ -232,7 +245,7 @@ class TrainerNode(Node):
         train, val = mine_live_pairs(scans, self.cfg, self.p.live_gaps)
         return (train, val) if len(train) >= self.p.min_pairs else None
 
-    def _make_trainer(self, train: list[ScanPair], val: list[ScanPair]) -> Any:
+    def _make_trainer(self, train: Sequence[ScanPair], val: Sequence[ScanPair]) -> Any:
         from direg_core.training.trainer import Trainer
 
         last = self.out_dir / "last.pt"

@@ -167,3 +167,26 @@ def test_the_labeller_process_inside_the_node(ros: RosHarness, tmp_path: Path) -
     finally:
         node.stop()
     assert "Traceback" not in node.text(), node.text()
+
+
+def test_offline_training_from_a_scan_store(ros: RosHarness, tmp_path: Path) -> None:
+    """'bags' naming one store (direg index): the node trains from it, reading scans lazily."""
+    from direg_core.config import DataConfig
+    from direg_core.store.index import index_recordings
+    from direg_core.training.checkpoint import load_checkpoint
+
+    bags = write_synthetic_drive_bags(tmp_path / "bags", drives=2, scans=10)
+    mining = dict(within_drive_gaps=[1], tile_size=10000.0, split_fractions=[1.0, 0.0, 0.0])
+    data = DataConfig()
+    data.mining = type(data.mining)(**{**data.mining.__dict__, **mining})
+    index_recordings(bags, tmp_path / "store", data, progress=False)
+    node = NodeProcess(
+        "direg_ros.trainer_node", _params([tmp_path / "store"], tmp_path / "run", 2), tmp_path / "n"
+    )
+    try:
+        wait_until(lambda: (tmp_path / "run" / "step_00000002.pt").is_file(), 120, "step 2")
+        assert load_checkpoint(tmp_path / "run" / "step_00000002.pt").step == 2
+        assert node.alive(), node.text()
+    finally:
+        node.stop()
+    assert "scan store" in node.text() and "Traceback" not in node.text(), node.text()
