@@ -10,9 +10,9 @@ when there), one after another:
 
 Per run, from its ``metrics.jsonl`` and ``last.pt``: steps/s over the training time (the
 trainer's ``elapsed_s`` less validation), pairs/s (steps/s x batch x ranks), and the step's mean
-breakdown in ms (``t_*`` of the train records: data, teacher forward, RANSAC, student forward +
-loss, backward + EMA, the wait for the overlapped labeller). DDP's gradient all-reduce runs
-inside the backward (overlapped with it by DDP's buckets), so it shows as the growth of
+breakdown in ms (``t_*`` of the train records: data, teacher network, teacher RANSAC, student
+forward + loss, backward + EMA, the wait for the overlapped labeller). DDP's gradient all-reduce
+runs inside the backward (overlapped with it by DDP's buckets), so it shows as the growth of
 ``backward_ema`` from 1 to 2 ranks; the ranks' BatchNorm average is ``sync``.
 
     python -m bench.perf.distributed [--steps 40] [--work DIR]
@@ -35,7 +35,15 @@ RUNS_TABLE = [
     ("2 ranks", 2, ["--set", "train.overlap_teacher=false"]),
     ("2 ranks + labellers", 2, []),
 ]
-STAGES = ("data", "teacher", "ransac", "student_fwd_loss", "backward_ema", "sync", "label_wait")
+STAGES = (
+    "data",
+    "teacher_net",
+    "teacher_ransac",
+    "student_fwd_loss",
+    "backward_ema",
+    "sync",
+    "label_wait",
+)
 
 
 def _direg(*args: str) -> float:
