@@ -17,6 +17,8 @@ setup(
         ("share/" + package_name + "/launch", glob("launch/*.py")),
     ],
     install_requires=["setuptools"],
+    # the registration libraries `direg eval --method` compares against (evaluation/peers.py)
+    extras_require={"peers": ["kiss-matcher>=1.0", "small-gicp>=1.0"]},
     zip_safe=False,
     maintainer="direg developers",
     maintainer_email="direg@example.com",

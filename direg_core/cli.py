@@ -83,7 +83,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     from direg_core.io.files import load_pairs_csv
 
     if args.checkpoint is None and args.method is None:
-        raise DiregError("give --checkpoint CKPT or --method fpfh|prior")
+        raise DiregError("give --checkpoint CKPT or --method fpfh|prior|kiss-matcher|small-gicp")
     if args.checkpoint is not None:
         from direg_core.registrar import Registrar
         from direg_core.training.checkpoint import load_model_for_inference
@@ -91,10 +91,14 @@ def cmd_eval(args: argparse.Namespace) -> int:
         cfg, model = load_model_for_inference(args.checkpoint, args.device)
         method, label = learned_method(Registrar(cfg, model, args.device)), "direg"
     else:
+        from direg_core.evaluation.peers import PEERS, peer_method
+
         cfg = _config(args)
-        method, label = (
-            (fpfh_method(cfg), "fpfh") if args.method == "fpfh" else (prior_method(), "prior")
-        )
+        label = args.method
+        if args.method in PEERS:
+            method = peer_method(args.method, cfg)
+        else:
+            method = fpfh_method(cfg) if args.method == "fpfh" else prior_method()
     if args.rte is not None:
         cfg.eval.rte_threshold = args.rte
     if args.rre is not None:
@@ -272,7 +276,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     g = p.add_mutually_exclusive_group()
     g.add_argument("--checkpoint", type=Path)
-    g.add_argument("--method", choices=["fpfh", "prior"])
+    g.add_argument(
+        "--method",
+        choices=["fpfh", "prior", "kiss-matcher", "small-gicp"],
+        help="a classical method instead of a checkpoint (kiss-matcher, small-gicp: "
+        "pip install direg[peers])",
+    )
     p.add_argument("--rte", type=float, help="success threshold on RTE (m)")
     p.add_argument("--rre", type=float, help="success threshold on RRE (deg)")
     p.add_argument("--device", default="cpu")

@@ -54,6 +54,7 @@ from direg_core.evaluation.evaluate import (
     prior_method,
 )
 from direg_core.evaluation.metrics import ICP_COLUMN, format_table
+from direg_core.evaluation.peers import PEERS, missing_peer, peer_method
 from direg_core.io.pairs import mine_pairs
 from direg_core.model import build_model
 from direg_core.registrar import Registrar
@@ -138,31 +139,38 @@ def main() -> None:
     # into one folder, as on a 2-core machine, would otherwise rescore them every time).
     cached = args.out / f"baselines_{len(test)}_{protocol_tag(cfg)}.json"
     rows: dict[str, dict] = json.loads(cached.read_text()) if cached.is_file() else {}
-    if not rows:
-        torch.manual_seed(cfg.train.seed)  # the untrained network is the trainers' step 0
-        untrained = build_model(cfg).eval()
-        ci = icp_refined(cfg)
-        for name, method, method_icp in [
-            ("GNSS prior", prior_method(), None),
-            (*prior_icp_baseline(cfg), None),
-            ("FPFH + RANSAC", fpfh_method(cfg), fpfh_method(ci)),
-            (
-                "untrained net",
-                learned_method(Registrar(cfg, untrained)),
-                learned_method(Registrar(ci, untrained)),
-            ),
-        ]:
-            s, _ = evaluate(method, test, cfg, name, progress=False)
-            r, _ = evaluate(method, test_rot, cfg, name, progress=False)
-            rows[name] = {**s, "RR rotated": r["RR"]}
-            if method_icp is not None:
-                rows[name][ICP_COLUMN] = evaluate(method_icp, test, ci, name, progress=False)[0][
-                    "RR"
-                ]
-        args.out.mkdir(parents=True, exist_ok=True)
-        cached.write_text(json.dumps(rows, indent=2, default=float))
+    torch.manual_seed(cfg.train.seed)  # the untrained network is the trainers' step 0
+    untrained = build_model(cfg).eval()
+    ci = icp_refined(cfg)
+    baselines = [
+        ("GNSS prior", prior_method(), None),
+        (*prior_icp_baseline(cfg), None),
+        ("FPFH + RANSAC", fpfh_method(cfg), fpfh_method(ci)),
+        (
+            "untrained net",
+            learned_method(Registrar(cfg, untrained)),
+            learned_method(Registrar(ci, untrained)),
+        ),
+    ]
+    for peer in PEERS:  # optional packages: a row saying so where absent
+        why = missing_peer(peer)
+        if why:
+            rows[peer] = {"note": why}
+        else:
+            baselines.append((peer, peer_method(peer, cfg), None))
+    for name, method, method_icp in baselines:
+        if name in rows:
+            continue
+        s, _ = evaluate(method, test, cfg, name, progress=False)
+        r, _ = evaluate(method, test_rot, cfg, name, progress=False)
+        rows[name] = {**s, "RR rotated": r["RR"]}
+        if method_icp is not None:
+            rows[name][ICP_COLUMN] = evaluate(method_icp, test, ci, name, progress=False)[0]["RR"]
+    args.out.mkdir(parents=True, exist_ok=True)
+    cached.write_text(json.dumps(rows, indent=2, default=float))
     for name, row in rows.items():
-        print(f"{name}: RR {row['RR']:.3f}, rotated {row['RR rotated']:.3f}", flush=True)
+        if "RR" in row:
+            print(f"{name}: RR {row['RR']:.3f}, rotated {row['RR rotated']:.3f}", flush=True)
     info = {}
     for mode in args.modes:
         run = args.out / mode
