@@ -163,6 +163,14 @@ def _git(*args: str) -> str | None:
     return out.stdout.strip() if out.returncode == 0 else None
 
 
+def run_direg(*args: str) -> float:
+    """``python -m direg_core.cli ARGS...`` from the repository root (raises if it fails); the
+    wall time in seconds."""
+    t0 = time.perf_counter()
+    subprocess.run([sys.executable, "-m", "direg_core.cli", *args], cwd=REPO, check=True)
+    return time.perf_counter() - t0
+
+
 def command_line() -> str:
     """The command that runs this process, as ``python -m bench.<folder>.<script> ARGS``."""
     spec = getattr(sys.modules.get("__main__"), "__spec__", None)

@@ -19,28 +19,19 @@ and their rotated copies with the bench protocol (``bench.common.score``).
 from __future__ import annotations
 
 import argparse
-import subprocess
-import sys
-import time
 from pathlib import Path
 
 from bench.common import (
-    REPO,
     RUNS,
     add_json_arg,
     checkpoint_step,
     markdown_table,
     rotated_copy,
+    run_direg,
     score,
     test_pairs,
     write_json,
 )
-
-
-def _direg(*args: str) -> float:
-    t0 = time.perf_counter()
-    subprocess.run([sys.executable, "-m", "direg_core.cli", *args], cwd=REPO, check=True)
-    return time.perf_counter() - t0
 
 
 def main() -> None:
@@ -55,14 +46,14 @@ def main() -> None:
     w = args.work
     w.mkdir(parents=True, exist_ok=True)
     if not (w / "sim" / "sim_meta.json").is_file():
-        _direg("simulate", "--out", str(w / "sim"))
-    _direg("index", str(w / "sim"), "--out", str(w / "store"))
+        run_direg("simulate", "--out", str(w / "sim"))
+    run_direg("index", str(w / "sim"), "--out", str(w / "store"))
     steps = ["--set", f"train.max_steps={args.steps}"]
     wall = {}
     for name, data in (("store", w / "store"), ("memory", w / "sim")):
         run = w / f"{name}_run"
         if not (run / "best.pt").is_file() or checkpoint_step(run / "last.pt") != args.steps:
-            wall[name] = _direg("train", "--data", str(data), "--out", str(run), *steps)
+            wall[name] = run_direg("train", "--data", str(data), "--out", str(run), *steps)
     cfg = DiregConfig()
     _, test = test_pairs(cfg, args.pairs)
     test_rot = rotated_copy(test, seed=1)

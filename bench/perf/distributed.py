@@ -22,13 +22,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import subprocess
-import sys
-import time
 from pathlib import Path
 from typing import Any
 
-from bench.common import REPO, RUNS, add_json_arg, markdown_table, write_json
+from bench.common import RUNS, add_json_arg, markdown_table, run_direg, write_json
 
 RUNS_TABLE = [
     ("1 rank", 1, []),
@@ -44,12 +41,6 @@ STAGES = (
     "sync",
     "label_wait",
 )
-
-
-def _direg(*args: str) -> float:
-    t0 = time.perf_counter()
-    subprocess.run([sys.executable, "-m", "direg_core.cli", *args], cwd=REPO, check=True)
-    return time.perf_counter() - t0
 
 
 def summarise(run: Path, world: int) -> dict[str, Any]:
@@ -83,9 +74,9 @@ def main() -> None:
     w = args.work
     w.mkdir(parents=True, exist_ok=True)
     if not (w / "sim" / "sim_meta.json").is_file():
-        _direg("simulate", "--out", str(w / "sim"))
+        run_direg("simulate", "--out", str(w / "sim"))
     if not (w / "store" / "store.json").is_file():
-        _direg("index", str(w / "sim"), "--out", str(w / "store"))
+        run_direg("index", str(w / "sim"), "--out", str(w / "store"))
     figures, rows = {}, []
     for name, world, extra in RUNS_TABLE:
         run = w / name.replace(" ", "_").replace("+", "")
@@ -93,7 +84,7 @@ def main() -> None:
         argv += ["--set", f"train.max_steps={args.steps}", "--set", "train.val_pairs=20", *extra]
         if world > 1:
             argv += ["--nproc", str(world)]
-        wall = _direg(*argv)
+        wall = run_direg(*argv)
         figures[name] = {**summarise(run, world), "wall_s": wall, "world_size": world}
         f = figures[name]
         rows.append(

@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from bench.common import REPO, RUNS, add_json_arg, median_p95, write_json
+from bench.common import REPO, RUNS, add_json_arg, median_p95, run_direg, write_json
 
 
 def device_info(device: str) -> dict[str, Any]:
@@ -86,18 +86,15 @@ def latency(device: str, n: int) -> dict[str, Any]:
 
 
 def training(device: str, steps: int, work: Path) -> dict[str, Any]:
-    def direg(*args: str) -> None:
-        subprocess.run([sys.executable, "-m", "direg_core.cli", *args], cwd=REPO, check=True)
-
     if not (work / "sim" / "sim_meta.json").is_file():
-        direg("simulate", "--out", str(work / "sim"))
+        run_direg("simulate", "--out", str(work / "sim"))
     if not (work / "store" / "store.json").is_file():
-        direg("index", str(work / "sim"), "--out", str(work / "store"))
+        run_direg("index", str(work / "sim"), "--out", str(work / "store"))
     out = {}
     for dev, n in dict.fromkeys([(device, steps), ("cpu", max(3, steps // 3))]):
         run = work / f"train_{dev.replace(':', '')}"
         t0 = time.perf_counter()
-        direg(
+        run_direg(
             "train", "--data", str(work / "store"), "--out", str(run),
             "--set", f"train.device={dev}", "--set", f"train.max_steps={n}",
             "--set", "train.val_pairs=20",
