@@ -314,3 +314,13 @@ def test_mining_depends_neither_on_scan_order_nor_on_chunking(
     assert {k: len(v) for k, v in mine_pairs(scans, cfg).items()} == {
         k: len(v) for k, v in want.items()
     }
+
+
+def test_recordings_of_one_name_in_two_folders_are_two_drives(tmp_path: Path) -> None:
+    for car in ("car1", "car2"):
+        write_drive_bag(tmp_path / car / "drive_0", road_scans("drive_0", 4, seed=len(car)))
+    summary = _index([tmp_path / "car1", tmp_path / "car2"], tmp_path / "store")
+    names = [d.name for d in ScanStore(tmp_path / "store").drives]
+    assert len(names) == 2 and "drive_0" in names and len(summary.reports) == 2
+    again = _index([tmp_path / "car1", tmp_path / "car2"], tmp_path / "store")
+    assert again.already == 2 and not again.reports

@@ -112,20 +112,19 @@ def _plan(bags: Sequence[Path], store: ScanStore) -> tuple[list[tuple[Path, str]
     """(recording, drive name) to index, and how many are already in the store."""
     indexed = {d.name: d.meta for d in store.drives}
     todo: list[tuple[Path, str]] = []
-    already, taken = 0, set(indexed)
+    names: set[str] = set()
+    already = 0
     for bag in bags:
-        name = drive_name(bag)
-        src = str(bag.resolve())
-        if name in indexed and indexed[name].get("source") != src:
+        name, src = drive_name(bag), str(bag.resolve())
+        other = indexed.get(name, {}).get("source", src) != src
+        if other or name in names:
             # Two recordings of one name (car1/drive_0, car2/drive_0): the path tells them apart.
             name = f"{name}-{hashlib.sha1(src.encode()).hexdigest()[:8]}"
         meta = indexed.get(name)
         if meta is not None and meta.get("fingerprint") == fingerprint(bag):
             already += 1
             continue
-        if name in {n for _, n in todo}:
-            name = f"{name}-{hashlib.sha1(src.encode()).hexdigest()[:8]}"
-        taken.add(name)
+        names.add(name)
         todo.append((bag, name))
     return todo, already
 
