@@ -75,9 +75,7 @@ def test_default_trainer_caps_every_pool_at_its_share(tmp_path: Path, monkeypatc
 
     from direg_core.threads import POOL_VARIABLES
 
-    monkeypatch.setattr(
-        "direg_core.training.trainer.plan_threads", lambda n, lab: plan_threads(n, lab, cores=2)
-    )
+    monkeypatch.setattr("direg_core.training.trainer.available_cores", lambda: 2)
     for var in POOL_VARIABLES:
         monkeypatch.setenv(var, "2")
     torch.set_num_threads(2)
