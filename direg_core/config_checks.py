@@ -104,3 +104,8 @@ def validate(cfg: DiregConfig) -> None:
         )
     if not 0 <= cfg.train.ema_start <= cfg.train.ema_end <= 1:
         raise ConfigError("train.ema_start <= train.ema_end must both lie in [0, 1]")
+    stop = cfg.sim.fleet.stop_duration
+    if len(stop) != 2 or not 0 <= stop[0] <= stop[1]:
+        raise ConfigError(
+            f"sim.fleet.stop_duration needs [min, max] seconds with 0 <= min <= max, got {stop}"
+        )

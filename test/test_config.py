@@ -184,3 +184,9 @@ def test_missing_and_malformed_files_are_named(tmp_path):
 def test_cross_field_checks_name_the_option(override, match):
     with pytest.raises(ConfigError, match=match):
         load_config(overrides=override)
+
+
+@pytest.mark.parametrize("value", [[3.0], [10.0, 3.0], [-1.0, 2.0]])
+def test_a_stop_duration_that_is_not_min_max_is_an_error_naming_it(value):
+    with pytest.raises(ConfigError, match=r"sim.fleet.stop_duration needs \[min, max\]"):
+        load_config(None, {"sim": {"fleet": {"stop_duration": value}}})

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import heapq
 from dataclasses import dataclass
-from typing import Any, cast
 
 import numpy as np
 from scipy.ndimage import gaussian_filter1d
@@ -186,7 +185,8 @@ def build_path(
     frac = s[-1] / max(s_acc, 1e-9)  # corners cut by the smoothing shorten the path a little
     for sn, kind in node_s[1:]:
         if kind == "city" and rng.uniform() < fcfg.stop_probability:
-            stops.append((max(0.0, sn * frac - 12.0), rng.uniform(*cast(Any, fcfg.stop_duration))))
+            lo, hi = fcfg.stop_duration  # [min, max], checked by config_checks.validate
+            stops.append((max(0.0, sn * frac - 12.0), rng.uniform(lo, hi)))
     return Path(s=s, xy=P, yaw=yaw, kappa=kappa, v_limit=v_lim, stops=stops)
 
 
