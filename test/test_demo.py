@@ -35,3 +35,15 @@ def test_demo_writes_report_figures_and_model_and_resumes(tmp_path: Path, capsys
     run_demo(_small_world(), out, budget_min=0.05, test_pairs=8, val_pairs=4)  # all stages done
     said = capsys.readouterr().out
     assert "already simulated" in said and all(f"{m}: already trained" in said for m in TRAINED)
+
+
+def test_odometry_errors_name_keyframes_without_poses() -> None:
+    import numpy as np
+
+    from direg_core.cloud import Scan
+    from direg_core.errors import DiregInputError
+    from direg_core.evaluation.odometry import odometry_errors
+
+    keys = [Scan(points=np.zeros((3, 3)), drive="d", index=4)]
+    with pytest.raises(DiregInputError, match=r"1 lack one \(first: d:4\)"):
+        odometry_errors(None, keys)  # type: ignore[arg-type]

@@ -4,12 +4,13 @@ the held-out test tiles beside GNSS (the demo's tracks figure and its odometry t
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, cast
+from typing import Any
 
 import numpy as np
 
 from direg_core.cloud import Scan
 from direg_core.config import PairMiningConfig
+from direg_core.errors import DiregInputError
 from direg_core.evaluation.metrics import rte
 from direg_core.evaluation.plots import plot_track_errors
 from direg_core.io.pairs import scan_splits
@@ -17,18 +18,32 @@ from direg_core.registrar import Registrar
 from direg_core.transforms import invert
 
 
+def _poses(keys: list[Scan]) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """(GT, coarse) poses of every keyframe; a keyframe without either is an input error."""
+    gt = [s.T_map_from_sensor_gt for s in keys]
+    coarse = [s.T_map_from_sensor_coarse for s in keys]
+    missing = [
+        f"{s.drive}:{s.index}" for s, g, c in zip(keys, gt, coarse) if g is None or c is None
+    ]
+    if missing:
+        raise DiregInputError(
+            f"odometry errors need a ground-truth and a coarse pose on every keyframe; "
+            f"{len(missing)} lack one (first: {', '.join(missing[:3])})"
+        )
+    return [g for g in gt if g is not None], [c for c in coarse if c is not None]
+
+
 def odometry_errors(registrar: Registrar, keys: list[Scan]) -> dict[str, Any]:
     """Chain direg's relative poses over consecutive keyframes (the registrar carries
     ``odometry_config``: what register_node runs on a replay), anchored at the first GT pose so
     that its error is the odometry's drift, beside GNSS; errors against GT per keyframe."""
-    gt = [cast(np.ndarray, s.T_map_from_sensor_gt) for s in keys]  # keyframes have GT
+    gt, coarse = _poses(keys)
     T = gt[0].copy()
     xy, step_direg, step_gnss, refused = [T[:2, 3].copy()], [], [], 0
-    for prev, cur, g_prev, g_cur in zip(keys, keys[1:], gt, gt[1:]):
+    for k, (prev, cur) in enumerate(zip(keys, keys[1:])):
+        g_prev, g_cur = gt[k], gt[k + 1]
         # the prior of T_prev_from_cur from the coarse poses, like register_node's initial guess
-        assert prev.T_map_from_sensor_coarse is not None  # simulated scans carry coarse poses
-        assert cur.T_map_from_sensor_coarse is not None
-        prior = invert(prev.T_map_from_sensor_coarse) @ cur.T_map_from_sensor_coarse
+        prior = invert(coarse[k]) @ coarse[k + 1]
         reg = registrar.register(cur, prev, prior)
         # a refused pose (register_node publishes none) falls back to the coarse motion
         T_rel = reg.T_target_from_source if reg.ok else prior
@@ -39,7 +54,7 @@ def odometry_errors(registrar: Registrar, keys: list[Scan]) -> dict[str, Any]:
         T = T @ T_rel
         xy.append(T[:2, 3].copy())
     xy_gt = np.array([g[:2, 3] for g in gt])
-    xy_gnss = np.array([cast(np.ndarray, s.T_map_from_sensor_coarse)[:2, 3] for s in keys])
+    xy_gnss = np.array([c[:2, 3] for c in coarse])
     xy_direg = np.asarray(xy)
     dist = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy_gt, axis=0), axis=1))])
     return {
@@ -55,6 +70,11 @@ def odometry_errors(registrar: Registrar, keys: list[Scan]) -> dict[str, Any]:
     }
 
 
+def _xy(scan: Scan) -> np.ndarray:
+    T = scan.T_map_from_sensor_coarse
+    return np.full(2, np.nan) if T is None else T[:2, 3]
+
+
 def odometry_on_test_tiles(
     registrar: Registrar,
     scans: list[Scan],
@@ -67,7 +87,8 @@ def odometry_on_test_tiles(
     # the model never trained on
     by_drive: dict[str, list[Scan]] = {}
     for s, split in zip(scans, scan_splits(scans, mining)):
-        if split == "test" and s.T_map_from_sensor_gt is not None:
+        has_poses = s.T_map_from_sensor_gt is not None and s.T_map_from_sensor_coarse is not None
+        if split == "test" and has_poses:
             by_drive.setdefault(s.drive, []).append(s)
     tracks = {}
     for drive, ss in sorted(by_drive.items(), key=lambda kv: -len(kv[1]))[:2]:
@@ -75,10 +96,7 @@ def odometry_on_test_tiles(
         # keyframes every ~spacing_m of coarse motion, along the first contiguous stretch
         keys = [ss[0]]
         for s in ss[1:]:
-            step = np.linalg.norm(
-                cast(np.ndarray, s.T_map_from_sensor_coarse)[:2, 3]
-                - cast(np.ndarray, keys[-1].T_map_from_sensor_coarse)[:2, 3]
-            )
+            step = np.linalg.norm(_xy(s) - _xy(keys[-1]))
             if s.index - keys[-1].index > 40 or step > 3 * spacing_m:
                 break  # the drive left the test tiles: no registration spans the gap
             if step >= spacing_m:
