@@ -39,6 +39,7 @@ def test_demo_writes_report_figures_and_model_and_resumes(tmp_path: Path, capsys
 
 def test_odometry_errors_name_keyframes_without_poses() -> None:
     import numpy as np
+    import pytest
 
     from direg_core.cloud import Scan
     from direg_core.errors import DiregInputError
