@@ -15,7 +15,7 @@ import hashlib
 import time
 from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -88,7 +88,6 @@ class IndexSummary:
     pairs: dict[str, int]
     elapsed_s: float
     scans_total: int
-    counts: dict[str, int] = field(default_factory=dict)
 
     @property
     def problems(self) -> int:

@@ -39,7 +39,6 @@ class Dist:
     world_size: int
     local_rank: int
     local_world_size: int
-    restart_count: int
 
     @property
     def is_main(self) -> bool:
@@ -56,7 +55,6 @@ class Dist:
             world_size=world,
             local_rank=int(os.environ.get("LOCAL_RANK", "0")),
             local_world_size=int(os.environ.get("LOCAL_WORLD_SIZE", str(world))),
-            restart_count=int(os.environ.get("TORCHELASTIC_RESTART_COUNT", "0")),
         )
 
     def join(self, device: str) -> str:
