@@ -7,8 +7,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from test_registrar import _pair_10m_apart
 
-from direg_core.cloud import Scan, ScanPair
+from direg_core.cloud import ScanPair
 from direg_core.config import DiregConfig
 from direg_core.matching import feature_correspondences
 from direg_core.model import build_model
@@ -35,15 +36,6 @@ def _small_cfg() -> DiregConfig:
     return cfg
 
 
-def _pair() -> tuple[Scan, Scan]:
-    rng = np.random.default_rng(0)
-    xy = rng.uniform(-30, 30, (300, 2))
-    rcs = rng.uniform(-10, 20, (300, 1)).astype(np.float32)
-    target = Scan(points=np.column_stack([xy, np.zeros(300)]), features=rcs, feature_names=("rcs",))
-    source = Scan(points=target.points - [10.0, 0.0, 0.0], features=rcs, feature_names=("rcs",))
-    return source, target
-
-
 def test_sparse_conv_forward_and_backward_match_the_cpu(device: str) -> None:
     torch.manual_seed(0)
     coords = torch.unique(torch.randint(0, 12, (150, 2)), dim=0)
@@ -67,7 +59,7 @@ def test_resunet_features_match_the_cpu(device: str) -> None:
     cfg = _small_cfg()
     torch.manual_seed(0)
     model = build_model(cfg).eval()
-    source, _ = _pair()
+    source, _ = _pair_10m_apart()
     v = voxelize_points(source.points[:, :2], source.features, cfg.voxel.voxel_size)
     (cpu,) = extract_features(model, [v], "cpu")
     (dev,) = extract_features(model.to(device), [v], device)
@@ -102,7 +94,7 @@ def test_hardest_contrastive_loss_matches_the_cpu(device: str) -> None:
 def test_registrar_on_the_device_finds_the_pose(device: str) -> None:
     cfg = _small_cfg()
     torch.manual_seed(0)
-    source, target = _pair()
+    source, target = _pair_10m_apart()
     reg = Registrar(cfg, build_model(cfg).eval().to(device), device).register(source, target)
     assert reg.ok
     np.testing.assert_allclose(reg.T_target_from_source[:2, 3], [10.0, 0.0], atol=0.05)
@@ -114,7 +106,7 @@ def test_a_training_step_on_the_device(device: str, tmp_path) -> None:  # type: 
     cfg = _small_cfg()
     cfg.train.device, cfg.train.batch_size, cfg.train.label_pool = device, 2, 1
     cfg.train.overlap_teacher, cfg.train.max_steps, cfg.train.val_pairs = False, 2, 2
-    source, target = _pair()
+    source, target = _pair_10m_apart()
     pairs = [
         ScanPair(source, target, se2(10.0, 0.0, 0.0), se2(10.0, 0.0, 0.0), f"p{k}")
         for k in range(4)
