@@ -203,3 +203,35 @@ def test_torchrun_restarts_a_killed_rank_from_the_last_checkpoint(
     assert ck.step == 8
     resumed = [r["step"] for r in _records(out, "threads")]
     assert len(resumed) == 2 and killed_at <= resumed[1] < 8  # lost at most one interval
+
+
+ROUND_RACE = """
+import os, time
+import torch, torch.distributed as tdist
+from direg_core.training.distributed import Dist
+d = Dist.from_env()
+again = os.environ["TORCHELASTIC_RESTART_COUNT"] != "0"
+if again and d.rank == 0:
+    time.sleep(3)  # the new rank 0 is late: rank 1 must not take the old rank 0's address
+d.join("cpu")
+x = torch.ones(1)
+tdist.all_reduce(x)
+if not again and d.rank == 1:
+    os._exit(1)
+time.sleep(0 if again else 60)
+name = f"round{os.environ['TORCHELASTIC_RESTART_COUNT']}_rank{d.rank}"
+open(os.path.join(os.environ["RACE_OUT"], name), "w").write(str(x.item()))
+"""
+
+
+def test_a_restarted_group_does_not_meet_the_previous_rounds_ranks(tmp_path: Path) -> None:
+    # torchrun keeps one store over restart rounds; unprefixed, rank 1 of round 1 read round 0's
+    # gloo address of rank 0 and failed with "connection refused" (pytorch/pytorch#135712).
+    script = tmp_path / "race.py"
+    script.write_text(ROUND_RACE)
+    env = {**os.environ, "PYTHONPATH": str(REPO), "RACE_OUT": str(tmp_path)}
+    cmd = _torchrun(2, "--max-restarts=1") + [str(script)]
+    out = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=200)
+    assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-3000:]
+    sums = {f.name: f.read_text() for f in tmp_path.glob("round*")}
+    assert sums == {"round1_rank0": "2.0", "round1_rank1": "2.0"}

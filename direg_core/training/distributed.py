@@ -66,8 +66,38 @@ class Dist:
             device = f"cuda:{self.local_rank}"
             torch.cuda.set_device(device)
         if not tdist.is_initialized():
-            tdist.init_process_group("nccl" if cuda else "gloo")
+            backend = "nccl" if cuda else "gloo"
+            store = _round_store()
+            if store is None:
+                tdist.init_process_group(backend)
+            else:
+                tdist.init_process_group(
+                    backend, store=store, rank=self.rank, world_size=self.world_size
+                )
         return device
+
+
+def _round_store() -> Any:
+    """The agent's store with this restart round's prefix, or None to let torch make the store.
+
+    torchrun (torch >= 2.5) keeps one TCPStore for all restart rounds and hands it to the
+    workers unprefixed, so after ``--max-restarts`` a rank can read the previous round's gloo or
+    nccl addresses and fail with "connection refused" (pytorch/pytorch#135712, #167288). The
+    round's prefix keeps each round's keys apart. Every node's agent counts the same restarts
+    when the whole group restarts together, which torchrun does after any rank fails."""
+    import torch.distributed as tdist
+
+    if os.environ.get("TORCHELASTIC_USE_AGENT_STORE") != "True":
+        return None
+    from torch.distributed.constants import default_pg_timeout
+
+    client = tdist.TCPStore(
+        os.environ["MASTER_ADDR"],
+        int(os.environ["MASTER_PORT"]),
+        is_master=False,
+        timeout=default_pg_timeout,
+    )
+    return tdist.PrefixStore(f"direg/round_{restart_count()}", client)
 
 
 def restart_count() -> int:
