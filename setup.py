@@ -18,7 +18,11 @@ setup(
     ],
     install_requires=["setuptools"],
     # the registration libraries `direg eval --method` compares against (evaluation/peers.py)
-    extras_require={"peers": ["kiss-matcher>=1.0", "small-gicp>=1.0"]},
+    # mapping: `direg align`'s pose-graph optimiser (direg_core/mapping/optimize.py)
+    extras_require={
+        "peers": ["kiss-matcher>=1.0", "small-gicp>=1.0"],
+        "mapping": ["gtsam>=4.2"],
+    },
     zip_safe=False,
     maintainer="direg developers",
     maintainer_email="direg@example.com",

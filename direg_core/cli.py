@@ -219,6 +219,26 @@ def cmd_index(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_align(args: argparse.Namespace) -> int:
+    from direg_core.mapping.align import align_store, report_line
+    from direg_core.store.index import index_recordings
+    from direg_core.store.scan_store import ScanStore, is_store
+
+    cfg = _config(args)
+    out = Path(args.out)
+    sources = [Path(s) for s in args.sources]
+    if len(sources) == 1 and is_store(sources[0]):
+        store = ScanStore(sources[0])
+    elif any(is_store(s) for s in sources):
+        raise DiregError("give one scan store, or recordings (not both)")
+    else:  # recordings: indexed once into OUT/store (a later run reuses it)
+        print(index_recordings(sources, out / "store", cfg.data, workers=cfg.align.workers))
+        store = ScanStore(out / "store")
+    result = align_store(store, args.checkpoint, out, cfg.align, cfg.data.mining, args.device)
+    print(report_line(result, out))
+    return 0
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
     from direg_core.demo import run_demo
 
@@ -341,6 +361,18 @@ def build_parser() -> argparse.ArgumentParser:
         help="exit 2 if any recording or message is skipped (a recording is then not stored)",
     )
     p.set_defaults(func=cmd_index)
+
+    p = sub.add_parser(
+        "align",
+        help="register a fleet's drives with a trained model and solve their pose graph "
+        "(g2o, GTSAM, TUM trajectories, report)",
+    )
+    p.add_argument("sources", nargs="+", metavar="STORE_OR_RECORDINGS")
+    p.add_argument("--checkpoint", required=True, help="a trained checkpoint (best.pt)")
+    p.add_argument("--out", required=True, help="folder for graph.g2o, trajectories/, report.md")
+    p.add_argument("--device", default="cpu")
+    _add_config_args(p)
+    p.set_defaults(func=cmd_align)
 
     p = sub.add_parser("demo", help="simulate, train direg from scratch, evaluate, write a report")
     _add_config_args(p)

@@ -19,6 +19,7 @@ from typing import Any, Literal
 import yaml
 
 from direg_core.errors import ConfigError
+from direg_core.mapping.config import AlignConfig
 from direg_core.sim.config import SimConfig
 
 
@@ -276,6 +277,7 @@ class DiregConfig:
     eval: EvalConfig = field(default_factory=EvalConfig)
     data: DataConfig = field(default_factory=DataConfig)
     sim: SimConfig = field(default_factory=SimConfig)
+    align: AlignConfig = field(default_factory=AlignConfig)
 
 
 def _convert(tp: Any, value: Any, path: str) -> Any:

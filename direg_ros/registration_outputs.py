@@ -9,18 +9,11 @@ from typing import Any
 import numpy as np
 
 from direg_core.cloud import Scan
-from direg_core.config import VoxelConfig
+from direg_core.solvers.covariance import registration_covariance
 from direg_core.transforms import apply
 from direg_ros import messages
 
-
-def registration_covariance(reg: Any, voxel: VoxelConfig) -> np.ndarray:
-    """Covariance of ``T_reference_from_scan`` from the inlier correspondences."""
-    corr = reg.correspondences[reg.inliers]
-    moved = apply(reg.T_correction, reg.source_voxels.points[corr[:, 0]])
-    return messages.covariance_from_inliers(
-        moved, reg.target_voxels.points[corr[:, 1]], voxel.dim, voxel.voxel_size
-    )
+__all__ = ["correspondence_views", "registration_covariance"]
 
 
 def correspondence_views(

@@ -323,6 +323,14 @@ class ScanStore:
             ]
         )
 
+    def poses(self, kind: str) -> np.ndarray:
+        """(n, 4, 4) ``T_map_from_sensor`` of every scan, ``kind`` "coarse" or "gt" (NaN where
+        the recording had none)."""
+        if kind not in ("coarse", "gt"):
+            raise StoreError(f"pose kind must be 'coarse' or 'gt', got {kind!r}")
+        parts = [_rows(d.path / f"{kind}.npy").all() for d in self.drives]
+        return np.concatenate(parts) if parts else np.zeros((0, 4, 4))
+
     def disk_bytes(self) -> int:
         return sum(f.stat().st_size for d in self.drives for f in d.path.iterdir())
 

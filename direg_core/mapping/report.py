@@ -1,0 +1,209 @@
+"""What ``direg align`` writes: the corrected trajectories (TUM), the vertex table, the figures
+(``align.json``, ``report.md``) and a plot; errors against ground truth where the store has it."""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from direg_core.config import PairMiningConfig
+from direg_core.evaluation.trajectory import align_se2, ate, write_tum
+from direg_core.io.mining import SPLITS, tile_splits
+
+if TYPE_CHECKING:
+    from direg_core.mapping.align import AlignResult, Fleet
+
+TRAJECTORIES = ("gnss", "odometry", "optimised")
+
+
+def trajectories(result: AlignResult) -> dict[str, np.ndarray]:
+    return {
+        "gnss": result.graph.prior,
+        "odometry": result.chain,
+        "optimised": result.solution.poses,
+    }
+
+
+def trajectory_errors(
+    poses: dict[str, np.ndarray], fleet: Fleet, mining: PairMiningConfig
+) -> dict[str, Any]:
+    """Per trajectory: ATE over the whole fleet and over the held-out (test) tiles, each after one
+    SE(2) alignment of all its scans to the ground truth (evo's ``--align``), the RMSE without
+    alignment, and each drive's RMSE in the fleet alignment. Empty without ground truth."""
+    known = np.isfinite(fleet.gt[:, 0])
+    if not known.any():
+        return {}
+    split, _ = tile_splits(fleet.table.place, mining)
+    held_out = known & (split == SPLITS.index("test"))
+    gt = fleet.gt[:, :2]
+    out: dict[str, Any] = {}
+    for name, p in poses.items():
+        T = align_se2(p[known, :2], gt[known])
+        moved = p[:, :2] @ T[:2, :2].T + T[:2, 3]
+        err = np.linalg.norm(moved - gt, axis=1)
+        drives = {
+            fleet.table.drive_names[d]: float(
+                np.sqrt(np.mean(err[known & (fleet.table.drive == d)] ** 2))
+            )
+            for d in np.unique(fleet.table.drive[known])
+        }
+        out[name] = {
+            "fleet": ate(p[known], gt[known]),
+            "held_out": ate(p[held_out], gt[held_out]) if held_out.sum() >= 2 else {},
+            "unaligned_rmse": float(np.sqrt(np.mean(np.sum((p[known, :2] - gt[known]) ** 2, 1)))),
+            "drives": drives,
+            "scans": int(known.sum()),
+            "held_out_scans": int(held_out.sum()),
+        }
+    return out
+
+
+def write_outputs(
+    result: AlignResult, fleet: Fleet, out: Path, mining: PairMiningConfig
+) -> dict[str, Any]:
+    from direg_core.mapping.align import dump, edge_counts
+
+    g = result.graph
+    poses = trajectories(result)
+    for name, p in poses.items():
+        for d, drive in enumerate(g.drive_names):
+            sel = np.flatnonzero(g.drive == d)
+            sel = sel[np.argsort(g.index[sel])]
+            if len(sel):
+                write_tum(out / "trajectories" / name / f"{drive}.tum", g.stamp[sel], p[sel])
+    with (out / "vertices.csv").open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["vertex", "drive", "index", "stamp_ns"])
+        for k in range(len(g)):
+            w.writerow([k + 1, g.drive_names[g.drive[k]], int(g.index[k]), int(g.stamp[k])])
+    errors = trajectory_errors(poses, fleet, mining)
+    summary = {
+        "scans": len(g),
+        "drives": len(g.drive_names),
+        "edges": edge_counts(result),
+        "solver": {
+            "iterations": result.solution.iterations,
+            "error_initial": result.solution.error_initial,
+            "error_final": result.solution.error_final,
+        },
+        "timings_s": result.timings,
+        "errors": errors,
+    }
+    dump(out / "align.json", summary)
+    png = plot_trajectories(poses, fleet, out / "trajectories.png")
+    (out / "report.md").write_text(report_markdown(summary, png.name))
+    return summary
+
+
+def _f(x: Any) -> str:
+    return "–" if x is None or (isinstance(x, float) and not np.isfinite(x)) else f"{x:.2f}"
+
+
+def report_markdown(summary: dict[str, Any], png: str) -> str:
+    e = summary["edges"]
+    lines = [
+        "# direg align",
+        "",
+        f"{summary['drives']} drives, {summary['scans']} scans. Edges: "
+        f"{e['odometry']['edges']} of {e['odometry']['pairs']} odometry pairs, "
+        f"{e['cross_drive']['edges']} of {e['cross_drive']['pairs']} cross-drive pairs, "
+        f"{e['gnss_step']['edges']} GNSS steps bridging unregistered consecutive scans; "
+        f"{e['down_weighted']} edges down-weighted below 0.1 by the robust kernel. "
+        f"Registration {summary['timings_s']['register_s']:.1f} s, "
+        f"solve {summary['timings_s']['solve_s']:.2f} s "
+        f"({summary['solver']['iterations']} iterations).",
+        "",
+    ]
+    errors = summary["errors"]
+    if not errors:
+        lines.append("No ground truth in the store: no trajectory errors.")
+    else:
+        lines += [
+            "Absolute trajectory error (m) after one SE(2) alignment of the whole fleet to the "
+            "ground truth (as `evo_ape --align`); held out: the scans in test tiles.",
+            "",
+            "| trajectory | RMSE | median | max | held-out RMSE | unaligned RMSE "
+            "| worst drive RMSE |",
+            "|---|---|---|---|---|---|---|",
+        ]
+        for name, r in errors.items():
+            lines.append(
+                f"| {name} | {_f(r['fleet']['rmse'])} | {_f(r['fleet']['median'])} | "
+                f"{_f(r['fleet']['max'])} | {_f(r['held_out'].get('rmse'))} | "
+                f"{_f(r['unaligned_rmse'])} | {_f(max(r['drives'].values()))} |"
+            )
+    lines += [
+        "",
+        "Pairs left out: "
+        + (", ".join(f"{v} {k}" for k, v in sorted(e["left_out"].items())) or "none")
+        + ".",
+        "",
+    ]
+    lines += [f"![trajectories]({png})", ""]
+    return "\n".join(lines)
+
+
+def plot_trajectories(poses: dict[str, np.ndarray], fleet: Fleet, png: Path) -> Path:
+    """Map view (GNSS, optimised, ground truth), a 120 m close-up where GNSS is worst, and each
+    scan's position error along the drives."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    t = fleet.table
+    known = np.isfinite(fleet.gt[:, 0])
+    panels = 3 if known.any() else 1
+    fig, axes = plt.subplots(1, panels, figsize=(6.5 * panels, 6), squeeze=False)
+    worst = (
+        int(np.nanargmax(np.linalg.norm(poses["gnss"][:, :2] - fleet.gt[:, :2], axis=1)))
+        if known.any()
+        else 0
+    )
+    for ax, close in zip(axes[0, :2], (False, True), strict=False):
+        for d in np.unique(t.drive):
+            sel = np.flatnonzero(t.drive == d)
+            sel = sel[np.argsort(t.index[sel])]
+            first = d == t.drive.min()
+            ax.plot(
+                *poses["gnss"][sel, :2].T, ":", color="0.5", lw=0.8, label="GNSS" if first else None
+            )
+            ax.plot(*poses["optimised"][sel, :2].T, "-", lw=1.0, label=t.drive_names[d])
+            if known.any():
+                ax.plot(
+                    *fleet.gt[sel, :2].T,
+                    "-",
+                    color="k",
+                    lw=0.4,
+                    label="ground truth" if first else None,
+                )
+        ax.set_aspect("equal")
+        ax.set_xlabel("x (m)")
+        ax.set_ylabel("y (m)")
+        if close:
+            cx, cy = fleet.gt[worst, :2]
+            ax.set_xlim(cx - 60, cx + 60)
+            ax.set_ylim(cy - 60, cy + 60)
+            ax.set_title("close-up where GNSS is worst")
+        else:
+            ax.set_title("trajectories (map frame)")
+            ax.legend(fontsize=7, loc="best")
+    if known.any():
+        ax = axes[0, 2]
+        for name, style in (("gnss", ":"), ("odometry", "--"), ("optimised", "-")):
+            p = poses[name]
+            T = align_se2(p[known, :2], fleet.gt[known, :2])
+            err = np.linalg.norm(p[:, :2] @ T[:2, :2].T + T[:2, 3] - fleet.gt[:, :2], axis=1)
+            ax.plot(np.flatnonzero(known), err[known], style, lw=0.8, label=name)
+        ax.set_yscale("log")
+        ax.set_xlabel("scan (drives one after another)")
+        ax.set_ylabel("position error after alignment (m)")
+        ax.set_title("errors against ground truth")
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(png, dpi=100)
+    plt.close(fig)
+    return png
