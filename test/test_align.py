@@ -111,9 +111,7 @@ def test_g2o_round_trips_through_gtsams_reader(tmp_path: Path) -> None:
     assert initial.size() == len(truth) + 1
     assert factors.size() == len(truth) + len(graph.edges)  # fixes (edges from 0) + edges
     # GTSAM's own solution of the file, with vertex 0 held at the origin, is direg's.
-    factors.add(
-        gtsam.PriorFactorPose2(0, gtsam.Pose2(), gtsam.noiseModel.Isotropic.Sigma(3, 1e-6))
-    )
+    factors.add(gtsam.PriorFactorPose2(0, gtsam.Pose2(), gtsam.noiseModel.Isotropic.Sigma(3, 1e-6)))
     result = gtsam.LevenbergMarquardtOptimizer(factors, initial).optimize()
     theirs = np.array([[result.atPose2(k + 1).x(), result.atPose2(k + 1).y()] for k in range(24)])
     ours_sol = solve(graph, AlignConfig(robust_kernel="none")).poses
