@@ -85,7 +85,7 @@ def _descendants(pid: int) -> list[int]:
     return out
 
 
-def _run(code: str, args: list[str]) -> tuple[dict[str, Any], float]:
+def run_measured(code: str, args: list[str]) -> tuple[dict[str, Any], float]:
     """Run ``code`` in a fresh interpreter; its result, wall time and peak RSS (MB) of the
     process and of its largest descendant, sampled from /proc every 50 ms (ru_maxrss would
     count the memory of the bench process it was forked from)."""
@@ -174,7 +174,9 @@ def bench_fleet(n: int, work: Path, args: argparse.Namespace) -> dict[str, Any]:
     for w in args.workers:
         store = work / f"store_{n}_w{w}"
         shutil.rmtree(store, ignore_errors=True)
-        rss, wall = _run(RSS_WRAPPER, ["index", str(sim), "--out", str(store), "--workers", str(w)])
+        rss, wall = run_measured(
+            RSS_WRAPPER, ["index", str(sim), "--out", str(store), "--workers", str(w)]
+        )
         row[f"index_w{w}"] = {
             "wall_s": wall,
             "scans_per_s": scans / wall,
@@ -189,7 +191,7 @@ def bench_fleet(n: int, work: Path, args: argparse.Namespace) -> dict[str, Any]:
     row["mine_s"], row["pairs"] = time.perf_counter() - t0, pairs
     run = work / f"train_{n}"
     shutil.rmtree(run, ignore_errors=True)
-    rss, wall = _run(
+    rss, wall = run_measured(
         RSS_WRAPPER,
         ["train", "--data", str(store), "--out", str(run)]
         + ["--set", f"train.max_steps={args.train_steps}", "--set", "train.val_pairs=50"],
@@ -204,7 +206,7 @@ def bench_fleet(n: int, work: Path, args: argparse.Namespace) -> dict[str, Any]:
         "scans_per_s_consumed": steps_s * cfg.train.batch_size * cfg.train.label_pool * 2,
     }
     row["loader_scans_per_s"] = 2 * loader_rate(store, args.loader_pairs)
-    mem, _ = _run(MEMORY_PATH, [str(sim)])
+    mem, _ = run_measured(MEMORY_PATH, [str(sim)])
     row["in_memory"] = {"read_s": mem["read_s"], "mine_s": mem["mine_s"], "rss_mb": mem["self_mb"]}
     return row
 

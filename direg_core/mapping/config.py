@@ -15,9 +15,10 @@ class AlignConfig:
     The defaults were chosen on the default simulated fleet (docs/MAPPING.md).
     """
 
-    # Odometry edges between scans this many apart: gaps 2 and 4 stiffen a drive's heading (a
-    # gap-1 chain drifts by its 0.26 deg per step); gap 8 registers too rarely (68 %) to help.
-    odometry_gaps: list[int] = field(default_factory=lambda: [1, 2, 4])
+    # Odometry edges between scans this many apart: gap 2 stiffens a drive's heading (a gap-1
+    # chain drifts by its 0.26 deg per step); gap 4's slides of 3-4 m pass the gate below and
+    # made the default fleet's map worse (ATE 1.67 m with it, 1.57 m without).
+    odometry_gaps: list[int] = field(default_factory=lambda: [1, 2])
     # An odometry edge is dropped when it departs from the GNSS motion by more than this many
     # metres times sqrt(gap): that motion is good to ~0.5 m per step, slides are 3-16 m.
     odometry_gate_m: float = 2.0

@@ -1,0 +1,329 @@
+"""From relative poses to a fleet map: ``direg align`` on simulated fleets, against ground truth.
+
+1. The default fleet (6 drives): the store and the 4,000-step checkpoint of
+   ``bench.accuracy.store_vs_memory`` (made there first if missing: simulate, index, train).
+2. ``direg align STORE --checkpoint CKPT --out WORK/align_6`` as a subprocess, with its defaults:
+   wall time, peak RSS of the process and of its largest worker, and its ATE table (GNSS alone,
+   odometry-only chaining, the optimised graph; whole fleet and held-out tiles; worst drive).
+3. Robustness, in process, from that run's ``registrations.npz``: 10 % and 30 % of the kept
+   cross-drive edges replaced by slides of 4-20 m along the road (the target's x axis, either
+   sign, covariance kept), solved with the Cauchy kernel (default), Huber and no kernel.
+4. What the graph allows: the same edges with their ground-truth poses (perfect registrations,
+   the same GNSS), and with GNSS almost off (sigma 1 km: only the graph's own shape).
+5. Larger fleets (``--drives``, default 6 24): simulate, index and align each: time, RSS, ATE.
+
+    python -m bench.accuracy.align [--drives 6 24] [--work DIR] [--checkpoint CKPT]
+
+Figures are printed and written as JSON to ``--json`` (default runs/bench/align.json).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from bench.common import RUNS, add_json_arg, markdown_table, run_direg, write_json
+from bench.perf.fleet import RSS_WRAPPER, run_measured, simulate_fleet
+
+SLIDE_M = (4.0, 20.0)
+STEPS = 4000  # the checkpoint's training steps (bench.accuracy.store_vs_memory's)
+
+
+def _default_fleet(work: Path) -> tuple[Path, Path]:
+    """The default world's store and 4,000-step checkpoint (bench.accuracy.store_vs_memory's)."""
+    base = RUNS / "store_vs_memory"  # the same paths, so that the two benches share the run
+    if not (base / "sim" / "sim_meta.json").is_file():
+        run_direg("simulate", "--out", str(base / "sim"))
+    if not (base / "store" / "store.json").is_file():
+        run_direg("index", str(base / "sim"), "--out", str(base / "store"))
+    ckpt = base / "store_run" / "best.pt"
+    if not ckpt.is_file():
+        steps = ["--set", f"train.max_steps={STEPS}"]
+        run_direg("train", "--data", str(base / "store"), "--out", str(ckpt.parent), *steps)
+    return base / "store", ckpt
+
+
+def _align(store: Path, ckpt: Path, out: Path) -> dict[str, Any]:
+    (out / "registrations.npz").unlink(missing_ok=True)  # time the registrations too
+    rss, wall = run_measured(
+        RSS_WRAPPER, ["align", str(store), "--checkpoint", str(ckpt), "--out", str(out)]
+    )
+    summary = json.loads((out / "align.json").read_text())
+    return {
+        "wall_s": wall,
+        "rss_mb": rss["self_mb"],
+        "worker_rss_mb": rss["children_mb"],
+        "scans": summary["scans"],
+        "drives": summary["drives"],
+        "edges": summary["edges"],
+        "timings_s": summary["timings_s"],
+        "errors": summary["errors"],
+    }
+
+
+def _corrupt(graph: Any, fraction: float, seed: int) -> Any:
+    """``graph`` with ``fraction`` of its cross-drive edges slid 4-20 m along the target's x."""
+    from direg_core.mapping.graph import EDGE_KINDS
+
+    rng = np.random.default_rng(seed)
+    cross = np.flatnonzero(graph.kind == EDGE_KINDS.index("cross_drive"))
+    bad = rng.choice(cross, int(round(fraction * len(cross))), replace=False)
+    z = graph.z.copy()
+    z[bad, 0] += rng.uniform(*SLIDE_M, len(bad)) * rng.choice([-1.0, 1.0], len(bad))
+    return dataclasses.replace(graph, z=z)
+
+
+def _ate(poses: np.ndarray, gt: np.ndarray) -> dict[str, float]:
+    from direg_core.evaluation.trajectory import ate
+
+    return ate(poses, gt)
+
+
+def _registrations(store: Path, out: Path) -> tuple[Any, np.ndarray, np.ndarray, Any]:
+    from direg_core.mapping.align import REGISTRATIONS, Fleet
+    from direg_core.mapping.edges import load_registrations
+    from direg_core.store.scan_store import ScanStore
+
+    fleet = Fleet.of(ScanStore(store))
+    with np.load(out / REGISTRATIONS) as f:
+        key = str(f["key"])
+    loaded = load_registrations(out / REGISTRATIONS, key)
+    assert loaded is not None
+    return (fleet, *loaded)
+
+
+def edge_quality(store: Path, out: Path) -> list[dict[str, Any]]:
+    """Per edge kind (and odometry gap): pairs, registered, right (RTE < 0.5 m and RRE < 1 deg
+    against ground truth), heading error of the right ones, and what the gates keep."""
+    from direg_core.config import DiregConfig
+    from direg_core.mapping.edges import gate
+    from direg_core.mapping.graph import EDGE_KINDS, between, wrap
+
+    fleet, rows, kinds, m = _registrations(store, out)
+    keep, _ = gate(rows, kinds, fleet.gnss, m, DiregConfig().align)
+    gt = between(fleet.gt[rows[:, 1]], fleet.gt[rows[:, 0]])
+    rte = np.linalg.norm(m.z[:, :2] - gt[:, :2], axis=1)
+    rre = np.degrees(np.abs(wrap(m.z[:, 2] - gt[:, 2])))
+    right = m.ok & (rte < 0.5) & (rre < 1.0)
+    wrong = m.ok & (rte > 1.0)
+    gap = np.abs(fleet.table.index[rows[:, 0]] - fleet.table.index[rows[:, 1]])
+    groups = [(f"odometry, gap {g}", (kinds == 0) & (gap == g)) for g in np.unique(gap[kinds == 0])]
+    groups.append(("cross-drive", kinds == EDGE_KINDS.index("cross_drive")))
+    out_rows = []
+    for name, sel in groups:
+        out_rows.append(
+            {
+                "edges": name,
+                "pairs": int(sel.sum()),
+                "registered": int((sel & m.ok).sum()),
+                "right": int((sel & right).sum()),
+                "wrong_over_1m": int((sel & wrong).sum()),
+                "right_heading_std_deg": float(
+                    np.degrees(np.std(wrap(m.z[sel & right, 2] - gt[sel & right, 2])))
+                ),
+                "gates_keep_right": int((sel & right & keep).sum()),
+                "gates_keep_wrong": int((sel & wrong & keep).sum()),
+            }
+        )
+    return out_rows
+
+
+def robustness(store: Path, out: Path) -> list[dict[str, Any]]:
+    from direg_core.config import DiregConfig
+    from direg_core.mapping.align import build_graph
+    from direg_core.mapping.graph import between
+    from direg_core.mapping.optimize import solve
+
+    fleet, rows, kinds, measured = _registrations(store, out)
+    cfg = DiregConfig().align
+    graph, _ = build_graph(fleet, rows, kinds, measured, cfg)
+    rows_out = []
+    for kernel in ("cauchy", "huber", "none"):
+        kcfg = dataclasses.replace(
+            cfg, robust_kernel=kernel, kernel_width=3.0 if kernel == "cauchy" else 1.345
+        )
+        for fraction in (0.0, 0.1, 0.3):
+            g = _corrupt(graph, fraction, seed=0) if fraction else graph
+            sol = solve(g, kcfg)
+            rows_out.append(
+                {"kernel": kernel, "wrong_fraction": fraction, **_ate(sol.poses, fleet.gt)}
+            )
+    perfect = dataclasses.replace(
+        graph, z=between(fleet.gt[graph.edges[:, 0]], fleet.gt[graph.edges[:, 1]])
+    )
+    for label, g in (
+        ("ground-truth edge poses", perfect),
+        (
+            "ground-truth edge poses, GNSS sigma 1 km",
+            dataclasses.replace(perfect, prior_information=np.diag([1e-6, 1e-6, 1e-6])),
+        ),
+    ):
+        sol = solve(g, cfg)
+        rows_out.append(
+            {"kernel": f"cauchy ({label})", "wrong_fraction": 0.0, **_ate(sol.poses, fleet.gt)}
+        )
+    return rows_out
+
+
+def ablations(store: Path, out: Path) -> list[dict[str, Any]]:
+    """The default graph against one change at a time, from the same registrations: fewer
+    odometry gaps (their pairs left out), no gates, other GNSS correlation times, other kernels."""
+    from direg_core.config import DiregConfig
+    from direg_core.mapping.align import build_graph
+    from direg_core.mapping.optimize import solve
+
+    fleet, rows, kinds, m = _registrations(store, out)
+    gap = np.abs(fleet.table.index[rows[:, 0]] - fleet.table.index[rows[:, 1]])
+    base = DiregConfig().align
+    no_gates = {"odometry_gate_m": 1e9, "max_ambiguity": 1e9, "max_cycle_error_m": 1e9}
+    variants: list[tuple[str, dict[str, Any], list[int]]] = [
+        ("default", {}, [1, 2, 4]),
+        ("odometry gaps 1 only", {}, [1]),
+        ("odometry gaps 1, 2", {}, [1, 2]),
+        ("no gates", no_gates, [1, 2, 4]),
+        ("GNSS fixes independent (correlation 0 s)", {"gnss_correlation_s": 0.0}, [1, 2, 4]),
+        ("GNSS correlation 100 s", {"gnss_correlation_s": 100.0}, [1, 2, 4]),
+        ("GNSS correlation 300 s", {"gnss_correlation_s": 300.0}, [1, 2, 4]),
+    ]
+    out_rows = []
+    for label, change, gaps in variants:
+        cfg = dataclasses.replace(base, **change)
+        sel = (kinds != 0) | np.isin(gap, gaps)
+        sub = dataclasses.replace(
+            m,
+            **{
+                f: getattr(m, f)[sel]
+                for f in ("ok", "z", "covariance", "inliers", "ambiguity", "cycle_m")
+            },
+        )
+        graph, _ = build_graph(fleet, rows[sel], kinds[sel], sub, cfg)
+        sol = solve(graph, cfg)
+        out_rows.append({"variant": label, **_ate(sol.poses, fleet.gt)})
+    return out_rows
+
+
+def larger_fleet(n: int, work: Path, ckpt: Path) -> dict[str, Any]:
+    sim = work / f"sim_{n}"
+    simulate_fleet(n, sim, workers=0)
+    store = work / f"store_{n}"
+    if not (store / "store.json").is_file():
+        run_direg("index", str(sim), "--out", str(store))
+    return _align(store, ckpt, work / f"align_{n}")
+
+
+def _fmt(v: Any) -> str:
+    return f"{v:.2f}" if isinstance(v, float) else str(v)
+
+
+def _row(name: str, r: dict[str, Any]) -> list[Any]:
+    f, h = r["fleet"], r["held_out"]
+    return [
+        name,
+        f"{f['rmse']:.2f}",
+        f"{f['median']:.2f}",
+        f"{f['max']:.2f}",
+        f"{h['rmse']:.2f}" if h else "–",
+        f"{max(r['drives'].values()):.2f}",
+    ]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--drives", type=int, nargs="+", default=[6, 24])
+    ap.add_argument("--work", type=Path, default=RUNS / "align")
+    ap.add_argument("--checkpoint", type=Path, default=None, help="default: the 4,000-step one")
+    add_json_arg(ap, "align")
+    args = ap.parse_args()
+    args.work.mkdir(parents=True, exist_ok=True)
+    store, ckpt = _default_fleet(args.work)
+    ckpt = args.checkpoint or ckpt
+    figures: dict[str, Any] = {"checkpoint": str(ckpt), "fleets": {}}
+    default = _align(store, ckpt, args.work / "align_6")
+    figures["fleets"]["6"] = default
+    head = ["trajectory", "ATE RMSE", "median", "max", "held-out RMSE", "worst drive RMSE"]
+    print("\n## Default fleet (6 drives), ATE (m) after one SE(2) alignment of the fleet\n")
+    print(markdown_table(head, [_row(k, v) for k, v in default["errors"].items()]))
+    e = default["edges"]
+    print(f"\nedges: {json.dumps({k: v for k, v in e.items() if k != 'left_out'})}")
+    print(f"left out: {json.dumps(e['left_out'])}")
+    figures["edge_quality"] = edge_quality(store, args.work / "align_6")
+    print("\n## Registrations against ground truth, and what the gates keep\n")
+    keys = list(figures["edge_quality"][0])
+    print(markdown_table(keys, [[_fmt(r[k]) for k in keys] for r in figures["edge_quality"]]))
+    figures["robustness"] = robustness(store, args.work / "align_6")
+    print("\n## Wrong cross-drive edges (slides of 4-20 m), default fleet\n")
+    print(
+        markdown_table(
+            ["kernel", "wrong edges", "ATE RMSE", "median", "max"],
+            [
+                [
+                    r["kernel"],
+                    f"{100 * r['wrong_fraction']:.0f} %",
+                    f"{r['rmse']:.2f}",
+                    f"{r['median']:.2f}",
+                    f"{r['max']:.2f}",
+                ]
+                for r in figures["robustness"]
+            ],
+        )
+    )
+    figures["ablations"] = ablations(store, args.work / "align_6")
+    print("\n## One change at a time (same registrations), default fleet\n")
+    print(
+        markdown_table(
+            ["variant", "ATE RMSE", "median", "max"],
+            [
+                [r["variant"], f"{r['rmse']:.2f}", f"{r['median']:.2f}", f"{r['max']:.2f}"]
+                for r in figures["ablations"]
+            ],
+        )
+    )
+    for n in args.drives:
+        if n != 6:
+            figures["fleets"][str(n)] = larger_fleet(n, args.work, ckpt)
+    print("\n## Time and memory of direg align (2 workers)\n")
+    rows = []
+    for n, r in figures["fleets"].items():
+        pairs = sum(
+            v["pairs"] for k, v in r["edges"].items() if isinstance(v, dict) and "pairs" in v
+        )
+        opt, gnss = r["errors"]["optimised"]["fleet"], r["errors"]["gnss"]["fleet"]
+        rows.append(
+            [
+                n,
+                r["scans"],
+                pairs,
+                f"{r['wall_s']:.0f}",
+                f"{r['timings_s']['register_s']:.0f}",
+                f"{r['timings_s']['solve_s']:.1f}",
+                f"{r['rss_mb']:.0f}",
+                f"{r['worker_rss_mb']:.0f}",
+                f"{gnss['rmse']:.2f} -> {opt['rmse']:.2f}",
+            ]
+        )
+    print(
+        markdown_table(
+            [
+                "drives",
+                "scans",
+                "pairs",
+                "wall s",
+                "register s",
+                "solve s",
+                "RSS MB",
+                "worker RSS MB",
+                "ATE RMSE GNSS -> optimised",
+            ],
+            rows,
+        )
+    )
+    write_json(args, figures)
+
+
+if __name__ == "__main__":
+    main()
