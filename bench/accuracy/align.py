@@ -170,37 +170,40 @@ def robustness(store: Path, out: Path) -> list[dict[str, Any]]:
     return rows_out
 
 
-def ablations(store: Path, out: Path) -> list[dict[str, Any]]:
-    """The default graph against one change at a time, from the same registrations: fewer
-    odometry gaps (their pairs left out), no gates, other GNSS correlation times, other kernels."""
+def ablations(store: Path, ckpt: Path, work: Path) -> list[dict[str, Any]]:
+    """The default graph against one change at a time, all from one set of registrations that
+    also holds gap-4 odometry pairs (registered here, in process, cached in WORK/gaps_1_2_4):
+    other odometry gaps (pairs left out or added), no gates, other GNSS correlation times."""
     from direg_core.config import DiregConfig
-    from direg_core.mapping.align import build_graph
+    from direg_core.mapping.align import build_graph, register_fleet
     from direg_core.mapping.optimize import solve
+    from direg_core.store.scan_store import ScanStore
 
-    fleet, rows, kinds, m = _registrations(store, out)
+    cfg0 = DiregConfig()
+    wide = dataclasses.replace(cfg0.align, odometry_gaps=[1, 2, 4])
+    cache = work / "gaps_1_2_4" / "registrations.npz"
+    cache.parent.mkdir(parents=True, exist_ok=True)
+    fleet, rows, kinds, m = register_fleet(
+        ScanStore(store), ckpt, cfg0.data.mining, wide, cache=cache
+    )
     gap = np.abs(fleet.table.index[rows[:, 0]] - fleet.table.index[rows[:, 1]])
-    base = DiregConfig().align
     no_gates = {"odometry_gate_m": 1e9, "max_ambiguity": 1e9, "max_cycle_error_m": 1e9}
+    default = list(cfg0.align.odometry_gaps)
     variants: list[tuple[str, dict[str, Any], list[int]]] = [
-        ("default", {}, [1, 2, 4]),
-        ("odometry gaps 1 only", {}, [1]),
-        ("odometry gaps 1, 2", {}, [1, 2]),
-        ("no gates", no_gates, [1, 2, 4]),
-        ("GNSS fixes independent (correlation 0 s)", {"gnss_correlation_s": 0.0}, [1, 2, 4]),
-        ("GNSS correlation 100 s", {"gnss_correlation_s": 100.0}, [1, 2, 4]),
-        ("GNSS correlation 300 s", {"gnss_correlation_s": 300.0}, [1, 2, 4]),
+        (f"default (odometry gaps {default})", {}, default),
+        ("odometry gap 1 only", {}, [1]),
+        ("odometry gaps 1, 2, 4", {}, [1, 2, 4]),
+        ("no gates", no_gates, default),
+        ("GNSS fixes independent (correlation 0 s)", {"gnss_correlation_s": 0.0}, default),
+        ("GNSS correlation 100 s", {"gnss_correlation_s": 100.0}, default),
+        ("GNSS correlation 300 s", {"gnss_correlation_s": 300.0}, default),
     ]
     out_rows = []
     for label, change, gaps in variants:
-        cfg = dataclasses.replace(base, **change)
+        cfg = dataclasses.replace(cfg0.align, **change)
         sel = (kinds != 0) | np.isin(gap, gaps)
-        sub = dataclasses.replace(
-            m,
-            **{
-                f: getattr(m, f)[sel]
-                for f in ("ok", "z", "covariance", "inliers", "ambiguity", "cycle_m")
-            },
-        )
+        fields = ("ok", "z", "covariance", "inliers", "ambiguity", "cycle_m")
+        sub = dataclasses.replace(m, **{f: getattr(m, f)[sel] for f in fields})
         graph, _ = build_graph(fleet, rows[sel], kinds[sel], sub, cfg)
         sol = solve(graph, cfg)
         out_rows.append({"variant": label, **_ate(sol.poses, fleet.gt)})
@@ -272,7 +275,7 @@ def main() -> None:
             ],
         )
     )
-    figures["ablations"] = ablations(store, args.work / "align_6")
+    figures["ablations"] = ablations(store, ckpt, args.work)
     print("\n## One change at a time (same registrations), default fleet\n")
     print(
         markdown_table(
