@@ -90,21 +90,22 @@ def run_measured(code: str, args: list[str]) -> tuple[dict[str, Any], float]:
     process and of its largest descendant, sampled from /proc every 50 ms (ru_maxrss would
     count the memory of the bench process it was forked from)."""
     t0 = time.perf_counter()
-    proc = subprocess.Popen(
-        [sys.executable, "-c", code, *args],
-        cwd=REPO,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
-    peak_main = peak_child = 0.0
-    while proc.poll() is None:
-        peak_main = max(peak_main, _rss_mb(proc.pid))
-        for kid in _descendants(proc.pid):
-            peak_child = max(peak_child, _rss_mb(kid))
-        time.sleep(0.05)
-    stdout, stderr = proc.communicate()
-    wall = time.perf_counter() - t0
+    # Output into files, not pipes: a progress bar fills a 64 KB pipe that nobody reads while
+    # we poll, and the process then blocks on its next write.
+    with tempfile.TemporaryFile("w+") as out, tempfile.TemporaryFile("w+") as err:
+        proc = subprocess.Popen(
+            [sys.executable, "-c", code, *args], cwd=REPO, stdout=out, stderr=err, text=True
+        )
+        peak_main = peak_child = 0.0
+        while proc.poll() is None:
+            peak_main = max(peak_main, _rss_mb(proc.pid))
+            for kid in _descendants(proc.pid):
+                peak_child = max(peak_child, _rss_mb(kid))
+            time.sleep(0.05)
+        wall = time.perf_counter() - t0
+        out.seek(0)
+        err.seek(0)
+        stdout, stderr = out.read(), err.read()
     line = [ln for ln in stdout.splitlines() if ln.startswith("RSS_JSON ")]
     if proc.returncode != 0 or not line or json.loads(line[-1][9:]).get("rc", 0) != 0:
         raise SystemExit(f"failed: {args}\n{stdout[-2000:]}\n{stderr[-3000:]}")
