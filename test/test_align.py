@@ -235,3 +235,20 @@ def test_direg_align_indexes_recordings_and_names_a_bad_source(bags: Path, tmp_p
     empty.mkdir()
     bad = _align(str(empty), "--checkpoint", str(ckpt), "--out", str(tmp_path / "x"))
     assert bad.returncode == 2 and "Traceback" not in bad.stderr, bad.stderr[-2000:]
+
+
+def test_registrations_are_reused_only_for_the_same_key(tmp_path: Path) -> None:
+    from direg_core.mapping.edges import load_registrations, save_registrations
+
+    z = np.array([[3.0, 0.1, 0.01], [2.9, -0.1, 0.0]])
+    m = _measured(z, ok=np.array([True, False]))
+    m.failures["inliers < registrar.min_inliers"] += 1
+    rows, kinds = np.array([[1, 0], [2, 1]]), np.array([ODO, CROSS])
+    path = save_registrations(tmp_path / "registrations.npz", "key-a", rows, kinds, m)
+    got = load_registrations(path, "key-a")
+    assert got is not None
+    r, k, m2 = got
+    assert np.array_equal(r, rows) and np.array_equal(k, kinds) and np.array_equal(m2.z, z)
+    assert m2.failures == m.failures and m2.ok.tolist() == [True, False]
+    assert load_registrations(path, "key-b") is None  # another checkpoint or store
+    assert load_registrations(tmp_path / "none.npz", "key-a") is None
