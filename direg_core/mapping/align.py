@@ -1,8 +1,9 @@
 """``direg align``: a fleet's scans → registration edges → pose graph (g2o) → robust GTSAM
 solution → corrected trajectories (TUM), measured against ground truth where the store has it.
 
-    store = ScanStore("fleet_store")
-    result = align_store(store, "runs/train/best.pt", Path("runs/align"), AlignConfig())
+    cfg = DiregConfig()
+    result = align_store(ScanStore("fleet_store"), "runs/train/best.pt", Path("runs/align"),
+                         cfg.align, cfg.data.mining)
 """
 
 from __future__ import annotations
@@ -90,7 +91,7 @@ def gnss_information(fleet: Fleet, cfg: AlignConfig) -> np.ndarray:
     return np.diag(1.0 / sigma**2)
 
 
-def bridges(fleet: Fleet, edges: np.ndarray, kind: np.ndarray, cfg: AlignConfig) -> np.ndarray:
+def bridges(fleet: Fleet, edges: np.ndarray, kind: np.ndarray) -> np.ndarray:
     """(b, 2) consecutive scans of a drive (target, source) with no gap-1 odometry edge."""
     t = fleet.table
     order = np.lexsort((t.index, t.drive))
@@ -110,7 +111,7 @@ def build_graph(
     edges = np.stack([pairs[keep, 1], pairs[keep, 0]], 1).reshape(-1, 2)
     kind = kinds[keep]
     z, info = m.z[keep], edge_information(m.covariance[keep], cfg)
-    gap = bridges(fleet, edges, kind, cfg)
+    gap = bridges(fleet, edges, kind)
     bridge_sigma = np.array(
         [cfg.bridge_sigma_m, cfg.bridge_sigma_m, np.radians(cfg.bridge_sigma_deg)]
     )
