@@ -220,7 +220,8 @@ def cmd_index(args: argparse.Namespace) -> int:
 
 
 def cmd_align(args: argparse.Namespace) -> int:
-    from direg_core.mapping.align import align_store, report_line
+    from direg_core.mapping.align import align_store
+    from direg_core.mapping.report import report_line
     from direg_core.store.index import index_recordings
     from direg_core.store.scan_store import ScanStore, is_store
 
@@ -235,7 +236,7 @@ def cmd_align(args: argparse.Namespace) -> int:
         print(index_recordings(sources, out / "store", cfg.data, workers=cfg.align.workers))
         store = ScanStore(out / "store")
     result = align_store(store, args.checkpoint, out, cfg.align, cfg.data.mining, args.device)
-    print(report_line(result, out))
+    print(report_line(result.summary, out))
     return 0
 
 

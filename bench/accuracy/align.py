@@ -34,7 +34,7 @@ SLIDE_M = (4.0, 20.0)
 STEPS = 4000  # the checkpoint's training steps (bench.accuracy.store_vs_memory's)
 
 
-def _default_fleet(work: Path) -> tuple[Path, Path]:
+def _default_fleet() -> tuple[Path, Path]:
     """The default world's store and 4,000-step checkpoint (bench.accuracy.store_vs_memory's)."""
     base = RUNS / "store_vs_memory"  # the same paths, so that the two benches share the run
     if not (base / "sim" / "sim_meta.json").is_file():
@@ -243,7 +243,7 @@ def main() -> None:
     add_json_arg(ap, "align")
     args = ap.parse_args()
     args.work.mkdir(parents=True, exist_ok=True)
-    store, ckpt = _default_fleet(args.work)
+    store, ckpt = _default_fleet()
     ckpt = args.checkpoint or ckpt
     figures: dict[str, Any] = {"checkpoint": str(ckpt), "fleets": {}}
     default = _align(store, ckpt, args.work / "align_6")

@@ -8,7 +8,6 @@ solution → corrected trajectories (TUM), measured against ground truth where t
 
 from __future__ import annotations
 
-import json
 import time
 from collections import Counter
 from dataclasses import dataclass, field
@@ -159,6 +158,7 @@ class AlignResult:
     kinds: np.ndarray
     dropped: Counter[str]  # registered or not, pairs that did not become edges, by reason
     timings: dict[str, float] = field(default_factory=dict)
+    summary: dict[str, Any] = field(default_factory=dict)  # align.json, once written
 
 
 def register_fleet(
@@ -226,39 +226,5 @@ def align_store(
     result = solve_fleet(fleet, rows, kinds, measured, cfg)
     result.timings["register_s"] = register_s
     write_g2o(result.graph, out / "graph.g2o")
-    write_outputs(result, fleet, out, mining)
+    result.summary = write_outputs(result, fleet, out, mining)
     return result
-
-
-def edge_counts(result: AlignResult) -> dict[str, Any]:
-    """Pairs tried and edges kept per kind, why the others were left out, and how many edges the
-    robust kernel down-weighted below 0.1 at the solution."""
-    g = result.graph
-    counts: dict[str, Any] = {}
-    for code, name in enumerate(EDGE_KINDS):
-        counts[name] = {
-            "pairs": int((result.kinds == code).sum()),
-            "edges": int((g.kind == code).sum()),
-        }
-    counts["left_out"] = dict(result.dropped)
-    counts["down_weighted"] = int((result.solution.edge_weight < 0.1).sum())
-    return counts
-
-
-def dump(path: Path, obj: Any) -> None:
-    path.write_text(json.dumps(obj, indent=2) + "\n")
-
-
-def report_line(result: AlignResult, out: Path) -> str:
-    """One line for the terminal: edges kept and, with ground truth, GNSS vs optimised ATE."""
-    c = edge_counts(result)
-    line = (
-        f"direg align: {len(result.graph)} scans, "
-        f"{c['odometry']['edges']} odometry + {c['cross_drive']['edges']} cross-drive edges + "
-        f"{c['gnss_step']['edges']} GNSS steps ({c['down_weighted']} down-weighted)"
-    )
-    errors = json.loads((out / "align.json").read_text()).get("errors", {})
-    if errors:
-        g, o = errors["gnss"]["fleet"]["rmse"], errors["optimised"]["fleet"]["rmse"]
-        line += f"; ATE RMSE {g:.2f} m (GNSS) -> {o:.2f} m (optimised)"
-    return line + f"; see {out / 'report.md'}"

@@ -12,6 +12,8 @@ import numpy as np
 from direg_core.config import PairMiningConfig
 from direg_core.evaluation.trajectory import align_se2, ate, write_tum
 from direg_core.io.mining import SPLITS, tile_splits
+from direg_core.mapping.graph import EDGE_KINDS
+from direg_core.store.scan_store import write_json
 
 if TYPE_CHECKING:
     from direg_core.mapping.align import AlignResult, Fleet
@@ -64,8 +66,6 @@ def trajectory_errors(
 def write_outputs(
     result: AlignResult, fleet: Fleet, out: Path, mining: PairMiningConfig
 ) -> dict[str, Any]:
-    from direg_core.mapping.align import dump, edge_counts
-
     g = result.graph
     poses = trajectories(result)
     for name, p in poses.items():
@@ -92,7 +92,7 @@ def write_outputs(
         "timings_s": result.timings,
         "errors": errors,
     }
-    dump(out / "align.json", summary)
+    write_json(out / "align.json", summary)
     png = plot_trajectories(poses, fleet, out / "trajectories.png")
     (out / "report.md").write_text(report_markdown(summary, png.name))
     return summary
@@ -207,3 +207,34 @@ def plot_trajectories(poses: dict[str, np.ndarray], fleet: Fleet, png: Path) -> 
     fig.savefig(png, dpi=100)
     plt.close(fig)
     return png
+
+
+def edge_counts(result: AlignResult) -> dict[str, Any]:
+    """Pairs tried and edges kept per kind, why the others were left out, and how many edges the
+    robust kernel down-weighted below 0.1 at the solution."""
+    g = result.graph
+    counts: dict[str, Any] = {}
+    for code, name in enumerate(EDGE_KINDS):
+        counts[name] = {
+            "pairs": int((result.kinds == code).sum()),
+            "edges": int((g.kind == code).sum()),
+        }
+    counts["left_out"] = dict(result.dropped)
+    counts["down_weighted"] = int((result.solution.edge_weight < 0.1).sum())
+    return counts
+
+
+def report_line(summary: dict[str, Any], out: Path) -> str:
+    """One line for the terminal from ``align.json``'s figures: edges kept and, with ground
+    truth, GNSS against optimised ATE."""
+    c = summary["edges"]
+    line = (
+        f"direg align: {summary['scans']} scans, "
+        f"{c['odometry']['edges']} odometry + {c['cross_drive']['edges']} cross-drive edges + "
+        f"{c['gnss_step']['edges']} GNSS steps ({c['down_weighted']} down-weighted)"
+    )
+    errors = summary.get("errors", {})
+    if errors:
+        g, o = errors["gnss"]["fleet"]["rmse"], errors["optimised"]["fleet"]["rmse"]
+        line += f"; ATE RMSE {g:.2f} m (GNSS) -> {o:.2f} m (optimised)"
+    return line + f"; see {out / 'report.md'}"
