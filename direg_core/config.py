@@ -100,6 +100,10 @@ class RansacConfig:
     # negatives (``train.rival_negatives``) all. 0: none (ambiguity is still computed).
     num_rivals: int = 1
     seed: int = 0
+    # 2-D: where hypotheses are scored. "numpy": per pair on the host; "torch": every pair of a
+    # batch at once on the registrar's device (the same poses); "auto": torch on CUDA, numpy on a
+    # CPU, where it is faster (bench.perf.solvers).
+    backend: Literal["auto", "numpy", "torch"] = "auto"
 
 
 @dataclass
@@ -211,6 +215,8 @@ class TrainConfig:
     # Rival negatives: the point pairs the teacher RANSAC's rival poses (``ransac.num_rivals``)
     # would make positives (a slide along periodic posts pairs each post with its neighbour)
     # become negatives of the loss, hinged at neg_margin like the mined ones (off: the paper; 2-D).
+    # In supervised mode the model's own RANSAC poses that ground truth calls wrong are the
+    # rivals (the strong supervised reference; off: positives only, as FCGF trains).
     rival_negatives: bool = True
     # The rival term's weight in the loss (the FCGF terms weigh 1 each; 2 beat 1 and 3).
     rival_weight: float = 2.0

@@ -16,6 +16,7 @@ from direg_core.training.pseudo_labels import (
     map_pose_from_augmented,
     map_pose_to_augmented,
     positive_pairs,
+    ground_truth_rivals,
     rival_negatives,
 )
 from direg_core.transforms import apply, from_rt, invert, rotation_about_axis, se2
@@ -162,3 +163,28 @@ def test_rival_negatives_pair_each_post_with_its_neighbour() -> None:
         ]
     )
     np.testing.assert_array_equal(both, expected[np.lexsort((expected[:, 1], expected[:, 0]))])
+
+
+def test_strong_supervised_negatives_are_the_wrong_poses_pairs_under_ground_truth() -> None:
+    """Posts 4 m apart, seen from two places 1.5 m and 2 deg apart: RANSAC's chosen pose is a
+    one-post slide, its rival the truth up to noise. Ground truth keeps the slide alone as a
+    rival, and its negatives pair each post with its neighbour, none near a true partner."""
+    rng = np.random.default_rng(0)
+    x = np.arange(0.0, 60.0, 4.0)
+    world = np.stack([x, rng.uniform(-0.2, 0.2, len(x)), np.zeros_like(x)], 1)
+    T_src, T_tgt = se2(0.0, 0.0, 0.0), se2(1.5, 0.3, np.radians(2.0))
+    src, tgt = apply(invert(T_src), world), apply(invert(T_tgt), world)
+    T_gt = invert(T_tgt) @ T_src
+    slide = T_gt @ se2(4.0, 0.0, 0.0)  # every post onto its neighbour
+    near_truth = T_gt @ se2(0.2, 0.0, np.radians(0.5))  # within RANSAC's distinct test
+    turned = T_gt @ se2(0.0, 0.0, np.radians(5.0))  # a wrong heading, no slide at the centre
+    rivals = ground_truth_rivals(T_gt, src, [slide, near_truth, turned], 2.0, 3.0)
+    assert len(rivals) == 2
+    np.testing.assert_array_equal(rivals[0], slide)
+    np.testing.assert_array_equal(rivals[1], turned)
+    assert ground_truth_rivals(T_gt, src, [near_truth, T_gt], 2.0, 3.0) == ()
+    neg = rival_negatives(src, tgt, T_gt, rivals[:1], radius=1.0, exclusion=1.0)
+    np.testing.assert_array_equal(neg, np.stack([np.arange(14), np.arange(1, 15)], 1))
+    # Against ground truth every negative is a different post (4 m), no true partner.
+    gaps = np.linalg.norm(apply(T_gt, src[neg[:, 0]]) - tgt[neg[:, 1]], axis=1)
+    assert np.all(gaps > 3.0)

@@ -300,6 +300,36 @@ def test_rival_negatives_reach_the_loss(mode: str, tmp_path: Path) -> None:
     assert "rival_loss" not in [r for r in plain.log.read() if r["kind"] == "train"][-1]
 
 
+def test_strong_supervised_gets_negatives_from_the_models_wrong_poses(tmp_path: Path) -> None:
+    """Supervised with rival negatives: the registrar's pose, slid by 4 m, is wrong by ground
+    truth, so its pairs reach the loss; the positives stay ground truth's. Without the option
+    the registrar is never asked (FCGF's supervised training)."""
+    from direg_core.registrar import Registrar
+
+    train_pairs, asked = _pairs(6, 1), []
+
+    class Sliding(Registrar):
+        def register_many(self, pairs, voxels=None, check_cycle=False, **kw):
+            asked.extend(p for p in pairs if any(p is q for q in train_pairs))  # not validation
+            regs = super().register_many(pairs, voxels, check_cycle, **kw)
+            for r, p in zip(regs, pairs):
+                r.T_target_from_source = p.T_gt @ se2(4.0, 0.0, 0.0)
+                r.T_rivals_target_from_source = (p.T_gt,)  # right: not a rival
+            return regs
+
+    cfg = _cfg("supervised", max_steps=2, rival_negatives=True, val_every_steps=0)
+    tr = _trainer(cfg, tmp_path, train_pairs, registrar_factory=Sliding)
+    tr.fit(progress=False)
+    rec = [r for r in tr.log.read() if r["kind"] == "train"][-1]
+    assert asked and rec["rival_negatives_per_pair"] > 0 and np.isfinite(rec["rival_loss"])
+    asked.clear()
+    cfg = _cfg("supervised", max_steps=2, rival_negatives=False, val_every_steps=0)
+    plain = _trainer(cfg, tmp_path / "plain", train_pairs, registrar_factory=Sliding)
+    plain.fit(progress=False)
+    assert not asked
+    assert "rival_loss" not in [r for r in plain.log.read() if r["kind"] == "train"][-1]
+
+
 def test_more_rival_poses_give_more_rival_negatives(tmp_path: Path) -> None:
     """The same first step (same teacher, same labels) with 3 rivals instead of 1: the pooled
     pairs contain the first rival's, so there are at least as many, and here more."""

@@ -122,7 +122,7 @@ class StepLabeller:
         """Pseudo-poses (original frames) of the pairs ``idx``, from this mode's label source."""
         pairs = [self.data.pairs[i] for i in idx]
         if self.mode == "supervised":
-            return [pl.PoseLabel(p.T_gt) for p in pairs]
+            return self.supervised_labels(idx, students, stats, registrar)
         if self.mode == "sgp":
             assert self.sgp_labels is not None
             return [self.sgp_labels[i] for i in idx]
@@ -177,6 +177,28 @@ class StepLabeller:
             )
             for lab in labels
         ]
+
+    def supervised_labels(
+        self, idx: np.ndarray, students: Sequence[StudentPair], stats: StepStats, registrar: Any
+    ) -> list[pl.PoseLabel]:
+        """Ground-truth labels; with ``train.rival_negatives`` (the strong supervised reference)
+        each also carries the poses the model's own RANSAC found that ground truth calls wrong,
+        so supervised gets the negatives direg's rivals give it, exactly instead of estimated."""
+        pairs = [self.data.pairs[i] for i in idx]
+        labels = [pl.PoseLabel(p.T_gt) for p in pairs]
+        if not self.cfg.train.rival_negatives:
+            return labels
+        registrar.model.eval()  # the student; its training half sets train mode again
+        with stats.timer("teacher"):
+            regs = registrar.register_many(pairs, voxels=[self.data.teacher_voxels(i) for i in idx])
+        stats.add_registrations(regs)
+        rc = self.cfg.ransac
+        for lab, reg, s in zip(labels, regs, students):
+            found = (reg.T_target_from_source, *reg.T_rivals_target_from_source)
+            lab.T_rivals = pl.ground_truth_rivals(
+                lab.T_target_from_source, s.source_orig, found, rc.distinct_m, rc.distinct_deg
+            )
+        return labels
 
 
 @dataclass

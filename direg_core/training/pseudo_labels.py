@@ -23,7 +23,7 @@ import torch
 from scipy.spatial import cKDTree
 
 from direg_core.config import DiregConfig
-from direg_core.transforms import apply
+from direg_core.transforms import apply, rotation_error_deg
 from direg_core.voxelize import Voxels
 
 
@@ -164,6 +164,31 @@ def rival_negatives(
     moved = apply(T_target_from_source, src_points[pairs[:, 0]])
     far = np.linalg.norm(moved - tgt_points[pairs[:, 1]], axis=1) >= exclusion
     return pairs[far]
+
+
+def ground_truth_rivals(
+    T_gt: np.ndarray,
+    source_points: np.ndarray,
+    poses: Sequence[np.ndarray],
+    distinct_m: float,
+    distinct_deg: float,
+) -> tuple[np.ndarray, ...]:
+    """The poses among ``poses`` that ground truth shows to be wrong: the strong supervised
+    mode's rivals.
+
+    ``poses`` are what RANSAC on the model's own matches found (its chosen pose, then its rival
+    poses); one that moves the source's centroid ``distinct_m`` or more away from where ``T_gt``
+    puts it, or turns ``distinct_deg`` or more from it, is a confusion of the model (a slide
+    along posts, a wrong heading) whose point pairs the descriptors must tell apart. The test is
+    the one RANSAC uses to call two poses distinct (``ransac.distinct_*``).
+    """
+    c = np.asarray(source_points, float).mean(0, keepdims=True) if len(source_points) else None
+    out = []
+    for T in poses:
+        far = c is not None and float(np.linalg.norm(apply(T, c) - apply(T_gt, c))) >= distinct_m
+        if far or rotation_error_deg(T, T_gt) >= distinct_deg:
+            out.append(T)
+    return tuple(out)
 
 
 def map_pose_to_augmented(
