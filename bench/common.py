@@ -262,8 +262,9 @@ TABLE_PAIRS = 200  # the test pairs the table (and every option chosen on it) us
 # The registration protocol every row of the table is scored with: the bench config's matching,
 # RANSAC, ICP, gates and thresholds, whatever a checkpoint was trained with.
 PROTOCOL = ("matching", "ransac", "icp", "registrar", "eval")
-# Options in those sections that change no score (how many rival poses RANSAC reports).
-NOT_SCORED = {"ransac": ("num_rivals",)}
+# Options in those sections that change no score (how many rival poses RANSAC reports, where
+# it runs).
+NOT_SCORED = {"ransac": ("num_rivals", "backend")}
 
 
 def sample_pairs(items: list[T], n: int, seed: int) -> list[T]:

@@ -21,7 +21,7 @@ from direg_core.config import DiregConfig, inlier_threshold, without_prior
 from direg_core.errors import DiregInputError
 from direg_core.matching import feature_correspondences, nearest_only
 from direg_core.model.features import extract_features
-from direg_core.solvers import SolverResult, solve
+from direg_core.solvers import SolverResult, solve_many
 from direg_core.solvers.icp import icp
 from direg_core.transforms import rotation_error_deg, translation_error
 from direg_core.voxelize import Voxels, voxelize_scan
@@ -61,6 +61,18 @@ class Registration:
     @property
     def num_inliers(self) -> int:
         return int(self.inliers.sum())
+
+
+@dataclass
+class _Correction:
+    """One direction's solve: the correction aligning the moving voxels to the fixed ones, the
+    nearest-neighbour correspondences, RANSAC's result and the seconds matching / solving took."""
+
+    T: np.ndarray
+    correspondences: np.ndarray
+    result: SolverResult
+    t_match: float
+    t_solve: float
 
 
 def failed_registration(T_prior: np.ndarray, reason: str, runtime_s: float = 0.0) -> Registration:
@@ -155,80 +167,110 @@ class Registrar:
         clouds = [v for i in usable for v in voxels[i]]
         feats = extract_features(self.model, clouds, self.device) if clouds else []
         t_net = (time.perf_counter() - t0) / max(1, len(usable))
-        out: list[Registration] = []
-        feat_of = {i: (feats[2 * k], feats[2 * k + 1]) for k, i in enumerate(usable)}
-        for i, pair in enumerate(pairs):
-            sv, tv = voxels[i]
-            if i not in feat_of:
-                out.append(
-                    failed_registration(
-                        pair.T_prior,
-                        f"too few voxels (source {len(sv)}, target {len(tv)}; "
-                        f"need registrar.min_points={min_pts})",
-                        t_net,
-                    )
-                )
+        failed = {
+            i: failed_registration(
+                pairs[i].T_prior,
+                f"too few voxels (source {len(voxels[i][0])}, target {len(voxels[i][1])}; "
+                f"need registrar.min_points={min_pts})",
+                t_net,
+            )
+            for i in range(len(pairs))
+            if i not in usable
+        }
+        dim = self.cfg.voxel.dim
+        jobs = [
+            (pairs[i], *voxels[i], feats[2 * k], feats[2 * k + 1]) for k, i in enumerate(usable)
+        ]
+        # The source is voxelised in the prior frame, so its sensor sits at the prior's
+        # translation; the target's (the backward solve's moving cloud) at its own origin.
+        fwd = self._corrections(
+            [(sv, tv, fs, ft, p.prior_known, p.T_prior[:dim, 3]) for p, sv, tv, fs, ft in jobs]
+        )
+        back: dict[int, _Correction] = {}
+        if check_cycle:
+            # Wrong poses (aliasing along periodic structure) rarely come out the same both ways;
+            # poses an ambiguity gate refuses anyway need no reverse registration.
+            redo = [
+                k
+                for k, f in enumerate(fwd)
+                if not (ambiguity_cutoff > 0 and f.result.ambiguity >= ambiguity_cutoff)
+            ]
+            reverse = [
+                (tv, sv, ft, fs, p.prior_known, np.zeros(dim))
+                for p, sv, tv, fs, ft in (jobs[k] for k in redo)
+            ]
+            back = dict(zip(redo, self._corrections(reverse)))
+        done = {
+            i: self._finish(*jobs[k][:3], fwd[k], back.get(k), t_net) for k, i in enumerate(usable)
+        }
+        return [done[i] if i in done else failed[i] for i in range(len(pairs))]
+
+    def _corrections(
+        self,
+        problems: Sequence[tuple[Voxels, Voxels, torch.Tensor, torch.Tensor, bool, np.ndarray]],
+    ) -> list[_Correction]:
+        """The correction aligning ``sv`` to ``tv`` for every ``(sv, tv, fs, ft, prior_known,
+        anchor)``. RANSAC sees ``matching.top_k`` candidates per voxel
+        and solves every problem of one prior kind together (``solve_many``); ``anchor``: ``sv``'s
+        sensor position in its frame (``ransac.prior_sigma_m``)."""
+        dim = self.cfg.voxel.dim
+        matched = []
+        for _, _, fs, ft, _, _ in problems:
+            t0 = time.perf_counter()
+            cand = feature_correspondences(
+                fs, ft, self.cfg.matching.backend, self.cfg.matching.top_k
+            )
+            matched.append((cand, nearest_only(cand), time.perf_counter() - t0))
+        results: dict[int, SolverResult] = {}
+        t_solve = [0.0] * len(problems)
+        for known in (True, False):
+            ids = [k for k, pr in enumerate(problems) if pr[4] == known]
+            if not ids:
                 continue
-            out.append(self._solve(pair, sv, tv, *feat_of[i], t_net, check_cycle, ambiguity_cutoff))
+            t0 = time.perf_counter()
+            batch = [
+                (sv.points[cand[:, 0]], tv.points[cand[:, 1]], anchor)
+                for (sv, tv, _, _, _, anchor), (cand, _, _) in (
+                    (problems[k], matched[k]) for k in ids
+                )
+            ]
+            cfg = self.cfg.ransac if known else self._ransac_no_prior
+            solved = solve_many(batch, dim, self.inlier_threshold, cfg, self.device)
+            share = (time.perf_counter() - t0) / len(ids)
+            for k, res in zip(ids, solved):
+                results[k], t_solve[k] = res, share
+        out = []
+        for k, (sv, tv, *_) in enumerate(problems):
+            T_corr = results[k].T
+            if self.cfg.icp.enabled:
+                t0 = time.perf_counter()
+                T_corr = icp(sv.points, tv.points, T_corr, self.cfg.icp, dim)
+                t_solve[k] += time.perf_counter() - t0
+            _, corr, t_nn = matched[k]
+            out.append(_Correction(T_corr, corr, results[k], t_nn, t_solve[k]))
         return out
 
-    def _correction(
-        self,
-        sv: Voxels,
-        tv: Voxels,
-        fs: torch.Tensor,
-        ft: torch.Tensor,
-        prior_known: bool,
-        anchor: np.ndarray,
-    ) -> tuple[np.ndarray, np.ndarray, float, SolverResult]:
-        """(correction aligning ``sv`` to ``tv``, the source->target nearest-neighbour
-        correspondences, the matching's seconds, RANSAC's result); RANSAC sees
-        ``matching.top_k`` candidates per voxel; ``anchor``: ``sv``'s sensor position in its
-        frame (``ransac.prior_sigma_m``)."""
-        dim = self.cfg.voxel.dim
-        t0 = time.perf_counter()
-        cand = feature_correspondences(fs, ft, self.cfg.matching.backend, self.cfg.matching.top_k)
-        corr = nearest_only(cand)
-        t_nn = time.perf_counter() - t0
-        res = solve(
-            sv.points[cand[:, 0]],
-            tv.points[cand[:, 1]],
-            dim,
-            self.inlier_threshold,
-            self.cfg.ransac if prior_known else self._ransac_no_prior,
-            anchor,
-        )
-        T_corr = res.T
-        if self.cfg.icp.enabled:
-            T_corr = icp(sv.points, tv.points, T_corr, self.cfg.icp, dim)
-        return T_corr, corr, t_nn, res
-
-    def _solve(
+    def _finish(
         self,
         pair: ScanPair,
         sv: Voxels,
         tv: Voxels,
-        fs: torch.Tensor,
-        ft: torch.Tensor,
+        fwd: _Correction,
+        back: _Correction | None,
         t_net: float,
-        check_cycle: bool = False,
-        ambiguity_cutoff: float = 0.0,
     ) -> Registration:
+        """One pair's registration from its forward (and reverse) corrections: inlier ratio,
+        gates, cycle error."""
         t0 = time.perf_counter()
         dim = self.cfg.voxel.dim
-        prior_known = pair.prior_known
-        # The source is voxelised in the prior frame, so its sensor sits at the prior's
-        # translation; the target's (the backward solve's moving cloud) at its own origin.
-        T_corr, corr, t_nn, res = self._correction(
-            sv, tv, fs, ft, prior_known, pair.T_prior[:dim, 3]
-        )
+        T_corr, corr, res = fwd.T, fwd.correspondences, fwd.result
+        t_nn, t_solve = fwd.t_match, fwd.t_solve
         cycle_m = cycle_deg = float("nan")
-        if check_cycle and not (ambiguity_cutoff > 0 and res.ambiguity >= ambiguity_cutoff):
-            # Wrong poses (aliasing along periodic structure) rarely come out the same both ways.
-            T_back, _, t_back_nn, _ = self._correction(tv, sv, ft, fs, prior_known, np.zeros(dim))
-            t_nn += t_back_nn
-            cycle_m = translation_error(T_corr @ T_back, np.eye(4))
-            cycle_deg = rotation_error_deg(T_corr @ T_back, np.eye(4))
+        if back is not None:
+            t_nn += back.t_match
+            t_solve += back.t_solve
+            cycle_m = translation_error(T_corr @ back.T, np.eye(4))
+            cycle_deg = rotation_error_deg(T_corr @ back.T, np.eye(4))
         src_c, tgt_c = sv.points[corr[:, 0]], tv.points[corr[:, 1]]
         # Unsupervised inlier ratio (the paper's): correspondences within tau_1 under the estimate.
         moved = src_c @ T_corr[:dim, :dim].T + T_corr[:dim, 3]
@@ -250,7 +292,7 @@ class Registrar:
                 f"{gate.max_ambiguity} (a rival pose fits the matches nearly as well)"
             )
         ok, reason = not refused, "; ".join(refused)
-        t_solve = time.perf_counter() - t0 - t_nn
+        t_solve += time.perf_counter() - t0
         return Registration(
             T_target_from_source=T_corr @ pair.T_prior,
             T_correction=T_corr,

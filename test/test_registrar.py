@@ -168,9 +168,8 @@ def test_top_k_candidates_find_the_pose_when_the_nearest_feature_is_a_decoy():
     for k in (1, 8):
         registrar = _registrar(gate_m=0.0)
         registrar.cfg.matching.top_k = k
-        poses[k], corr[k], _, _ = registrar._correction(
-            sv, tv, fs, ft, prior_known=True, anchor=np.zeros(2)
-        )
+        (c,) = registrar._corrections([(sv, tv, fs, ft, True, np.zeros(2))])
+        poses[k], corr[k] = c.T, c.correspondences
     assert translation_error(poses[1], T) > 1.0
     assert translation_error(poses[8], T) < 0.1 and rotation_error_deg(poses[8], T) < 0.1
     # what the metrics see is the nearest neighbour of each source voxel, whatever k is
@@ -185,13 +184,13 @@ def test_the_source_sensor_is_the_position_priors_anchor_and_no_prior_turns_it_o
     import direg_core.registrar as registrar_module
 
     seen: list[tuple[float, np.ndarray]] = []
-    real = registrar_module.solve
+    real = registrar_module.solve_many
 
-    def recording(src, tgt, dim, threshold, cfg, anchor=None):
-        seen.append((cfg.prior_sigma_m, np.asarray(anchor)))
-        return real(src, tgt, dim, threshold, cfg, anchor)
+    def recording(problems, dim, threshold, cfg, device="cpu"):
+        seen.extend((cfg.prior_sigma_m, np.asarray(anchor)) for _, _, anchor in problems)
+        return real(problems, dim, threshold, cfg, device)
 
-    monkeypatch.setattr(registrar_module, "solve", recording)
+    monkeypatch.setattr(registrar_module, "solve_many", recording)
     source, target = _pair_10m_apart()
     reg = _registrar(gate_m=0.0, prior_sigma_m=4.0)
     prior = se2(9.0, 0.5, 0.02)

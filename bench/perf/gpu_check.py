@@ -3,11 +3,14 @@
     python -m bench.perf.gpu_check [--device cuda] [--steps 60] [--out DIR]
 
 1. The device: torch / CUDA versions, the GPU's name and memory.
-2. ``pytest test/test_devices.py`` (every torch module on cpu and on the device, each against
-   the CPU's answer or a known pose) and ``test/test_resunet.py::test_cuda_matches_cpu``.
+2. ``pytest test/test_devices.py test/test_ransac_batch.py`` (every torch module on cpu and on
+   the device, each against the CPU's answer or a known pose; the batched RANSAC against the
+   numpy solver) and ``test/test_resunet.py::test_cuda_matches_cpu``.
 3. Registration latency per simulated radar pair on the device against the CPU (ResUNet forward,
    matching, RANSAC, median of ``--pairs`` pairs after 5 warm-up pairs).
-4. Training on the device: ``--steps`` steps on the default world (simulated once into
+4. ``bench.perf.solvers --quick``: RANSAC for a batch of 8 pairs, numpy per pair against the
+   batched torch solver on the CPU and on the device.
+5. Training on the device: ``--steps`` steps on the default world (simulated once into
    ``--out``), steps/s and the step's breakdown (the ``t_*`` means of metrics.jsonl), beside the
    same on the CPU for a third of the steps.
 
@@ -44,7 +47,8 @@ def device_info(device: str) -> dict[str, Any]:
 def run_tests() -> dict[str, Any]:
     t0 = time.perf_counter()
     cmd = [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-rs"]
-    cmd += ["test/test_devices.py", "test/test_resunet.py::test_cuda_matches_cpu"]
+    cmd += ["test/test_devices.py", "test/test_ransac_batch.py"]
+    cmd += ["test/test_resunet.py::test_cuda_matches_cpu"]
     out = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True)
     print(out.stdout[-4000:], out.stderr[-2000:], flush=True)
     return {
@@ -125,6 +129,12 @@ def main() -> None:
     if not args.skip_tests:
         figures["tests"] = run_tests()
     figures["latency"] = latency(args.device, args.pairs)
+    solvers = subprocess.run(
+        [sys.executable, "-m", "bench.perf.solvers", "--quick"],
+        cwd=REPO, capture_output=True, text=True,
+    )  # fmt: skip
+    print(solvers.stdout[-3000:], solvers.stderr[-1000:], flush=True)
+    figures["solvers"] = solvers.stdout.strip().splitlines()
     figures["training"] = training(args.device, args.steps, args.out)
     write_json(args, figures)
 

@@ -1,4 +1,5 @@
-"""Latency of the solver stage: RANSAC 2-D / 3-D, feature matching (faiss vs torch), FPFH.
+"""Latency of the solver stage: RANSAC 2-D (numpy per pair, torch batched) / 3-D, feature
+matching (faiss vs torch), FPFH.
 
     python -m bench.perf.solvers            # full sizes (~1 min on 2 cores)
     python -m bench.perf.solvers --quick    # smaller matching problem, fewer repeats (~10 s)
@@ -23,6 +24,7 @@ from direg_core.config import RansacConfig
 from direg_core.evaluation.baselines import fpfh_features
 from direg_core.matching import faiss_available, feature_correspondences
 from direg_core.solvers import ransac_2d, ransac_3d
+from direg_core.solvers.ransac2d_batch import ransac_2d_batch
 from direg_core.transforms import (
     from_rt,
     rotation_about_axis,
@@ -101,6 +103,30 @@ def main() -> None:
             f"RTE {translation_error(r.T, T):.3f} m, RRE {rotation_error_deg(r.T, T):.3f} deg",
         )
     )
+
+    # The batch of a training step (8 pairs: the teacher's nearest-neighbour K ~ 150-400, and
+    # inference's top-12 K ~ 1,800, preemptive): numpy pair by pair vs the batched torch solver
+    # on every device present (the same poses: test/test_ransac_batch.py).
+    for label, sizes in (("teacher, K 150-400", (150, 400)), ("top-12, K 1.2-2.4k", (1200, 2400))):
+        batch = []
+        for K in rng.integers(*sizes, 8):
+            P, Q, _ = problem(rng, 2, int(K), 50.0, 0.1, 0.8)
+            batch.append((P, Q, np.zeros(2)))
+        cfg = RansacConfig(iterations=5000)
+        med, p95, _ = timeit(
+            lambda b=batch, c=cfg: [ransac_2d(P, Q, 1.0, c, a) for P, Q, a in b], reps
+        )
+        rows.append((f"ransac_2d x 8 pairs ({label}), numpy", med, p95, f"{med / 8:.2f} ms/pair"))
+        for dev in ["cpu"] + (["cuda"] if torch.cuda.is_available() else []):
+            med, p95, _ = timeit(lambda d=dev, b=batch, c=cfg: ransac_2d_batch(b, 1.0, c, d), reps)
+            rows.append(
+                (
+                    f"ransac_2d_batch 8 pairs ({label}), torch {dev}",
+                    med,
+                    p95,
+                    f"{med / 8:.2f} ms/pair",
+                )
+            )
 
     # RANSAC 3-D: 3DMatch setting (10k iterations, ~5k correspondences, tau = 2 voxels of 5 cm).
     P, Q, T = problem(rng, 3, 5000, 2.0, 0.01, 0.8)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 
 from direg_core.config import RansacConfig
@@ -12,7 +14,16 @@ from direg_core.solvers.ransac3d import ransac_3d
 from direg_core.solvers.result import SolverResult
 from direg_core.solvers.rigid_fit import rigid_fit
 
-__all__ = ["SolverResult", "icp", "ransac_2d", "ransac_3d", "rigid_fit", "solve"]
+__all__ = [
+    "SolverResult",
+    "icp",
+    "ransac_2d",
+    "ransac_3d",
+    "rigid_fit",
+    "solve",
+    "solve_many",
+    "uses_torch_ransac",
+]
 
 
 def solve(
@@ -34,3 +45,27 @@ def solve(
     if dim == 3:
         return ransac_3d(src_corr_pts, tgt_corr_pts, threshold, cfg)
     raise DiregInputError(f"dim must be 2 or 3 (voxel.dim), got {dim!r}")
+
+
+def uses_torch_ransac(cfg: RansacConfig, dim: int, device: str) -> bool:
+    """Whether ``solve_many`` runs the batched torch RANSAC: 2-D only; ``ransac.backend`` "torch",
+    or "auto" on a CUDA device (on a CPU the numpy solver is faster: ``bench.perf.solvers``)."""
+    if dim != 2 or cfg.backend == "numpy":
+        return False
+    return cfg.backend == "torch" or str(device).startswith("cuda")
+
+
+def solve_many(
+    problems: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray | None]],
+    dim: int,
+    threshold: float,
+    cfg: RansacConfig,
+    device: str = "cpu",
+) -> list[SolverResult]:
+    """``[solve(src, tgt, dim, threshold, cfg, anchor) for src, tgt, anchor in problems]``; in
+    2-D on the batched torch solver where ``uses_torch_ransac`` says so (the same poses)."""
+    if uses_torch_ransac(cfg, dim, device):
+        from direg_core.solvers.ransac2d_batch import ransac_2d_batch
+
+        return ransac_2d_batch(problems, threshold, cfg, device)
+    return [solve(src, tgt, dim, threshold, cfg, anchor) for src, tgt, anchor in problems]

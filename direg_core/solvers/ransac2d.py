@@ -186,7 +186,8 @@ def ransac_2d(
             pre = _inlier_counts(hyp, px[sub], py[sub], qx[sub], qy[sub], tau2)
             pre = pre - cost * (len(sub) / K) if a_in is not None else pre
             n_keep = min(len(pre), max(1, math.ceil(PREEMPT_KEEP * len(pre))))
-            top = np.sort(np.argpartition(-pre, n_keep - 1)[:n_keep])
+            # Stable: ties at the cut keep the earlier hypotheses (the batched solver's rule).
+            top = np.sort(np.argsort(-pre, kind="stable")[:n_keep])
             hyp = tuple(h[top] for h in hyp)
             counts = _inlier_counts(hyp, px, py, qx, qy, tau2)
             scores = counts - (cost if a_in is None else cast(np.ndarray, cost)[top])

@@ -1,0 +1,383 @@
+"""SE(2) RANSAC for a batch of pairs at once, in torch: every pair's hypotheses scored as tensor
+operations on the device (CPU or CUDA), the same poses as ``ransac2d.ransac_2d``.
+
+Each pair gets the numpy solver's own draws (``np.random.default_rng(cfg.seed)``: the preemption
+subset, then ``i``, ``j`` per hypothesis batch), drawn on the host in one pass over the batch and
+moved to the device once. Everything per hypothesis runs on the device for all pairs together:
+the 2-point poses, the sample checks, the correction gate, the soft position prior, the inlier
+counts (preemptive for K > ``PREEMPT_SUBSET``), the best pose, the early stop and the rival poses.
+The arithmetic follows the numpy solver's operation by operation (float32 residuals, float64
+poses and scores), so on the same input both choose the same hypothesis; the refit on its inliers
+(``refine_staged``: a few small least-squares fits) then runs in numpy, shared with the numpy
+solver. Padding makes one (pairs, hypotheses, correspondences) problem of the batch; a padded
+correspondence lies at infinity and is never an inlier.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from direg_core.config import RansacConfig
+from direg_core.solvers.ransac2d import (
+    MAX_BATCH,
+    MAX_BATCH_ELEMENTS,
+    PREEMPT_KEEP,
+    PREEMPT_SUBSET,
+    _input_frame,
+    _required_iterations,
+)
+from direg_core.solvers.refine import refine_staged
+from direg_core.solvers.result import (
+    SolverResult,
+    check_pair,
+    check_threshold,
+    failed_result,
+    is_degenerate,
+)
+
+# Elements of one (pairs, hypotheses, correspondences) residual temporary: the hypotheses are
+# scored in chunks below this on CUDA (16 M float32, 64 MB), whatever the batch.
+CHUNK_ELEMENTS = 1 << 24
+CPU_CHUNK_ELEMENTS = 1 << 18  # 1 MB float32 temporaries: L2-resident
+FAR = 1e30  # padded correspondences' target coordinate: its squared residual is inf
+
+
+@dataclass
+class _Prepared:
+    """One pair's host-side state: centred points, the numpy solver's draws, its prior."""
+
+    P: np.ndarray  # (K, 2) float64 input frame
+    Q: np.ndarray
+    cp: np.ndarray
+    cq: np.ndarray
+    sub: np.ndarray | None  # preemption subset (sorted), None for K <= PREEMPT_SUBSET
+    draws: list[tuple[np.ndarray, np.ndarray]]  # (i, j) per hypothesis batch
+    anchor: np.ndarray | None
+
+
+def _prepare(
+    src: np.ndarray, tgt: np.ndarray, threshold: float, cfg: RansacConfig, anchor: object
+) -> _Prepared | SolverResult:
+    """The numpy solver's checks and draws for one pair, or its failed result."""
+    P, Q = check_pair(src, tgt, 2, "src", "tgt")
+    K = len(P)
+    if K < 2:
+        return failed_result(K, f"ransac_2d needs at least 2 correspondences, got {K}")
+    bad = is_degenerate(P, Q)
+    if bad:
+        return failed_result(K, bad)
+    sigma = float(cfg.prior_sigma_m)
+    a_in = None if anchor is None or sigma <= 0 else np.asarray(anchor, float)[:2]
+    rng = np.random.default_rng(cfg.seed)
+    sub = np.sort(rng.choice(K, PREEMPT_SUBSET, replace=False)) if K > PREEMPT_SUBSET else None
+    cap = max(1, min(MAX_BATCH, MAX_BATCH_ELEMENTS // (K if sub is None else len(sub))))
+    draws, drawn = [], 0
+    while drawn < cfg.iterations:
+        B = min(cap, cfg.iterations - drawn)
+        drawn += B
+        i = rng.integers(K, size=B)
+        j = rng.integers(K - 1, size=B)
+        j += j >= i
+        draws.append((i, j))
+    return _Prepared(P, Q, P.mean(0), Q.mean(0), sub, draws, a_in)
+
+
+def _pad(rows: Sequence[np.ndarray], width: int, fill: float, dtype: torch.dtype) -> torch.Tensor:
+    out = np.full((len(rows), width) + rows[0].shape[1:], fill, np.float64)
+    for n, r in enumerate(rows):
+        out[n, : len(r)] = r
+    return torch.from_numpy(out).to(dtype)
+
+
+def _counts(
+    hyp: tuple[torch.Tensor, ...], p: torch.Tensor, q: torch.Tensor, tau2: float
+) -> torch.Tensor:
+    """(N, H) int64 inliers of hypotheses ``(cos, sin, tx, ty)`` (N, H) float32 on points
+    ``p``, ``q`` (N, K, 2) float32; the numpy solver's float32 operations in its order, in place
+    on chunks that stay in cache on a CPU (memory traffic, not arithmetic, bounds this)."""
+    c, s, tx, ty = hyp
+    N, H = c.shape
+    K = max(1, p.shape[1])
+    chunk = CHUNK_ELEMENTS if c.device.type == "cuda" else CPU_CHUNK_ELEMENTS
+    step = max(1, chunk // (N * K))
+    px, py, qx, qy = (x[:, None, :] for x in (p[..., 0], p[..., 1], q[..., 0], q[..., 1]))
+    out = []
+    for a in range(0, H, step):
+        cc, ss, xx, yy = (h[:, a : a + step, None] for h in (c, s, tx, ty))
+        ex = torch.mul(cc, px)
+        tmp = torch.mul(ss, py)
+        ex.sub_(tmp).add_(xx).sub_(qx)  # c px - s py + tx - qx
+        ey = torch.mul(ss, px)
+        torch.mul(cc, py, out=tmp)
+        ey.add_(tmp).add_(yy).sub_(qy)  # s px + c py + ty - qy
+        ex.mul_(ex).add_(ey.mul_(ey))
+        out.append((ex < tau2).sum(-1))
+    return torch.cat(out, 1) if out else torch.zeros((N, 0), dtype=torch.int64, device=c.device)
+
+
+def _gather(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """``x`` (N, K, ...) rows ``idx`` (N, H) per pair."""
+    return torch.gather(x, 1, idx[..., None].expand(-1, -1, x.shape[2]))
+
+
+def ransac_2d_batch(
+    problems: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray | None]],
+    threshold: float,
+    cfg: RansacConfig,
+    device: str | torch.device = "cpu",
+) -> list[SolverResult]:
+    """``[ransac_2d(src, tgt, threshold, cfg, anchor) for src, tgt, anchor in problems]``, solved
+    together on ``device``: the same poses, inliers, ambiguity and rivals (see the module).
+
+    The one difference from calling the numpy solver per pair: ties in a preemptive cut are
+    broken by hypothesis order in both (numpy's ``argpartition`` is not stable), so both keep the
+    same hypotheses.
+    """
+    tau = check_threshold(threshold)
+    results: list[SolverResult | None] = [None] * len(problems)
+    prepared: list[tuple[int, _Prepared]] = []
+    for n, (src, tgt, anchor) in enumerate(problems):
+        p = _prepare(src, tgt, tau, cfg, anchor)
+        if isinstance(p, SolverResult):
+            results[n] = p
+        else:
+            prepared.append((n, p))
+    if prepared:
+        pr = [p for _, p in prepared]
+        for (n, p), best in zip(prepared, _solve(pr, tau, cfg, torch.device(device))):
+            results[n] = _finish(p, best, tau, cfg)
+    return [r for r in results if r is not None]
+
+
+@dataclass
+class _Best:
+    """One pair's RANSAC outcome before the refit: centred-frame hypotheses (float64)."""
+
+    pose: tuple[float, float, float, float] | None
+    drawn: int
+    ambiguity: float
+    rivals: list[tuple[np.float32, ...]]
+
+
+def _solve(pr: list[_Prepared], tau: float, cfg: RansacConfig, dev: torch.device) -> list[_Best]:
+    N = len(pr)
+    Ks = [len(p.P) for p in pr]
+    Kmax = max(Ks)
+    f64, f32 = torch.float64, torch.float32
+    Pc = _pad([p.P - p.cp for p in pr], Kmax, 0.0, f64).to(dev)
+    Qc = _pad([p.Q - p.cq for p in pr], Kmax, 0.0, f64).to(dev)
+    P32 = _pad([(p.P - p.cp).astype(np.float32) for p in pr], Kmax, 0.0, f32).to(dev)
+    Q32 = _pad([(p.Q - p.cq).astype(np.float32) for p in pr], Kmax, FAR, f32).to(dev)
+    subs = [p.sub if p.sub is not None else np.arange(len(p.P)) for p in pr]
+    Smax = max(len(s) for s in subs)
+    sub_idx = torch.from_numpy(
+        np.stack([np.r_[s, np.zeros(Smax - len(s), np.int64)] for s in subs])
+    )
+    sub_idx = sub_idx.to(dev)
+    sub_pad = torch.from_numpy(np.stack([np.arange(Smax) >= len(s) for s in subs])).to(
+        dev
+    )  # padded subset rows
+    P32s = _gather(P32, sub_idx)
+    Q32s = torch.where(sub_pad[..., None], torch.full_like(P32s, FAR), _gather(Q32, sub_idx))
+    preempt = torch.tensor([p.sub is not None for p in pr], device=dev)
+    tau2 = float(np.float32(tau * tau))
+    sigma = float(cfg.prior_sigma_m)
+    gate_t, gate_r = float(cfg.max_correction_m), math.radians(cfg.max_correction_deg)
+    has_prior = torch.tensor([p.anchor is not None for p in pr], device=dev)
+    anc = np.array([p.anchor if p.anchor is not None else np.zeros(2) for p in pr])
+    cps, cqs = np.array([p.cp for p in pr]), np.array([p.cq for p in pr])
+    # The prior cost's float32 constants, as numpy rounds the Python floats it is given.
+    ax = torch.tensor((anc[:, 0] - cps[:, 0]), dtype=f32, device=dev)[:, None]
+    ay = torch.tensor((anc[:, 1] - cps[:, 1]), dtype=f32, device=dev)[:, None]
+    bx = torch.tensor((cqs[:, 0] - anc[:, 0]), dtype=f32, device=dev)[:, None]
+    by = torch.tensor((cqs[:, 1] - anc[:, 1]), dtype=f32, device=dev)[:, None]
+    k_prior = float(np.float32(0.5 / (sigma * sigma))) if sigma > 0 else 0.0
+    sub_share = torch.tensor([len(s) / len(p.P) for s, p in zip(subs, pr)], dtype=f32, device=dev)[
+        :, None
+    ]
+    cp_t, cq_t = torch.from_numpy(cps).to(dev), torch.from_numpy(cqs).to(dev)
+
+    n_batches = max(len(p.draws) for p in pr)
+    best_score = torch.full((N,), -math.inf, dtype=f64, device=dev)
+    best_count = torch.full((N,), -1, dtype=torch.int64, device=dev)
+    best = torch.zeros((N, 4), dtype=f64, device=dev)
+    running = torch.ones(N, dtype=torch.bool, device=dev)
+    drawn = torch.zeros(N, dtype=torch.int64, device=dev)
+    scored: list[tuple[torch.Tensor, torch.Tensor]] = []  # (hyp32 (N, H, 4), score or -inf)
+    for b in range(n_batches):
+        B = max(len(p.draws[b][0]) if b < len(p.draws) else 0 for p in pr)
+        ii = np.zeros((N, B), np.int64)
+        jj = np.ones((N, B), np.int64)
+        present = np.zeros((N, B), bool)
+        for n, p in enumerate(pr):
+            if b < len(p.draws):
+                i, j = p.draws[b]
+                ii[n, : len(i)], jj[n, : len(j)], present[n, : len(i)] = i, j, True
+        i_t, j_t = torch.from_numpy(ii).to(dev), torch.from_numpy(jj).to(dev)
+        live = torch.from_numpy(present).to(dev) & running[:, None]
+        drawn = drawn + torch.where(running, live.sum(1), 0)
+        pi, pj, qi, qj = _gather(Pc, i_t), _gather(Pc, j_t), _gather(Qc, i_t), _gather(Qc, j_t)
+        ds, dt = pj - pi, qj - qi
+        ls = torch.hypot(ds[..., 0], ds[..., 1])
+        lt = torch.hypot(dt[..., 0], dt[..., 1])
+        ok = live & (ls >= cfg.min_sample_distance) & (ls > 0)
+        ok &= (ls - lt).abs() <= 2.0 * tau
+        ang = torch.atan2(ds[..., 0] * dt[..., 1] - ds[..., 1] * dt[..., 0], (ds * dt).sum(-1))
+        c, s = torch.cos(ang), torch.sin(ang)
+        mp, mq = 0.5 * (pi + pj), 0.5 * (qi + qj)
+        tx = mq[..., 0] - (c * mp[..., 0] - s * mp[..., 1])
+        ty = mq[..., 1] - (s * mp[..., 0] + c * mp[..., 1])
+        if gate_r > 0:
+            ok &= ang.abs() <= gate_r
+        if gate_t > 0:
+            ok &= (
+                torch.hypot(
+                    tx + cq_t[:, :1] - (c * cp_t[:, :1] - s * cp_t[:, 1:]),
+                    ty + cq_t[:, 1:] - (s * cp_t[:, :1] + c * cp_t[:, 1:]),
+                )
+                <= gate_t
+            )
+        hyp = (c.to(f32), s.to(f32), tx.to(f32), ty.to(f32))
+        cost = torch.zeros_like(hyp[0])
+        if k_prior > 0:
+            h0, h1, h2, h3 = hyp
+            dx = h0 * ax - h1 * ay + h2 + bx
+            dy = h1 * ax + h0 * ay + h3 + by
+            cost = torch.where(has_prior[:, None], k_prior * (dx * dx + dy * dy), 0.0)
+        neg = torch.tensor(-math.inf, dtype=f64, device=dev)
+        # Preemptive pairs: subset counts, the best PREEMPT_KEEP of the valid ones in hypothesis
+        # order on ties (a stable sort), then full counts for those; others: full counts.
+        pre_counts = _counts(hyp, P32s, Q32s, tau2)
+        pre = pre_counts.to(f64)
+        pre = torch.where(has_prior[:, None], pre - (cost * sub_share).to(f64), pre)
+        pre = torch.where(ok, pre, neg)
+        n_ok = ok.sum(1)
+        n_keep = torch.minimum(n_ok, torch.clamp(torch.ceil(PREEMPT_KEEP * n_ok), min=1))
+        order = torch.sort(-pre, dim=1, stable=True).indices
+        rank = torch.empty_like(order)
+        rank.scatter_(1, order, torch.arange(B, device=dev).expand(N, B))
+        kept = torch.where(preempt[:, None], ok & (rank < n_keep[:, None]), ok)
+        # A non-preemptive pair's subset is all of it: its subset counts are its counts. The
+        # kept hypotheses of preemptive pairs (first in hypothesis order) are counted on all K.
+        counts = torch.where(kept, pre_counts, 0)
+        if bool(preempt.any()):
+            Hk = int(torch.where(preempt, n_keep, 0).max())
+            arange = torch.arange(B, device=dev).expand(N, B)
+            first = torch.sort(torch.where(kept, arange, B + arange), 1).indices[:, :Hk]
+            sel = tuple(h.gather(1, first) for h in hyp)
+            full = _counts(sel, P32, Q32, tau2)
+            take = preempt[:, None] & kept.gather(1, first)
+            counts = counts.scatter(1, first, torch.where(take, full, counts.gather(1, first)))
+        scores = torch.where(kept, counts.to(f64) - cost.to(f64), neg)
+        kk = torch.argmax(scores, 1)  # first maximum: the numpy solver's tie-break
+        top = scores.gather(1, kk[:, None])[:, 0]
+        any_kept = kept.any(1)
+        better = running & any_kept & (top > best_score)
+        pose = torch.stack([x.gather(1, kk[:, None])[:, 0] for x in (c, s, tx, ty)], 1)
+        best = torch.where(better[:, None], pose, best)
+        best_count = torch.where(better, counts.gather(1, kk[:, None])[:, 0], best_count)
+        best_score = torch.where(better, top, best_score)
+        scored.append(
+            (torch.stack(hyp, -1), torch.where((running & any_kept)[:, None], scores, neg))
+        )
+        # The numpy solver checks its stop only after a batch that scored something.
+        need = torch.tensor(
+            [
+                _required_iterations(float(bc) / K, cfg.confidence)
+                for bc, K in zip(best_count.tolist(), Ks)
+            ],
+            dtype=f64,
+            device=dev,
+        )
+        running = running & ~(any_kept & (drawn.to(f64) >= need))
+        if not bool(running.any()):
+            break
+    return _rivals_batch(scored, best, best_score, drawn, cfg)
+
+
+def _rivals_batch(
+    scored: list[tuple[torch.Tensor, torch.Tensor]],
+    best: torch.Tensor,
+    best_score: torch.Tensor,
+    drawn: torch.Tensor,
+    cfg: RansacConfig,
+) -> list[_Best]:
+    """``ransac2d._rivals`` for every pair: the scored hypotheses distinct from the best, best
+    first, each distinct from the ones before."""
+    hyp32 = torch.cat([h for h, _ in scored], 1)  # (N, H, 4) float32
+    hyp = hyp32.to(torch.float64)
+    scores = torch.cat([s for _, s in scored], 1)
+
+    def distinct(pose: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
+        # In the precision numpy computes it: float64 against the best pose, float32 against a
+        # rival (the numpy solver's rivals are float32 scalars).
+        c, s, tx, ty = h.unbind(-1)
+        pc, ps, ptx, pty = (pose[:, k : k + 1] for k in range(4))
+        dang = torch.rad2deg(torch.atan2(s * pc - c * ps, c * pc + s * ps).abs())
+        return (torch.hypot(tx - ptx, ty - pty) >= cfg.distinct_m) | (dang >= cfg.distinct_deg)
+
+    valid = torch.isfinite(scores)
+    candidate = valid & distinct(best, hyp)
+    found = torch.isfinite(best_score)
+    support = torch.zeros_like(best_score)
+    rivals: list[tuple[torch.Tensor, torch.Tensor]] = []  # (pose (N, 4) float32, has one (N,))
+    for r in range(max(1, cfg.num_rivals)):
+        has = candidate.any(1) & found & (best_score > 0)
+        k = torch.argmax(torch.where(candidate, scores, -math.inf), 1)
+        pose = hyp32.gather(1, k[:, None, None].expand(-1, 1, 4))[:, 0]
+        if r == 0:
+            sk = scores.gather(1, k[:, None])[:, 0]
+            support = torch.where(has, torch.clamp(sk / best_score, min=0.0), 0.0)
+        rivals.append((pose, has))
+        candidate = candidate & distinct(pose, hyp32) & has[:, None]
+    best_h = best.cpu().numpy()
+    found_h, drawn_h, support_h = found.cpu().numpy(), drawn.cpu().numpy(), support.cpu().numpy()
+    riv = [(p.cpu().numpy(), h.cpu().numpy()) for p, h in rivals[: cfg.num_rivals]]
+    out = []
+    for n in range(len(best_h)):
+        poses = []
+        for p, h in riv:
+            if not h[n]:
+                break
+            poses.append(tuple(np.float32(x) for x in p[n]))
+        out.append(
+            _Best(
+                tuple(float(x) for x in best_h[n]) if found_h[n] else None,  # type: ignore[arg-type]
+                int(drawn_h[n]),
+                float(support_h[n]),
+                poses,
+            )
+        )
+    return out
+
+
+def _finish(p: _Prepared, b: _Best, tau: float, cfg: RansacConfig) -> SolverResult:
+    """The numpy solver's last stage: its failure message, or the refit and the result."""
+    K = len(p.P)
+    if b.pose is None:
+        return failed_result(
+            K,
+            f"ransac_2d: no valid 2-point sample in {b.drawn} draws (all "
+            f"pairs closer than ransac.min_sample_distance={cfg.min_sample_distance} m or with "
+            f"segment lengths differing by > 2*threshold, or correcting the prior by more "
+            f"than ransac.max_correction_m / max_correction_deg)",
+            b.drawn,
+        )
+    T, inl = refine_staged(p.P, p.Q, _input_frame(b.pose, p.cp, p.cq), tau, cfg)
+    n = int(inl.sum())
+    return SolverResult(
+        T=T,
+        inliers=inl,
+        inlier_ratio=n / K,
+        num_inliers=n,
+        iterations=b.drawn,
+        ok=n >= 2,
+        reason="" if n >= 2 else "fewer than 2 inliers",
+        ambiguity=b.ambiguity if b.pose is not None else 0.0,
+        T_rivals=tuple(_input_frame(r, p.cp, p.cq) for r in b.rivals),
+    )
