@@ -238,6 +238,22 @@ class TrainerNodeParams:
         read_only=True,
     )
     resume: bool = _param(True, "continue from the newest checkpoint in out_dir", read_only=True)
+    nproc: int = _param(
+        1,
+        "offline: training processes; > 1 runs `direg train --nproc N` (torchrun ranks, DDP) as "
+        "a child process group and publishes its checkpoints as they appear; 1: in this process",
+        low=1,
+        high=4096,
+        read_only=True,
+    )
+    max_restarts: int = _param(
+        0,
+        "offline with nproc > 1: torchrun restarts the ranks from the last checkpoint this often "
+        "after one fails",
+        low=0,
+        high=1000,
+        read_only=True,
+    )
     points_topic: str = _param("/radar/points", "offline: cloud topic in the bags", read_only=True)
     coarse_topic: str = _param(
         "/gnss/odom", "offline: coarse pose topic in the bags", read_only=True

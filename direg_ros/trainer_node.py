@@ -7,7 +7,10 @@ transient local: ``register_node`` hot-reloads it, a late joiner still gets the 
 A restart resumes from ``out_dir/last.pt`` (the newest), so at most one chunk is lost.
 
 - offline: ``bags`` -> ``direg_core.io.bags.read_scans`` -> ``direg_core.io.pairs.mine_pairs`` ->
-  train on the train split, select on the val split.
+  train on the train split, select on the val split. With ``nproc`` > 1 the training is
+  ``direg train --nproc N`` (torchrun ranks, DDP) in a child process group
+  (``direg_core.training.child``); the node publishes each ``last.pt`` it writes, and pause /
+  save_now stop the group (which saves) and resume starts it again from that checkpoint.
 - live: subscribes to ``points`` (PointCloud2) and ``initial_guess`` (nav_msgs/Odometry, the coarse
   poses training needs), keeps the newest ``buffer_size`` scans, re-mines pairs from the buffer
   before every chunk (cross-drive as offline, plus within-drive ``live_gaps``) and trains on them;
@@ -139,6 +142,12 @@ class TrainerNode(Node):
         self._lock = threading.Lock()
         self._t_chunk: tuple[float, int] | None = None
         self._steps_per_s = 0.0
+        # nproc > 1: the child process group, the progress its checkpoints show, a stop request
+        self._child: Any = None
+        self._child_step = self._child_total = 0
+        self._child_stop = threading.Event()
+        if self.p.nproc > 1 and self.p.mode != "offline":
+            raise DiregInputError(f"nproc={self.p.nproc} needs mode offline (live trains in-node)")
 
         self.pub_ckpt = self.create_publisher(String, "~/checkpoint", latched_qos())
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", output_qos())
@@ -197,7 +206,9 @@ class TrainerNode(Node):
     # -- worker --------------------------------------------------------------------------------
     def _work(self) -> None:
         try:
-            if self.p.mode == "offline":
+            if self.p.mode == "offline" and self.p.nproc > 1:
+                self._torchrun_loop()
+            elif self.p.mode == "offline":
                 self.state = "reading bags"
                 train, val = self._offline_pairs()
                 self._train_loop(lambda: (train, val), rebuild=False)
@@ -301,14 +312,78 @@ class TrainerNode(Node):
                 f"steps/s) val FMR {fmr:.3f}" + (" (interrupted on request)" if interrupted else "")
             )
         if self.trainer is not None and not self._shutdown.is_set():
-            best = self.out_dir / "best.pt"
-            if best.is_file():
-                self.last_checkpoint = str(best)
-                self.pub_ckpt.publish(String(data=str(best)))
-            self.state = "done"
+            self._done(self.trainer.step)
+
+    def _done(self, step: int) -> None:
+        best = self.out_dir / "best.pt"
+        if best.is_file():
+            self.last_checkpoint = str(best)
+            self.pub_ckpt.publish(String(data=str(best)))
+        self.state = "done"
+        self.get_logger().info(f"training done at step {step}; published {self.last_checkpoint}")
+
+    def _torchrun_loop(self) -> None:
+        """nproc > 1: run ``direg train --nproc N`` as a child group until it finishes; stop it
+        (it saves ``last.pt``) to pause or to save now, start it again to resume."""
+        from direg_core.training.child import TrainingProcess
+
+        child = TrainingProcess(
+            self.cfg, self.p.bags, self.out_dir, self.p.nproc, self.p.max_restarts
+        )
+        with self._lock:
+            self._child = child
+        resume = self.p.resume and (self.out_dir / "last.pt").is_file()
+        stopped_by_us = True  # nothing started yet
+        while not self._shutdown.is_set():
+            self._child_checkpoint(child)
+            if child.running:
+                if self._child_stop.is_set() or self._paused.is_set():
+                    self.state = "saving"
+                    child.stop()
+                    self._child_stop.clear()
+                    self._child_checkpoint(child)  # what the stop saved
+                    self._release_waiters()
+                    resume, stopped_by_us = True, True
+                else:
+                    self._shutdown.wait(0.5)
+                continue
+            if not stopped_by_us:  # the group ended on its own
+                if child.returncode == 0:
+                    self._child_checkpoint(child)
+                    self._done(self._child_step)
+                    return
+                raise DiregError(
+                    f"direg train --nproc {self.p.nproc} exited with status {child.returncode}; "
+                    f"the end of {child.log_path}:\n{child.log_tail()}"
+                )
+            if self._paused.is_set():
+                self.state = "paused"
+                self._paused_wait()
+                continue
+            self.state = "training"
+            child.start(resume)
             self.get_logger().info(
-                f"training done at step {self.trainer.step}; published {self.last_checkpoint}"
+                f"started {' '.join(child.command(resume))} (log: {child.log_path})"
             )
+            resume, stopped_by_us = True, False
+            self._t_chunk = (time.perf_counter(), self._child_step)
+        child.stop()
+
+    def _child_checkpoint(self, child: Any) -> None:
+        """Publish a ``last.pt`` the child wrote since the last look."""
+        seen = child.new_checkpoint()
+        if seen is None:
+            return
+        if self._t_chunk is not None and seen.step > self._t_chunk[1]:
+            t0, s0 = self._t_chunk
+            self._steps_per_s = (seen.step - s0) / max(1e-9, time.perf_counter() - t0)
+        self._t_chunk = (time.perf_counter(), seen.step)
+        self._child_step, self._child_total = seen.step, seen.total_steps
+        self._publish_checkpoint(seen.step)
+        self.get_logger().info(
+            f"step {seen.step}/{seen.total_steps} ({self._steps_per_s:.2f} steps/s, "
+            f"{self.p.nproc} ranks)"
+        )
 
     def _publish_checkpoint(self, step: int) -> None:
         last = self.out_dir / "last.pt"
@@ -337,6 +412,9 @@ class TrainerNode(Node):
         with self._lock:
             if self._fit_running and self.trainer is not None:
                 self.trainer.request_stop()
+                return True
+            if self._child is not None and self._child.running:
+                self._child_stop.set()  # the loop stops the group, which saves, and restarts it
                 return True
         return False
 
@@ -373,13 +451,14 @@ class TrainerNode(Node):
         values: dict[str, Any] = {
             "mode": self.p.mode,
             "state": self.state,
-            "step": tr.step if tr else 0,
-            "total_steps": tr.total_steps if tr else 0,
+            "step": tr.step if tr else self._child_step,
+            "total_steps": tr.total_steps if tr else self._child_total,
             "steps_per_s": self._steps_per_s,
             "train_pairs": self.train_pairs,
             "val_pairs": self.val_pairs,
             "last_checkpoint": self.last_checkpoint,
             "device": self.device,
+            "processes": self.p.nproc,
             "val_fmr": tr.last_val.fmr if tr is not None and tr.last_val is not None else "",
             "best_fmr": tr.best_key[0] if tr is not None and tr.best_key else "",
         }

@@ -235,3 +235,20 @@ def test_a_restarted_group_does_not_meet_the_previous_rounds_ranks(tmp_path: Pat
     assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-3000:]
     sums = {f.name: f.read_text() for f in tmp_path.glob("round*")}
     assert sums == {"round1_rank0": "2.0", "round1_rank1": "2.0"}
+
+
+def test_a_training_child_that_fails_reports_its_status_and_the_end_of_its_log(
+    tmp_path: Path,
+) -> None:
+    """``training.child.TrainingProcess`` (trainer_node's nproc > 1): a child whose data is
+    missing exits non-zero, and its log's end names the problem for the node's error."""
+    from direg_core.config import DiregConfig
+    from direg_core.training.child import TrainingProcess
+
+    child = TrainingProcess(DiregConfig(), [str(tmp_path / "no_such_bags")], tmp_path / "run", 2)
+    assert child.returncode is None and child.new_checkpoint() is None
+    child.start(resume=False)
+    child.proc.wait(120)  # type: ignore[union-attr]
+    assert child.returncode not in (None, 0)
+    assert "no_such_bags" in child.log_tail()
+    assert child.stop() == child.returncode  # stopping an ended group is a no-op

@@ -11,12 +11,12 @@ from direg_core.training.data import PairData
 from direg_core.training.pseudo_labels import (
     PoseLabel,
     gate_label,
+    ground_truth_rivals,
     labels_from_state,
     labels_to_state,
     map_pose_from_augmented,
     map_pose_to_augmented,
     positive_pairs,
-    ground_truth_rivals,
     rival_negatives,
 )
 from direg_core.transforms import apply, from_rt, invert, rotation_about_axis, se2

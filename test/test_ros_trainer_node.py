@@ -190,3 +190,60 @@ def test_offline_training_from_a_scan_store(ros: RosHarness, tmp_path: Path) -> 
     finally:
         node.stop()
     assert "scan store" in node.text() and "Traceback" not in node.text(), node.text()
+
+
+def test_offline_training_under_torchrun_from_the_node(ros: RosHarness, tmp_path: Path) -> None:
+    """nproc 2: the node runs ``direg train --nproc 2`` as a child group, publishes each
+    checkpoint the ranks write (trained by 2 ranks), pauses by stopping the group (which saves)
+    and resumes it from that checkpoint to the end."""
+    from diagnostic_msgs.msg import DiagnosticArray
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+    from std_msgs.msg import String
+    from std_srvs.srv import Trigger
+
+    from direg_core.training.checkpoint import load_checkpoint
+    from direg_ros.messages import diagnostic_values
+
+    bags = write_synthetic_drive_bags(tmp_path / "bags", drives=2, scans=10)
+    out = tmp_path / "run"
+    latched = QoSProfile(
+        depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL
+    )
+    ckpts = ros.collect(String, f"{NODE}/checkpoint", latched, transform=lambda m: m.data)
+    diags = ros.collect(
+        DiagnosticArray,
+        "/diagnostics",
+        transform=lambda m: (
+            diagnostic_values(m) if m.status and "training" in m.status[0].name else None
+        ),
+    )
+    params = {**_params(bags, out, 40), "nproc": 2}
+    node = NodeProcess("direg_ros.trainer_node", params, tmp_path / "node.log")
+    try:
+        wait_until(lambda: len(ckpts) >= 1, 180, "the first checkpoint of the torchrun ranks")
+        first = load_checkpoint(ckpts[0])
+        assert first.trainer_state["world_size"] == 2 and first.step >= 2
+        assert ros.call(Trigger, f"{NODE}/pause").success
+        wait_until(
+            lambda: any(d and d.get("state") == "paused" for d in diags[-5:]),
+            120,
+            "diagnostics saying paused (the group stopped)",
+        )
+        paused_step = load_checkpoint(out / "last.pt").step
+        assert first.step <= paused_step < 40  # stopped mid-run, and saved where it stopped
+        assert ckpts[-1].endswith(f"step_{paused_step:08d}.pt")  # ... and published it
+        assert ros.call(Trigger, f"{NODE}/resume").success
+        wait_until(
+            lambda: any(d and d.get("state") == "done" for d in diags[-5:]), 240, "training done"
+        )
+        done = [d for d in diags if d][-1]
+        assert int(done["step"]) == 40 and int(done["processes"]) == 2
+        final = load_checkpoint(out / "last.pt")
+        assert final.step == 40 and final.trainer_state["world_size"] == 2
+        assert Path(ckpts[-1]).name == "step_00000040.pt"
+        assert "--resume" in node.text()  # the second start continued from the saved step
+        assert (out / "train.log").is_file()
+        assert node.alive(), node.text()
+    finally:
+        node.stop()
+    assert "Traceback" not in node.text(), node.text()
