@@ -23,9 +23,6 @@ Services (std_srvs/Trigger): ``~/save_now``, ``~/pause``, ``~/resume``. Progress
 from __future__ import annotations
 
 import concurrent.futures
-import copy
-import os
-import shutil
 import sys
 import threading
 import time
@@ -43,7 +40,6 @@ from std_msgs.msg import String
 from std_srvs.srv import Trigger
 
 from direg_core.cloud import Scan, ScanPair
-from direg_core.config import DiregConfig, load_config, merge, parse_override
 from direg_core.errors import DiregError, DiregInputError
 from direg_ros import messages
 from direg_ros.entry import node_main, spin_node
@@ -51,6 +47,7 @@ from direg_ros.model_loading import resolve_device
 from direg_ros.params import TrainerNodeParams, declare_parameters
 from direg_ros.qos import input_qos, latched_qos, output_qos
 from direg_ros.sync import PoseBuffer
+from direg_ros.trainer_setup import config_from_params, link_checkpoint, mine_live_pairs
 
 SUMMARY = """trainer_node: trains a DiReg model without ground truth, offline on bags or live on
 arriving scans, and publishes its checkpoints on ~/checkpoint.
@@ -61,59 +58,7 @@ topics and services:
   out  ~/checkpoint    std_msgs/String               transient local, every checkpoint_every_steps
   out  /diagnostics    diagnostic_msgs/DiagnosticArray
   srv  ~/save_now, ~/pause, ~/resume                 std_srvs/Trigger"""
-LIVE_UNBOUNDED_STEPS = 1_000_000_000  # live runs have no planned end: the EMA stays at its start
 NEW_DRIVE_GAP_NS = 5_000_000_000  # live: a stamp gap this long (or backwards) starts a new drive
-LIVE_VAL_EVERY = 10  # live: every n-th mined pair is held out for model selection
-
-
-def config_from_params(p: TrainerNodeParams, device: str) -> DiregConfig:
-    """The run's ``DiregConfig``: the YAML file, the overrides, then the node's own parameters."""
-    overrides: dict[str, Any] = {}
-    for o in p.overrides:
-        overrides = merge(overrides, parse_override(o))
-    cfg = load_config(p.config or None, overrides)
-    cfg.train.device = device
-    cfg.train.checkpoint_every_steps = p.checkpoint_every_steps
-    if p.max_steps > 0:
-        cfg.train.max_steps = p.max_steps
-    elif p.mode == "live":
-        cfg.train.max_steps = LIVE_UNBOUNDED_STEPS
-    if p.mode == "live" and cfg.train.val_every_steps <= 0:
-        cfg.train.val_every_steps = p.checkpoint_every_steps
-    cfg.data.points_topic, cfg.data.coarse_topic = p.points_topic, p.coarse_topic
-    return cfg
-
-
-def link_checkpoint(last: Path, step: int, keep: int) -> Path:
-    """Hard-link ``last.pt`` as ``step_XXXXXXXX.pt`` (a unique path per publish; ``last.pt`` is
-    replaced atomically, never rewritten in place, so the link keeps this step's content) and
-    keep only the newest ``keep`` such files."""
-    out = last.parent / f"step_{step:08d}.pt"
-    out.unlink(missing_ok=True)
-    try:
-        os.link(last, out)
-    except OSError:  # file systems without hard links
-        shutil.copy2(last, out)
-    for old in sorted(last.parent.glob("step_*.pt"))[:-keep]:
-        old.unlink(missing_ok=True)
-    return out
-
-
-def mine_live_pairs(
-    scans: Sequence[Scan], cfg: DiregConfig, gaps: Sequence[int]
-) -> tuple[list[ScanPair], list[ScanPair]]:
-    """(train, val) pairs of a live buffer: cross-drive pairs by the coarse poses, within-drive
-    pairs at ``gaps``; every ``LIVE_VAL_EVERY``-th held out. No geographic split: a live buffer
-    covers too little ground for tiles."""
-    from direg_core.io.pairs import mine_cross_drive_pairs, mine_within_drive_pairs
-
-    mining = copy.deepcopy(cfg.data.mining)
-    mining.within_drive_gaps = [int(g) for g in gaps]
-    with_pose = [s for s in scans if s.T_map_from_sensor_coarse is not None]
-    pairs = mine_cross_drive_pairs(with_pose, mining) + mine_within_drive_pairs(with_pose, mining)
-    val = pairs[LIVE_VAL_EVERY - 1 :: LIVE_VAL_EVERY]
-    held = {id(p) for p in val}
-    return [p for p in pairs if id(p) not in held], val
 
 
 class TrainerNode(Node):
