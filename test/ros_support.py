@@ -123,6 +123,27 @@ class RosHarness:
         wait_until(fut.done, timeout, f"reply of {name}")
         return fut.result()
 
+    def trainer_outputs(self, node: str = "/trainer_node") -> tuple[list[str], list[Any]]:
+        """(checkpoint paths published on ``NODE/checkpoint`` (transient local), the values of
+        each training status in /diagnostics), both filled as they arrive."""
+        from diagnostic_msgs.msg import DiagnosticArray
+        from std_msgs.msg import String
+
+        from direg_ros.messages import diagnostic_values
+        from direg_ros.qos import latched_qos
+
+        ckpts = self.collect(
+            String, f"{node}/checkpoint", latched_qos(), transform=lambda m: m.data
+        )
+        diags = self.collect(
+            DiagnosticArray,
+            "/diagnostics",
+            transform=lambda m: (
+                diagnostic_values(m) if m.status and "training" in m.status[0].name else None
+            ),
+        )
+        return ckpts, diags
+
     def close(self) -> None:
         import rclpy
 

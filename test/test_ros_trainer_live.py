@@ -25,26 +25,13 @@ NODE = "/trainer_node"
 
 
 def test_live_training_from_topics(ros: RosHarness, tmp_path: Path) -> None:
-    from diagnostic_msgs.msg import DiagnosticArray
     from nav_msgs.msg import Odometry
-    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import PointCloud2
-    from std_msgs.msg import String
 
     from direg_core.training.checkpoint import load_checkpoint
-    from direg_ros.messages import diagnostic_values, odometry_msg
+    from direg_ros.messages import odometry_msg
 
-    latched = QoSProfile(
-        depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL
-    )
-    ckpts = ros.collect(String, f"{NODE}/checkpoint", latched, transform=lambda m: m.data)
-    diags = ros.collect(
-        DiagnosticArray,
-        "/diagnostics",
-        transform=lambda m: (
-            diagnostic_values(m) if m.status and "training" in m.status[0].name else None
-        ),
-    )
+    ckpts, diags = ros.trainer_outputs(NODE)
     node = NodeProcess(
         "direg_ros.trainer_node",
         {

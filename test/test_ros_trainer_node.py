@@ -43,27 +43,15 @@ def _params(bags: list[Path], out: Path, max_steps: int) -> dict:
 
 
 def test_checkpoints_published_resumed_and_controlled(ros: RosHarness, tmp_path: Path) -> None:
-    from diagnostic_msgs.msg import DiagnosticArray
-    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
     from std_msgs.msg import String
     from std_srvs.srv import Trigger
 
     from direg_core.training.checkpoint import load_checkpoint
-    from direg_ros.messages import diagnostic_values
+    from direg_ros.qos import latched_qos
 
     bags = write_synthetic_drive_bags(tmp_path / "bags", drives=2, scans=10)
     out = tmp_path / "run"
-    latched = QoSProfile(
-        depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL
-    )
-    ckpts = ros.collect(String, f"{NODE}/checkpoint", latched, transform=lambda m: m.data)
-    diags = ros.collect(
-        DiagnosticArray,
-        "/diagnostics",
-        transform=lambda m: (
-            diagnostic_values(m) if m.status and "training" in m.status[0].name else None
-        ),
-    )
+    ckpts, diags = ros.trainer_outputs(NODE)
 
     # Run 1: crash (SIGKILL) right after the first published checkpoint.
     node = NodeProcess("direg_ros.trainer_node", _params(bags, out, 8), tmp_path / "run1.log")
@@ -109,7 +97,7 @@ def test_checkpoints_published_resumed_and_controlled(ros: RosHarness, tmp_path:
         # A late joiner still gets the newest checkpoint (transient local).
         late: list[str] = []
         ros.node.create_subscription(
-            String, f"{NODE}/checkpoint", lambda m: late.append(m.data), latched
+            String, f"{NODE}/checkpoint", lambda m: late.append(m.data), latched_qos()
         )
         wait_until(lambda: len(late) == 1, 20, "the latched checkpoint for a late joiner")
         assert late == [ckpts[-1]]
@@ -196,27 +184,13 @@ def test_offline_training_under_torchrun_from_the_node(ros: RosHarness, tmp_path
     """nproc 2: the node runs ``direg train --nproc 2`` as a child group, publishes each
     checkpoint the ranks write (trained by 2 ranks), pauses by stopping the group (which saves)
     and resumes it from that checkpoint to the end."""
-    from diagnostic_msgs.msg import DiagnosticArray
-    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
-    from std_msgs.msg import String
     from std_srvs.srv import Trigger
 
     from direg_core.training.checkpoint import load_checkpoint
-    from direg_ros.messages import diagnostic_values
 
     bags = write_synthetic_drive_bags(tmp_path / "bags", drives=2, scans=10)
     out = tmp_path / "run"
-    latched = QoSProfile(
-        depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL
-    )
-    ckpts = ros.collect(String, f"{NODE}/checkpoint", latched, transform=lambda m: m.data)
-    diags = ros.collect(
-        DiagnosticArray,
-        "/diagnostics",
-        transform=lambda m: (
-            diagnostic_values(m) if m.status and "training" in m.status[0].name else None
-        ),
-    )
+    ckpts, diags = ros.trainer_outputs(NODE)
     params = {**_params(bags, out, 40), "nproc": 2}
     node = NodeProcess("direg_ros.trainer_node", params, tmp_path / "node.log")
     try:

@@ -76,6 +76,17 @@ def _prior_cost(
     return (0.5 / (sigma * sigma)) * (dx * dx + dy * dy)
 
 
+def checked_pair(src: np.ndarray, tgt: np.ndarray) -> tuple[np.ndarray, np.ndarray] | SolverResult:
+    """(P, Q) as float64 (K, 2) arrays, or the failed result of a pair RANSAC cannot solve (fewer
+    than 2 correspondences, coincident points); malformed arrays raise ``DiregInputError``."""
+    P, Q = check_pair(src, tgt, 2, "src", "tgt")
+    K = len(P)
+    if K < 2:
+        return failed_result(K, f"ransac_2d needs at least 2 correspondences, got {K}")
+    bad = is_degenerate(P, Q)
+    return failed_result(K, bad) if bad else (P, Q)
+
+
 def ransac_2d(
     src: np.ndarray,
     tgt: np.ndarray,
@@ -105,14 +116,12 @@ def ransac_2d(
     coincident points or no valid sample give ``ok=False`` with the identity, never an exception;
     malformed arrays or a non-positive threshold raise ``DiregInputError``.
     """
-    P, Q = check_pair(src, tgt, 2, "src", "tgt")
     tau = check_threshold(threshold)
+    checked = checked_pair(src, tgt)
+    if isinstance(checked, SolverResult):
+        return checked
+    P, Q = checked
     K = len(P)
-    if K < 2:
-        return failed_result(K, f"ransac_2d needs at least 2 correspondences, got {K}")
-    bad = is_degenerate(P, Q)
-    if bad:
-        return failed_result(K, bad)
 
     # Centre both sets: float32 scoring stays exact to ~1e-4 m even for map-frame coordinates.
     cp, cq = P.mean(0), Q.mean(0)

@@ -30,15 +30,10 @@ from direg_core.solvers.ransac2d import (
     PREEMPT_SUBSET,
     _input_frame,
     _required_iterations,
+    checked_pair,
 )
 from direg_core.solvers.refine import refine_staged
-from direg_core.solvers.result import (
-    SolverResult,
-    check_pair,
-    check_threshold,
-    failed_result,
-    is_degenerate,
-)
+from direg_core.solvers.result import SolverResult, check_threshold, failed_result
 
 # Elements of one (pairs, hypotheses, correspondences) residual temporary: the hypotheses are
 # scored in chunks below this on CUDA (16 M float32, 64 MB), whatever the batch.
@@ -61,16 +56,14 @@ class _Prepared:
 
 
 def _prepare(
-    src: np.ndarray, tgt: np.ndarray, threshold: float, cfg: RansacConfig, anchor: object
+    src: np.ndarray, tgt: np.ndarray, cfg: RansacConfig, anchor: object
 ) -> _Prepared | SolverResult:
     """The numpy solver's checks and draws for one pair, or its failed result."""
-    P, Q = check_pair(src, tgt, 2, "src", "tgt")
+    checked = checked_pair(src, tgt)
+    if isinstance(checked, SolverResult):
+        return checked
+    P, Q = checked
     K = len(P)
-    if K < 2:
-        return failed_result(K, f"ransac_2d needs at least 2 correspondences, got {K}")
-    bad = is_degenerate(P, Q)
-    if bad:
-        return failed_result(K, bad)
     sigma = float(cfg.prior_sigma_m)
     a_in = None if anchor is None or sigma <= 0 else np.asarray(anchor, float)[:2]
     rng = np.random.default_rng(cfg.seed)
@@ -142,7 +135,7 @@ def ransac_2d_batch(
     results: list[SolverResult | None] = [None] * len(problems)
     prepared: list[tuple[int, _Prepared]] = []
     for n, (src, tgt, anchor) in enumerate(problems):
-        p = _prepare(src, tgt, tau, cfg, anchor)
+        p = _prepare(src, tgt, cfg, anchor)
         if isinstance(p, SolverResult):
             results[n] = p
         else:
