@@ -19,6 +19,7 @@ table's 200 pairs. Every method registers the same pairs with the same harness (
 voxelisation to pose), network rows with the bench protocol (``bench.common.protocol_model``).
 
     python -m bench.accuracy.generalisation --checkpoint CKPT [CKPT ...] [--pairs 200] [--quick]
+        [--checkpoints-only]
 """
 
 from __future__ import annotations
@@ -93,6 +94,12 @@ def main() -> None:
     ap.add_argument("--checkpoint", type=Path, nargs="+", required=True)
     ap.add_argument("--pairs", type=int, default=200)
     ap.add_argument("--quick", action="store_true", help="20 pairs per world")
+    ap.add_argument(
+        "--checkpoints-only",
+        action="store_true",
+        help="score only the checkpoints (the other rows do not depend on them: a later "
+        "checkpoint joins an earlier table on the same pairs)",
+    )
     add_json_arg(ap, "generalisation")
     args = ap.parse_args()
     set_threads(1)
@@ -103,7 +110,8 @@ def main() -> None:
     n = 20 if args.quick else args.pairs
     base = DiregConfig()
     trained = _trained(args.checkpoint, base)
-    rows = [(m, _learned(c, model), c) for m, c, model in trained] + _others(base)
+    rows = [(m, _learned(c, model), c) for m, c, model in trained]
+    rows += [] if args.checkpoints_only else _others(base)
     # The GNSS 3x world also gets each checkpoint with the prior set for its receiver.
     wide = []
     for m, c, model in trained:
