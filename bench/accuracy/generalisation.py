@@ -132,20 +132,19 @@ def main() -> None:
 
 
 def _table(figures: dict[str, dict[str, Any]]) -> str:
-    """RR per method (rows) and world (columns), then each world's drop from the default."""
+    """RR per method (rows) and world (columns), then each world's drop from the default world
+    (times per pair are the peers bench's, measured alone: ``bench.accuracy.peers``)."""
     worlds = list(figures)
     names = list(dict.fromkeys(m for w in worlds for m in figures[w]["rows"]))
     rows = []
     for m in names:
         rr = [figures[w]["rows"].get(m, {}).get("RR") for w in worlds]
-        base = rr[0]
         cells = [m] + ["" if r is None else f"{100 * r:.1f}" for r in rr]
+        base = rr[0]
         drops = ["" if r is None or base is None else f"{100 * (base - r):+.1f}" for r in rr[1:]]
-        time_ms = figures[worlds[0]]["rows"].get(m, {}).get("runtime_s")
-        rows.append(cells + [" / ".join(drops), "" if time_ms is None else f"{1e3 * time_ms:.1f}"])
+        rows.append(cells + [" / ".join(drops)])
     header = ["method"] + [f"{w} ({figures[w]['pairs']})" for w in worlds]
-    header += ["drop from default (points)", "time / pair (ms)"]
-    return markdown_table(header, rows)
+    return markdown_table(header + ["drop from default (points)"], rows)
 
 
 if __name__ == "__main__":
