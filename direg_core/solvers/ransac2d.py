@@ -8,6 +8,7 @@ far more often (probability w^2 instead of w^3).
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from typing import cast
 
 import numpy as np
@@ -210,15 +211,35 @@ def ransac_2d(
             break
 
     if best is None:
+        return solver_result(P, Q, cp, cq, None, drawn, 0.0, [], tau, cfg)
+    ambiguity, rivals = _rivals(scored, best, best_score, cfg)
+    return solver_result(P, Q, cp, cq, best, drawn, ambiguity, rivals, tau, cfg)
+
+
+def solver_result(
+    P: np.ndarray,
+    Q: np.ndarray,
+    cp: np.ndarray,
+    cq: np.ndarray,
+    best: tuple | None,
+    drawn: int,
+    ambiguity: float,
+    rivals: Sequence[tuple],
+    tau: float,
+    cfg: RansacConfig,
+) -> SolverResult:
+    """Both 2-D solvers' last stage: the failure of a search that scored nothing (``best`` None),
+    else the refit of the best centred hypothesis on its inliers and the result."""
+    K = len(P)
+    if best is None:
         return failed_result(
             K,
             f"ransac_2d: no valid 2-point sample in {drawn} draws (all "
-            f"pairs closer than ransac.min_sample_distance={min_d} m or with "
+            f"pairs closer than ransac.min_sample_distance={cfg.min_sample_distance} m or with "
             f"segment lengths differing by > 2*threshold, or correcting the prior by more "
             f"than ransac.max_correction_m / max_correction_deg)",
             drawn,
         )
-    ambiguity, rivals = _rivals(scored, best, best_score, cfg)
     T, inl = refine_staged(P, Q, _input_frame(best, cp, cq), tau, cfg)
     n = int(inl.sum())
     return SolverResult(

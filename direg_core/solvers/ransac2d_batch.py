@@ -28,12 +28,11 @@ from direg_core.solvers.ransac2d import (
     MAX_BATCH_ELEMENTS,
     PREEMPT_KEEP,
     PREEMPT_SUBSET,
-    _input_frame,
     _required_iterations,
     checked_pair,
+    solver_result,
 )
-from direg_core.solvers.refine import refine_staged
-from direg_core.solvers.result import SolverResult, check_threshold, failed_result
+from direg_core.solvers.result import SolverResult, check_threshold
 
 # Elements of one (pairs, hypotheses, correspondences) residual temporary: the hypotheses are
 # scored in chunks below this on CUDA (16 M float32, 64 MB), whatever the batch.
@@ -350,27 +349,5 @@ def _rivals_batch(
 
 
 def _finish(p: _Prepared, b: _Best, tau: float, cfg: RansacConfig) -> SolverResult:
-    """The numpy solver's last stage: its failure message, or the refit and the result."""
-    K = len(p.P)
-    if b.pose is None:
-        return failed_result(
-            K,
-            f"ransac_2d: no valid 2-point sample in {b.drawn} draws (all "
-            f"pairs closer than ransac.min_sample_distance={cfg.min_sample_distance} m or with "
-            f"segment lengths differing by > 2*threshold, or correcting the prior by more "
-            f"than ransac.max_correction_m / max_correction_deg)",
-            b.drawn,
-        )
-    T, inl = refine_staged(p.P, p.Q, _input_frame(b.pose, p.cp, p.cq), tau, cfg)
-    n = int(inl.sum())
-    return SolverResult(
-        T=T,
-        inliers=inl,
-        inlier_ratio=n / K,
-        num_inliers=n,
-        iterations=b.drawn,
-        ok=n >= 2,
-        reason="" if n >= 2 else "fewer than 2 inliers",
-        ambiguity=b.ambiguity if b.pose is not None else 0.0,
-        T_rivals=tuple(_input_frame(r, p.cp, p.cq) for r in b.rivals),
-    )
+    """The numpy solver's last stage (``ransac2d.solver_result``) for one pair."""
+    return solver_result(p.P, p.Q, p.cp, p.cq, b.pose, b.drawn, b.ambiguity, b.rivals, tau, cfg)
