@@ -123,11 +123,21 @@ def test_solve_many_picks_the_backend_by_option_dimension_and_device() -> None:
         _same(a, b)
 
 
-def test_registrar_gives_the_same_registrations_on_either_backend() -> None:
+def test_registrar_gives_the_same_registrations_on_either_backend(monkeypatch) -> None:
     from test_registrar import _pair_10m_apart, _registrar
 
+    import direg_core.solvers.ransac2d_batch as batch_module
     from direg_core.cloud import ScanPair
     from direg_core.registrar import Registrar
+
+    batches: list[int] = []  # the torch backend really solves the batch's pairs together
+    real = batch_module.ransac_2d_batch
+
+    def spy(problems, *args, **kw):
+        batches.append(len(problems))
+        return real(problems, *args, **kw)
+
+    monkeypatch.setattr(batch_module, "ransac_2d_batch", spy)
 
     source, target = _pair_10m_apart()
     pairs = [ScanPair(source, target, se2(9.0 + 0.3 * k, 0.5, 0.02 * k)) for k in range(3)]
@@ -136,6 +146,7 @@ def test_registrar_gives_the_same_registrations_on_either_backend() -> None:
         base = _registrar(gate_m=0.0, prior_sigma_m=4.0)
         cfg = replace(base.cfg, ransac=replace(base.cfg.ransac, backend=backend))
         regs[backend] = Registrar(cfg, base.model).register_many(pairs, check_cycle=True)
+    assert batches == [3, 3]  # forward, then the cycle check's reverse solves
     for a, b in zip(regs["numpy"], regs["torch"]):
         np.testing.assert_allclose(b.T_target_from_source, a.T_target_from_source, atol=1e-9)
         np.testing.assert_array_equal(b.inliers, a.inliers)
