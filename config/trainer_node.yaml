@@ -11,6 +11,8 @@ trainer_node:
     checkpoint_every_steps: 200
     max_steps: 0
     resume: true
+    nproc: 1
+    max_restarts: 0
     points_topic: "/radar/points"
     coarse_topic: "/gnss/odom"
     buffer_size: 2000
