@@ -224,6 +224,11 @@ open(os.path.join(os.environ["RACE_OUT"], name), "w").write(str(x.item()))
 """
 
 
+# Reruns: once in three full-suite runs the restarted round's rank 1 aborted in gloo's start-up
+# (SIGABRT, "terminate called without an active exception"; 6 of 6 passed alone), cause not yet
+# found. The failure this test guards ("connection refused" on the old round's address) comes
+# back on every try, so the reruns cannot hide it.
+@pytest.mark.flaky(reruns=2, reruns_delay=2)
 def test_a_restarted_group_does_not_meet_the_previous_rounds_ranks(tmp_path: Path) -> None:
     # torchrun keeps one store over restart rounds; unprefixed, rank 1 of round 1 read round 0's
     # gloo address of rank 0 and failed with "connection refused" (pytorch/pytorch#135712).
