@@ -29,7 +29,14 @@ import dataclasses
 from pathlib import Path
 from typing import Any
 
-from bench.common import add_json_arg, checkpoint_step, markdown_table, set_threads, write_json
+from bench.common import (
+    add_json_arg,
+    checkpoint_step,
+    markdown_table,
+    network_method,
+    set_threads,
+    write_json,
+)
 
 # One change per world, as ``--set`` keys; the GNSS world's are the defaults (GnssConfig) x 3.
 WORLDS: dict[str, dict[str, Any]] = {
@@ -50,14 +57,6 @@ WORLDS: dict[str, dict[str, Any]] = {
 }
 # The GNSS 3x world's receiver, as a user would configure the prior for it (3x the default 4 m).
 GNSS_3X_PRIOR_SIGMA_M = 12.0
-
-
-def _learned(cfg: Any, model: Any) -> Any:
-    """A network + RANSAC row through the Registrar (the bench harness)."""
-    from direg_core.evaluation.evaluate import learned_method
-    from direg_core.registrar import Registrar
-
-    return learned_method(Registrar(cfg, model))
 
 
 def _trained(checkpoints: list[Path], cfg: Any) -> list[tuple[str, Any, Any]]:
@@ -81,7 +80,7 @@ def _others(cfg: Any) -> list[tuple[str, Any, Any]]:
     from direg_core.model.resunet import build_model
 
     torch.manual_seed(cfg.train.seed)  # the trainers' step 0
-    rows = [("untrained net", _learned(cfg, build_model(cfg).eval()), cfg)]
+    rows = [("untrained net", network_method(cfg, build_model(cfg).eval()), cfg)]
     rows += [(p, peer_method(p, cfg), cfg) for p in PEERS if not missing_peer(p)]
     name, icp = prior_icp_baseline(cfg)
     rows += [("FPFH + RANSAC", fpfh_method(cfg), cfg), (name, icp, cfg)]
@@ -110,7 +109,7 @@ def main() -> None:
     n = 20 if args.quick else args.pairs
     base = DiregConfig()
     trained = _trained(args.checkpoint, base)
-    rows = [(m, _learned(c, model), c) for m, c, model in trained]
+    rows = [(m, network_method(c, model), c) for m, c, model in trained]
     rows += [] if args.checkpoints_only else _others(base)
     # The GNSS 3x world also gets each checkpoint with the prior set for its receiver.
     wide = []
@@ -118,7 +117,9 @@ def main() -> None:
         cw = dataclasses.replace(
             c, ransac=dataclasses.replace(c.ransac, prior_sigma_m=GNSS_3X_PRIOR_SIGMA_M)
         )
-        wide.append((f"{m}, prior sigma {GNSS_3X_PRIOR_SIGMA_M:g} m", _learned(cw, model), cw))
+        wide.append(
+            (f"{m}, prior sigma {GNSS_3X_PRIOR_SIGMA_M:g} m", network_method(cw, model), cw)
+        )
     figures: dict[str, dict[str, Any]] = {}
     for world, changes in WORLDS.items():
         _, pairs = test_pairs(with_overrides(base, changes), n)
