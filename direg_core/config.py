@@ -9,6 +9,7 @@ value, with the figures: ``docs/DEPARTURES.md``.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import types
 import typing
@@ -333,6 +334,28 @@ def _convert(tp: Any, value: Any, path: str) -> Any:
     return value
 
 
+# Keys an older direg had, with what replaced them: a checkpoint keeps its whole config, so
+# ``without_retired`` lets an older one load; a user who sets one is told its replacement.
+RETIRED_KEYS = {
+    "align.gnss_sigma_m": "align.gnss_bias_m and align.gnss_walk_m",
+    "align.gnss_sigma_deg": "align.gnss_bias_deg and align.gnss_walk_deg",
+    "align.gnss_correlation_s": "align.gnss_tau_s and align.gnss_heading_tau_s",
+}
+
+
+def without_retired(data: dict[str, Any]) -> dict[str, Any]:
+    """``data`` (a config mapping) without the ``RETIRED_KEYS`` it holds."""
+    out = copy.deepcopy(data)
+    for key in RETIRED_KEYS:
+        *parents, leaf = key.split(".")
+        node: Any = out
+        for p in parents:
+            node = node.get(p) if isinstance(node, dict) else None
+        if isinstance(node, dict):
+            node.pop(leaf, None)
+    return out
+
+
 def from_dict(cls: type, data: dict[str, Any], path: str = "") -> Any:
     """Build dataclass ``cls`` from a (partial) mapping; unknown keys are errors."""
     hints = typing.get_type_hints(cls)
@@ -340,9 +363,12 @@ def from_dict(cls: type, data: dict[str, Any], path: str = "") -> Any:
     unknown = set(data) - names
     if unknown:
         where = f"{path}." if path else ""
+        full = sorted(where + k for k in unknown)
+        replaced = [f"{k} was replaced by {RETIRED_KEYS[k]}" for k in full if k in RETIRED_KEYS]
         raise ConfigError(
-            f"unknown config key(s) {sorted(where + k for k in unknown)}; "
-            f"valid keys{' of ' + path if path else ''}: {sorted(names)}"
+            f"unknown config key(s) {full}; "
+            + (f"{'; '.join(replaced)}; " if replaced else "")
+            + f"valid keys{' of ' + path if path else ''}: {sorted(names)}"
         )
     kwargs = {k: _convert(hints[k], v, f"{path}.{k}" if path else k) for k, v in data.items()}
     return cls(**kwargs)

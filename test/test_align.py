@@ -3,6 +3,7 @@ gates and bridges, trajectory errors and TUM files, and the command on a small s
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import subprocess
 import sys
@@ -17,7 +18,7 @@ from ros_support import write_untrained_checkpoint
 from direg_core.config import DataConfig
 from direg_core.evaluation.trajectory import ate, read_tum, write_tum
 from direg_core.io.bag_writer import write_drive_bag
-from direg_core.io.mining import ScanTable
+from direg_core.io.mining import ScanTable, cross_drive_ids
 from direg_core.mapping.align import Fleet, build_graph, gnss_information, odometry_chain
 from direg_core.mapping.config import AlignConfig
 from direg_core.mapping.edges import Measured
@@ -175,10 +176,49 @@ def test_a_slid_odometry_edge_is_gated_and_its_step_bridged_by_gnss() -> None:
 
 def test_gnss_fixes_are_inflated_for_their_correlation_time() -> None:
     fleet = _fleet()  # 0.3 s between scans
-    info = gnss_information(fleet, AlignConfig(gnss_sigma_m=2.0, gnss_correlation_s=30.0))
-    assert np.isclose(1 / np.sqrt(info[0, 0]), 2.0 * np.sqrt(2 * 30.0 / 0.3))
-    plain = gnss_information(fleet, AlignConfig(gnss_sigma_m=2.0, gnss_correlation_s=0.0))
+    receiver = AlignConfig(gnss_bias_m=1.2, gnss_walk_m=1.6, gnss_tau_s=30.0)
+    info = gnss_information(fleet, receiver)
+    assert np.isclose(1 / np.sqrt(info[0, 0]), 2.0 * np.sqrt(2 * 30.0 / 0.3))  # hypot(1.2, 1.6)
+    plain = gnss_information(fleet, dataclasses.replace(receiver, gnss_tau_s=0.0))
     assert np.isclose(1 / np.sqrt(plain[0, 0]), 2.0)
+
+
+def test_a_retired_gnss_option_names_its_replacement_and_old_checkpoints_load() -> None:
+    from direg_core.config import ConfigError, DiregConfig, from_dict, to_dict, without_retired
+
+    old = to_dict(DiregConfig())
+    old["align"]["gnss_sigma_m"] = 2.9  # what a checkpoint of an older direg holds
+    with pytest.raises(ConfigError, match="gnss_sigma_m was replaced by align.gnss_bias_m"):
+        from_dict(DiregConfig, old)
+    assert from_dict(DiregConfig, without_retired(old)) == DiregConfig()
+
+
+def _two_way_road() -> ScanTable:
+    """Drive a east along y = 0, drive b west along y = 3.5, a scan every 3 m."""
+    x = np.arange(0.0, 300.0, 3.0)
+    n = len(x)
+    xy = np.r_[np.c_[x, np.zeros(n)], np.c_[x[::-1], np.full(n, 3.5)]]
+    yaw = np.r_[np.zeros(n), np.full(n, np.pi)]
+    drive = np.repeat([0, 1], n)
+    idx = np.r_[np.arange(n), np.arange(n)]
+    return ScanTable(["a", "b"], drive, idx, idx * 300_000_000, xy, yaw, xy)
+
+
+def test_drives_in_opposite_directions_are_paired_where_they_face_each_other() -> None:
+    from direg_core.mapping.edges import edge_pairs
+
+    table, mining = _two_way_road(), DataConfig().mining
+    assert len(cross_drive_ids(table, mining, None)) == 0  # headings 180 deg apart
+    rows, kinds = edge_pairs(table, mining, AlignConfig(facing_ahead_m=60.0))
+    facing = rows[kinds == EDGE_KINDS.index("facing")]
+    assert len(facing) > 100
+    east = np.where(table.drive[facing[:, 0]] == 0, facing[:, 0], facing[:, 1])
+    west = np.where(table.drive[facing[:, 0]] == 0, facing[:, 1], facing[:, 0])
+    assert np.all(table.drive[east] == 0) and np.all(table.drive[west] == 1)
+    ahead = table.xy[west, 0] - table.xy[east, 0]  # each sees the other in front of it
+    assert np.all(np.abs(ahead - 60.0) <= mining.cross_drive_radius + 1e-9)
+    _, none = edge_pairs(table, mining, AlignConfig(facing_ahead_m=0.0))
+    assert EDGE_KINDS.index("facing") not in none
 
 
 def test_ate_aligns_a_rigidly_moved_trajectory_and_tum_round_trips(tmp_path: Path) -> None:

@@ -34,14 +34,15 @@ SLIDE_M = (4.0, 20.0)
 STEPS = 4000  # the checkpoint's training steps (bench.accuracy.store_vs_memory's)
 
 
-def _default_fleet() -> tuple[Path, Path]:
-    """The default world's store and 4,000-step checkpoint (bench.accuracy.store_vs_memory's)."""
+def _default_fleet(checkpoint: Path | None) -> tuple[Path, Path]:
+    """The default world's store and ``checkpoint``, by default the 4,000-step one of
+    bench.accuracy.store_vs_memory (trained here when missing)."""
     base = RUNS / "store_vs_memory"  # the same paths, so that the two benches share the run
     if not (base / "sim" / "sim_meta.json").is_file():
         run_direg("simulate", "--out", str(base / "sim"))
     if not (base / "store" / "store.json").is_file():
         run_direg("index", str(base / "sim"), "--out", str(base / "store"))
-    ckpt = base / "store_run" / "best.pt"
+    ckpt = checkpoint or base / "store_run" / "best.pt"
     if not ckpt.is_file():
         steps = ["--set", f"train.max_steps={STEPS}"]
         run_direg("train", "--data", str(base / "store"), "--out", str(ckpt.parent), *steps)
@@ -67,11 +68,13 @@ def _align(store: Path, ckpt: Path, out: Path) -> dict[str, Any]:
 
 
 def _corrupt(graph: Any, fraction: float, seed: int) -> Any:
-    """``graph`` with ``fraction`` of its cross-drive edges slid 4-20 m along the target's x."""
+    """``graph`` with ``fraction`` of its cross-drive edges (either direction) slid 4-20 m along
+    the target's x."""
     from direg_core.mapping.graph import EDGE_KINDS
 
     rng = np.random.default_rng(seed)
-    cross = np.flatnonzero(graph.kind == EDGE_KINDS.index("cross_drive"))
+    codes = [EDGE_KINDS.index("cross_drive"), EDGE_KINDS.index("facing")]
+    cross = np.flatnonzero(np.isin(graph.kind, codes))
     bad = rng.choice(cross, int(round(fraction * len(cross))), replace=False)
     z = graph.z.copy()
     z[bad, 0] += rng.uniform(*SLIDE_M, len(bad)) * rng.choice([-1.0, 1.0], len(bad))
@@ -114,6 +117,7 @@ def edge_quality(store: Path, out: Path) -> list[dict[str, Any]]:
     gap = np.abs(fleet.table.index[rows[:, 0]] - fleet.table.index[rows[:, 1]])
     groups = [(f"odometry, gap {g}", (kinds == 0) & (gap == g)) for g in np.unique(gap[kinds == 0])]
     groups.append(("cross-drive", kinds == EDGE_KINDS.index("cross_drive")))
+    groups.append(("facing (opposite directions)", kinds == EDGE_KINDS.index("facing")))
     out_rows = []
     for name, sel in groups:
         out_rows.append(
@@ -173,9 +177,11 @@ def robustness(store: Path, out: Path) -> list[dict[str, Any]]:
 def ablations(store: Path, ckpt: Path, work: Path) -> list[dict[str, Any]]:
     """The default graph against one change at a time, all from one set of registrations that
     also holds gap-4 odometry pairs (registered here, in process, cached in WORK/gaps_1_2_4):
-    other odometry gaps (pairs left out or added), no gates, other GNSS correlation times."""
+    no facing pairs, other odometry gaps (pairs left out or added), no gates, the GNSS fixes
+    without inflation and under the receiver's chain."""
     from direg_core.config import DiregConfig
     from direg_core.mapping.align import build_graph, register_fleet
+    from direg_core.mapping.graph import EDGE_KINDS
     from direg_core.mapping.optimize import solve
     from direg_core.store.scan_store import ScanStore
 
@@ -189,19 +195,23 @@ def ablations(store: Path, ckpt: Path, work: Path) -> list[dict[str, Any]]:
     gap = np.abs(fleet.table.index[rows[:, 0]] - fleet.table.index[rows[:, 1]])
     no_gates = {"odometry_gate_m": 1e9, "max_ambiguity": 1e9, "max_cycle_error_m": 1e9}
     default = list(cfg0.align.odometry_gaps)
-    variants: list[tuple[str, dict[str, Any], list[int]]] = [
-        (f"default (odometry gaps {default})", {}, default),
-        ("odometry gap 1 only", {}, [1]),
-        ("odometry gaps 1, 2, 4", {}, [1, 2, 4]),
-        ("no gates", no_gates, default),
-        ("GNSS fixes independent (correlation 0 s)", {"gnss_correlation_s": 0.0}, default),
-        ("GNSS correlation 100 s", {"gnss_correlation_s": 100.0}, default),
-        ("GNSS correlation 300 s", {"gnss_correlation_s": 300.0}, default),
+    untimed = {"gnss_tau_s": 0.0, "gnss_heading_tau_s": 0.0}
+    # (label, option changes, odometry gaps, with facing pairs)
+    variants: list[tuple[str, dict[str, Any], list[int], bool]] = [
+        (f"default (odometry gaps {default})", {}, default, True),
+        ("no facing pairs (align.facing_ahead_m=0)", {}, default, False),
+        ("odometry gap 1 only", {}, [1], True),
+        ("odometry gaps 1, 2, 4", {}, [1, 2, 4], True),
+        ("no gates", no_gates, default, True),
+        ("GNSS fixes not inflated (tau 0 s)", untimed, default, True),
+        ("GNSS as the receiver's chain", {"gnss_model": "gauss_markov"}, default, True),
     ]
     out_rows = []
-    for label, change, gaps in variants:
+    for label, change, gaps, facing in variants:
         cfg = dataclasses.replace(cfg0.align, **change)
         sel = (kinds != 0) | np.isin(gap, gaps)
+        if not facing:
+            sel &= kinds != EDGE_KINDS.index("facing")
         fields = ("ok", "z", "covariance", "inliers", "ambiguity", "cycle_m")
         sub = dataclasses.replace(m, **{f: getattr(m, f)[sel] for f in fields})
         graph, _ = build_graph(fleet, rows[sel], kinds[sel], sub, cfg)
@@ -243,8 +253,7 @@ def main() -> None:
     add_json_arg(ap, "align")
     args = ap.parse_args()
     args.work.mkdir(parents=True, exist_ok=True)
-    store, ckpt = _default_fleet()
-    ckpt = args.checkpoint or ckpt
+    store, ckpt = _default_fleet(args.checkpoint)
     figures: dict[str, Any] = {"checkpoint": str(ckpt), "fleets": {}}
     default = _align(store, ckpt, args.work / "align_6")
     figures["fleets"]["6"] = default

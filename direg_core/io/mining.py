@@ -185,8 +185,19 @@ def _unique_rows(pairs: np.ndarray, uid: np.ndarray) -> np.ndarray:
     return pairs[np.sort(first)]
 
 
-def cross_drive_ids(t: ScanTable, cfg: PairMiningConfig, split: np.ndarray | None) -> np.ndarray:
-    """(P, 2) source/target rows of scans of different drives that GNSS puts close together."""
+def cross_drive_ids(
+    t: ScanTable,
+    cfg: PairMiningConfig,
+    split: np.ndarray | None,
+    ahead_m: float = 0.0,
+    facing: bool = False,
+) -> np.ndarray:
+    """(P, 2) source/target rows of scans of different drives that GNSS puts close together.
+
+    With ``facing``, the partners of a scan face it instead (heading within
+    ``max_heading_diff_deg`` of its reverse) and lie ``ahead_m`` in front of it (within the
+    radius): scans of drives in opposite directions whose forward sensors see the same stretch.
+    """
     check_mining(cfg)
     ok = t.has_coarse if split is None else t.has_coarse & (split != _NONE)
     idx = np.flatnonzero(ok)
@@ -200,13 +211,15 @@ def cross_drive_ids(t: ScanTable, cfg: PairMiningConfig, split: np.ndarray | Non
     out = []
     for start in range(0, len(idx), CHUNK):
         a = idx[start : start + CHUNK]
-        _, nb = tree.query(t.xy[a], k=k, distance_upper_bound=cfg.cross_drive_radius)
+        at = t.xy[a] + ahead_m * np.c_[np.cos(t.yaw[a]), np.sin(t.yaw[a])]
+        _, nb = tree.query(at, k=k, distance_upper_bound=cfg.cross_drive_radius)
         nb = nb.reshape(len(a), k)
         valid = nb < len(idx)
         b = idx[np.where(valid, nb, 0)]
         A = a[:, None]
         valid &= t.drive[b] != t.drive[A]
-        valid &= np.abs(np.angle(np.exp(1j * (t.yaw[b] - t.yaw[A])))) <= max_dyaw
+        turn = np.pi if facing else 0.0
+        valid &= np.abs(np.angle(np.exp(1j * (t.yaw[b] - t.yaw[A] - turn)))) <= max_dyaw
         if split is not None:
             valid &= split[b] == split[A]
         key = _mix(h[A] ^ _mix(h[b]))  # ordered: a's draw is its own

@@ -30,6 +30,7 @@ from direg_core.mapping.edges import (
     registration_key,
     save_registrations,
 )
+from direg_core.mapping.gnss import GnssErrorModel
 from direg_core.mapping.graph import EDGE_KINDS, PoseGraph, between, compose, pose2, write_g2o
 from direg_core.mapping.optimize import Solution, solve
 from direg_core.store.scan_store import ScanStore
@@ -78,15 +79,18 @@ class Fleet:
 
 
 def gnss_information(fleet: Fleet, cfg: AlignConfig) -> np.ndarray:
-    """3x3 information of one GNSS fix: its sigmas, inflated for the error's correlation time
-    over the fleet's median scan period (``align.gnss_correlation_s``)."""
-    sigma = np.array([cfg.gnss_sigma_m, cfg.gnss_sigma_m, np.radians(cfg.gnss_sigma_deg)])
+    """3x3 information of one GNSS fix as an independent prior (``align.gnss_model``
+    independent, and graph.g2o): the total sigma of the receiver's model, inflated for the walk's
+    correlation time over the fleet's median scan period, so that the fixes within it count as
+    one measurement."""
+    model = GnssErrorModel.of(cfg)
+    sigma = model.total
     t = fleet.table
     order = np.lexsort((t.index, t.drive))
     same = t.drive[order][1:] == t.drive[order][:-1]
     dt = np.diff(t.stamp[order])[same] / 1e9
-    if cfg.gnss_correlation_s > 0 and len(dt) and np.median(dt) > 0:
-        sigma = sigma * np.sqrt(max(1.0, 2 * cfg.gnss_correlation_s / float(np.median(dt))))
+    if len(dt) and np.median(dt) > 0:
+        sigma = sigma * np.sqrt(np.maximum(1.0, 2 * model.tau / float(np.median(dt))))
     return np.diag(1.0 / sigma**2)
 
 

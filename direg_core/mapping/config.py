@@ -27,19 +27,31 @@ class AlignConfig:
     # they keep 3,319 of 4,437 good edges and 74 of 1,004 wrong ones on the default fleet.
     max_ambiguity: float = 0.8
     max_cycle_error_m: float = 0.5
+    # Drives in opposite directions: a forward radar sees the road ahead, so each scan is also
+    # paired with other drives' scans that face it from this far ahead (within data.mining's
+    # radius, heading and pairs per scan); without them the two directions of a road are tied
+    # only by GNSS. 50-70 m registered best on the default fleet (docs/MAPPING.md); 0: none.
+    facing_ahead_m: float = 60.0
     # Where a drive's gap-1 edge is missing, its GNSS motion bridges the step with this sigma,
     # so that no drive falls apart into pieces that only GNSS places.
     bridge_sigma_m: float = 0.5
     bridge_sigma_deg: float = 1.0
-    # GNSS fix of every scan as a prior, 1 sigma per axis and in heading. Defaults: the simulated
-    # consumer receiver (bias 1.5 m and walk 2.5 m: sqrt(1.5^2 + 2.5^2) = 2.9 m; 2 and 3 deg:
-    # 3.6 deg); set them from the receiver's covariance on real drives.
-    gnss_sigma_m: float = 2.9
-    gnss_sigma_deg: float = 3.6
-    # The receiver's errors are correlated over this time (s), so the fixes of one such window
-    # are one measurement, not many: each fix's sigma is inflated by sqrt(2 tau / scan period).
-    # 0: independent fixes. Without it the fixes bend the drives by their slow wander.
-    gnss_correlation_s: float = 30.0
+    # The receiver's error model: a constant bias per drive plus a first-order Gauss-Markov walk
+    # (1 sigma per axis; correlation time). Defaults: the simulated consumer receiver
+    # (direg_core/sim/config.py: GnssConfig); set them from the receiver's data sheet on real
+    # drives (bias: the repeatability between days; walk: the error over one drive).
+    gnss_bias_m: float = 1.5
+    gnss_walk_m: float = 2.5
+    gnss_tau_s: float = 30.0
+    gnss_bias_deg: float = 2.0
+    gnss_walk_deg: float = 3.0
+    gnss_heading_tau_s: float = 20.0
+    # independent: one prior per fix, with the model's total sigma inflated by
+    # sqrt(2 tau / scan period) so that the fixes within tau count as one (graph.g2o carries
+    # these priors). gauss_markov: the model's exact factors (a bias per drive and a chain over
+    # its fixes, direg_core/mapping/gnss.py): better where odometry is loose, but on the default
+    # fleet 0.88 m ATE against independent's 0.65 m, and 25x slower to solve (docs/MAPPING.md).
+    gnss_model: Literal["independent", "gauss_markov"] = "independent"
     # Added to every registration edge's covariance (x, y; heading): the inlier covariance only
     # knows the points' scatter (a few cm), not the model's error (a good pose is within ~0.2 m).
     model_sigma_m: float = 0.1

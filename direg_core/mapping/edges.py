@@ -31,12 +31,17 @@ def edge_pairs(
 ) -> tuple[np.ndarray, np.ndarray]:
     """((P, 2) source/target scan rows, (P,) kind codes): each drive's scans ``odometry_gaps``
     apart (odometry), then the cross-drive pairs ``mining`` finds over the whole fleet (no
-    tiles)."""
+    tiles), then the facing pairs of drives in opposite directions (``align.facing_ahead_m``)."""
     gaps = dataclasses.replace(mining, within_drive_gaps=list(cfg.odometry_gaps))
-    odo = within_drive_ids(table, gaps, None)
-    cross = cross_drive_ids(table, mining, None)
-    kinds = np.repeat([0, 1], [len(odo), len(cross)]).astype(np.int64)
-    return np.concatenate([odo, cross]).reshape(-1, 2), kinds
+    found = [
+        (EDGE_KINDS.index("odometry"), within_drive_ids(table, gaps, None)),
+        (EDGE_KINDS.index("cross_drive"), cross_drive_ids(table, mining, None)),
+    ]
+    if cfg.facing_ahead_m > 0:
+        facing = cross_drive_ids(table, mining, None, cfg.facing_ahead_m, facing=True)
+        found.append((EDGE_KINDS.index("facing"), facing))
+    kinds = np.concatenate([np.full(len(rows), code, np.int64) for code, rows in found])
+    return np.concatenate([rows for _, rows in found]).reshape(-1, 2), kinds
 
 
 @dataclass
@@ -79,6 +84,7 @@ def _start(checkpoint: str, store: str, device: str, threads: int, cfg: AlignCon
     _Worker.registrars = {
         EDGE_KINDS.index("odometry"): odometry,
         EDGE_KINDS.index("cross_drive"): base,
+        EDGE_KINDS.index("facing"): base,
     }
     _Worker.store = ScanStore(store)
     _Worker.check_cycle = cfg.check_cycle
@@ -167,7 +173,8 @@ def registration_key(
     """What the registrations depend on: the store's drives, the checkpoint file, the mining and
     the registration options (not the graph's, which can change without registering again)."""
     st = checkpoint.stat()
-    opts = {k: getattr(cfg, k) for k in ("odometry_gaps", "odometry_prior_sigma_m", "check_cycle")}
+    names = ("odometry_gaps", "odometry_prior_sigma_m", "check_cycle", "facing_ahead_m")
+    opts = {k: getattr(cfg, k) for k in names}
     key = [store.drive_key(), str(checkpoint.resolve()), st.st_size, st.st_mtime_ns]
     return json.dumps([key, dataclasses.asdict(mining), opts], sort_keys=True)
 
@@ -219,7 +226,8 @@ def gate(
     (source, target) rows of ``gnss`` (n, 3)."""
     keep = m.ok.copy()
     why: Counter[str] = Counter(m.failures)
-    odo, cross = kinds == EDGE_KINDS.index("odometry"), kinds == EDGE_KINDS.index("cross_drive")
+    odo = kinds == EDGE_KINDS.index("odometry")
+    cross = np.isin(kinds, [EDGE_KINDS.index("cross_drive"), EDGE_KINDS.index("facing")])
     motion = between(gnss[rows[:, 1]], gnss[rows[:, 0]])
     gap = np.maximum(1, np.abs(rows[:, 0] - rows[:, 1]))  # rows of one drive are consecutive
     tests = [

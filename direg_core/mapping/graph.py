@@ -18,8 +18,9 @@ import numpy as np
 
 from direg_core.errors import DiregInputError
 
-# gnss_step: a drive's GNSS motion where its consecutive scans did not register (a bridge)
-EDGE_KINDS = ("odometry", "cross_drive", "gnss_step")
+# gnss_step: a drive's GNSS motion where its consecutive scans did not register (a bridge);
+# facing: cross-drive pairs of drives in opposite directions (appended: codes stay stable)
+EDGE_KINDS = ("odometry", "cross_drive", "gnss_step", "facing")
 
 
 def pose2(T: np.ndarray) -> np.ndarray:

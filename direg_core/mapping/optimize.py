@@ -1,5 +1,6 @@
-"""Solve a ``PoseGraph`` with GTSAM: Levenberg-Marquardt from the GNSS poses, GNSS fixes as
-Gaussian priors, registration edges under a robust kernel (``align.robust_kernel``)."""
+"""Solve a ``PoseGraph`` with GTSAM: Levenberg-Marquardt from the GNSS poses, the GNSS fixes
+under the receiver's error model (``align.gnss_model``), registration edges under a robust kernel
+(``align.robust_kernel``)."""
 
 from __future__ import annotations
 
@@ -10,6 +11,7 @@ import numpy as np
 
 from direg_core.errors import DiregError
 from direg_core.mapping.config import AlignConfig
+from direg_core.mapping.gnss import add_gnss_factors, bias_key
 from direg_core.mapping.graph import PoseGraph, between
 
 
@@ -20,6 +22,7 @@ class Solution:
     error_initial: float  # the graph's (robust) cost at the start and at the end
     error_final: float
     edge_weight: np.ndarray  # (m,) the kernel's weight of each edge at the solution (1: trusted)
+    gnss_bias: np.ndarray  # (drives, 3) each drive's estimated GNSS bias (0 for independent fixes)
 
 
 def _gtsam() -> Any:
@@ -54,10 +57,14 @@ def solve(graph: PoseGraph, cfg: AlignConfig) -> Solution:
     noise = gtsam.noiseModel
     factors = gtsam.NonlinearFactorGraph()
     values = gtsam.Values()
-    gnss = noise.Gaussian.Information(graph.prior_information)
-    for k, (p, q) in enumerate(zip(graph.initial, graph.prior, strict=True)):
+    for k, p in enumerate(graph.initial):
         values.insert(k, gtsam.Pose2(*p))
-        factors.add(gtsam.PriorFactorPose2(k, gtsam.Pose2(*q), gnss))
+    if cfg.gnss_model == "gauss_markov":
+        add_gnss_factors(gtsam, factors, values, graph, cfg)
+    else:
+        gnss = noise.Gaussian.Information(graph.prior_information)
+        for k, q in enumerate(graph.prior):
+            factors.add(gtsam.PriorFactorPose2(k, gtsam.Pose2(*q), gnss))
     kernel = None
     if cfg.robust_kernel == "cauchy":
         kernel = noise.mEstimator.Cauchy.Create(cfg.kernel_width)
@@ -77,10 +84,15 @@ def solve(graph: PoseGraph, cfg: AlignConfig) -> Solution:
         [[p.x(), p.y(), p.theta()] for p in (result.atPose2(k) for k in range(len(graph)))]
     )
     poses = poses.reshape(-1, 3)
+    bias = np.zeros((len(graph.drive_names), 3))
+    if cfg.gnss_model == "gauss_markov":
+        for d in np.unique(graph.drive):
+            bias[d] = result.atVector(bias_key(gtsam, int(d)))
     return Solution(
         poses,
         int(opt.iterations()),
         float(before),
         float(factors.error(result)),
         kernel_weight(whitened_residuals(graph, poses), cfg),
+        bias,
     )

@@ -110,6 +110,7 @@ def report_markdown(summary: dict[str, Any], png: str) -> str:
         f"{summary['drives']} drives, {summary['scans']} scans. Edges: "
         f"{e['odometry']['edges']} of {e['odometry']['pairs']} odometry pairs, "
         f"{e['cross_drive']['edges']} of {e['cross_drive']['pairs']} cross-drive pairs, "
+        f"{e['facing']['edges']} of {e['facing']['pairs']} facing pairs (opposite directions), "
         f"{e['gnss_step']['edges']} GNSS steps bridging unregistered consecutive scans; "
         f"{e['down_weighted']} edges down-weighted below 0.1 by the robust kernel. "
         f"Registration {summary['timings_s']['register_s']:.1f} s, "
@@ -230,7 +231,8 @@ def report_line(summary: dict[str, Any], out: Path) -> str:
     c = summary["edges"]
     line = (
         f"direg align: {summary['scans']} scans, "
-        f"{c['odometry']['edges']} odometry + {c['cross_drive']['edges']} cross-drive edges + "
+        f"{c['odometry']['edges']} odometry + {c['cross_drive']['edges']} cross-drive + "
+        f"{c['facing']['edges']} facing edges + "
         f"{c['gnss_step']['edges']} GNSS steps ({c['down_weighted']} down-weighted)"
     )
     errors = summary.get("errors", {})

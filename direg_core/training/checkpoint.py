@@ -23,7 +23,7 @@ import torch
 from torch import nn
 
 from direg_core import __version__
-from direg_core.config import DiregConfig, from_dict, to_dict
+from direg_core.config import DiregConfig, from_dict, to_dict, without_retired
 from direg_core.errors import CheckpointError, ConfigError
 
 # Bumped whenever the layout of the checkpoint dict changes incompatibly.
@@ -145,7 +145,7 @@ def load_checkpoint(path: str | Path) -> Checkpoint:
     if missing:
         raise CheckpointError(f"checkpoint {path} lacks {missing}")
     try:
-        cfg = from_dict(DiregConfig, raw["config"])
+        cfg = from_dict(DiregConfig, without_retired(raw["config"]))
     except ConfigError as e:
         raise CheckpointError(
             f"checkpoint {path} holds a config this direg cannot read: {e}"
