@@ -49,8 +49,9 @@ class AlignConfig:
     # independent: one prior per fix, with the model's total sigma inflated by
     # sqrt(2 tau / scan period) so that the fixes within tau count as one (graph.g2o carries
     # these priors). gauss_markov: the model's exact factors (a bias per drive and a chain over
-    # its fixes, direg_core/mapping/gnss.py): better where odometry is loose, but on the default
-    # fleet 0.88 m ATE against independent's 0.65 m, and 25x slower to solve (docs/MAPPING.md).
+    # its fixes, direg_core/mapping/gnss.py): better where odometry is loose (24 drives: 0.67
+    # against 0.77 m ATE) but worse on the default fleet (0.87 against 0.65 m), and its solve is
+    # 25-100x slower (docs/RESULTS.md, 2026-12-20).
     gnss_model: Literal["independent", "gauss_markov"] = "independent"
     # Added to every registration edge's covariance (x, y; heading): the inlier covariance only
     # knows the points' scatter (a few cm), not the model's error (a good pose is within ~0.2 m).

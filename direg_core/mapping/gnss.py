@@ -5,9 +5,10 @@ A consumer receiver's error is a constant bias per drive plus a first-order Gaus
 walk's precision over one drive's fixes is tridiagonal, so the exact prior is a chain: per drive
 a bias variable ``b`` (prior N(0, bias²)), and per fix the residual ``r_k = fix_k - pose_k - b``
 (world x, y and yaw) with ``r_0 ~ N(0, walk²)`` and ``r_k - a_k r_{k-1} ~ N(0, walk² (1 - a_k²))``,
-``a_k = exp(-dt_k / tau)``. Unlike one independent prior per fix, it lets the fixes place a drive
-by their slow mean without bending it by their wander, and it knows that two drives' errors
-differ while neighbouring fixes of one drive share theirs.
+``a_k = exp(-dt_k / tau)``. Unlike one inflated independent prior per fix, it knows that
+neighbouring fixes of one drive share their error while two drives' errors differ. It is the
+``align.gnss_model=gauss_markov`` option, not the default: on the default simulated fleet the
+inflated priors give the better map (docs/RESULTS.md, 2026-12-20).
 """
 
 from __future__ import annotations
