@@ -139,6 +139,9 @@ class PairMiningConfig:
     # Nearest scans a scan draws its pairs among (within the radius): bounds mining at
     # O(n log n) however many drives pass a place; 64 covers every candidate of the default fleet.
     candidates_per_scan: int = 64
+    # Also pair scans of drives in opposite directions that face each other from this far ahead
+    # (m; within the radius; 0: none), as direg align's facing edges do (align.facing_ahead_m).
+    facing_ahead_m: float = 0.0
     tile_size: float = 250.0
     split_fractions: list[float] = field(default_factory=lambda: [0.7, 0.1, 0.2])
     seed: int = 0

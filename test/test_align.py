@@ -221,6 +221,19 @@ def test_drives_in_opposite_directions_are_paired_where_they_face_each_other() -
     assert EDGE_KINDS.index("facing") not in none
 
 
+def test_training_mines_facing_pairs_only_when_asked_and_names_a_bad_distance() -> None:
+    from direg_core.config import ConfigError
+    from direg_core.io.mining import mine_ids
+
+    table, mining = _two_way_road(), DataConfig().mining
+    assert sum(len(v) for v in mine_ids(table, mining).values()) == 0  # the default: none
+    wide = dataclasses.replace(mining, facing_ahead_m=60.0, tile_size=1000.0)
+    facing = np.concatenate(list(mine_ids(table, wide).values()))
+    assert len(facing) > 100 and np.all(table.drive[facing[:, 0]] != table.drive[facing[:, 1]])
+    with pytest.raises(ConfigError, match="data.mining.facing_ahead_m must be >= 0"):
+        mine_ids(table, dataclasses.replace(mining, facing_ahead_m=-1.0))
+
+
 def test_ate_aligns_a_rigidly_moved_trajectory_and_tum_round_trips(tmp_path: Path) -> None:
     truth = _truth()
     c, s = np.cos(0.3), np.sin(0.3)

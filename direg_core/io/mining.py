@@ -113,6 +113,8 @@ def check_mining(cfg: PairMiningConfig) -> None:
         )
     if any(g < 1 for g in cfg.within_drive_gaps):
         raise ConfigError(f"{where}.within_drive_gaps must be >= 1, got {cfg.within_drive_gaps}")
+    if cfg.facing_ahead_m < 0:
+        raise ConfigError(f"{where}.facing_ahead_m must be >= 0, got {cfg.facing_ahead_m}")
     if cfg.tile_size <= 0:
         raise ConfigError(f"{where}.tile_size must be > 0, got {cfg.tile_size}")
     f = cfg.split_fractions
@@ -255,12 +257,15 @@ def within_drive_ids(t: ScanTable, cfg: PairMiningConfig, split: np.ndarray | No
 
 
 def mine_ids(t: ScanTable, cfg: PairMiningConfig) -> dict[str, np.ndarray]:
-    """Cross-drive then within-drive (source, target) rows per split.
+    """Cross-drive, within-drive, then facing (``facing_ahead_m``) (source, target) rows per split.
 
     Splits are fixed per scan first, so a scan near a tile border keeps its pair quota among the
     scans of its own split instead of losing pairs that would be dropped afterwards.
     """
     split, _ = tile_splits(t.place, cfg)
-    pairs = np.concatenate([cross_drive_ids(t, cfg, split), within_drive_ids(t, cfg, split)])
+    found = [cross_drive_ids(t, cfg, split), within_drive_ids(t, cfg, split)]
+    if cfg.facing_ahead_m > 0:
+        found.append(cross_drive_ids(t, cfg, split, cfg.facing_ahead_m, facing=True))
+    pairs = np.concatenate(found)
     of = split[pairs[:, 0]] if len(pairs) else np.zeros(0, np.int64)
     return {name: pairs[of == k] for k, name in enumerate(SPLITS)}
