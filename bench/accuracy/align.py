@@ -35,14 +35,18 @@ STEPS = 4000  # the checkpoint's training steps (bench.accuracy.store_vs_memory'
 
 
 def _default_fleet(checkpoint: Path | None) -> tuple[Path, Path]:
-    """The default world's store and ``checkpoint``, by default the 4,000-step one of
+    """The default world's store and ``checkpoint``; without one, the 4,000-step checkpoint of
     bench.accuracy.store_vs_memory (trained here when missing)."""
     base = RUNS / "store_vs_memory"  # the same paths, so that the two benches share the run
     if not (base / "sim" / "sim_meta.json").is_file():
         run_direg("simulate", "--out", str(base / "sim"))
     if not (base / "store" / "store.json").is_file():
         run_direg("index", str(base / "sim"), "--out", str(base / "store"))
-    ckpt = checkpoint or base / "store_run" / "best.pt"
+    if checkpoint is not None:
+        if not checkpoint.is_file():
+            raise SystemExit(f"--checkpoint {checkpoint}: no such file")
+        return base / "store", checkpoint
+    ckpt = base / "store_run" / "best.pt"
     if not ckpt.is_file():
         steps = ["--set", f"train.max_steps={STEPS}"]
         run_direg("train", "--data", str(base / "store"), "--out", str(ckpt.parent), *steps)

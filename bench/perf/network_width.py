@@ -25,7 +25,14 @@ import numpy as np
 import torch
 from torch.profiler import ProfilerActivity, profile
 
-from bench.common import add_json_arg, add_threads_arg, markdown_table, set_threads, test_pairs
+from bench.common import (
+    add_json_arg,
+    add_threads_arg,
+    markdown_table,
+    set_threads,
+    test_pairs,
+    write_json,
+)
 from direg_core.config import DiregConfig
 from direg_core.model import build_model
 from direg_core.model.features import extract_features
@@ -143,8 +150,6 @@ def main() -> None:
         "\nMFLOP per pair by the products' input channels (default widths):",
         rows[0]["mflop_by_input_channels"],
     )
-    from bench.common import write_json
-
     write_json(args, {"gemm_gflops": rate, "widths": rows})
 
 
