@@ -59,8 +59,9 @@ def _gemm_rate() -> float:
     return 2 * 64 * 128 * 128 * n / (time.perf_counter() - t) / 1e9
 
 
-def _mflop_by_cin(model: torch.nn.Module, clouds: list[Any]) -> dict[int, float]:
-    """MFLOP of the forward's matrix products, keyed by their inner (input channel) size."""
+def _mflop_by_inner(model: torch.nn.Module, clouds: list[Any]) -> dict[int, float]:
+    """MFLOP of the forward's matrix products, keyed by their inner size: the input channels of
+    a per-tap product, taps x input channels of an im2col one (25: conv1's 5x5 taps x 1)."""
     out: dict[int, float] = defaultdict(float)
     with (
         torch.inference_mode(),
@@ -89,12 +90,12 @@ def measure(pairs: list[Any], enc: list[int], dec: list[int], rate: float) -> di
             t = time.perf_counter()
             extract_features(model, [sv, tv], "cpu")
             times.append((time.perf_counter() - t) * 1e3)
-    work = [_mflop_by_cin(model, [sv, tv]) for sv, tv in voxels[:10]]
+    work = [_mflop_by_inner(model, [sv, tv]) for sv, tv in voxels[:10]]
     total = float(np.mean([sum(w.values()) for w in work]))
-    by_cin: dict[int, float] = defaultdict(float)
+    by_inner: dict[int, float] = defaultdict(float)
     for w in work:
         for k, v in w.items():
-            by_cin[k] += v / len(work)
+            by_inner[k] += v / len(work)
     return {
         "encoder": enc,
         "decoder": dec,
@@ -102,7 +103,7 @@ def measure(pairs: list[Any], enc: list[int], dec: list[int], rate: float) -> di
         "pair_forward_ms": float(np.median(times)),
         "mflop_per_pair": total,
         "gemm_ms_at_rate": total / rate,
-        "mflop_by_input_channels": {str(k): round(v, 2) for k, v in sorted(by_cin.items())},
+        "mflop_by_inner_size": {str(k): round(v, 2) for k, v in sorted(by_inner.items())},
         "voxels_per_cloud": float(np.median([len(v) for sv_tv in voxels for v in sv_tv])),
     }
 
@@ -147,8 +148,9 @@ def main() -> None:
         )
     )
     print(
-        "\nMFLOP per pair by the products' input channels (default widths):",
-        rows[0]["mflop_by_input_channels"],
+        "\nMFLOP per pair by the products' inner size (input channels; taps x channels "
+        "for im2col), default widths:",
+        rows[0]["mflop_by_inner_size"],
     )
     write_json(args, {"gemm_gflops": rate, "widths": rows})
 
