@@ -104,6 +104,10 @@ def validate(cfg: DiregConfig) -> None:
         )
     if not 0 <= cfg.train.ema_start <= cfg.train.ema_end <= 1:
         raise ConfigError("train.ema_start <= train.ema_end must both lie in [0, 1]")
+    if cfg.align.odometry_icp_m < 0:
+        raise ConfigError(
+            f"align.odometry_icp_m must be >= 0 (0: no ICP), got {cfg.align.odometry_icp_m}"
+        )
     stop = cfg.sim.fleet.stop_duration
     if len(stop) != 2 or not 0 <= stop[0] <= stop[1]:
         raise ConfigError(

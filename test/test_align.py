@@ -272,6 +272,7 @@ def test_direg_align_writes_graph_trajectories_and_report(bags: Path, tmp_path: 
         assert files == ["drive_0.tum", "drive_1.tum"]
     summary = json.loads((out / "align.json").read_text())
     assert set(summary["errors"]) == {"gnss", "odometry", "optimised"}
+    assert summary["unlinked"]["linked_scans"] <= 40 and "stretches" in summary["unlinked"]
     assert summary["edges"]["odometry"]["pairs"] == 2 * (19 + 18)  # gaps 1 and 2
     assert "| optimised |" in (out / "report.md").read_text()
     assert (out / "trajectories.png").stat().st_size > 10_000
@@ -305,3 +306,36 @@ def test_registrations_are_reused_only_for_the_same_key(tmp_path: Path) -> None:
     assert m2.failures == m.failures and m2.ok.tolist() == [True, False]
     assert load_registrations(path, "key-b") is None  # another checkpoint or store
     assert load_registrations(tmp_path / "none.npz", "key-a") is None
+
+
+def test_odometry_registrations_are_refined_by_icp_and_cross_drive_ones_are_not(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from types import SimpleNamespace
+
+    from direg_core.config import DiregConfig, with_overrides
+    from direg_core.errors import ConfigError
+    from direg_core.mapping import edges
+
+    ckpt = write_untrained_checkpoint(tmp_path / "model.pt", step=0)
+    monkeypatch.setattr(edges, "ScanStore", lambda root: SimpleNamespace(root=root))
+    for name in ("registrars", "store", "check_cycle"):  # _start sets them: restored after
+        monkeypatch.setattr(edges._Worker, name, getattr(edges._Worker, name))
+    for icp_m in (0.5, 0.0):
+        edges._start(str(ckpt), "store", "cpu", 1, AlignConfig(odometry_icp_m=icp_m))
+        regs = edges._Worker.registrars
+        icp = regs[ODO].cfg.icp
+        assert icp.enabled == (icp_m > 0)
+        if icp_m:
+            assert icp.max_correspondence_distance == icp_m
+        for kind in ("cross_drive", "facing"):  # the checkpoint's setting: radar has none
+            assert not regs[EDGE_KINDS.index(kind)].cfg.icp.enabled, kind
+    # Cached registrations are not reused across the option.
+    store = SimpleNamespace(drive_key=lambda: [["drive_0", 20]])
+    mining = DiregConfig().data.mining
+    keys = {
+        edges.registration_key(store, ckpt, mining, AlignConfig(odometry_icp_m=d)) for d in (0.5, 0)
+    }
+    assert len(keys) == 2
+    with pytest.raises(ConfigError, match="align.odometry_icp_m must be >= 0"):
+        with_overrides(DiregConfig(), {"align.odometry_icp_m": -1.0})

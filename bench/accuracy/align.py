@@ -11,6 +11,8 @@
 4. What the graph allows: the same edges with their ground-truth poses (perfect registrations,
    the same GNSS), and with GNSS almost off (sigma 1 km: only the graph's own shape).
 5. Larger fleets (``--drives``, default 6 24): simulate, index and align each: time, RSS, ATE.
+6. Where the large errors are: per fleet, the scans tied to another drive by a trusted edge
+   against the untied ones (``direg_core.mapping.coverage``).
 
     python -m bench.accuracy.align [--drives 6 24] [--work DIR] [--checkpoint CKPT]
 
@@ -182,7 +184,7 @@ def ablations(store: Path, ckpt: Path, work: Path) -> list[dict[str, Any]]:
     """The default graph against one change at a time, all from one set of registrations that
     also holds gap-4 odometry pairs (registered here, in process, cached in WORK/gaps_1_2_4):
     no facing pairs, other odometry gaps (pairs left out or added), no gates, the GNSS fixes
-    without inflation and under the receiver's chain."""
+    without inflation and under the receiver's chain; and no odometry ICP (registered again)."""
     from direg_core.config import DiregConfig
     from direg_core.mapping.align import build_graph, register_fleet
     from direg_core.mapping.graph import EDGE_KINDS
@@ -221,7 +223,45 @@ def ablations(store: Path, ckpt: Path, work: Path) -> list[dict[str, Any]]:
         graph, _ = build_graph(fleet, rows[sel], kinds[sel], sub, cfg)
         sol = solve(graph, cfg)
         out_rows.append({"variant": label, **_ate(sol.poses, fleet.gt)})
+    # Without ICP the odometry registrations differ: registered again (cached in WORK/no_icp).
+    raw = dataclasses.replace(cfg0.align, odometry_icp_m=0.0)
+    cache = work / "no_icp" / "registrations.npz"
+    cache.parent.mkdir(parents=True, exist_ok=True)
+    fleet, rows, kinds, m = register_fleet(
+        ScanStore(store), ckpt, cfg0.data.mining, raw, cache=cache
+    )
+    graph, _ = build_graph(fleet, rows, kinds, m, raw)
+    sol = solve(graph, raw)
+    label = "no odometry ICP (align.odometry_icp_m=0)"
+    out_rows.append({"variant": label, **_ate(sol.poses, fleet.gt)})
     return out_rows
+
+
+def untied(store: Path, out: Path) -> dict[str, Any]:
+    """Where the optimised map's large errors are: the scans that no trusted cross-drive or facing
+    edge ties to another drive (``direg_core.mapping.coverage``) against the tied ones."""
+    from direg_core.config import DiregConfig
+    from direg_core.mapping.align import solve_fleet
+    from direg_core.mapping.coverage import linked_scans
+    from direg_core.mapping.report import aligned_errors
+
+    summary = json.loads((out / "align.json").read_text())
+    fleet, rows, kinds, m = _registrations(store, out)
+
+    res = solve_fleet(fleet, rows, kinds, m, DiregConfig().align)
+    err = aligned_errors(res.solution.poses, fleet)
+    tied = linked_scans(res.graph, res.solution.edge_weight)
+    big = err > 1.5
+    return {
+        "scans": len(err),
+        "tied_scans": int(tied.sum()),
+        "tied_rmse_m": float(np.sqrt(np.mean(err[tied] ** 2))),
+        "untied_rmse_m": float(np.sqrt(np.mean(err[~tied] ** 2))),
+        "scans_over_1_5_m": int(big.sum()),
+        "of_them_untied": int((big & ~tied).sum()),
+        "stretches": len(summary["unlinked"]["stretches"]),
+        "longest": summary["unlinked"]["stretches"][:3],
+    }
 
 
 def larger_fleet(n: int, work: Path, ckpt: Path) -> dict[str, Any]:
@@ -302,6 +342,17 @@ def main() -> None:
     for n in args.drives:
         if n != 6:
             figures["fleets"][str(n)] = larger_fleet(n, args.work, ckpt)
+    print("\n## Where the large errors are: scans tied to another drive or not\n")
+    figures["untied"] = {}
+    for n in figures["fleets"]:
+        u = untied(store if n == "6" else args.work / f"store_{n}", args.work / f"align_{n}")
+        figures["untied"][n] = u
+        print(
+            f"{n} drives: {u['tied_scans']} of {u['scans']} scans tied (RMSE "
+            f"{u['tied_rmse_m']:.2f} m), the others {u['untied_rmse_m']:.2f} m; "
+            f"{u['of_them_untied']} of the {u['scans_over_1_5_m']} scans off by > 1.5 m are "
+            f"untied; {u['stretches']} untied stretches of >= 50 m"
+        )
     print("\n## Time and memory of direg align (2 workers)\n")
     rows = []
     for n, r in figures["fleets"].items():

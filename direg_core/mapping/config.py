@@ -66,9 +66,18 @@ class AlignConfig:
     # RANSAC's position prior (ransac.prior_sigma_m) for consecutive scans of one drive: their
     # GNSS motion is good to ~0.5 m, so slides by a guardrail post (3-4 m) cost more than there.
     odometry_prior_sigma_m: float = 1.0
+    # Point-to-point ICP after RANSAC on consecutive scans of a drive, pairing points within this
+    # distance (m; 0: off). One voxel: on the default fleet it cut the odometry edges' median
+    # error from 8 to 5 cm and the map's median ATE from 0.55 to 0.42 m. On cross-drive pairs it
+    # made the map worse (0.73 m RMSE against 0.65) although each edge's error fell
+    # (docs/MAPPING.md), so they keep RANSAC's pose.
+    odometry_icp_m: float = 0.5
     # Also register each pair target -> source for ``max_cycle_error_m`` (aliased poses rarely
     # come out the same both ways); costs a second RANSAC per pair.
     check_cycle: bool = True
+    # report.md and align.json list each drive's stretches at least this long (m) that no trusted
+    # cross-drive or facing edge ties to another drive: the map there is only as good as the GNSS.
+    report_unlinked_m: float = 50.0
     # Registration worker processes (one thread each); 0: one per available core.
     workers: int = 0
     batch_pairs: int = 16  # pairs per batched network forward (and per progress-bar tick)

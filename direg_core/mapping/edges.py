@@ -78,9 +78,14 @@ def _start(checkpoint: str, store: str, device: str, threads: int, cfg: AlignCon
     limit_threads(threads)
     base = Registrar.from_checkpoint(checkpoint, device)
     # Consecutive scans of a drive: their GNSS motion is good to ~0.5 m (the receiver's error is
-    # correlated in time), so RANSAC's position prior is tighter than across drives.
+    # correlated in time), so RANSAC's position prior is tighter than across drives; ICP closes
+    # RANSAC's last few centimetres there (align.odometry_icp_m).
     ransac = dataclasses.replace(base.cfg.ransac, prior_sigma_m=cfg.odometry_prior_sigma_m)
-    odometry = Registrar(dataclasses.replace(base.cfg, ransac=ransac), base.model, device)
+    icp = base.cfg.icp
+    if cfg.odometry_icp_m > 0:
+        icp = dataclasses.replace(icp, enabled=True, max_correspondence_distance=cfg.odometry_icp_m)
+    odometry_cfg = dataclasses.replace(base.cfg, ransac=ransac, icp=icp)
+    odometry = Registrar(odometry_cfg, base.model, device)
     _Worker.registrars = {
         EDGE_KINDS.index("odometry"): odometry,
         EDGE_KINDS.index("cross_drive"): base,
@@ -173,7 +178,13 @@ def registration_key(
     """What the registrations depend on: the store's drives, the checkpoint file, the mining and
     the registration options (not the graph's, which can change without registering again)."""
     st = checkpoint.stat()
-    names = ("odometry_gaps", "odometry_prior_sigma_m", "check_cycle", "facing_ahead_m")
+    names = (
+        "odometry_gaps",
+        "odometry_prior_sigma_m",
+        "odometry_icp_m",
+        "check_cycle",
+        "facing_ahead_m",
+    )
     opts = {k: getattr(cfg, k) for k in names}
     key = [store.drive_key(), str(checkpoint.resolve()), st.st_size, st.st_mtime_ns]
     return json.dumps([key, dataclasses.asdict(mining), opts], sort_keys=True)

@@ -12,6 +12,7 @@ import numpy as np
 from direg_core.config import PairMiningConfig
 from direg_core.evaluation.trajectory import align_se2, ate, write_tum
 from direg_core.io.mining import SPLITS, tile_splits
+from direg_core.mapping.coverage import linked_scans, unlinked_stretches
 from direg_core.mapping.graph import EDGE_KINDS
 from direg_core.store.scan_store import write_json
 
@@ -43,9 +44,7 @@ def trajectory_errors(
     gt = fleet.gt[:, :2]
     out: dict[str, Any] = {}
     for name, p in poses.items():
-        T = align_se2(p[known, :2], gt[known])
-        moved = p[:, :2] @ T[:2, :2].T + T[:2, 3]
-        err = np.linalg.norm(moved - gt, axis=1)
+        err = aligned_errors(p, fleet)
         drives = {
             fleet.table.drive_names[d]: float(
                 np.sqrt(np.mean(err[known & (fleet.table.drive == d)] ** 2))
@@ -63,8 +62,43 @@ def trajectory_errors(
     return out
 
 
+def aligned_errors(poses: np.ndarray, fleet: Fleet) -> np.ndarray:
+    """(n,) each scan's position error (m) after one SE(2) alignment of all scans with ground
+    truth to it; NaN where there is none."""
+    known = np.isfinite(fleet.gt[:, 0])
+    T = align_se2(poses[known, :2], fleet.gt[known, :2])
+    return np.linalg.norm(poses[:, :2] @ T[:2, :2].T + T[:2, 3] - fleet.gt[:, :2], axis=1)
+
+
+def unlinked(
+    result: AlignResult, fleet: Fleet, poses: dict[str, np.ndarray], min_length_m: float
+) -> dict[str, Any]:
+    """The stretches tied to no other drive (``coverage``), with each one's GNSS and optimised
+    RMSE where ground truth is known."""
+    g = result.graph
+    linked = linked_scans(g, result.solution.edge_weight)
+    stretches = unlinked_stretches(g, linked, poses["optimised"], min_length_m)
+    known = np.isfinite(fleet.gt[:, 0])
+    errs = {k: aligned_errors(poses[k], fleet) for k in ("gnss", "optimised") if known.any()}
+    for s in stretches:
+        rows = s.pop("rows")
+        rows = rows[known[rows]]
+        for k, e in errs.items():
+            s[f"{k}_rmse_m"] = float(np.sqrt(np.mean(e[rows] ** 2))) if len(rows) else None
+    return {
+        "min_length_m": min_length_m,
+        "linked_scans": int(linked.sum()),
+        "scans_in_stretches": int(sum(s["scans"] for s in stretches)),
+        "stretches": stretches,
+    }
+
+
 def write_outputs(
-    result: AlignResult, fleet: Fleet, out: Path, mining: PairMiningConfig
+    result: AlignResult,
+    fleet: Fleet,
+    out: Path,
+    mining: PairMiningConfig,
+    unlinked_min_m: float,
 ) -> dict[str, Any]:
     g = result.graph
     poses = trajectories(result)
@@ -91,6 +125,7 @@ def write_outputs(
         },
         "timings_s": result.timings,
         "errors": errors,
+        "unlinked": unlinked(result, fleet, poses, unlinked_min_m),
     }
     write_json(out / "align.json", summary)
     png = plot_trajectories(poses, fleet, out / "trajectories.png")
@@ -136,6 +171,7 @@ def report_markdown(summary: dict[str, Any], png: str) -> str:
                 f"{_f(r['fleet']['max'])} | {_f(r['held_out'].get('rmse'))} | "
                 f"{_f(r['unaligned_rmse'])} | {_f(max(r['drives'].values()))} |"
             )
+    lines += ["", *_unlinked_markdown(summary["unlinked"], summary["scans"])]
     lines += [
         "",
         "Pairs left out: "
@@ -145,6 +181,36 @@ def report_markdown(summary: dict[str, Any], png: str) -> str:
     ]
     lines += [f"![trajectories]({png})", ""]
     return "\n".join(lines)
+
+
+# report.md lists the longest stretches; align.json has them all.
+_STRETCHES_LISTED = 10
+
+
+def _unlinked_markdown(u: dict[str, Any], scans: int) -> list[str]:
+    st = u["stretches"]
+    head = (
+        f"{u['linked_scans']} of {scans} scans are tied to another drive by a trusted "
+        "cross-drive or facing edge. "
+    )
+    if not st:
+        return [head + f"No drive has an untied stretch of {u['min_length_m']:.0f} m or more."]
+    lines = [
+        head + f"{len(st)} stretches of {u['min_length_m']:.0f} m or more "
+        f"({u['scans_in_stretches']} scans) are tied to no other drive: only the drive's own "
+        "odometry, from the tied scans at either end, and its GNSS place them, so the error "
+        "grows along them (all of them in `align.json`).",
+        "",
+    ]
+    gt = any(s.get("optimised_rmse_m") is not None for s in st)
+    cols = "| drive | scan indices | length (m) |" + (" GNSS RMSE | optimised RMSE |" if gt else "")
+    lines += [cols, "|" + "---|" * (cols.count("|") - 1)]
+    for s in st[:_STRETCHES_LISTED]:
+        row = f"| {s['drive']} | {s['first_index']}–{s['last_index']} | {s['length_m']:.0f} |"
+        if gt:
+            row += f" {_f(s.get('gnss_rmse_m'))} | {_f(s.get('optimised_rmse_m'))} |"
+        lines.append(row)
+    return lines
 
 
 def plot_trajectories(poses: dict[str, np.ndarray], fleet: Fleet, png: Path) -> Path:

@@ -1,0 +1,112 @@
+"""What a narrower network costs in accuracy and gives in speed, on the same training budget.
+
+The default widths (``model.encoder_channels`` 32-64-128-256, ``decoder_channels`` 64-64-64-128)
+against narrower coarse levels (``bench.perf.network_width`` shows that the coarse levels hold
+most of the arithmetic). Each variant is trained as direg's default run with only the widths
+changed (``--steps``, default 4,000; the default's run is shared with
+``bench.accuracy.supervised_reference`` in ``--baseline``), and its ``best.pt`` (chosen without
+ground truth) is scored with the bench protocol on the 200 table pairs, their rotated copies and
+the 500 held-out pairs. Beside it: the median pair forward on one thread (``network_width``'s
+measure) and the registration time per pair of the score.
+
+    python -m bench.accuracy.narrow_network [--steps 4000] [--work runs/width]
+        [--baseline runs/gen/direg]
+
+Figures: printed, and as JSON in ``--json`` (default runs/bench/narrow_network.json).
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from bench.common import (
+    RUNS,
+    TABLE_PAIRS,
+    add_json_arg,
+    checkpoint_step,
+    markdown_table,
+    rotated_copy,
+    run_direg,
+    score,
+    set_threads,
+    test_pairs,
+    write_json,
+)
+from bench.perf.network_width import _gemm_rate, measure
+
+# name: (encoder, decoder); "default" is the built-in config (config.py: ModelConfig).
+VARIANTS = {
+    "default": ([32, 64, 128, 256], [64, 64, 64, 128]),
+    "narrow": ([32, 64, 64, 128], [64, 64, 64, 64]),
+}
+
+
+def _widths(enc: list[int], dec: list[int]) -> list[str]:
+    return [
+        "--set",
+        f"model.encoder_channels={enc}".replace(" ", ""),
+        "--set",
+        f"model.decoder_channels={dec}".replace(" ", ""),
+    ]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--steps", type=int, default=4000)
+    ap.add_argument("--held-out", type=int, default=500)
+    ap.add_argument("--work", type=Path, default=RUNS / "width")
+    ap.add_argument("--baseline", type=Path, default=RUNS / "gen" / "direg")
+    add_json_arg(ap, "narrow_network")
+    args = ap.parse_args()
+    from direg_core.config import DiregConfig
+
+    runs = {name: args.work / name for name in VARIANTS}
+    runs["default"] = args.baseline
+    for name, run in runs.items():
+        if checkpoint_step(run / "last.pt") != args.steps:
+            steps = ["--set", f"train.max_steps={args.steps}"]
+            extra = [] if name == "default" else _widths(*VARIANTS[name])
+            run_direg("train", "--out", str(run), *steps, *extra)
+    cfg = DiregConfig()
+    _, table = test_pairs(cfg, TABLE_PAIRS)
+    _, held = test_pairs(cfg, args.held_out, held_out=True)
+    rot = rotated_copy(table, seed=1)
+    set_threads(1)  # the forward's timing: one thread, as bench.perf.network_width
+    rate = _gemm_rate()
+    rows, figures = [], {}
+    for name, run in runs.items():
+        best = run / "best.pt"
+        s = score(best, table, rot, cfg)
+        h = score(best, held, rotated_copy(held, seed=1), cfg)
+        speed = measure(table[:40], *VARIANTS[name], rate)
+        figures[name] = {
+            "table": s,
+            "held_out": h,
+            "best_step": checkpoint_step(best),
+            "speed": speed,
+        }
+        rows.append(
+            [
+                name,
+                f"{speed['encoder']} / {speed['decoder']}",
+                f"{speed['params']:,}",
+                checkpoint_step(best),
+                f"{100 * s['RR']:.1f}",
+                f"{100 * s['RR rotated']:.1f}",
+                f"{100 * h['RR']:.1f}",
+                f"{s['RTE_median']:.3f} / {s['RRE_median']:.3f}",
+                f"{speed['pair_forward_ms']:.1f}",
+                f"{speed['mflop_per_pair']:.0f}",
+            ]
+        )
+    header = ["network", "encoder / decoder", "params", "best.pt step", "RR %", "RR rotated %"]
+    header += ["RR held-out %", "median RTE / RRE (m / deg)", "pair forward (ms, 1 thread)"]
+    header += ["MFLOP / pair"]
+    print(f"\n{args.steps} training steps each\n")
+    print(markdown_table(header, rows))
+    write_json(args, figures, steps=args.steps)
+
+
+if __name__ == "__main__":
+    main()
