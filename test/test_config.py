@@ -13,11 +13,31 @@ from direg_core.errors import ConfigError
 CONFIG = Path(__file__).resolve().parents[1] / "config"
 
 
-@pytest.mark.parametrize("name", ["paper", "3dmatch", "oxford"])
+@pytest.mark.parametrize("name", ["paper", "3dmatch", "oxford", "narrow"])
 def test_shipped_presets_load_by_name_and_by_path(name):
     cfg = load_config(name)
     assert cfg.voxel.dim in (2, 3)
     assert load_config(CONFIG / f"{name}.yaml") == cfg == load_config(f"{name}.yaml")
+
+
+def test_the_narrow_preset_changes_only_the_network_widths_and_builds_that_network():
+    from direg_core.model import build_model
+
+    narrow, default = load_config("narrow"), DiregConfig()
+    assert (narrow.model.encoder_channels, narrow.model.decoder_channels) == (
+        [32, 64, 64, 128],
+        [64, 64, 64, 64],
+    )
+    widths = {"encoder_channels": None, "decoder_channels": None}
+    assert {**to_dict(narrow)["model"], **widths} == {**to_dict(default)["model"], **widths}
+    assert {k: v for k, v in to_dict(narrow).items() if k != "model"} == {
+        k: v for k, v in to_dict(default).items() if k != "model"
+    }
+    model = build_model(narrow)
+    assert model.enc4.conv.weight.shape[2] == 128 and model.final.weight.shape[1] == 64
+    assert sum(p.numel() for p in model.parameters()) < 0.4 * sum(
+        p.numel() for p in build_model(default).parameters()
+    )
 
 
 def test_defaults_are_the_product_radar_setting():
@@ -69,7 +89,8 @@ def test_paper_preset_holds_the_paper_settings():
 
 def test_an_unknown_preset_or_a_missing_file_is_an_error_naming_the_presets(tmp_path):
     # No silent fallback to the defaults (an installed direg once trained with other values).
-    with pytest.raises(ConfigError, match=r"radar.*presets \['3dmatch', 'oxford', 'paper'\]"):
+    presets = r"radar.*presets \['3dmatch', 'narrow', 'oxford', 'paper'\]"
+    with pytest.raises(ConfigError, match=presets):
         load_config("radar")
     with pytest.raises(ConfigError, match="nope.yaml"):
         load_config(tmp_path / "nope.yaml")

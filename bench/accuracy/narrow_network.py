@@ -7,10 +7,13 @@ changed (``--steps``, default 4,000; the default's run is shared with
 ``bench.accuracy.supervised_reference`` in ``--baseline``), and its ``best.pt`` (chosen without
 ground truth) is scored with the bench protocol on the 200 table pairs, their rotated copies and
 the 500 held-out pairs. Beside it: the median pair forward on one thread (``network_width``'s
-measure) and the registration time per pair of the score.
+measure), and the training step of ``direg train`` with its defaults (the teacher in its labeller
+process on the second core) over ``--speed-steps`` steps: the stage times of the last logging
+window and the student's loop (data + waiting for labels + forward and loss + backward and EMA),
+which sets the pace.
 
     python -m bench.accuracy.narrow_network [--steps 4000] [--work runs/width]
-        [--baseline runs/gen/direg]
+        [--baseline runs/gen/direg] [--speed-steps 400]
 
 Figures: printed, and as JSON in ``--json`` (default runs/bench/narrow_network.json).
 """
@@ -18,7 +21,10 @@ Figures: printed, and as JSON in ``--json`` (default runs/bench/narrow_network.j
 from __future__ import annotations
 
 import argparse
+import json
+import shutil
 from pathlib import Path
+from typing import Any
 
 from bench.common import (
     RUNS,
@@ -51,12 +57,35 @@ def _widths(enc: list[int], dec: list[int]) -> list[str]:
     ]
 
 
+STAGES = ("t_data", "t_label_wait", "t_student_fwd_loss", "t_backward_ema")
+
+
+def train_speed(run: Path, steps: int, extra: list[str]) -> dict[str, Any]:
+    """A fresh ``direg train`` of ``steps`` steps: its last window's stage times (ms) and the
+    student loop's step and pairs/s."""
+    from direg_core.config import DiregConfig
+
+    shutil.rmtree(run, ignore_errors=True)
+    wall = run_direg("train", "--out", str(run), "--set", f"train.max_steps={steps}", *extra)
+    rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    last = [r for r in rows if r["kind"] == "train"][-1]
+    ms = {k: 1e3 * v for k, v in last.items() if k.startswith("t_")}
+    step = sum(ms[k] for k in STAGES)
+    return {
+        "wall_s": wall,
+        "ms": ms,
+        "step_ms": step,
+        "pairs_s": DiregConfig().train.batch_size / step * 1e3,
+    }
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--steps", type=int, default=4000)
     ap.add_argument("--held-out", type=int, default=500)
     ap.add_argument("--work", type=Path, default=RUNS / "width")
     ap.add_argument("--baseline", type=Path, default=RUNS / "gen" / "direg")
+    ap.add_argument("--speed-steps", type=int, default=400)
     add_json_arg(ap, "narrow_network")
     args = ap.parse_args()
     from direg_core.config import DiregConfig
@@ -105,6 +134,21 @@ def main() -> None:
     header += ["MFLOP / pair"]
     print(f"\n{args.steps} training steps each\n")
     print(markdown_table(header, rows))
+    speed_rows = []
+    for name, (enc, dec) in VARIANTS.items():
+        extra = [] if name == "default" else _widths(enc, dec)
+        sp = train_speed(args.work / f"speed_{name}", args.speed_steps, extra)
+        figures[name]["train_speed"] = sp
+        ms = sp["ms"]
+        speed_rows.append(
+            [name]
+            + [f"{ms[k]:.0f}" for k in ("t_teacher_net", "t_teacher_ransac", *STAGES)]
+            + [f"{sp['step_ms']:.0f}", f"{sp['pairs_s']:.1f}", f"{sp['wall_s']:.0f}"]
+        )
+    print(f"\n`direg train` with its defaults, {args.speed_steps} steps, last window (ms)\n")
+    head = ["network", "teacher net", "teacher RANSAC", "data", "label wait", "student fwd + loss"]
+    head += ["backward + EMA", "step", "pairs/s", "wall (s)"]
+    print(markdown_table(head, speed_rows))
     write_json(args, figures, steps=args.steps)
 
 
