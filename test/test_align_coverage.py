@@ -5,9 +5,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from direg_core.mapping.coverage import LINK_WEIGHT, linked_scans, unlinked_stretches
+from direg_core.mapping.coverage import TIE_WEIGHT, tied_scans, untied_stretches
 from direg_core.mapping.graph import EDGE_KINDS, PoseGraph
-from direg_core.mapping.report import _unlinked_markdown
+from direg_core.mapping.report import _untied_markdown
 
 ODO, CROSS, FACING = (EDGE_KINDS.index(k) for k in ("odometry", "cross_drive", "facing"))
 
@@ -21,7 +21,7 @@ def _two_drives(n: int = 40, step_m: float = 3.0) -> tuple[PoseGraph, np.ndarray
     edges = np.array(odo + ties)
     kind = np.array([ODO] * len(odo) + [CROSS] * 10 + [FACING, CROSS])
     weight = np.ones(len(edges))
-    weight[-1] = LINK_WEIGHT / 2
+    weight[-1] = TIE_WEIGHT / 2
     graph = PoseGraph(
         drive_names=["a", "b"],
         drive=np.repeat([0, 1], n),
@@ -40,9 +40,9 @@ def _two_drives(n: int = 40, step_m: float = 3.0) -> tuple[PoseGraph, np.ndarray
 
 def test_a_stretch_is_the_run_between_trusted_ties_and_a_distrusted_edge_does_not_tie() -> None:
     graph, weight = _two_drives()
-    linked = linked_scans(graph, weight)
-    assert linked[:10].all() and linked[30] and not linked[20] and not linked[10:30].any()
-    stretches = unlinked_stretches(graph, linked, graph.prior, min_length_m=20.0)
+    tied = tied_scans(graph, weight)
+    assert tied[:10].all() and tied[30] and not tied[20] and not tied[10:30].any()
+    stretches = untied_stretches(graph, tied, graph.prior, min_length_m=20.0)
     # Per drive: scans 10-29 (from scan 9 to 30: 21 steps of 3 m) and 31-39 (scan 30 to 39).
     got = [(s["drive"], s["first_index"], s["last_index"], s["scans"]) for s in stretches]
     assert got == [("a", 10, 29, 20), ("b", 10, 29, 20), ("a", 31, 39, 9), ("b", 31, 39, 9)]
@@ -50,27 +50,27 @@ def test_a_stretch_is_the_run_between_trusted_ties_and_a_distrusted_edge_does_no
     assert stretches[0]["first_stamp_ns"] == 1_000_000_000
     assert list(stretches[0]["rows"]) == list(range(10, 30))
     # Shorter than the floor: left out.
-    long_only = unlinked_stretches(graph, linked, graph.prior, min_length_m=30.0)
+    long_only = untied_stretches(graph, tied, graph.prior, min_length_m=30.0)
     assert [s["scans"] for s in long_only] == [20, 20]
     # Everything tied: none.
-    assert unlinked_stretches(graph, np.ones(len(graph), bool), graph.prior, 0.0) == []
+    assert untied_stretches(graph, np.ones(len(graph), bool), graph.prior, 0.0) == []
 
 
 def test_the_report_lists_the_stretches_with_their_errors_where_ground_truth_is_known() -> None:
     graph, weight = _two_drives()
-    linked = linked_scans(graph, weight)
-    stretches = unlinked_stretches(graph, linked, graph.prior, 20.0)
+    tied = tied_scans(graph, weight)
+    stretches = untied_stretches(graph, tied, graph.prior, 20.0)
     for s in stretches:
         s.pop("rows")
         s["gnss_rmse_m"], s["optimised_rmse_m"] = 3.0, 0.5
     u = {
         "min_length_m": 20.0,
-        "linked_scans": int(linked.sum()),
+        "tied_scans": int(tied.sum()),
         "scans_in_stretches": 58,
         "stretches": stretches,
     }
-    text = "\n".join(_unlinked_markdown(u, len(graph)))
+    text = "\n".join(_untied_markdown(u, len(graph)))
     assert "22 of 80 scans are tied" in text and "4 stretches of 20 m or more (58 scans)" in text
     assert "| a | 10–29 | 63 | 3.00 | 0.50 |" in text
     u["stretches"] = []
-    assert "No drive has an untied stretch of 20 m" in "\n".join(_unlinked_markdown(u, 80))
+    assert "No drive has an untied stretch of 20 m" in "\n".join(_untied_markdown(u, 80))

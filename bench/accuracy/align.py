@@ -242,15 +242,14 @@ def untied(store: Path, out: Path) -> dict[str, Any]:
     edge ties to another drive (``direg_core.mapping.coverage``) against the tied ones."""
     from direg_core.config import DiregConfig
     from direg_core.mapping.align import solve_fleet
-    from direg_core.mapping.coverage import linked_scans
+    from direg_core.mapping.coverage import tied_scans
     from direg_core.mapping.report import aligned_errors
 
     summary = json.loads((out / "align.json").read_text())
     fleet, rows, kinds, m = _registrations(store, out)
-
     res = solve_fleet(fleet, rows, kinds, m, DiregConfig().align)
     err = aligned_errors(res.solution.poses, fleet)
-    tied = linked_scans(res.graph, res.solution.edge_weight)
+    tied = tied_scans(res.graph, res.solution.edge_weight)
     big = err > 1.5
     return {
         "scans": len(err),
@@ -259,8 +258,8 @@ def untied(store: Path, out: Path) -> dict[str, Any]:
         "untied_rmse_m": float(np.sqrt(np.mean(err[~tied] ** 2))),
         "scans_over_1_5_m": int(big.sum()),
         "of_them_untied": int((big & ~tied).sum()),
-        "stretches": len(summary["unlinked"]["stretches"]),
-        "longest": summary["unlinked"]["stretches"][:3],
+        "stretches": len(summary["untied"]["stretches"]),
+        "longest": summary["untied"]["stretches"][:3],
     }
 
 

@@ -230,5 +230,5 @@ def align_store(
     result = solve_fleet(fleet, rows, kinds, measured, cfg)
     result.timings["register_s"] = register_s
     write_g2o(result.graph, out / "graph.g2o")
-    result.summary = write_outputs(result, fleet, out, mining, cfg.report_unlinked_m)
+    result.summary = write_outputs(result, fleet, out, mining, cfg.report_untied_m)
     return result

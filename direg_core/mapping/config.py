@@ -76,8 +76,8 @@ class AlignConfig:
     # come out the same both ways); costs a second RANSAC per pair.
     check_cycle: bool = True
     # report.md and align.json list each drive's stretches at least this long (m) that no trusted
-    # cross-drive or facing edge ties to another drive: the map there is only as good as the GNSS.
-    report_unlinked_m: float = 50.0
+    # cross-drive or facing edge ties to another drive: the map's largest errors lie there.
+    report_untied_m: float = 50.0
     # Registration worker processes (one thread each); 0: one per available core.
     workers: int = 0
     batch_pairs: int = 16  # pairs per batched network forward (and per progress-bar tick)

@@ -12,7 +12,7 @@ import numpy as np
 from direg_core.config import PairMiningConfig
 from direg_core.evaluation.trajectory import align_se2, ate, write_tum
 from direg_core.io.mining import SPLITS, tile_splits
-from direg_core.mapping.coverage import linked_scans, unlinked_stretches
+from direg_core.mapping.coverage import tied_scans, untied_stretches
 from direg_core.mapping.graph import EDGE_KINDS
 from direg_core.store.scan_store import write_json
 
@@ -70,14 +70,14 @@ def aligned_errors(poses: np.ndarray, fleet: Fleet) -> np.ndarray:
     return np.linalg.norm(poses[:, :2] @ T[:2, :2].T + T[:2, 3] - fleet.gt[:, :2], axis=1)
 
 
-def unlinked(
+def untied(
     result: AlignResult, fleet: Fleet, poses: dict[str, np.ndarray], min_length_m: float
 ) -> dict[str, Any]:
     """The stretches tied to no other drive (``coverage``), with each one's GNSS and optimised
     RMSE where ground truth is known."""
     g = result.graph
-    linked = linked_scans(g, result.solution.edge_weight)
-    stretches = unlinked_stretches(g, linked, poses["optimised"], min_length_m)
+    tied = tied_scans(g, result.solution.edge_weight)
+    stretches = untied_stretches(g, tied, poses["optimised"], min_length_m)
     known = np.isfinite(fleet.gt[:, 0])
     errs = {k: aligned_errors(poses[k], fleet) for k in ("gnss", "optimised") if known.any()}
     for s in stretches:
@@ -87,7 +87,7 @@ def unlinked(
             s[f"{k}_rmse_m"] = float(np.sqrt(np.mean(e[rows] ** 2))) if len(rows) else None
     return {
         "min_length_m": min_length_m,
-        "linked_scans": int(linked.sum()),
+        "tied_scans": int(tied.sum()),
         "scans_in_stretches": int(sum(s["scans"] for s in stretches)),
         "stretches": stretches,
     }
@@ -98,7 +98,7 @@ def write_outputs(
     fleet: Fleet,
     out: Path,
     mining: PairMiningConfig,
-    unlinked_min_m: float,
+    untied_min_m: float,
 ) -> dict[str, Any]:
     g = result.graph
     poses = trajectories(result)
@@ -125,7 +125,7 @@ def write_outputs(
         },
         "timings_s": result.timings,
         "errors": errors,
-        "unlinked": unlinked(result, fleet, poses, unlinked_min_m),
+        "untied": untied(result, fleet, poses, untied_min_m),
     }
     write_json(out / "align.json", summary)
     png = plot_trajectories(poses, fleet, out / "trajectories.png")
@@ -171,7 +171,7 @@ def report_markdown(summary: dict[str, Any], png: str) -> str:
                 f"{_f(r['fleet']['max'])} | {_f(r['held_out'].get('rmse'))} | "
                 f"{_f(r['unaligned_rmse'])} | {_f(max(r['drives'].values()))} |"
             )
-    lines += ["", *_unlinked_markdown(summary["unlinked"], summary["scans"])]
+    lines += ["", *_untied_markdown(summary["untied"], summary["scans"])]
     lines += [
         "",
         "Pairs left out: "
@@ -187,10 +187,10 @@ def report_markdown(summary: dict[str, Any], png: str) -> str:
 _STRETCHES_LISTED = 10
 
 
-def _unlinked_markdown(u: dict[str, Any], scans: int) -> list[str]:
+def _untied_markdown(u: dict[str, Any], scans: int) -> list[str]:
     st = u["stretches"]
     head = (
-        f"{u['linked_scans']} of {scans} scans are tied to another drive by a trusted "
+        f"{u['tied_scans']} of {scans} scans are tied to another drive by a trusted "
         "cross-drive or facing edge. "
     )
     if not st:
