@@ -1,10 +1,11 @@
 """What a narrower network costs in accuracy and gives in speed, on the same training budget.
 
 The default widths (``model.encoder_channels`` 32-64-128-256, ``decoder_channels`` 64-64-64-128)
-against narrower coarse levels (``bench.perf.network_width`` shows that the coarse levels hold
-most of the arithmetic). Each variant is trained as direg's default run with only the widths
-changed (``--steps``, default 4,000; the default's run is shared with
-``bench.accuracy.supervised_reference`` in ``--baseline``), and its ``best.pt`` (chosen without
+against the ``narrow`` preset's narrower coarse levels (``config/narrow.yaml``;
+``bench.perf.network_width`` shows that the coarse levels hold most of the arithmetic). Each
+variant is trained as direg's default run with only its preset added (``--steps``, default
+4,000; the default's run is shared with ``bench.accuracy.supervised_reference`` in
+``--baseline``), and its ``best.pt`` (chosen without
 ground truth) is scored with the bench protocol on the 200 table pairs, their rotated copies and
 the 500 held-out pairs. Beside it: the median pair forward on one thread (``network_width``'s
 measure), and the training step of ``direg train`` with its defaults (the teacher in its labeller
@@ -41,20 +42,16 @@ from bench.common import (
 )
 from bench.perf.network_width import _gemm_rate, measure
 
-# name: (encoder, decoder); "default" is the built-in config (config.py: ModelConfig).
-VARIANTS = {
-    "default": ([32, 64, 128, 256], [64, 64, 64, 128]),
-    "narrow": ([32, 64, 64, 128], [64, 64, 64, 64]),
-}
+# name: the ``direg train`` arguments of the variant (a preset of config/, or none).
+VARIANTS = {"default": [], "narrow": ["--config", "narrow"]}
 
 
-def _widths(enc: list[int], dec: list[int]) -> list[str]:
-    return [
-        "--set",
-        f"model.encoder_channels={enc}".replace(" ", ""),
-        "--set",
-        f"model.decoder_channels={dec}".replace(" ", ""),
-    ]
+def _widths(extra: list[str]) -> tuple[list[int], list[int]]:
+    """The (encoder, decoder) widths of a variant, read from its config."""
+    from direg_core.config import DiregConfig, load_config
+
+    m = load_config(extra[1]).model if extra else DiregConfig().model
+    return m.encoder_channels, m.decoder_channels
 
 
 STAGES = ("t_data", "t_label_wait", "t_student_fwd_loss", "t_backward_ema")
@@ -95,8 +92,7 @@ def main() -> None:
     for name, run in runs.items():
         if checkpoint_step(run / "last.pt") != args.steps:
             steps = ["--set", f"train.max_steps={args.steps}"]
-            extra = [] if name == "default" else _widths(*VARIANTS[name])
-            run_direg("train", "--out", str(run), *steps, *extra)
+            run_direg("train", "--out", str(run), *steps, *VARIANTS[name])
     cfg = DiregConfig()
     _, table = test_pairs(cfg, TABLE_PAIRS)
     _, held = test_pairs(cfg, args.held_out, held_out=True)
@@ -108,7 +104,7 @@ def main() -> None:
         best = run / "best.pt"
         s = score(best, table, rot, cfg)
         h = score(best, held, rotated_copy(held, seed=1), cfg)
-        speed = measure(table[:40], *VARIANTS[name], rate)
+        speed = measure(table[:40], *_widths(VARIANTS[name]), rate)
         figures[name] = {
             "table": s,
             "held_out": h,
@@ -135,8 +131,7 @@ def main() -> None:
     print(f"\n{args.steps} training steps each\n")
     print(markdown_table(header, rows))
     speed_rows = []
-    for name, (enc, dec) in VARIANTS.items():
-        extra = [] if name == "default" else _widths(enc, dec)
+    for name, extra in VARIANTS.items():
         sp = train_speed(args.work / f"speed_{name}", args.speed_steps, extra)
         figures[name]["train_speed"] = sp
         ms = sp["ms"]
