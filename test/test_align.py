@@ -272,7 +272,10 @@ def test_direg_align_writes_graph_trajectories_and_report(bags: Path, tmp_path: 
         assert files == ["drive_0.tum", "drive_1.tum"]
     summary = json.loads((out / "align.json").read_text())
     assert set(summary["errors"]) == {"gnss", "odometry", "optimised"}
-    assert summary["untied"]["tied_scans"] <= 40 and "stretches" in summary["untied"]
+    untied = summary["untied"]
+    assert untied["scans_in_stretches"] == sum(s["scans"] for s in untied["stretches"])
+    assert all(s["length_m"] >= untied["min_length_m"] for s in untied["stretches"])
+    assert f"{untied['tied_scans']} of 40 scans are tied" in (out / "report.md").read_text()
     assert summary["edges"]["odometry"]["pairs"] == 2 * (19 + 18)  # gaps 1 and 2
     assert "| optimised |" in (out / "report.md").read_text()
     assert (out / "trajectories.png").stat().st_size > 10_000
