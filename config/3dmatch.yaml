@@ -7,6 +7,9 @@ voxel:
   feature_fields: []            # constant ones
   feature_offset: []
   feature_scale: []
+model:                          # FCGF's widths: the narrower default is measured on radar only
+  encoder_channels: [32, 64, 128, 256]
+  decoder_channels: [64, 64, 64, 128]
 matching:
   top_k: 1
 ransac:

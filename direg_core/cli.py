@@ -20,14 +20,23 @@ def _config(args: argparse.Namespace) -> Any:
     return load_config(args.config, parse_overrides(getattr(args, "set", None)))
 
 
+def _preset_list() -> str:
+    from direg_core.errors import ConfigError
+    from direg_core.presets import preset_names
+
+    try:
+        return ", ".join(preset_names())
+    except ConfigError:  # no config folder: load_config says so when one is named
+        return "none found"
+
+
 def _add_config_args(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--config",
         default=None,
         metavar="NAME_OR_FILE",
-        help="a YAML file or a shipped preset: paper (the paper's radar setting), "
-        "3dmatch, oxford (default: none, the built-in radar setting; "
-        "`direg config` prints it)",
+        help=f"a YAML file or a shipped preset ({_preset_list()}; paper: the paper's radar "
+        "setting; default: none, the built-in radar setting; `direg config` prints it)",
     )
     p.add_argument(
         "--set",

@@ -42,8 +42,11 @@ class ModelConfig:
     """FCGF ResUNetBN2C layout."""
 
     out_channels: int = 32
-    encoder_channels: list[int] = field(default_factory=lambda: [32, 64, 128, 256])
-    decoder_channels: list[int] = field(default_factory=lambda: [64, 64, 64, 128])
+    # Narrower than FCGF's 32-64-128-256 / 64-64-64-128 (config/wide.yaml) at strides 4 and 8,
+    # which hold most of its arithmetic: on radar it scored the same after 4,000 steps (85.0
+    # against 84.0 % RR) and trains 1.6x faster (docs/RESULTS.md, 2026-12-20).
+    encoder_channels: list[int] = field(default_factory=lambda: [32, 64, 64, 128])
+    decoder_channels: list[int] = field(default_factory=lambda: [64, 64, 64, 64])
     conv1_kernel_size: int = 5
     bn_momentum: float = 0.05
     normalize_feature: bool = True

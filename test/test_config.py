@@ -13,31 +13,34 @@ from direg_core.errors import ConfigError
 CONFIG = Path(__file__).resolve().parents[1] / "config"
 
 
-@pytest.mark.parametrize("name", ["paper", "3dmatch", "oxford", "narrow"])
+@pytest.mark.parametrize("name", ["paper", "3dmatch", "oxford", "wide"])
 def test_shipped_presets_load_by_name_and_by_path(name):
     cfg = load_config(name)
     assert cfg.voxel.dim in (2, 3)
     assert load_config(CONFIG / f"{name}.yaml") == cfg == load_config(f"{name}.yaml")
 
 
-def test_the_narrow_preset_changes_only_the_network_widths_and_builds_that_network():
+def test_the_wide_preset_changes_only_the_network_widths_and_builds_fcgfs_network():
     from direg_core.model import build_model
 
-    narrow, default = load_config("narrow"), DiregConfig()
-    assert (narrow.model.encoder_channels, narrow.model.decoder_channels) == (
-        [32, 64, 64, 128],
-        [64, 64, 64, 64],
+    wide, default = load_config("wide"), DiregConfig()
+    assert (wide.model.encoder_channels, wide.model.decoder_channels) == (
+        [32, 64, 128, 256],
+        [64, 64, 64, 128],
     )
     widths = {"encoder_channels": None, "decoder_channels": None}
-    assert {**to_dict(narrow)["model"], **widths} == {**to_dict(default)["model"], **widths}
-    assert {k: v for k, v in to_dict(narrow).items() if k != "model"} == {
+    assert {**to_dict(wide)["model"], **widths} == {**to_dict(default)["model"], **widths}
+    assert {k: v for k, v in to_dict(wide).items() if k != "model"} == {
         k: v for k, v in to_dict(default).items() if k != "model"
     }
-    model = build_model(narrow)
-    assert model.enc4.conv.weight.shape[2] == 128 and model.final.weight.shape[1] == 64
-    assert sum(p.numel() for p in model.parameters()) < 0.4 * sum(
-        p.numel() for p in build_model(default).parameters()
+    model = build_model(wide)
+    assert model.enc4.conv.weight.shape[2] == 256 and model.final.weight.shape[1] == 64
+    assert sum(p.numel() for p in build_model(default).parameters()) < 0.4 * sum(
+        p.numel() for p in model.parameters()
     )
+    # The paper's and the 3-D presets keep FCGF's widths, which their figures were measured with.
+    for name in ("paper", "3dmatch"):
+        assert load_config(name).model == wide.model
 
 
 def test_defaults_are_the_product_radar_setting():
@@ -56,6 +59,8 @@ def test_defaults_are_the_product_radar_setting():
     assert (t.rival_negatives, t.rival_weight, t.overlap_teacher) == (True, 2.0, True)
     assert (t.teacher_top_k, t.teacher_refine_thresholds) == (1, [1.0])
     assert t.num_threads == 0  # automatic split of the cores (direg_core.threads)
+    m = c.model  # narrower than FCGF at strides 4 and 8 (config/wide.yaml: FCGF's widths)
+    assert (m.encoder_channels, m.decoder_channels) == ([32, 64, 64, 128], [64, 64, 64, 64])
 
 
 def test_paper_preset_holds_the_paper_settings():
@@ -89,7 +94,7 @@ def test_paper_preset_holds_the_paper_settings():
 
 def test_an_unknown_preset_or_a_missing_file_is_an_error_naming_the_presets(tmp_path):
     # No silent fallback to the defaults (an installed direg once trained with other values).
-    presets = r"radar.*presets \['3dmatch', 'narrow', 'oxford', 'paper'\]"
+    presets = r"radar.*presets \['3dmatch', 'oxford', 'paper', 'wide'\]"
     with pytest.raises(ConfigError, match=presets):
         load_config("radar")
     with pytest.raises(ConfigError, match="nope.yaml"):
@@ -211,3 +216,15 @@ def test_cross_field_checks_name_the_option(override, match):
 def test_a_stop_duration_that_is_not_min_max_is_an_error_naming_it(value):
     with pytest.raises(ConfigError, match=r"sim.fleet.stop_duration needs \[min, max\]"):
         load_config(None, {"sim": {"fleet": {"stop_duration": value}}})
+
+
+def test_the_config_option_help_lists_every_shipped_preset(capsys):
+    # The list comes from config/, so a new preset never goes missing from --help.
+    from direg_core.cli import main
+    from direg_core.presets import preset_names
+
+    with pytest.raises(SystemExit):
+        main(["train", "--help"])
+    out = " ".join(capsys.readouterr().out.split())
+    assert "wide" in preset_names()
+    assert ", ".join(preset_names()) in out

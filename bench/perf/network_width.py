@@ -2,11 +2,12 @@
 
 The default world's table pairs (``bench.common.test_pairs``), voxelised as the Registrar does,
 go through the ResUNet (both clouds of a pair in one batched forward, as ``register_many`` does)
-with the default widths and narrower ones. Per variant: the median pair forward (ms, one thread,
-untrained weights: the cost does not depend on them), the GEMM work of the per-tap matrix products
-(MFLOP per pair, from the profiler's shapes), the share of that work at each stride, and the time
-an ideal GEMM rate would need for it (the rate is measured here on a matrix product of the same
-size class). What a pair costs beyond that is per-op overhead (gathers, scatters, BN, dispatch).
+with FCGF's widths, the default ones and narrower ones. Per variant: the median pair forward (ms,
+one thread, untrained weights: the cost does not depend on them), the GEMM work of the per-tap
+matrix products (MFLOP per pair, from the profiler's shapes), the share of that work at each
+stride, and the time an ideal GEMM rate would need for it (the rate is measured here on a matrix
+product of the same size class). What a pair costs beyond that is per-op overhead (gathers,
+scatters, BN, dispatch).
 
     python -m bench.perf.network_width [--pairs 40] [--threads 1]
 
@@ -38,7 +39,8 @@ from direg_core.model import build_model
 from direg_core.model.features import extract_features
 from direg_core.registrar import Registrar
 
-# (encoder, decoder) channels; the first is the default (config.py: ModelConfig).
+# (encoder, decoder) channels, widest first: FCGF's (config/wide.yaml), two steps down to the
+# default (config.py: ModelConfig), and one narrower still.
 WIDTHS = [
     ([32, 64, 128, 256], [64, 64, 64, 128]),
     ([32, 64, 128, 128], [64, 64, 64, 128]),
@@ -149,7 +151,7 @@ def main() -> None:
     )
     print(
         "\nMFLOP per pair by the products' inner size (input channels; taps x channels "
-        "for im2col), default widths:",
+        "for im2col), FCGF's widths:",
         rows[0]["mflop_by_inner_size"],
     )
     write_json(args, {"gemm_gflops": rate, "widths": rows})

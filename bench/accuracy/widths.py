@@ -1,22 +1,21 @@
-"""What a narrower network costs in accuracy and gives in speed, on the same training budget.
+"""What the default network's narrower widths cost in accuracy and give in speed, same budget.
 
-The default widths (``model.encoder_channels`` 32-64-128-256, ``decoder_channels`` 64-64-64-128)
-against the ``narrow`` preset's narrower coarse levels (``config/narrow.yaml``;
-``bench.perf.network_width`` shows that the coarse levels hold most of the arithmetic). Each
-variant is trained as direg's default run with only its preset added (``--steps``, default
-4,000; the default's run is shared with ``bench.accuracy.supervised_reference`` in
-``--baseline``), and its ``best.pt`` (chosen without
-ground truth) is scored with the bench protocol on the 200 table pairs, their rotated copies and
-the 500 held-out pairs. Beside it: the median pair forward on one thread (``network_width``'s
-measure), and the training step of ``direg train`` with its defaults (the teacher in its labeller
-process on the second core) over ``--speed-steps`` steps: the stage times of the last logging
-window and the student's loop (data + waiting for labels + forward and loss + backward and EMA),
-which sets the pace.
+The default widths (``model.encoder_channels`` 32-64-64-128, ``decoder_channels`` 64-64-64-64)
+against FCGF's, the ``wide`` preset (``config/wide.yaml``: 128 and 256 channels at strides 4 and
+8, which ``bench.perf.network_width`` shows hold most of the arithmetic). Each variant is trained
+as direg's default run with only its preset added (``--steps``, default 4,000; the default's run
+is shared with ``bench.accuracy.supervised_reference`` in ``--baseline``; a run whose checkpoint
+holds other widths is trained again), and its ``best.pt`` (chosen without ground truth) is scored
+with the bench protocol on the 200 table pairs, their rotated copies and the 500 held-out pairs.
+Beside it: the median pair forward on one thread (``network_width``'s measure), and the training
+step of ``direg train`` with its defaults (the teacher in its labeller process on the second
+core) over ``--speed-steps`` steps: the stage times of the last logging window and the student's
+loop (data + waiting for labels + forward and loss + backward and EMA), which sets the pace.
 
-    python -m bench.accuracy.narrow_network [--steps 4000] [--work runs/width]
+    python -m bench.accuracy.widths [--steps 4000] [--work runs/width]
         [--baseline runs/gen/direg] [--speed-steps 400]
 
-Figures: printed, and as JSON in ``--json`` (default runs/bench/narrow_network.json).
+Figures: printed, and as JSON in ``--json`` (default runs/bench/widths.json).
 """
 
 from __future__ import annotations
@@ -43,15 +42,32 @@ from bench.common import (
 from bench.perf.network_width import _gemm_rate, measure
 
 # name: the ``direg train`` arguments of the variant (a preset of config/, or none).
-VARIANTS = {"default": [], "narrow": ["--config", "narrow"]}
+VARIANTS = {"default": [], "wide": ["--config", "wide"]}
+
+
+def _model(extra: list[str]) -> Any:
+    """The model config of a variant, read from its preset."""
+    from direg_core.config import DiregConfig, load_config
+
+    return load_config(extra[1]).model if extra else DiregConfig().model
 
 
 def _widths(extra: list[str]) -> tuple[list[int], list[int]]:
-    """The (encoder, decoder) widths of a variant, read from its config."""
-    from direg_core.config import DiregConfig, load_config
-
-    m = load_config(extra[1]).model if extra else DiregConfig().model
+    """The (encoder, decoder) widths of a variant."""
+    m = _model(extra)
     return m.encoder_channels, m.decoder_channels
+
+
+def _trained(run: Path, steps: int, extra: list[str]) -> bool:
+    """Whether ``run`` holds this variant's network trained for ``steps`` steps."""
+    from direg_core.errors import DiregError
+    from direg_core.training.checkpoint import load_checkpoint
+
+    try:
+        ckpt = load_checkpoint(run / "last.pt")
+    except DiregError:  # missing or unreadable: train it
+        return False
+    return ckpt.step == steps and ckpt.config.model == _model(extra)
 
 
 STAGES = ("t_data", "t_label_wait", "t_student_fwd_loss", "t_backward_ema")
@@ -83,14 +99,14 @@ def main() -> None:
     ap.add_argument("--work", type=Path, default=RUNS / "width")
     ap.add_argument("--baseline", type=Path, default=RUNS / "gen" / "direg")
     ap.add_argument("--speed-steps", type=int, default=400)
-    add_json_arg(ap, "narrow_network")
+    add_json_arg(ap, "widths")
     args = ap.parse_args()
     from direg_core.config import DiregConfig
 
     runs = {name: args.work / name for name in VARIANTS}
     runs["default"] = args.baseline
     for name, run in runs.items():
-        if checkpoint_step(run / "last.pt") != args.steps:
+        if not _trained(run, args.steps, VARIANTS[name]):
             steps = ["--set", f"train.max_steps={args.steps}"]
             run_direg("train", "--out", str(run), *steps, *VARIANTS[name])
     cfg = DiregConfig()
