@@ -8,9 +8,10 @@ what lets ``overlap.py`` label the next step beside the student's half of this o
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 from torch import nn
@@ -35,6 +36,43 @@ class LabelledBatch:
     negatives: list[np.ndarray]
     rng: np.random.Generator  # the step's generator, part-used by augmentation; the loss goes on
     stats: StepStats
+
+
+def next_chunk_size(batch: int, kept: int, labelled: int, usable: int) -> int:
+    """Candidates to label next: a whole batch first, then as many as the step's usable share so
+    far says the batch still needs. A smaller chunk saves RANSAC and augmentation, which cost per
+    pair; one more network forward costs about as much for 4 pairs as for 8 (per-layer overhead)."""
+    if labelled == 0 or usable == 0:
+        return batch
+    return min(batch, math.ceil((batch - kept) * labelled / usable))
+
+
+T = TypeVar("T")
+
+
+def first_usable(
+    idx: np.ndarray,
+    batch: int,
+    accept_all: bool,
+    label_chunk: Callable[[np.ndarray], tuple[list[T], list[pl.PoseLabel]]],
+) -> tuple[list[tuple[T, pl.PoseLabel]], list[pl.PoseLabel]]:
+    """Label ``idx`` in order, a chunk at a time (``next_chunk_size``), until ``batch`` of them
+    are usable (or any, with ``accept_all``): the kept (item, label) pairs and every label made.
+    The same pairs as labelling all of ``idx`` and keeping the first usable ones, for less
+    teacher time."""
+    kept: list[tuple[T, pl.PoseLabel]] = []
+    made: list[pl.PoseLabel] = []
+    start = usable = 0
+    while start < len(idx) and len(kept) < batch:
+        size = next_chunk_size(batch, len(kept), len(made), usable)
+        items, labels = label_chunk(idx[start : start + size])
+        start += size
+        made += labels
+        usable += sum(lab.usable for lab in labels)
+        for item, lab in zip(items, labels, strict=True):
+            if (lab.usable or accept_all) and len(kept) < batch:
+                kept.append((item, lab))
+    return kept, made
 
 
 class StepLabeller:
@@ -66,25 +104,17 @@ class StepLabeller:
         stats = StepStats()
         idx = batch_indices(step, len(self.data), self.draw, tc.seed, self.rank, self.world_size)
         rng = step_rng(tc.seed, step, self.rank)
-        students: list[StudentPair] = []
-        labels: list[pl.PoseLabel] = []
-        candidates: list[pl.PoseLabel] = []
-        # The pool is labelled a batch at a time and stops once the batch is full: the same pairs
-        # as labelling all of it and keeping the first usable ones, for less teacher time.
-        for start in range(0, len(idx), tc.batch_size):
-            chunk = idx[start : start + tc.batch_size]
+
+        def label_chunk(chunk: np.ndarray) -> tuple[list[StudentPair], list[pl.PoseLabel]]:
             with stats.timer("data"):
                 chunk_students = [
                     self.data.student_pair(int(i), pair_rng(tc.seed, step, int(i))) for i in chunk
                 ]
-            chunk_labels = self.labels(chunk, chunk_students, stats, registrar)
-            candidates += chunk_labels
-            for s, lab in zip(chunk_students, chunk_labels):
-                if (lab.usable or self.pool == 1) and len(labels) < tc.batch_size:
-                    students.append(s)
-                    labels.append(lab)
-            if len(labels) == tc.batch_size:
-                break
+            return chunk_students, self.labels(chunk, chunk_students, stats, registrar)
+
+        kept, candidates = first_usable(idx, tc.batch_size, self.pool == 1, label_chunk)
+        students = [s for s, _ in kept]
+        labels = [lab for _, lab in kept]
         with stats.timer("data"):
             positives = [
                 pl.positive_pairs(
