@@ -9,7 +9,9 @@
    cross-drive edges replaced by slides of 4-20 m along the road (the target's x axis, either
    sign, covariance kept), solved with the Cauchy kernel (default), Huber and no kernel.
 4. What the graph allows: the same edges with their ground-truth poses (perfect registrations,
-   the same GNSS), and with GNSS almost off (sigma 1 km: only the graph's own shape).
+   the same GNSS), with GNSS almost off (sigma 1 km: only the graph's own shape), and with the
+   receiver's exact error model (``align.gnss_model=gauss_markov``); then the sigma added to every
+   registration edge (``align.model_sigma_m`` / ``_deg``), on the measured edges.
 5. Larger fleets (``--drives``, default 6 24): simulate, index and align each: time, RSS, ATE.
 6. Where the large errors are: per fleet, the scans tied to another drive by a trusted edge
    against the untied ones (``direg_core.mapping.coverage``).
@@ -166,17 +168,41 @@ def robustness(store: Path, out: Path) -> list[dict[str, Any]]:
     perfect = dataclasses.replace(
         graph, z=between(fleet.gt[graph.edges[:, 0]], fleet.gt[graph.edges[:, 1]])
     )
-    for label, g in (
-        ("ground-truth edge poses", perfect),
+    gauss_markov = dataclasses.replace(cfg, gnss_model="gauss_markov")
+    for label, g, c in (
+        ("ground-truth edge poses", perfect, cfg),
         (
             "ground-truth edge poses, GNSS sigma 1 km",
             dataclasses.replace(perfect, prior_information=np.diag([1e-6, 1e-6, 1e-6])),
+            cfg,
         ),
+        # The receiver's exact error model: it trusts GNSS more than the inflated priors do.
+        ("ground-truth edge poses, gauss_markov GNSS", perfect, gauss_markov),
     ):
-        sol = solve(g, cfg)
+        sol = solve(g, c)
         rows_out.append(
             {"kernel": f"cauchy ({label})", "wrong_fraction": 0.0, **_ate(sol.poses, fleet.gt)}
         )
+    return rows_out
+
+
+def edge_sigmas(store: Path, out: Path) -> list[dict[str, Any]]:
+    """The map against the sigma added to every registration edge (``align.model_sigma_m`` /
+    ``_deg``), on the same registrations."""
+    from direg_core.config import DiregConfig
+    from direg_core.mapping.align import build_graph
+    from direg_core.mapping.optimize import solve
+
+    fleet, rows, kinds, measured = _registrations(store, out)
+    rows_out = []
+    for sigma_m in (0.05, 0.1, 0.15):
+        for sigma_deg in (0.15, 0.3, 0.5):
+            cfg = dataclasses.replace(
+                DiregConfig().align, model_sigma_m=sigma_m, model_sigma_deg=sigma_deg
+            )
+            graph, _ = build_graph(fleet, rows, kinds, measured, cfg)
+            ate = _ate(solve(graph, cfg).poses, fleet.gt)
+            rows_out.append({"sigma_m": sigma_m, "sigma_deg": sigma_deg, **ate})
     return rows_out
 
 
@@ -324,6 +350,23 @@ def main() -> None:
                     f"{r['max']:.2f}",
                 ]
                 for r in figures["robustness"]
+            ],
+        )
+    )
+    figures["edge_sigmas"] = edge_sigmas(store, args.work / "align_6")
+    print("\n## The sigma added to every registration edge, default fleet (ATE RMSE / median)\n")
+    print(
+        markdown_table(
+            ["model_sigma_m", "model_sigma_deg", "ATE RMSE", "median", "max"],
+            [
+                [
+                    r["sigma_m"],
+                    r["sigma_deg"],
+                    f"{r['rmse']:.2f}",
+                    f"{r['median']:.2f}",
+                    f"{r['max']:.2f}",
+                ]
+                for r in figures["edge_sigmas"]
             ],
         )
     )

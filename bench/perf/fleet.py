@@ -113,8 +113,6 @@ def run_measured(code: str, args: list[str]) -> tuple[dict[str, Any], float]:
 
 
 def simulate_fleet(n: int, out: Path, workers: int) -> tuple[int, float]:
-    import inspect
-
     from direg_core.config import load_config, parse_overrides
     from direg_core.sim.record import simulate
 
@@ -125,8 +123,7 @@ def simulate_fleet(n: int, out: Path, workers: int) -> tuple[int, float]:
         t = m["timings_s"]
         return sum(d["scans"] for d in m["drives"]), float(t["world"] + t["drives"] + t["plot"])
     t0 = time.perf_counter()
-    kw = {"workers": workers} if "workers" in inspect.signature(simulate).parameters else {}
-    summary = simulate(cfg, out, **kw)
+    summary = simulate(cfg, out, workers=workers)
     return sum(d["scans"] for d in summary.drives), time.perf_counter() - t0
 
 
