@@ -40,8 +40,9 @@ class LabelledBatch:
 
 def next_chunk_size(batch: int, kept: int, labelled: int, usable: int) -> int:
     """Candidates to label next: a whole batch first, then as many as the step's usable share so
-    far says the batch still needs. A smaller chunk saves RANSAC and augmentation, which cost per
-    pair; one more network forward costs about as much for 4 pairs as for 8 (per-layer overhead)."""
+    far says the batch still needs. Labelling costs per pair (a radar forward ~12 ms plus ~10 ms
+    per pair on one core, RANSAC and augmentation per pair), so the extra chunk that a short one
+    sometimes leads to costs little (docs/RESULTS.md, 2026-12-20)."""
     if labelled == 0 or usable == 0:
         return batch
     return min(batch, math.ceil((batch - kept) * labelled / usable))
