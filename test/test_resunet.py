@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from direg_core.config import DiregConfig, ModelConfig
+from direg_core.config import DiregConfig, ModelConfig, load_config
 from direg_core.model import ResUNet, build_model, extract_features
 from direg_core.sparse import SparseTensor, batch_voxels
 from direg_core.voxelize import Voxels, voxelize_points
@@ -50,9 +50,10 @@ def test_output_rows_unit_norm_any_rotation(dim):
         torch.testing.assert_close(out.norm(dim=1), torch.ones(len(v)), rtol=0, atol=1e-5)
 
 
-def test_default_fcgf_layout_2d():
-    """The paper's ResUNetBN2C: 32-64-128-256 encoder, 64-64-64-128 decoder, 32-D output."""
-    model = build_model(DiregConfig()).eval()
+def test_fcgf_layout_2d():
+    """The paper's ResUNetBN2C (the ``wide`` preset's widths): 32-64-128-256 encoder,
+    64-64-64-128 decoder, 32-D output."""
+    model = build_model(load_config("wide")).eval()
     assert model.enc1.conv.weight.shape == (25, 1, 32)  # conv1 kernel 5, 2-D, rcs channel
     assert model.enc4.conv.weight.shape == (9, 128, 256)
     assert model.dec4.conv.weight.shape == (9, 256, 128) and model.dec4.conv.transposed
@@ -60,6 +61,17 @@ def test_default_fcgf_layout_2d():
     assert model.dec2.conv.weight.shape == (9, 64 + 64, 64)
     assert model.conv1_tr.weight.shape == (1, 64 + 32, 64)
     assert model.final.weight.shape == (1, 64, 32) and model.final.bias is not None
+    (out,) = extract_features(model, [_cloud(2, 400, seed=5)], "cpu")
+    assert out.shape[1] == 32
+
+
+def test_default_layout_2d_is_fcgfs_with_narrower_coarse_levels():
+    """The default: FCGF's layout, 64 and 128 channels at strides 4 and 8, decoder 64 wide."""
+    model = build_model(DiregConfig()).eval()
+    assert model.enc1.conv.weight.shape == (25, 1, 32)
+    assert model.enc4.conv.weight.shape == (9, 64, 128)
+    assert model.dec4.conv.weight.shape == (9, 128, 64) and model.dec4.conv.transposed
+    assert model.final.weight.shape == (1, 64, 32)
     (out,) = extract_features(model, [_cloud(2, 400, seed=5)], "cpu")
     assert out.shape[1] == 32
 
