@@ -371,3 +371,23 @@ def checkpoint_step(ckpt: Path) -> int | None:
         return load_checkpoint(ckpt).step
     except DiregError:
         return None
+
+
+def finished_run(run: Path, steps: int, train_args: Sequence[str] = ()) -> bool:
+    """Whether ``run/last.pt`` holds ``steps`` steps of the network that ``direg train
+    *train_args`` builds today. A run left by other defaults (the network widths changed on
+    2026-12-20) is trained again rather than scored as this one."""
+    from direg_core.config import load_config, parse_overrides
+    from direg_core.errors import DiregError
+    from direg_core.training.checkpoint import load_checkpoint
+
+    ap = argparse.ArgumentParser(add_help=False)
+    ap.add_argument("--config")
+    ap.add_argument("--set", action="append")
+    known, _ = ap.parse_known_args(list(train_args))
+    try:
+        ckpt = load_checkpoint(run / "last.pt")
+    except DiregError:  # missing or unreadable: train it
+        return False
+    model = load_config(known.config, parse_overrides(known.set)).model
+    return ckpt.step == steps and ckpt.config.model == model

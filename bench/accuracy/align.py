@@ -298,6 +298,11 @@ def larger_fleet(n: int, work: Path, ckpt: Path) -> dict[str, Any]:
     return _align(store, ckpt, work / f"align_{n}")
 
 
+def _ate_cells(r: dict[str, Any]) -> list[str]:
+    """An ATE row's RMSE, median and max (m), as the bench's tables print them."""
+    return [f"{r[k]:.2f}" for k in ("rmse", "median", "max")]
+
+
 def _fmt(v: Any) -> str:
     return f"{v:.2f}" if isinstance(v, float) else str(v)
 
@@ -342,13 +347,7 @@ def main() -> None:
         markdown_table(
             ["kernel", "wrong edges", "ATE RMSE", "median", "max"],
             [
-                [
-                    r["kernel"],
-                    f"{100 * r['wrong_fraction']:.0f} %",
-                    f"{r['rmse']:.2f}",
-                    f"{r['median']:.2f}",
-                    f"{r['max']:.2f}",
-                ]
+                [r["kernel"], f"{100 * r['wrong_fraction']:.0f} %", *_ate_cells(r)]
                 for r in figures["robustness"]
             ],
         )
@@ -358,16 +357,7 @@ def main() -> None:
     print(
         markdown_table(
             ["model_sigma_m", "model_sigma_deg", "ATE RMSE", "median", "max"],
-            [
-                [
-                    r["sigma_m"],
-                    r["sigma_deg"],
-                    f"{r['rmse']:.2f}",
-                    f"{r['median']:.2f}",
-                    f"{r['max']:.2f}",
-                ]
-                for r in figures["edge_sigmas"]
-            ],
+            [[r["sigma_m"], r["sigma_deg"], *_ate_cells(r)] for r in figures["edge_sigmas"]],
         )
     )
     figures["ablations"] = ablations(store, ckpt, args.work)
@@ -375,10 +365,7 @@ def main() -> None:
     print(
         markdown_table(
             ["variant", "ATE RMSE", "median", "max"],
-            [
-                [r["variant"], f"{r['rmse']:.2f}", f"{r['median']:.2f}", f"{r['max']:.2f}"]
-                for r in figures["ablations"]
-            ],
+            [[r["variant"], *_ate_cells(r)] for r in figures["ablations"]],
         )
     )
     for n in args.drives:

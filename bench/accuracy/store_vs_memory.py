@@ -25,6 +25,7 @@ from bench.common import (
     RUNS,
     add_json_arg,
     checkpoint_step,
+    finished_run,
     markdown_table,
     rotated_copy,
     run_direg,
@@ -52,7 +53,7 @@ def main() -> None:
     wall = {}
     for name, data in (("store", w / "store"), ("memory", w / "sim")):
         run = w / f"{name}_run"
-        if not (run / "best.pt").is_file() or checkpoint_step(run / "last.pt") != args.steps:
+        if not (run / "best.pt").is_file() or not finished_run(run, args.steps):
             wall[name] = run_direg("train", "--data", str(data), "--out", str(run), *steps)
     cfg = DiregConfig()
     _, test = test_pairs(cfg, args.pairs)

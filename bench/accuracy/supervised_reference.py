@@ -28,6 +28,7 @@ from bench.common import (
     TABLE_PAIRS,
     add_json_arg,
     checkpoint_step,
+    finished_run,
     markdown_table,
     rotated_copy,
     run_direg,
@@ -58,7 +59,7 @@ def main() -> None:
     wall: dict[str, float] = {}
     for name, extra in RUNS_OF.items():
         run = args.work / name
-        if checkpoint_step(run / "last.pt") != args.steps:
+        if not finished_run(run, args.steps, extra):
             steps = ["--set", f"train.max_steps={args.steps}"]
             wall[name] = run_direg("train", "--out", str(run), *steps, *extra)
     cfg = DiregConfig()

@@ -5,8 +5,9 @@ against FCGF's, the ``wide`` preset (``config/wide.yaml``: 128 and 256 channels 
 8, which ``bench.perf.network_width`` shows hold most of the arithmetic). Each variant is trained
 as direg's default run with only its preset added (``--steps``, default 4,000; the default's run
 is shared with ``bench.accuracy.supervised_reference`` in ``--baseline``; a run whose checkpoint
-holds other widths is trained again), and its ``best.pt`` (chosen without ground truth) is scored
-with the bench protocol on the 200 table pairs, their rotated copies and the 500 held-out pairs.
+holds other widths is trained again: ``bench.common.finished_run``), and its ``best.pt`` (chosen
+without ground truth) is scored with the bench protocol on the 200 table pairs, their rotated
+copies and the 500 held-out pairs.
 Beside it: the median pair forward on one thread (``network_width``'s measure), and the training
 step of ``direg train`` with its defaults (the teacher in its labeller process on the second
 core) over ``--speed-steps`` steps: the stage times of the last logging window and the student's
@@ -31,6 +32,7 @@ from bench.common import (
     TABLE_PAIRS,
     add_json_arg,
     checkpoint_step,
+    finished_run,
     markdown_table,
     rotated_copy,
     run_direg,
@@ -56,18 +58,6 @@ def _widths(extra: list[str]) -> tuple[list[int], list[int]]:
     """The (encoder, decoder) widths of a variant."""
     m = _model(extra)
     return m.encoder_channels, m.decoder_channels
-
-
-def _trained(run: Path, steps: int, extra: list[str]) -> bool:
-    """Whether ``run`` holds this variant's network trained for ``steps`` steps."""
-    from direg_core.errors import DiregError
-    from direg_core.training.checkpoint import load_checkpoint
-
-    try:
-        ckpt = load_checkpoint(run / "last.pt")
-    except DiregError:  # missing or unreadable: train it
-        return False
-    return ckpt.step == steps and ckpt.config.model == _model(extra)
 
 
 STAGES = ("t_data", "t_label_wait", "t_student_fwd_loss", "t_backward_ema")
@@ -106,7 +96,7 @@ def main() -> None:
     runs = {name: args.work / name for name in VARIANTS}
     runs["default"] = args.baseline
     for name, run in runs.items():
-        if not _trained(run, args.steps, VARIANTS[name]):
+        if not finished_run(run, args.steps, VARIANTS[name]):
             steps = ["--set", f"train.max_steps={args.steps}"]
             run_direg("train", "--out", str(run), *steps, *VARIANTS[name])
     cfg = DiregConfig()
