@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from direg_core.config import DiregConfig, ModelConfig, load_config
+from direg_core.errors import DiregInputError
 from direg_core.model import ResUNet, build_model, extract_features
 from direg_core.sparse import SparseTensor, batch_voxels
 from direg_core.voxelize import Voxels, voxelize_points
@@ -142,6 +143,43 @@ def test_backward_step_changes_weights_deterministically():
     a, b = one_step(), one_step()
     for k in a:
         torch.testing.assert_close(a[k], b[k], rtol=0, atol=0)
+
+
+def test_norm_groups_equal_one_forward_per_group():
+    """One train-mode forward with ``norm_groups`` gives what one forward per group gives: the
+    features, the gradients and the BatchNorm running statistics (as the student's step needs)."""
+    clouds = [_cloud(2, 300, seed=s) for s in (11, 12, 13, 14, 15)]
+    groups = (2, 3)
+
+    def run(grouped: bool) -> tuple[list[torch.Tensor], dict[str, torch.Tensor]]:
+        model = _model(2, seed=9).train()
+        if grouped:
+            feats = extract_features(model, clouds, "cpu", grad=True, norm_groups=groups)
+        else:
+            feats = extract_features(model, clouds[:2], "cpu", grad=True)
+            feats += extract_features(model, clouds[2:], "cpu", grad=True)
+        # A loss that ties the two groups, so every gradient depends on both.
+        (feats[0].mean(0) * feats[4].mean(0)).sum().backward()
+        state = {k: v.clone() for k, v in model.state_dict().items()}
+        state.update({f"grad.{n}": p.grad.clone() for n, p in model.named_parameters()})
+        return [f.detach() for f in feats], state
+
+    (f_one, s_one), (f_sep, s_sep) = run(True), run(False)
+    for a, b in zip(f_one, f_sep):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+    assert s_one.keys() == s_sep.keys()
+    for k in s_one:
+        torch.testing.assert_close(s_one[k], s_sep[k], rtol=1e-4, atol=1e-6, msg=k)
+    # Not a no-op: the whole batch as one group normalises differently.
+    whole = extract_features(_model(2, seed=9).train(), clouds, "cpu")
+    assert not torch.allclose(whole[0], f_one[0], atol=1e-3)
+
+
+def test_norm_groups_must_cover_the_batch():
+    clouds = [_cloud(2, 50, seed=s) for s in (1, 2, 3)]
+    for bad in [(1, 1), (2, 2), (3, 0)]:
+        with pytest.raises(DiregInputError, match="norm_groups"):
+            batch_voxels(clouds, norm_groups=bad)
 
 
 def test_gradcheck_tiny_network():

@@ -12,14 +12,19 @@ from direg_core.voxelize import Voxels
 
 
 def extract_features(
-    model: nn.Module, voxels: Sequence[Voxels], device: torch.device | str, grad: bool = False
+    model: nn.Module,
+    voxels: Sequence[Voxels],
+    device: torch.device | str,
+    grad: bool = False,
+    norm_groups: Sequence[int] = (),
 ) -> list[Tensor]:
     """Descriptors (M_i, out) of each cloud, row-aligned with its ``Voxels``, on ``device``.
 
     One forward over the whole batch. Autograd is off unless ``grad``; the model's train/eval
-    mode is the caller's (BatchNorm in train mode mixes statistics across the batch).
+    mode is the caller's (BatchNorm in train mode mixes statistics across the batch, or across
+    each of ``norm_groups``' groups of consecutive clouds, see ``batch_voxels``).
     """
-    x = batch_voxels(voxels, device)
+    x = batch_voxels(voxels, device, norm_groups)
     with torch.set_grad_enabled(grad):
         out = model(x)
     return split_rows(out, x.cache.batch_sizes)

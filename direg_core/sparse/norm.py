@@ -14,6 +14,9 @@ class BatchNorm(nn.Module):
     """BatchNorm over all voxels of the batch (``nn.BatchNorm1d`` on feats), as MinkowskiBatchNorm.
 
     ``momentum`` has torch's meaning (weight of the new batch statistic in the running average).
+    In train mode, a batch with ``norm_groups`` (see ``batch_voxels``) is normalised group by
+    group, and the running statistics take each group's in turn: the result of one forward per
+    group, in one forward (half the per-layer calls for the student's sources and targets).
     """
 
     def __init__(self, num_features: int, momentum: float = 0.1, eps: float = 1e-5) -> None:
@@ -21,16 +24,20 @@ class BatchNorm(nn.Module):
         self.bn = nn.BatchNorm1d(num_features, eps=eps, momentum=momentum)
 
     def forward(self, x: SparseTensor) -> SparseTensor:
-        if self.training and len(x) < 2:
+        if self.training and len(x.cache.norm_groups) > 1:
+            parts = x.feats.split(x.cache.group_rows(x.stride))
+            return x.replace(torch.cat([self._normalise(p) for p in parts]))
+        return x.replace(self._normalise(x.feats))
+
+    def _normalise(self, feats: torch.Tensor) -> torch.Tensor:
+        if self.training and len(feats) < 2:
             # Batch statistics of a single voxel are undefined (torch raises); a coarse level of
             # a tiny cloud can have one voxel, so use the running statistics, without updating them.
             bn = self.bn
-            return x.replace(
-                F.batch_norm(
-                    x.feats, bn.running_mean, bn.running_var, bn.weight, bn.bias, False, 0.0, bn.eps
-                )
+            return F.batch_norm(
+                feats, bn.running_mean, bn.running_var, bn.weight, bn.bias, False, 0.0, bn.eps
             )
-        return x.replace(self.bn(x.feats))
+        return self.bn(feats)
 
 
 class ReLU(nn.Module):

@@ -29,16 +29,31 @@ class CoordinateCache:
     ``coords[s]`` is the (M_s, 1 + D) coordinate set at stride ``s`` (row order defines the rows of
     every tensor at that stride); ``kernel_maps`` is filled lazily by ``sparse.kernel_map``.
     ``batch_sizes`` are the per-cloud row counts of the stride-1 set (rows are grouped by cloud).
+    ``norm_groups`` are the cloud counts of consecutive groups that BatchNorm normalises apart
+    (``()``: the whole batch is one group); see :meth:`group_rows`.
     """
 
     coords: dict[int, Tensor] = field(default_factory=dict)
     kernel_maps: dict[tuple[Any, ...], Any] = field(default_factory=dict)
     batch_sizes: tuple[int, ...] = ()
+    norm_groups: tuple[int, ...] = ()
 
     @property
     def dim(self) -> int:
         """Spatial dimension D."""
         return next(iter(self.coords.values())).shape[1] - 1
+
+    def group_rows(self, stride: int) -> list[int]:
+        """Row counts of the ``norm_groups`` in the set at ``stride`` (cached: one host sync per
+        stride). Every set is sorted by batch index first, so a group's rows are consecutive."""
+        key = ("norm_groups", stride)
+        if key not in self.kernel_maps:
+            per_cloud = torch.bincount(self.coords[stride][:, 0], minlength=len(self.batch_sizes))
+            ends = torch.cumsum(torch.tensor(self.norm_groups), 0)
+            bounds = torch.cumsum(per_cloud, 0)[ends - 1].tolist()
+            self.kernel_maps[key] = [b - a for a, b in zip([0] + bounds[:-1], bounds)]
+        rows: list[int] = self.kernel_maps[key]
+        return rows
 
 
 @dataclass(eq=False)
@@ -102,14 +117,25 @@ def cat(*tensors: SparseTensor) -> SparseTensor:
     return first.replace(torch.cat([t.feats for t in tensors], dim=1))
 
 
-def batch_voxels(voxels: Sequence[Voxels], device: torch.device | str = "cpu") -> SparseTensor:
+def batch_voxels(
+    voxels: Sequence[Voxels],
+    device: torch.device | str = "cpu",
+    norm_groups: Sequence[int] = (),
+) -> SparseTensor:
     """Concatenate voxelised clouds into one SparseTensor with a leading batch index.
 
     Row order is the concatenation of each ``Voxels``' rows, so :func:`split_rows` with
     ``[len(v) for v in voxels]`` (or ``tensor.cache.batch_sizes``) splits outputs back.
+    ``norm_groups`` (cloud counts, summing to ``len(voxels)``) makes BatchNorm in train mode
+    normalise each group of consecutive clouds on its own, as separate forwards would.
     """
     if len(voxels) == 0:
         raise DiregInputError("batch_voxels needs at least one Voxels")
+    if norm_groups and (sum(norm_groups) != len(voxels) or min(norm_groups) < 1):
+        raise DiregInputError(
+            f"norm_groups {list(norm_groups)} must be positive cloud counts summing to the "
+            f"batch's {len(voxels)} clouds"
+        )
     dims = {v.coords.shape[1] for v in voxels}
     chans = {v.features.shape[1] for v in voxels}
     if len(dims) != 1 or len(chans) != 1:
@@ -122,7 +148,7 @@ def batch_voxels(voxels: Sequence[Voxels], device: torch.device | str = "cpu") -
     batch = np.repeat(np.arange(len(voxels), dtype=np.int64), sizes)
     coords = np.concatenate([batch[:, None], np.concatenate([v.coords for v in voxels])], axis=1)
     feats = np.concatenate([v.features for v in voxels]).astype(np.float32, copy=False)
-    cache = CoordinateCache(batch_sizes=sizes)
+    cache = CoordinateCache(batch_sizes=sizes, norm_groups=tuple(norm_groups))
     return SparseTensor(
         torch.as_tensor(coords, dtype=torch.int64, device=device),
         torch.as_tensor(feats, device=device),

@@ -32,9 +32,10 @@ def student_step(
 ) -> None:
     """Student forward on the labelled pairs, hardest-contrastive loss, SGD step, EMA update.
 
-    Sources and targets go through two forwards, as FCGF's trainer does (BatchNorm statistics
-    per side); their rows are concatenated and positives offset, so negatives come from the whole
-    batch. A batch without a single positive skips the update (and the EMA step).
+    Sources and targets are normalised apart, as in FCGF's trainer, which runs two forwards
+    (BatchNorm statistics per side); here one forward does it with ``norm_groups``, which costs
+    fewer per-layer calls. Their rows are concatenated and positives offset, so negatives come
+    from the whole batch. A batch without a single positive skips the update (and the EMA step).
 
     ``student`` is what runs the forward (a DDP wrapper under torchrun); ``ema_student`` the bare
     module the teacher follows (default ``student``); ``after_step(ema_student)`` runs between the
@@ -67,8 +68,9 @@ def student_step(
         )
     with stats.timer("student_fwd_loss"):
         student.train()
-        f0 = torch.cat(extract_features(student, [s.source for s in sp], device, grad=True))
-        f1 = torch.cat(extract_features(student, [s.target for s in sp], device, grad=True))
+        clouds = [s.source for s in sp] + [s.target for s in sp]
+        feats = extract_features(student, clouds, device, grad=True, norm_groups=(len(sp),) * 2)
+        f0, f1 = torch.cat(feats[: len(sp)]), torch.cat(feats[len(sp) :])
         out = hardest_contrastive_loss(
             f0,
             f1,
