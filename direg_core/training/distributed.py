@@ -106,10 +106,10 @@ def restart_count() -> int:
 
 
 def wrap(model: nn.Module, device: str) -> nn.Module:
-    """The student as DDP sees it. ``static_graph``: each step runs two forwards (sources, then
-    targets, for BatchNorm per side, as FCGF) before one backward, which DDP allows only for a
-    graph it knows is fixed. Buffers start as rank 0's and are then averaged by ``sync_buffers``
-    after each step instead of broadcast in every forward."""
+    """The student as DDP sees it. ``static_graph``: every step is one forward (sources and
+    targets together, ``norm_groups``) and one backward through the same layers, so DDP can skip
+    its per-step search for unused parameters. Buffers start as rank 0's and are then averaged by
+    ``sync_buffers`` after each step instead of broadcast in every forward."""
     from torch.nn.parallel import DistributedDataParallel
 
     ids = [torch.device(device).index] if torch.device(device).type == "cuda" else None
