@@ -27,7 +27,8 @@ class CoordinateCache:
     """Coordinate sets per stride and kernel maps per (stride, kernel, dilation, kind) of one batch.
 
     ``coords[s]`` is the (M_s, 1 + D) coordinate set at stride ``s`` (row order defines the rows of
-    every tensor at that stride); ``kernel_maps`` is filled lazily by ``sparse.kernel_map``.
+    every tensor at that stride); ``kernel_maps`` holds what is derived from them, filled lazily by
+    key: kernel maps and coordinate indexes (``sparse.kernel_map``), group rows (``group_rows``).
     ``batch_sizes`` are the per-cloud row counts of the stride-1 set (rows are grouped by cloud).
     ``norm_groups`` are the cloud counts of consecutive groups that BatchNorm normalises apart
     (``()``: the whole batch is one group); see :meth:`group_rows`.
