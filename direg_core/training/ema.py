@@ -43,7 +43,9 @@ def update_teacher(teacher: nn.Module, student: nn.Module, alpha: float) -> None
     # Two whole-list (foreach) calls instead of two calls per tensor: 5.7 -> 4.3 ms per update
     # of the default network on one CPU thread.
     t_params = dict(teacher.named_parameters())
-    pairs = [(t_params[name], p_s.detach()) for name, p_s in student.named_parameters()]
+    pairs: list[tuple[torch.Tensor, torch.Tensor]] = [
+        (t_params[name], p_s.detach()) for name, p_s in student.named_parameters()
+    ]
     t_bufs = dict(teacher.named_buffers())
     for name, b_s in student.named_buffers():
         b_t = t_bufs[name]
