@@ -41,7 +41,7 @@ from bench.common import (
     test_pairs,
     write_json,
 )
-from bench.perf.network_width import _gemm_rate, measure
+from bench.perf.network_width import gemm_rate, measure
 
 # name: the ``direg train`` arguments of the variant (a preset of config/, or none).
 VARIANTS = {"default": [], "wide": ["--config", "wide"]}
@@ -104,7 +104,7 @@ def main() -> None:
     _, held = test_pairs(cfg, args.held_out, held_out=True)
     rot = rotated_copy(table, seed=1)
     set_threads(1)  # the forward's timing: one thread, as bench.perf.network_width
-    rate = _gemm_rate()
+    rate = gemm_rate()
     rows, figures = [], {}
     for name, run in runs.items():
         best = run / "best.pt"

@@ -49,7 +49,7 @@ WIDTHS = [
 ]
 
 
-def _gemm_rate() -> float:
+def gemm_rate() -> float:
     """GFLOP/s of one thread on a (64 x 128) @ (128 x 128) product, the size of a coarse tap."""
     a, b = torch.randn(64, 128), torch.randn(128, 128)
     for _ in range(50):
@@ -118,7 +118,7 @@ def main() -> None:
     args = ap.parse_args()
     set_threads(args.threads)
     _, pairs = test_pairs(DiregConfig(), args.pairs)
-    rate = _gemm_rate()
+    rate = gemm_rate()
     rows = [measure(pairs, enc, dec, rate) for enc, dec in WIDTHS]
     print(
         f"\none thread; GEMM rate on a 64x128x128 product: {rate:.1f} GFLOP/s; "

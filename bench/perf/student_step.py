@@ -32,7 +32,7 @@ import torch
 from torch.profiler import ProfilerActivity, profile
 
 from bench.common import add_json_arg, add_threads_arg, markdown_table, set_threads, write_json
-from bench.perf.network_width import _gemm_rate
+from bench.perf.network_width import gemm_rate
 from direg_core.config import DiregConfig
 from direg_core.model import build_model, extract_features
 from direg_core.sources import training_pairs
@@ -109,7 +109,7 @@ def main() -> None:
     cfg = DiregConfig()
     batches = student_batches(cfg, args.batches, args.batch)
     model = build_model(cfg).train()
-    rate = _gemm_rate()
+    rate = gemm_rate()
     mflop = float(np.mean([gemm_mflop(model, b) for b in batches]))
     variants = {"two forwards": two_forwards, "one forward": one_forward}
     times = timed(variants, model, batches, args.reps)

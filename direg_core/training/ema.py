@@ -43,17 +43,19 @@ def update_teacher(teacher: nn.Module, student: nn.Module, alpha: float) -> None
     # Two whole-list (foreach) calls instead of two calls per tensor: 5.7 -> 4.3 ms per update
     # of the default network on one CPU thread.
     t_params = dict(teacher.named_parameters())
-    pairs: list[tuple[torch.Tensor, torch.Tensor]] = [
-        (t_params[name], p_s.detach()) for name, p_s in student.named_parameters()
-    ]
+    targets: list[torch.Tensor] = []
+    sources: list[torch.Tensor] = []
+    for name, p_s in student.named_parameters():
+        targets.append(t_params[name])
+        sources.append(p_s.detach())
     t_bufs = dict(teacher.named_buffers())
     for name, b_s in student.named_buffers():
         b_t = t_bufs[name]
         if b_t.is_floating_point():
-            pairs.append((b_t, b_s))
+            targets.append(b_t)
+            sources.append(b_s)
         else:
             b_t.copy_(b_s)
-    if pairs:
-        targets, sources = [t for t, _ in pairs], [s for _, s in pairs]
+    if targets:
         torch._foreach_mul_(targets, alpha)
         torch._foreach_add_(targets, sources, alpha=1.0 - alpha)
