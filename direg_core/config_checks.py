@@ -108,6 +108,11 @@ def validate(cfg: DiregConfig) -> None:
         raise ConfigError(
             f"align.odometry_icp_m must be >= 0 (0: no ICP), got {cfg.align.odometry_icp_m}"
         )
+    if not cfg.align.gnss_prior_scale > 0:
+        raise ConfigError(
+            f"align.gnss_prior_scale must be > 0 (1: the inflated fixes as they are), "
+            f"got {cfg.align.gnss_prior_scale}"
+        )
     stop = cfg.sim.fleet.stop_duration
     if len(stop) != 2 or not 0 <= stop[0] <= stop[1]:
         raise ConfigError(

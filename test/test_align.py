@@ -176,11 +176,20 @@ def test_a_slid_odometry_edge_is_gated_and_its_step_bridged_by_gnss() -> None:
 
 def test_gnss_fixes_are_inflated_for_their_correlation_time() -> None:
     fleet = _fleet()  # 0.3 s between scans
-    receiver = AlignConfig(gnss_bias_m=1.2, gnss_walk_m=1.6, gnss_tau_s=30.0)
+    receiver = AlignConfig(gnss_bias_m=1.2, gnss_walk_m=1.6, gnss_tau_s=30.0, gnss_prior_scale=1)
     info = gnss_information(fleet, receiver)
     assert np.isclose(1 / np.sqrt(info[0, 0]), 2.0 * np.sqrt(2 * 30.0 / 0.3))  # hypot(1.2, 1.6)
     plain = gnss_information(fleet, dataclasses.replace(receiver, gnss_tau_s=0.0))
     assert np.isclose(1 / np.sqrt(plain[0, 0]), 2.0)
+    # align.gnss_prior_scale scales every axis's sigma, after the inflation
+    scaled = gnss_information(fleet, dataclasses.replace(receiver, gnss_prior_scale=0.5))
+    assert np.allclose(scaled, 4.0 * info)
+    assert AlignConfig().gnss_prior_scale == 0.5  # the default: docs/RESULTS.md, 2026-12-24
+    from direg_core.config import DiregConfig, with_overrides
+    from direg_core.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="align.gnss_prior_scale must be > 0"):
+        with_overrides(DiregConfig(), {"align.gnss_prior_scale": 0.0})
 
 
 def test_a_retired_gnss_option_names_its_replacement_and_old_checkpoints_load() -> None:

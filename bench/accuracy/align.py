@@ -95,7 +95,8 @@ def _ate(poses: np.ndarray, gt: np.ndarray) -> dict[str, float]:
     return ate(poses, gt)
 
 
-def _registrations(store: Path, out: Path) -> tuple[Any, np.ndarray, np.ndarray, Any]:
+def load_registrations_of(store: Path, out: Path) -> tuple[Any, np.ndarray, np.ndarray, Any]:
+    """(fleet, pair rows, edge kinds, Measured) of a finished ``direg align --out`` run."""
     from direg_core.mapping.align import REGISTRATIONS, Fleet
     from direg_core.mapping.edges import load_registrations
     from direg_core.store.scan_store import ScanStore
@@ -110,12 +111,14 @@ def _registrations(store: Path, out: Path) -> tuple[Any, np.ndarray, np.ndarray,
 
 def edge_quality(store: Path, out: Path) -> list[dict[str, Any]]:
     """Per edge kind (and odometry gap): pairs, registered, right (RTE < 0.5 m and RRE < 1 deg
-    against ground truth), heading error of the right ones, and what the gates keep."""
+    against ground truth), the right ones' heading error (std), mean error (x, y in the
+    reference scan's frame; heading) and heading error per radian of turn, and what the gates
+    keep."""
     from direg_core.config import DiregConfig
     from direg_core.mapping.edges import gate
     from direg_core.mapping.graph import EDGE_KINDS, between, wrap
 
-    fleet, rows, kinds, m = _registrations(store, out)
+    fleet, rows, kinds, m = load_registrations_of(store, out)
     keep, _ = gate(rows, kinds, fleet.gnss, m, DiregConfig().align)
     gt = between(fleet.gt[rows[:, 1]], fleet.gt[rows[:, 0]])
     rte = np.linalg.norm(m.z[:, :2] - gt[:, :2], axis=1)
@@ -126,8 +129,14 @@ def edge_quality(store: Path, out: Path) -> list[dict[str, Any]]:
     groups = [(f"odometry, gap {g}", (kinds == 0) & (gap == g)) for g in np.unique(gap[kinds == 0])]
     groups.append(("cross-drive", kinds == EDGE_KINDS.index("cross_drive")))
     groups.append(("facing (opposite directions)", kinds == EDGE_KINDS.index("facing")))
+    err = m.z - gt
+    err[:, 2] = wrap(err[:, 2])
     out_rows = []
     for name, sel in groups:
+        r = sel & right
+        # A bias (mean error, or a heading error that grows with the turn) adds up along a
+        # drive, where zero-mean noise partly cancels: the odometry chain's drift.
+        slope = np.polyfit(gt[r, 2], err[r, 2], 1)[0] if r.sum() > 2 else float("nan")
         out_rows.append(
             {
                 "edges": name,
@@ -135,9 +144,11 @@ def edge_quality(store: Path, out: Path) -> list[dict[str, Any]]:
                 "registered": int((sel & m.ok).sum()),
                 "right": int((sel & right).sum()),
                 "wrong_over_1m": int((sel & wrong).sum()),
-                "right_heading_std_deg": float(
-                    np.degrees(np.std(wrap(m.z[sel & right, 2] - gt[sel & right, 2])))
-                ),
+                "right_heading_std_deg": float(np.degrees(np.std(err[r, 2]))),
+                "right_mean_error_x_cm": float(100 * np.mean(err[r, 0])),
+                "right_mean_error_y_cm": float(100 * np.mean(err[r, 1])),
+                "right_mean_heading_error_deg": float(np.degrees(np.mean(err[r, 2]))),
+                "heading_error_per_turn": float(slope),
                 "gates_keep_right": int((sel & right & keep).sum()),
                 "gates_keep_wrong": int((sel & wrong & keep).sum()),
             }
@@ -151,7 +162,7 @@ def robustness(store: Path, out: Path) -> list[dict[str, Any]]:
     from direg_core.mapping.graph import between
     from direg_core.mapping.optimize import solve
 
-    fleet, rows, kinds, measured = _registrations(store, out)
+    fleet, rows, kinds, measured = load_registrations_of(store, out)
     cfg = DiregConfig().align
     graph, _ = build_graph(fleet, rows, kinds, measured, cfg)
     rows_out = []
@@ -193,7 +204,7 @@ def edge_sigmas(store: Path, out: Path) -> list[dict[str, Any]]:
     from direg_core.mapping.align import build_graph
     from direg_core.mapping.optimize import solve
 
-    fleet, rows, kinds, measured = _registrations(store, out)
+    fleet, rows, kinds, measured = load_registrations_of(store, out)
     rows_out = []
     for sigma_m in (0.05, 0.1, 0.15):
         for sigma_deg in (0.15, 0.3, 0.5):
@@ -272,7 +283,7 @@ def untied(store: Path, out: Path) -> dict[str, Any]:
     from direg_core.mapping.report import aligned_errors
 
     summary = json.loads((out / "align.json").read_text())
-    fleet, rows, kinds, m = _registrations(store, out)
+    fleet, rows, kinds, m = load_registrations_of(store, out)
     res = solve_fleet(fleet, rows, kinds, m, DiregConfig().align)
     err = aligned_errors(res.solution.poses, fleet)
     tied = tied_scans(res.graph, res.solution.edge_weight)

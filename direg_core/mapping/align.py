@@ -82,7 +82,7 @@ def gnss_information(fleet: Fleet, cfg: AlignConfig) -> np.ndarray:
     """3x3 information of one GNSS fix as an independent prior (``align.gnss_model``
     independent, and graph.g2o): the total sigma of the receiver's model, inflated for the walk's
     correlation time over the fleet's median scan period, so that the fixes within it count as
-    one measurement."""
+    one measurement, then scaled by ``align.gnss_prior_scale``."""
     model = GnssErrorModel.of(cfg)
     sigma = model.total
     t = fleet.table
@@ -91,7 +91,7 @@ def gnss_information(fleet: Fleet, cfg: AlignConfig) -> np.ndarray:
     dt = np.diff(t.stamp[order])[same] / 1e9
     if len(dt) and np.median(dt) > 0:
         sigma = sigma * np.sqrt(np.maximum(1.0, 2 * model.tau / float(np.median(dt))))
-    return np.diag(1.0 / sigma**2)
+    return np.diag(1.0 / (cfg.gnss_prior_scale * sigma) ** 2)
 
 
 def bridges(fleet: Fleet, edges: np.ndarray, kind: np.ndarray) -> np.ndarray:

@@ -53,6 +53,12 @@ class AlignConfig:
     # against 0.77 m ATE) but worse on the default fleet (0.87 against 0.65 m), and its solve is
     # 25-100x slower (docs/RESULTS.md, 2026-12-20).
     gnss_model: Literal["independent", "gauss_markov"] = "independent"
+    # A factor on the independent fixes' inflated sigma (graph.g2o's priors too; 1: the inflation
+    # alone). Trusting the fixes 2x more than the inflation says gave better maps on both
+    # simulated fleets (ATE 0.76 -> 0.59 m on 6 drives, 0.74 -> 0.63 m on 24; 2x less: 1.34 m):
+    # the ties bind the drives to each other, and only GNSS holds the bundle's shape
+    # (docs/RESULTS.md, 2026-12-24).
+    gnss_prior_scale: float = 0.5
     # Added to every registration edge's covariance (x, y; heading): the inlier covariance only
     # knows the points' scatter (a few cm), not the model's error (a good pose is within ~0.2 m).
     model_sigma_m: float = 0.1

@@ -1,0 +1,107 @@
+"""How much the fleet graph should trust its registration edges against the GNSS fixes.
+
+1. A grid: ``align.model_sigma_deg`` (the heading sigma added to every registration edge) by a
+   factor on the GNSS fixes' sigma (``--gnss-scales``; 1 = the default inflated priors), each
+   solved on the same registrations.
+2. Variance components: each edge kind's covariance rescaled from the graph's own residuals.
+For 2: ``direg align`` states each registration edge's covariance as the inliers' Gauss-Newton
+covariance plus ``align.model_sigma_m`` / ``model_sigma_deg``. A way to set them without ground
+truth is to rescale each edge kind's covariance until its whitened residuals at the solution
+have unit variance per degree of freedom (position and heading apart; edges the Cauchy kernel
+still trusts, weight >= 0.5), solving again after each round; per round, each kind's chi²/dof.
+
+Both read the registrations of a finished ``direg align`` run; ATE is against ground truth, so
+this is a diagnostic, not a way to choose options on a real fleet.
+
+    python -m bench.experiments.graph_weights --store STORE --align ALIGN_OUT [--rounds 4]
+
+(the default fleet: ``--store runs/store_vs_memory/store --align runs/align/align_6``, as
+``bench.accuracy.align`` leaves them).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from bench.accuracy.align import load_registrations_of
+from bench.common import add_json_arg, markdown_table, write_json
+from direg_core.config import DiregConfig
+from direg_core.evaluation.trajectory import ate
+from direg_core.mapping.align import build_graph
+from direg_core.mapping.graph import EDGE_KINDS, between
+from direg_core.mapping.optimize import solve
+
+CALIBRATED = ("odometry", "cross_drive", "facing")  # the GNSS bridges keep their stated sigma
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    ap.add_argument("--store", type=Path, required=True)
+    ap.add_argument("--align", type=Path, required=True, help="a direg align --out folder")
+    ap.add_argument("--rounds", type=int, default=4, help="variance-component rounds")
+    ap.add_argument("--sigma-deg", type=float, nargs="+", default=[0.15, 0.3, 0.5, 0.8])
+    ap.add_argument("--gnss-scales", type=float, nargs="+", default=[0.35, 0.5, 0.7, 1.0, 2.0])
+    add_json_arg(ap, "graph_weights")
+    args = ap.parse_args()
+    fleet, rows, kinds, m = load_registrations_of(args.store, args.align)
+    cfg = DiregConfig().align
+    grid = []
+    for deg in args.sigma_deg:
+        c = dataclasses.replace(cfg, model_sigma_deg=deg)
+        graph, _ = build_graph(fleet, rows, kinds, m, c)
+        for s in args.gnss_scales:
+            g = dataclasses.replace(graph, prior_information=graph.prior_information / s**2)
+            a = ate(solve(g, c).poses, fleet.gt)
+            grid.append({"model_sigma_deg": deg, "gnss_sigma_scale": s, **a})
+    print("\n## ATE RMSE / median (m) by model_sigma_deg (rows) and GNSS sigma factor\n")
+    cells = {
+        (r["model_sigma_deg"], r["gnss_sigma_scale"]): f"{r['rmse']:.2f} / {r['median']:.2f}"
+        for r in grid
+    }
+    print(
+        markdown_table(
+            ["model_sigma_deg", *(f"GNSS x{s:g}" for s in args.gnss_scales)],
+            [[f"{d:g}", *(cells[d, s] for s in args.gnss_scales)] for d in args.sigma_deg],
+        )
+    )
+    graph, _ = build_graph(fleet, rows, kinds, m, cfg)
+    info0 = graph.information.copy()
+    variance = np.ones((len(EDGE_KINDS), 3))  # per kind: x, y, heading variance factors
+    sol = solve(graph, cfg)
+    out: list[dict[str, Any]] = [{"round": 0, **ate(sol.poses, fleet.gt)}]
+    for r in range(1, args.rounds + 1):
+        i, j = graph.edges.T
+        e = between(graph.z, between(sol.poses[i], sol.poses[j]))
+        w = np.einsum("mij,mi->mj", np.linalg.cholesky(graph.information), e)  # L^T e
+        row: dict[str, Any] = {"round": r}
+        for name in CALIBRATED:
+            k = EDGE_KINDS.index(name)
+            sel = (graph.kind == k) & (sol.edge_weight >= 0.5)
+            pos, head = np.mean(w[sel, :2] ** 2), np.mean(w[sel, 2] ** 2)
+            variance[k] *= [pos, pos, head]
+            row[f"{name} chi2/dof (pos, heading)"] = f"{pos:.2f}, {head:.2f}"
+        scale = 1 / np.sqrt(variance[graph.kind])
+        graph = dataclasses.replace(
+            graph, information=info0 * scale[:, :, None] * scale[:, None, :]
+        )
+        sol = solve(graph, cfg)
+        out.append({**row, **ate(sol.poses, fleet.gt)})
+    print("\n## Variance components: each round's chi²/dof per edge kind, and the ATE (m)\n")
+    keys = list(out[-1])
+    print(markdown_table(keys, [[_cell(o.get(k, "")) for k in keys] for o in out]))
+    write_json(args, {"grid": grid, "variance_components": out})
+
+
+def _cell(v: Any) -> str:
+    return f"{v:.3f}" if isinstance(v, float) else str(v)
+
+
+if __name__ == "__main__":
+    main()
