@@ -1,14 +1,15 @@
 """How much the fleet graph should trust its registration edges against the GNSS fixes.
 
-1. A grid: ``align.model_sigma_deg`` (the heading sigma added to every registration edge) by a
-   factor on the GNSS fixes' sigma (``--gnss-scales``; 1 = the default inflated priors), each
-   solved on the same registrations.
-2. Variance components: each edge kind's covariance rescaled from the graph's own residuals.
-For 2: ``direg align`` states each registration edge's covariance as the inliers' Gauss-Newton
-covariance plus ``align.model_sigma_m`` / ``model_sigma_deg``. A way to set them without ground
-truth is to rescale each edge kind's covariance until its whitened residuals at the solution
-have unit variance per degree of freedom (position and heading apart; edges the Cauchy kernel
-still trusts, weight >= 0.5), solving again after each round; per round, each kind's chi²/dof.
+1. A grid: ``align.model_sigma_deg`` (the heading sigma added to every registration edge) by
+   ``align.gnss_prior_scale`` (the factor on the GNSS fixes' inflated sigma; 1: the inflation
+   alone), each solved on the same registrations.
+2. Variance components, from the default graph: each edge kind's covariance rescaled from the
+   graph's own residuals. ``direg align`` states each registration edge's covariance as the
+   inliers' Gauss-Newton covariance plus ``align.model_sigma_m`` / ``model_sigma_deg``. A way to
+   set them without ground truth is to rescale each edge kind's covariance until its whitened
+   residuals at the solution have unit variance per degree of freedom (position and heading
+   apart; edges the Cauchy kernel still trusts, weight >= 0.5), solving again after each round;
+   per round, each kind's chi²/dof.
 
 Both read the registrations of a finished ``direg align`` run; ATE is against ground truth, so
 this is a diagnostic, not a way to choose options on a real fleet.
@@ -47,27 +48,32 @@ def main() -> None:
     ap.add_argument("--align", type=Path, required=True, help="a direg align --out folder")
     ap.add_argument("--rounds", type=int, default=4, help="variance-component rounds")
     ap.add_argument("--sigma-deg", type=float, nargs="+", default=[0.15, 0.3, 0.5, 0.8])
-    ap.add_argument("--gnss-scales", type=float, nargs="+", default=[0.35, 0.5, 0.7, 1.0, 2.0])
+    ap.add_argument(
+        "--gnss-scales",
+        type=float,
+        nargs="+",
+        default=[0.35, 0.5, 0.7, 1.0, 2.0],
+        help="align.gnss_prior_scale values",
+    )
     add_json_arg(ap, "graph_weights")
     args = ap.parse_args()
     fleet, rows, kinds, m = load_registrations_of(args.store, args.align)
     cfg = DiregConfig().align
     grid = []
     for deg in args.sigma_deg:
-        c = dataclasses.replace(cfg, model_sigma_deg=deg)
-        graph, _ = build_graph(fleet, rows, kinds, m, c)
         for s in args.gnss_scales:
-            g = dataclasses.replace(graph, prior_information=graph.prior_information / s**2)
-            a = ate(solve(g, c).poses, fleet.gt)
-            grid.append({"model_sigma_deg": deg, "gnss_sigma_scale": s, **a})
-    print("\n## ATE RMSE / median (m) by model_sigma_deg (rows) and GNSS sigma factor\n")
+            c = dataclasses.replace(cfg, model_sigma_deg=deg, gnss_prior_scale=s)
+            graph, _ = build_graph(fleet, rows, kinds, m, c)
+            a = ate(solve(graph, c).poses, fleet.gt)
+            grid.append({"model_sigma_deg": deg, "gnss_prior_scale": s, **a})
+    print("\n## ATE RMSE / median (m) by model_sigma_deg (rows) and gnss_prior_scale\n")
     cells = {
-        (r["model_sigma_deg"], r["gnss_sigma_scale"]): f"{r['rmse']:.2f} / {r['median']:.2f}"
+        (r["model_sigma_deg"], r["gnss_prior_scale"]): f"{r['rmse']:.2f} / {r['median']:.2f}"
         for r in grid
     }
     print(
         markdown_table(
-            ["model_sigma_deg", *(f"GNSS x{s:g}" for s in args.gnss_scales)],
+            ["model_sigma_deg", *(f"gnss_prior_scale {s:g}" for s in args.gnss_scales)],
             [[f"{d:g}", *(cells[d, s] for s in args.gnss_scales)] for d in args.sigma_deg],
         )
     )
