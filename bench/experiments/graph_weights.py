@@ -3,7 +3,9 @@
 1. A grid: ``align.model_sigma_deg`` (the heading sigma added to every registration edge) by
    ``align.gnss_prior_scale`` (the factor on the GNSS fixes' inflated sigma; 1: the inflation
    alone), each solved on the same registrations.
-2. Variance components, from the default graph: each edge kind's covariance rescaled from the
+2. The GNSS heading sigma alone times ``--heading-scales``, on top of the default graph's priors
+   (does the fixes' heading matter, or only their position?).
+3. Variance components, from the default graph: each edge kind's covariance rescaled from the
    graph's own residuals. ``direg align`` states each registration edge's covariance as the
    inliers' Gauss-Newton covariance plus ``align.model_sigma_m`` / ``model_sigma_deg``. A way to
    set them without ground truth is to rescale each edge kind's covariance until its whitened
@@ -55,6 +57,7 @@ def main() -> None:
         default=[0.35, 0.5, 0.7, 1.0, 2.0],
         help="align.gnss_prior_scale values",
     )
+    ap.add_argument("--heading-scales", type=float, nargs="+", default=[0.5, 1.0, 2.0, 1000.0])
     add_json_arg(ap, "graph_weights")
     args = ap.parse_args()
     fleet, rows, kinds, m = load_registrations_of(args.store, args.align)
@@ -78,6 +81,21 @@ def main() -> None:
         )
     )
     graph, _ = build_graph(fleet, rows, kinds, m, cfg)
+    heading = []
+    for h in args.heading_scales:
+        d = np.array([1.0, 1.0, 1.0 / h])
+        g = dataclasses.replace(graph, prior_information=graph.prior_information * np.outer(d, d))
+        heading.append({"heading_scale": h, **ate(solve(g, cfg).poses, fleet.gt)})
+    print("\n## The GNSS heading sigma alone times a factor (ATE, m)\n")
+    print(
+        markdown_table(
+            ["heading sigma factor", "rmse", "median", "max"],
+            [
+                [f"{r['heading_scale']:g}", *(_cell(r[k]) for k in ("rmse", "median", "max"))]
+                for r in heading
+            ],
+        )
+    )
     info0 = graph.information.copy()
     variance = np.ones((len(EDGE_KINDS), 3))  # per kind: x, y, heading variance factors
     sol = solve(graph, cfg)
@@ -102,7 +120,7 @@ def main() -> None:
     print("\n## Variance components: each round's chi²/dof per edge kind, and the ATE (m)\n")
     keys = list(out[-1])
     print(markdown_table(keys, [[_cell(o.get(k, "")) for k in keys] for o in out]))
-    write_json(args, {"grid": grid, "variance_components": out})
+    write_json(args, {"grid": grid, "heading": heading, "variance_components": out})
 
 
 def _cell(v: Any) -> str:
