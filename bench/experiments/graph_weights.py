@@ -13,7 +13,7 @@
    apart; edges the Cauchy kernel still trusts, weight >= 0.5), solving again after each round;
    per round, each kind's chi²/dof.
 
-Both read the registrations of a finished ``direg align`` run; ATE is against ground truth, so
+All three read the registrations of a finished ``direg align`` run; ATE is against ground truth, so
 this is a diagnostic, not a way to choose options on a real fleet.
 
     python -m bench.experiments.graph_weights --store STORE --align ALIGN_OUT [--rounds 4]
