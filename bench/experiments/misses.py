@@ -42,7 +42,7 @@ from direg_core.cloud import ScanPair
 from direg_core.config import EvalConfig, inlier_threshold, parse_overrides, with_overrides
 from direg_core.evaluation.metrics import rre_deg, rte, success_of_errors
 from direg_core.registrar import Registrar
-from direg_core.voxelize import voxelize_scan
+from direg_core.transforms import invert
 
 
 def miss_class(t: float, r: float, cfg: EvalConfig) -> str:
@@ -74,9 +74,14 @@ def study(reg: Registrar, pairs: list[ScanPair]) -> dict[str, Any]:
         classes[kind] += 1
         if kind == "slide":
             slides[round(2 * errs[0][0]) / 2] += 1
-        src = voxelize_scan(p.source, cfg.voxel).points[:, :2]
-        tree = cKDTree(voxelize_scan(p.target, cfg.voxel).points[:, :2])
-        score = np.array([_overlap(T, src, tree, tau) for T in cands])
+        score = np.zeros(len(cands))  # no voxels (a refused cloud): the chosen pose stays
+        if r.source_voxels is not None and r.target_voxels is not None:
+            # The registrar's own voxels: the source's in the prior frame, so each candidate is
+            # applied as its correction of the prior.
+            src = r.source_voxels.points[:, :2]
+            tree = cKDTree(r.target_voxels.points[:, :2])
+            back = invert(p.T_prior)
+            score = np.array([_overlap(T @ back, src, tree, tau) for T in cands])
         moved = np.array([np.linalg.norm(T[:2, 3] - p.T_prior[:2, 3]) for T in cands])
         penalty = 0.5 * (moved / sigma) ** 2 if sigma > 0 else 0.0 * moved
         oracle += any(right)
