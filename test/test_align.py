@@ -159,6 +159,41 @@ def _measured(z: np.ndarray, ok: np.ndarray | None = None) -> Measured:
     )
 
 
+def _odometry_drift(gaps: list[int], seed: int, n: int = 80) -> float:
+    """ATE (m) of one drive held only by odometry edges ``gaps`` apart, each with independent
+    heading and position noise (GNSS almost off: only the edges shape the drive)."""
+    rng = np.random.default_rng(seed)
+    s = np.arange(n) * 2.5
+    truth = np.c_[s, 0.001 * s**2, np.arctan(0.002 * s)]
+    e = np.array([(k, k + g) for g in gaps for k in range(n - g)])
+    sigma = np.array([0.05, 0.05, np.radians(0.3)])
+    z = between(truth[e[:, 0]], truth[e[:, 1]]) + rng.normal(0, sigma, (len(e), 3))
+    graph = PoseGraph(
+        drive_names=["a"],
+        drive=np.zeros(n, np.int64),
+        index=np.arange(n),
+        stamp=np.arange(n) * 250_000_000,
+        initial=truth.copy(),
+        prior=truth.copy(),
+        prior_information=np.diag([1e-6, 1e-6, 1e-6]),
+        edges=e,
+        kind=np.full(len(e), ODO),
+        z=z,
+        information=np.repeat(np.diag(1 / sigma**2)[None], len(e), 0),
+    )
+    return ate(solve(graph, AlignConfig()).poses, truth)["rmse"]
+
+
+def test_long_gap_odometry_edges_hold_the_heading_that_a_chain_of_short_ones_lets_drift() -> None:
+    # Why align.odometry_gaps reaches 8 scans: every registration's heading error is its own
+    # (the simulated fleet's consecutive edges correlate by -0.08), so a chain of gap-1 and gap-2
+    # edges drifts like a random walk, and an edge spanning 8 scans measures that drift directly.
+    short = np.mean([_odometry_drift([1, 2], seed) for seed in range(4)])
+    long = np.mean([_odometry_drift([1, 2, 4, 8], seed) for seed in range(4)])
+    assert long < 0.6 * short
+    assert max(AlignConfig().odometry_gaps) >= 8
+
+
 def test_a_slid_odometry_edge_is_gated_and_its_step_bridged_by_gnss() -> None:
     fleet = _fleet()
     rows = np.array([[k + 1, k] for k in range(5)])  # (source, target)
@@ -285,7 +320,8 @@ def test_direg_align_writes_graph_trajectories_and_report(bags: Path, tmp_path: 
     assert untied["scans_in_stretches"] == sum(s["scans"] for s in untied["stretches"])
     assert all(s["length_m"] >= untied["min_length_m"] for s in untied["stretches"])
     assert f"{untied['tied_scans']} of 40 scans are tied" in (out / "report.md").read_text()
-    assert summary["edges"]["odometry"]["pairs"] == 2 * (19 + 18)  # gaps 1 and 2
+    gaps = AlignConfig().odometry_gaps  # 2 drives of 20 scans: 20 - g pairs per gap each
+    assert summary["edges"]["odometry"]["pairs"] == 2 * sum(20 - g for g in gaps)
     assert "| optimised |" in (out / "report.md").read_text()
     assert (out / "trajectories.png").stat().st_size > 10_000
 

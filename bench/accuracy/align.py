@@ -36,6 +36,8 @@ from bench.perf.fleet import RSS_WRAPPER, run_measured, simulate_fleet
 
 SLIDE_M = (4.0, 20.0)
 STEPS = 4000  # the checkpoint's training steps (bench.accuracy.store_vs_memory's)
+# Odometry gap sets the ablations compare with the default (align.odometry_gaps).
+GAP_SETS = [[1], [1, 2], [1, 2, 4], [1, 4, 8], [1, 2, 4, 8], [1, 2, 3, 4, 6, 8]]
 
 
 def _default_fleet(checkpoint: Path | None) -> tuple[Path, Path]:
@@ -219,32 +221,40 @@ def edge_sigmas(store: Path, out: Path) -> list[dict[str, Any]]:
 
 def ablations(store: Path, ckpt: Path, work: Path) -> list[dict[str, Any]]:
     """The default graph against one change at a time, all from one set of registrations that
-    also holds gap-4 odometry pairs (registered here, in process, cached in WORK/gaps_1_2_4):
-    no facing pairs, other odometry gaps (pairs left out or added), no gates, the GNSS fixes
-    without inflation and under the receiver's chain; and no odometry ICP (registered again)."""
+    also holds the odometry pairs of every gap in ``GAP_SETS`` (registered here, in process,
+    cached in WORK/gaps_...): no facing pairs, other odometry gaps (pairs left out or added), no
+    gates, the GNSS fixes without inflation and under the receiver's chain; and no odometry ICP
+    (registered again)."""
     from direg_core.config import DiregConfig
     from direg_core.mapping.align import build_graph, register_fleet
+    from direg_core.mapping.edges import (
+        load_registrations,
+        register_pairs,
+        registration_key,
+        save_registrations,
+    )
     from direg_core.mapping.graph import EDGE_KINDS
     from direg_core.mapping.optimize import solve
     from direg_core.store.scan_store import ScanStore
 
     cfg0 = DiregConfig()
-    wide = dataclasses.replace(cfg0.align, odometry_gaps=[1, 2, 4])
-    cache = work / "gaps_1_2_4" / "registrations.npz"
+    default = list(cfg0.align.odometry_gaps)
+    gap_sets = [g for g in GAP_SETS if g != default]
+    wide_gaps = sorted({*default, *(g for s in gap_sets for g in s)})
+    wide = dataclasses.replace(cfg0.align, odometry_gaps=wide_gaps)
+    cache = work / ("gaps_" + "_".join(map(str, wide_gaps))) / "registrations.npz"
     cache.parent.mkdir(parents=True, exist_ok=True)
     fleet, rows, kinds, m = register_fleet(
         ScanStore(store), ckpt, cfg0.data.mining, wide, cache=cache
     )
     gap = np.abs(fleet.table.index[rows[:, 0]] - fleet.table.index[rows[:, 1]])
     no_gates = {"odometry_gate_m": 1e9, "max_ambiguity": 1e9, "max_cycle_error_m": 1e9}
-    default = list(cfg0.align.odometry_gaps)
     untimed = {"gnss_tau_s": 0.0, "gnss_heading_tau_s": 0.0}
     # (label, option changes, odometry gaps, with facing pairs)
     variants: list[tuple[str, dict[str, Any], list[int], bool]] = [
         (f"default (odometry gaps {default})", {}, default, True),
         ("no facing pairs (align.facing_ahead_m=0)", {}, default, False),
-        ("odometry gap 1 only", {}, [1], True),
-        ("odometry gaps 1, 2, 4", {}, [1, 2, 4], True),
+        *((f"odometry gaps {g}", {}, g, True) for g in gap_sets),
         ("no gates", no_gates, default, True),
         ("GNSS fixes not inflated (tau 0 s)", untimed, default, True),
         ("GNSS as the receiver's chain", {"gnss_model": "gauss_markov"}, default, True),
@@ -260,14 +270,31 @@ def ablations(store: Path, ckpt: Path, work: Path) -> list[dict[str, Any]]:
         graph, _ = build_graph(fleet, rows[sel], kinds[sel], sub, cfg)
         sol = solve(graph, cfg)
         out_rows.append({"variant": label, **_ate(sol.poses, fleet.gt)})
-    # Without ICP the odometry registrations differ: registered again (cached in WORK/no_icp).
+    # Without ICP the odometry registrations differ: those are registered again (cached in
+    # WORK/no_icp); ICP never touches the cross-drive and facing ones, which are kept.
     raw = dataclasses.replace(cfg0.align, odometry_icp_m=0.0)
     cache = work / "no_icp" / "registrations.npz"
     cache.parent.mkdir(parents=True, exist_ok=True)
-    fleet, rows, kinds, m = register_fleet(
-        ScanStore(store), ckpt, cfg0.data.mining, raw, cache=cache
-    )
-    graph, _ = build_graph(fleet, rows, kinds, m, raw)
+    sel = (kinds != 0) | np.isin(gap, default)
+    odo = sel & (kinds == 0)
+    key = registration_key(ScanStore(store), ckpt, cfg0.data.mining, raw)
+    loaded = load_registrations(cache, key)
+    if loaded is None:
+        again = register_pairs(
+            ScanStore(store), ckpt, fleet.gid[rows[odo]].reshape(-1, 2), kinds[odo], raw
+        )
+        fields = ("ok", "z", "covariance", "inliers", "ambiguity", "cycle_m")
+        kept = dataclasses.replace(m, **{f: getattr(m, f)[sel & ~odo] for f in fields})
+        both = dataclasses.replace(
+            kept,
+            **{f: np.concatenate([getattr(again, f), getattr(kept, f)]) for f in fields},
+            failures=again.failures,  # only the map is read here, not the counts
+        )
+        order = np.concatenate([np.flatnonzero(odo), np.flatnonzero(sel & ~odo)])
+        save_registrations(cache, key, rows[order], kinds[order], both)
+        loaded = load_registrations(cache, key)
+    assert loaded is not None
+    graph, _ = build_graph(fleet, *loaded, raw)
     sol = solve(graph, raw)
     label = "no odometry ICP (align.odometry_icp_m=0)"
     out_rows.append({"variant": label, **_ate(sol.poses, fleet.gt)})

@@ -12,8 +12,14 @@
    residuals at the solution have unit variance per degree of freedom (position and heading
    apart; edges the Cauchy kernel still trusts, weight >= 0.5), solving again after each round;
    per round, each kind's chi²/dof.
+4. Which edge errors limit the map: the right registrations (RTE < 0.5 m and RRE < 1 deg
+   against ground truth) given their ground-truth pose, in whole or in part (heading only,
+   position only, the odometry edges' heading, the cross-drive and facing edges' heading), at
+   each of ``--limit-scales`` (``align.gnss_prior_scale``). What stays with every right edge
+   perfect comes from the wrong edges the gates keep, the stretches no other drive ties and the
+   GNSS priors bending the rest.
 
-All three read the registrations of a finished ``direg align`` run; ATE is against ground truth, so
+All four read the registrations of a finished ``direg align`` run; ATE is against ground truth, so
 this is a diagnostic, not a way to choose options on a real fleet.
 
     python -m bench.experiments.graph_weights --store STORE --align ALIGN_OUT [--rounds 4]
@@ -36,7 +42,7 @@ from bench.common import add_json_arg, markdown_table, write_json
 from direg_core.config import DiregConfig
 from direg_core.evaluation.trajectory import ate
 from direg_core.mapping.align import build_graph
-from direg_core.mapping.graph import EDGE_KINDS, between
+from direg_core.mapping.graph import EDGE_KINDS, between, wrap
 from direg_core.mapping.optimize import solve
 
 CALIBRATED = ("odometry", "cross_drive", "facing")  # the GNSS bridges keep their stated sigma
@@ -58,6 +64,7 @@ def main() -> None:
         help="align.gnss_prior_scale values",
     )
     ap.add_argument("--heading-scales", type=float, nargs="+", default=[0.5, 1.0, 2.0, 1000.0])
+    ap.add_argument("--limit-scales", type=float, nargs="+", default=[0.5, 1.0, 2.0, 4.0])
     add_json_arg(ap, "graph_weights")
     args = ap.parse_args()
     fleet, rows, kinds, m = load_registrations_of(args.store, args.align)
@@ -120,7 +127,63 @@ def main() -> None:
     print("\n## Variance components: each round's chi²/dof per edge kind, and the ATE (m)\n")
     keys = list(out[-1])
     print(markdown_table(keys, [[_cell(o.get(k, "")) for k in keys] for o in out]))
-    write_json(args, {"grid": grid, "heading": heading, "variance_components": out})
+    limits = edge_error_limits(fleet, rows, kinds, m, args.limit_scales)
+    print(
+        "\n## Right registrations given their ground-truth pose, in part (ATE RMSE / median, m)\n"
+    )
+    parts = list(LIMIT_PARTS)
+    cells = {
+        (r["part"], r["gnss_prior_scale"]): f"{r['rmse']:.2f} / {r['median']:.2f}" for r in limits
+    }
+    print(
+        markdown_table(
+            ["right edges", *(f"gnss_prior_scale {s:g}" for s in args.limit_scales)],
+            [[p, *(cells[p, s] for s in args.limit_scales)] for p in parts],
+        )
+    )
+    write_json(
+        args,
+        {"grid": grid, "heading": heading, "variance_components": out, "edge_error_limits": limits},
+    )
+
+
+# Which components of which right registrations take their ground-truth value: (edge kinds or
+# None for all registration kinds, the pose's components x, y, heading).
+LIMIT_PARTS: dict[str, tuple[tuple[str, ...] | None, list[int]]] = {
+    "as measured": ((), []),
+    "all at ground truth": (None, [0, 1, 2]),
+    "heading at ground truth": (None, [2]),
+    "position at ground truth": (None, [0, 1]),
+    "odometry heading at ground truth": (("odometry",), [2]),
+    "cross-drive and facing heading at ground truth": (("cross_drive", "facing"), [2]),
+}
+
+
+def edge_error_limits(
+    fleet: Any, rows: np.ndarray, kinds: np.ndarray, m: Any, scales: list[float]
+) -> list[dict[str, Any]]:
+    """ATE with parts of the right registrations replaced by ground truth (``LIMIT_PARTS``),
+    per ``align.gnss_prior_scale`` in ``scales``."""
+    gt = between(fleet.gt[rows[:, 1]], fleet.gt[rows[:, 0]])
+    err = m.z - gt
+    err[:, 2] = wrap(err[:, 2])
+    right = m.ok & (np.hypot(err[:, 0], err[:, 1]) < 0.5) & (np.degrees(np.abs(err[:, 2])) < 1.0)
+    out = []
+    for s in scales:
+        cfg = dataclasses.replace(DiregConfig().align, gnss_prior_scale=s)
+        for part, (names, comps) in LIMIT_PARTS.items():
+            sel = (
+                right
+                if names is None
+                else right & np.isin(kinds, [EDGE_KINDS.index(n) for n in names])
+            )
+            z = m.z.copy()
+            z[np.ix_(sel, comps)] = gt[np.ix_(sel, comps)]
+            graph, _ = build_graph(fleet, rows, kinds, dataclasses.replace(m, z=z), cfg)
+            out.append(
+                {"part": part, "gnss_prior_scale": s, **ate(solve(graph, cfg).poses, fleet.gt)}
+            )
+    return out
 
 
 def _cell(v: Any) -> str:

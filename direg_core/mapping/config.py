@@ -15,10 +15,12 @@ class AlignConfig:
     The defaults were chosen on the default simulated fleet (docs/MAPPING.md).
     """
 
-    # Odometry edges between scans this many apart: gap 2 stiffens a drive's heading (a gap-1
-    # chain drifts by its 0.26 deg per step); gap 4's slides of 3-4 m pass the gate below and
-    # made the default fleet's map worse (ATE 1.67 m with it, 1.57 m without).
-    odometry_gaps: list[int] = field(default_factory=lambda: [1, 2])
+    # Odometry edges between scans this many apart. Each registration's heading error is its own
+    # (0.21 deg at gap 1, 0.39 at gap 8), so a chain of short edges drifts and a long one measures
+    # the drift: 1-2-4-6-8 took the simulated fleets' maps from 0.59 to 0.37 m ATE (6 drives) and
+    # 0.63 to 0.50 m (24), with 1.5x the pairs to register; longer gaps overlap too little
+    # (docs/RESULTS.md, 2026-12-24). Their slides pass the gate below; the Cauchy kernel drops them.
+    odometry_gaps: list[int] = field(default_factory=lambda: [1, 2, 4, 6, 8])
     # An odometry edge is dropped when it departs from the GNSS motion by more than this many
     # metres times sqrt(gap): that motion is good to ~0.5 m per step, slides are 3-16 m.
     odometry_gate_m: float = 2.0
