@@ -77,7 +77,7 @@ def _align(store: Path, ckpt: Path, out: Path) -> dict[str, Any]:
     }
 
 
-def _corrupt(graph: Any, fraction: float, seed: int) -> Any:
+def corrupt(graph: Any, fraction: float, seed: int) -> Any:
     """``graph`` with ``fraction`` of its cross-drive edges (either direction) slid 4-20 m along
     the target's x."""
     from direg_core.mapping.graph import EDGE_KINDS
@@ -173,7 +173,7 @@ def robustness(store: Path, out: Path) -> list[dict[str, Any]]:
             cfg, robust_kernel=kernel, kernel_width=3.0 if kernel == "cauchy" else 1.345
         )
         for fraction in (0.0, 0.1, 0.3):
-            g = _corrupt(graph, fraction, seed=0) if fraction else graph
+            g = corrupt(graph, fraction, seed=0) if fraction else graph
             sol = solve(g, kcfg)
             rows_out.append(
                 {"kernel": kernel, "wrong_fraction": fraction, **_ate(sol.poses, fleet.gt)}

@@ -18,7 +18,7 @@ class AlignConfig:
     # Odometry edges between scans this many apart. Each registration's heading error is its own
     # (0.21 deg at gap 1, 0.39 at gap 8), so a chain of short edges drifts and a long one measures
     # the drift: 1-2-4-6-8 took the simulated fleets' maps from 0.59 to 0.37 m ATE (6 drives) and
-    # 0.63 to 0.50 m (24), with 1.5x the pairs to register; longer gaps overlap too little
+    # 0.63 to 0.50 m (24), with 1.6x the pairs to register; longer gaps overlap too little
     # (docs/RESULTS.md, 2026-12-24). Their slides pass the gate below; the Cauchy kernel drops them.
     odometry_gaps: list[int] = field(default_factory=lambda: [1, 2, 4, 6, 8])
     # An odometry edge is dropped when it departs from the GNSS motion by more than this many
