@@ -194,6 +194,16 @@ def test_long_gap_odometry_edges_hold_the_heading_that_a_chain_of_short_ones_let
     assert max(AlignConfig().odometry_gaps) >= 8
 
 
+def test_registrations_split_and_join_pair_by_pair() -> None:
+    m = _measured(np.arange(12.0).reshape(4, 3), np.array([True, False, True, True]))
+    m.failures["inliers < registrar.min_inliers"] = 1
+    part = m.take(np.array([True, False, False, True]))
+    assert part.z.tolist() == [[0, 1, 2], [9, 10, 11]] and part.ok.tolist() == [True, True]
+    back = m.take(np.array([1, 2])).join(part)
+    assert back.z[:, 0].tolist() == [3, 6, 0, 9] and back.covariance.shape == (4, 3, 3)
+    assert back.failures["inliers < registrar.min_inliers"] == 2  # counts add up
+
+
 def test_a_slid_odometry_edge_is_gated_and_its_step_bridged_by_gnss() -> None:
     fleet = _fleet()
     rows = np.array([[k + 1, k] for k in range(5)])  # (source, target)

@@ -265,9 +265,7 @@ def ablations(store: Path, ckpt: Path, work: Path) -> list[dict[str, Any]]:
         sel = (kinds != 0) | np.isin(gap, gaps)
         if not facing:
             sel &= kinds != EDGE_KINDS.index("facing")
-        fields = ("ok", "z", "covariance", "inliers", "ambiguity", "cycle_m")
-        sub = dataclasses.replace(m, **{f: getattr(m, f)[sel] for f in fields})
-        graph, _ = build_graph(fleet, rows[sel], kinds[sel], sub, cfg)
+        graph, _ = build_graph(fleet, rows[sel], kinds[sel], m.take(sel), cfg)
         sol = solve(graph, cfg)
         out_rows.append({"variant": label, **_ate(sol.poses, fleet.gt)})
     # Without ICP the odometry registrations differ: those are registered again (cached in
@@ -283,14 +281,8 @@ def ablations(store: Path, ckpt: Path, work: Path) -> list[dict[str, Any]]:
         again = register_pairs(
             ScanStore(store), ckpt, fleet.gid[rows[odo]].reshape(-1, 2), kinds[odo], raw
         )
-        fields = ("ok", "z", "covariance", "inliers", "ambiguity", "cycle_m")
-        kept = dataclasses.replace(m, **{f: getattr(m, f)[sel & ~odo] for f in fields})
-        both = dataclasses.replace(
-            kept,
-            **{f: np.concatenate([getattr(again, f), getattr(kept, f)]) for f in fields},
-            failures=again.failures,  # only the map is read here, not the counts
-        )
         order = np.concatenate([np.flatnonzero(odo), np.flatnonzero(sel & ~odo)])
+        both = again.join(m.take(sel & ~odo))
         save_registrations(cache, key, rows[order], kinds[order], both)
         loaded = load_registrations(cache, key)
     assert loaded is not None

@@ -212,9 +212,7 @@ def _gaps(
             print(f"gaps {gaps}: the run registered gaps {sorted(have)} only; skipped")
             continue
         sel = (kinds != 0) | np.isin(gap, gaps)
-        fields = ("ok", "z", "covariance", "inliers", "ambiguity", "cycle_m")
-        sub = dataclasses.replace(m, **{f: getattr(m, f)[sel] for f in fields})
-        graph, _ = build_graph(fleet, rows[sel], kinds[sel], sub, cfg)
+        graph, _ = build_graph(fleet, rows[sel], kinds[sel], m.take(sel), cfg)
         row: dict[str, Any] = {"gaps": gaps, "pairs": int(sel.sum())}
         for frac in (0.0, 0.1, 0.3):
             g = corrupt(graph, frac, seed=0) if frac else graph

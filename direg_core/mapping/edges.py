@@ -59,6 +59,17 @@ class Measured:
     cycle_m: np.ndarray
     failures: Counter[str]
 
+    PER_PAIR = ("ok", "z", "covariance", "inliers", "ambiguity", "cycle_m")
+
+    def take(self, sel: np.ndarray) -> Measured:
+        """The pairs ``sel`` (mask or indices) picks; the failure counts stay the whole set's."""
+        return dataclasses.replace(self, **{f: getattr(self, f)[sel] for f in self.PER_PAIR})
+
+    def join(self, other: Measured) -> Measured:
+        """These pairs, then ``other``'s."""
+        per_pair = {f: np.concatenate([getattr(self, f), getattr(other, f)]) for f in self.PER_PAIR}
+        return Measured(**per_pair, failures=self.failures + other.failures)
+
 
 Row = tuple[bool, np.ndarray, np.ndarray, int, float, float, str]
 
