@@ -333,6 +333,23 @@ def _ate_cells(r: dict[str, Any]) -> list[str]:
     return [f"{r[k]:.2f}" for k in ("rmse", "median", "max")]
 
 
+COST_HEADER = ["drives", "scans", "pairs", "wall s", "register s", "solve s", "RSS MB"]
+COST_HEADER += ["worker RSS MB", "ATE RMSE GNSS -> optimised"]
+
+
+def _cost_row(n: str, r: dict[str, Any]) -> list[Any]:
+    """One fleet's row of the time and memory table."""
+    pairs = sum(v["pairs"] for v in r["edges"].values() if isinstance(v, dict) and "pairs" in v)
+    opt, gnss = r["errors"]["optimised"]["fleet"], r["errors"]["gnss"]["fleet"]
+    t = r["timings_s"]
+    return [n, r["scans"], pairs, f"{r['wall_s']:.0f}", f"{t['register_s']:.0f}"] + [
+        f"{t['solve_s']:.1f}",
+        f"{r['rss_mb']:.0f}",
+        f"{r['worker_rss_mb']:.0f}",
+        f"{gnss['rmse']:.2f} -> {opt['rmse']:.2f}",
+    ]
+
+
 def _fmt(v: Any) -> str:
     return f"{v:.2f}" if isinstance(v, float) else str(v)
 
@@ -413,41 +430,7 @@ def main() -> None:
             f"untied; {u['stretches']} untied stretches of >= 50 m"
         )
     print("\n## Time and memory of direg align (2 workers)\n")
-    rows = []
-    for n, r in figures["fleets"].items():
-        pairs = sum(
-            v["pairs"] for k, v in r["edges"].items() if isinstance(v, dict) and "pairs" in v
-        )
-        opt, gnss = r["errors"]["optimised"]["fleet"], r["errors"]["gnss"]["fleet"]
-        rows.append(
-            [
-                n,
-                r["scans"],
-                pairs,
-                f"{r['wall_s']:.0f}",
-                f"{r['timings_s']['register_s']:.0f}",
-                f"{r['timings_s']['solve_s']:.1f}",
-                f"{r['rss_mb']:.0f}",
-                f"{r['worker_rss_mb']:.0f}",
-                f"{gnss['rmse']:.2f} -> {opt['rmse']:.2f}",
-            ]
-        )
-    print(
-        markdown_table(
-            [
-                "drives",
-                "scans",
-                "pairs",
-                "wall s",
-                "register s",
-                "solve s",
-                "RSS MB",
-                "worker RSS MB",
-                "ATE RMSE GNSS -> optimised",
-            ],
-            rows,
-        )
-    )
+    print(markdown_table(COST_HEADER, [_cost_row(n, r) for n, r in figures["fleets"].items()]))
     write_json(args, figures)
 
 
