@@ -111,6 +111,23 @@ def load_registrations_of(store: Path, out: Path) -> tuple[Any, np.ndarray, np.n
     return (fleet, *loaded)
 
 
+def edge_errors(fleet: Any, rows: np.ndarray, m: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per registered pair against ground truth: its true pose, the error of its measured one
+    (heading wrapped) and whether it is right (RTE < 0.5 m and RRE < 1 deg)."""
+    from direg_core.mapping.graph import between, wrap
+
+    gt = between(fleet.gt[rows[:, 1]], fleet.gt[rows[:, 0]])
+    err = m.z - gt
+    err[:, 2] = wrap(err[:, 2])
+    right = m.ok & (np.hypot(err[:, 0], err[:, 1]) < 0.5) & (np.degrees(np.abs(err[:, 2])) < 1.0)
+    return gt, err, right
+
+
+def pair_gaps(fleet: Any, rows: np.ndarray) -> np.ndarray:
+    """How many scans apart each pair's two scans are in their drives (odometry pairs' gap)."""
+    return np.abs(fleet.table.index[rows[:, 0]] - fleet.table.index[rows[:, 1]])
+
+
 def edge_quality(store: Path, out: Path) -> list[dict[str, Any]]:
     """Per edge kind (and odometry gap): pairs, registered, right (RTE < 0.5 m and RRE < 1 deg
     against ground truth), the right ones' heading error (std), mean error (x, y in the
@@ -118,21 +135,16 @@ def edge_quality(store: Path, out: Path) -> list[dict[str, Any]]:
     keep."""
     from direg_core.config import DiregConfig
     from direg_core.mapping.edges import gate
-    from direg_core.mapping.graph import EDGE_KINDS, between, wrap
+    from direg_core.mapping.graph import EDGE_KINDS
 
     fleet, rows, kinds, m = load_registrations_of(store, out)
     keep, _ = gate(rows, kinds, fleet.gnss, m, DiregConfig().align)
-    gt = between(fleet.gt[rows[:, 1]], fleet.gt[rows[:, 0]])
-    rte = np.linalg.norm(m.z[:, :2] - gt[:, :2], axis=1)
-    rre = np.degrees(np.abs(wrap(m.z[:, 2] - gt[:, 2])))
-    right = m.ok & (rte < 0.5) & (rre < 1.0)
-    wrong = m.ok & (rte > 1.0)
-    gap = np.abs(fleet.table.index[rows[:, 0]] - fleet.table.index[rows[:, 1]])
+    gt, err, right = edge_errors(fleet, rows, m)
+    wrong = m.ok & (np.hypot(err[:, 0], err[:, 1]) > 1.0)
+    gap = pair_gaps(fleet, rows)
     groups = [(f"odometry, gap {g}", (kinds == 0) & (gap == g)) for g in np.unique(gap[kinds == 0])]
     groups.append(("cross-drive", kinds == EDGE_KINDS.index("cross_drive")))
     groups.append(("facing (opposite directions)", kinds == EDGE_KINDS.index("facing")))
-    err = m.z - gt
-    err[:, 2] = wrap(err[:, 2])
     out_rows = []
     for name, sel in groups:
         r = sel & right
@@ -247,7 +259,7 @@ def ablations(store: Path, ckpt: Path, work: Path) -> list[dict[str, Any]]:
     fleet, rows, kinds, m = register_fleet(
         ScanStore(store), ckpt, cfg0.data.mining, wide, cache=cache
     )
-    gap = np.abs(fleet.table.index[rows[:, 0]] - fleet.table.index[rows[:, 1]])
+    gap = pair_gaps(fleet, rows)
     no_gates = {"odometry_gate_m": 1e9, "max_ambiguity": 1e9, "max_cycle_error_m": 1e9}
     untimed = {"gnss_tau_s": 0.0, "gnss_heading_tau_s": 0.0}
     # (label, option changes, odometry gaps, with facing pairs)

@@ -41,12 +41,12 @@ from typing import Any
 
 import numpy as np
 
-from bench.accuracy.align import corrupt, load_registrations_of
+from bench.accuracy.align import corrupt, edge_errors, load_registrations_of, pair_gaps
 from bench.common import add_json_arg, markdown_table, write_json
 from direg_core.config import DiregConfig
 from direg_core.evaluation.trajectory import ate
 from direg_core.mapping.align import build_graph
-from direg_core.mapping.graph import EDGE_KINDS, between, wrap
+from direg_core.mapping.graph import EDGE_KINDS, between
 from direg_core.mapping.optimize import solve
 
 CALIBRATED = ("odometry", "cross_drive", "facing")  # the GNSS bridges keep their stated sigma
@@ -204,7 +204,7 @@ def _gaps(
     """The default graph from the odometry pairs of each gap set (those the run registered),
     clean and with 10 % / 30 % of its cross-drive and facing edges slid 4-20 m."""
     cfg = DiregConfig().align
-    gap = np.abs(fleet.table.index[rows[:, 0]] - fleet.table.index[rows[:, 1]])
+    gap = pair_gaps(fleet, rows)
     have = set(gap[kinds == 0].tolist())
     out = []
     for gaps in sets:
@@ -255,10 +255,7 @@ def edge_error_limits(
 ) -> list[dict[str, Any]]:
     """ATE with parts of the right registrations replaced by ground truth (``LIMIT_PARTS``),
     per ``align.gnss_prior_scale`` in ``scales``."""
-    gt = between(fleet.gt[rows[:, 1]], fleet.gt[rows[:, 0]])
-    err = m.z - gt
-    err[:, 2] = wrap(err[:, 2])
-    right = m.ok & (np.hypot(err[:, 0], err[:, 1]) < 0.5) & (np.degrees(np.abs(err[:, 2])) < 1.0)
+    gt, _, right = edge_errors(fleet, rows, m)
     out = []
     for s in scales:
         cfg = dataclasses.replace(DiregConfig().align, gnss_prior_scale=s)
@@ -268,8 +265,8 @@ def edge_error_limits(
                 if names is None
                 else right & np.isin(kinds, [EDGE_KINDS.index(n) for n in names])
             )
-            z = m.z.copy()
-            z[np.ix_(sel, comps)] = gt[np.ix_(sel, comps)]
+            z, cells = m.z.copy(), np.ix_(sel, np.array(comps, np.int64))
+            z[cells] = gt[cells]
             graph, _ = build_graph(fleet, rows, kinds, dataclasses.replace(m, z=z), cfg)
             out.append(
                 {"part": part, "gnss_prior_scale": s, **ate(solve(graph, cfg).poses, fleet.gt)}
