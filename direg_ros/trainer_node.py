@@ -378,6 +378,9 @@ class TrainerNode(Node):
         return response
 
     def _on_pause(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
+        if self.state in ("done", "failed"):  # the loop has ended: nothing would ever pause
+            response.success, response.message = False, f"training is {self.state}"
+            return response
         self._paused.set()
         self._interrupt()
         response.success, response.message = True, "pausing after the current step"

@@ -116,12 +116,26 @@ class RosHarness:
             qos.durability = DurabilityPolicy.TRANSIENT_LOCAL
         return self.node.create_publisher(msg_type, topic, qos)
 
-    def call(self, srv_type: Any, name: str, timeout: float = 60.0) -> Any:
+    def call(self, srv_type: Any, name: str, timeout: float = 60.0, resend_s: float = 10.0) -> Any:
+        """Call an idempotent service (the nodes' Trigger services) and return its reply. The
+        request is sent again every ``resend_s`` without a reply: Fast DDS drops a reply when it
+        has not matched the client's response reader within 100 ms of the request (a discovery
+        race of new clients under load, ros2/rmw_fastrtps#390 and #467)."""
         client = self.node.create_client(srv_type, name)
         wait_until(lambda: client.service_is_ready(), 20.0, f"service {name}")
-        fut = client.call_async(srv_type.Request())
-        wait_until(fut.done, timeout, f"reply of {name}")
-        return fut.result()
+        sent: list[Any] = []
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            sent.append(client.call_async(srv_type.Request()))
+            until = min(deadline, time.monotonic() + resend_s)
+            while time.monotonic() < until and not any(f.done() for f in sent):
+                time.sleep(0.02)
+            done = [f for f in sent if f.done()]
+            if done:
+                return done[0].result()
+        raise AssertionError(
+            f"timed out after {timeout} s waiting for reply of {name} ({len(sent)} requests sent)"
+        )
 
     def trainer_outputs(self, node: str = "/trainer_node") -> tuple[list[str], list[Any]]:
         """(checkpoint paths published on ``NODE/checkpoint`` (transient local), the values of

@@ -54,7 +54,8 @@ def test_checkpoints_published_resumed_and_controlled(ros: RosHarness, tmp_path:
     ckpts, diags = ros.trainer_outputs(NODE)
 
     # Run 1: crash (SIGKILL) right after the first published checkpoint.
-    node = NodeProcess("direg_ros.trainer_node", _params(bags, out, 8), tmp_path / "run1.log")
+    # 40 steps: long enough that the pause below lands mid-run on a fast machine too.
+    node = NodeProcess("direg_ros.trainer_node", _params(bags, out, 40), tmp_path / "run1.log")
     try:
         wait_until(lambda: len(ckpts) >= 1, 90, "the first checkpoint on ~/checkpoint")
         assert Path(ckpts[0]).name == "step_00000002.pt" and Path(ckpts[0]).is_file()
@@ -68,12 +69,12 @@ def test_checkpoints_published_resumed_and_controlled(ros: RosHarness, tmp_path:
 
     # Run 2: resumes from the newest checkpoint, loses at most one chunk; pause / save / resume.
     ckpts.clear()
-    node = NodeProcess("direg_ros.trainer_node", _params(bags, out, 8), tmp_path / "run2.log")
+    node = NodeProcess("direg_ros.trainer_node", _params(bags, out, 40), tmp_path / "run2.log")
     try:
         wait_until(lambda: "resumed from" in node.text(), 60, "the resume log line")
         assert f"at step {step_at_crash}" in node.text()
         reply = ros.call(Trigger, f"{NODE}/pause")
-        assert reply.success
+        assert reply.success, reply.message
         wait_until(
             lambda: any(d and d.get("state") == "paused" for d in diags[-5:]),
             60,
@@ -89,11 +90,13 @@ def test_checkpoints_published_resumed_and_controlled(ros: RosHarness, tmp_path:
         wait_until(
             lambda: any(d and d.get("state") == "done" for d in diags[-5:]), 120, "training done"
         )
-        assert int([d for d in diags if d][-1]["step"]) == 8
+        assert int([d for d in diags if d][-1]["step"]) == 40
         # No val split in this tiny run, so no best.pt: the last step checkpoint is the newest.
-        assert Path(ckpts[-1]).name == "step_00000008.pt"
+        assert Path(ckpts[-1]).name == "step_00000040.pt"
         numbered = sorted(p.name for p in out.glob("step_*.pt"))
-        assert numbered[-1] == "step_00000008.pt" and len(numbered) <= 3
+        assert numbered[-1] == "step_00000040.pt" and len(numbered) <= 3
+        done = ros.call(Trigger, f"{NODE}/pause")
+        assert not done.success and done.message == "training is done", done.message
         # A late joiner still gets the newest checkpoint (transient local).
         late: list[str] = []
         ros.node.create_subscription(
