@@ -1,6 +1,8 @@
 # The paper's radar setting (DiReg, BMVC 2024): what the built-in defaults (the product's radar
 # setting, direg_core/config.py) change, set back. Tables that reproduce the paper name this preset:
 # `direg train --config paper`. Why the defaults depart from it: docs/DEPARTURES.md.
+voxel:
+  source_frame: prior           # the network sees the source after the prior
 model:
   encoder_channels: [32, 64, 128, 256]   # FCGF's ResUNetBN2C widths
   decoder_channels: [64, 64, 64, 128]

@@ -36,7 +36,7 @@ from direg_core.evaluation.evaluate import (
 from direg_core.evaluation.metrics import ICP_COLUMN, format_table, rre_deg, rte, success_of_errors
 from direg_core.evaluation.odometry import odometry_on_test_tiles
 from direg_core.evaluation.plots import plot_example_pairs, plot_run_comparison
-from direg_core.registrar import Registrar
+from direg_core.registrar import STREAM_CACHE, Registrar
 from direg_core.threads import plan_threads
 
 TRAINED: tuple[TrainMode, ...] = ("direg", "supervised", "teacher_aug")
@@ -391,7 +391,10 @@ def run_demo(
         "val FMR",
     )
     tracks = odometry_on_test_tiles(
-        Registrar(odometry_config(c), model), scans, cfg.data.mining, out / "tracks.png"
+        Registrar(odometry_config(c), model, cached_scans=STREAM_CACHE),
+        scans,
+        cfg.data.mining,
+        out / "tracks.png",
     )
     _examples_figure(registrar, splits["test"], out / "examples.png", cfg)
     if ros:  # the one use of ROS, loaded from direg_ros only when asked for

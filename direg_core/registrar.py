@@ -2,13 +2,15 @@
 
 The same object serves the trainer's teacher, ``direg register``, ``direg eval`` and
 ``register_node``, so online poses and training pseudo-poses are computed by the same code.
-The source is first moved by the prior (``T_prior``, a guess of ``T_target_from_source``, e.g. from
-GNSS) so the network sees both scans in one coarse frame; RANSAC then finds the correction.
+The network sees each scan in its own frame; the source's points are then moved by the prior
+(``T_prior``, a guess of ``T_target_from_source``, e.g. from GNSS) into the target's frame, where
+matching and RANSAC find the correction (``voxelize_pair``).
 """
 
 from __future__ import annotations
 
 import time
+from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -24,7 +26,7 @@ from direg_core.model.features import extract_features
 from direg_core.solvers import SolverResult, solve_many
 from direg_core.solvers.icp import icp
 from direg_core.transforms import rotation_error_deg, translation_error
-from direg_core.voxelize import Voxels, voxelize_scan
+from direg_core.voxelize import Voxels, voxelize_pair, voxelize_scan
 
 
 @dataclass
@@ -32,8 +34,8 @@ class Registration:
     """Result of registering one pair.
 
     ``T_target_from_source`` is the full estimate (correction @ prior). ``correspondences`` index
-    ``source_voxels`` / ``target_voxels``; the source voxels are expressed in the prior frame
-    (after ``T_prior``), so ``T_correction`` aligns them with the target voxels.
+    ``source_voxels`` / ``target_voxels``; the source voxels' points are expressed in the prior
+    frame (after ``T_prior``), so ``T_correction`` aligns them with the target voxels.
     """
 
     T_target_from_source: np.ndarray
@@ -61,6 +63,17 @@ class Registration:
     @property
     def num_inliers(self) -> int:
         return int(self.inliers.sum())
+
+
+# Scans a ``Registrar.from_checkpoint`` keeps features of: a stream reuses the previous scan's.
+STREAM_CACHE = 2
+
+
+@dataclass
+class _Cached:
+    scan: Scan
+    voxels: Voxels
+    features: torch.Tensor | None = None
 
 
 @dataclass
@@ -95,13 +108,20 @@ def failed_registration(T_prior: np.ndarray, reason: str, runtime_s: float = 0.0
 class Registrar:
     """Teacher network + nearest-neighbour matching + RANSAC (+ ICP) on one or many pairs."""
 
-    def __init__(self, cfg: DiregConfig, model: torch.nn.Module, device: str = "cpu") -> None:
+    def __init__(
+        self, cfg: DiregConfig, model: torch.nn.Module, device: str = "cpu", cached_scans: int = 0
+    ) -> None:
         self.cfg = cfg
         self.device = device
         self.model = model
         self.inlier_threshold = inlier_threshold(cfg)
         # Without a prior there is nothing for the RANSAC prior gate to bound.
         self._ransac_no_prior = without_prior(cfg.ransac)
+        # The voxels and features of the last ``cached_scans`` scans (by object): a stream
+        # registers each scan as the source of one pair and the target of the next. Used only
+        # while the model is in eval mode; 0 for a model whose weights change (the teacher).
+        self.cached_scans = cached_scans
+        self._cache: OrderedDict[int, _Cached] = OrderedDict()
 
     @classmethod
     def from_checkpoint(cls, path: str | Path, device: str = "cpu") -> Registrar:
@@ -110,11 +130,12 @@ class Registrar:
         from direg_core.training.checkpoint import load_model_for_inference
 
         cfg, model = load_model_for_inference(path, device)
-        return cls(cfg, model, device)
+        return cls(cfg, model, device, cached_scans=STREAM_CACHE)
 
     def set_model(self, model: torch.nn.Module) -> None:
         """Swap the network (hot reload); the caller makes sure no registration is running."""
         self.model = model
+        self._cache.clear()
 
     def register(
         self, source: Scan, target: Scan, T_prior: np.ndarray | None = None
@@ -137,11 +158,40 @@ class Registrar:
         return self.register_many([pair])[0]
 
     def voxelize_pair(self, pair: ScanPair) -> tuple[Voxels, Voxels]:
-        """Source voxelised in the prior frame, target in its own frame."""
-        return (
-            voxelize_scan(pair.source, self.cfg.voxel, pair.T_prior),
-            voxelize_scan(pair.target, self.cfg.voxel),
-        )
+        """Each scan voxelised in its own frame, the source's points moved by the prior
+        (``direg_core.voxelize.voxelize_pair``); reused for cached scans."""
+        own = self._cached_voxels if self._caching() else None
+        return voxelize_pair(pair, self.cfg.voxel, own)
+
+    def _caching(self) -> bool:
+        return self.cached_scans > 0 and not self.model.training
+
+    def _cached_voxels(self, scan: Scan) -> Voxels:
+        hit = self._cache.get(id(scan))
+        if hit is not None and hit.scan is scan:
+            self._cache.move_to_end(id(scan))
+            return hit.voxels
+        vox = voxelize_scan(scan, self.cfg.voxel)
+        self._cache[id(scan)] = _Cached(scan, vox)  # trimmed once the features are in
+        return vox
+
+    def _features(self, clouds: Sequence[Voxels]) -> list[torch.Tensor]:
+        """Features of each cloud in one batched forward, but for cached scans' clouds that have
+        them (a moved source shares its scan's ``coords`` array, so that array names it)."""
+        if not self._caching():
+            return extract_features(self.model, clouds, self.device) if clouds else []
+        entries = {id(c.voxels.coords): c for c in self._cache.values()}
+        known = {k: e.features for k, e in entries.items() if e.features is not None}
+        todo = {id(v.coords): v for v in clouds if id(v.coords) not in known}
+        if todo:
+            new = extract_features(self.model, list(todo.values()), self.device)
+            for key, f in zip(todo, new):
+                known[key] = f
+                if key in entries:
+                    entries[key].features = f
+        while len(self._cache) > self.cached_scans:  # keep the most recently used
+            self._cache.popitem(last=False)
+        return [known[id(v.coords)] for v in clouds]
 
     def register_many(
         self,
@@ -165,7 +215,7 @@ class Registrar:
             i for i, (sv, tv) in enumerate(voxels) if len(sv) >= min_pts and len(tv) >= min_pts
         ]
         clouds = [v for i in usable for v in voxels[i]]
-        feats = extract_features(self.model, clouds, self.device) if clouds else []
+        feats = self._features(clouds)
         t_net = (time.perf_counter() - t0) / max(1, len(usable))
         failed = {
             i: failed_registration(
@@ -181,7 +231,7 @@ class Registrar:
         jobs = [
             (pairs[i], *voxels[i], feats[2 * k], feats[2 * k + 1]) for k, i in enumerate(usable)
         ]
-        # The source is voxelised in the prior frame, so its sensor sits at the prior's
+        # The source's points are in the prior frame, so its sensor sits at the prior's
         # translation; the target's (the backward solve's moving cloud) at its own origin.
         fwd = self._corrections(
             [(sv, tv, fs, ft, p.prior_known, p.T_prior[:dim, 3]) for p, sv, tv, fs, ft in jobs]

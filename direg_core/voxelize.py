@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, replace
 
 import numpy as np
 
-from direg_core.cloud import Scan
+from direg_core.cloud import Scan, ScanPair
 from direg_core.config import VoxelConfig
 from direg_core.errors import DiregInputError
+from direg_core.transforms import apply
 
 
 @dataclass
@@ -74,3 +76,19 @@ def voxelize_scan(scan: Scan, cfg: VoxelConfig, T: np.ndarray | None = None) -> 
     """
     pts = scan.points if T is None else scan.points @ T[:3, :3].T + T[:3, 3]
     return voxelize_points(pts[:, : cfg.dim], input_features(scan, cfg), cfg.voxel_size)
+
+
+def voxelize_pair(
+    pair: ScanPair, cfg: VoxelConfig, voxelize: Callable[[Scan], Voxels] | None = None
+) -> tuple[Voxels, Voxels]:
+    """The network's view of a pair: each scan voxelised in its own frame (``voxelize``, default
+    ``voxelize_scan``), the source's kept points then moved by ``T_prior`` into the target's
+    frame, where matching and RANSAC work. A scan's voxels, so its features, are then the same in
+    every pair it is part of: a stream registers each scan twice and can compute them once.
+    ``cfg.source_frame: prior``: the source voxelised after ``T_prior`` instead (the paper's)."""
+    own = voxelize or (lambda scan: voxelize_scan(scan, cfg))
+    if cfg.source_frame == "prior":  # the paper's: the network sees the source after the prior
+        return voxelize_scan(pair.source, cfg, pair.T_prior), own(pair.target)
+    source = own(pair.source)
+    moved = apply(pair.T_prior, pair.source.points[source.kept])[:, : cfg.dim]
+    return replace(source, points=moved), own(pair.target)

@@ -65,7 +65,7 @@ def load_registrar(
     """
     from direg_core.config import with_overrides
     from direg_core.model import build_model
-    from direg_core.registrar import Registrar
+    from direg_core.registrar import STREAM_CACHE, Registrar
     from direg_core.training.checkpoint import load_checkpoint, load_state
 
     t0 = time.perf_counter()
@@ -83,7 +83,7 @@ def load_registrar(
     # direg_core.training.checkpoint.load_model_for_inference.
     load_state(model, ckpt.teacher, path, "teacher")
     model = model.to(device).eval()
-    registrar = Registrar(cfg, model, device)
+    registrar = Registrar(cfg, model, device, cached_scans=STREAM_CACHE)
     scan = probe if probe is not None else probe_scan(cfg.voxel.feature_fields)
     try:
         reg = registrar.register(scan, scan)

@@ -203,3 +203,71 @@ def test_the_source_sensor_is_the_position_priors_anchor_and_no_prior_turns_it_o
     seen.clear()
     reg.register(source, target)  # no prior known
     assert seen[0][0] == 0.0
+
+
+def _stream(n: int) -> list[Scan]:
+    """``n`` scans of one static scene, the sensor 2 m further along x each time."""
+    rng = np.random.default_rng(1)
+    xy = rng.uniform(-30, 30, (300, 2))
+    rcs = rng.uniform(-10, 20, (300, 1)).astype(np.float32)
+    world = np.column_stack([xy, np.zeros(300)])
+    return [
+        Scan(points=world - [2.0 * k, 0.0, 0.0], features=rcs, feature_names=("rcs",))
+        for k in range(n)
+    ]
+
+
+def test_a_scans_voxels_are_its_own_whatever_the_prior():
+    from direg_core.transforms import apply
+    from direg_core.voxelize import voxelize_pair, voxelize_scan
+
+    source, target = _pair_10m_apart()
+    cfg = DiregConfig().voxel
+    own = voxelize_scan(source, cfg)
+    for prior in (np.eye(4), se2(10.0, 0.0, 0.0), se2(9.0, 1.0, 0.3)):
+        sv, tv = voxelize_pair(ScanPair(source, target, prior), cfg)
+        assert np.array_equal(sv.coords, own.coords) and np.array_equal(sv.features, own.features)
+        assert np.allclose(sv.points, apply(prior, source.points[own.kept])[:, :2])
+        assert np.array_equal(tv.coords, voxelize_scan(target, cfg).coords)
+    # the paper's: the source voxelised after the prior
+    cfg.source_frame = "prior"
+    prior = se2(9.0, 1.0, 0.3)
+    sv, _ = voxelize_pair(ScanPair(source, target, prior), cfg)
+    after = voxelize_scan(source, cfg, prior)
+    assert np.array_equal(sv.coords, after.coords) and np.array_equal(sv.points, after.points)
+    assert not np.array_equal(sv.coords, own.coords)
+
+
+def test_a_stream_computes_each_scans_features_once(monkeypatch):
+    import direg_core.registrar as registrar_module
+
+    scans = _stream(4)
+    plain = _registrar(gate_m=0.0)
+    cached = Registrar(plain.cfg, plain.model, cached_scans=2)
+    forwarded: list[int] = []
+    real = registrar_module.extract_features
+
+    def counting(model, clouds, device):
+        forwarded.append(len(clouds))
+        return real(model, clouds, device)
+
+    monkeypatch.setattr(registrar_module, "extract_features", counting)
+    prior = se2(2.0, 0.0, 0.0)  # T_prev_from_cur: the sensor moved 2 m along x
+    for k in range(1, 4):
+        a = cached.register(scans[k], scans[k - 1], prior)
+        b = plain.register(scans[k], scans[k - 1], prior)
+        assert a.ok and np.allclose(a.T_target_from_source, b.T_target_from_source, atol=1e-6)
+    # plain: two clouds a pair; cached: both for the first pair, then only the new scan
+    assert forwarded == [2, 2, 1, 2, 1, 2]
+    # a new model forgets the old features; a model in train mode (BatchNorm on batch statistics,
+    # weights that change) never uses them
+    cached.set_model(plain.model)
+    forwarded.clear()
+    cached.register(scans[3], scans[2], prior)
+    assert forwarded == [2]
+    cached.model.train()
+    forwarded.clear()
+    cached.register(scans[3], scans[2], prior)
+    cached.register(scans[3], scans[2], prior)
+    assert forwarded == [2, 2]
+    plain.model.eval()

@@ -14,7 +14,11 @@
      registered ``--reps`` times (skipped where ../shared/data is absent);
    - the radar simulator's default-world test pairs (``--config``: default the built-in defaults,
      ``--config paper`` the paper's settings; GNSS-grade prior), whose scans hold ~100 detections
-     after the simulator's detection model.
+     after the simulator's detection model;
+   - a stream: the first scans of the default world's first drive, each registered to the one
+     before it with the GNSS prior (register_node's consecutive mode), with each scan's features
+     computed once and reused by the next pair (``Registrar.from_checkpoint``'s ``cached_scans``,
+     as register_node) and, beside, computed for every pair.
 2. Training throughput: a short ``direg`` run (default 20 steps of batch 8) from random
    initialisation on the simulator's training split (``direg_core.sources.training_pairs`` with
    the default config; simulating takes 30-80 s), pairs/s over the steps (validation excluded) and
@@ -49,13 +53,16 @@ from bench.common import (
     set_threads,
     write_json,
 )
-from direg_core.cloud import ScanPair
+from direg_core.cloud import Scan, ScanPair
 from direg_core.config import DiregConfig, load_config
 from direg_core.evaluation.baselines import fpfh_register
 from direg_core.model import build_model
-from direg_core.registrar import Registrar
+from direg_core.registrar import STREAM_CACHE, Registrar
+from direg_core.sim.drives import simulate_drive
+from direg_core.sim.world import simulate_world
 from direg_core.sources import training_pairs
 from direg_core.training.trainer import Trainer
+from direg_core.transforms import invert
 from direg_core.voxelize import voxelize_scan
 
 WARMUP = 2
@@ -100,6 +107,70 @@ def latency(cfg: DiregConfig, pairs: list[ScanPair], reps: int = 1) -> dict:
     }
 
 
+def stream_latency(cfg: DiregConfig, scans: list[Scan]) -> dict:
+    """Each scan registered to the one before it with the GNSS prior (register_node's consecutive
+    mode), the network's features of a scan reused from the pair before (``cached_scans``, what
+    ``Registrar.from_checkpoint`` and register_node use) or computed for every pair; FPFH beside.
+    """
+    torch.manual_seed(0)
+    model = build_model(cfg).eval()
+    out: dict = {}
+    for name, cache in (
+        ("network + RANSAC, a scan's features reused", STREAM_CACHE),
+        ("network + RANSAC, features per pair", 0),
+    ):
+        reg = Registrar(cfg, model, "cpu", cached_scans=cache)
+        rows, fpfh = [], []
+        for k in range(1, len(scans)):
+            prev, cur = scans[k - 1], scans[k]
+            assert prev.T_map_from_sensor_coarse is not None
+            assert cur.T_map_from_sensor_coarse is not None
+            prior = invert(prev.T_map_from_sensor_coarse) @ cur.T_map_from_sensor_coarse
+            t0 = time.perf_counter()
+            r = reg.register(cur, prev, prior)
+            total = time.perf_counter() - t0
+            if k <= WARMUP:
+                continue
+            rows.append({**r.timings, "total": total, "iterations": float(r.ransac_iterations)})
+            if cache:  # FPFH once, beside the first
+                split: dict[str, float] = {}
+                t1 = time.perf_counter()
+                res = fpfh_register(
+                    cur.points,
+                    prev.points,
+                    cfg.voxel.dim,
+                    cfg.voxel.voxel_size,
+                    cfg.ransac,
+                    cfg.icp,
+                    T_prior=prior,
+                    top_k=cfg.matching.top_k,
+                    timings=split,
+                )
+                t_fpfh = time.perf_counter() - t1
+                fpfh.append({**split, "total": t_fpfh, "iterations": float(res.iterations)})
+        out[name] = stats(rows)
+        if fpfh:
+            out["FPFH + RANSAC"] = stats(fpfh)
+        out["n"] = len(rows)
+    return out
+
+
+def print_latency(label: str, result: dict) -> None:
+    """One table row per method of ``result`` (``latency`` / ``stream_latency``)."""
+    for name, s in result.items():
+        if name == "n":
+            continue
+        cells = [
+            f"{1000 * s[k][0]:.1f} / {1000 * s[k][1]:.1f}" if k in s else "-"
+            for k in ("network", "matching", "solver", "total")
+        ]
+        it = f"{s['iterations'][0]:.0f} / {s['iterations'][1]:.0f}" if "iterations" in s else "-"
+        print(
+            f"| {label} (n={result['n']}) | {name} | " + " | ".join(cells) + f" | {it} |",
+            flush=True,
+        )
+
+
 def oxford_500(data: Path, seed: int = 0) -> list[ScanPair] | None:
     """The 27 Oxford pairs, every scan thinned to 500 random points; None without the data."""
     if not data.is_dir():
@@ -111,6 +182,12 @@ def oxford_500(data: Path, seed: int = 0) -> list[ScanPair] | None:
         for k, s in enumerate(load_oxford_scans(data))
     ]
     return oxford_pairs(scans, max_gap=3)
+
+
+def stream_scans(cfg: DiregConfig, n: int) -> list[Scan]:
+    """The first ``n`` scans of the default world's first drive, in time order."""
+    world = simulate_world(cfg.sim)
+    return simulate_drive(cfg.sim, world, 0).scans[:n]
 
 
 def describe(pairs: list[ScanPair], cfg: DiregConfig) -> str:
@@ -242,20 +319,10 @@ def main() -> None:
     )
     for label, c, ps, r in sets:
         lat[label] = latency(c, ps, r)
-        for name, s in lat[label].items():
-            if name == "n":
-                continue
-            cells = [
-                f"{1000 * s[k][0]:.1f} / {1000 * s[k][1]:.1f}" if k in s else "-"
-                for k in ("network", "matching", "solver", "total")
-            ]
-            it = (
-                f"{s['iterations'][0]:.0f} / {s['iterations'][1]:.0f}" if "iterations" in s else "-"
-            )
-            print(
-                f"| {label} (n={lat[label]['n']}) | {name} | " + " | ".join(cells) + f" | {it} |",
-                flush=True,
-            )
+        print_latency(label, lat[label])
+    stream = stream_scans(cfg, n_lat + 1)
+    lat["sim stream"] = stream_latency(cfg, stream)
+    print_latency("sim stream", lat["sim stream"])
 
     thr = throughput(
         cfg,

@@ -1,8 +1,8 @@
 """Per-pair inputs of a training step: cached where they do not depend on augmentation.
 
-What a step needs per pair: the teacher's voxels (source moved by ``T_prior``, target as is:
-exactly what ``Registrar.voxelize_pair`` makes, so they are cached and handed to
-``register_many``), the network input channels of each scan (cached), and the student's
+What a step needs per pair: the teacher's voxels (each scan in its own frame, the source's
+points moved by ``T_prior``: exactly what ``Registrar.voxelize_pair`` makes, so they are cached and
+handed to ``register_many``), the network input channels of each scan (cached), and the student's
 augmented voxels (drawn fresh every step, with the original-frame coordinates of every kept
 point so pseudo-labels are exact).
 
@@ -21,7 +21,8 @@ import numpy as np
 from direg_core.cloud import Scan, ScanPair
 from direg_core.config import DiregConfig
 from direg_core.training.augment import augment_points
-from direg_core.voxelize import Voxels, input_features, voxelize_points, voxelize_scan
+from direg_core.voxelize import Voxels, input_features, voxelize_points
+from direg_core.voxelize import voxelize_pair as voxelize_pair_of
 
 
 @dataclass
@@ -98,7 +99,7 @@ class PairData:
         self.dim = cfg.voxel.dim
         self.max_cached_pairs = max_cached_pairs
         # The trainer passes Registrar.voxelize_pair, so the cache holds exactly its voxels.
-        self._voxelize_pair = voxelize_pair or self._prior_frame_voxels
+        self._voxelize_pair = voxelize_pair or (lambda p: voxelize_pair_of(p, cfg.voxel))
         self._teacher: OrderedDict[int, tuple[Voxels, Voxels]] = OrderedDict()
         self._features: dict[int, np.ndarray] = {}
 
@@ -116,13 +117,8 @@ class PairData:
             f = self._features[key] = input_features(scan, self.cfg.voxel)
         return f
 
-    def _prior_frame_voxels(self, p: ScanPair) -> tuple[Voxels, Voxels]:
-        return voxelize_scan(p.source, self.cfg.voxel, p.T_prior), voxelize_scan(
-            p.target, self.cfg.voxel
-        )
-
     def teacher_voxels(self, idx: int) -> tuple[Voxels, Voxels]:
-        """Source voxelised after ``T_prior`` and target as is (``Registrar.voxelize_pair``'s)."""
+        """The pair's teacher voxels (``Registrar.voxelize_pair``'s), cached."""
         hit = self._teacher.get(idx)
         if hit is not None:
             self._teacher.move_to_end(idx)

@@ -1,7 +1,8 @@
 """The one trainer: DiReg self-distillation and its baselines, chosen by ``cfg.train.mode``.
 
 One step (``direg``): the EMA teacher registers the *un-augmented* pairs in the shared coarse frame
-(source moved by ``T_prior``) through the ``Registrar`` -- the code ``register_node`` runs -- and
+(features of each scan in its own frame, the source's points moved by ``T_prior``) through the
+``Registrar`` -- the code ``register_node`` runs -- and
 its poses become pseudo-labels between the student's rotated, centred copies; the student is
 trained with FCGF's hardest-contrastive loss by SGD, then the teacher takes an EMA step.
 
