@@ -397,3 +397,38 @@ def test_odometry_registrations_are_refined_by_icp_and_cross_drive_ones_are_not(
     assert len(keys) == 2
     with pytest.raises(ConfigError, match="align.odometry_icp_m must be >= 0"):
         with_overrides(DiregConfig(), {"align.odometry_icp_m": -1.0})
+
+
+def test_a_chunk_reads_each_scan_once_and_computes_its_features_once(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from types import SimpleNamespace
+
+    import direg_core.registrar as registrar_module
+    from direg_core.mapping import edges
+
+    scans = road_scans("drive_0", 8, seed=0)
+    reads: Counter[int] = Counter()
+
+    def scan(i: int):  # a fresh object per read, as the store's
+        reads[i] += 1
+        return dataclasses.replace(scans[i])
+
+    monkeypatch.setattr(edges, "ScanStore", lambda root: SimpleNamespace(root=root, scan=scan))
+    for name in ("registrars", "store", "check_cycle"):  # _start sets them: restored after
+        monkeypatch.setattr(edges._Worker, name, getattr(edges._Worker, name))
+    forwarded: list[int] = []
+    real = registrar_module.extract_features
+
+    def counting(model, clouds, device):
+        forwarded.append(len(clouds))
+        return real(model, clouds, device)
+
+    monkeypatch.setattr(registrar_module, "extract_features", counting)
+    ckpt = write_untrained_checkpoint(tmp_path / "model.pt", step=0)
+    edges._start(str(ckpt), "store", "cpu", 1, AlignConfig())
+    # odometry at gaps 1 and 2 over 6 scans: 9 pairs, 18 pair ends, 6 scans
+    rows = np.array([[s, s + g, ODO] for g in (1, 2) for s in range(6 - g)])
+    assert len(edges._register(rows)) == 9
+    assert sorted(reads) == list(range(6)) and set(reads.values()) == {1}
+    assert forwarded == [6]

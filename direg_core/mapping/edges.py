@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from direg_core.cloud import ScanPair
+from direg_core.cloud import Scan, ScanPair
 from direg_core.config import PairMiningConfig
 from direg_core.io.mining import ScanTable, cross_drive_ids, within_drive_ids
 from direg_core.mapping.config import AlignConfig
@@ -84,7 +84,7 @@ class _Worker:
 
 
 def _start(checkpoint: str, store: str, device: str, threads: int, cfg: AlignConfig) -> None:
-    from direg_core.registrar import Registrar
+    from direg_core.registrar import STREAM_CACHE, Registrar
 
     limit_threads(threads)
     base = Registrar.from_checkpoint(checkpoint, device)
@@ -96,7 +96,7 @@ def _start(checkpoint: str, store: str, device: str, threads: int, cfg: AlignCon
     if cfg.odometry_icp_m > 0:
         icp = dataclasses.replace(icp, enabled=True, max_correspondence_distance=cfg.odometry_icp_m)
     odometry_cfg = dataclasses.replace(base.cfg, ransac=ransac, icp=icp)
-    odometry = Registrar(odometry_cfg, base.model, device)
+    odometry = Registrar(odometry_cfg, base.model, device, cached_scans=STREAM_CACHE)
     _Worker.registrars = {
         EDGE_KINDS.index("odometry"): odometry,
         EDGE_KINDS.index("cross_drive"): base,
@@ -111,9 +111,19 @@ def _register(rows: np.ndarray) -> list[Row]:
     store = _Worker.store
     assert store is not None
     reg = _Worker.registrars[int(rows[0, 2])]
+    # One object per scan of the chunk: each is read once, and the registrar's one batched
+    # forward computes its features once however many of the chunk's pairs it is in (an
+    # odometry chunk holds ~0.35 clouds per pair end).
+    scans: dict[int, Scan] = {}
+
+    def scan(i: int) -> Scan:
+        if i not in scans:
+            scans[i] = store.scan(i)
+        return scans[i]
+
     pairs = []
     for s, t, _ in rows:
-        src, tgt = store.scan(int(s)), store.scan(int(t))
+        src, tgt = scan(int(s)), scan(int(t))
         assert src.T_map_from_sensor_coarse is not None and tgt.T_map_from_sensor_coarse is not None
         prior = invert(tgt.T_map_from_sensor_coarse) @ src.T_map_from_sensor_coarse
         pairs.append(ScanPair(src, tgt, prior))
