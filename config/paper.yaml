@@ -1,13 +1,13 @@
 # The paper's radar setting (DiReg, BMVC 2024): what the built-in defaults (the product's radar
 # setting, direg_core/config.py) change, set back. Tables that reproduce the paper name this preset:
 # `direg train --config paper`. Why the defaults depart from it: docs/DEPARTURES.md.
-voxel:
-  source_frame: prior           # the network sees the source after the prior
 model:
   encoder_channels: [32, 64, 128, 256]   # FCGF's ResUNetBN2C widths
   decoder_channels: [64, 64, 64, 128]
 matching:
   top_k: 1                      # nearest neighbour only
+registrar:
+  source_frame: prior           # the network sees the source after the prior
 ransac:
   refine_thresholds: [1.0]      # one refit at tau_1
   prior_sigma_m: 0.0            # RANSAC scores inliers alone

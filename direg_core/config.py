@@ -35,10 +35,6 @@ class VoxelConfig:
     feature_fields: list[str] = field(default_factory=lambda: ["rcs"])
     feature_offset: list[float] = field(default_factory=lambda: [0.0])
     feature_scale: list[float] = field(default_factory=lambda: [10.0])
-    # "own": the network sees the source in its own frame, its points moved by the prior after, so
-    # a scan's features are the same in every pair and a stream computes them once (RR level
-    # with the paper's "prior", voxelised after the prior: docs/DEPARTURES.md).
-    source_frame: Literal["own", "prior"] = "own"
 
 
 @dataclass
@@ -133,6 +129,10 @@ class RegistrarConfig:
     # Refuse a pose whose RANSAC found a rival pose with at least this fraction of its inliers
     # (``Registration.ambiguity``; 0: off; 2-D only): a slide along periodic structure.
     max_ambiguity: float = 0.0
+    # "own": the network sees the source in its own frame, its points moved by the prior after, so
+    # a scan's features are the same in every pair and a stream computes them once (RR level
+    # with the paper's "prior", voxelised after the prior: docs/DEPARTURES.md).
+    source_frame: Literal["own", "prior"] = "own"
 
 
 @dataclass

@@ -161,7 +161,7 @@ class Registrar:
         """Each scan voxelised in its own frame, the source's points moved by the prior
         (``direg_core.voxelize.voxelize_pair``); reused for cached scans."""
         own = self._cached_voxels if self._caching() else None
-        return voxelize_pair(pair, self.cfg.voxel, own)
+        return voxelize_pair(pair, self.cfg.voxel, self.cfg.registrar.source_frame, own)
 
     def _caching(self) -> bool:
         return self.cached_scans > 0 and not self.model.training

@@ -79,15 +79,19 @@ def voxelize_scan(scan: Scan, cfg: VoxelConfig, T: np.ndarray | None = None) -> 
 
 
 def voxelize_pair(
-    pair: ScanPair, cfg: VoxelConfig, voxelize: Callable[[Scan], Voxels] | None = None
+    pair: ScanPair,
+    cfg: VoxelConfig,
+    source_frame: str = "own",
+    voxelize: Callable[[Scan], Voxels] | None = None,
 ) -> tuple[Voxels, Voxels]:
     """The network's view of a pair: each scan voxelised in its own frame (``voxelize``, default
     ``voxelize_scan``), the source's kept points then moved by ``T_prior`` into the target's
     frame, where matching and RANSAC work. A scan's voxels, so its features, are then the same in
     every pair it is part of: a stream registers each scan twice and can compute them once.
-    ``cfg.source_frame: prior``: the source voxelised after ``T_prior`` instead (the paper's)."""
+    ``source_frame="prior"`` (``registrar.source_frame``): the source voxelised after ``T_prior``
+    instead (the paper's)."""
     own = voxelize or (lambda scan: voxelize_scan(scan, cfg))
-    if cfg.source_frame == "prior":  # the paper's: the network sees the source after the prior
+    if source_frame == "prior":  # the paper's: the network sees the source after the prior
         return voxelize_scan(pair.source, cfg, pair.T_prior), own(pair.target)
     source = own(pair.source)
     moved = apply(pair.T_prior, pair.source.points[source.kept])[:, : cfg.dim]

@@ -230,9 +230,8 @@ def test_a_scans_voxels_are_its_own_whatever_the_prior():
         assert np.allclose(sv.points, apply(prior, source.points[own.kept])[:, :2])
         assert np.array_equal(tv.coords, voxelize_scan(target, cfg).coords)
     # the paper's: the source voxelised after the prior
-    cfg.source_frame = "prior"
     prior = se2(9.0, 1.0, 0.3)
-    sv, _ = voxelize_pair(ScanPair(source, target, prior), cfg)
+    sv, _ = voxelize_pair(ScanPair(source, target, prior), cfg, "prior")
     after = voxelize_scan(source, cfg, prior)
     assert np.array_equal(sv.coords, after.coords) and np.array_equal(sv.points, after.points)
     assert not np.array_equal(sv.coords, own.coords)

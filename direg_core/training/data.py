@@ -99,7 +99,9 @@ class PairData:
         self.dim = cfg.voxel.dim
         self.max_cached_pairs = max_cached_pairs
         # The trainer passes Registrar.voxelize_pair, so the cache holds exactly its voxels.
-        self._voxelize_pair = voxelize_pair or (lambda p: voxelize_pair_of(p, cfg.voxel))
+        self._voxelize_pair = voxelize_pair or (
+            lambda p: voxelize_pair_of(p, cfg.voxel, cfg.registrar.source_frame)
+        )
         self._teacher: OrderedDict[int, tuple[Voxels, Voxels]] = OrderedDict()
         self._features: dict[int, np.ndarray] = {}
 
