@@ -395,6 +395,16 @@ def test_odometry_registrations_are_refined_by_icp_and_cross_drive_ones_are_not(
         edges.registration_key(store, ckpt, mining, AlignConfig(odometry_icp_m=d)) for d in (0.5, 0)
     }
     assert len(keys) == 2
+    # ... nor across the registrar's options the same checkpoint file resolves to (a default
+    # that changed since it was written)
+    import direg_core.training.checkpoint as checkpoint_module
+
+    before = edges.registration_key(store, ckpt, mining, AlignConfig())
+    paper = with_overrides(DiregConfig(), {"registrar.source_frame": "prior"})
+    monkeypatch.setattr(
+        checkpoint_module, "load_checkpoint", lambda path: SimpleNamespace(config=paper)
+    )
+    assert edges.registration_key(store, ckpt, mining, AlignConfig()) != before
     with pytest.raises(ConfigError, match="align.odometry_icp_m must be >= 0"):
         with_overrides(DiregConfig(), {"align.odometry_icp_m": -1.0})
 

@@ -193,11 +193,21 @@ def register_pairs(
     )
 
 
+# The checkpoint config's sections a registration depends on.
+REGISTRAR_SECTIONS = ("voxel", "matching", "ransac", "icp", "registrar")
+
+
 def registration_key(
     store: ScanStore, checkpoint: Path, mining: PairMiningConfig, cfg: AlignConfig
 ) -> str:
     """What the registrations depend on: the store's drives, the checkpoint file, the mining and
-    the registration options (not the graph's, which can change without registering again)."""
+    the registration options (not the graph's, which can change without registering again),
+    among them the registrar's as the checkpoint's config resolves them (a default that changed
+    since it was written, e.g. ``registrar.source_frame``, registers again)."""
+    from direg_core.training.checkpoint import load_checkpoint
+
+    c = load_checkpoint(checkpoint).config
+    registrar = {k: dataclasses.asdict(getattr(c, k)) for k in REGISTRAR_SECTIONS}
     st = checkpoint.stat()
     names = (
         "odometry_gaps",
@@ -208,7 +218,7 @@ def registration_key(
     )
     opts = {k: getattr(cfg, k) for k in names}
     key = [store.drive_key(), str(checkpoint.resolve()), st.st_size, st.st_mtime_ns]
-    return json.dumps([key, dataclasses.asdict(mining), opts], sort_keys=True)
+    return json.dumps([key, dataclasses.asdict(mining), opts, registrar], sort_keys=True)
 
 
 def save_registrations(
