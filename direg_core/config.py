@@ -131,7 +131,8 @@ class RegistrarConfig:
     max_ambiguity: float = 0.0
     # "own": the network sees the source in its own frame, its points moved by the prior after, so
     # a scan's features are the same in every pair and a stream computes them once (RR level
-    # with the paper's "prior", voxelised after the prior: docs/DEPARTURES.md).
+    # with the paper's "prior", voxelised after the prior: docs/DEPARTURES.md). The teacher's:
+    # train.teacher_source_frame.
     source_frame: Literal["own", "prior"] = "own"
 
 
@@ -241,6 +242,10 @@ class TrainConfig:
     # ransac.refine_thresholds say for inference (a top-k teacher trained worse).
     teacher_top_k: int = 1
     teacher_refine_thresholds: list[float] = field(default_factory=lambda: [1.0])
+    # The teacher's registrar.source_frame: the paper's "prior" whatever inference uses (two
+    # runs with an "own"-frame teacher scored 88.8 / 88.6 % on the 500 held-out pairs against
+    # 90.7 ± 0.8 %, docs/RESULTS.md 2026-12-24 (sixth)).
+    teacher_source_frame: Literal["own", "prior"] = "prior"
     # Label step t + 1 on a second thread (core) while the student trains on step t: its teacher
     # is one EMA update older than the sequential trainer's (direg, teacher_aug; see
     # training/overlap.py). False: the paper's order. On 2 cores it trains 2.2x the steps.
@@ -494,13 +499,14 @@ def without_prior(r: RansacConfig) -> RansacConfig:
 
 
 def teacher_config(cfg: DiregConfig) -> DiregConfig:
-    """The config the teacher registers with: ``cfg`` with ``matching.top_k`` and
-    ``ransac.refine_thresholds`` taken from ``train.teacher_top_k`` /
-    ``teacher_refine_thresholds``."""
+    """The config the teacher registers with: ``cfg`` with ``matching.top_k``,
+    ``ransac.refine_thresholds`` and ``registrar.source_frame`` taken from
+    ``train.teacher_top_k`` / ``teacher_refine_thresholds`` / ``teacher_source_frame``."""
     return replace(
         cfg,
         matching=replace(cfg.matching, top_k=cfg.train.teacher_top_k),
         ransac=replace(cfg.ransac, refine_thresholds=list(cfg.train.teacher_refine_thresholds)),
+        registrar=replace(cfg.registrar, source_frame=cfg.train.teacher_source_frame),
     )
 
 

@@ -435,24 +435,34 @@ def test_the_teacher_registers_with_its_own_matching(overlap: bool, tmp_path: Pa
     # Inference draws RANSAC candidates from the 12 nearest features; the teacher (labels and the
     # unsupervised validation) keeps train.teacher_top_k / teacher_refine_thresholds.
     from direg_core.registrar import Registrar
+    from direg_core.voxelize import voxelize_scan
 
-    seen: list[tuple[int, list[float]]] = []
+    seen: list[tuple[int, list[float], str]] = []
 
     class Recording(Registrar):
         def register_many(self, *a, **kw):
-            seen.append((self.cfg.matching.top_k, list(self.cfg.ransac.refine_thresholds)))
+            c = self.cfg
+            seen.append(
+                (c.matching.top_k, list(c.ransac.refine_thresholds), c.registrar.source_frame)
+            )
             return super().register_many(*a, **kw)
 
     cfg = _cfg(max_steps=2, overlap_teacher=overlap, overlap_worker="thread")
     cfg.matching.top_k, cfg.ransac.refine_thresholds = 12, [1.0, 0.5]
+    cfg.registrar.source_frame = "own"  # inference's, the built-in default
     tr = _trainer(cfg, tmp_path, registrar_factory=Recording)
     tr.fit(progress=False)
     assert seen and set(map(tuple, (s[1] for s in seen))) == {(1.0,)}
     assert {s[0] for s in seen} == {1}
+    # ... and the paper's source frame: the source voxelised after the prior
+    assert {s[2] for s in seen} == {"prior"}
+    pair, (sv, _) = tr.train_data.pairs[0], tr.train_data.teacher_voxels(0)
+    assert np.array_equal(sv.coords, voxelize_scan(pair.source, cfg.voxel, pair.T_prior).coords)
     # the checkpoint keeps the inference protocol for register_node / direg register
     c = load_checkpoint(tmp_path / "last.pt").config
     assert c.matching.top_k == 12 and c.ransac.refine_thresholds == [1.0, 0.5]
     assert c.train.teacher_top_k == 1
+    assert c.registrar.source_frame == "own" and c.train.teacher_source_frame == "prior"
 
 
 def test_sgp_fitness_is_the_overlap_under_the_label(tmp_path: Path) -> None:
