@@ -23,6 +23,22 @@ def shared_data() -> Path:
     return SHARED_DATA
 
 
+@pytest.fixture
+def forwarded(monkeypatch: pytest.MonkeyPatch) -> list[int]:
+    """The number of clouds in each network forward the Registrar runs, as they happen."""
+    import direg_core.registrar as registrar_module
+
+    seen: list[int] = []
+    real = registrar_module.extract_features
+
+    def counting(model, clouds, device):
+        seen.append(len(clouds))
+        return real(model, clouds, device)
+
+    monkeypatch.setattr(registrar_module, "extract_features", counting)
+    return seen
+
+
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
     """ROS tests go over real DDS between processes on a loaded 2-core machine; discovery and
     process start-up timing there is not under the test's control, so each gets two reruns

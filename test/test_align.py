@@ -410,11 +410,10 @@ def test_odometry_registrations_are_refined_by_icp_and_cross_drive_ones_are_not(
 
 
 def test_a_chunk_reads_each_scan_once_and_computes_its_features_once(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, forwarded: list[int]
 ) -> None:
     from types import SimpleNamespace
 
-    import direg_core.registrar as registrar_module
     from direg_core.mapping import edges
 
     scans = road_scans("drive_0", 8, seed=0)
@@ -427,14 +426,6 @@ def test_a_chunk_reads_each_scan_once_and_computes_its_features_once(
     monkeypatch.setattr(edges, "ScanStore", lambda root: SimpleNamespace(root=root, scan=scan))
     for name in ("registrars", "store", "check_cycle"):  # _start sets them: restored after
         monkeypatch.setattr(edges._Worker, name, getattr(edges._Worker, name))
-    forwarded: list[int] = []
-    real = registrar_module.extract_features
-
-    def counting(model, clouds, device):
-        forwarded.append(len(clouds))
-        return real(model, clouds, device)
-
-    monkeypatch.setattr(registrar_module, "extract_features", counting)
     ckpt = write_untrained_checkpoint(tmp_path / "model.pt", step=0)
     edges._start(str(ckpt), "store", "cpu", 1, AlignConfig())
     # odometry at gaps 1 and 2 over 6 scans: 9 pairs, 18 pair ends, 6 scans

@@ -237,20 +237,10 @@ def test_a_scans_voxels_are_its_own_whatever_the_prior():
     assert not np.array_equal(sv.coords, own.coords)
 
 
-def test_a_stream_computes_each_scans_features_once(monkeypatch):
-    import direg_core.registrar as registrar_module
-
+def test_a_stream_computes_each_scans_features_once(forwarded: list[int]):
     scans = _stream(4)
     plain = _registrar(gate_m=0.0)
     cached = Registrar(plain.cfg, plain.model, cached_scans=2)
-    forwarded: list[int] = []
-    real = registrar_module.extract_features
-
-    def counting(model, clouds, device):
-        forwarded.append(len(clouds))
-        return real(model, clouds, device)
-
-    monkeypatch.setattr(registrar_module, "extract_features", counting)
     prior = se2(2.0, 0.0, 0.0)  # T_prev_from_cur: the sensor moved 2 m along x
     for k in range(1, 4):
         a = cached.register(scans[k], scans[k - 1], prior)
