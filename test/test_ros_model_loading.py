@@ -78,3 +78,18 @@ def test_an_override_that_does_not_fit_the_checkpoint_is_refused_by_name(
     ckpt = write_untrained_checkpoint(tmp_path / "m3.pt", step=1, cfg=_three_d_cfg())
     with pytest.raises(DiregInputError, match=name):
         load_registrar(str(ckpt), "cpu", override)
+
+
+def test_the_nodes_registrar_reuses_the_keyframes_features(tmp_path: Path, forwarded) -> None:
+    # register_node registers each new scan to its keyframe: the keyframe's features (and the
+    # previous scan's, which becomes the next keyframe) are computed once, not once per pair.
+    from direg_core.transforms import se2
+    from direg_ros.model_loading import probe_scan
+
+    ckpt = write_untrained_checkpoint(tmp_path / "m.pt", step=3, cfg=_radar_cfg())
+    registrar = load_registrar(str(ckpt), "cpu").registrar
+    keyframe, scans = probe_scan(("rcs",)), [probe_scan(("rcs",)) for _ in range(3)]
+    forwarded.clear()  # the dry run's
+    for scan in scans:
+        registrar.register(scan, keyframe, se2(0.5, 0.0, 0.0))
+    assert forwarded == [2, 1, 1]
