@@ -81,7 +81,7 @@ def voxelize_scan(scan: Scan, cfg: VoxelConfig, T: np.ndarray | None = None) -> 
 def voxelize_pair(
     pair: ScanPair,
     cfg: VoxelConfig,
-    source_frame: str = "own",
+    source_frame: str,
     voxelize: Callable[[Scan], Voxels] | None = None,
 ) -> tuple[Voxels, Voxels]:
     """The network's view of a pair: each scan voxelised in its own frame (``voxelize``, default

@@ -225,7 +225,7 @@ def test_a_scans_voxels_are_its_own_whatever_the_prior():
     cfg = DiregConfig().voxel
     own = voxelize_scan(source, cfg)
     for prior in (np.eye(4), se2(10.0, 0.0, 0.0), se2(9.0, 1.0, 0.3)):
-        sv, tv = voxelize_pair(ScanPair(source, target, prior), cfg)
+        sv, tv = voxelize_pair(ScanPair(source, target, prior), cfg, "own")
         assert np.array_equal(sv.coords, own.coords) and np.array_equal(sv.features, own.features)
         assert np.allclose(sv.points, apply(prior, source.points[own.kept])[:, :2])
         assert np.array_equal(tv.coords, voxelize_scan(target, cfg).coords)

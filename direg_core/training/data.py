@@ -98,9 +98,10 @@ class PairData:
         self.cfg = cfg
         self.dim = cfg.voxel.dim
         self.max_cached_pairs = max_cached_pairs
-        # The trainer passes Registrar.voxelize_pair, so the cache holds exactly its voxels.
+        # The trainer passes its teacher's Registrar.voxelize_pair, so the cache holds exactly
+        # its voxels; without one, the teacher's frame (train.teacher_source_frame) all the same.
         self._voxelize_pair = voxelize_pair or (
-            lambda p: voxelize_pair_of(p, cfg.voxel, cfg.registrar.source_frame)
+            lambda p: voxelize_pair_of(p, cfg.voxel, cfg.train.teacher_source_frame)
         )
         self._teacher: OrderedDict[int, tuple[Voxels, Voxels]] = OrderedDict()
         self._features: dict[int, np.ndarray] = {}
