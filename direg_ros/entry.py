@@ -1,5 +1,5 @@
-"""The one way both nodes start: ``--help`` without ROS, else rclpy spinning a multi-threaded
-executor until shutdown (Ctrl-C and external shutdown are normal ends)."""
+"""The one way both nodes start: ``--help`` without ROS, else rclpy spinning an executor until
+shutdown (Ctrl-C and external shutdown are normal ends)."""
 
 from __future__ import annotations
 
@@ -16,15 +16,24 @@ def spin_node(
     num_threads: int,
     args: Sequence[str] | None = None,
 ) -> int:
-    """Start rclpy, spin ``factory(node_name)`` on a ``MultiThreadedExecutor`` until shutdown."""
+    """Start rclpy, spin ``factory(node_name)`` until shutdown: on a ``SingleThreadedExecutor``
+    for ``num_threads`` 1, else a ``MultiThreadedExecutor`` of that many threads."""
     import rclpy
-    from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+    from rclpy.executors import (
+        ExternalShutdownException,
+        MultiThreadedExecutor,
+        SingleThreadedExecutor,
+    )
 
     rclpy.init(args=args)
     node = None
     try:
         node = factory(node_name)
-        executor = MultiThreadedExecutor(num_threads=num_threads)
+        executor: Any = (
+            SingleThreadedExecutor()
+            if num_threads <= 1
+            else MultiThreadedExecutor(num_threads=num_threads)
+        )
         executor.add_node(node)
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):

@@ -18,8 +18,9 @@ from __future__ import annotations
 
 import concurrent.futures
 import sys
-import threading
-from collections.abc import Sequence
+import time
+from collections import deque
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
@@ -90,7 +91,9 @@ class RegisterNode(Node):
             int(self.p.sync_slop_s * 1e9), self.p.sync_queue_size
         )
         self.poses = PoseBuffer(int(self.p.initial_guess_max_gap_s * 1e9))
-        self._poses_cond = threading.Condition()  # guards poses; notified by each initial guess
+        # Scans waiting for the initial guess at their stamp, in arrival order: (deadline, scan,
+        # what to do with it). Each guess and a timer drain them; no callback ever blocks.
+        self._pending: deque[tuple[float, Scan, Callable[[Scan], None]]] = deque()
         self._guess_child_frame = ""
         self._stream_frame = self.p.sensor_frame
         self._T_base_from_sensor = messages.matrix_from_xyz_rpy(list(self.p.base_from_sensor))
@@ -154,6 +157,9 @@ class RegisterNode(Node):
         )
         self.create_service(Trigger, "~/reload", self._on_reload, callback_group=reload_group)
         self.create_timer(self.p.diagnostics_period_s, self._on_timer, callback_group=scan_group)
+        if self.p.use_initial_guess:  # a scan whose guess never comes goes on after its wait
+            period = min(0.05, max(0.005, self.p.initial_guess_wait_s / 4))
+            self.create_timer(period, self._drain_pending, callback_group=scan_group)
 
         self.tf_broadcaster = None
         self.tf_buffer = None
@@ -242,7 +248,7 @@ class RegisterNode(Node):
                 "no checkpoint path: set the 'checkpoint' parameter or publish one on ~/checkpoint",
             )
             return response
-        # Blocks this service's own callback group only; scans go on in theirs.
+        # The load runs on the loader thread; the executor waits for it (~0.1 s), then scans go on.
         response.success, response.message = self.request_reload(path).result()
         return response
 
@@ -253,10 +259,9 @@ class RegisterNode(Node):
         except ValueError as e:
             self._warn_throttled(f"initial_guess message ignored: {e}")
             return
-        with self._poses_cond:
-            self.poses.add(stamp, T)
-            self._guess_child_frame = msg.child_frame_id
-            self._poses_cond.notify_all()
+        self.poses.add(stamp, T)
+        self._guess_child_frame = msg.child_frame_id
+        self._drain_pending()
 
     def _decode(self, msg: PointCloud2, role: str = "points") -> Scan | None:
         """Decode and validate a cloud; None (counted, reported) when it is unusable."""
@@ -294,15 +299,28 @@ class RegisterNode(Node):
         self._set_state("WARN", why)
         self._warn_throttled(why)
 
+    def _when_guessed(self, scan: Scan, then: Callable[[Scan], None]) -> None:
+        """``then(scan)`` once the initial guess at its stamp is in, or ``initial_guess_wait_s``
+        has passed (at once without ``use_initial_guess``); scans keep their order."""
+        if not self.p.use_initial_guess:
+            then(scan)
+            return
+        self._pending.append((time.monotonic() + self.p.initial_guess_wait_s, scan, then))
+        self._drain_pending()
+
+    def _drain_pending(self) -> None:
+        while self._pending:
+            deadline, scan, then = self._pending[0]
+            if self.poses.awaits(scan.stamp_ns) and time.monotonic() < deadline:
+                return
+            self._pending.popleft()
+            then(self._coarse_pose(scan))
+
     def _coarse_pose(self, scan: Scan) -> Scan:
         """Attach ``T_map_from_sensor_coarse`` from the initial guess, where one is close enough."""
         if not self.p.use_initial_guess:
             return scan
-        with self._poses_cond:  # guesses come in their own callback group: waiting is safe
-            self._poses_cond.wait_for(
-                lambda: not self.poses.awaits(scan.stamp_ns), self.p.initial_guess_wait_s
-            )
-            T_map_from_child, child = self.poses.pose_at(scan.stamp_ns), self._guess_child_frame
+        T_map_from_child, child = self.poses.pose_at(scan.stamp_ns), self._guess_child_frame
         if T_map_from_child is None:
             self._warn_throttled(
                 f"no initial_guess near scan stamp {scan.stamp_ns * 1e-9:.3f}: "
@@ -329,9 +347,10 @@ class RegisterNode(Node):
     def _on_points(self, msg: PointCloud2) -> None:
         self._swap_pending_model()
         scan = self._decode(msg)
-        if scan is None:
-            return
-        scan = self._coarse_pose(scan)
+        if scan is not None:
+            self._when_guessed(scan, self._on_scan)
+
+    def _on_scan(self, scan: Scan) -> None:
         self._last_scan = scan
         kf = self.tracker.keyframe
         if kf is None:
@@ -368,9 +387,10 @@ class RegisterNode(Node):
     def _on_synced(self, role: str, msg: PointCloud2) -> None:
         self._swap_pending_model()
         scan = self._decode(msg, f"points_{role}")
-        if scan is None:
-            return
-        scan = self._coarse_pose(scan)
+        if scan is not None:
+            self._when_guessed(scan, lambda s: self._on_synced_scan(role, s))
+
+    def _on_synced_scan(self, role: str, scan: Scan) -> None:
         self._last_scan = scan
         dropped = self.sync.dropped
         pair = self.sync.add(role, scan.stamp_ns, scan)
@@ -530,7 +550,10 @@ class RegisterNode(Node):
 
 def run(args: Sequence[str] | None = None, node_name: str = "register_node") -> int:
     """Start rclpy and spin a ``RegisterNode`` until shutdown."""
-    return spin_node(RegisterNode, node_name, 3, args)
+    # One executor thread: under a 13 Hz stream rclpy's MultiThreadedExecutor kept its wait loop
+    # at 100 % of a core, and the node took 40 % of the scans at 220 ms; single-threaded it takes
+    # all of them (python -m bench.perf.register_node --quick; docs/RESULTS.md 2026-12-24, sixth).
+    return spin_node(RegisterNode, node_name, 1, args)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -280,6 +280,52 @@ def test_a_scan_waits_for_the_initial_guess_at_its_stamp(
         proc.stop()
 
 
+def test_a_scan_whose_guess_never_comes_goes_on_after_its_wait(
+    ros: RosHarness, tmp_path: Path, checkpoint: Path
+) -> None:
+    """The guess stream stops just before the scans (a dropped GNSS message): each scan waits
+    ``initial_guess_wait_s`` in the node's queue, then is registered all the same; the node keeps
+    taking scans meanwhile (no callback blocks)."""
+    import time
+
+    from nav_msgs.msg import Odometry
+
+    from direg_ros.messages import odometry_msg
+
+    proc = _start(
+        tmp_path,
+        checkpoint,
+        use_initial_guess=True,
+        initial_guess_wait_s=0.3,
+        keyframe_distance_m=0.0,
+        keyframe_angle_deg=0.0,
+        sensor_frame="radar",
+    )
+    try:
+        pub, poses, _ = _io(ros)
+        odom = ros.publisher(Odometry, "/initial_guess")
+        wait_until(lambda: odom.get_subscription_count() > 0, 20, "initial_guess subscription")
+        world = landmark_world()
+        xs = [0.0, 0.5, 1.0, 1.5]
+        stamps = [int((60 + 0.1 * k) * 1e9) for k in range(len(xs))]
+        for k in range(5, 0, -1):  # guesses up to just before the first scan, then none
+            T = se2(-0.5 * k, 0.0, 0.0)
+            odom.publish(
+                odometry_msg(
+                    T, np.zeros(6), np.eye(6), np.eye(6), stamps[0] - k * 10**7, "map", "radar"
+                )
+            )
+            time.sleep(0.1)
+        time.sleep(0.3)
+        for x, t in zip(xs, stamps):
+            pub.publish(scan_msg(synthetic_scan(world, se2(x, 0.0, 0.0), t, seed=t % 97)))
+            time.sleep(0.05)
+        wait_until(lambda: len(poses) >= 3, 30, "3 poses without a guess at their stamps")
+        assert proc.alive()
+    finally:
+        proc.stop()
+
+
 def test_only_checkpoint_set_registers_with_the_checkpoints_settings(
     ros: RosHarness, tmp_path: Path
 ) -> None:
