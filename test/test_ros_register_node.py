@@ -215,6 +215,31 @@ def test_synced_pairs_by_stamp(ros: RosHarness, tmp_path: Path, checkpoint: Path
         proc.stop()
 
 
+def _guess_node(ros: RosHarness, tmp_path: Path, checkpoint: Path, wait_s: float, **params):
+    """A node taking initial guesses, a keyframe at every scan: (process, scan publisher, poses
+    received, initial-guess publisher, once the node listens to it)."""
+    from nav_msgs.msg import Odometry
+
+    proc = _start(
+        tmp_path,
+        checkpoint,
+        use_initial_guess=True,
+        initial_guess_wait_s=wait_s,
+        keyframe_distance_m=0.0,
+        keyframe_angle_deg=0.0,
+        sensor_frame="radar",
+        **params,
+    )
+    try:
+        pub, poses, _ = _io(ros)
+        odom = ros.publisher(Odometry, "/initial_guess")
+        wait_until(lambda: odom.get_subscription_count() > 0, 20, "initial_guess subscription")
+    except BaseException:
+        proc.stop()
+        raise
+    return proc, pub, poses, odom
+
+
 def test_a_scan_waits_for_the_initial_guess_at_its_stamp(
     ros: RosHarness, tmp_path: Path, checkpoint: Path
 ) -> None:
@@ -222,27 +247,14 @@ def test_a_scan_waits_for_the_initial_guess_at_its_stamp(
     waits for it (``initial_guess_wait_s``) instead of taking the guess one scan period stale."""
     import time
 
-    from nav_msgs.msg import Odometry
-
     from direg_ros.messages import matrix_from_pose, odometry_msg
 
-    proc = _start(
-        tmp_path,
-        checkpoint,
-        use_initial_guess=True,
-        initial_guess_wait_s=1.0,
-        # a correction of at most 0.5 m: only the guess at the scan's own stamp (the
-        # truth here) leads to a pose within 0.5 m; with the guesses one scan stale the
-        # prior is the step before's motion, 1.5-2 m off (the steps vary)
-        keyframe_distance_m=0.0,
-        keyframe_angle_deg=0.0,
-        sensor_frame="radar",
-        **{"ransac.max_correction_m": 0.5, "ransac.max_correction_deg": 2.0},
-    )
+    # a correction of at most 0.5 m: only the guess at the scan's own stamp (the truth here)
+    # leads to a pose within 0.5 m; with the guesses one scan stale the prior is the step
+    # before's motion, 1.5-2 m off (the steps vary)
+    gate = {"ransac.max_correction_m": 0.5, "ransac.max_correction_deg": 2.0}
+    proc, pub, poses, odom = _guess_node(ros, tmp_path, checkpoint, 1.0, **gate)
     try:
-        pub, poses, _ = _io(ros)
-        odom = ros.publisher(Odometry, "/initial_guess")
-        wait_until(lambda: odom.get_subscription_count() > 0, 20, "initial_guess subscription")
         world = landmark_world()
         xs = [0.0, 2.0, 2.5, 5.0]
         stamps = [int((60 + 0.1 * k) * 1e9) for k in range(len(xs))]
@@ -288,23 +300,10 @@ def test_a_scan_whose_guess_never_comes_goes_on_after_its_wait(
     taking scans meanwhile (no callback blocks)."""
     import time
 
-    from nav_msgs.msg import Odometry
-
     from direg_ros.messages import odometry_msg
 
-    proc = _start(
-        tmp_path,
-        checkpoint,
-        use_initial_guess=True,
-        initial_guess_wait_s=0.3,
-        keyframe_distance_m=0.0,
-        keyframe_angle_deg=0.0,
-        sensor_frame="radar",
-    )
+    proc, pub, poses, odom = _guess_node(ros, tmp_path, checkpoint, 0.3)
     try:
-        pub, poses, _ = _io(ros)
-        odom = ros.publisher(Odometry, "/initial_guess")
-        wait_until(lambda: odom.get_subscription_count() > 0, 20, "initial_guess subscription")
         world = landmark_world()
         xs = [0.0, 0.5, 1.0, 1.5]
         stamps = [int((60 + 0.1 * k) * 1e9) for k in range(len(xs))]
