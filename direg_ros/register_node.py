@@ -29,7 +29,6 @@ import torch
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseWithCovarianceStamped
 from nav_msgs.msg import Odometry
-from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
 from sensor_msgs.msg import PointCloud2
 from std_msgs.msg import String
@@ -100,8 +99,8 @@ class RegisterNode(Node):
         self._mount_from_tf = False
         self._last_odom: tuple[int, np.ndarray] | None = None
         self._last_scan: Scan | None = None
-        # Model: the active one is touched only by callbacks of the scan group; a loaded one waits
-        # in the handoff until the next of those callbacks swaps it in.
+        # Model: the active one is touched only by callbacks; a loaded one (the loader thread's)
+        # waits in the handoff until the next scan callback swaps it in.
         self.model: LoadedModel | None = None
         self._handoff = ModelHandoff()
         self._loader = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="direg_reload")
@@ -109,9 +108,8 @@ class RegisterNode(Node):
         self._level, self._message = "OK", "waiting for scans"
         self._published_state: tuple[str, str] = ("", "")
 
-        scan_group = MutuallyExclusiveCallbackGroup()  # scans, diagnostics timer, model swap
-        side_group = MutuallyExclusiveCallbackGroup()  # initial guess, checkpoint topic
-        reload_group = MutuallyExclusiveCallbackGroup()  # the blocking ~/reload service
+        # Every callback is in the node's default (mutually exclusive) group: one runs at a time
+        # whatever executor spins the node, so the pending queue and the model need no lock.
         qin = input_qos(self.p.qos_reliability, self.p.qos_depth)
         self.pub_pose = self.create_publisher(
             PoseWithCovarianceStamped, "~/relative_pose", output_qos()
@@ -126,40 +124,33 @@ class RegisterNode(Node):
         )
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", output_qos())
         if self.p.pairing == "consecutive":
-            self.create_subscription(
-                PointCloud2, "points", self._on_points, qin, callback_group=scan_group
-            )
+            self.create_subscription(PointCloud2, "points", self._on_points, qin)
         else:
             self.create_subscription(
                 PointCloud2,
                 "points_source",
                 lambda m: self._on_synced("source", m),
                 qin,
-                callback_group=scan_group,
             )
             self.create_subscription(
                 PointCloud2,
                 "points_target",
                 lambda m: self._on_synced("target", m),
                 qin,
-                callback_group=scan_group,
             )
         if self.p.use_initial_guess:
-            self.create_subscription(
-                Odometry, "initial_guess", self._on_initial_guess, qin, callback_group=side_group
-            )
+            self.create_subscription(Odometry, "initial_guess", self._on_initial_guess, qin)
         self.create_subscription(
             String,
             "~/checkpoint",
             self._on_checkpoint_topic,
             latched_qos(),
-            callback_group=side_group,
         )
-        self.create_service(Trigger, "~/reload", self._on_reload, callback_group=reload_group)
-        self.create_timer(self.p.diagnostics_period_s, self._on_timer, callback_group=scan_group)
+        self.create_service(Trigger, "~/reload", self._on_reload)
+        self.create_timer(self.p.diagnostics_period_s, self._on_timer)
         if self.p.use_initial_guess:  # a scan whose guess never comes goes on after its wait
             period = min(0.05, max(0.005, self.p.initial_guess_wait_s / 4))
-            self.create_timer(period, self._drain_pending, callback_group=scan_group)
+            self.create_timer(period, self._drain_pending)
 
         self.tf_broadcaster = None
         self.tf_buffer = None
