@@ -11,29 +11,20 @@ from direg_ros.params import help_text
 
 
 def spin_node(
-    factory: Callable[[str], Any],
-    node_name: str,
-    num_threads: int,
-    args: Sequence[str] | None = None,
+    factory: Callable[[str], Any], node_name: str, args: Sequence[str] | None = None
 ) -> int:
-    """Start rclpy, spin ``factory(node_name)`` until shutdown: on a ``SingleThreadedExecutor``
-    for ``num_threads`` 1, else a ``MultiThreadedExecutor`` of that many threads."""
+    """Start rclpy, spin ``factory(node_name)`` on a ``SingleThreadedExecutor`` until shutdown.
+    One thread: rclpy's ``MultiThreadedExecutor`` busy-polls while its callbacks wait for a pool
+    thread and took most of a core under a 13 Hz stream (docs/ROS.md). A service that must block
+    goes on its own thread (``direg_ros.service_thread``)."""
     import rclpy
-    from rclpy.executors import (
-        ExternalShutdownException,
-        MultiThreadedExecutor,
-        SingleThreadedExecutor,
-    )
+    from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 
     rclpy.init(args=args)
     node = None
     try:
         node = factory(node_name)
-        executor: Any = (
-            SingleThreadedExecutor()
-            if num_threads <= 1
-            else MultiThreadedExecutor(num_threads=num_threads)
-        )
+        executor = SingleThreadedExecutor()
         executor.add_node(node)
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):

@@ -540,11 +540,11 @@ class RegisterNode(Node):
 
 
 def run(args: Sequence[str] | None = None, node_name: str = "register_node") -> int:
-    """Start rclpy and spin a ``RegisterNode`` until shutdown."""
-    # One executor thread: under a 13 Hz stream rclpy's MultiThreadedExecutor kept its wait loop
-    # at 100 % of a core, and the node took 40 % of the scans at 220 ms; single-threaded it takes
-    # all of them (python -m bench.perf.register_node --quick; docs/RESULTS.md 2026-12-24, sixth).
-    return spin_node(RegisterNode, node_name, 1, args)
+    """Start rclpy and spin a ``RegisterNode`` until shutdown, on one executor thread."""
+    # Under a 13 Hz stream rclpy's MultiThreadedExecutor kept its wait loop at 100 % of a core,
+    # and the node took 40 % of the scans at 220 ms; single-threaded it takes all of them
+    # (python -m bench.perf.register_node --quick; docs/RESULTS.md 2026-12-24, sixth).
+    return spin_node(RegisterNode, node_name, args)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

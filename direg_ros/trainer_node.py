@@ -16,7 +16,9 @@ A restart resumes from ``out_dir/last.pt`` (the newest), so at most one chunk is
   before every chunk (cross-drive as offline, plus within-drive ``live_gaps``) and trains on them;
   callbacks only append to the buffer, so the executor never waits on training.
 
-Services (std_srvs/Trigger): ``~/save_now``, ``~/pause``, ``~/resume``. Progress: the log and
+Services (std_srvs/Trigger): ``~/save_now``, ``~/pause``, ``~/resume``, served on their own thread
+by the companion node ``<name>_services`` (``direg_ros.service_thread``): ``save_now`` waits for
+the step to end, and the node's single executor thread must not. Progress: the log and
 ``/diagnostics``.
 """
 
@@ -33,7 +35,6 @@ from typing import Any
 
 from diagnostic_msgs.msg import DiagnosticArray
 from nav_msgs.msg import Odometry
-from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
 from sensor_msgs.msg import PointCloud2
 from std_msgs.msg import String
@@ -46,6 +47,7 @@ from direg_ros.entry import node_main, spin_node
 from direg_ros.model_loading import resolve_device
 from direg_ros.params import TrainerNodeParams, declare_parameters
 from direg_ros.qos import input_qos, latched_qos, output_qos
+from direg_ros.service_thread import ServiceThread
 from direg_ros.sync import PoseBuffer
 from direg_ros.trainer_setup import config_from_params, link_checkpoint, mine_live_pairs
 
@@ -96,10 +98,12 @@ class TrainerNode(Node):
 
         self.pub_ckpt = self.create_publisher(String, "~/checkpoint", latched_qos())
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", output_qos())
-        srv_group = MutuallyExclusiveCallbackGroup()
-        self.create_service(Trigger, "~/save_now", self._on_save_now, callback_group=srv_group)
-        self.create_service(Trigger, "~/pause", self._on_pause, callback_group=srv_group)
-        self.create_service(Trigger, "~/resume", self._on_resume, callback_group=srv_group)
+        # save_now blocks until the step ends and the checkpoint is written: on their own thread,
+        # the services never stall the scans, the timer or the node's one executor thread.
+        self._service_thread = ServiceThread(self)
+        self._service_thread.create_service(Trigger, "save_now", self._on_save_now)
+        self._service_thread.create_service(Trigger, "pause", self._on_pause)
+        self._service_thread.create_service(Trigger, "resume", self._on_resume)
         self.create_timer(self.p.diagnostics_period_s, self._publish_diagnostics)
         if self.p.mode == "live":
             qin = input_qos(self.p.qos_reliability, self.p.qos_depth)
@@ -432,12 +436,15 @@ class TrainerNode(Node):
         self._shutdown.set()
         self._interrupt()
         self._worker.join(timeout=60)
+        self._release_waiters()  # a save_now still waiting gets its answer before the thread ends
+        self._service_thread.close()
         super().destroy_node()
 
 
 def run(args: Sequence[str] | None = None, node_name: str = "trainer_node") -> int:
-    """Start rclpy and spin a ``TrainerNode`` until shutdown."""
-    return spin_node(TrainerNode, node_name, 2, args)
+    """Start rclpy and spin a ``TrainerNode`` until shutdown, on one executor thread (the
+    services have their own: ``direg_ros.service_thread``)."""
+    return spin_node(TrainerNode, node_name, args)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import Any
 
 import pytest
 import torch
@@ -54,6 +55,23 @@ def pytest_configure(config: pytest.Config) -> None:
     config.pluginmanager.register(_RerunCauses(), "direg_rerun_causes")
 
 
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo) -> Any:
+    """A failed test that ran node processes carries each node's log tail in its report (and so
+    in the rerun causes): the node's side of a timeout is otherwise lost with its tmp folder."""
+    outcome = yield
+    report = outcome.get_result()
+    if report.when != "call" or not report.failed:
+        return
+    for name, value in getattr(item, "funcargs", {}).items():
+        tail = getattr(value, "tail", None)
+        if callable(tail) and hasattr(value, "proc"):  # a ros_support.NodeProcess
+            try:
+                report.sections.append((f"log of node fixture {name!r} (last lines)", tail()))
+            except OSError:
+                pass
+
+
 class _RerunCauses:
     """Why each rerun test failed on its try: the rerun plugin reports only that it reran, so a
     flaky test's cause would be lost from the CI log."""
@@ -66,10 +84,13 @@ class _RerunCauses:
             return
         crash = getattr(report.longrepr, "reprcrash", None)
         cause = crash.message if crash is not None else str(report.longrepr).strip()[-500:]
-        self.causes.append(f"{report.nodeid}: {cause}")
+        logs = "".join(
+            f"\n  [{title}]\n{text}" for title, text in report.sections if "node" in title
+        )
+        self.causes.append(f"{report.nodeid}: {cause}"[:2000] + logs[-3000:])
 
     def pytest_terminal_summary(self, terminalreporter: pytest.TerminalReporter) -> None:
         if self.causes:
             terminalreporter.section("why the rerun tests failed on their earlier tries")
             for line in self.causes:
-                terminalreporter.write_line(line[:2000])
+                terminalreporter.write_line(line)

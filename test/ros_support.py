@@ -38,15 +38,20 @@ def ros_domain() -> int:
 
 
 def wait_until(
-    predicate: Callable[[], bool], timeout: float, what: str = "condition", poll: float = 0.02
+    predicate: Callable[[], bool],
+    timeout: float,
+    what: str | Callable[[], str] = "condition",
+    poll: float = 0.02,
 ) -> None:
-    """Poll ``predicate`` until true; fail the test naming ``what`` after ``timeout`` s."""
+    """Poll ``predicate`` until true; fail the test naming ``what`` after ``timeout`` s. A callable
+    ``what`` is called at the failure, so it can say how far the wait got (counts received)."""
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         if predicate():
             return
         time.sleep(poll)
-    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+    said = what() if callable(what) else what
+    raise AssertionError(f"timed out after {timeout} s waiting for {said}")
 
 
 class RosHarness:
@@ -62,6 +67,7 @@ class RosHarness:
         self.executor = SingleThreadedExecutor(context=self.ctx)
         self.executor.add_node(self.node)
         self.subscriptions: dict[str, Any] = {}
+        self.clients: dict[str, Any] = {}
         self._stop = False
         self._thread = threading.Thread(target=self._spin, daemon=True)
         self._thread.start()
@@ -116,13 +122,21 @@ class RosHarness:
             qos.durability = DurabilityPolicy.TRANSIENT_LOCAL
         return self.node.create_publisher(msg_type, topic, qos)
 
+    def client(self, srv_type: Any, name: str) -> Any:
+        """A client of service ``name``, made once and matched with the server (so that a call
+        timed after this times the server, not discovery)."""
+        if name not in self.clients:
+            self.clients[name] = self.node.create_client(srv_type, name)
+        client = self.clients[name]
+        wait_until(lambda: client.service_is_ready(), 20.0, f"service {name}")
+        return client
+
     def call(self, srv_type: Any, name: str, timeout: float = 60.0, resend_s: float = 10.0) -> Any:
         """Call an idempotent service (the nodes' Trigger services) and return its reply. The
         request is sent again every ``resend_s`` without a reply: Fast DDS drops a reply when it
         has not matched the client's response reader within 100 ms of the request (a discovery
         race of new clients under load, ros2/rmw_fastrtps#390 and #467)."""
-        client = self.node.create_client(srv_type, name)
-        wait_until(lambda: client.service_is_ready(), 20.0, f"service {name}")
+        client = self.client(srv_type, name)
         sent: list[Any] = []
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
@@ -209,6 +223,10 @@ class NodeProcess:
         if not self._log_file.closed:
             self._log_file.flush()
         return self.log.read_text()
+
+    def tail(self, lines: int = 40) -> str:
+        """The last ``lines`` lines of the node's log (attached to a failed test's report)."""
+        return "\n".join(self.text().splitlines()[-lines:])
 
     def stop(self, timeout: float = 10.0) -> int:
         code = stop_process(self.proc, timeout)

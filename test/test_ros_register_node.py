@@ -92,7 +92,11 @@ def test_poses_odometry_and_diagnostics(ros: RosHarness, node: NodeProcess) -> N
     stamps = [int((50 + 0.1 * k) * 1e9) for k in range(5)]
     for k in range(5):
         pub.publish(scan_msg(synthetic_scan(world, truth[k], stamps[k], seed=k)))
-    wait_until(lambda: len(poses) >= 4 and len(odom) >= 5, 30, "4 poses and 5 odometry messages")
+    wait_until(
+        lambda: len(poses) >= 4 and len(odom) >= 5,
+        30,
+        lambda: f"4 poses and 5 odometry messages (got {len(poses)} and {len(odom)})",
+    )
     got = [p.header.stamp.sec * 10**9 + p.header.stamp.nanosec for p in poses]
     assert got == stamps[1:], "each pose carries its scan's stamp"
     assert all(p.header.frame_id == "radar" for p in poses)

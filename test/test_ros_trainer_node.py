@@ -185,8 +185,8 @@ def test_offline_training_from_a_scan_store(ros: RosHarness, tmp_path: Path) -> 
 
 def test_offline_training_under_torchrun_from_the_node(ros: RosHarness, tmp_path: Path) -> None:
     """nproc 2: the node runs ``direg train --nproc 2`` as a child group, publishes each
-    checkpoint the ranks write (trained by 2 ranks), pauses by stopping the group (which saves)
-    and resumes it from that checkpoint to the end."""
+    checkpoint the ranks write (trained by 2 ranks), saves now and pauses by stopping the group
+    (which saves), and resumes it from that checkpoint to the end."""
     from std_srvs.srv import Trigger
 
     from direg_core.training.checkpoint import load_checkpoint
@@ -194,12 +194,21 @@ def test_offline_training_under_torchrun_from_the_node(ros: RosHarness, tmp_path
     bags = write_synthetic_drive_bags(tmp_path / "bags", drives=2, scans=10)
     out = tmp_path / "run"
     ckpts, diags = ros.trainer_outputs(NODE)
-    params = {**_params(bags, out, 40), "nproc": 2}
+    params = {**_params(bags, out, 40), "nproc": 2, "diagnostics_period_s": 0.05}
     node = NodeProcess("direg_ros.trainer_node", params, tmp_path / "node.log")
     try:
         wait_until(lambda: len(ckpts) >= 1, 180, "the first checkpoint of the torchrun ranks")
         first = load_checkpoint(ckpts[0])
         assert first.trainer_state["world_size"] == 2 and first.step >= 2
+        # save_now waits for the group to stop and save (half a second or more); the node goes on
+        # publishing diagnostics meanwhile (its services have their own thread; a blocked
+        # executor thread would publish one at most, after the reply).
+        ros.client(Trigger, f"{NODE}/save_now")  # matched first: the timing below is the save's
+        before, t0 = len(diags), time.monotonic()
+        saved = ros.call(Trigger, f"{NODE}/save_now")
+        waited, during = time.monotonic() - t0, len(diags) - before
+        assert saved.success and Path(saved.message).is_file(), saved.message
+        assert during >= 2, f"{during} diagnostics in the {waited:.2f} s save_now waited"
         assert ros.call(Trigger, f"{NODE}/pause").success
         wait_until(
             lambda: any(d and d.get("state") == "paused" for d in diags[-5:]),
