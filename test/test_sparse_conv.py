@@ -9,6 +9,7 @@ import torch.nn.functional as F
 
 from direg_core.errors import DiregInputError
 from direg_core.sparse import SparseConv, SparseTensor, batch_voxels, kernel_offsets, split_rows
+from direg_core.sparse import conv as conv_module
 from direg_core.sparse import kernel_map as km
 from direg_core.sparse.kernel_map import _KeyTable, coords_at
 from direg_core.voxelize import Voxels
@@ -57,10 +58,17 @@ def _conv(cin: int, cout: int, k: int, dim: int, w_dense: torch.Tensor, **kw) ->
     return conv
 
 
-METHODS = pytest.mark.parametrize("method", ["gather", "im2col"])
+@pytest.fixture(params=["gather", "gather in runs of at most 5 pairs", "im2col"])
+def method(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch) -> str:
+    """The conv kernel under test. The gather path applies taps in runs of whole taps (one gather
+    and one scatter each); a bound of 5 pairs splits every map into many runs and leaves taps of
+    more than 5 pairs alone in theirs."""
+    if request.param.startswith("gather in runs"):
+        monkeypatch.setattr(conv_module, "_RUN_PAIRS", 5)
+        return "gather"
+    return request.param
 
 
-@METHODS
 @pytest.mark.parametrize(
     "dim,n,k,dilation", [(2, 12, 3, 1), (2, 12, 5, 1), (2, 12, 3, 2), (3, 8, 3, 1), (3, 8, 5, 1)]
 )
@@ -87,7 +95,6 @@ def test_submanifold_matches_dense(dim, n, k, dilation, method):
     torch.testing.assert_close(conv.weight.grad, _sparse_weight(w_d.grad, False), **TOL)
 
 
-@METHODS
 @pytest.mark.parametrize("dim,n", [(2, 16), (3, 8)])
 def test_strided_chain_matches_dense(dim, n, method):
     """Two stride-2 convs then a submanifold conv at stride 4 (taps scale with tensor stride)."""
@@ -140,7 +147,6 @@ def test_strided_chain_matches_dense(dim, n, method):
         torch.testing.assert_close(conv.weight.grad, _sparse_weight(w.grad, False), **TOL)
 
 
-@METHODS
 @pytest.mark.parametrize("dim,n,stride", [(2, 12, 2), (3, 8, 2), (2, 12, 1)])
 def test_transposed_matches_dense(dim, n, stride, method):
     """Transposed conv from the coarse set back onto the cached fine set."""
@@ -288,3 +294,19 @@ def test_transposed_needs_cached_fine_set():
     x = SparseTensor(torch.tensor([[0, 0, 0], [0, 4, 4]]), torch.ones(2, 1), stride=4)
     with pytest.raises(DiregInputError, match="stride 2"):
         SparseConv(1, 1, 3, stride=2, dim=2, transposed=True)(x)
+
+
+def test_runs_of_whole_taps_cover_every_pair_once() -> None:
+    """KernelMap.chunks: consecutive runs of whole taps, none over the bound unless one tap is."""
+    counts = [3, 0, 7, 2, 2, 0, 4]
+    n = sum(counts)
+    kmap = km.KernelMap(torch.arange(n), torch.arange(n) + 100, counts, n, n + 100)
+    runs = kmap.chunks(5)
+    assert [[k for k, _, _ in r.taps] for r in runs] == [[0], [2], [3, 4], [6]]
+    assert torch.equal(torch.cat([r.in_idx for r in runs]), kmap.in_idx)
+    assert torch.equal(torch.cat([r.out_idx for r in runs]), kmap.out_idx)
+    for r in runs:
+        assert [b - a for _, a, b in r.taps] == [counts[k] for k, _, _ in r.taps]
+        assert r.taps[0][1] == 0 and r.taps[-1][2] == len(r.in_idx)
+    assert kmap.chunks(5) is runs  # cached
+    assert len(kmap.chunks(100)) == 1

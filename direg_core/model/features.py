@@ -20,11 +20,14 @@ def extract_features(
 ) -> list[Tensor]:
     """Descriptors (M_i, out) of each cloud, row-aligned with its ``Voxels``, on ``device``.
 
-    One forward over the whole batch. Autograd is off unless ``grad``; the model's train/eval
-    mode is the caller's (BatchNorm in train mode mixes statistics across the batch, or across
-    each of ``norm_groups``' groups of consecutive clouds, see ``batch_voxels``).
+    One forward over the whole batch. Without ``grad`` it runs in ``torch.inference_mode``
+    (no autograd bookkeeping per op: 13 % of a radar cloud's forward on one core), so the
+    descriptors are inference tensors: read them, but do not modify them in place or feed them
+    to autograd. The model's train/eval mode is the caller's (BatchNorm in train mode mixes
+    statistics across the batch, or across each of ``norm_groups``' groups of consecutive
+    clouds, see ``batch_voxels``).
     """
     x = batch_voxels(voxels, device, norm_groups)
-    with torch.set_grad_enabled(grad):
+    with torch.enable_grad() if grad else torch.inference_mode():
         out = model(x)
     return split_rows(out, x.cache.batch_sizes)

@@ -25,6 +25,13 @@ from direg_core.sparse.kernel_map import (
 from direg_core.sparse.tensor import SparseTensor
 
 
+# Taps are applied in runs of at most this many pairs: one gather and one scatter-add per run, a
+# matmul per tap on its slice. A radar cloud's map is one run (per-op overhead sets its time: 5.7
+# against 6.8 ms a cloud with a gather and a scatter per tap); the bound keeps the transient copy
+# of a big 3-D cloud's map at 32 MB for 128 channels.
+_RUN_PAIRS = 1 << 16
+
+
 def _forward(feats: Tensor, weight: Tensor, kmap: KernelMap) -> Tensor:
     """out[o] = sum over taps k and pairs (i, o) of feats[i] @ weight[k]."""
     if kmap.identity is not None:
@@ -33,15 +40,19 @@ def _forward(feats: Tensor, weight: Tensor, kmap: KernelMap) -> Tensor:
         out = feats @ weight[kmap.identity]
     else:
         out = feats.new_zeros((kmap.n_out, weight.shape[2]))
-    for k, i, o in kmap.per_offset():
-        out.index_add_(0, o, feats.index_select(0, i) @ weight[k])
+    for run in kmap.chunks(_RUN_PAIRS):
+        rows = feats.index_select(0, run.in_idx)
+        y = rows.new_empty((len(rows), weight.shape[2]))
+        for k, a, b in run.taps:
+            torch.mm(rows[a:b], weight[k], out=y[a:b])
+        out.index_add_(0, run.out_idx, y)  # an output row of several taps sums them
     return out
 
 
 class _SparseConvFunction(torch.autograd.Function):
-    """Custom backward: saves only the input, never the per-tap gathered copies that plain
-    autograd would keep (K^D x pairs x C floats), and gathers each tap's gradient rows once for
-    both the input and the weight gradient."""
+    """Custom backward: saves only the input, never the gathered copies that plain autograd
+    would keep (K^D x pairs x C floats), and gathers each run's gradient rows once for both the
+    input and the weight gradient."""
 
     @staticmethod
     def forward(ctx, feats: Tensor, weight: Tensor, kmap: KernelMap) -> Tensor:
@@ -68,14 +79,19 @@ class _SparseConvFunction(torch.autograd.Function):
         if need_w and kmap.identity is not None:
             assert grad_w is not None  # set above when need_w
             grad_w[kmap.identity] = feats.T @ grad_out
-        for k, i, o in kmap.per_offset():
-            g = grad_out.index_select(0, o)
-            if need_w:
-                assert grad_w is not None
-                torch.mm(feats.index_select(0, i).T, g, out=grad_w[k])
-            if need_x:
+        for run in kmap.chunks(_RUN_PAIRS):
+            g = grad_out.index_select(0, run.out_idx)
+            rows = feats.index_select(0, run.in_idx) if need_w else None
+            y = g.new_empty((len(g), weight.shape[1])) if need_x else None
+            for k, a, b in run.taps:
+                if rows is not None:
+                    assert grad_w is not None
+                    torch.mm(rows[a:b].T, g[a:b], out=grad_w[k])
+                if y is not None:
+                    torch.mm(g[a:b], weight[k].T, out=y[a:b])
+            if y is not None:
                 assert grad_x is not None
-                grad_x.index_add_(0, i, g @ weight[k].T)
+                grad_x.index_add_(0, run.in_idx, y)
         return grad_x, grad_w, None
 
 
@@ -89,9 +105,9 @@ def _columns(feats: Tensor, table: Tensor) -> Tensor:
 class _Im2colConvFunction(torch.autograd.Function):
     """One gather and one GEMM over all taps (absent neighbours multiply a zero row).
 
-    More flops than the per-tap path (all K taps, present or not) but one big GEMM and no
-    scatter in the forward: the faster choice for few input channels (conv1: 1 channel, 5^D taps,
-    where the per-tap scatter of 32-wide rows dominates) and for small clouds (per-op overhead).
+    More flops than the gather path (all K taps, present or not) but one big GEMM and no
+    scatter in the forward: the faster choice for few input channels (conv1: 1 or 2 channels,
+    5^D taps, where the scatter of 32-wide rows dominates).
     """
 
     @staticmethod
@@ -119,16 +135,14 @@ class _Im2colConvFunction(torch.autograd.Function):
         return grad_x, grad_w, None
 
 
-# im2col does K/avg-neighbours more GEMM work than the per-tap path but saves a scatter of
-# pairs x C_out floats; measured on the 2-core CPU, it wins below these sizes.
+# im2col does K/avg-neighbours more GEMM work than the gather path but no scatter: the faster
+# choice only for very few input channels (conv1). With the gather path in runs (_RUN_PAIRS) it
+# also wins on small clouds: 3.7 against 4.0 ms a radar cloud's forward on one core.
 _IM2COL_MAX_CIN = 4
-_IM2COL_MAX_COLUMNS = 1 << 16
 
 
 def _choose_method(kmap: KernelMap, cin: int) -> str:
-    if cin <= _IM2COL_MAX_CIN or kmap.n_out * kmap.volume * cin <= _IM2COL_MAX_COLUMNS:
-        return "im2col"
-    return "gather"
+    return "im2col" if cin <= _IM2COL_MAX_CIN else "gather"
 
 
 def sparse_conv(feats: Tensor, weight: Tensor, kmap: KernelMap, method: str = "auto") -> Tensor:

@@ -21,6 +21,7 @@ from __future__ import annotations
 import itertools
 import math
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import torch
 from torch import Tensor
@@ -89,6 +90,15 @@ def _duplicate_error() -> DiregInputError:
     )
 
 
+class TapChunk(NamedTuple):
+    """Consecutive taps of a kernel map: their pairs' input and output rows, and each tap's
+    ``(offset index, start, end)`` slice of those rows."""
+
+    in_idx: Tensor
+    out_idx: Tensor
+    taps: list[tuple[int, int, int]]
+
+
 @dataclass(eq=False)
 class KernelMap:
     """Pairs per kernel offset, concatenated in offset order.
@@ -96,7 +106,7 @@ class KernelMap:
     ``in_idx``/``out_idx`` (P,) int64; ``counts[k]`` pairs of offset ``k``. ``identity`` is the
     offset whose pairs are (i, i) for every row (a submanifold centre tap); its pairs are not
     stored, the conv applies that tap as a plain matmul. Within one offset every output and every
-    input row occurs at most once, which is why the scatter needs no conflict handling.
+    input row occurs at most once (so a tap's rows have one input per output: ``neighbour_table``).
     """
 
     in_idx: Tensor
@@ -105,7 +115,7 @@ class KernelMap:
     n_in: int
     n_out: int
     identity: int | None = None
-    _split: list[tuple[int, Tensor, Tensor]] | None = field(default=None, repr=False)
+    _chunks: dict[int, list[TapChunk]] = field(default_factory=dict, repr=False)
     _table: Tensor | None = field(default=None, repr=False)
 
     @property
@@ -113,15 +123,25 @@ class KernelMap:
         """Number of kernel taps K^D."""
         return len(self.counts)
 
-    def per_offset(self) -> list[tuple[int, Tensor, Tensor]]:
-        """[(offset index, in rows, out rows)] for offsets with at least one pair (cached views)."""
-        if self._split is None:
-            ins = torch.split(self.in_idx, self.counts)
-            outs = torch.split(self.out_idx, self.counts)
-            self._split = [
-                (k, i, o) for k, (i, o) in enumerate(zip(ins, outs)) if self.counts[k] > 0
-            ]
-        return self._split
+    def chunks(self, max_pairs: int) -> list[TapChunk]:
+        """The stored pairs as runs of whole taps of at most ``max_pairs`` pairs each (a tap with
+        more is a run of its own), each with its taps' slices of the run; cached per bound."""
+        if max_pairs not in self._chunks:
+            runs: list[TapChunk] = []
+            lo = end = 0
+            taps: list[tuple[int, int, int]] = []
+            for k, c in enumerate(self.counts):
+                if c == 0:
+                    continue
+                if taps and end + c - lo > max_pairs:
+                    runs.append(TapChunk(self.in_idx[lo:end], self.out_idx[lo:end], taps))
+                    lo, taps = end, []
+                taps.append((k, end - lo, end - lo + c))
+                end += c
+            if taps:
+                runs.append(TapChunk(self.in_idx[lo:end], self.out_idx[lo:end], taps))
+            self._chunks[max_pairs] = runs
+        return self._chunks[max_pairs]
 
     def neighbour_table(self) -> Tensor:
         """(n_out, K) input row of every (output, tap), ``n_in`` (a zero row) where absent; cached.
