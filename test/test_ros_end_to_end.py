@@ -2,8 +2,10 @@
 session, the drive replayed by `direg play` into register_node, relative poses scored against GT.
 
 RR (0.5 m, 1 deg) over consecutive scans is printed and asserted >= 80 %, and above the RR of the
-same replay with an untrained network. The run is long (~13 min on 2 cores: the simulation,
-``DIREG_E2E_TRAIN_S`` seconds of training, default 600, and two replays); CI runs it with the rest.
+same replay with an untrained network. The training is ``DIREG_E2E_STEPS`` steps (default 5,000),
+not a time: the assertion then sees the same training on a slow machine as on a fast one (5,000
+steps took 600 s on 2 cores), and ``DIREG_E2E_TRAIN_S`` (default 1,800 s) only caps it. The run is
+long (~12 min on 2 cores: the simulation, the training and two replays); CI runs it with the rest.
 ``DIREG_E2E=0`` skips it (a quick local loop); ``DIREG_E2E_CHECKPOINT=CKPT`` skips the training.
 """
 
@@ -34,13 +36,15 @@ def _small_world_config():
     return cfg
 
 
-def _train(cfg, bags: list[Path], out: Path, budget_s: float) -> Path:
-    """Unsupervised DiReg training on the drives (no GT read), within a time budget."""
+def _train(cfg, bags: list[Path], out: Path, steps: int, cap_s: float) -> Path:
+    """Unsupervised DiReg training on the drives (no GT read): ``steps`` steps, unless ``cap_s``
+    seconds run out first (a machine far slower than 2 cores)."""
     from direg_core.io.bags import read_scans
     from direg_core.io.pairs import mine_pairs
     from direg_core.training.trainer import Trainer
 
-    cfg.train.time_budget_s = budget_s
+    cfg.train.max_steps = steps
+    cfg.train.time_budget_s = cap_s
     cfg.train.batch_size = 4
     cfg.train.val_every_steps, cfg.train.val_pairs = 50, 16
     cfg.data.mining.within_drive_gaps = [1, 2]
@@ -130,9 +134,9 @@ def test_replayed_drive_registration_recall(ros: RosHarness, tmp_path: Path) -> 
     bags = sorted(p.parent for p in (tmp_path / "sim").glob("*/metadata.yaml"))
     ckpt = os.environ.get("DIREG_E2E_CHECKPOINT")
     if not ckpt:
-        ckpt = str(
-            _train(cfg, bags, tmp_path / "run", float(os.environ.get("DIREG_E2E_TRAIN_S", "600")))
-        )
+        steps = int(os.environ.get("DIREG_E2E_STEPS", "5000"))
+        cap_s = float(os.environ.get("DIREG_E2E_TRAIN_S", "1800"))
+        ckpt = str(_train(cfg, bags, tmp_path / "run", steps, cap_s))
     drive = bags[0]
     scans = read_scans([drive])  # GT for scoring only
     trained = _replay_score(ros, ckpt, drive, scans, cfg, tmp_path / "node.log")

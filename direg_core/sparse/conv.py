@@ -24,7 +24,6 @@ from direg_core.sparse.kernel_map import (
 )
 from direg_core.sparse.tensor import SparseTensor
 
-
 # Taps are applied in runs of at most this many pairs: one gather and one scatter-add per run, a
 # matmul per tap on its slice. A radar cloud's map is one run (per-op overhead sets its time: 5.7
 # against 6.8 ms a cloud with a gather and a scatter per tap); the bound keeps the transient copy
