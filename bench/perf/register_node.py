@@ -26,7 +26,9 @@ import sys
 import tempfile
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -53,6 +55,37 @@ def proc_rss_mb(pid: int) -> float:
         if line.startswith("VmRSS:"):
             return int(line.split()[1]) / 1024
     return float("nan")
+
+
+def start_node(module: str, params: list[str], log: Path) -> subprocess.Popen:
+    """``python -m MODULE --ros-args -p NAME:=VALUE ...`` (as ``ros2 run`` would), its output
+    to ``log``."""
+    args = [sys.executable, "-m", module, "--ros-args", *[a for p in params for a in ("-p", p)]]
+    return subprocess.Popen(
+        args,
+        stdout=open(log, "w"),
+        stderr=subprocess.STDOUT,
+        cwd=REPO,
+        env=dict(os.environ, PYTHONUNBUFFERED="1"),
+    )
+
+
+def spin_in_background(node: Any) -> Callable[[], None]:
+    """Spin ``node`` on a daemon thread; returns the function that stops it."""
+    import rclpy
+
+    stop = threading.Event()
+    spinner = threading.Thread(
+        target=lambda: [rclpy.spin_once(node, timeout_sec=0.05) for _ in iter(stop.is_set, True)],
+        daemon=True,
+    )
+    spinner.start()
+
+    def halt() -> None:
+        stop.set()
+        spinner.join(timeout=5)
+
+    return halt
 
 
 class RssSampler(threading.Thread):
@@ -177,29 +210,15 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{n} scans, {np.mean([len(s) for s in scans]):.0f} points each on average", flush=True)
 
     qos_name = "reliable" if args.reliable else "sensor_data"
-    log = open(tmp / "node.log", "w")
-    node_proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "direg_ros.register_node",
-            "--ros-args",
-            "-p",
-            f"checkpoint:={ckpt}",
-            "-p",
-            f"qos_reliability:={qos_name}",
-            "-p",
-            f"device:={args.device}",
-            "-p",
-            "keyframe_distance_m:=0.0",
-            *(["-p", f"qos_depth:={args.depth}"] if args.depth else []),
-            *[a for p in args.param for a in ("-p", p)],
-        ],
-        stdout=log,
-        stderr=subprocess.STDOUT,
-        cwd=REPO,
-        env=dict(os.environ, PYTHONUNBUFFERED="1"),
-    )
+    params = [
+        f"checkpoint:={ckpt}",
+        f"qos_reliability:={qos_name}",
+        f"device:={args.device}",
+        "keyframe_distance_m:=0.0",
+        *([f"qos_depth:={args.depth}"] if args.depth else []),
+        *args.param,
+    ]
+    node_proc = start_node("direg_ros.register_node", params, tmp / "node.log")
     rclpy.init()
     node = rclpy.create_node("bench_register_node")
     sent: dict[int, float] = {}
@@ -238,12 +257,7 @@ def main(argv: list[str] | None = None) -> int:
         else qos_profile_sensor_data.reliability,
     )
     pub = node.create_publisher(PointCloud2, "/points", pub_qos)
-    stop = threading.Event()
-    spinner = threading.Thread(
-        target=lambda: [rclpy.spin_once(node, timeout_sec=0.05) for _ in iter(stop.is_set, True)],
-        daemon=True,
-    )
-    spinner.start()
+    halt = spin_in_background(node)
     try:
         deadline = time.monotonic() + 60
         while pub.get_subscription_count() == 0 or not diag:
@@ -269,8 +283,7 @@ def main(argv: list[str] | None = None) -> int:
         time.sleep(1.2)  # one more diagnostics period
         measuring.clear()
     finally:
-        stop.set()
-        spinner.join(timeout=5)
+        halt()
         stop_process(node_proc, 15.0)
         node.destroy_node()
         rclpy.shutdown()

@@ -18,15 +18,13 @@ from __future__ import annotations
 
 import argparse
 import os
-import subprocess
 import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
 
-from bench.common import REPO, add_json_arg, write_json
-from bench.perf.register_node import proc_cpu_s, synthetic_stream
+from bench.common import add_json_arg, write_json
+from bench.perf.register_node import proc_cpu_s, spin_in_background, start_node, synthetic_stream
 from direg_ros.evaluation import stop_process
 
 
@@ -67,16 +65,8 @@ def main(argv: list[str] | None = None) -> int:
         for k, t in enumerate(stamps)
     ]
     tmp = Path(tempfile.mkdtemp(prefix="bench_trainer_node_"))
-    log = open(tmp / "node.log", "w")
-    cmd = [sys.executable, "-m", "direg_ros.trainer_node", "--ros-args"]
-    cmd += ["-p", "mode:=live", "-p", f"out_dir:={tmp / 'out'}"]
-    node_proc = subprocess.Popen(
-        cmd,
-        stdout=log,
-        stderr=subprocess.STDOUT,
-        cwd=REPO,
-        env=dict(os.environ, PYTHONUNBUFFERED="1"),
-    )
+    params = ["mode:=live", f"out_dir:={tmp / 'out'}"]
+    node_proc = start_node("direg_ros.trainer_node", params, tmp / "node.log")
     rclpy.init()
     node = rclpy.create_node("bench_trainer_node")
     diag: list[tuple[float, dict[str, str]]] = []
@@ -88,12 +78,7 @@ def main(argv: list[str] | None = None) -> int:
     node.create_subscription(DiagnosticArray, "/diagnostics", on_diag, 100)
     pub = node.create_publisher(PointCloud2, "/points", qos_profile_sensor_data)
     pub_guess = node.create_publisher(Odometry, "/initial_guess", qos_profile_sensor_data)
-    stop = threading.Event()
-    spinner = threading.Thread(
-        target=lambda: [rclpy.spin_once(node, timeout_sec=0.05) for _ in iter(stop.is_set, True)],
-        daemon=True,
-    )
-    spinner.start()
+    halt = spin_in_background(node)
     pid = node_proc.pid
     marks: list[tuple[float, float, float]] = []  # (monotonic, process CPU s, main thread CPU s)
 
@@ -120,8 +105,7 @@ def main(argv: list[str] | None = None) -> int:
             time.sleep(max(0.0, t_next - time.perf_counter()))
         mark()
     finally:
-        stop.set()
-        spinner.join(timeout=5)
+        halt()
         stop_process(node_proc, 30.0)
         node.destroy_node()
         rclpy.shutdown()
