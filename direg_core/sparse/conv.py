@@ -25,8 +25,8 @@ from direg_core.sparse.kernel_map import (
 from direg_core.sparse.tensor import SparseTensor
 
 # Taps are applied in runs of at most this many pairs: one gather and one scatter-add per run, a
-# matmul per tap on its slice. A radar cloud's map is one run (per-op overhead sets its time: 5.7
-# against 6.8 ms a cloud with a gather and a scatter per tap); the bound keeps the transient copy
+# matmul per tap on its slice. A radar cloud's map is one run (per-op overhead sets its time: 4.24
+# against 4.99 ms a cloud with a gather and a scatter per tap); the bound keeps the transient copy
 # of a big 3-D cloud's map at 32 MB for 128 channels.
 _RUN_PAIRS = 1 << 16
 
@@ -135,8 +135,9 @@ class _Im2colConvFunction(torch.autograd.Function):
 
 
 # im2col does K/avg-neighbours more GEMM work than the gather path but no scatter: the faster
-# choice only for very few input channels (conv1). With the gather path in runs (_RUN_PAIRS) it
-# also wins on small clouds: 3.7 against 4.0 ms a radar cloud's forward on one core.
+# choice only for very few input channels (conv1). Since the gather path runs in runs of taps
+# (_RUN_PAIRS), gather beats im2col on small clouds too: 3.70 against 4.01 ms a radar cloud's
+# forward on one core.
 _IM2COL_MAX_CIN = 4
 
 
