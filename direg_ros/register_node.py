@@ -47,6 +47,7 @@ from direg_ros.params import RegisterNodeParams, declare_overrides, declare_para
 from direg_ros.qos import input_qos, latched_qos, output_qos
 from direg_ros.register_stats import RegisterStats
 from direg_ros.registration_outputs import correspondence_views, registration_covariance
+from direg_ros.service_thread import ServiceThread
 from direg_ros.sync import PoseBuffer, StampSynchroniser
 
 try:  # tf2_ros is part of a full ROS install, not of the PyPI wheels
@@ -146,7 +147,9 @@ class RegisterNode(Node):
             self._on_checkpoint_topic,
             latched_qos(),
         )
-        self.create_service(Trigger, "~/reload", self._on_reload)
+        # ~/reload waits for the loader thread: on its own thread, so the scans never wait on it.
+        self._service_thread = ServiceThread(self)
+        self._service_thread.create_service(Trigger, "reload", self._on_reload)
         self.create_timer(self.p.diagnostics_period_s, self._on_timer)
         if self.p.use_initial_guess:  # a scan whose guess never comes goes on after its wait
             period = min(0.05, max(0.005, self.p.initial_guess_wait_s / 4))
@@ -239,7 +242,7 @@ class RegisterNode(Node):
                 "no checkpoint path: set the 'checkpoint' parameter or publish one on ~/checkpoint",
             )
             return response
-        # The load runs on the loader thread; the executor waits for it (~0.1 s), then scans go on.
+        # The load runs on the loader thread; this service thread waits for it, the scans go on.
         response.success, response.message = self.request_reload(path).result()
         return response
 
@@ -536,6 +539,7 @@ class RegisterNode(Node):
 
     def destroy_node(self) -> None:
         self._loader.shutdown(wait=False, cancel_futures=True)
+        self._service_thread.close()
         super().destroy_node()
 
 

@@ -88,6 +88,19 @@ def spin_in_background(node: Any) -> Callable[[], None]:
     return halt
 
 
+def wait_until_up(
+    ready: Callable[[], bool], proc: subprocess.Popen, what: str, log: Path, timeout: float
+) -> None:
+    """Wait for ``ready()`` (the node subscribed, its first diagnostics in), then 1 s more;
+    exit naming the node's log if it dies or ``timeout`` passes."""
+    deadline = time.monotonic() + timeout
+    while not ready():
+        if time.monotonic() > deadline or proc.poll() is not None:
+            raise SystemExit(f"{what} did not come up; log: {log}")
+        time.sleep(0.1)
+    time.sleep(1.0)
+
+
 class RssSampler(threading.Thread):
     """(seconds since start, RSS MB) of a process every ``period`` s until ``stop()``."""
 
@@ -259,12 +272,8 @@ def main(argv: list[str] | None = None) -> int:
     pub = node.create_publisher(PointCloud2, "/points", pub_qos)
     halt = spin_in_background(node)
     try:
-        deadline = time.monotonic() + 60
-        while pub.get_subscription_count() == 0 or not diag:
-            if time.monotonic() > deadline or node_proc.poll() is not None:
-                raise SystemExit(f"register_node did not come up; log: {tmp / 'node.log'}")
-            time.sleep(0.1)
-        time.sleep(1.0)
+        up = lambda: pub.get_subscription_count() > 0 and bool(diag)  # noqa: E731
+        wait_until_up(up, node_proc, "register_node", tmp / "node.log", 60)
         cpu0, rss0, wall0 = proc_cpu_s(node_proc.pid), proc_rss_mb(node_proc.pid), time.monotonic()
         rss = RssSampler(node_proc.pid)
         rss.sample()

@@ -24,7 +24,13 @@ import time
 from pathlib import Path
 
 from bench.common import add_json_arg, write_json
-from bench.perf.register_node import proc_cpu_s, spin_in_background, start_node, synthetic_stream
+from bench.perf.register_node import (
+    proc_cpu_s,
+    spin_in_background,
+    start_node,
+    synthetic_stream,
+    wait_until_up,
+)
 from direg_ros.evaluation import stop_process
 
 
@@ -86,12 +92,8 @@ def main(argv: list[str] | None = None) -> int:
         marks.append((time.monotonic(), proc_cpu_s(pid), thread_cpu_s(pid, pid)))
 
     try:
-        deadline = time.monotonic() + 90
-        while pub.get_subscription_count() == 0 or not diag:
-            if time.monotonic() > deadline or node_proc.poll() is not None:
-                raise SystemExit(f"trainer_node did not come up; log: {tmp / 'node.log'}")
-            time.sleep(0.1)
-        time.sleep(1.0)
+        up = lambda: pub.get_subscription_count() > 0 and bool(diag)  # noqa: E731
+        wait_until_up(up, node_proc, "trainer_node", tmp / "node.log", 90)
         period, t_next = 1.0 / args.rate, time.perf_counter()
         for k in range(n):
             if k in (n_idle // 4, n_idle):  # phase 1 measured after its first quarter
