@@ -310,3 +310,25 @@ def test_runs_of_whole_taps_cover_every_pair_once() -> None:
         assert r.taps[0][1] == 0 and r.taps[-1][2] == len(r.in_idx)
     assert kmap.chunks(5) is runs  # cached
     assert len(kmap.chunks(100)) == 1
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_smaller_kernel_map_from_a_larger_one_equals_its_own(dim: int) -> None:
+    """A 3^D submanifold map taken from the cached 5^D one (conv1's, then the blocks') holds the
+    same pairs in the same order as one looked up on its own; so does a derived coarse set's."""
+    rng = np.random.default_rng(7)
+    c = np.unique(rng.integers(-20, 20, (600, dim)), axis=0)
+    coords = torch.cat([torch.zeros(len(c), 1, dtype=torch.int64), torch.as_tensor(c)], 1)
+
+    def maps(big_first: bool) -> list[km.KernelMap]:
+        cache = SparseTensor(coords, torch.zeros(len(coords), 1)).cache
+        if big_first:
+            km.submanifold_map(cache, 1, 5)
+        km.strided_map(cache, 1, 3, 2)
+        if big_first:
+            km.submanifold_map(cache, 2, 5)
+        return [km.submanifold_map(cache, 1, 3), km.submanifold_map(cache, 2, 3)]
+
+    for derived, own in zip(maps(True), maps(False)):
+        assert derived.counts == own.counts and derived.identity == own.identity
+        assert torch.equal(derived.in_idx, own.in_idx) and torch.equal(derived.out_idx, own.out_idx)

@@ -49,35 +49,34 @@ class _Packer:
 
     ``unit`` is the tensor stride: every coordinate (and offset) at stride s is a multiple of s,
     so packing in units of s keeps coarse boxes s^D times smaller. Linear, so
-    key(c + o) = key(c) + key_offset(o) for any c + o still inside the bounds.
+    key(c + o) = key(c) + key_offset(o) for any c + o still inside the bounds. The bounds are
+    Python ints (multiples of ``unit`` on the spatial axes): building a packer syncs nothing.
     """
 
-    def __init__(self, lo: Tensor, hi: Tensor, unit: int = 1) -> None:
+    def __init__(self, lo: list[int], hi: list[int], unit: int, device: torch.device) -> None:
         self.unit = unit
-        self.scale = torch.ones_like(lo)
-        self.scale[1:] = unit
-        ext = ((hi - lo) // self.scale + 1).tolist()
-        total = 1
-        for e in ext:
-            total *= int(e)
+        scale = [1] + [unit] * (len(lo) - 1)
+        ext = [(h - a) // u + 1 for a, h, u in zip(lo, hi, scale)]
+        total = math.prod(ext)
         if total >= 2**62:
             raise DiregInputError(
                 f"voxel coordinate range {ext} is too large to hash into int64; "
                 "use a larger voxel size or crop the cloud"
             )
-        mult = [1] * len(ext)
-        for d in range(len(ext) - 2, -1, -1):
-            mult[d] = mult[d + 1] * int(ext[d + 1])
+        mult = [math.prod(ext[d + 1 :]) for d in range(len(ext))]
         self.lo, self.hi, self.cells = lo, hi, total
-        self.mult = torch.tensor(mult, dtype=torch.int64, device=lo.device)
+        # key = sum(c // scale * mult) - base, exact because lo is a multiple of the scale.
+        self.base = sum(a // u * m for a, u, m in zip(lo, scale, mult))
+        self.mult = torch.tensor(mult, dtype=torch.int64, device=device)
+        self.scale = torch.tensor(scale, dtype=torch.int64, device=device)
 
-    def covers(self, lo: Tensor, hi: Tensor) -> bool:
-        return bool((lo >= self.lo).all() and (hi <= self.hi).all())
+    def covers(self, lo: list[int], hi: list[int]) -> bool:
+        return all(a >= b for a, b in zip(lo, self.lo)) and all(a <= b for a, b in zip(hi, self.hi))
 
     def keys(self, coords: Tensor) -> Tensor:
-        if self.unit == 1:
-            return ((coords - self.lo) * self.mult).sum(1)
-        return ((coords - self.lo) // self.scale * self.mult).sum(1)
+        if self.unit != 1:
+            coords = coords // self.scale
+        return (coords * self.mult).sum(1) - self.base
 
     def offset_keys(self, offsets: Tensor) -> Tensor:
         return (offsets // self.unit * self.mult[1:]).sum(1)
@@ -242,11 +241,12 @@ class _DenseTable:
     Used when the box is small next to the cloud (radar scans, 3DMatch fragments): no probing.
     """
 
-    def __init__(self, keys: Tensor, cells: int) -> None:
+    def __init__(self, keys: Tensor, cells: int, check_unique: bool = True) -> None:
+        """``keys`` int64 (``index_copy_`` wants int64 indices)."""
         self.rows = torch.full((cells,), -1, dtype=torch.int32, device=keys.device)
         order = torch.arange(len(keys), dtype=torch.int32, device=keys.device)
-        self.rows.index_copy_(0, keys.long(), order)  # index_copy_ wants int64 indices
-        if len(keys) and bool((self.rows.index_select(0, keys) != order).any()):
+        self.rows.index_copy_(0, keys, order)
+        if check_unique and len(keys) and bool((self.rows.index_select(0, keys) != order).any()):
             raise _duplicate_error()  # two rows wrote one cell
 
     def lookup(self, queries: Tensor) -> Tensor:
@@ -260,20 +260,23 @@ _DENSE_MAX_CELLS_PER_ROW = 512
 
 
 class _CoordIndex:
-    """Key lookup for one coordinate set, within a box padded for the kernels' reach."""
+    """Key lookup for one coordinate set, within a box padded for the kernels' reach.
 
-    def __init__(self, coords: Tensor, lo: Tensor, hi: Tensor, unit: int) -> None:
-        self.packer = _Packer(lo, hi, unit)
-        keys = self.packer.keys(coords)
-        cells = self.packer.cells
+    ``set_keys`` are the set's own keys in row order (the outputs of its submanifold maps).
+    """
+
+    def __init__(self, packer: _Packer, set_keys: Tensor, check_unique: bool) -> None:
+        self.packer = packer
+        cells = packer.cells
         # Dense keys fit int32: half the memory traffic of every query pass.
         self.dense = cells <= _DENSE_MAX_CELLS and cells <= _DENSE_MAX_CELLS_PER_ROW * max(
-            1, len(coords)
+            1, len(set_keys)
         )
+        self.set_keys = set_keys.int() if self.dense else set_keys
         if self.dense:
-            self.table: _DenseTable | _KeyTable = _DenseTable(keys.int(), cells)
+            self.table: _DenseTable | _KeyTable = _DenseTable(set_keys, cells, check_unique)
         else:
-            self.table = _KeyTable(keys)
+            self.table = _KeyTable(set_keys)
 
     def keys(self, coords: Tensor) -> Tensor:
         keys = self.packer.keys(coords)
@@ -284,38 +287,62 @@ class _CoordIndex:
         return keys.int() if self.dense else keys
 
 
+def _box(cache: CoordinateCache, stride: int) -> tuple[list[int], list[int]]:
+    """(lo, hi) of the set at ``stride`` per column, batch included, as Python ints; cached (one
+    host sync for a set given by the caller, none for a set derived by ``coords_at``)."""
+    key = ("box", stride)
+    if key not in cache.kernel_maps:
+        coords = cache.coords[stride]
+        lo, hi = torch.aminmax(coords, dim=0)
+        bounds = torch.cat([lo, hi]).tolist()
+        cache.kernel_maps[key] = (bounds[: coords.shape[1]], bounds[coords.shape[1] :])
+    box: tuple[list[int], list[int]] = cache.kernel_maps[key]
+    return box
+
+
+def _padded_packer(
+    cache: CoordinateCache, stride: int, need_lo: list[int], need_hi: list[int]
+) -> _Packer:
+    """A packer for the set at ``stride`` whose box also covers [need_lo, need_hi], with a slack
+    of a few strides on each side so that the next maps at this stride fit too."""
+    lo, hi = _box(cache, stride)
+    slack = [0] + [4 * stride] * (len(lo) - 1)
+    lo = [min(a, b) - s for a, b, s in zip(lo, need_lo, slack)]
+    hi = [max(a, b) + s for a, b, s in zip(hi, need_hi, slack)]
+    return _Packer(lo, hi, stride, next(iter(cache.coords.values())).device)
+
+
 def _coord_index(
-    cache: CoordinateCache, stride: int, need_lo: Tensor, need_hi: Tensor
+    cache: CoordinateCache, stride: int, need_lo: list[int], need_hi: list[int]
 ) -> _CoordIndex:
     """The cached index of the set at ``stride`` whose box covers [need_lo, need_hi] (rebuilt,
     larger, if an earlier one does not: several maps at one stride share one table)."""
     key = ("index", stride)
     index = cache.kernel_maps.get(key)
     if index is None or not index.packer.covers(need_lo, need_hi):
-        coords = cache.coords[stride]
-        # Slack of a few strides on each side so the next maps at this stride fit too.
-        slack = torch.full_like(need_lo, 4 * stride)
-        slack[0] = 0
-        lo = torch.minimum(coords.amin(0), need_lo) - slack
-        hi = torch.maximum(coords.amax(0), need_hi) + slack
-        index = _CoordIndex(coords, lo, hi, stride)
+        packer = _padded_packer(cache, stride, need_lo, need_hi)
+        # A set that coords_at derived is unique by construction; the caller's is checked.
+        derived = ("derived", stride) in cache.kernel_maps
+        index = _CoordIndex(packer, packer.keys(cache.coords[stride]), not derived)
         cache.kernel_maps[key] = index
     return index
 
 
 def _find_pairs(
-    cache: CoordinateCache, in_stride: int, out_coords: Tensor, offsets: Tensor
+    cache: CoordinateCache, in_stride: int, out_stride: int, offsets: Tensor, reach: int
 ) -> tuple[Tensor, Tensor, list[int]]:
-    """All (in_row, out_row) with coord_in = coord_out + offset, grouped by offset, where the
-    input set is the cached set at ``in_stride``."""
+    """All (in_row, out_row) with coord_in = coord_out + offset, grouped by offset, from the
+    cached set at ``in_stride`` to the one at ``out_stride``; every offset is within ``reach`` of
+    zero on each axis."""
+    out_coords = cache.coords[out_stride]
     if len(offsets) == 0 or len(out_coords) == 0:
         empty = torch.zeros(0, dtype=torch.int64, device=out_coords.device)
         return empty, empty, [0] * len(offsets)
-    zero = torch.zeros(1, dtype=torch.int64, device=out_coords.device)
-    need_lo = out_coords.amin(0) + torch.cat([zero, offsets.amin(0)])
-    need_hi = out_coords.amax(0) + torch.cat([zero, offsets.amax(0)])
+    out_lo, out_hi = _box(cache, out_stride)
+    need_lo = [out_lo[0]] + [a - reach for a in out_lo[1:]]
+    need_hi = [out_hi[0]] + [a + reach for a in out_hi[1:]]
     index = _coord_index(cache, in_stride, need_lo, need_hi)
-    out_keys = index.keys(out_coords)
+    out_keys = index.set_keys if out_stride == in_stride else index.keys(out_coords)
     off_keys = index.offset_keys(offsets)
     n_out = len(out_keys)
     step = max(1, _QUERY_CHUNK // n_out)
@@ -331,6 +358,8 @@ def _find_pairs(
         outs.append(flat.remainder(n_out))
         counts.append(hit.view(nk, n_out).sum(1))
     # One host sync per map build (not per forward): the split sizes live as Python ints.
+    if len(ins) == 1:
+        return ins[0], outs[0], counts[0].tolist()
     return torch.cat(ins), torch.cat(outs), torch.cat(counts).tolist()
 
 
@@ -350,11 +379,21 @@ def coords_at(cache: CoordinateCache, stride: int, from_stride: int) -> Tensor:
     fine = cache.coords[from_stride]
     coarse = fine.clone()
     coarse[:, 1:] = torch.div(fine[:, 1:], stride, rounding_mode="floor") * stride
-    packer = _Packer(coarse.amin(0), coarse.amax(0))
+    # Flooring is monotonic: the coarse box is the floored fine box, no pass over the rows.
+    lo, hi = _box(cache, from_stride)
+    box = (
+        [lo[0]] + [a // stride * stride for a in lo[1:]],
+        [hi[0]] + [a // stride * stride for a in hi[1:]],
+    )
+    cache.kernel_maps[("box", stride)] = box
+    cache.kernel_maps[("derived", stride)] = True
+    # Keys in the packer of the coarse set's own index: sorted unique keys are that set's keys.
+    packer = _padded_packer(cache, stride, *box)
     uniq, inverse = torch.unique(packer.keys(coarse), sorted=True, return_inverse=True)
     out = coarse.new_empty((len(uniq), coarse.shape[1]))
     out[inverse] = coarse  # every row of one group is identical, so any writer wins the same
     cache.coords[stride] = out
+    cache.kernel_maps[("index", stride)] = _CoordIndex(packer, uniq, check_unique=False)
     return out
 
 
@@ -364,20 +403,53 @@ def submanifold_map(
     """Kernel map of a stride-1 conv on the set at ``stride`` (output set = input set)."""
     key = (stride, kernel_size, dilation, "sub")
     if key not in cache.kernel_maps:
-        coords = cache.coords[stride]
-        offsets = kernel_offsets(kernel_size, coords.shape[1] - 1, coords.device)
-        centre = len(offsets) // 2
-        # Offsets are symmetric (offset K-1-j = -offset j) and both sides are one set, so the
-        # pairs of -o are those of o swapped: query only the first half of the taps.
-        half_in, half_out, counts = _find_pairs(
-            cache, stride, coords, offsets[:centre] * (stride * dilation)
-        )
-        # Flipping the concatenation reverses the offset groups too: group j becomes K-1-j.
-        i = torch.cat([half_in, half_out.flip(0)])
-        o = torch.cat([half_out, half_in.flip(0)])
-        counts = counts + [0] + counts[::-1]
-        cache.kernel_maps[key] = KernelMap(i, o, counts, len(coords), len(coords), identity=centre)
+        larger = [
+            k
+            for k in range(kernel_size + 2, _MAX_KERNEL + 1, 2)
+            if (stride, k, dilation, "sub") in cache.kernel_maps
+        ]
+        if larger:  # conv1's 5^D map holds the blocks' 3^D one: select its taps, no lookups
+            big = cache.kernel_maps[(stride, larger[0], dilation, "sub")]
+            cache.kernel_maps[key] = _inner_taps(big, larger[0], kernel_size, cache.dim)
+        else:
+            cache.kernel_maps[key] = _submanifold_pairs(cache, stride, kernel_size, dilation)
     return cache.kernel_maps[key]
+
+
+# Submanifold maps of kernels up to this size are looked for when a smaller one is asked for.
+_MAX_KERNEL = 9
+
+
+def _submanifold_pairs(
+    cache: CoordinateCache, stride: int, kernel_size: int, dilation: int
+) -> KernelMap:
+    coords = cache.coords[stride]
+    offsets = kernel_offsets(kernel_size, coords.shape[1] - 1, coords.device)
+    centre = len(offsets) // 2
+    step = stride * dilation
+    # Offsets are symmetric (offset K-1-j = -offset j) and both sides are one set, so the
+    # pairs of -o are those of o swapped: query only the first half of the taps.
+    half_in, half_out, counts = _find_pairs(
+        cache, stride, stride, offsets[:centre] * step, (kernel_size // 2) * step
+    )
+    # Flipping the concatenation reverses the offset groups too: group j becomes K-1-j.
+    i = torch.cat([half_in, half_out.flip(0)])
+    o = torch.cat([half_out, half_in.flip(0)])
+    counts = counts + [0] + counts[::-1]
+    return KernelMap(i, o, counts, len(coords), len(coords), identity=centre)
+
+
+def _inner_taps(big: KernelMap, big_size: int, size: int, dim: int) -> KernelMap:
+    """The map of the centred ``size``^D kernel inside a submanifold ``big_size``^D map: its taps
+    are a subset of the big kernel's, in the same raveled order."""
+    r, rb = size // 2, big_size // 2
+    inner = [all(abs(c) <= r for c in o) for o in itertools.product(range(-rb, rb + 1), repeat=dim)]
+    dev = big.in_idx.device
+    keep = torch.tensor(inner, device=dev).repeat_interleave(torch.tensor(big.counts, device=dev))
+    counts = [c for c, i in zip(big.counts, inner) if i]
+    return KernelMap(
+        big.in_idx[keep], big.out_idx[keep], counts, big.n_in, big.n_out, identity=len(counts) // 2
+    )
 
 
 def transposed_submanifold_map(
@@ -399,8 +471,11 @@ def strided_map(
     if key not in cache.kernel_maps:
         fine = cache.coords[stride]
         coarse = coords_at(cache, stride * conv_stride, stride)
-        offsets = kernel_offsets(kernel_size, fine.shape[1] - 1, fine.device) * (stride * dilation)
-        i, o, counts = _find_pairs(cache, stride, coarse, offsets)
+        step = stride * dilation
+        offsets = kernel_offsets(kernel_size, fine.shape[1] - 1, fine.device) * step
+        i, o, counts = _find_pairs(
+            cache, stride, stride * conv_stride, offsets, (kernel_size // 2) * step
+        )
         cache.kernel_maps[key] = KernelMap(i, o, counts, len(fine), len(coarse))
     return cache.kernel_maps[key]
 
