@@ -35,22 +35,62 @@ PREEMPT_SUBSET = 512
 PREEMPT_KEEP = 0.05
 
 
-def _inlier_counts(
-    hyp: tuple[np.ndarray, ...],
-    px: np.ndarray,
-    py: np.ndarray,
-    qx: np.ndarray,
-    qy: np.ndarray,
-    tau2: np.float32,
-) -> np.ndarray:
-    """Correspondences within tau of each hypothesis ``(cos, sin, tx, ty)`` (float32, (B,))."""
-    c, s, tx, ty = (h[:, None] for h in hyp)
-    ex = c * px - s * py + tx - qx
-    ey = s * px + c * py + ty - qy
-    ex *= ex
-    ey *= ey
-    ex += ey
-    return np.count_nonzero(ex < tau2, axis=1)
+def score_columns(P: np.ndarray, Q: np.ndarray) -> np.ndarray:
+    """(9, K) float64 columns of centred correspondences ``P``, ``Q`` (K, 2) that turn the squared
+    residual of every hypothesis into one matrix product with ``score_rows``:
+    ``||R p + t - q||^2 = score_rows(h) @ score_columns(P, Q)``."""
+    px, py, qx, qy = P[:, 0], P[:, 1], Q[:, 0], Q[:, 1]
+    return np.stack(
+        [
+            np.ones_like(px),
+            px,
+            py,
+            qx,
+            qy,
+            px * qx + py * qy,
+            px * qy - py * qx,
+            px * px + py * py,
+            qx * qx + qy * qy,
+        ]
+    )
+
+
+def score_rows(c: np.ndarray, s: np.ndarray, tx: np.ndarray, ty: np.ndarray) -> np.ndarray:
+    """(B, 9) float64 rows of hypotheses ``(cos, sin, tx, ty)`` for ``score_columns``. Expanded,
+    ``|R p + t - q|^2 = (c^2 + s^2)|p|^2 + |q|^2 + |t|^2 + 2 t.(R p) - 2 q.(R p) - 2 t.q``; the
+    ``c^2 + s^2`` term keeps it exact for a float32 (c, s) that is not quite a unit vector."""
+    c, s, tx, ty = (np.asarray(x, np.float64) for x in (c, s, tx, ty))
+    return np.stack(
+        [
+            tx * tx + ty * ty,
+            2 * (c * tx + s * ty),
+            2 * (c * ty - s * tx),
+            -2 * tx,
+            -2 * ty,
+            -2 * c,
+            -2 * s,
+            c * c + s * s,
+            np.ones_like(c),
+        ],
+        1,
+    )
+
+
+# Hypotheses per matrix product: (rows x K) float64 residuals of at most 128 k elements (1 MB),
+# which stay in cache for the compare and the count that follow.
+SCORE_CHUNK_ELEMENTS = 1 << 17
+
+
+def _inlier_counts(hyp: tuple[np.ndarray, ...], cols: np.ndarray, tau2: float) -> np.ndarray:
+    """Correspondences within tau of each hypothesis ``(cos, sin, tx, ty)`` ((B,) int64), from
+    ``score_columns``. One product per chunk instead of ~16 passes over (B, K) temporaries: a
+    tenth of the time at 5,000 hypotheses."""
+    rows = score_rows(*hyp)
+    out = np.empty(len(rows), np.int64)
+    step = max(1, SCORE_CHUNK_ELEMENTS // max(1, cols.shape[1]))
+    for a in range(0, len(rows), step):
+        out[a : a + step] = np.count_nonzero(rows[a : a + step] @ cols < tau2, axis=1)
+    return out
 
 
 def _required_iterations(inlier_fraction: float, confidence: float, sample_size: int = 2) -> float:
@@ -124,13 +164,12 @@ def ransac_2d(
     P, Q = checked
     K = len(P)
 
-    # Centre both sets: float32 scoring stays exact to ~1e-4 m even for map-frame coordinates.
+    # Centre both sets: the expanded squared residual (score_columns) then cancels little, even
+    # for map-frame coordinates.
     cp, cq = P.mean(0), Q.mean(0)
-    P32 = (P - cp).astype(np.float32)
-    Q32 = (Q - cq).astype(np.float32)
     Pc, Qc = P - cp, Q - cq
-    px, py, qx, qy = P32[:, 0], P32[:, 1], Q32[:, 0], Q32[:, 1]
-    tau2 = np.float32(tau * tau)
+    cols = score_columns(Pc, Qc)
+    tau2 = tau * tau
     min_d = float(cfg.min_sample_distance)
     max_len_diff = 2.0 * tau
     gate_t, gate_r = float(cfg.max_correction_m), math.radians(cfg.max_correction_deg)
@@ -152,17 +191,21 @@ def ransac_2d(
         i = rng.integers(K, size=B)
         j = rng.integers(K - 1, size=B)
         j += j >= i  # distinct pair without rejection sampling
-        ds, dt = Pc[j] - Pc[i], Qc[j] - Qc[i]
+        # ``take`` with integer rows, never fancy or boolean indexing of (B, 2) arrays: a tenth
+        # of the time for these row gathers.
+        ds = Pc.take(j, 0) - Pc.take(i, 0)
+        dt = Qc.take(j, 0) - Qc.take(i, 0)
         ls, lt = np.hypot(ds[:, 0], ds[:, 1]), np.hypot(dt[:, 0], dt[:, 1])
-        ok = (ls >= min_d) & (ls > 0) & (np.abs(ls - lt) <= max_len_diff)
-        if not ok.any():
+        ok = np.flatnonzero((ls >= min_d) & (ls > 0) & (np.abs(ls - lt) <= max_len_diff))
+        if not len(ok):
             continue
-        i, j, ds, dt = i[ok], j[ok], ds[ok], dt[ok]
+        i, j, ds, dt = i.take(ok), j.take(ok), ds.take(ok, 0), dt.take(ok, 0)
+        pi, pj, qi, qj = Pc.take(i, 0), Pc.take(j, 0), Qc.take(i, 0), Qc.take(j, 0)
         # Least-squares SE(2) of two points: rotate ds onto dt, then match the midpoints.
         ang = np.arctan2(ds[:, 0] * dt[:, 1] - ds[:, 1] * dt[:, 0], (ds * dt).sum(1))
         c, s = np.cos(ang), np.sin(ang)
-        mp = 0.5 * (Pc[i] + Pc[j])
-        mq = 0.5 * (Qc[i] + Qc[j])
+        mp = 0.5 * (pi + pj)
+        mq = 0.5 * (qi + qj)
         tx = mq[:, 0] - (c * mp[:, 0] - s * mp[:, 1])
         ty = mq[:, 1] - (s * mp[:, 0] + c * mp[:, 1])
         if gate_t > 0 or gate_r > 0:
@@ -188,18 +231,18 @@ def ransac_2d(
         )
         cost = 0.0 if a_in is None else _prior_cost(hyp, a_in, cp, cq, sigma)
         if sub is None:
-            counts = _inlier_counts(hyp, px, py, qx, qy, tau2)
+            counts = _inlier_counts(hyp, cols, tau2)
             scores = counts - cost
             k = int(np.argmax(scores))  # first maximum: deterministic tie-break
             kk = k
         else:
-            pre = _inlier_counts(hyp, px[sub], py[sub], qx[sub], qy[sub], tau2)
+            pre = _inlier_counts(hyp, cols[:, sub], tau2)
             pre = pre - cost * (len(sub) / K) if a_in is not None else pre
             n_keep = min(len(pre), max(1, math.ceil(PREEMPT_KEEP * len(pre))))
             # Stable: ties at the cut keep the earlier hypotheses (the batched solver's rule).
             top = np.sort(np.argsort(-pre, kind="stable")[:n_keep])
             hyp = tuple(h[top] for h in hyp)
-            counts = _inlier_counts(hyp, px, py, qx, qy, tau2)
+            counts = _inlier_counts(hyp, cols, tau2)
             scores = counts - (cost if a_in is None else cast(np.ndarray, cost)[top])
             kk = int(np.argmax(scores))
             k = int(top[kk])

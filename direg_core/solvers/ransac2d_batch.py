@@ -28,17 +28,20 @@ from direg_core.solvers.ransac2d import (
     MAX_BATCH_ELEMENTS,
     PREEMPT_KEEP,
     PREEMPT_SUBSET,
+    SCORE_CHUNK_ELEMENTS,
     _required_iterations,
     checked_pair,
+    score_columns,
     solver_result,
 )
 from direg_core.solvers.result import SolverResult, check_threshold
 
 # Elements of one (pairs, hypotheses, correspondences) residual temporary: the hypotheses are
-# scored in chunks below this on CUDA (16 M float32, 64 MB), whatever the batch.
+# scored in chunks below this on CUDA (16 M float64, 128 MB), whatever the batch; on a CPU in
+# the numpy solver's cache-sized chunks.
 CHUNK_ELEMENTS = 1 << 24
-CPU_CHUNK_ELEMENTS = 1 << 18  # 1 MB float32 temporaries: L2-resident
-FAR = 1e30  # padded correspondences' target coordinate: its squared residual is inf
+# A padded correspondence's |q|^2 column entry: its squared residual under every hypothesis.
+FAR = 1e30
 
 
 @dataclass
@@ -79,6 +82,17 @@ def _prepare(
     return _Prepared(P, Q, P.mean(0), Q.mean(0), sub, draws, a_in)
 
 
+def _pad_columns(cols: Sequence[np.ndarray], width: int) -> torch.Tensor:
+    """(N, 9, width) float64 from each pair's (K, 9) transposed score columns, padded with
+    columns whose squared residual is FAR under every hypothesis (their |q|^2 entry, whose
+    coefficient is 1)."""
+    out = np.zeros((len(cols), width, 9))
+    out[..., 8] = FAR
+    for n, c in enumerate(cols):
+        out[n, : len(c)] = c
+    return torch.from_numpy(out).transpose(1, 2).contiguous()
+
+
 def _pad(rows: Sequence[np.ndarray], width: int, fill: float, dtype: torch.dtype) -> torch.Tensor:
     out = np.full((len(rows), width) + rows[0].shape[1:], fill, np.float64)
     for n, r in enumerate(rows):
@@ -86,30 +100,37 @@ def _pad(rows: Sequence[np.ndarray], width: int, fill: float, dtype: torch.dtype
     return torch.from_numpy(out).to(dtype)
 
 
-def _counts(
-    hyp: tuple[torch.Tensor, ...], p: torch.Tensor, q: torch.Tensor, tau2: float
-) -> torch.Tensor:
-    """(N, H) int64 inliers of hypotheses ``(cos, sin, tx, ty)`` (N, H) float32 on points
-    ``p``, ``q`` (N, K, 2) float32; the numpy solver's float32 operations in its order, in place
-    on chunks that stay in cache on a CPU (memory traffic, not arithmetic, bounds this)."""
-    c, s, tx, ty = hyp
-    N, H = c.shape
-    K = max(1, p.shape[1])
-    chunk = CHUNK_ELEMENTS if c.device.type == "cuda" else CPU_CHUNK_ELEMENTS
+def _score_rows(hyp: tuple[torch.Tensor, ...]) -> torch.Tensor:
+    """(N, H, 9) float64 rows of hypotheses ``(cos, sin, tx, ty)`` (N, H): the numpy solver's
+    ``score_rows``, term by term."""
+    c, s, tx, ty = (h.to(torch.float64) for h in hyp)
+    return torch.stack(
+        [
+            tx * tx + ty * ty,
+            2 * (c * tx + s * ty),
+            2 * (c * ty - s * tx),
+            -2 * tx,
+            -2 * ty,
+            -2 * c,
+            -2 * s,
+            c * c + s * s,
+            torch.ones_like(c),
+        ],
+        -1,
+    )
+
+
+def _counts(hyp: tuple[torch.Tensor, ...], cols: torch.Tensor, tau2: float) -> torch.Tensor:
+    """(N, H) int64 inliers of hypotheses ``(cos, sin, tx, ty)`` (N, H) on the (N, 9, K)
+    ``score_columns`` of each pair: one batched product per chunk of hypotheses, chunks small
+    enough on a CPU that the residuals stay in cache for the compare and the sum."""
+    rows = _score_rows(hyp)
+    N, H = rows.shape[:2]
+    K = max(1, cols.shape[2])
+    chunk = CHUNK_ELEMENTS if rows.device.type == "cuda" else SCORE_CHUNK_ELEMENTS
     step = max(1, chunk // (N * K))
-    px, py, qx, qy = (x[:, None, :] for x in (p[..., 0], p[..., 1], q[..., 0], q[..., 1]))
-    out = []
-    for a in range(0, H, step):
-        cc, ss, xx, yy = (h[:, a : a + step, None] for h in (c, s, tx, ty))
-        ex = torch.mul(cc, px)
-        tmp = torch.mul(ss, py)
-        ex.sub_(tmp).add_(xx).sub_(qx)  # c px - s py + tx - qx
-        ey = torch.mul(ss, px)
-        torch.mul(cc, py, out=tmp)
-        ey.add_(tmp).add_(yy).sub_(qy)  # s px + c py + ty - qy
-        ex.mul_(ex).add_(ey.mul_(ey))
-        out.append((ex < tau2).sum(-1))
-    return torch.cat(out, 1) if out else torch.zeros((N, 0), dtype=torch.int64, device=c.device)
+    out = [(torch.bmm(rows[:, a : a + step], cols) < tau2).sum(-1) for a in range(0, H, step)]
+    return torch.cat(out, 1) if out else torch.zeros((N, 0), dtype=torch.int64, device=cols.device)
 
 
 def _gather(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
@@ -163,21 +184,15 @@ def _solve(pr: list[_Prepared], tau: float, cfg: RansacConfig, dev: torch.device
     f64, f32 = torch.float64, torch.float32
     Pc = _pad([p.P - p.cp for p in pr], Kmax, 0.0, f64).to(dev)
     Qc = _pad([p.Q - p.cq for p in pr], Kmax, 0.0, f64).to(dev)
-    P32 = _pad([(p.P - p.cp).astype(np.float32) for p in pr], Kmax, 0.0, f32).to(dev)
-    Q32 = _pad([(p.Q - p.cq).astype(np.float32) for p in pr], Kmax, FAR, f32).to(dev)
+    # Each pair's score columns, padded with columns whose residual is FAR; the preemption
+    # subset's columns (all of a pair's for K <= PREEMPT_SUBSET) likewise.
     subs = [p.sub if p.sub is not None else np.arange(len(p.P)) for p in pr]
-    Smax = max(len(s) for s in subs)
-    sub_idx = torch.from_numpy(
-        np.stack([np.r_[s, np.zeros(Smax - len(s), np.int64)] for s in subs])
-    )
-    sub_idx = sub_idx.to(dev)
-    sub_pad = torch.from_numpy(np.stack([np.arange(Smax) >= len(s) for s in subs])).to(
-        dev
-    )  # padded subset rows
-    P32s = _gather(P32, sub_idx)
-    Q32s = torch.where(sub_pad[..., None], torch.full_like(P32s, FAR), _gather(Q32, sub_idx))
+    cols_np = [score_columns(p.P - p.cp, p.Q - p.cq) for p in pr]
+    cols = _pad_columns([c.T for c in cols_np], Kmax).to(dev)
+    cols_sub = _pad_columns([c[:, s].T for c, s in zip(cols_np, subs)], max(map(len, subs)))
+    cols_sub = cols_sub.to(dev)
     preempt = torch.tensor([p.sub is not None for p in pr], device=dev)
-    tau2 = float(np.float32(tau * tau))
+    tau2 = tau * tau
     sigma = float(cfg.prior_sigma_m)
     gate_t, gate_r = float(cfg.max_correction_m), math.radians(cfg.max_correction_deg)
     has_prior = torch.tensor([p.anchor is not None for p in pr], device=dev)
@@ -244,7 +259,7 @@ def _solve(pr: list[_Prepared], tau: float, cfg: RansacConfig, dev: torch.device
         neg = torch.tensor(-math.inf, dtype=f64, device=dev)
         # Preemptive pairs: subset counts, the best PREEMPT_KEEP of the valid ones in hypothesis
         # order on ties (a stable sort), then full counts for those; others: full counts.
-        pre_counts = _counts(hyp, P32s, Q32s, tau2)
+        pre_counts = _counts(hyp, cols_sub, tau2)
         pre = pre_counts.to(f64)
         pre = torch.where(has_prior[:, None], pre - (cost * sub_share).to(f64), pre)
         pre = torch.where(ok, pre, neg)
@@ -262,7 +277,7 @@ def _solve(pr: list[_Prepared], tau: float, cfg: RansacConfig, dev: torch.device
             arange = torch.arange(B, device=dev).expand(N, B)
             first = torch.sort(torch.where(kept, arange, B + arange), 1).indices[:, :Hk]
             sel = tuple(h.gather(1, first) for h in hyp)
-            full = _counts(sel, P32, Q32, tau2)
+            full = _counts(sel, cols, tau2)
             take = preempt[:, None] & kept.gather(1, first)
             counts = counts.scatter(1, first, torch.where(take, full, counts.gather(1, first)))
         scores = torch.where(kept, counts.to(f64) - cost.to(f64), neg)

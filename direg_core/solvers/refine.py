@@ -6,7 +6,7 @@ import numpy as np
 
 from direg_core.config import RansacConfig
 from direg_core.solvers.result import residual_inliers
-from direg_core.solvers.rigid_fit import rigid_fit
+from direg_core.solvers.rigid_fit import fit_checked
 
 REFINE_ROUNDS = 3
 
@@ -41,7 +41,7 @@ def refine(
         n = int(inliers.sum())
         if n < P.shape[1]:
             break
-        T_new = rigid_fit(P[inliers], Q[inliers])
+        T_new = fit_checked(P[inliers], Q[inliers])
         inl_new = residual_inliers(P, Q, T_new, tau)
         if inl_new.sum() < max(P.shape[1], n // 2):
             break

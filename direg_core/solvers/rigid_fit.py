@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from direg_core.errors import DiregInputError
@@ -38,13 +40,30 @@ def rigid_fit(src: np.ndarray, tgt: np.ndarray, weights: np.ndarray | None = Non
         raise DiregInputError(
             f"rigid_fit needs at least 2 points with positive weight, got {np.count_nonzero(w)}"
         )
-    w = w / wsum
-    pc, qc = w @ P, w @ Q
-    H = ((P - pc) * w[:, None]).T @ (Q - qc)  # cross-covariance, D x D
-    U, _, Vt = np.linalg.svd(H)
-    # Reflection fix (Umeyama 1991): flip the weakest axis if the best orthogonal map has det -1.
-    S = np.eye(D)
-    S[-1, -1] = np.sign(np.linalg.det(Vt.T @ U.T)) or 1.0
-    R = Vt.T @ S @ U.T
-    t = qc - R @ pc
-    return from_rt(R, t)
+    return fit_checked(P, Q, w / wsum)
+
+
+def fit_checked(P: np.ndarray, Q: np.ndarray, w: np.ndarray | None = None) -> np.ndarray:
+    """``rigid_fit`` of arrays it would accept, without its checks (the solvers' refits, on
+    points they validated): ``P``, ``Q`` (K, D) float64, ``w`` weights summing to 1 (None: equal).
+    In 2-D the rotation is closed-form, the angle of the summed cross and dot products of the
+    centred points, which is what the SVD gives, at a fifth of its cost."""
+    D = P.shape[1]
+    pc, qc = (P.mean(0), Q.mean(0)) if w is None else (w @ P, w @ Q)
+    Pc, Qc = P - pc, Q - qc
+    if w is not None:
+        Pc = Pc * w[:, None]
+    if D == 2:
+        cross = float(Pc[:, 0] @ Qc[:, 1] - Pc[:, 1] @ Qc[:, 0])
+        dot = float(Pc[:, 0] @ Qc[:, 0] + Pc[:, 1] @ Qc[:, 1])
+        ang = math.atan2(cross, dot)
+        c, s = math.cos(ang), math.sin(ang)
+        R = np.array([[c, -s], [s, c]])
+    else:
+        U, _, Vt = np.linalg.svd(Pc.T @ Qc)  # cross-covariance, D x D
+        # Reflection fix (Umeyama 1991): flip the weakest axis if the best orthogonal map has
+        # det -1.
+        S = np.eye(D)
+        S[-1, -1] = np.sign(np.linalg.det(Vt.T @ U.T)) or 1.0
+        R = Vt.T @ S @ U.T
+    return from_rt(R, qc - R @ pc)
