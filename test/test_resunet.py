@@ -220,3 +220,45 @@ def test_cuda_matches_cpu():
     for a, b in zip(cpu, gpu):
         assert b.device.type == "cuda"
         torch.testing.assert_close(b.cpu(), a, rtol=1e-4, atol=1e-4)
+
+
+def _randomise_norms(model: ResUNet, seed: int) -> None:
+    """BatchNorm statistics and affine parameters far from their initial (identity) values."""
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for bn in (m for m in model.modules() if isinstance(m, torch.nn.BatchNorm1d)):
+            assert bn.running_mean is not None and bn.running_var is not None
+            bn.running_mean.copy_(torch.randn(bn.num_features, generator=g))
+            bn.running_var.copy_(torch.rand(bn.num_features, generator=g) + 0.5)
+            bn.weight.copy_(torch.rand(bn.num_features, generator=g) + 0.5)
+            bn.bias.copy_(torch.randn(bn.num_features, generator=g))
+
+
+def test_inference_folds_batchnorm_into_the_convs_and_refolds_after_every_update() -> None:
+    """In eval mode without autograd every conv-BN pair runs as one conv with the BN folded in:
+    the features of the conv-then-BN forward (with autograd) to float rounding, and again after
+    an in-place update of the weights (an EMA step), a BN statistic, or a state_dict load."""
+    model = _model(2, seed=3).eval()
+    _randomise_norms(model, 0)
+    x = _cloud(2, 400, seed=1)
+
+    def both() -> tuple[torch.Tensor, torch.Tensor]:
+        (folded,) = extract_features(model, [x], "cpu")
+        (plain,) = extract_features(model, [x], "cpu", grad=True)
+        return folded, plain.detach()
+
+    folded, plain = both()
+    torch.testing.assert_close(folded, plain, rtol=1e-5, atol=1e-6)
+    assert model.enc1.norm._folded is not None  # the inference forward took the folded path
+    with torch.no_grad():
+        model.enc2.conv.weight.mul_(0.5)  # an EMA step is an in-place update like this
+        model.dec3.block.norm1.bn.running_var.mul_(3.0)
+    folded2, plain2 = both()
+    torch.testing.assert_close(folded2, plain2, rtol=1e-5, atol=1e-6)
+    assert not torch.allclose(folded2, folded, atol=1e-3)  # the update changed the features
+    other = _model(2, seed=4).eval()
+    _randomise_norms(other, 1)
+    model.load_state_dict(other.state_dict())
+    folded3, _ = both()
+    (ref,) = extract_features(other, [x], "cpu", grad=True)
+    torch.testing.assert_close(folded3, ref.detach(), rtol=1e-5, atol=1e-6)

@@ -14,11 +14,21 @@ Every block is a BasicBlock (conv-BN-ReLU-conv-BN + identity, ReLU).
 
 from __future__ import annotations
 
+import torch
 from torch import Tensor, nn
 
 from direg_core.config import DiregConfig, ModelConfig, in_channels
 from direg_core.errors import DiregInputError
 from direg_core.sparse import BatchNorm, SparseConv, SparseTensor, add, cat, l2_normalize, relu
+
+
+def conv_bn(conv: SparseConv, norm: BatchNorm, x: SparseTensor) -> SparseTensor:
+    """``norm(conv(x))``; in inference (BN on its running statistics, no autograd) one conv with
+    the BN folded into its weight and bias: 21 BN calls fewer per forward, ~8 % of a radar
+    cloud's forward on one core."""
+    if norm.training or torch.is_grad_enabled():
+        return norm(conv(x))
+    return conv(x, norm.folded(conv.weight, conv.bias))
 
 
 class BasicBlock(nn.Module):
@@ -32,8 +42,8 @@ class BasicBlock(nn.Module):
         self.norm2 = BatchNorm(channels, momentum=bn_momentum)
 
     def forward(self, x: SparseTensor) -> SparseTensor:
-        out = relu(self.norm1(self.conv1(x)))
-        out = self.norm2(self.conv2(out))
+        out = relu(conv_bn(self.conv1, self.norm1, x))
+        out = conv_bn(self.conv2, self.norm2, out)
         return relu(add(out, x))
 
 
@@ -56,7 +66,7 @@ class _Stage(nn.Module):
         self.block = BasicBlock(cout, dim, bn_momentum)
 
     def forward(self, x: SparseTensor) -> SparseTensor:
-        return self.block(self.norm(self.conv(x)))
+        return self.block(conv_bn(self.conv, self.norm, x))
 
 
 class ResUNet(nn.Module):

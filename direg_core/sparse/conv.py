@@ -222,7 +222,11 @@ class SparseConv(nn.Module):
             return submanifold_map(x.cache, x.stride, k, d), x.stride
         return strided_map(x.cache, x.stride, k, s, d), x.stride * s
 
-    def forward(self, x: SparseTensor) -> SparseTensor:
+    def forward(
+        self, x: SparseTensor, params: tuple[Tensor, Tensor | None] | None = None
+    ) -> SparseTensor:
+        """The conv of ``x`` with this module's weight and bias, or with ``params`` (a
+        (weight, bias) of this layer's shapes: a BatchNorm folded in, ``BatchNorm.folded``)."""
         if x.dim != self.dim or x.feats.shape[1] != self.in_channels:
             raise DiregInputError(
                 f"SparseConv(dim={self.dim}, in={self.in_channels}) got a "
@@ -231,9 +235,10 @@ class SparseConv(nn.Module):
         kmap, out_stride = self.kernel_map(x)
         # A transposed map already runs coarse -> fine and tap k keeps weight k (ME convention),
         # so one code path serves every kind.
-        out = sparse_conv(x.feats, self.weight, kmap, self.method)
-        if self.bias is not None:
-            out = out + self.bias
+        weight, bias = (self.weight, self.bias) if params is None else params
+        out = sparse_conv(x.feats, weight, kmap, self.method)
+        if bias is not None:
+            out = out + bias
         return SparseTensor(x.cache.coords[out_stride], out, out_stride, x.cache)
 
     def extra_repr(self) -> str:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import torch
 import torch.nn.functional as F
-from torch import nn
+from torch import Tensor, nn
 
 from direg_core.errors import DiregInputError
 from direg_core.sparse.tensor import SparseTensor
@@ -22,6 +22,32 @@ class BatchNorm(nn.Module):
     def __init__(self, num_features: int, momentum: float = 0.1, eps: float = 1e-5) -> None:
         super().__init__()
         self.bn = nn.BatchNorm1d(num_features, eps=eps, momentum=momentum)
+        self._folded: tuple[tuple[tuple[int, int], ...], Tensor, Tensor] | None = None
+
+    def folded(self, weight: Tensor, bias: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """(weight, bias) of a conv with (K, Cin, C) ``weight`` and ``bias`` followed by this BN on
+        its running statistics (eval mode): one conv instead of a conv and a BN. Cached until a
+        tensor involved changes (an optimiser or EMA step, a load, a move to another device)."""
+        bn = self.bn
+        parts = [weight, bias, bn.weight, bn.bias, bn.running_mean, bn.running_var]
+        tensors = [t for t in parts if t is not None]
+        # Inference tensors (made under torch.inference_mode) have no version counter: no cache.
+        key = None
+        if not any(t.is_inference() for t in tensors):
+            key = tuple((t._version, t.data_ptr()) for t in tensors)
+            if self._folded is not None and self._folded[0] == key:
+                return self._folded[1], self._folded[2]
+        assert bn.running_mean is not None and bn.running_var is not None  # tracked by default
+        scale = torch.rsqrt(bn.running_var + bn.eps)
+        if bn.weight is not None:
+            scale = scale * bn.weight
+        shift = -bn.running_mean * scale if bias is None else (bias - bn.running_mean) * scale
+        if bn.bias is not None:
+            shift = shift + bn.bias
+        w = weight * scale
+        if key is not None:
+            self._folded = (key, w, shift)
+        return w, shift
 
     def forward(self, x: SparseTensor) -> SparseTensor:
         if self.training and len(x.cache.norm_groups) > 1:

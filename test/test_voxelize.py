@@ -1,0 +1,39 @@
+"""Voxelisation: one kept point per voxel (the first in input order), in np.unique's row order."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from direg_core.errors import DiregInputError
+from direg_core.voxelize import voxelize_points
+
+
+def _reference(points: np.ndarray, voxel: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    coords = np.floor(points / voxel).astype(np.int64)
+    _, kept, inverse = np.unique(coords, axis=0, return_index=True, return_inverse=True)
+    return coords[kept], kept, inverse.reshape(-1)
+
+
+@pytest.mark.parametrize("dim", [1, 2, 3])
+@pytest.mark.parametrize("spread", [40.0, 1e17])  # a box too large to pack: the rows themselves
+def test_voxels_are_np_uniques_rows_with_the_first_point_of_each(dim: int, spread: float) -> None:
+    rng = np.random.default_rng(dim)
+    pts = rng.uniform(-spread, spread, (3000, dim))
+    pts[1500:] = pts[rng.integers(0, 1500, 1500)] + rng.uniform(-0.2, 0.2, (1500, dim))
+    feats = rng.normal(size=(3000, 2)).astype(np.float32)
+    vox = voxelize_points(pts, feats, 0.5)
+    coords, kept, inverse = _reference(pts, 0.5)
+    np.testing.assert_array_equal(vox.coords, coords)
+    np.testing.assert_array_equal(vox.kept, kept)
+    np.testing.assert_array_equal(vox.point_to_voxel, inverse)
+    np.testing.assert_array_equal(vox.points, pts[kept])
+    np.testing.assert_array_equal(vox.features, feats[kept])
+    assert np.all(kept == np.array([np.flatnonzero(inverse == v)[0] for v in range(len(kept))]))
+
+
+def test_bad_points_are_named() -> None:
+    with pytest.raises(DiregInputError, match="NaN or inf"):
+        voxelize_points(np.array([[0.0, np.nan]]), np.ones((1, 1), np.float32), 0.5)
+    with pytest.raises(DiregInputError, match="empty"):
+        voxelize_points(np.zeros((0, 2)), np.ones((0, 1), np.float32), 0.5)
