@@ -7,6 +7,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from direg_core.errors import DiregInputError
+from direg_core.grid import unique_rows
 
 
 @dataclass
@@ -103,7 +104,7 @@ def dimension_mismatch(points: np.ndarray, dim: int, voxel_size: float = 0.0) ->
             "(voxel.dim 3): use the 2-D radar setting (the defaults, or a 2-D checkpoint)"
         )
     if dim == 2 and voxel_size > 0:
-        cells = len(np.unique(np.floor(points[:, :2] / voxel_size).astype(np.int64), axis=0))
+        cells = len(unique_rows(np.floor(points[:, :2] / voxel_size).astype(np.int64))[1])
         density = len(points) / cells
         if density > MAX_POINTS_PER_2D_VOXEL:
             return (

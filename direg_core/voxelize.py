@@ -10,6 +10,7 @@ import numpy as np
 from direg_core.cloud import Scan, ScanPair
 from direg_core.config import VoxelConfig
 from direg_core.errors import DiregInputError
+from direg_core.grid import unique_rows
 from direg_core.transforms import apply
 
 
@@ -41,30 +42,15 @@ def voxelize_points(points: np.ndarray, features: np.ndarray, voxel_size: float)
     if not np.all(np.isfinite(points)):
         raise DiregInputError("points contain NaN or inf; filter them before voxelising")
     coords = np.floor(points / voxel_size).astype(np.int64)
-    keys = _row_keys(coords)
-    _, kept, inverse = np.unique(
-        keys, axis=0 if keys.ndim == 2 else None, return_index=True, return_inverse=True
-    )
+    kept_coords, kept, inverse = unique_rows(coords)
     return Voxels(
-        coords=coords.take(kept, 0),
+        coords=kept_coords,
         points=points.take(kept, 0),
         features=features.take(kept, 0),
         kept=kept,
-        point_to_voxel=inverse.reshape(-1),
+        point_to_voxel=inverse,
         voxel_size=voxel_size,
     )
-
-
-def _row_keys(coords: np.ndarray) -> np.ndarray:
-    """One int64 per (N, D) coordinate row, ordered as the rows lexicographically (first column
-    most significant), so ``np.unique`` of the keys is ``np.unique(coords, axis=0)`` in the same
-    order at a fifth of its cost; the rows themselves where the box is too large to pack."""
-    lo = coords.min(0)
-    ext = coords.max(0) - lo + 1
-    if float(np.prod(ext.astype(np.float64))) >= 2.0**62:
-        return coords
-    mult = np.cumprod(np.r_[ext[1:], 1][::-1])[::-1]
-    return (coords - lo) @ mult
 
 
 def input_features(scan: Scan, cfg: VoxelConfig) -> np.ndarray:

@@ -1,4 +1,5 @@
-"""Voxelisation: one kept point per voxel (the first in input order), in np.unique's row order."""
+"""Voxelisation: one kept point per voxel (the first in input order), in np.unique's row order;
+unique rows through packed keys (direg_core.grid)."""
 
 from __future__ import annotations
 
@@ -6,6 +7,7 @@ import numpy as np
 import pytest
 
 from direg_core.errors import DiregInputError
+from direg_core.grid import unique_rows
 from direg_core.voxelize import voxelize_points
 
 
@@ -37,3 +39,20 @@ def test_bad_points_are_named() -> None:
         voxelize_points(np.array([[0.0, np.nan]]), np.ones((1, 1), np.float32), 0.5)
     with pytest.raises(DiregInputError, match="empty"):
         voxelize_points(np.zeros((0, 2)), np.ones((0, 1), np.float32), 0.5)
+
+
+def test_unique_rows_is_np_uniques_whatever_the_rows() -> None:
+    """``grid.unique_rows`` (behind voxelisation, the 2-D density check and the rival negatives)
+    gives ``np.unique(axis=0)``'s rows, first indices and inverse, for empty input too."""
+    rng = np.random.default_rng(3)
+    for a in (
+        rng.integers(-5, 5, (500, 2)),
+        rng.integers(0, 3, (200, 4)),
+        np.zeros((0, 2), np.int64),
+        np.array([[2**61, -(2**61)], [0, 0], [2**61, -(2**61)]]),  # too large to pack
+    ):
+        rows, first, inverse = unique_rows(a)
+        r, f, i = np.unique(a, axis=0, return_index=True, return_inverse=True)
+        np.testing.assert_array_equal(rows, r.reshape(-1, a.shape[1]))
+        np.testing.assert_array_equal(first, f)
+        np.testing.assert_array_equal(inverse, i.reshape(-1))

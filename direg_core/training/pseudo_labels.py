@@ -23,6 +23,7 @@ import torch
 from scipy.spatial import cKDTree
 
 from direg_core.config import DiregConfig
+from direg_core.grid import unique_rows
 from direg_core.transforms import apply, rotation_error_deg
 from direg_core.voxelize import Voxels
 
@@ -166,7 +167,7 @@ def rival_negatives(
     negative exclusion).
     """
     found = [positive_pairs(src_points, tgt_points, T, radius) for T in T_rivals]
-    pairs = np.unique(np.concatenate(found), axis=0) if found else np.zeros((0, 2), np.int64)
+    pairs = unique_rows(np.concatenate(found))[0] if found else np.zeros((0, 2), np.int64)
     if len(pairs) == 0:
         return pairs
     moved = apply(T_target_from_source, src_points[pairs[:, 0]])
