@@ -262,3 +262,18 @@ def test_inference_folds_batchnorm_into_the_convs_and_refolds_after_every_update
     folded3, _ = both()
     (ref,) = extract_features(other, [x], "cpu", grad=True)
     torch.testing.assert_close(folded3, ref.detach(), rtol=1e-5, atol=1e-6)
+
+
+def test_a_model_made_in_inference_mode_folds_without_a_cache() -> None:
+    """Parameters made under ``torch.inference_mode`` have no version counter, so nothing tells
+    when they change: the fold is recomputed every forward, and the features stay right."""
+    ref = _model(2, seed=5).eval()
+    _randomise_norms(ref, 2)
+    with torch.inference_mode():
+        model = _model(2, seed=6).eval()
+        model.load_state_dict(ref.state_dict())
+    x = _cloud(2, 300, seed=2)
+    (got,) = extract_features(model, [x], "cpu")
+    (want,) = extract_features(ref, [x], "cpu", grad=True)
+    torch.testing.assert_close(got, want.detach(), rtol=1e-5, atol=1e-6)
+    assert model.enc1.norm._folded is None

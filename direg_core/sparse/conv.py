@@ -41,7 +41,7 @@ def _forward(feats: Tensor, weight: Tensor, kmap: KernelMap) -> Tensor:
         out = feats.new_zeros((kmap.n_out, weight.shape[2]))
     for run in kmap.chunks(_RUN_PAIRS):
         rows = feats.index_select(0, run.in_idx)
-        y = rows.new_empty((len(rows), weight.shape[2]))
+        y = rows.new_empty((rows.shape[0], weight.shape[2]))
         for k, a, b in run.taps:
             torch.mm(rows[a:b], weight[k], out=y[a:b])
         out.index_add_(0, run.out_idx, y)  # an output row of several taps sums them
@@ -81,7 +81,7 @@ class _SparseConvFunction(torch.autograd.Function):
         for run in kmap.chunks(_RUN_PAIRS):
             g = grad_out.index_select(0, run.out_idx)
             rows = feats.index_select(0, run.in_idx) if need_w else None
-            y = g.new_empty((len(g), weight.shape[1])) if need_x else None
+            y = g.new_empty((g.shape[0], weight.shape[1])) if need_x else None
             for k, a, b in run.taps:
                 if rows is not None:
                     assert grad_w is not None

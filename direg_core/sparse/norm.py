@@ -30,13 +30,13 @@ class BatchNorm(nn.Module):
         tensor involved changes (an optimiser or EMA step, a load, a move to another device)."""
         bn = self.bn
         parts = [weight, bias, bn.weight, bn.bias, bn.running_mean, bn.running_var]
-        tensors = [t for t in parts if t is not None]
-        # Inference tensors (made under torch.inference_mode) have no version counter: no cache.
-        key = None
-        if not any(t.is_inference() for t in tensors):
-            key = tuple((t._version, t.data_ptr()) for t in tensors)
-            if self._folded is not None and self._folded[0] == key:
-                return self._folded[1], self._folded[2]
+        key: tuple[tuple[int, int], ...] | None
+        try:
+            key = tuple([(t._version, t.data_ptr()) for t in parts if t is not None])
+        except RuntimeError:  # inference tensors (made in torch.inference_mode) have no version
+            key = None
+        if key is not None and self._folded is not None and self._folded[0] == key:
+            return self._folded[1], self._folded[2]
         assert bn.running_mean is not None and bn.running_var is not None  # tracked by default
         scale = torch.rsqrt(bn.running_var + bn.eps)
         if bn.weight is not None:

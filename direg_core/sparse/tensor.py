@@ -76,7 +76,8 @@ class SparseTensor:
                 f"SparseTensor coords must be a (M, 1+D) int64 tensor, got "
                 f"{tuple(self.coords.shape)} {self.coords.dtype}"
             )
-        if self.feats.ndim != 2 or len(self.feats) != len(self.coords):
+        # shape[0], not len(): Tensor.__len__ is a Python-level call, and this runs per layer
+        if self.feats.ndim != 2 or self.feats.shape[0] != self.coords.shape[0]:
             raise DiregInputError(
                 f"SparseTensor feats must be (M={len(self.coords)}, C), got "
                 f"{tuple(self.feats.shape)}"
