@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from typing import cast
+from typing import Any, cast
 
 import numpy as np
 
@@ -55,25 +55,28 @@ def score_columns(P: np.ndarray, Q: np.ndarray) -> np.ndarray:
     )
 
 
+def score_terms(c: Any, s: Any, tx: Any, ty: Any) -> list[Any]:
+    """The nine factors per hypothesis ``(cos, sin, tx, ty)`` that pair with ``score_columns``, by
+    arithmetic alone, so numpy arrays and torch tensors (the batched solver) get the same terms.
+    Expanded, ``|R p + t - q|^2 = (c^2 + s^2)|p|^2 + |q|^2 + |t|^2 + 2 t.(R p) - 2 q.(R p) -
+    2 t.q``; the ``c^2 + s^2`` term keeps it exact for a float32 (c, s) that is not quite a unit
+    vector."""
+    return [
+        tx * tx + ty * ty,
+        2 * (c * tx + s * ty),
+        2 * (c * ty - s * tx),
+        -2 * tx,
+        -2 * ty,
+        -2 * c,
+        -2 * s,
+        c * c + s * s,
+        c * 0 + 1,
+    ]
+
+
 def score_rows(c: np.ndarray, s: np.ndarray, tx: np.ndarray, ty: np.ndarray) -> np.ndarray:
-    """(B, 9) float64 rows of hypotheses ``(cos, sin, tx, ty)`` for ``score_columns``. Expanded,
-    ``|R p + t - q|^2 = (c^2 + s^2)|p|^2 + |q|^2 + |t|^2 + 2 t.(R p) - 2 q.(R p) - 2 t.q``; the
-    ``c^2 + s^2`` term keeps it exact for a float32 (c, s) that is not quite a unit vector."""
-    c, s, tx, ty = (np.asarray(x, np.float64) for x in (c, s, tx, ty))
-    return np.stack(
-        [
-            tx * tx + ty * ty,
-            2 * (c * tx + s * ty),
-            2 * (c * ty - s * tx),
-            -2 * tx,
-            -2 * ty,
-            -2 * c,
-            -2 * s,
-            c * c + s * s,
-            np.ones_like(c),
-        ],
-        1,
-    )
+    """(B, 9) float64 rows of hypotheses ``(cos, sin, tx, ty)``: ``score_terms``, one row each."""
+    return np.stack(score_terms(*(np.asarray(x, np.float64) for x in (c, s, tx, ty))), 1)
 
 
 # Hypotheses per matrix product: (rows x K) float64 residuals of at most 128 k elements (1 MB),

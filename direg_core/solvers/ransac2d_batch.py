@@ -32,6 +32,7 @@ from direg_core.solvers.ransac2d import (
     _required_iterations,
     checked_pair,
     score_columns,
+    score_terms,
     solver_result,
 )
 from direg_core.solvers.result import SolverResult, check_threshold
@@ -102,22 +103,8 @@ def _pad(rows: Sequence[np.ndarray], width: int, fill: float, dtype: torch.dtype
 
 def _score_rows(hyp: tuple[torch.Tensor, ...]) -> torch.Tensor:
     """(N, H, 9) float64 rows of hypotheses ``(cos, sin, tx, ty)`` (N, H): the numpy solver's
-    ``score_rows``, term by term."""
-    c, s, tx, ty = (h.to(torch.float64) for h in hyp)
-    return torch.stack(
-        [
-            tx * tx + ty * ty,
-            2 * (c * tx + s * ty),
-            2 * (c * ty - s * tx),
-            -2 * tx,
-            -2 * ty,
-            -2 * c,
-            -2 * s,
-            c * c + s * s,
-            torch.ones_like(c),
-        ],
-        -1,
-    )
+    ``score_terms``."""
+    return torch.stack(score_terms(*(h.to(torch.float64) for h in hyp)), -1)
 
 
 def _counts(hyp: tuple[torch.Tensor, ...], cols: torch.Tensor, tau2: float) -> torch.Tensor:
