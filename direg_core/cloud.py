@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from direg_core.errors import DiregInputError
-from direg_core.grid import unique_rows
+from direg_core.grid import column_bounds, unique_rows
 
 
 @dataclass
@@ -90,7 +90,7 @@ def dimension_mismatch(points: np.ndarray, dim: int, voxel_size: float = 0.0) ->
     far denser than radar (a 3-D scan whose z column was read as a feature)."""
     if len(points) < 3:
         return None
-    lo, hi = points.min(axis=0), points.max(axis=0)
+    lo, hi = column_bounds(points)
     horizontal, height = float(max(hi[0] - lo[0], hi[1] - lo[1])), float(hi[2] - lo[2])
     if dim == 2 and height > VOLUMETRIC_EXTENT_RATIO * horizontal:
         return (

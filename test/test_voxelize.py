@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from direg_core.errors import DiregInputError
-from direg_core.grid import unique_rows
+from direg_core.grid import column_bounds, unique_rows
 from direg_core.voxelize import voxelize_points
 
 
@@ -56,3 +56,11 @@ def test_unique_rows_is_np_uniques_whatever_the_rows() -> None:
         np.testing.assert_array_equal(rows, r.reshape(-1, a.shape[1]))
         np.testing.assert_array_equal(first, f)
         np.testing.assert_array_equal(inverse, i.reshape(-1))
+
+
+def test_column_bounds_are_the_axis_0_min_and_max() -> None:
+    rng = np.random.default_rng(4)
+    for a in (rng.normal(size=(1740, 2)), rng.integers(-9, 9, (50, 3)), np.ones((1, 4))):
+        lo, hi = column_bounds(a)
+        np.testing.assert_array_equal(lo, a.min(0))
+        np.testing.assert_array_equal(hi, a.max(0))

@@ -24,8 +24,8 @@ from direg_core.sparse import BatchNorm, SparseConv, SparseTensor, add, cat, l2_
 
 def conv_bn(conv: SparseConv, norm: BatchNorm, x: SparseTensor) -> SparseTensor:
     """``norm(conv(x))``; in inference (BN on its running statistics, no autograd) one conv with
-    the BN folded into its weight and bias: 21 BN calls fewer per forward, ~8 % of a radar
-    cloud's forward on one core."""
+    the BN folded into its weight and bias: 21 BN calls fewer per forward (a radar cloud with its
+    kernel maps cached, best of 6 interleaved passes on one core: 3.67 against 3.30 ms)."""
     if norm.training or torch.is_grad_enabled():
         return norm(conv(x))
     return conv(x, norm.folded(conv.weight, conv.bias))

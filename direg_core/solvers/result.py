@@ -7,6 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from direg_core.errors import DiregInputError
+from direg_core.grid import column_bounds
 
 
 @dataclass
@@ -114,7 +115,9 @@ def residual_inliers(P: np.ndarray, Q: np.ndarray, T: np.ndarray, threshold: flo
 def is_degenerate(P: np.ndarray, Q: np.ndarray) -> str:
     """Non-empty reason when either point set coincides (no rotation is observable)."""
     for name, X in (("source", P), ("target", Q)):
-        # max - min, not np.ptp: the same extent at a twentieth of the time on a few k rows
-        if len(X) and float(np.max(X.max(0) - X.min(0))) < 1e-9:
+        if len(X) == 0:
+            continue
+        lo, hi = column_bounds(X)
+        if float(np.max(hi - lo)) < 1e-9:
             return f"degenerate input: all {name} correspondence points coincide"
     return ""

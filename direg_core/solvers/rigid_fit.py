@@ -47,7 +47,7 @@ def fit_checked(P: np.ndarray, Q: np.ndarray, w: np.ndarray | None = None) -> np
     """``rigid_fit`` of arrays it would accept, without its checks (the solvers' refits, on
     points they validated): ``P``, ``Q`` (K, D) float64, ``w`` weights summing to 1 (None: equal).
     In 2-D the rotation is closed-form, the angle of the summed cross and dot products of the
-    centred points, which is what the SVD gives, at a fifth of its cost."""
+    centred points: what the SVD gives, without it."""
     D = P.shape[1]
     pc, qc = (P.mean(0), Q.mean(0)) if w is None else (w @ P, w @ Q)
     Pc, Qc = P - pc, Q - qc
