@@ -6,11 +6,13 @@ subset, then ``i``, ``j`` per hypothesis batch), drawn on the host in one pass o
 moved to the device once. Everything per hypothesis runs on the device for all pairs together:
 the 2-point poses, the sample checks, the correction gate, the soft position prior, the inlier
 counts (preemptive for K > ``PREEMPT_SUBSET``), the best pose, the early stop and the rival poses.
-The arithmetic follows the numpy solver's operation by operation (float32 residuals, float64
-poses and scores), so on the same input both choose the same hypothesis; the refit on its inliers
-(``refine_staged``: a few small least-squares fits) then runs in numpy, shared with the numpy
-solver. Padding makes one (pairs, hypotheses, correspondences) problem of the batch; a padded
-correspondence lies at infinity and is never an inlier.
+The arithmetic follows the numpy solver's operation by operation (float32 hypotheses, float64
+poses and scores, squared residuals as the product of its ``score_terms`` and
+``score_columns`` in float64), so on the same input both choose the same hypothesis; the refit on
+its inliers (``refine_staged``: a few small least-squares fits) then runs in numpy, shared with
+the numpy solver. Padding makes one (pairs, hypotheses, correspondences) problem of the batch; a
+padded correspondence's column gives every hypothesis a squared residual of ``FAR``, so it is
+never an inlier.
 """
 
 from __future__ import annotations
