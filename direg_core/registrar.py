@@ -145,6 +145,9 @@ class Registrar:
         A cloud that does not fit the config's dimension (a room under the 2-D radar setting) is a
         ``DiregInputError``."""
         for role, scan in (("source", source), ("target", target)):
+            hit = self._cache.get(id(scan)) if self._caching() else None
+            if hit is not None and hit.scan is scan:
+                continue  # checked when it entered the cache (a stream's scan is in two pairs)
             why = dimension_mismatch(scan.points, self.cfg.voxel.dim, self.cfg.voxel.voxel_size)
             if why:
                 name = f" '{scan.frame_id}'" if scan.frame_id else ""

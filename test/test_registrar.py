@@ -3,11 +3,15 @@ forward-backward check; RANSAC on the top-k feature candidates."""
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
+import pytest
 import torch
 
 from direg_core.cloud import Scan, ScanPair
 from direg_core.config import DiregConfig
+from direg_core.errors import DiregInputError
 from direg_core.model import build_model
 from direg_core.registrar import Registrar
 from direg_core.transforms import rotation_error_deg, se2, translation_error
@@ -260,3 +264,31 @@ def test_a_stream_computes_each_scans_features_once(forwarded: list[int]):
     cached.register(scans[3], scans[2], prior)
     assert forwarded == [2, 2]
     plain.model.eval()
+
+
+def test_a_stream_checks_each_scan_once_and_still_refuses_a_bad_one(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """The cloud checks of ``register`` run once per scan in a stream (a cached scan passed them
+    when it entered the cache), and a new scan that fails them is still refused."""
+    import direg_core.registrar as registrar_module
+
+    calls: list[int] = []
+    real = registrar_module.dimension_mismatch
+
+    def counting(points: np.ndarray, *args: object) -> str | None:
+        calls.append(len(points))
+        return real(points, *args)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(registrar_module, "dimension_mismatch", counting)
+    scans = _stream(4)
+    plain = _registrar(gate_m=0.0)
+    cached = Registrar(plain.cfg, plain.model, cached_scans=2)
+    prior = se2(2.0, 0.0, 0.0)
+    for k in range(1, 4):
+        cached.register(scans[k], scans[k - 1], prior)
+    assert len(calls) == 4  # both scans of the first pair, then only the new one
+    volumetric = replace(scans[3], points=scans[3].points * np.array([1.0, 1.0, 0.0]))
+    volumetric.points[:, 2] = np.linspace(-50.0, 50.0, len(volumetric.points))
+    with pytest.raises(DiregInputError, match="3-D"):
+        cached.register(volumetric, scans[3], prior)
