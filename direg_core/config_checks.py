@@ -104,6 +104,12 @@ def validate(cfg: DiregConfig) -> None:
         )
     if not 0 <= cfg.train.ema_start <= cfg.train.ema_end <= 1:
         raise ConfigError("train.ema_start <= train.ema_end must both lie in [0, 1]")
+    for name in ("odometry_gate_m", "odometry_gate_deg"):
+        if not getattr(cfg.align, name) > 0:
+            raise ConfigError(
+                f"align.{name} must be > 0 (a large value lets every odometry edge through), "
+                f"got {getattr(cfg.align, name)}"
+            )
     if cfg.align.odometry_icp_m < 0:
         raise ConfigError(
             f"align.odometry_icp_m must be >= 0 (0: no ICP), got {cfg.align.odometry_icp_m}"

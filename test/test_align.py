@@ -219,6 +219,29 @@ def test_a_slid_odometry_edge_is_gated_and_its_step_bridged_by_gnss() -> None:
     assert np.allclose(chain[:3], fleet.gnss[0] + fleet.gt[:3] - fleet.gt[0])  # exact steps
 
 
+def test_an_odometry_edge_turned_away_from_the_gnss_heading_change_is_gated() -> None:
+    fleet = _fleet(8)
+    rows = np.array([[k + g, k] for g in (1, 4) for k in range(8 - g)])  # gaps 1 and 4
+    z = between(fleet.gt[rows[:, 1]], fleet.gt[rows[:, 0]])
+    gap = rows[:, 0] - rows[:, 1]
+    flipped = np.flatnonzero(gap == 4)[1]
+    z[flipped, 2] += np.pi  # RANSAC's typical wrong odometry pose: turned around, in place
+    z[np.flatnonzero(gap == 1)[0], 2] += np.radians(2.5)  # within 3 deg: kept
+    z[np.flatnonzero(gap == 4)[0], 2] += np.radians(5.0)  # within 3 deg x sqrt(4): kept
+    kinds = np.zeros(len(rows), np.int64)
+    graph, why = build_graph(fleet, rows, kinds, _measured(z), AlignConfig())
+    assert why == {"odometry turns away from the GNSS heading change": 1}
+    assert [rows[flipped, 1], rows[flipped, 0]] not in graph.edges.tolist()
+    assert len(graph.edges) == len(rows) - 1  # every gap-1 step kept: no GNSS bridge
+    _, why = build_graph(fleet, rows, kinds, _measured(z), AlignConfig(odometry_gate_deg=1.0))
+    assert why == {"odometry turns away from the GNSS heading change": 3}
+    from direg_core.config import DiregConfig, with_overrides
+    from direg_core.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="align.odometry_gate_deg must be > 0"):
+        with_overrides(DiregConfig(), {"align.odometry_gate_deg": 0.0})
+
+
 def test_gnss_fixes_are_inflated_for_their_correlation_time() -> None:
     fleet = _fleet()  # 0.3 s between scans
     receiver = AlignConfig(gnss_bias_m=1.2, gnss_walk_m=1.6, gnss_tau_s=30.0, gnss_prior_scale=1)
@@ -347,6 +370,13 @@ def test_direg_align_indexes_recordings_and_names_a_bad_source(bags: Path, tmp_p
     empty.mkdir()
     bad = _align(str(empty), "--checkpoint", str(ckpt), "--out", str(tmp_path / "x"))
     assert bad.returncode == 2 and "Traceback" not in bad.stderr, bad.stderr[-2000:]
+    # A 3-D model (LiDAR, 3DMatch) is refused by name, not projected onto SE(2) without a word.
+    from direg_core.config import load_config
+
+    lidar = write_untrained_checkpoint(tmp_path / "3d.pt", step=0, cfg=load_config("3dmatch"))
+    bad = _align(str(out / "store"), "--checkpoint", str(lidar), "--out", str(tmp_path / "y"))
+    assert bad.returncode == 2 and "Traceback" not in bad.stderr, bad.stderr[-2000:]
+    assert "3-D model (voxel.dim 3)" in bad.stderr and "SE(3)" in bad.stderr
 
 
 def test_registrations_are_reused_only_for_the_same_key(tmp_path: Path) -> None:

@@ -196,7 +196,12 @@ def ablations(store: Path, ckpt: Path, work: Path) -> list[dict[str, Any]]:
         ScanStore(store), ckpt, cfg0.data.mining, wide, cache=cache
     )
     gap = pair_gaps(fleet, rows)
-    no_gates = {"odometry_gate_m": 1e9, "max_ambiguity": 1e9, "max_cycle_error_m": 1e9}
+    no_gates = {
+        "odometry_gate_m": 1e9,
+        "odometry_gate_deg": 1e9,
+        "max_ambiguity": 1e9,
+        "max_cycle_error_m": 1e9,
+    }
     untimed = {"gnss_tau_s": 0.0, "gnss_heading_tau_s": 0.0}
     # (label, option changes, odometry gaps, with facing pairs)
     variants: list[tuple[str, dict[str, Any], list[int], bool]] = [
@@ -204,6 +209,7 @@ def ablations(store: Path, ckpt: Path, work: Path) -> list[dict[str, Any]]:
         ("no facing pairs (align.facing_ahead_m=0)", {}, default, False),
         *((f"odometry gaps {g}", {}, g, True) for g in gap_sets),
         ("no gates", no_gates, default, True),
+        ("no odometry heading gate", {"odometry_gate_deg": 1e9}, default, True),
         ("GNSS fixes not inflated (tau 0 s)", untimed, default, True),
         ("GNSS as the receiver's chain", {"gnss_model": "gauss_markov"}, default, True),
     ]

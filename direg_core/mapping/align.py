@@ -177,6 +177,16 @@ def register_fleet(
     """The registration stage (the slow part): fleet, pairs (fleet rows), kinds, results. With
     ``cache``, results saved there for the same store, checkpoint and options are reused, and
     new ones are saved there."""
+    from direg_core.training.checkpoint import load_checkpoint
+
+    dim = load_checkpoint(checkpoint).config.voxel.dim
+    if dim != 2:
+        # The graph, its g2o file, the GNSS priors and the trajectory errors are SE(2): a 3-D
+        # model's poses would lose z, roll and pitch without a word.
+        raise DiregInputError(
+            f"{checkpoint}: a {dim}-D model (voxel.dim {dim}); direg align builds SE(2) pose "
+            "graphs of 2-D scans (radar), SE(3) graphs are not supported yet"
+        )
     fleet = Fleet.of(store)
     key = registration_key(store, checkpoint, mining, cfg)
     done = load_registrations(cache, key) if cache is not None else None

@@ -24,6 +24,13 @@ class AlignConfig:
     # An odometry edge is dropped when it departs from the GNSS motion by more than this many
     # metres times sqrt(gap): that motion is good to ~0.5 m per step, slides are 3-16 m.
     odometry_gate_m: float = 2.0
+    # ... and when its heading change departs from the GNSS one by more than this many degrees
+    # times sqrt(gap): that change is good to ~1-4 deg over 1-8 scans (the walk's correlation
+    # time is 20 s), and RANSAC's wrong odometry poses are mostly turned by 90-180 deg. On the
+    # simulated fleets it dropped 350 such edges and took the largest error of the 6- and
+    # 24-drive maps from 2.7 to 1.3 m and 2.4 to 1.5 m, RMSE unchanged (docs/RESULTS.md,
+    # 2026-12-24, ninth). 2 deg dropped good edges too (24 drives: 0.25 -> 0.26 m).
+    odometry_gate_deg: float = 3.0
     # A cross-drive edge is dropped when RANSAC found a rival pose with this fraction of its
     # support, or when the target -> source registration disagrees by this much (m): together
     # they keep 3,319 of 4,437 good edges and 74 of 1,004 wrong ones on the default fleet.

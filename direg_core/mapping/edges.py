@@ -19,7 +19,7 @@ from direg_core.cloud import Scan, ScanPair
 from direg_core.config import PairMiningConfig
 from direg_core.io.mining import ScanTable, cross_drive_ids, within_drive_ids
 from direg_core.mapping.config import AlignConfig
-from direg_core.mapping.graph import EDGE_KINDS, between, pose2, right_covariance
+from direg_core.mapping.graph import EDGE_KINDS, between, pose2, right_covariance, wrap
 from direg_core.solvers.covariance import registration_covariance
 from direg_core.store.scan_store import ScanStore
 from direg_core.threads import available_cores, limit_threads, plan_workers
@@ -277,6 +277,12 @@ def gate(
             "odometry departs from the GNSS motion",
             odo,
             np.linalg.norm(m.z[:, :2] - motion[:, :2], axis=1) > cfg.odometry_gate_m * np.sqrt(gap),
+        ),
+        (
+            "odometry turns away from the GNSS heading change",
+            odo,
+            np.degrees(np.abs(wrap(m.z[:, 2] - motion[:, 2])))
+            > cfg.odometry_gate_deg * np.sqrt(gap),
         ),
         ("cross-drive ambiguity >= align.max_ambiguity", cross, m.ambiguity >= cfg.max_ambiguity),
         (
