@@ -226,14 +226,20 @@ def test_outputs_checkpoints_and_inference_model(tmp_path: Path) -> None:
         assert torch.equal(v, tr.teacher.state_dict()[k])
 
 
-def test_label_gate_skips_updates(tmp_path: Path) -> None:
-    tr = _trainer(_cfg(max_steps=2, min_label_inlier_ratio=1.01), tmp_path)
+# A step that keeps no label must not average empty lists (numpy's "Mean of empty slice").
+@pytest.mark.filterwarnings("error::RuntimeWarning")
+@pytest.mark.parametrize("pool", [1, 2])  # a pool: no kept pair at all; the rivals are on
+def test_label_gate_skips_updates(pool: int, tmp_path: Path) -> None:
+    cfg = _cfg(max_steps=2, min_label_inlier_ratio=1.01, label_pool=pool, rival_negatives=True)
+    tr = _trainer(cfg, tmp_path)
     s0 = _state(tr.student)
     tr.fit(progress=False)
     for k, v in tr.student.state_dict().items():
         assert torch.equal(v, s0[k])
     rec = [r for r in tr.log.read() if r["kind"] == "train"][-1]
     assert rec["usable_labels"] == 0.0 and rec["labelled_pairs"] == 0.0
+    if pool > 1:
+        assert "rival_negatives_per_pair" not in rec  # no kept pair: nothing to average
 
 
 @pytest.mark.parametrize("mode", ["direg", "teacher_aug"])
@@ -505,3 +511,11 @@ def test_a_run_whose_gates_refuse_every_label_stops_naming_them(
     with pytest.raises(DiregInputError, match=r"min_label_inlier_ratio=1\.01") as err:
         tr.fit(progress=False)
     assert tr.step == tr.spe < 40 and "metrics.jsonl" in str(err.value)
+
+
+def test_the_progress_bar_names_a_skipped_step_and_keeps_nan_for_a_diverged_loss() -> None:
+    from direg_core.training.trainer import progress_postfix
+
+    assert progress_postfix(2.5, None, None) == "stage=train epoch=2.50 loss=skipped fmr=-"
+    assert progress_postfix(3.0, 1.6543, 0.081) == "stage=train epoch=3.00 loss=1.654 fmr=0.08"
+    assert "loss=nan" in progress_postfix(3.0, float("nan"), 0.1)  # a real NaN stays visible

@@ -146,7 +146,7 @@ class StepLabeller:
                 for s, lab in zip(students, labels)
             ]
         stats.record_labels(candidates, labels, positives)
-        if tc.rival_negatives:
+        if tc.rival_negatives and negatives:  # none when the pool kept no pair
             stats.values["rival_negatives_per_pair"] = float(np.mean([len(n) for n in negatives]))
         return LabelledBatch(students, positives, negatives, rng, stats)
 

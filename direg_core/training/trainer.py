@@ -65,6 +65,15 @@ PROBE_STEPS = 5  # steps timed before the step count is fitted to a time budget
 MIN_STEPS_WITHOUT_PAIRS = 100
 
 
+def progress_postfix(epoch: float, loss: float | None, fmr: float | None) -> str:
+    """The training bar's postfix. A step whose batch got no usable label trains nothing and has
+    no loss (``None``): it reads ``loss=skipped``, not ``nan``, which is kept for a loss that
+    really is NaN (a diverged run)."""
+    loss_s = "skipped" if loss is None else f"{loss:.3f}"
+    fmr_s = "-" if fmr is None else f"{fmr:.2f}"  # no validation yet
+    return f"stage=train epoch={epoch:.2f} loss={loss_s} fmr={fmr_s}"
+
+
 class Trainer:
     """Train on ``train_pairs``, select on ``val_pairs``, write everything under ``out_dir``.
 
@@ -402,10 +411,12 @@ class Trainer:
                     self._check_ranks()
                     self._save("last.pt")
                 bar.update(1)
-                fmr = self.last_val.fmr if self.last_val else float("nan")
                 bar.set_postfix_str(
-                    f"stage=train epoch={self.step / self.spe:.2f} "
-                    f"loss={stats.values.get('loss', float('nan')):.3f} fmr={fmr:.2f}"
+                    progress_postfix(
+                        self.step / self.spe,
+                        stats.values.get("loss"),
+                        self.last_val.fmr if self.last_val else None,
+                    )
                 )
                 stop = self._stop_requested
                 if self.dist:  # a stop on any rank stops every rank after the same step
