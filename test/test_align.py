@@ -252,7 +252,7 @@ def test_gnss_fixes_are_inflated_for_their_correlation_time() -> None:
     # align.gnss_prior_scale scales every axis's sigma, after the inflation
     scaled = gnss_information(fleet, dataclasses.replace(receiver, gnss_prior_scale=0.5))
     assert np.allclose(scaled, 4.0 * info)
-    assert AlignConfig().gnss_prior_scale == 0.5  # the default: docs/RESULTS.md, 2026-12-24
+    assert AlignConfig().gnss_prior_scale == 0.7  # the default: docs/RESULTS.md, 2026-12-24
     from direg_core.config import DiregConfig, with_overrides
     from direg_core.errors import ConfigError
 

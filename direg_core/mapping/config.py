@@ -63,11 +63,12 @@ class AlignConfig:
     # 25-100x slower (docs/RESULTS.md, 2026-12-20).
     gnss_model: Literal["independent", "gauss_markov"] = "independent"
     # A factor on the independent fixes' inflated sigma (graph.g2o's priors too; 1: the inflation
-    # alone). Trusting the fixes 2x more than the inflation says gave better maps on both
-    # simulated fleets (ATE 0.76 -> 0.59 m on 6 drives, 0.74 -> 0.63 m on 24; 2x less: 1.34 m):
-    # the ties bind the drives to each other, and only GNSS holds the bundle's shape
-    # (docs/RESULTS.md, 2026-12-24).
-    gnss_prior_scale: float = 0.5
+    # alone). The ties bind the drives to each other, and only GNSS holds the bundle's shape. With
+    # the edges of a scan registered in its own frame, 0.7 gave the better map on both simulated
+    # fleets (ATE 0.415 -> 0.400 m on 6 drives, 0.247 -> 0.220 m on 24, against 0.5). The
+    # 6-drive map is worse on either side (1.0: 0.425 m), and the 24-drive map, with more ties,
+    # goes on improving to 1.2 (0.179 m) (docs/RESULTS.md, 2026-12-24, ninth).
+    gnss_prior_scale: float = 0.7
     # Added to every registration edge's covariance (x, y; heading): the inlier covariance only
     # knows the points' scatter (a few cm), not the model's error (a good pose is within ~0.2 m).
     model_sigma_m: float = 0.1
