@@ -27,7 +27,7 @@ class AlignConfig:
     # ... and when its heading change departs from the GNSS one by more than this many degrees
     # times sqrt(gap): that change is good to ~1-4 deg over 1-8 scans (the walk's correlation
     # time is 20 s), and RANSAC's wrong odometry poses are mostly turned by 90-180 deg. On the
-    # simulated fleets it dropped 350 such edges and took the largest error of the 6- and
+    # simulated fleets it dropped 436 and 1,834 edges and took the largest error of the 6- and
     # 24-drive maps from 2.7 to 1.3 m and 2.4 to 1.5 m, RMSE unchanged (docs/RESULTS.md,
     # 2026-12-24, ninth). 2 deg dropped good edges too (24 drives: 0.25 -> 0.26 m).
     odometry_gate_deg: float = 3.0
