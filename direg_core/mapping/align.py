@@ -179,7 +179,8 @@ def register_fleet(
     new ones are saved there."""
     from direg_core.training.checkpoint import load_checkpoint
 
-    dim = load_checkpoint(checkpoint).config.voxel.dim
+    model_cfg = load_checkpoint(checkpoint).config
+    dim = model_cfg.voxel.dim
     if dim != 2:
         # The graph, its g2o file, the GNSS priors and the trajectory errors are SE(2): a 3-D
         # model's poses would lose z, roll and pitch without a word.
@@ -188,7 +189,7 @@ def register_fleet(
             "graphs of 2-D scans (radar), SE(3) graphs are not supported yet"
         )
     fleet = Fleet.of(store)
-    key = registration_key(store, checkpoint, mining, cfg)
+    key = registration_key(store, checkpoint, mining, cfg, model_cfg)
     done = load_registrations(cache, key) if cache is not None else None
     if done is not None:
         return (fleet, *done)

@@ -16,7 +16,7 @@ import numpy as np
 from tqdm import tqdm
 
 from direg_core.cloud import Scan, ScanPair
-from direg_core.config import PairMiningConfig
+from direg_core.config import DiregConfig, PairMiningConfig
 from direg_core.io.mining import ScanTable, cross_drive_ids, within_drive_ids
 from direg_core.mapping.config import AlignConfig
 from direg_core.mapping.graph import EDGE_KINDS, between, pose2, right_covariance, wrap
@@ -198,15 +198,20 @@ REGISTRAR_SECTIONS = ("voxel", "matching", "ransac", "icp", "registrar")
 
 
 def registration_key(
-    store: ScanStore, checkpoint: Path, mining: PairMiningConfig, cfg: AlignConfig
+    store: ScanStore,
+    checkpoint: Path,
+    mining: PairMiningConfig,
+    cfg: AlignConfig,
+    model_cfg: DiregConfig | None = None,
 ) -> str:
     """What the registrations depend on: the store's drives, the checkpoint file, the mining and
     the registration options (not the graph's, which can change without registering again),
     among them the registrar's as the checkpoint's config resolves them (a default that changed
-    since it was written, e.g. ``registrar.source_frame``, registers again)."""
+    since it was written, e.g. ``registrar.source_frame``, registers again). ``model_cfg``: that
+    config where the caller has loaded it (else it is read from the checkpoint)."""
     from direg_core.training.checkpoint import load_checkpoint
 
-    c = load_checkpoint(checkpoint).config
+    c = model_cfg if model_cfg is not None else load_checkpoint(checkpoint).config
     registrar = {k: dataclasses.asdict(getattr(c, k)) for k in REGISTRAR_SECTIONS}
     st = checkpoint.stat()
     names = (
