@@ -13,6 +13,9 @@
 5. Training on the device: ``--steps`` steps on the default world (simulated once into
    ``--out``), steps/s and the step's breakdown (the ``t_*`` means of metrics.jsonl), beside the
    same on the CPU for a third of the steps.
+6. ``bench.perf.compiled_forward --device DEVICE --clouds 20 --rounds 2``: whether a compiled
+   inference graph pays on the device, where each op costs a kernel launch (on one CPU core it
+   does not, docs/RESULTS.md 2026-12-25); ``--skip-compile`` leaves it out (~1 min of compiling).
 
 Everything printed is also written as JSON (``--json``, default runs/bench/gpu_check.json).
 Nothing here needs the GPU to start: with ``--device cpu`` it runs end to end on a laptop, which
@@ -122,6 +125,7 @@ def main() -> None:
     ap.add_argument("--pairs", type=int, default=40)
     ap.add_argument("--out", type=Path, default=RUNS / "gpu_check")
     ap.add_argument("--skip-tests", action="store_true")
+    ap.add_argument("--skip-compile", action="store_true")
     add_json_arg(ap, "gpu_check")
     args = ap.parse_args()
     figures: dict[str, Any] = {"device": device_info(args.device)}
@@ -136,6 +140,14 @@ def main() -> None:
     print(solvers.stdout[-3000:], solvers.stderr[-1000:], flush=True)
     figures["solvers"] = solvers.stdout.strip().splitlines()
     figures["training"] = training(args.device, args.steps, args.out)
+    if not args.skip_compile:
+        compiled = subprocess.run(
+            [sys.executable, "-m", "bench.perf.compiled_forward", "--device", args.device,
+             "--clouds", "20", "--rounds", "2", "--json", str(args.out / "compiled_forward.json")],
+            cwd=REPO, capture_output=True, text=True,
+        )  # fmt: skip
+        print(compiled.stdout[-3000:], compiled.stderr[-1000:], flush=True)
+        figures["compiled_forward"] = compiled.stdout.strip().splitlines()
     write_json(args, figures)
 
 
