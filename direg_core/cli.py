@@ -21,6 +21,14 @@ def _config(args: argparse.Namespace) -> Any:
     return load_config(args.config, parse_overrides(getattr(args, "set", None)))
 
 
+def _checkpoint_overrides(args: argparse.Namespace, command: str) -> dict[str, Any]:
+    """``--set`` of a command that registers with ``--checkpoint``: registration settings only
+    (the checkpoint's config holds the rest), anything else refused by name."""
+    from direg_core.config import parse_overrides, registration_overrides
+
+    return registration_overrides(parse_overrides(getattr(args, "set", None)), command)
+
+
 def _preset_list() -> str:
     from direg_core.errors import ConfigError
     from direg_core.presets import preset_names
@@ -56,7 +64,8 @@ def cmd_register(args: argparse.Namespace) -> int:
     from direg_core.registrar import Registrar
     from direg_core.training.checkpoint import load_model_for_inference
 
-    cfg, model = load_model_for_inference(args.checkpoint, args.device)
+    overrides = _checkpoint_overrides(args, "direg register")
+    cfg, model = load_model_for_inference(args.checkpoint, args.device, overrides=overrides)
     fields = tuple(cfg.voxel.feature_fields)
     source = load_cloud(args.source, feature_names=fields, dim=cfg.voxel.dim)
     target = load_cloud(args.target, feature_names=fields, dim=cfg.voxel.dim)
@@ -98,7 +107,14 @@ def cmd_eval(args: argparse.Namespace) -> int:
         from direg_core.registrar import Registrar
         from direg_core.training.checkpoint import load_model_for_inference
 
-        cfg, model = load_model_for_inference(args.checkpoint, args.device)
+        if args.config is not None:
+            raise DiregError(
+                "direg eval --checkpoint registers with the checkpoint's own config; --config "
+                "does not apply (change a registration setting with --set, e.g. "
+                "--set registrar.views=3)"
+            )
+        overrides = _checkpoint_overrides(args, "direg eval")
+        cfg, model = load_model_for_inference(args.checkpoint, args.device, overrides=overrides)
         method, label = learned_method(Registrar(cfg, model, args.device)), "direg"
     else:
         from direg_core.evaluation.peers import PEERS, peer_method
@@ -236,12 +252,19 @@ def cmd_index(args: argparse.Namespace) -> int:
 
 
 def cmd_align(args: argparse.Namespace) -> int:
+    from direg_core.config import REGISTRATION_SECTIONS, load_config, parse_overrides
     from direg_core.mapping.align import align_store
     from direg_core.mapping.report import report_line
     from direg_core.store.index import index_recordings
     from direg_core.store.scan_store import ScanStore, is_store
 
-    cfg = _config(args)
+    # --set of the registration sections applies to the checkpoint's config (how each pair is
+    # registered), the rest (align.*, data.*) to this command's.
+    overrides = parse_overrides(args.set)
+    registration = {k: v for k, v in overrides.items() if k in REGISTRATION_SECTIONS}
+    cfg = load_config(
+        args.config, {k: v for k, v in overrides.items() if k not in REGISTRATION_SECTIONS}
+    )
     out = Path(args.out)
     sources = [Path(s) for s in args.sources]
     if len(sources) == 1 and is_store(sources[0]):
@@ -251,7 +274,10 @@ def cmd_align(args: argparse.Namespace) -> int:
     else:  # recordings: indexed once into OUT/store (a later run reuses it)
         print(index_recordings(sources, out / "store", cfg.data, workers=cfg.align.workers))
         store = ScanStore(out / "store")
-    result = align_store(store, args.checkpoint, out, cfg.align, cfg.data.mining, args.device)
+    result = align_store(
+        store, args.checkpoint, out, cfg.align, cfg.data.mining, args.device,
+        registration=registration,
+    )  # fmt: skip
     print(report_line(result.summary, out))
     return 0
 
@@ -302,6 +328,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--device", default="cpu")
     p.add_argument("--json", action="store_true", help="print JSON instead of text")
+    p.add_argument(
+        "--set",
+        action="append",
+        metavar="KEY=VALUE",
+        help="override one of the checkpoint's registration settings (matching.*, ransac.*, "
+        "icp.*, registrar.*), e.g. --set registrar.views=3 (repeatable)",
+    )
     p.set_defaults(func=cmd_register)
 
     p = sub.add_parser("eval", help="score a checkpoint or a classical method on PAIRS.csv")

@@ -134,6 +134,15 @@ class RegistrarConfig:
     # with the paper's "prior", voxelised after the prior: docs/DEPARTURES.md). The teacher's:
     # train.teacher_source_frame.
     source_frame: Literal["own", "prior"] = "own"
+    # Rotated views: the source is also registered turned about its sensor by 360/views degree
+    # steps, and the pose most views agree on (within view_agreement_m / _deg; a tie: the most
+    # RANSAC inliers) is kept. The network is not exactly rotation invariant, so a slide along
+    # periodic posts seldom wins in most views. Each view costs one source forward and one solve
+    # more: 3 views took RR on 500 held-out pairs from 92.4 to 95.x % at 2.x the time per pair
+    # (docs/RESULTS.md, 2026-12-25). 1: the source as it is. The teacher registers once.
+    views: int = 1
+    view_agreement_m: float = 0.5
+    view_agreement_deg: float = 1.0
 
 
 @dataclass
@@ -479,6 +488,39 @@ def with_overrides(cfg: DiregConfig, flat: dict[str, Any]) -> DiregConfig:
     return out
 
 
+# The sections a registration reads. With a checkpoint (direg eval / register / align --set,
+# register_node's parameters) only these may change: the network and its voxels are the
+# checkpoint's.
+REGISTRATION_SECTIONS = ("matching", "ransac", "icp", "registrar", "eval")
+
+
+def registration_overrides(overrides: dict[str, Any], command: str) -> dict[str, Any]:
+    """The registration sections of nested ``--set`` overrides for a command that registers
+    with a checkpoint's config; any other key is a ``ConfigError`` naming it (it would be
+    ignored)."""
+    other = sorted(k for k in overrides if k not in REGISTRATION_SECTIONS)
+    if other:
+        raise ConfigError(
+            f"{command} --checkpoint: --set {', '.join(f'{k}.*' for k in other)} does not apply; "
+            "the checkpoint's network and voxels stay as trained, only "
+            f"{', '.join(f'{k}.*' for k in REGISTRATION_SECTIONS)} can be set"
+        )
+    return overrides
+
+
+def with_registration(cfg: DiregConfig, overrides: dict[str, Any] | None) -> DiregConfig:
+    """A checkpoint's ``cfg`` with nested registration ``overrides`` applied and validated
+    (None or empty: ``cfg`` itself)."""
+    if not overrides:
+        return cfg
+    registration_overrides(overrides, "registering")
+    from direg_core.config_checks import validate  # late: it imports this module's schemas
+
+    out = from_dict(DiregConfig, merge(to_dict(cfg), overrides))
+    validate(out)
+    return out
+
+
 def parse_overrides(texts: list[str] | None) -> dict[str, Any]:
     """Several ``key.path=value`` overrides (``--set``, repeatable) merged into one mapping."""
     out: dict[str, Any] = {}
@@ -501,12 +543,13 @@ def without_prior(r: RansacConfig) -> RansacConfig:
 def teacher_config(cfg: DiregConfig) -> DiregConfig:
     """The config the teacher registers with: ``cfg`` with ``matching.top_k``,
     ``ransac.refine_thresholds`` and ``registrar.source_frame`` taken from
-    ``train.teacher_top_k`` / ``teacher_refine_thresholds`` / ``teacher_source_frame``."""
+    ``train.teacher_top_k`` / ``teacher_refine_thresholds`` / ``teacher_source_frame``, and
+    one view of each source (``registrar.views`` is for inference)."""
     return replace(
         cfg,
         matching=replace(cfg.matching, top_k=cfg.train.teacher_top_k),
         ransac=replace(cfg.ransac, refine_thresholds=list(cfg.train.teacher_refine_thresholds)),
-        registrar=replace(cfg.registrar, source_frame=cfg.train.teacher_source_frame),
+        registrar=replace(cfg.registrar, source_frame=cfg.train.teacher_source_frame, views=1),
     )
 
 

@@ -87,6 +87,15 @@ def validate(cfg: DiregConfig) -> None:
         raise ConfigError(
             f"registrar.max_ambiguity must be in [0, 1] (0: off), got {cfg.registrar.max_ambiguity}"
         )
+    if cfg.registrar.views < 1:
+        raise ConfigError(
+            f"registrar.views must be >= 1 (1: the source as it is), got {cfg.registrar.views}"
+        )
+    if not (cfg.registrar.view_agreement_m > 0 and cfg.registrar.view_agreement_deg > 0):
+        raise ConfigError(
+            "registrar.view_agreement_m / view_agreement_deg must be > 0, got "
+            f"{cfg.registrar.view_agreement_m} / {cfg.registrar.view_agreement_deg}"
+        )
     if cfg.registrar.max_ambiguity > 0 and v.dim == 3:
         raise ConfigError(
             "registrar.max_ambiguity needs the 2-D RANSAC (voxel.dim 2): open3d's "

@@ -11,9 +11,10 @@ from __future__ import annotations
 
 import time
 from collections import OrderedDict
-from collections.abc import Sequence
-from dataclasses import dataclass, field
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -26,7 +27,7 @@ from direg_core.model.features import extract_features
 from direg_core.solvers import SolverResult, solve_many
 from direg_core.solvers.icp import icp
 from direg_core.transforms import rotation_error_deg, translation_error
-from direg_core.voxelize import Voxels, voxelize_pair, voxelize_scan
+from direg_core.voxelize import Voxels, rotated_source_views, voxelize_pair, voxelize_scan
 
 
 @dataclass
@@ -124,12 +125,15 @@ class Registrar:
         self._cache: OrderedDict[int, _Cached] = OrderedDict()
 
     @classmethod
-    def from_checkpoint(cls, path: str | Path, device: str = "cpu") -> Registrar:
+    def from_checkpoint(
+        cls, path: str | Path, device: str = "cpu", overrides: dict[str, Any] | None = None
+    ) -> Registrar:
         """The deployed model of a checkpoint (its EMA teacher) with the config it was trained
-        with: ``Registrar.from_checkpoint("runs/train/best.pt").register(source, target, T)``."""
+        with: ``Registrar.from_checkpoint("runs/train/best.pt").register(source, target, T)``;
+        ``overrides``: nested registration settings on top (``{"registrar": {"views": 3}}``)."""
         from direg_core.training.checkpoint import load_model_for_inference
 
-        cfg, model = load_model_for_inference(path, device)
+        cfg, model = load_model_for_inference(path, device, overrides=overrides)
         return cls(cfg, model, device, cached_scans=STREAM_CACHE)
 
     def set_model(self, model: torch.nn.Module) -> None:
@@ -217,7 +221,13 @@ class Registrar:
         usable = [
             i for i, (sv, tv) in enumerate(voxels) if len(sv) >= min_pts and len(tv) >= min_pts
         ]
-        clouds = [v for i in usable for v in voxels[i]]
+        # registrar.views: the usable sources turned (none for 1), each one forward and solve more.
+        gate = self.cfg.registrar
+        turned = [
+            rotated_source_views(pairs[i], self.cfg.voxel, gate.source_frame, gate.views)
+            for i in usable
+        ]
+        clouds = [v for i in usable for v in voxels[i]] + [v for t in turned for v in t]
         feats = self._features(clouds)
         t_net = (time.perf_counter() - t0) / max(1, len(usable))
         failed = {
@@ -236,9 +246,23 @@ class Registrar:
         ]
         # The source's points are in the prior frame, so its sensor sits at the prior's
         # translation; the target's (the backward solve's moving cloud) at its own origin.
-        fwd = self._corrections(
-            [(sv, tv, fs, ft, p.prior_known, p.T_prior[:dim, 3]) for p, sv, tv, fs, ft in jobs]
+        # Each pair's source views: as it is, then turned (registrar.views), whose features
+        # follow the pairs' own; the agreed view stands for the source from here on.
+        turned_feats = iter(feats[2 * len(usable) :])
+        sources = [
+            [(sv, fs)] + [(v, next(turned_feats)) for v in turned[k]]
+            for k, (_, sv, _, fs, _) in enumerate(jobs)
+        ]
+        solved = iter(
+            self._corrections(
+                [
+                    (v, tv, f, ft, p.prior_known, p.T_prior[:dim, 3])
+                    for (p, _, tv, _, ft), views in zip(jobs, sources)
+                    for v, f in views
+                ]
+            )
         )
+        fwd = self._choose_views(jobs, sources, solved)
         back: dict[int, _Correction] = {}
         if check_cycle:
             # Wrong poses (aliasing along periodic structure) rarely come out the same both ways;
@@ -257,6 +281,64 @@ class Registrar:
             i: self._finish(*jobs[k][:3], fwd[k], back.get(k), t_net) for k, i in enumerate(usable)
         }
         return [done[i] if i in done else failed[i] for i in range(len(pairs))]
+
+    def _choose_views(
+        self,
+        jobs: list[tuple[ScanPair, Voxels, Voxels, torch.Tensor, torch.Tensor]],
+        sources: list[list[tuple[Voxels, torch.Tensor]]],
+        solved: Iterator[_Correction],
+    ) -> list[_Correction]:
+        """Each pair's forward correction: its one view's, or the agreed one of its views
+        (``_agreed_view``), which then replaces the pair's source in ``jobs``; the matching and
+        solving times are the sums over the views."""
+        fwd: list[_Correction] = []
+        for k, views in enumerate(sources):
+            tries = [next(solved) for _ in views]
+            p, _, tv, _, ft = jobs[k]
+            best = 0
+            if len(tries) > 1:
+                counts = [
+                    int(self._inliers(v, tv, t.correspondences, t.T).sum())
+                    for (v, _), t in zip(views, tries)
+                ]
+                best = self._agreed_view(tries, counts)
+            jobs[k] = (p, views[best][0], tv, views[best][1], ft)
+            fwd.append(
+                replace(
+                    tries[best],
+                    t_match=sum(t.t_match for t in tries),
+                    t_solve=sum(t.t_solve for t in tries),
+                )
+            )
+        return fwd
+
+    def _inliers(self, sv: Voxels, tv: Voxels, corr: np.ndarray, T: np.ndarray) -> np.ndarray:
+        """Unsupervised inliers (the paper's): correspondences within tau_1 under ``T``."""
+        dim = self.cfg.voxel.dim
+        moved = sv.points[corr[:, 0]] @ T[:dim, :dim].T + T[:dim, 3]
+        return np.linalg.norm(moved - tv.points[corr[:, 1]], axis=1) < self.inlier_threshold
+
+    def _agreed_view(self, views: Sequence[_Correction], inliers: Sequence[int]) -> int:
+        """Index of the view whose pose most of the solved views agree with (within
+        ``registrar.view_agreement_m`` / ``_deg``), then the one whose agreeing views hold the
+        most ``inliers`` (each view's own count); the unturned source (0) when no view solved."""
+        gate = self.cfg.registrar
+
+        def agree(a: _Correction, b: _Correction) -> bool:
+            return (
+                b.result.ok
+                and translation_error(a.T, b.T) < gate.view_agreement_m
+                and rotation_error_deg(a.T, b.T) < gate.view_agreement_deg
+            )
+
+        def support(v: _Correction) -> tuple[int, int]:
+            if not v.result.ok:
+                return (-1, 0)
+            agreeing = [n for w, n in zip(views, inliers) if agree(v, w)]
+            return len(agreeing), sum(agreeing)
+
+        scores = [support(v) for v in views]
+        return max(range(len(views)), key=scores.__getitem__)
 
     def _corrections(
         self,
@@ -315,7 +397,6 @@ class Registrar:
         """One pair's registration from its forward (and reverse) corrections: inlier ratio,
         gates, cycle error."""
         t0 = time.perf_counter()
-        dim = self.cfg.voxel.dim
         T_corr, corr, res = fwd.T, fwd.correspondences, fwd.result
         t_nn, t_solve = fwd.t_match, fwd.t_solve
         cycle_m = cycle_deg = float("nan")
@@ -324,10 +405,7 @@ class Registrar:
             t_solve += back.t_solve
             cycle_m = translation_error(T_corr @ back.T, np.eye(4))
             cycle_deg = rotation_error_deg(T_corr @ back.T, np.eye(4))
-        src_c, tgt_c = sv.points[corr[:, 0]], tv.points[corr[:, 1]]
-        # Unsupervised inlier ratio (the paper's): correspondences within tau_1 under the estimate.
-        moved = src_c @ T_corr[:dim, :dim].T + T_corr[:dim, 3]
-        inliers = np.linalg.norm(moved - tgt_c, axis=1) < self.inlier_threshold
+        inliers = self._inliers(sv, tv, corr, T_corr)
         ratio = float(inliers.mean()) if len(inliers) else 0.0
         gate = self.cfg.registrar
         refused = (

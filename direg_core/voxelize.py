@@ -11,7 +11,7 @@ from direg_core.cloud import Scan, ScanPair
 from direg_core.config import VoxelConfig
 from direg_core.errors import DiregInputError
 from direg_core.grid import unique_rows
-from direg_core.transforms import apply
+from direg_core.transforms import apply, se2
 
 
 @dataclass
@@ -97,3 +97,19 @@ def voxelize_pair(
     source = own(pair.source)
     moved = apply(pair.T_prior, pair.source.points[source.kept])[:, : cfg.dim]
     return replace(source, points=moved), own(pair.target)
+
+
+def rotated_source_views(
+    pair: ScanPair, cfg: VoxelConfig, source_frame: str, views: int
+) -> list[Voxels]:
+    """The source as ``voxelize_pair`` gives it, but turned about its sensor by ``360 j / views``
+    degrees first (j = 1 .. views - 1; ``registrar.views``). Only what the network sees turns:
+    each view's kept points are placed by ``T_prior`` as the unturned source's are, so every
+    view's correspondences, and so its pose, are in one frame."""
+    base = pair.T_prior if source_frame == "prior" else np.eye(4)
+    out = []
+    for j in range(1, views):
+        vox = voxelize_scan(pair.source, cfg, base @ se2(0.0, 0.0, 2 * np.pi * j / views))
+        moved = apply(pair.T_prior, pair.source.points[vox.kept])[:, : cfg.dim]
+        out.append(replace(vox, points=moved))
+    return out

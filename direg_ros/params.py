@@ -164,6 +164,12 @@ REGISTRATION_OVERRIDES: tuple[ConfigOverride, ...] = (
         "rival pose with at least this fraction of its inliers (a slide along "
         "periodic structure); 0: off",
     ),
+    ConfigOverride(
+        "registrar.views",
+        int,
+        "register the source also turned by 360/views deg steps and keep the pose most views "
+        "agree on (fewer slides, one forward and solve more per view); 1: once",
+    ),
     ConfigOverride("ransac.iterations", int, "RANSAC hypotheses per pair"),
     ConfigOverride(
         "ransac.prior_sigma_m",

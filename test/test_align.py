@@ -463,3 +463,33 @@ def test_a_chunk_reads_each_scan_once_and_computes_its_features_once(
     assert len(edges._register(rows)) == 9
     assert sorted(reads) == list(range(6)) and set(reads.values()) == {1}
     assert forwarded == [6]
+
+
+def test_the_registration_settings_of_set_reach_every_worker_and_the_cache_key(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from types import SimpleNamespace
+
+    from direg_core.config import DiregConfig, with_registration
+    from direg_core.errors import ConfigError
+    from direg_core.mapping import edges
+    from direg_core.training.checkpoint import load_checkpoint
+
+    ckpt = write_untrained_checkpoint(tmp_path / "model.pt", step=0)
+    monkeypatch.setattr(edges, "ScanStore", lambda root: SimpleNamespace(root=root))
+    for name in ("registrars", "store", "check_cycle"):  # _start sets them: restored after
+        monkeypatch.setattr(edges._Worker, name, getattr(edges._Worker, name))
+    views = {"registrar": {"views": 3}}
+    edges._start(str(ckpt), "store", "cpu", 1, AlignConfig(), views)
+    assert {r.cfg.registrar.views for r in edges._Worker.registrars.values()} == {3}
+    assert edges._Worker.registrars[ODO].cfg.icp.enabled  # align's own odometry settings stay
+    store = SimpleNamespace(drive_key=lambda: [["drive_0", 20]])
+    mining = DiregConfig().data.mining
+    own = load_checkpoint(ckpt).config
+    keys = {
+        edges.registration_key(store, ckpt, mining, AlignConfig(), with_registration(own, v))
+        for v in (None, views)
+    }
+    assert len(keys) == 2
+    with pytest.raises(ConfigError, match=r"train\.\*"):
+        with_registration(own, {"train": {"lr": 0.1}})

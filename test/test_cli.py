@@ -248,3 +248,24 @@ def test_ctrl_c_stops_default_training_promptly_and_leaves_a_checkpoint(tmp_path
     print(f"Ctrl-C to exit: {stopped_s:.1f} s")
     assert proc.returncode == 130, err[-2000:]
     assert "interrupted" in err and (out / "last.pt").is_file()
+
+
+def test_a_checkpoints_registration_settings_take_set_and_refuse_the_rest(
+    pair_files, checkpoint, tmp_path, capsys
+) -> None:
+    src, tgt, T = pair_files
+    base = ["register", str(src), str(tgt), "--checkpoint", str(checkpoint), "--json"]
+    assert main([*base, "--set", "registrar.min_inliers=100000"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert not out["ok"] and "registrar.min_inliers 100000" in out["reason"]
+    # a key of the network or of training would be ignored: refused by name
+    assert main([*base, "--set", "model.out_channels=8"]) == 2
+    err = capsys.readouterr().err
+    assert "model.*" in err and "registrar.*" in err and "Traceback" not in err
+    csv = write_pairs_csv(tmp_path / "pairs.csv", [PairEntry(src, tgt, T, T)])
+    ev = ["eval", "--pairs", str(csv), "--checkpoint", str(checkpoint)]
+    assert main([*ev, "--set", "registrar.views=2", "--json", str(tmp_path / "e.json")]) == 0
+    assert main([*ev, "--set", "train.lr=0.1"]) == 2
+    assert "train.*" in capsys.readouterr().err
+    assert main([*ev, "--config", "paper"]) == 2
+    assert "--config does not apply" in capsys.readouterr().err

@@ -292,3 +292,72 @@ def test_a_stream_checks_each_scan_once_and_still_refuses_a_bad_one(
     volumetric.points[:, 2] = np.linspace(-50.0, 50.0, len(volumetric.points))
     with pytest.raises(DiregInputError, match="3-D"):
         cached.register(volumetric, scans[3], prior)
+
+
+def test_turned_views_turn_what_the_network_sees_not_where_the_points_are():
+    from direg_core.transforms import apply
+    from direg_core.voxelize import rotated_source_views, voxelize_pair, voxelize_scan
+
+    source, target = _pair_10m_apart()
+    cfg = DiregConfig().voxel
+    prior = se2(9.0, 1.0, 0.3)
+    pair = ScanPair(source, target, prior)
+    assert rotated_source_views(pair, cfg, "own", 1) == []
+    for frame, base in (("own", np.eye(4)), ("prior", prior)):
+        views = rotated_source_views(pair, cfg, frame, 4)
+        assert len(views) == 3
+        unturned, _ = voxelize_pair(pair, cfg, frame)
+        for j, view in enumerate(views, start=1):
+            turned = voxelize_scan(source, cfg, base @ se2(0.0, 0.0, np.pi / 2 * j))
+            assert np.array_equal(view.coords, turned.coords)
+            assert not np.array_equal(view.coords, unturned.coords)
+            # the points stay where the prior puts the unturned source
+            np.testing.assert_allclose(view.points, apply(prior, source.points[view.kept])[:, :2])
+
+
+def _solved(T: np.ndarray, inliers: int, ok: bool = True):
+    from direg_core.registrar import _Correction
+    from direg_core.solvers import SolverResult
+
+    result = SolverResult(T, np.zeros(0, bool), 0.0, 0, 1, ok=ok)
+    return _Correction(
+        T if ok else np.eye(4), np.zeros((0, 2), np.int64), result, 0.0, 0.0
+    ), inliers
+
+
+def _agreed(reg: Registrar, views: list) -> int:
+    return reg._agreed_view([v for v, _ in views], [n for _, n in views])
+
+
+def test_the_pose_most_views_agree_on_wins_then_the_most_inliers():
+    reg = _registrar(gate_m=0.0)
+    truth, slide = se2(1.0, 0.0, 0.01), se2(5.0, 0.0, 0.01)
+    near = truth @ se2(0.2, 0.0, np.radians(0.5))  # within 0.5 m and 1 deg of the truth
+    # two views agree on the truth; the slide has more inliers in the one view that found it
+    assert _agreed(reg, [_solved(slide, 40), _solved(truth, 20), _solved(near, 15)]) == 1
+    # no two agree: the most inliers
+    assert _agreed(reg, [_solved(truth, 20), _solved(slide, 40), _solved(se2(9, 0, 0), 5)]) == 1
+    # failed views (identity, no inliers) never agree with each other or win
+    failed = [_solved(np.eye(4), 0, ok=False), _solved(np.eye(4), 0, ok=False)]
+    assert _agreed(reg, [*failed, _solved(slide, 3)]) == 2
+    assert _agreed(reg, failed) == 0
+    reg.cfg.registrar.view_agreement_m = 0.1  # the near pose no longer agrees: most inliers
+    assert _agreed(reg, [_solved(slide, 40), _solved(truth, 20), _solved(near, 15)]) == 0
+
+
+def test_turned_views_register_a_pair_with_one_forward_and_the_teacher_sees_one_view(
+    forwarded: list[int],
+):
+    from direg_core.config import teacher_config, with_overrides
+    from direg_core.errors import ConfigError
+
+    source, target = _pair_10m_apart()
+    reg = _registrar(gate_m=0.0)
+    reg.cfg.registrar.views = 3
+    out = reg.register(source, target, se2(9.5, 0.3, 0.0))
+    assert out.ok and np.allclose(out.T_target_from_source[:2, 3], [10.0, 0.0], atol=0.05)
+    assert forwarded == [4]  # source, target and two turned sources in one batch
+    assert out.source_voxels is not None and len(out.correspondences) == len(out.source_voxels)
+    assert teacher_config(reg.cfg).registrar.views == 1
+    with pytest.raises(ConfigError, match="registrar.views must be >= 1"):
+        with_overrides(DiregConfig(), {"registrar.views": 0})

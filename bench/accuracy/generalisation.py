@@ -24,7 +24,7 @@ table's 200 pairs. Every method registers the same pairs with the same harness (
 voxelisation to pose), network rows with the bench protocol (``bench.common.protocol_model``).
 
     python -m bench.accuracy.generalisation --checkpoint CKPT [CKPT ...] [--pairs 200] [--quick]
-        [--checkpoints-only]
+        [--checkpoints-only] [--set registrar.views=3]
 """
 
 from __future__ import annotations
@@ -36,6 +36,7 @@ from typing import Any
 
 from bench.common import (
     add_json_arg,
+    add_set_arg,
     checkpoint_step,
     markdown_table,
     network_method,
@@ -105,16 +106,17 @@ def main() -> None:
         help="score only the checkpoints (the other rows do not depend on them: a later "
         "checkpoint joins an earlier table on the same pairs)",
     )
+    add_set_arg(ap, "a registration option for every checkpoint: --set registrar.views=3")
     add_json_arg(ap, "generalisation")
     args = ap.parse_args()
     set_threads(1)
-    from bench.common import test_pairs
-    from direg_core.config import DiregConfig, with_overrides
+    from bench.common import load_bench_config, test_pairs
+    from direg_core.config import DiregConfig, parse_overrides, with_overrides
     from direg_core.evaluation.evaluate import evaluate
 
     n = 20 if args.quick else args.pairs
     base = DiregConfig()
-    trained = _trained(args.checkpoint, base)
+    trained = _trained(args.checkpoint, load_bench_config(None, parse_overrides(args.set)))
     rows = [(m, network_method(c, model), c) for m, c, model in trained]
     rows += [] if args.checkpoints_only else _others(base)
     # The GNSS 3x world also gets each checkpoint with the prior set for its receiver.
@@ -135,7 +137,7 @@ def main() -> None:
             figures[world]["rows"][m] = s
             print(f"{world}: {m}: RR {s['RR']:.3f}", flush=True)
     print(_table(figures))
-    write_json(args, figures, pairs=n)
+    write_json(args, figures, pairs=n, overrides=args.set)
 
 
 def _table(figures: dict[str, dict[str, Any]]) -> str:

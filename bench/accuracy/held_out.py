@@ -10,7 +10,7 @@ table's; ``--config paper``: the paper's settings). Each row names its checkpoin
 table scores a run (``bench.common.score``), for checkpoints trained outside it.
 
     python -m bench.accuracy.held_out --checkpoint runs/a/best.pt runs/b/best.pt [--pairs 500]
-        [--table]
+        [--table] [--set registrar.views=3]
 """
 
 from __future__ import annotations
@@ -22,6 +22,7 @@ from bench.common import (
     TABLE_PAIRS,
     add_config_arg,
     add_json_arg,
+    add_set_arg,
     add_threads_arg,
     checkpoint_step,
     config_label,
@@ -33,6 +34,7 @@ from bench.common import (
     test_pairs,
     write_json,
 )
+from direg_core.config import parse_overrides
 from direg_core.evaluation.evaluate import evaluate, learned_method
 from direg_core.evaluation.metrics import format_table
 from direg_core.registrar import Registrar
@@ -51,10 +53,11 @@ def main() -> None:
     )
     add_threads_arg(ap)
     add_config_arg(ap)
+    add_set_arg(ap, "a registration option for every checkpoint: --set registrar.views=3")
     add_json_arg(ap, "held_out")
     args = ap.parse_args()
     set_threads(args.threads)
-    cfg = load_bench_config(args.config)
+    cfg = load_bench_config(args.config, parse_overrides(args.set))
     splits, pairs = test_pairs(cfg, args.pairs, held_out=True)
     print(
         f"{len(pairs)} test pairs, disjoint from the table's {TABLE_PAIRS} "
@@ -77,7 +80,10 @@ def main() -> None:
         }
         print(f"\nthe table's {len(on)} pairs (RR rotated: the same pairs, each source rotated)")
         print(format_table(table))
-    write_json(args, rows, config=config_label(args.config), pairs=len(pairs), table=table)
+    write_json(
+        args, rows, config=config_label(args.config), overrides=args.set, pairs=len(pairs),
+        table=table,
+    )  # fmt: skip
 
 
 if __name__ == "__main__":

@@ -173,13 +173,16 @@ def register_fleet(
     device: str = "cpu",
     progress: bool = True,
     cache: Path | None = None,
+    registration: dict[str, Any] | None = None,
 ) -> tuple[Fleet, np.ndarray, np.ndarray, Measured]:
     """The registration stage (the slow part): fleet, pairs (fleet rows), kinds, results. With
     ``cache``, results saved there for the same store, checkpoint and options are reused, and
-    new ones are saved there."""
+    new ones are saved there. ``registration``: nested overrides of the checkpoint's
+    registration settings (``config.with_registration``)."""
+    from direg_core.config import with_registration
     from direg_core.training.checkpoint import load_checkpoint
 
-    model_cfg = load_checkpoint(checkpoint).config
+    model_cfg = with_registration(load_checkpoint(checkpoint).config, registration)
     dim = model_cfg.voxel.dim
     if dim != 2:
         # The graph, its g2o file, the GNSS priors and the trajectory errors are SE(2): a 3-D
@@ -195,8 +198,9 @@ def register_fleet(
         return (fleet, *done)
     rows, kinds = edge_pairs(fleet.table, mining, cfg)
     measured = register_pairs(
-        store, checkpoint, fleet.gid[rows].reshape(-1, 2), kinds, cfg, device, progress
-    )
+        store, checkpoint, fleet.gid[rows].reshape(-1, 2), kinds, cfg, device, progress,
+        registration,
+    )  # fmt: skip
     if cache is not None:
         save_registrations(cache, key, rows, kinds, measured)
     return fleet, rows, kinds, measured
@@ -228,14 +232,16 @@ def align_store(
     mining: PairMiningConfig,
     device: str = "cpu",
     progress: bool = True,
+    registration: dict[str, Any] | None = None,
 ) -> AlignResult:
-    """Register, build, solve and write the fleet's graph into ``out`` (``write_outputs``)."""
+    """Register, build, solve and write the fleet's graph into ``out`` (``write_outputs``);
+    ``registration``: overrides of the checkpoint's registration settings."""
     from direg_core.mapping.report import write_outputs
 
     t0 = time.perf_counter()
     out.mkdir(parents=True, exist_ok=True)
     fleet, rows, kinds, measured = register_fleet(
-        store, Path(checkpoint), mining, cfg, device, progress, out / REGISTRATIONS
+        store, Path(checkpoint), mining, cfg, device, progress, out / REGISTRATIONS, registration
     )
     register_s = time.perf_counter() - t0
     result = solve_fleet(fleet, rows, kinds, measured, cfg)

@@ -83,11 +83,18 @@ class _Worker:
     check_cycle = False
 
 
-def _start(checkpoint: str, store: str, device: str, threads: int, cfg: AlignConfig) -> None:
+def _start(
+    checkpoint: str,
+    store: str,
+    device: str,
+    threads: int,
+    cfg: AlignConfig,
+    registration: dict[str, Any] | None = None,
+) -> None:
     from direg_core.registrar import STREAM_CACHE, Registrar
 
     limit_threads(threads)
-    base = Registrar.from_checkpoint(checkpoint, device)
+    base = Registrar.from_checkpoint(checkpoint, device, registration)
     # Consecutive scans of a drive: their GNSS motion is good to ~0.5 m (the receiver's error is
     # correlated in time), so RANSAC's position prior is tighter than across drives; ICP closes
     # RANSAC's last few centimetres there (align.odometry_icp_m).
@@ -149,9 +156,10 @@ def register_pairs(
     cfg: AlignConfig,
     device: str = "cpu",
     progress: bool = True,
+    registration: dict[str, Any] | None = None,
 ) -> Measured:
     """Register ``rows`` (source, target scan ids of ``store``) of the edge ``kinds`` with the
-    checkpoint's model."""
+    checkpoint's model (``registration``: overrides of its registration settings)."""
     rows = np.column_stack([rows, kinds]).astype(np.int64)
     chunks = [
         c
@@ -161,7 +169,8 @@ def register_pairs(
     ]
     workers = 1 if device != "cpu" else plan_workers(cfg.workers, len(chunks))
     # Worker processes one thread each (the parallelism is theirs); one process takes the cores.
-    args = (str(checkpoint), str(store.root), device, 1 if workers > 1 else available_cores(), cfg)
+    threads = 1 if workers > 1 else available_cores()
+    args = (str(checkpoint), str(store.root), device, threads, cfg, registration)
     bar = tqdm(
         total=len(rows), desc="register", unit="pair", disable=not progress, dynamic_ncols=True
     )

@@ -23,7 +23,7 @@ import torch
 from torch import nn
 
 from direg_core import __version__
-from direg_core.config import DiregConfig, from_dict, to_dict, without_retired
+from direg_core.config import DiregConfig, from_dict, to_dict, with_registration, without_retired
 from direg_core.errors import CheckpointError, ConfigError
 
 # Bumped whenever the layout of the checkpoint dict changes incompatibly.
@@ -198,12 +198,17 @@ def load_state(
 
 
 def load_model_for_inference(
-    path: str | Path, device: str = "cpu", builder: Callable[[DiregConfig], nn.Module] | None = None
+    path: str | Path,
+    device: str = "cpu",
+    builder: Callable[[DiregConfig], nn.Module] | None = None,
+    overrides: dict[str, Any] | None = None,
 ) -> tuple[DiregConfig, nn.Module]:
     """(config, model in eval mode on ``device``) from a checkpoint, using the *teacher* weights.
 
     The teacher is the deployed model (DiReg evaluates the EMA teacher). ``builder`` defaults to
-    ``direg_core.model.build_model``.
+    ``direg_core.model.build_model``. ``overrides``: nested registration settings
+    (``config.REGISTRATION_SECTIONS``, e.g. ``{"registrar": {"views": 3}}``) applied to the
+    returned config; the model is built from the checkpoint's own.
     """
     ckpt = load_checkpoint(path)
     if builder is None:
@@ -212,4 +217,4 @@ def load_model_for_inference(
         builder = build_model
     model = builder(ckpt.config)
     load_state(model, ckpt.teacher, path, "teacher")
-    return ckpt.config, model.to(device).eval()
+    return with_registration(ckpt.config, overrides), model.to(device).eval()
