@@ -457,12 +457,17 @@ def test_a_chunk_reads_each_scan_once_and_computes_its_features_once(
     for name in ("registrars", "store", "check_cycle"):  # _start sets them: restored after
         monkeypatch.setattr(edges._Worker, name, getattr(edges._Worker, name))
     ckpt = write_untrained_checkpoint(tmp_path / "model.pt", step=0)
-    edges._start(str(ckpt), "store", "cpu", 1, AlignConfig())
+    edges._start(str(ckpt), "store", "cpu", 1, AlignConfig(views=1))
     # odometry at gaps 1 and 2 over 6 scans: 9 pairs, 18 pair ends, 6 scans
     rows = np.array([[s, s + g, ODO] for g in (1, 2) for s in range(6 - g)])
     assert len(edges._register(rows)) == 9
     assert sorted(reads) == list(range(6)) and set(reads.values()) == {1}
     assert forwarded == [6]
+    # with align.views (default 3) each pair's two turned sources are clouds of their own
+    edges._start(str(ckpt), "store", "cpu", 1, AlignConfig())
+    forwarded.clear()
+    assert len(edges._register(rows)) == 9
+    assert forwarded == [6 + 2 * 9]
 
 
 def test_the_registration_settings_of_set_reach_every_worker_and_the_cache_key(
@@ -470,26 +475,33 @@ def test_the_registration_settings_of_set_reach_every_worker_and_the_cache_key(
 ) -> None:
     from types import SimpleNamespace
 
-    from direg_core.config import DiregConfig, with_registration
+    from direg_core.config import DiregConfig, with_overrides, with_registration
     from direg_core.errors import ConfigError
     from direg_core.mapping import edges
+    from direg_core.mapping.align import register_fleet
     from direg_core.training.checkpoint import load_checkpoint
 
     ckpt = write_untrained_checkpoint(tmp_path / "model.pt", step=0)
     monkeypatch.setattr(edges, "ScanStore", lambda root: SimpleNamespace(root=root))
     for name in ("registrars", "store", "check_cycle"):  # _start sets them: restored after
         monkeypatch.setattr(edges._Worker, name, getattr(edges._Worker, name))
-    views = {"registrar": {"views": 3}}
-    edges._start(str(ckpt), "store", "cpu", 1, AlignConfig(), views)
-    assert {r.cfg.registrar.views for r in edges._Worker.registrars.values()} == {3}
+    gate = {"registrar": {"min_inliers": 7}}
+    edges._start(str(ckpt), "store", "cpu", 1, AlignConfig(views=2), gate)
+    regs = edges._Worker.registrars.values()
+    assert {r.cfg.registrar.min_inliers for r in regs} == {7}
+    assert {r.cfg.registrar.views for r in regs} == {2}  # align.views, whatever the checkpoint's
     assert edges._Worker.registrars[ODO].cfg.icp.enabled  # align's own odometry settings stay
     store = SimpleNamespace(drive_key=lambda: [["drive_0", 20]])
     mining = DiregConfig().data.mining
     own = load_checkpoint(ckpt).config
     keys = {
-        edges.registration_key(store, ckpt, mining, AlignConfig(), with_registration(own, v))
-        for v in (None, views)
+        edges.registration_key(store, ckpt, mining, AlignConfig(views=v), with_registration(own, g))
+        for v, g in ((3, None), (3, gate), (1, None))
     }
-    assert len(keys) == 2
+    assert len(keys) == 3
     with pytest.raises(ConfigError, match=r"train\.\*"):
         with_registration(own, {"train": {"lr": 0.1}})
+    with pytest.raises(ConfigError, match="set align.views instead"):
+        register_fleet(store, ckpt, mining, AlignConfig(), registration={"registrar": {"views": 2}})
+    with pytest.raises(ConfigError, match="align.views must be >= 1"):
+        with_overrides(DiregConfig(), {"align.views": 0})

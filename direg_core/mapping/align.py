@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from direg_core.config import PairMiningConfig
-from direg_core.errors import DiregInputError
+from direg_core.errors import ConfigError, DiregInputError
 from direg_core.io.mining import ScanTable
 from direg_core.mapping.config import AlignConfig
 from direg_core.mapping.edges import (
@@ -182,6 +182,11 @@ def register_fleet(
     from direg_core.config import with_registration
     from direg_core.training.checkpoint import load_checkpoint
 
+    if "views" in (registration or {}).get("registrar", {}):
+        raise ConfigError(
+            "direg align registers with align.views (default 3), not registrar.views: "
+            "set align.views instead"
+        )
     model_cfg = with_registration(load_checkpoint(checkpoint).config, registration)
     dim = model_cfg.voxel.dim
     if dim != 2:

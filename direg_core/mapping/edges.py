@@ -94,7 +94,11 @@ def _start(
     from direg_core.registrar import STREAM_CACHE, Registrar
 
     limit_threads(threads)
-    base = Registrar.from_checkpoint(checkpoint, device, registration)
+    loaded = Registrar.from_checkpoint(checkpoint, device, registration)
+    views = dataclasses.replace(loaded.cfg.registrar, views=cfg.views)
+    base = Registrar(
+        dataclasses.replace(loaded.cfg, registrar=views), loaded.model, device, STREAM_CACHE
+    )
     # Consecutive scans of a drive: their GNSS motion is good to ~0.5 m (the receiver's error is
     # correlated in time), so RANSAC's position prior is tighter than across drives; ICP closes
     # RANSAC's last few centimetres there (align.odometry_icp_m).
@@ -229,6 +233,7 @@ def registration_key(
         "odometry_icp_m",
         "check_cycle",
         "facing_ahead_m",
+        "views",
     )
     opts = {k: getattr(cfg, k) for k in names}
     key = [store.drive_key(), str(checkpoint.resolve()), st.st_size, st.st_mtime_ns]
