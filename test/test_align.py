@@ -396,8 +396,22 @@ def test_registrations_are_reused_only_for_the_same_key(tmp_path: Path) -> None:
     assert load_registrations(tmp_path / "none.npz", "key-a") is None
 
 
+@pytest.fixture
+def worker_checkpoint(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
+    """An untrained checkpoint for ``edges._start`` in this process, with no store to open; the
+    worker's registrars are restored after the test."""
+    from types import SimpleNamespace
+
+    from direg_core.mapping import edges
+
+    monkeypatch.setattr(edges, "ScanStore", lambda root: SimpleNamespace(root=root))
+    for name in ("registrars", "store", "check_cycle"):  # _start sets them: restored after
+        monkeypatch.setattr(edges._Worker, name, getattr(edges._Worker, name))
+    return write_untrained_checkpoint(tmp_path / "model.pt", step=0)
+
+
 def test_odometry_registrations_are_refined_by_icp_and_cross_drive_ones_are_not(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+    worker_checkpoint: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     from types import SimpleNamespace
 
@@ -405,10 +419,8 @@ def test_odometry_registrations_are_refined_by_icp_and_cross_drive_ones_are_not(
     from direg_core.errors import ConfigError
     from direg_core.mapping import edges
 
-    ckpt = write_untrained_checkpoint(tmp_path / "model.pt", step=0)
-    monkeypatch.setattr(edges, "ScanStore", lambda root: SimpleNamespace(root=root))
-    for name in ("registrars", "store", "check_cycle"):  # _start sets them: restored after
-        monkeypatch.setattr(edges._Worker, name, getattr(edges._Worker, name))
+    ckpt = worker_checkpoint
+
     for icp_m in (0.5, 0.0):
         edges._start(str(ckpt), "store", "cpu", 1, AlignConfig(odometry_icp_m=icp_m))
         regs = edges._Worker.registrars
@@ -471,7 +483,7 @@ def test_a_chunk_reads_each_scan_once_and_computes_its_features_once(
 
 
 def test_the_registration_settings_of_set_reach_every_worker_and_the_cache_key(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+    worker_checkpoint: Path,
 ) -> None:
     from types import SimpleNamespace
 
@@ -481,10 +493,8 @@ def test_the_registration_settings_of_set_reach_every_worker_and_the_cache_key(
     from direg_core.mapping.align import register_fleet
     from direg_core.training.checkpoint import load_checkpoint
 
-    ckpt = write_untrained_checkpoint(tmp_path / "model.pt", step=0)
-    monkeypatch.setattr(edges, "ScanStore", lambda root: SimpleNamespace(root=root))
-    for name in ("registrars", "store", "check_cycle"):  # _start sets them: restored after
-        monkeypatch.setattr(edges._Worker, name, getattr(edges._Worker, name))
+    ckpt = worker_checkpoint
+
     gate = {"registrar": {"min_inliers": 7}}
     edges._start(str(ckpt), "store", "cpu", 1, AlignConfig(views=2), gate)
     regs = edges._Worker.registrars.values()
