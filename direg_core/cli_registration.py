@@ -35,7 +35,7 @@ def cmd_register(args: argparse.Namespace) -> int:
     from direg_core.registrar import Registrar
     from direg_core.training.checkpoint import load_model_for_inference
 
-    overrides = _checkpoint_overrides(args, "direg register")
+    overrides = _checkpoint_overrides(args, "direg register --checkpoint")
     cfg, model = load_model_for_inference(args.checkpoint, args.device, overrides=overrides)
     fields = tuple(cfg.voxel.feature_fields)
     source = load_cloud(args.source, feature_names=fields, dim=cfg.voxel.dim)
@@ -84,7 +84,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
                 "does not apply (change a registration setting with --set, e.g. "
                 "--set registrar.views=3)"
             )
-        overrides = _checkpoint_overrides(args, "direg eval")
+        overrides = _checkpoint_overrides(args, "direg eval --checkpoint")
         cfg, model = load_model_for_inference(args.checkpoint, args.device, overrides=overrides)
         method, label = learned_method(Registrar(cfg, model, args.device)), "direg"
     else:

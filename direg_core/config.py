@@ -501,7 +501,7 @@ def registration_overrides(overrides: dict[str, Any], command: str) -> dict[str,
     other = sorted(k for k in overrides if k not in REGISTRATION_SECTIONS)
     if other:
         raise ConfigError(
-            f"{command} --checkpoint: --set {', '.join(f'{k}.*' for k in other)} does not apply; "
+            f"{command}: --set {', '.join(f'{k}.*' for k in other)} does not apply; "
             "the checkpoint's network and voxels stay as trained, only "
             f"{', '.join(f'{k}.*' for k in REGISTRATION_SECTIONS)} can be set"
         )
@@ -513,7 +513,7 @@ def with_registration(cfg: DiregConfig, overrides: dict[str, Any] | None) -> Dir
     (None or empty: ``cfg`` itself)."""
     if not overrides:
         return cfg
-    registration_overrides(overrides, "registering")
+    registration_overrides(overrides, "registering with a checkpoint")
     from direg_core.config_checks import validate  # late: it imports this module's schemas
 
     out = from_dict(DiregConfig, merge(to_dict(cfg), overrides))
