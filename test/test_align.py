@@ -475,8 +475,8 @@ def test_a_chunk_reads_each_scan_once_and_computes_its_features_once(
     assert len(edges._register(rows)) == 9
     assert sorted(reads) == list(range(6)) and set(reads.values()) == {1}
     assert forwarded == [6]
-    # with align.views (default 3) each pair's two turned sources are clouds of their own
-    edges._start(str(ckpt), "store", "cpu", 1, AlignConfig())
+    # with align.views 3 each pair's two turned sources are clouds of their own
+    edges._start(str(ckpt), "store", "cpu", 1, AlignConfig(views=3))
     forwarded.clear()
     assert len(edges._register(rows)) == 9
     assert forwarded == [6 + 2 * 9]

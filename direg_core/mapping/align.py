@@ -184,8 +184,7 @@ def register_fleet(
 
     if "views" in (registration or {}).get("registrar", {}):
         raise ConfigError(
-            "direg align registers with align.views (default 3), not registrar.views: "
-            "set align.views instead"
+            "direg align registers with align.views, not registrar.views: set align.views instead"
         )
     model_cfg = with_registration(load_checkpoint(checkpoint).config, registration)
     dim = model_cfg.voxel.dim

@@ -90,11 +90,11 @@ class AlignConfig:
     # made the map worse (0.73 m RMSE against 0.65) although each edge's error fell
     # (docs/MAPPING.md), so they keep RANSAC's pose.
     odometry_icp_m: float = 0.5
-    # registrar.views for every registration of the fleet (offline, so accuracy before time):
-    # each source also turned by 120 and 240 deg, the pose most views agree on kept. On the
-    # default fleet 3 views took the map from 0.40 to 0.34 m ATE (held out 0.28 -> 0.21 m) with
-    # 1.7x the registration time (docs/RESULTS.md, 2026-12-25); 1: each pair once.
-    views: int = 3
+    # registrar.views for every registration of the fleet: each source also turned by 360/views
+    # deg steps, the pose most views agree on kept. 3 took the 6-drive map from 0.40 to 0.34 m
+    # ATE but the 24-drive one from 0.22 to 0.30 m (an untied stretch bent from 1.05 to 2.08 m),
+    # at 1.7x the registration time (docs/RESULTS.md, 2026-12-25), so one view until it helps both.
+    views: int = 1
     # Also register each pair target -> source for ``max_cycle_error_m`` (aliased poses rarely
     # come out the same both ways); costs a second RANSAC per pair.
     check_cycle: bool = True
