@@ -30,6 +30,10 @@ OVERRIDES = [
 ]
 
 
+# Steps of the pause / resume test's run.
+STEPS = 120
+
+
 def _params(bags: list[Path], out: Path, max_steps: int) -> dict:
     return {
         "mode": "offline",
@@ -54,8 +58,9 @@ def test_checkpoints_published_resumed_and_controlled(ros: RosHarness, tmp_path:
     ckpts, diags = ros.trainer_outputs(NODE)
 
     # Run 1: crash (SIGKILL) right after the first published checkpoint.
-    # 40 steps: long enough that the pause below lands mid-run on a fast machine too.
-    node = NodeProcess("direg_ros.trainer_node", _params(bags, out, 40), tmp_path / "run1.log")
+    # STEPS: long enough that the pause below lands mid-run on a fast machine too (40 were done
+    # before the pause arrived, once, on a fast 2-core host).
+    node = NodeProcess("direg_ros.trainer_node", _params(bags, out, STEPS), tmp_path / "run1.log")
     try:
         wait_until(lambda: len(ckpts) >= 1, 90, "the first checkpoint on ~/checkpoint")
         assert Path(ckpts[0]).name == "step_00000002.pt" and Path(ckpts[0]).is_file()
@@ -69,7 +74,7 @@ def test_checkpoints_published_resumed_and_controlled(ros: RosHarness, tmp_path:
 
     # Run 2: resumes from the newest checkpoint, loses at most one chunk; pause / save / resume.
     ckpts.clear()
-    node = NodeProcess("direg_ros.trainer_node", _params(bags, out, 40), tmp_path / "run2.log")
+    node = NodeProcess("direg_ros.trainer_node", _params(bags, out, STEPS), tmp_path / "run2.log")
     try:
         wait_until(lambda: "resumed from" in node.text(), 60, "the resume log line")
         assert f"at step {step_at_crash}" in node.text()
@@ -90,11 +95,11 @@ def test_checkpoints_published_resumed_and_controlled(ros: RosHarness, tmp_path:
         wait_until(
             lambda: any(d and d.get("state") == "done" for d in diags[-5:]), 120, "training done"
         )
-        assert int([d for d in diags if d][-1]["step"]) == 40
+        assert int([d for d in diags if d][-1]["step"]) == STEPS
         # No val split in this tiny run, so no best.pt: the last step checkpoint is the newest.
-        assert Path(ckpts[-1]).name == "step_00000040.pt"
+        assert Path(ckpts[-1]).name == f"step_{STEPS:08d}.pt"
         numbered = sorted(p.name for p in out.glob("step_*.pt"))
-        assert numbered[-1] == "step_00000040.pt" and len(numbered) <= 3
+        assert numbered[-1] == f"step_{STEPS:08d}.pt" and len(numbered) <= 3
         done = ros.call(Trigger, f"{NODE}/pause")
         assert not done.success and done.message == "training is done", done.message
         # A late joiner still gets the newest checkpoint (transient local).
