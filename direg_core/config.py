@@ -478,12 +478,17 @@ def nested(key: str, value: Any) -> dict[str, Any]:
 def with_overrides(cfg: DiregConfig, flat: dict[str, Any]) -> DiregConfig:
     """``cfg`` with ``{"ransac.prior_sigma_m": 2.0, ...}`` applied and validated (a bad key or
     value is a ``ConfigError`` naming it): the nodes' overrides of a checkpoint's config."""
-    data = to_dict(cfg)
+    data: dict[str, Any] = {}
     for key, value in flat.items():
         data = merge(data, nested(key, value))
+    return _with_nested(cfg, data)
+
+
+def _with_nested(cfg: DiregConfig, overrides: dict[str, Any]) -> DiregConfig:
+    """``cfg`` with nested ``overrides`` merged in and the result validated."""
     from direg_core.config_checks import validate  # late: it imports this module's schemas
 
-    out = from_dict(DiregConfig, data)
+    out = from_dict(DiregConfig, merge(to_dict(cfg), overrides))
     validate(out)
     return out
 
@@ -513,12 +518,7 @@ def with_registration(cfg: DiregConfig, overrides: dict[str, Any] | None) -> Dir
     (None or empty: ``cfg`` itself)."""
     if not overrides:
         return cfg
-    registration_overrides(overrides, "registering with a checkpoint")
-    from direg_core.config_checks import validate  # late: it imports this module's schemas
-
-    out = from_dict(DiregConfig, merge(to_dict(cfg), overrides))
-    validate(out)
-    return out
+    return _with_nested(cfg, registration_overrides(overrides, "registering with a checkpoint"))
 
 
 def parse_overrides(texts: list[str] | None) -> dict[str, Any]:
