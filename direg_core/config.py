@@ -135,11 +135,12 @@ class RegistrarConfig:
     # train.teacher_source_frame.
     source_frame: Literal["own", "prior"] = "own"
     # Rotated views: the source is also registered turned about its sensor by 360/views degree
-    # steps, and the pose most views agree on (within view_agreement_m / _deg; a tie: the most
-    # RANSAC inliers) is kept. The network is not exactly rotation invariant, so a slide along
-    # periodic posts seldom wins in most views. Each view costs one source forward and one solve
-    # more: 3 views took RR on 500 held-out pairs from 92.4 to 95.x % at 2.x the time per pair
-    # (docs/RESULTS.md, 2026-12-25). 1: the source as it is. The teacher registers once.
+    # steps; the pose most views agree on (within view_agreement_m / _deg; a tie: the most
+    # RANSAC inliers) wins, and the inlier-weighted mean of the views agreeing with it is kept.
+    # The network is not exactly rotation invariant, so a slide along periodic posts seldom wins
+    # in most views. Each view costs one source forward and one solve more: 3 views took RR on
+    # 500 held-out pairs from 92.4 to 95.8 % at 1.6x the time per pair (docs/RESULTS.md,
+    # 2026-12-25). 1: the source as it is. The teacher registers once.
     views: int = 1
     view_agreement_m: float = 0.5
     view_agreement_deg: float = 1.0

@@ -26,7 +26,7 @@ from direg_core.matching import feature_correspondences, nearest_only
 from direg_core.model.features import extract_features
 from direg_core.solvers import SolverResult, solve_many
 from direg_core.solvers.icp import icp
-from direg_core.transforms import rotation_error_deg, translation_error
+from direg_core.transforms import mean_pose, rotation_error_deg, translation_error
 from direg_core.voxelize import Voxels, rotated_source_views, voxelize_pair, voxelize_scan
 
 
@@ -288,24 +288,30 @@ class Registrar:
         sources: list[list[tuple[Voxels, torch.Tensor]]],
         solved: Iterator[_Correction],
     ) -> list[_Correction]:
-        """Each pair's forward correction: its one view's, or the agreed one of its views
-        (``_agreed_view``), which then replaces the pair's source in ``jobs``; the matching and
-        solving times are the sums over the views."""
+        """Each pair's forward correction: its one view's, or, of its views, the agreed one
+        (``_agreed_views``) with the inlier-weighted mean pose of the views agreeing with it; that
+        view's voxels then replace the pair's source in ``jobs``. The matching and solving times
+        are the sums over the views."""
         fwd: list[_Correction] = []
         for k, views in enumerate(sources):
             tries = [next(solved) for _ in views]
             p, _, tv, _, ft = jobs[k]
-            best = 0
+            best, T = 0, tries[0].T
             if len(tries) > 1:
                 counts = [
                     int(self._inliers(v, tv, t.correspondences, t.T).sum())
                     for (v, _), t in zip(views, tries)
                 ]
-                best = self._agreed_view(tries, counts)
+                agreed = self._agreed_views(tries, counts)
+                best = agreed[0]
+                # Each view's pose carries its own matching noise; the agreeing views' mean
+                # halves the near misses at 0.5-0.7 m (docs/RESULTS.md, 2026-12-25).
+                T = mean_pose([tries[j].T for j in agreed], [max(1, counts[j]) for j in agreed])
             jobs[k] = (p, views[best][0], tv, views[best][1], ft)
             fwd.append(
                 replace(
                     tries[best],
+                    T=T,
                     t_match=sum(t.t_match for t in tries),
                     t_solve=sum(t.t_solve for t in tries),
                 )
@@ -318,10 +324,11 @@ class Registrar:
         moved = sv.points[corr[:, 0]] @ T[:dim, :dim].T + T[:dim, 3]
         return np.linalg.norm(moved - tv.points[corr[:, 1]], axis=1) < self.inlier_threshold
 
-    def _agreed_view(self, views: Sequence[_Correction], inliers: Sequence[int]) -> int:
-        """Index of the view whose pose most of the solved views agree with (within
+    def _agreed_views(self, views: Sequence[_Correction], inliers: Sequence[int]) -> list[int]:
+        """The view whose pose most of the solved views agree with (within
         ``registrar.view_agreement_m`` / ``_deg``), then the one whose agreeing views hold the
-        most ``inliers`` (each view's own count); the unturned source (0) when no view solved."""
+        most ``inliers`` (each view's own count), followed by the others agreeing with it; the
+        unturned source ([0]) when no view solved."""
         gate = self.cfg.registrar
 
         def agree(a: _Correction, b: _Correction) -> bool:
@@ -338,7 +345,10 @@ class Registrar:
             return len(agreeing), sum(agreeing)
 
         scores = [support(v) for v in views]
-        return max(range(len(views)), key=scores.__getitem__)
+        best = max(range(len(views)), key=scores.__getitem__)
+        if not views[best].result.ok:
+            return [best]
+        return [best] + [j for j, w in enumerate(views) if j != best and agree(views[best], w)]
 
     def _corrections(
         self,

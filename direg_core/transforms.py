@@ -48,6 +48,17 @@ def apply(T: np.ndarray, points: np.ndarray) -> np.ndarray:
     return points @ T[:D, :D].T + T[:D, 3]
 
 
+def mean_pose(Ts: list[np.ndarray], weights: list[float]) -> np.ndarray:
+    """Weighted mean of nearby rigid transforms: the translations' weighted mean and the
+    rotation nearest (in the Frobenius norm, by SVD) to the rotations' weighted sum, the
+    chordal L2 mean, which serves SE(2) embedded in 4x4 and SE(3) alike."""
+    w = np.asarray(weights, dtype=float)
+    w = w / w.sum()
+    U, _, Vt = np.linalg.svd(sum(wi * T[:3, :3] for wi, T in zip(w, Ts)))
+    R = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+    return from_rt(R, sum(wi * T[:3, 3] for wi, T in zip(w, Ts)))
+
+
 def rotation_about_axis(axis: np.ndarray, angle: float) -> np.ndarray:
     """3x3 rotation matrix (Rodrigues) about a unit axis."""
     axis = np.asarray(axis, dtype=float)

@@ -326,7 +326,7 @@ def _solved(T: np.ndarray, inliers: int, ok: bool = True):
 
 
 def _agreed(reg: Registrar, views: list) -> int:
-    return reg._agreed_view([v for v, _ in views], [n for _, n in views])
+    return reg._agreed_views([v for v, _ in views], [n for _, n in views])[0]
 
 
 def test_the_pose_most_views_agree_on_wins_then_the_most_inliers():
@@ -343,6 +343,32 @@ def test_the_pose_most_views_agree_on_wins_then_the_most_inliers():
     assert _agreed(reg, failed) == 0
     reg.cfg.registrar.view_agreement_m = 0.1  # the near pose no longer agrees: most inliers
     assert _agreed(reg, [_solved(slide, 40), _solved(truth, 20), _solved(near, 15)]) == 0
+
+
+def test_the_kept_pose_is_the_inlier_weighted_mean_of_the_agreeing_views():
+    from direg_core.registrar import _Correction
+    from direg_core.transforms import mean_pose
+
+    reg = _registrar(gate_m=0.0)
+    truth, slide = se2(1.0, 0.0, 0.01), se2(5.0, 0.0, 0.01)
+    near = truth @ se2(0.3, 0.0, np.radians(0.6))
+    views = [_solved(slide, 40), _solved(near, 10), _solved(truth, 30)]
+    # the truth and the near pose agree with each other (same support): either stands first
+    assert sorted(reg._agreed_views([v for v, _ in views], [n for _, n in views])) == [1, 2]
+    # each view's voxels: one point whose inliers the fake counts stand for
+    vox = _voxels(np.zeros((1, 2)))
+    jobs = [(None, vox, vox, torch.zeros(1), torch.zeros(1))]
+    sources = [[(vox, torch.zeros(1)) for _ in views]]
+    counts = iter([n for _, n in views])
+    reg._inliers = lambda *_: np.ones(next(counts), bool)  # type: ignore[method-assign]
+    (kept,) = reg._choose_views(jobs, sources, iter(v for v, _ in views))  # type: ignore[arg-type]
+    expected = mean_pose([truth, near], [30, 10])
+    np.testing.assert_allclose(kept.T, expected, atol=1e-12)
+    # the mean lies between the two, a quarter of the way from the truth (weights 3 : 1)
+    np.testing.assert_allclose(kept.T[:2, 3], (3 * truth[:2, 3] + near[:2, 3]) / 4)
+    yaw = np.degrees(np.arctan2(kept.T[1, 0], kept.T[0, 0]))
+    assert abs(yaw - np.degrees(0.01) - 0.15) < 1e-4  # the chordal mean: near the angles' mean
+    assert isinstance(kept, _Correction) and kept.result is views[1][0].result
 
 
 def test_turned_views_register_a_pair_with_one_forward_and_the_teacher_sees_one_view(
