@@ -37,6 +37,7 @@ class ServiceThread:
             start_parameter_services=False,
         )
         self._prefix = owner.get_fully_qualified_name().rstrip("/")
+        self._closing = False
         self._executor = SingleThreadedExecutor(context=owner.context)
         self._executor.add_node(self.node)
         self._thread = threading.Thread(
@@ -55,10 +56,17 @@ class ServiceThread:
             self._executor.spin()
         except ExternalShutdownException:  # the context was shut down: a normal end
             pass
+        except Exception:
+            # Ctrl-C shuts the context down from the signal handler; if that lands while the
+            # executor builds its wait set, rclpy raises from there (RCLError, RuntimeError)
+            # instead of ExternalShutdownException. Also a normal end; any other error is not.
+            if self.node.context.ok() and not self._closing:
+                raise
 
     def close(self, timeout: float = 5.0) -> None:
         """Stop the thread (a callback still blocked is left to end on its own: the thread is a
         daemon) and destroy the companion node."""
+        self._closing = True
         self._executor.shutdown(timeout_sec=timeout)
         self._thread.join(timeout=timeout)
         if not self._thread.is_alive():

@@ -60,3 +60,33 @@ def test_services_answer_under_the_owners_name_and_block_only_themselves(
         release.set()
         services.close()
     assert not services._thread.is_alive()
+
+
+def test_a_context_shut_down_while_the_wait_set_is_built_ends_the_thread_quietly() -> None:
+    """Ctrl-C shuts the context down from the signal handler; landing while the executor builds
+    its wait set, rclpy raises from there (not ExternalShutdownException): a normal end then,
+    while the same error with the context up still surfaces."""
+    from types import SimpleNamespace
+
+    import rclpy
+
+    from direg_ros.service_thread import ServiceThread
+
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx, domain_id=DOMAIN_ID)
+    node = rclpy.create_node("trainer_node", context=ctx)
+    services = ServiceThread(node)
+    services.close()
+    services._closing = False  # as before a Ctrl-C: the thread was never asked to stop
+
+    def spin() -> None:
+        raise RuntimeError("Cannot enter context if context is None")
+
+    services._executor = SimpleNamespace(spin=spin)  # type: ignore[assignment]
+    try:
+        with pytest.raises(RuntimeError, match="context is None"):
+            services._spin()  # the context is up: a real error
+    finally:
+        node.destroy_node()
+        rclpy.shutdown(context=ctx)
+    services._spin()  # the context is down: quiet
