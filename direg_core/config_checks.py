@@ -119,8 +119,11 @@ def validate(cfg: DiregConfig) -> None:
                 f"align.{name} must be > 0 (a large value lets every odometry edge through), "
                 f"got {getattr(cfg.align, name)}"
             )
-    if cfg.align.views < 1:
-        raise ConfigError(f"align.views must be >= 1 (1: each pair once), got {cfg.align.views}")
+    for name in ("views", "odometry_views"):
+        if getattr(cfg.align, name) < 1:
+            raise ConfigError(
+                f"align.{name} must be >= 1 (1: each pair once), got {getattr(cfg.align, name)}"
+            )
     if cfg.align.odometry_icp_m < 0:
         raise ConfigError(
             f"align.odometry_icp_m must be >= 0 (0: no ICP), got {cfg.align.odometry_icp_m}"

@@ -27,7 +27,13 @@ from direg_core.model.features import extract_features
 from direg_core.solvers import SolverResult, solve_many
 from direg_core.solvers.icp import icp
 from direg_core.transforms import mean_pose, rotation_error_deg, translation_error
-from direg_core.voxelize import Voxels, rotated_source_views, voxelize_pair, voxelize_scan
+from direg_core.voxelize import (
+    Voxels,
+    rotated_source_views,
+    turned_view,
+    voxelize_pair,
+    voxelize_scan,
+)
 
 
 @dataclass
@@ -71,10 +77,16 @@ STREAM_CACHE = 2
 
 
 @dataclass
-class _Cached:
-    scan: Scan
+class _Cloud:
     voxels: Voxels
     features: torch.Tensor | None = None
+
+
+@dataclass
+class _Cached(_Cloud):
+    scan: Scan | None = None
+    # registrar.views' turned views of the scan in its own frame, by (j, views)
+    turned: dict[tuple[int, int], _Cloud] = field(default_factory=dict)
 
 
 @dataclass
@@ -179,15 +191,27 @@ class Registrar:
             self._cache.move_to_end(id(scan))
             return hit.voxels
         vox = voxelize_scan(scan, self.cfg.voxel)
-        self._cache[id(scan)] = _Cached(scan, vox)  # trimmed once the features are in
+        self._cache[id(scan)] = _Cached(vox, scan=scan)  # trimmed once the features are in
         return vox
+
+    def _cached_turned(self, scan: Scan, j: int, views: int) -> Voxels:
+        """A scan's turned view (``registrar.views``), kept with its voxels: a scan is the source
+        of several pairs of a fleet's odometry, each of which turns it the same way."""
+        self._cached_voxels(scan)
+        entry = self._cache[id(scan)]
+        if (j, views) not in entry.turned:
+            entry.turned[j, views] = _Cloud(turned_view(scan, self.cfg.voxel, j, views))
+        return entry.turned[j, views].voxels
 
     def _features(self, clouds: Sequence[Voxels]) -> list[torch.Tensor]:
         """Features of each cloud in one batched forward, but for cached scans' clouds that have
         them (a moved source shares its scan's ``coords`` array, so that array names it)."""
         if not self._caching():
             return extract_features(self.model, clouds, self.device) if clouds else []
-        entries = {id(c.voxels.coords): c for c in self._cache.values()}
+        entries: dict[int, _Cloud] = {}
+        for c in self._cache.values():
+            entries[id(c.voxels.coords)] = c
+            entries.update((id(t.voxels.coords), t) for t in c.turned.values())
         known = {k: e.features for k, e in entries.items() if e.features is not None}
         todo = {id(v.coords): v for v in clouds if id(v.coords) not in known}
         if todo:
@@ -224,7 +248,13 @@ class Registrar:
         # registrar.views: the usable sources turned (none for 1), each one forward and solve more.
         gate = self.cfg.registrar
         turned = [
-            rotated_source_views(pairs[i], self.cfg.voxel, gate.source_frame, gate.views)
+            rotated_source_views(
+                pairs[i],
+                self.cfg.voxel,
+                gate.source_frame,
+                gate.views,
+                self._cached_turned if self._caching() else None,
+            )
             for i in usable
         ]
         clouds = [v for i in usable for v in voxels[i]] + [v for t in turned for v in t]

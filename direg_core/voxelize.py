@@ -100,16 +100,33 @@ def voxelize_pair(
 
 
 def rotated_source_views(
-    pair: ScanPair, cfg: VoxelConfig, source_frame: str, views: int
+    pair: ScanPair,
+    cfg: VoxelConfig,
+    source_frame: str,
+    views: int,
+    turned: Callable[[Scan, int, int], Voxels] | None = None,
 ) -> list[Voxels]:
     """The source as ``voxelize_pair`` gives it, but turned about its sensor by ``360 j / views``
     degrees first (j = 1 .. views - 1; ``registrar.views``). Only what the network sees turns:
     each view's kept points are placed by ``T_prior`` as the unturned source's are, so every
-    view's correspondences, and so its pose, are in one frame."""
-    base = pair.T_prior if source_frame == "prior" else np.eye(4)
+    view's correspondences, and so its pose, are in one frame. ``turned(scan, j, views)``: view
+    j voxelised in the scan's own frame (default ``turned_view``), for the ``"own"`` source frame,
+    where a view does not depend on the pair."""
     out = []
     for j in range(1, views):
-        vox = voxelize_scan(pair.source, cfg, base @ se2(0.0, 0.0, 2 * np.pi * j / views))
+        if source_frame == "prior":
+            vox = voxelize_scan(pair.source, cfg, pair.T_prior @ _turn(j, views))
+        else:
+            vox = (turned or (lambda s, k, n: turned_view(s, cfg, k, n)))(pair.source, j, views)
         moved = apply(pair.T_prior, pair.source.points[vox.kept])[:, : cfg.dim]
         out.append(replace(vox, points=moved))
     return out
+
+
+def turned_view(scan: Scan, cfg: VoxelConfig, j: int, views: int) -> Voxels:
+    """``scan`` voxelised in its own frame turned about its sensor by ``360 j / views`` deg."""
+    return voxelize_scan(scan, cfg, _turn(j, views))
+
+
+def _turn(j: int, views: int) -> np.ndarray:
+    return se2(0.0, 0.0, 2 * np.pi * j / views)

@@ -475,11 +475,16 @@ def test_a_chunk_reads_each_scan_once_and_computes_its_features_once(
     assert len(edges._register(rows)) == 9
     assert sorted(reads) == list(range(6)) and set(reads.values()) == {1}
     assert forwarded == [6]
-    # with align.views 3 each pair's two turned sources are clouds of their own
+    # with align.odometry_views 3 each source scan (0-4) adds its two turned views, once
+    edges._start(str(ckpt), "store", "cpu", 1, AlignConfig(odometry_views=3))
+    forwarded.clear()
+    assert len(edges._register(rows)) == 9
+    assert forwarded == [6 + 2 * 5]
+    # align.views turns the cross-drive and facing pairs' sources, not the odometry's
     edges._start(str(ckpt), "store", "cpu", 1, AlignConfig(views=3))
     forwarded.clear()
     assert len(edges._register(rows)) == 9
-    assert forwarded == [6 + 2 * 9]
+    assert forwarded == [6]
 
 
 def test_the_registration_settings_of_set_reach_every_worker_and_the_cache_key(
@@ -499,7 +504,10 @@ def test_the_registration_settings_of_set_reach_every_worker_and_the_cache_key(
     edges._start(str(ckpt), "store", "cpu", 1, AlignConfig(views=2), gate)
     regs = edges._Worker.registrars.values()
     assert {r.cfg.registrar.min_inliers for r in regs} == {7}
-    assert {r.cfg.registrar.views for r in regs} == {2}  # align.views, whatever the checkpoint's
+    # align.views, whatever the checkpoint's; odometry: align.odometry_views
+    assert edges._Worker.registrars[CROSS].cfg.registrar.views == 2
+    assert edges._Worker.registrars[EDGE_KINDS.index("facing")].cfg.registrar.views == 2
+    assert edges._Worker.registrars[ODO].cfg.registrar.views == 1
     assert edges._Worker.registrars[ODO].cfg.icp.enabled  # align's own odometry settings stay
     store = SimpleNamespace(drive_key=lambda: [["drive_0", 20]])
     mining = DiregConfig().data.mining
@@ -508,10 +516,13 @@ def test_the_registration_settings_of_set_reach_every_worker_and_the_cache_key(
         edges.registration_key(store, ckpt, mining, AlignConfig(views=v), with_registration(own, g))
         for v, g in ((3, None), (3, gate), (1, None))
     }
-    assert len(keys) == 3
+    keys.add(edges.registration_key(store, ckpt, mining, AlignConfig(odometry_views=3), own))
+    assert len(keys) == 4
     with pytest.raises(ConfigError, match=r"train\.\*"):
         with_registration(own, {"train": {"lr": 0.1}})
     with pytest.raises(ConfigError, match="set align.views instead"):
         register_fleet(store, ckpt, mining, AlignConfig(), registration={"registrar": {"views": 2}})
     with pytest.raises(ConfigError, match="align.views must be >= 1"):
         with_overrides(DiregConfig(), {"align.views": 0})
+    with pytest.raises(ConfigError, match="align.odometry_views must be >= 1"):
+        with_overrides(DiregConfig(), {"align.odometry_views": 0})

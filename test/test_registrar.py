@@ -371,6 +371,30 @@ def test_the_kept_pose_is_the_inlier_weighted_mean_of_the_agreeing_views():
     assert isinstance(kept, _Correction) and kept.result is views[1][0].result
 
 
+def test_a_cached_scans_turned_views_are_computed_once_for_all_its_pairs(
+    forwarded: list[int],
+):
+    """A fleet's odometry makes a scan the source of several pairs: with a scan cache its turned
+    views (registrar.views, the own source frame) are voxelised and forwarded once."""
+    source, target = _pair_10m_apart()
+    other = replace(target, points=target.points + [0.5, 0.0, 0.0])
+    reg = _registrar(gate_m=0.0)
+    reg.cfg.registrar.views = 3
+    prior = se2(9.5, 0.3, 0.0)
+    plain = [reg.register(source, t, prior) for t in (target, other)]  # no cache
+    assert forwarded == [4, 4]
+    cached = Registrar(reg.cfg, reg.model, cached_scans=3)
+    forwarded.clear()
+    both = cached.register_many([ScanPair(source, t, prior) for t in (target, other)])
+    assert forwarded == [5]  # source, two targets, the source's two turned views
+    forwarded.clear()
+    again = cached.register(source, target, prior)
+    assert forwarded == []  # every cloud of that pair is cached, the turned views too
+    for a, b in zip([*plain, plain[0]], [*both, again]):
+        np.testing.assert_allclose(a.T_target_from_source, b.T_target_from_source, atol=1e-6)
+    assert cached.cfg.registrar.source_frame == "own"  # "prior": a view per pair, none cached
+
+
 def test_turned_views_register_a_pair_with_one_forward_and_the_teacher_sees_one_view(
     forwarded: list[int],
 ):

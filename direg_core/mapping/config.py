@@ -90,11 +90,13 @@ class AlignConfig:
     # made the map worse (0.73 m RMSE against 0.65) although each edge's error fell
     # (docs/MAPPING.md), so they keep RANSAC's pose.
     odometry_icp_m: float = 0.5
-    # registrar.views for every registration of the fleet: each source also turned by 360/views
-    # deg steps, the pose most views agree on kept. 3 took the 6-drive map from 0.40 to 0.34 m
-    # ATE but the 24-drive one from 0.22 to 0.30 m (an untied stretch bent from 1.05 to 2.08 m),
-    # at 1.7x the registration time (docs/RESULTS.md, 2026-12-25), so one view until it helps both.
+    # registrar.views for the cross-drive and facing pairs: each source also turned by 360/views
+    # deg steps, the mean of the poses most views agree on kept (docs/RESULTS.md, 2026-12-25).
+    # Odometry pairs take odometry_views: turned views there changed which odometry edges the
+    # gates kept, and where only odometry holds a stretch the 24-drive map bent (0.22 -> 0.30 m
+    # with 3 views everywhere).
     views: int = 1
+    odometry_views: int = 1
     # Also register each pair target -> source for ``max_cycle_error_m`` (aliased poses rarely
     # come out the same both ways); costs a second RANSAC per pair.
     check_cycle: bool = True

@@ -99,6 +99,7 @@ def _start(
     base = Registrar(
         dataclasses.replace(loaded.cfg, registrar=views), loaded.model, device, STREAM_CACHE
     )
+    odometry_views = dataclasses.replace(views, views=cfg.odometry_views)
     # Consecutive scans of a drive: their GNSS motion is good to ~0.5 m (the receiver's error is
     # correlated in time), so RANSAC's position prior is tighter than across drives; ICP closes
     # RANSAC's last few centimetres there (align.odometry_icp_m).
@@ -106,7 +107,7 @@ def _start(
     icp = base.cfg.icp
     if cfg.odometry_icp_m > 0:
         icp = dataclasses.replace(icp, enabled=True, max_correspondence_distance=cfg.odometry_icp_m)
-    odometry_cfg = dataclasses.replace(base.cfg, ransac=ransac, icp=icp)
+    odometry_cfg = dataclasses.replace(base.cfg, ransac=ransac, icp=icp, registrar=odometry_views)
     odometry = Registrar(odometry_cfg, base.model, device, cached_scans=STREAM_CACHE)
     _Worker.registrars = {
         EDGE_KINDS.index("odometry"): odometry,
@@ -234,6 +235,7 @@ def registration_key(
         "check_cycle",
         "facing_ahead_m",
         "views",
+        "odometry_views",
     )
     opts = {k: getattr(cfg, k) for k in names}
     key = [store.drive_key(), str(checkpoint.resolve()), st.st_size, st.st_mtime_ns]
