@@ -124,6 +124,11 @@ def validate(cfg: DiregConfig) -> None:
             raise ConfigError(
                 f"align.{name} must be >= 1 (1: each pair once), got {getattr(cfg.align, name)}"
             )
+    if cfg.align.max_disagreeing_views < 0:
+        raise ConfigError(
+            "align.max_disagreeing_views must be >= 0 (0: every view agrees), got "
+            f"{cfg.align.max_disagreeing_views}"
+        )
     if cfg.align.odometry_icp_m < 0:
         raise ConfigError(
             f"align.odometry_icp_m must be >= 0 (0: no ICP), got {cfg.align.odometry_icp_m}"

@@ -66,6 +66,9 @@ class Registration:
     # NaN in 3-D) and the rival poses as full poses (``SolverResult.T_rivals``, prior included).
     ambiguity: float = float("nan")
     T_rivals_target_from_source: tuple[np.ndarray, ...] = ()
+    # Of registrar.views' views, how many do not agree with the kept pose (a failed view counts):
+    # a pose all views agree on is rarely a slide (docs/RESULTS.md, 2026-12-25); 0 with one view.
+    views_disagreeing: int = 0
 
     @property
     def num_inliers(self) -> int:
@@ -99,6 +102,7 @@ class _Correction:
     result: SolverResult
     t_match: float
     t_solve: float
+    disagreeing: int = 0  # registrar.views: views that do not agree with this pose
 
 
 def failed_registration(T_prior: np.ndarray, reason: str, runtime_s: float = 0.0) -> Registration:
@@ -326,7 +330,7 @@ class Registrar:
         for k, views in enumerate(sources):
             tries = [next(solved) for _ in views]
             p, _, tv, _, ft = jobs[k]
-            best, T = 0, tries[0].T
+            best, T, agreed = 0, tries[0].T, [0]
             if len(tries) > 1:
                 counts = [
                     int(self._inliers(v, tv, t.correspondences, t.T).sum())
@@ -342,6 +346,7 @@ class Registrar:
                 replace(
                     tries[best],
                     T=T,
+                    disagreeing=len(tries) - len(agreed) if tries[best].result.ok else 0,
                     t_match=sum(t.t_match for t in tries),
                     t_solve=sum(t.t_solve for t in tries),
                 )
@@ -482,4 +487,5 @@ class Registrar:
             ransac_iterations=res.iterations,
             ambiguity=res.ambiguity,
             T_rivals_target_from_source=tuple(T @ pair.T_prior for T in res.T_rivals),
+            views_disagreeing=fwd.disagreeing,
         )

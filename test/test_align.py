@@ -155,6 +155,7 @@ def _measured(z: np.ndarray, ok: np.ndarray | None = None) -> Measured:
         np.full(m, 50),
         np.zeros(m),
         np.zeros(m),
+        np.zeros(m, np.int64),
         Counter(),
     )
 
@@ -217,6 +218,24 @@ def test_a_slid_odometry_edge_is_gated_and_its_step_bridged_by_gnss() -> None:
     assert bridged == [[2, 3], [4, 5]]
     chain = odometry_chain(graph)
     assert np.allclose(chain[:3], fleet.gnss[0] + fleet.gt[:3] - fleet.gt[0])  # exact steps
+
+
+def test_a_cross_drive_edge_its_turned_views_disagree_on_is_gated() -> None:
+    from direg_core.config import DiregConfig, with_overrides
+    from direg_core.errors import ConfigError
+
+    fleet = _fleet(6)
+    rows = np.array([[3, 0], [4, 1], [5, 2], [1, 0]])  # three cross-drive pairs, one odometry
+    kinds = np.array([CROSS, CROSS, EDGE_KINDS.index("facing"), ODO])
+    z = between(fleet.gt[rows[:, 1]], fleet.gt[rows[:, 0]])
+    m = _measured(z)
+    m.disagreeing[:] = [0, 1, 2, 2]  # of three views; odometry has its own gates
+    _, why = build_graph(fleet, rows, kinds, m, AlignConfig())
+    assert why == {"cross-drive views disagree > align.max_disagreeing_views": 2}
+    _, why = build_graph(fleet, rows, kinds, m, AlignConfig(max_disagreeing_views=1))
+    assert why == {"cross-drive views disagree > align.max_disagreeing_views": 1}
+    with pytest.raises(ConfigError, match="align.max_disagreeing_views must be >= 0"):
+        with_overrides(DiregConfig(), {"align.max_disagreeing_views": -1})
 
 
 def test_an_odometry_edge_turned_away_from_the_gnss_heading_change_is_gated() -> None:

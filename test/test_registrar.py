@@ -369,6 +369,7 @@ def test_the_kept_pose_is_the_inlier_weighted_mean_of_the_agreeing_views():
     yaw = np.degrees(np.arctan2(kept.T[1, 0], kept.T[0, 0]))
     assert abs(yaw - np.degrees(0.01) - 0.15) < 1e-4  # the chordal mean: near the angles' mean
     assert isinstance(kept, _Correction) and kept.result is views[1][0].result
+    assert kept.disagreeing == 1  # the slide
 
 
 def test_a_cached_scans_turned_views_are_computed_once_for_all_its_pairs(

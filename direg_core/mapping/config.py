@@ -36,6 +36,10 @@ class AlignConfig:
     # they keep 3,319 of 4,437 good edges and 74 of 1,004 wrong ones on the default fleet.
     max_ambiguity: float = 0.8
     max_cycle_error_m: float = 0.5
+    # With align.views > 1: a cross-drive edge is dropped when more of its views than this do
+    # not agree with its pose. On 500 held-out pairs with 3 views, 1 % of the poses all three
+    # agree on were slides, 13 % of those two agreed on, 29 % of those one view found.
+    max_disagreeing_views: int = 0
     # Drives in opposite directions: a forward radar sees the road ahead, so each scan is also
     # paired with other drives' scans that face it from this far ahead (within data.mining's
     # radius, heading and pairs per scan); without them the two directions of a road are tied

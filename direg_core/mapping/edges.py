@@ -48,8 +48,9 @@ def edge_pairs(
 class Measured:
     """Per pair: whether it registered and, where it did, its pose (x, y, yaw of
     ``T_target_from_source``), right-perturbed 3x3 covariance, inlier count, RANSAC ambiguity
-    (rival support over the pose's) and forward-backward cycle error (m; NaN unless checked);
-    the reasons of the failures, counted."""
+    (rival support over the pose's), forward-backward cycle error (m; NaN unless checked) and
+    the number of turned views that disagree with the pose (``align.views``; 0 with one); the
+    reasons of the failures, counted."""
 
     ok: np.ndarray
     z: np.ndarray
@@ -57,9 +58,10 @@ class Measured:
     inliers: np.ndarray
     ambiguity: np.ndarray
     cycle_m: np.ndarray
+    disagreeing: np.ndarray
     failures: Counter[str]
 
-    PER_PAIR = ("ok", "z", "covariance", "inliers", "ambiguity", "cycle_m")
+    PER_PAIR = ("ok", "z", "covariance", "inliers", "ambiguity", "cycle_m", "disagreeing")
 
     def take(self, sel: np.ndarray) -> Measured:
         """The pairs ``sel`` (mask or indices) picks; the failure counts stay the whole set's."""
@@ -71,7 +73,7 @@ class Measured:
         return Measured(**per_pair, failures=self.failures + other.failures)
 
 
-Row = tuple[bool, np.ndarray, np.ndarray, int, float, float, str]
+Row = tuple[bool, np.ndarray, np.ndarray, int, float, float, int, str]
 
 
 class _Worker:
@@ -145,11 +147,13 @@ def _register(rows: np.ndarray) -> list[Row]:
             # counted by kind, not by value: "inliers 2 < registrar.min_inliers 3" -> "inliers <
             # registrar.min_inliers"
             reason = re.sub(r" [-+]?[\d.]+\b", "", r.reason.split(" (")[0])
-            out.append((False, np.zeros(3), np.eye(3), 0, r.ambiguity, r.cycle_error_m, reason))
+            out.append((False, np.zeros(3), np.eye(3), 0, r.ambiguity, r.cycle_error_m, 0, reason))
             continue
         z = pose2(r.T_target_from_source)
         cov = right_covariance(registration_covariance(r, reg.cfg.voxel), z)
-        out.append((True, z, cov, r.num_inliers, r.ambiguity, r.cycle_error_m, ""))
+        out.append(
+            (True, z, cov, r.num_inliers, r.ambiguity, r.cycle_error_m, r.views_disagreeing, "")
+        )
     return out
 
 
@@ -203,7 +207,8 @@ def register_pairs(
         np.array([r[3] for r in results], np.int64),
         np.array([r[4] for r in results], float),
         np.array([r[5] for r in results], float),
-        Counter(r[6] for r in results if not r[0]),
+        np.array([r[6] for r in results], np.int64),
+        Counter(r[7] for r in results if not r[0]),
     )
 
 
@@ -258,6 +263,7 @@ def save_registrations(
         inliers=m.inliers,
         ambiguity=m.ambiguity,
         cycle_m=m.cycle_m,
+        disagreeing=m.disagreeing,
         failures=np.array(json.dumps(dict(m.failures))),
     )
     return path
@@ -268,7 +274,7 @@ def load_registrations(path: Path, key: str) -> tuple[np.ndarray, np.ndarray, Me
     if not path.is_file():
         return None
     with np.load(path) as f:
-        if str(f["key"]) != key:
+        if str(f["key"]) != key or "disagreeing" not in f:  # older files lack the views' votes
             return None
         m = Measured(
             f["ok"],
@@ -277,6 +283,7 @@ def load_registrations(path: Path, key: str) -> tuple[np.ndarray, np.ndarray, Me
             f["inliers"],
             f["ambiguity"],
             f["cycle_m"],
+            f["disagreeing"],
             Counter(json.loads(str(f["failures"]))),
         )
         return f["rows"], f["kinds"], m
@@ -310,6 +317,11 @@ def gate(
             "cross-drive cycle error >= align.max_cycle_error_m",
             cross,
             cfg.check_cycle & ~(m.cycle_m < cfg.max_cycle_error_m),
+        ),
+        (
+            "cross-drive views disagree > align.max_disagreeing_views",
+            cross,
+            m.disagreeing > cfg.max_disagreeing_views,
         ),
     ]
     for reason, kind, bad in tests:
