@@ -488,19 +488,19 @@ def test_a_chunk_reads_each_scan_once_and_computes_its_features_once(
     for name in ("registrars", "store", "check_cycle"):  # _start sets them: restored after
         monkeypatch.setattr(edges._Worker, name, getattr(edges._Worker, name))
     ckpt = write_untrained_checkpoint(tmp_path / "model.pt", step=0)
-    edges._start(str(ckpt), "store", "cpu", 1, AlignConfig(views=1))
+    edges._start(str(ckpt), "store", "cpu", 1, AlignConfig(views=1, odometry_views=1))
     # odometry at gaps 1 and 2 over 6 scans: 9 pairs, 18 pair ends, 6 scans
     rows = np.array([[s, s + g, ODO] for g in (1, 2) for s in range(6 - g)])
     assert len(edges._register(rows)) == 9
     assert sorted(reads) == list(range(6)) and set(reads.values()) == {1}
     assert forwarded == [6]
     # with align.odometry_views 3 each source scan (0-4) adds its two turned views, once
-    edges._start(str(ckpt), "store", "cpu", 1, AlignConfig(odometry_views=3))
+    edges._start(str(ckpt), "store", "cpu", 1, AlignConfig(views=1, odometry_views=3))
     forwarded.clear()
     assert len(edges._register(rows)) == 9
     assert forwarded == [6 + 2 * 5]
     # align.views turns the cross-drive and facing pairs' sources, not the odometry's
-    edges._start(str(ckpt), "store", "cpu", 1, AlignConfig(views=3))
+    edges._start(str(ckpt), "store", "cpu", 1, AlignConfig(views=3, odometry_views=1))
     forwarded.clear()
     assert len(edges._register(rows)) == 9
     assert forwarded == [6]
@@ -520,7 +520,7 @@ def test_the_registration_settings_of_set_reach_every_worker_and_the_cache_key(
     ckpt = worker_checkpoint
 
     gate = {"registrar": {"min_inliers": 7}}
-    edges._start(str(ckpt), "store", "cpu", 1, AlignConfig(views=2), gate)
+    edges._start(str(ckpt), "store", "cpu", 1, AlignConfig(views=2, odometry_views=1), gate)
     regs = edges._Worker.registrars.values()
     assert {r.cfg.registrar.min_inliers for r in regs} == {7}
     # align.views, whatever the checkpoint's; odometry: align.odometry_views
@@ -535,7 +535,7 @@ def test_the_registration_settings_of_set_reach_every_worker_and_the_cache_key(
         edges.registration_key(store, ckpt, mining, AlignConfig(views=v), with_registration(own, g))
         for v, g in ((3, None), (3, gate), (1, None))
     }
-    keys.add(edges.registration_key(store, ckpt, mining, AlignConfig(odometry_views=3), own))
+    keys.add(edges.registration_key(store, ckpt, mining, AlignConfig(odometry_views=1), own))
     assert len(keys) == 4
     with pytest.raises(ConfigError, match=r"train\.\*"):
         with_registration(own, {"train": {"lr": 0.1}})

@@ -38,7 +38,8 @@ class AlignConfig:
     max_cycle_error_m: float = 0.5
     # With align.views > 1: a cross-drive edge is dropped when more of its views than this do
     # not agree with its pose. On 500 held-out pairs with 3 views, 1 % of the poses all three
-    # agree on were slides, 13 % of those two agreed on, 29 % of those one view found.
+    # agree on were slides, 14 % of those two agreed on, 29 % of those one view found. With 1
+    # here a 30 %-slid draw bent the 6-drive map to 0.82 m; with 0 the worst was 0.31 m.
     max_disagreeing_views: int = 0
     # Drives in opposite directions: a forward radar sees the road ahead, so each scan is also
     # paired with other drives' scans that face it from this far ahead (within data.mining's
@@ -94,13 +95,13 @@ class AlignConfig:
     # made the map worse (0.73 m RMSE against 0.65) although each edge's error fell
     # (docs/MAPPING.md), so they keep RANSAC's pose.
     odometry_icp_m: float = 0.5
-    # registrar.views for the cross-drive and facing pairs: each source also turned by 360/views
-    # deg steps, the mean of the poses most views agree on kept (docs/RESULTS.md, 2026-12-25).
-    # Odometry pairs take odometry_views: turned views there changed which odometry edges the
-    # gates kept, and where only odometry holds a stretch the 24-drive map bent (0.22 -> 0.30 m
-    # with 3 views everywhere).
-    views: int = 1
-    odometry_views: int = 1
+    # registrar.views for the cross-drive and facing pairs, and for the odometry pairs: each
+    # source also turned by 360/views deg steps, the mean of the poses most views agree on kept.
+    # With max_disagreeing_views 0, 3 took the 6-drive map from 0.40 to 0.31 m ATE (held out
+    # 0.28 -> 0.19) and the 24-drive one from 0.22 to 0.26 m (held out 0.22 -> 0.20, worst drive
+    # 0.41 -> 0.39) at 1.9x the registration time (docs/RESULTS.md, 2026-12-25, later).
+    views: int = 3
+    odometry_views: int = 3
     # Also register each pair target -> source for ``max_cycle_error_m`` (aliased poses rarely
     # come out the same both ways); costs a second RANSAC per pair.
     check_cycle: bool = True
