@@ -24,9 +24,11 @@ from direg_core.config import DiregConfig, inlier_threshold, without_prior
 from direg_core.errors import DiregInputError
 from direg_core.matching import feature_correspondences, nearest_only
 from direg_core.model.features import extract_features
+from direg_core.registration import Registration, failed_registration
 from direg_core.solvers import SolverResult, solve_many
 from direg_core.solvers.icp import icp
-from direg_core.transforms import mean_pose, rotation_error_deg, translation_error
+from direg_core.transforms import rotation_error_deg, translation_error
+from direg_core.views import agreed_views, kept_pose
 from direg_core.voxelize import (
     Voxels,
     rotated_source_views,
@@ -34,46 +36,6 @@ from direg_core.voxelize import (
     voxelize_pair,
     voxelize_scan,
 )
-
-
-@dataclass
-class Registration:
-    """Result of registering one pair.
-
-    ``T_target_from_source`` is the full estimate (correction @ prior). ``correspondences`` index
-    ``source_voxels`` / ``target_voxels``; the source voxels' points are expressed in the prior
-    frame (after ``T_prior``), so ``T_correction`` aligns them with the target voxels.
-    """
-
-    T_target_from_source: np.ndarray
-    T_correction: np.ndarray
-    inlier_ratio: float
-    num_correspondences: int
-    correspondences: np.ndarray
-    inliers: np.ndarray
-    source_voxels: Voxels | None
-    target_voxels: Voxels | None
-    runtime_s: float
-    ok: bool
-    reason: str = ""
-    timings: dict[str, float] = field(default_factory=dict)
-    # Forward-backward check (``register_many(check_cycle=True)``): how far the forward correction
-    # composed with the target->source one is from identity; NaN when not checked.
-    cycle_error_m: float = float("nan")
-    cycle_error_deg: float = float("nan")
-    ransac_iterations: int = 0  # samples RANSAC drew for the forward pose
-    # The forward RANSAC's rival-pose support over the chosen pose's (``SolverResult.ambiguity``;
-    # NaN in 3-D) and the rival poses as full poses (``SolverResult.T_rivals``, prior included).
-    ambiguity: float = float("nan")
-    T_rivals_target_from_source: tuple[np.ndarray, ...] = ()
-    # Of registrar.views' views, how many do not agree with the kept pose (a failed view counts):
-    # a pose all views agree on is rarely a slide (docs/RESULTS.md, 2026-12-25); 0 with one view.
-    views_disagreeing: int = 0
-
-    @property
-    def num_inliers(self) -> int:
-        return int(self.inliers.sum())
-
 
 # Scans a ``Registrar.from_checkpoint`` keeps features of: a stream reuses the previous scan's.
 STREAM_CACHE = 2
@@ -103,23 +65,6 @@ class _Correction:
     t_match: float
     t_solve: float
     disagreeing: int = 0  # registrar.views: views that do not agree with this pose
-
-
-def failed_registration(T_prior: np.ndarray, reason: str, runtime_s: float = 0.0) -> Registration:
-    """A failed result that keeps the prior as its pose (callers must check ``ok``)."""
-    return Registration(
-        T_target_from_source=T_prior.copy(),
-        T_correction=np.eye(4),
-        inlier_ratio=0.0,
-        num_correspondences=0,
-        correspondences=np.zeros((0, 2), np.int64),
-        inliers=np.zeros(0, bool),
-        source_voxels=None,
-        target_voxels=None,
-        runtime_s=runtime_s,
-        ok=False,
-        reason=reason,
-    )
 
 
 class Registrar:
@@ -323,9 +268,9 @@ class Registrar:
         solved: Iterator[_Correction],
     ) -> list[_Correction]:
         """Each pair's forward correction: its one view's, or, of its views, the agreed one
-        (``_agreed_views``) with the inlier-weighted mean pose of the views agreeing with it; that
-        view's voxels then replace the pair's source in ``jobs``. The matching and solving times
-        are the sums over the views."""
+        (``views.agreed_views``) with the mean pose of the views agreeing with it
+        (``views.kept_pose``); that view's voxels then replace the pair's source in ``jobs``. The
+        matching and solving times are the sums over the views."""
         fwd: list[_Correction] = []
         for k, views in enumerate(sources):
             tries = [next(solved) for _ in views]
@@ -336,11 +281,11 @@ class Registrar:
                     int(self._inliers(v, tv, t.correspondences, t.T).sum())
                     for (v, _), t in zip(views, tries)
                 ]
-                agreed = self._agreed_views(tries, counts)
-                best = agreed[0]
-                # Each view's pose carries its own matching noise; the agreeing views' mean
-                # halves the near misses at 0.5-0.7 m (docs/RESULTS.md, 2026-12-25).
-                T = mean_pose([tries[j].T for j in agreed], [max(1, counts[j]) for j in agreed])
+                poses = [t.T for t in tries]
+                agreed = agreed_views(
+                    poses, [t.result.ok for t in tries], counts, self.cfg.registrar
+                )
+                best, T = agreed[0], kept_pose(poses, counts, agreed)
             jobs[k] = (p, views[best][0], tv, views[best][1], ft)
             fwd.append(
                 replace(
@@ -358,32 +303,6 @@ class Registrar:
         dim = self.cfg.voxel.dim
         moved = sv.points[corr[:, 0]] @ T[:dim, :dim].T + T[:dim, 3]
         return np.linalg.norm(moved - tv.points[corr[:, 1]], axis=1) < self.inlier_threshold
-
-    def _agreed_views(self, views: Sequence[_Correction], inliers: Sequence[int]) -> list[int]:
-        """The view whose pose most of the solved views agree with (within
-        ``registrar.view_agreement_m`` / ``_deg``), then the one whose agreeing views hold the
-        most ``inliers`` (each view's own count), followed by the others agreeing with it; the
-        unturned source ([0]) when no view solved."""
-        gate = self.cfg.registrar
-
-        def agree(a: _Correction, b: _Correction) -> bool:
-            return (
-                b.result.ok
-                and translation_error(a.T, b.T) < gate.view_agreement_m
-                and rotation_error_deg(a.T, b.T) < gate.view_agreement_deg
-            )
-
-        def support(v: _Correction) -> tuple[int, int]:
-            if not v.result.ok:
-                return (-1, 0)
-            agreeing = [n for w, n in zip(views, inliers) if agree(v, w)]
-            return len(agreeing), sum(agreeing)
-
-        scores = [support(v) for v in views]
-        best = max(range(len(views)), key=scores.__getitem__)
-        if not views[best].result.ok:
-            return [best]
-        return [best] + [j for j, w in enumerate(views) if j != best and agree(views[best], w)]
 
     def _corrections(
         self,

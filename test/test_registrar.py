@@ -325,8 +325,15 @@ def _solved(T: np.ndarray, inliers: int, ok: bool = True):
     ), inliers
 
 
+def _agreed_all(reg: Registrar, views: list) -> list[int]:
+    from direg_core.views import agreed_views
+
+    poses, ok = [v.T for v, _ in views], [v.result.ok for v, _ in views]
+    return agreed_views(poses, ok, [n for _, n in views], reg.cfg.registrar)
+
+
 def _agreed(reg: Registrar, views: list) -> int:
-    return reg._agreed_views([v for v, _ in views], [n for _, n in views])[0]
+    return _agreed_all(reg, views)[0]
 
 
 def test_the_pose_most_views_agree_on_wins_then_the_most_inliers():
@@ -354,7 +361,7 @@ def test_the_kept_pose_is_the_inlier_weighted_mean_of_the_agreeing_views():
     near = truth @ se2(0.3, 0.0, np.radians(0.6))
     views = [_solved(slide, 40), _solved(near, 10), _solved(truth, 30)]
     # the truth and the near pose agree with each other (same support): either stands first
-    assert sorted(reg._agreed_views([v for v, _ in views], [n for _, n in views])) == [1, 2]
+    assert sorted(_agreed_all(reg, views)) == [1, 2]
     # each view's voxels: one point whose inliers the fake counts stand for
     vox = _voxels(np.zeros((1, 2)))
     jobs = [(None, vox, vox, torch.zeros(1), torch.zeros(1))]
