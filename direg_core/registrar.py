@@ -49,7 +49,7 @@ class _Cloud:
 
 @dataclass
 class _Cached(_Cloud):
-    scan: Scan | None = None
+    scan: Scan = field(kw_only=True)
     # registrar.views' turned views of the scan in its own frame, by (j, views)
     turned: dict[tuple[int, int], _Cloud] = field(default_factory=dict)
 

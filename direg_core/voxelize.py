@@ -112,12 +112,13 @@ def rotated_source_views(
     view's correspondences, and so its pose, are in one frame. ``turned(scan, j, views)``: view
     j voxelised in the scan's own frame (default ``turned_view``), for the ``"own"`` source frame,
     where a view does not depend on the pair."""
+    own = turned or (lambda scan, j, n: turned_view(scan, cfg, j, n))
     out = []
     for j in range(1, views):
         if source_frame == "prior":
             vox = voxelize_scan(pair.source, cfg, pair.T_prior @ _turn(j, views))
         else:
-            vox = (turned or (lambda s, k, n: turned_view(s, cfg, k, n)))(pair.source, j, views)
+            vox = own(pair.source, j, views)
         moved = apply(pair.T_prior, pair.source.points[vox.kept])[:, : cfg.dim]
         out.append(replace(vox, points=moved))
     return out
