@@ -167,6 +167,27 @@ def test_a_labeller_process_labels_exactly_as_a_thread(tmp_path: Path) -> None:
     assert not multiprocessing.active_children()  # no worker outlives fit
 
 
+def test_a_labeller_process_follows_the_teacher_of_the_sparse_network(tmp_path: Path) -> None:
+    """The ResUNet folds each BatchNorm into its conv in eval mode, cached by the tensors'
+    version counters, which a write from the trainer's process does not move in the labeller's:
+    the labeller process must drop the folds each step, or it labels with its first teacher."""
+    from direg_core.model import build_model
+
+    # A large step rate moves the teacher far in a few steps, so stale folds change its matches.
+    cfg = _cfg(max_steps=6, overlap_teacher=True, lr=2.0, ema_start=0.5)
+    # a small ResUNet: the folds matter, not the width
+    cfg.model.encoder_channels, cfg.model.decoder_channels = [8, 8, 8, 8], [8, 8, 8, 8]
+    runs = {}
+    for w in ("thread", "process"):
+        cfg.train.overlap_worker = w
+        torch.manual_seed(0)
+        runs[w] = _trainer(cfg, tmp_path / w, model=build_model(cfg))
+        runs[w].fit(progress=False)
+    for part in ("student", "teacher"):
+        a, b = _state(getattr(runs["thread"], part)), _state(getattr(runs["process"], part))
+        assert all(torch.equal(a[k], b[k]) for k in a), part
+
+
 def test_a_ctrl_c_while_the_labeller_process_starts_does_not_kill_it(tmp_path: Path) -> None:
     """Ctrl-C reaches the whole process group; in its first seconds the spawned labeller is
     still importing torch, before it can ignore SIGINT itself."""

@@ -101,12 +101,12 @@ def _cfg(mode: str = "direg", **train) -> DiregConfig:
 
 def _trainer(cfg: DiregConfig, out: Path, pairs=None, val=None, **kw) -> Trainer:
     torch.manual_seed(0)
+    kw.setdefault("model", TinyNet())
     return Trainer(
         cfg,
         pairs if pairs is not None else _pairs(6, 1),
         val if val is not None else _pairs(2, 2),
         out,
-        model=TinyNet(),
         **kw,
     )
 
@@ -292,6 +292,32 @@ def test_ambiguity_gate_drops_pairs_with_a_rival_pose(tmp_path: Path) -> None:
     s0 = _state(loose.student)
     loose.fit(progress=False)  # ambiguity < 1 for most of the toy pairs: training goes on
     assert any(not torch.equal(v, s0[k]) for k, v in loose.student.state_dict().items())
+
+
+def test_teacher_views_register_turned_sources_and_rank_their_labels(
+    tmp_path: Path,
+) -> None:
+    from direg_core.registrar import Registrar
+
+    views: list[int] = []
+
+    class Disputed(Registrar):
+        def register_many(self, pairs, voxels=None, check_cycle=False, **kw):
+            views.append(self.cfg.registrar.views)
+            regs = super().register_many(pairs, voxels, check_cycle, **kw)
+            for r in regs:
+                r.views_disagreeing = 2  # neither turned view agrees with the kept pose
+            return regs
+
+    cfg = _cfg(max_steps=2, teacher_views=3, label_max_disagreeing_views=1)
+    tr = _trainer(cfg, tmp_path, registrar_factory=Disputed)
+    s0 = _state(tr.student)
+    tr.fit(progress=False)
+    assert views and set(views) == {3}  # the teacher's views, not registrar.views (1)
+    rec = [r for r in tr.log.read() if r["kind"] == "train"][-1]
+    assert rec["views_agree_labels"] == 0.0 and rec["usable_labels"] > 0
+    # second choices only, and still a batch: training goes on
+    assert any(not torch.equal(v, s0[k]) for k, v in tr.student.state_dict().items())
 
 
 @pytest.mark.parametrize("mode", ["direg", "teacher_aug"])

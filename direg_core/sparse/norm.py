@@ -49,6 +49,11 @@ class BatchNorm(nn.Module):
             self._folded = (key, w, shift)
         return w, shift
 
+    def forget_folded(self) -> None:
+        """Drop the cached fold: a tensor changed where its version counter cannot show it
+        (another process wrote it in shared memory, ``forget_folded_weights``)."""
+        self._folded = None
+
     def forward(self, x: SparseTensor) -> SparseTensor:
         if self.training and len(x.cache.norm_groups) > 1:
             parts = x.feats.split(x.cache.group_rows(x.stride))
@@ -64,6 +69,15 @@ class BatchNorm(nn.Module):
                 feats, bn.running_mean, bn.running_var, bn.weight, bn.bias, False, 0.0, bn.eps
             )
         return self.bn(feats)
+
+
+def forget_folded_weights(model: nn.Module) -> None:
+    """Every BatchNorm of ``model`` folds afresh at its next eval forward. A tensor's version
+    counter counts only this process's writes: a labelling process whose shared-memory teacher
+    the trainer rewrites would otherwise keep folding its first weights for the whole run."""
+    for m in model.modules():
+        if isinstance(m, BatchNorm):
+            m.forget_folded()
 
 
 class ReLU(nn.Module):

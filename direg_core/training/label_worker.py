@@ -27,6 +27,7 @@ import torch
 from torch import nn
 
 from direg_core.errors import DiregInputError
+from direg_core.sparse.norm import forget_folded_weights
 from direg_core.threads import POOL_VARIABLES, limit_threads
 from direg_core.training.labelling import LabellerSpec
 
@@ -179,6 +180,8 @@ def _serve(conn: Connection, spec: LabellerSpec, model: nn.Module, threads: int)
             return
         if step is None:
             return
+        # The trainer rewrote the teacher in shared memory since the last step.
+        forget_folded_weights(model)
         try:
             reply: tuple = ("ok", labeller(step, registrar), "")
         except Exception as e:  # noqa: BLE001 - every error goes back to the trainer
