@@ -256,6 +256,12 @@ class TrainConfig:
     # runs with an "own"-frame teacher scored 88.8 / 88.6 % on the 500 held-out pairs against
     # 90.7 ± 0.8 %, docs/RESULTS.md 2026-12-24 (sixth)).
     teacher_source_frame: Literal["own", "prior"] = "prior"
+    # The teacher's registrar.views (1: each source once, as the paper). With more, labels that
+    # more than label_max_disagreeing_views views disagree with are second choices: they train
+    # only where the step's pool has too few others (the views seldom agree on a slide along
+    # periodic posts; as a hard gate it left an early teacher 2 pairs per step and no progress).
+    teacher_views: int = 1
+    label_max_disagreeing_views: int = 1
     # Label step t + 1 on a second thread (core) while the student trains on step t: its teacher
     # is one EMA update older than the sequential trainer's (direg, teacher_aug; see
     # training/overlap.py). False: the paper's order. On 2 cores it trains 2.2x the steps.
@@ -544,13 +550,17 @@ def without_prior(r: RansacConfig) -> RansacConfig:
 def teacher_config(cfg: DiregConfig) -> DiregConfig:
     """The config the teacher registers with: ``cfg`` with ``matching.top_k``,
     ``ransac.refine_thresholds`` and ``registrar.source_frame`` taken from
-    ``train.teacher_top_k`` / ``teacher_refine_thresholds`` / ``teacher_source_frame``, and
-    one view of each source (``registrar.views`` is for inference)."""
+    ``train.teacher_top_k`` / ``teacher_refine_thresholds`` / ``teacher_source_frame`` /
+    ``teacher_views`` (``registrar.views`` is for inference)."""
     return replace(
         cfg,
         matching=replace(cfg.matching, top_k=cfg.train.teacher_top_k),
         ransac=replace(cfg.ransac, refine_thresholds=list(cfg.train.teacher_refine_thresholds)),
-        registrar=replace(cfg.registrar, source_frame=cfg.train.teacher_source_frame, views=1),
+        registrar=replace(
+            cfg.registrar,
+            source_frame=cfg.train.teacher_source_frame,
+            views=cfg.train.teacher_views,
+        ),
     )
 
 

@@ -83,6 +83,15 @@ def validate(cfg: DiregConfig) -> None:
             "train.label_max_ambiguity must be in [0, 1] (0: off), got "
             f"{cfg.train.label_max_ambiguity}"
         )
+    if cfg.train.teacher_views < 1:
+        raise ConfigError(
+            f"train.teacher_views must be >= 1 (1: each source once), got {cfg.train.teacher_views}"
+        )
+    if cfg.train.label_max_disagreeing_views < 0:
+        raise ConfigError(
+            "train.label_max_disagreeing_views must be >= 0 (0: every view agrees), got "
+            f"{cfg.train.label_max_disagreeing_views}"
+        )
     if not 0 <= cfg.registrar.max_ambiguity <= 1:
         raise ConfigError(
             f"registrar.max_ambiguity must be in [0, 1] (0: off), got {cfg.registrar.max_ambiguity}"

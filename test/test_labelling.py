@@ -44,3 +44,21 @@ def test_accept_all_keeps_the_first_batch_whatever_its_labels():
         idx, 8, True, lambda c: (list(c), [PoseLabel(np.eye(3), usable=False) for _ in c])
     )
     assert [int(i) for i, _ in kept] == list(range(8)) and len(made) == 8
+
+
+def test_second_choices_fill_the_batch_only_where_the_pool_has_too_few_first_choices():
+    def pool(preferred):
+        def label_chunk(chunk):
+            return [int(i) for i in chunk], [
+                PoseLabel(np.eye(3), preferred=preferred[int(i)]) for i in chunk
+            ]
+
+        return label_chunk
+
+    idx = np.arange(24)
+    late = [i % 4 != 0 for i in range(24)]  # three in four first choices: the batch fills
+    kept, made = first_usable(idx, 8, False, pool(late))
+    assert [i for i, _ in kept] == [i for i in range(24) if late[i]][:8] and len(made) < 24
+    early = [i in (5, 17) for i in range(24)]  # two first choices in the whole pool
+    kept, made = first_usable(idx, 8, False, pool(early))
+    assert [i for i, _ in kept] == [5, 17, 0, 1, 2, 3, 4, 6] and len(made) == 24

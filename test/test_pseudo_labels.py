@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -17,6 +19,8 @@ from direg_core.training.pseudo_labels import (
     map_pose_from_augmented,
     map_pose_to_augmented,
     positive_pairs,
+    prefer_agreeing_views,
+    registration_labels,
     rival_negatives,
 )
 from direg_core.transforms import apply, from_rt, invert, rotation_about_axis, se2
@@ -143,6 +147,17 @@ def test_ambiguity_gate() -> None:
     skipped = PoseLabel(se2(0, 0, 0), 0.2, ambiguity=0.9)  # the teacher skipped its cycle check
     both = gate_label(skipped, 0.0, 1.0, 2.0, max_ambiguity=0.8)
     assert not both.usable and "forward-backward" not in both.reason and "ambiguity" in both.reason
+
+
+def test_labels_the_teachers_views_disagree_on_are_second_choices() -> None:
+    from direg_core.registration import failed_registration
+
+    lab = PoseLabel(se2(1, 2, 0.3), 0.2, views_disagreeing=2)
+    assert not prefer_agreeing_views(lab, 1).preferred and prefer_agreeing_views(lab, 1).usable
+    assert prefer_agreeing_views(lab, 2).preferred
+    assert prefer_agreeing_views(PoseLabel(se2(1, 2, 0.3), 0.2), 0).preferred  # one view
+    reg = replace(failed_registration(np.eye(4), "x"), ok=True, views_disagreeing=1)
+    assert registration_labels([reg])[0].views_disagreeing == 1
 
 
 def test_rival_negatives_pair_each_post_with_its_neighbour() -> None:

@@ -416,6 +416,12 @@ def test_turned_views_register_a_pair_with_one_forward_and_the_teacher_sees_one_
     assert out.ok and np.allclose(out.T_target_from_source[:2, 3], [10.0, 0.0], atol=0.05)
     assert forwarded == [4]  # source, target and two turned sources in one batch
     assert out.source_voxels is not None and len(out.correspondences) == len(out.source_voxels)
-    assert teacher_config(reg.cfg).registrar.views == 1
+    assert teacher_config(reg.cfg).registrar.views == 1  # train.teacher_views, not views
+    reg.cfg.train.teacher_views = 3
+    assert teacher_config(reg.cfg).registrar.views == 3
     with pytest.raises(ConfigError, match="registrar.views must be >= 1"):
         with_overrides(DiregConfig(), {"registrar.views": 0})
+    with pytest.raises(ConfigError, match="train.teacher_views must be >= 1"):
+        with_overrides(DiregConfig(), {"train.teacher_views": 0})
+    with pytest.raises(ConfigError, match="train.label_max_disagreeing_views must be >= 0"):
+        with_overrides(DiregConfig(), {"train.label_max_disagreeing_views": -1})

@@ -48,20 +48,25 @@ from direg_core.training.checkpoint import load_model_for_inference
 from direg_core.training.pseudo_labels import positive_pairs
 from direg_core.transforms import apply, invert
 
-# (name, min inlier ratio, max cycle m, max cycle deg, max ambiguity)
+# (name, min inlier ratio, max cycle m, max cycle deg, max ambiguity, max disagreeing views or
+# -1 for off; with train.teacher_views 1 no view disagrees)
 GATES = [
-    ("none", 0.0, 0.0, 0.0, 0.0),
-    ("inlier ratio >= 0.05", 0.05, 0.0, 0.0, 0.0),
-    ("forward-backward 2 m / 3 deg", 0.0, 2.0, 3.0, 0.0),
-    ("forward-backward 1 m / 2 deg", 0.0, 1.0, 2.0, 0.0),
-    ("ambiguity < 0.8", 0.0, 0.0, 0.0, 0.8),
-    ("forward-backward 1 m / 2 deg + ambiguity < 0.8", 0.0, 1.0, 2.0, 0.8),
-    ("forward-backward 1 m / 2 deg + ambiguity < 0.7", 0.0, 1.0, 2.0, 0.7),
+    ("none", 0.0, 0.0, 0.0, 0.0, -1),
+    ("inlier ratio >= 0.05", 0.05, 0.0, 0.0, 0.0, -1),
+    ("forward-backward 2 m / 3 deg", 0.0, 2.0, 3.0, 0.0, -1),
+    ("forward-backward 1 m / 2 deg (the default)", 0.0, 1.0, 2.0, 0.0, -1),
+    ("ambiguity < 0.8", 0.0, 0.0, 0.0, 0.8, -1),
+    ("forward-backward 1 m / 2 deg + ambiguity < 0.8", 0.0, 1.0, 2.0, 0.8, -1),
+    ("forward-backward 1 m / 2 deg + ambiguity < 0.7", 0.0, 1.0, 2.0, 0.7, -1),
+    ("views agree", 0.0, 0.0, 0.0, 0.0, 0),
+    ("forward-backward 1 m / 2 deg + at most 1 view disagrees", 0.0, 1.0, 2.0, 0.0, 1),
+    ("forward-backward 1 m / 2 deg + views agree", 0.0, 1.0, 2.0, 0.0, 0),
 ]
 
 
 def label_records(registrar: Registrar, pairs: list, batch: int, tau2: float) -> np.ndarray:
-    """Per pair: (RTE, RRE, inlier ratio, cycle m, cycle deg, positive precision, ambiguity)."""
+    """Per pair: (RTE, RRE, inlier ratio, cycle m, cycle deg, positive precision, ambiguity,
+    views disagreeing)."""
     rows = []
     for s in tqdm(range(0, len(pairs), batch), desc="labels", leave=False):
         chunk = pairs[s : s + batch]
@@ -84,6 +89,7 @@ def label_records(registrar: Registrar, pairs: list, batch: int, tau2: float) ->
                     r.cycle_error_deg,
                     prec,
                     r.ambiguity,
+                    r.views_disagreeing,
                 )
             )
     return np.array(rows, float)
@@ -95,7 +101,7 @@ def gate_rows(
     right = (a[:, 0] < rte_thr) & (a[:, 1] < rre_thr)
     near = (a[:, 0] < 3 * rte_thr) & (a[:, 1] < 3 * rre_thr) & ~right
     out = {}
-    for name, ratio, cyc_m, cyc_deg, amb in GATES:
+    for name, ratio, cyc_m, cyc_deg, amb, views in GATES:
         keep = np.ones(len(a), bool)
         if ratio > 0:
             keep &= a[:, 2] >= ratio
@@ -103,6 +109,8 @@ def gate_rows(
             keep &= (a[:, 3] <= cyc_m) & (a[:, 4] <= cyc_deg)
         if amb > 0:
             keep &= a[:, 6] < amb
+        if views >= 0:
+            keep &= a[:, 7] <= views
         k = max(int(keep.sum()), 1)
         row = {
             "kept (%)": 100 * keep.mean(),
@@ -146,7 +154,9 @@ def main() -> None:
     steps: dict[str, int | None] = {"untrained": 0}
     for ck in args.checkpoint:
         c, net = load_model_for_inference(ck)  # keyed by the path: run folders share names
-        models[str(ck)] = (replace(c, matching=cfg.matching, ransac=cfg.ransac), net)
+        # the checkpoint's network and voxels, the teacher's matching, solver and views
+        teach = replace(c, matching=cfg.matching, ransac=cfg.ransac, registrar=cfg.registrar)
+        models[str(ck)] = (teach, net)
         steps[str(ck)] = checkpoint_step(ck)
     rows: dict[str, dict] = {}
     for name, (c, net) in models.items():

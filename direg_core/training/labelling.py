@@ -61,10 +61,12 @@ def first_usable(
     label_chunk: Callable[[np.ndarray], tuple[list[T], list[pl.PoseLabel]]],
 ) -> tuple[list[tuple[T, pl.PoseLabel]], list[pl.PoseLabel]]:
     """Label ``idx`` in order, a chunk at a time (``next_chunk_size``), until ``batch`` of them
-    are usable (or any, with ``accept_all``): the kept (item, label) pairs and every label made.
-    The same pairs as labelling all of ``idx`` and keeping the first usable ones, for less
-    teacher time."""
+    are usable and preferred (or any, with ``accept_all``): the kept (item, label) pairs and
+    every label made. Where all of ``idx`` gives fewer, its usable second choices
+    (``PoseLabel.preferred`` False) fill the batch in order. The same pairs as labelling all of
+    ``idx`` and keeping the first ones, for less teacher time."""
     kept: list[tuple[T, pl.PoseLabel]] = []
+    spare: list[tuple[T, pl.PoseLabel]] = []
     made: list[pl.PoseLabel] = []
     start = usable = 0
     while start < len(idx) and len(kept) < batch:
@@ -72,11 +74,14 @@ def first_usable(
         items, labels = label_chunk(idx[start : start + size])
         start += size
         made += labels
-        usable += sum(lab.usable for lab in labels)
+        usable += sum(lab.usable and lab.preferred for lab in labels)
         for item, lab in zip(items, labels, strict=True):
-            if (lab.usable or accept_all) and len(kept) < batch:
-                kept.append((item, lab))
-    return kept, made
+            if accept_all or (lab.usable and lab.preferred):
+                if len(kept) < batch:
+                    kept.append((item, lab))
+            elif lab.usable:
+                spare.append((item, lab))
+    return kept + spare[: batch - len(kept)], made
 
 
 class StepLabeller:
@@ -145,7 +150,7 @@ class StepLabeller:
                 else np.zeros((0, 2), np.int64)
                 for s, lab in zip(students, labels)
             ]
-        stats.record_labels(candidates, labels, positives)
+        stats.record_labels(candidates, labels, positives, tc.teacher_views > 1)
         if tc.rival_negatives and negatives:  # none when the pool kept no pair
             stats.values["rival_negatives_per_pair"] = float(np.mean([len(n) for n in negatives]))
         return LabelledBatch(students, positives, negatives, rng, stats)
@@ -202,12 +207,15 @@ class StepLabeller:
                 labels = pl.registration_labels(regs)
         stats.add_registrations(regs)
         return [
-            pl.gate_label(
-                lab,
-                tc.min_label_inlier_ratio,
-                tc.label_max_cycle_m,
-                tc.label_max_cycle_deg,
-                tc.label_max_ambiguity,
+            pl.prefer_agreeing_views(
+                pl.gate_label(
+                    lab,
+                    tc.min_label_inlier_ratio,
+                    tc.label_max_cycle_m,
+                    tc.label_max_cycle_deg,
+                    tc.label_max_ambiguity,
+                ),
+                tc.label_max_disagreeing_views,
             )
             for lab in labels
         ]

@@ -122,11 +122,20 @@ class StepStats:
             )
 
     def record_labels(
-        self, candidates: Sequence[Any], labels: Sequence[Any], positives: Sequence[Any]
+        self,
+        candidates: Sequence[Any],
+        labels: Sequence[Any],
+        positives: Sequence[Any],
+        views: bool = False,
     ) -> None:
-        """Label statistics: the usable fraction of the ``candidates`` the label source labelled;
-        the inlier ratio and positives per pair of the ``labels`` kept for the student."""
+        """Label statistics: the usable fraction of the ``candidates`` the label source labelled
+        (``views``: also the fraction usable and preferred by the teacher's views); the inlier
+        ratio and positives per pair of the ``labels`` kept for the student."""
         self.values["usable_labels"] = float(np.mean([lab.usable for lab in candidates]))
+        if views and candidates:
+            self.values["views_agree_labels"] = float(
+                np.mean([lab.usable and lab.preferred for lab in candidates])
+            )
         if labels:
             self.values["label_inlier_ratio"] = float(np.mean([lab.inlier_ratio for lab in labels]))
             self.values["positives_per_pair"] = float(np.mean([len(p) for p in positives]))

@@ -48,6 +48,10 @@ class PoseLabel:
     cycle_error_deg: float = float("nan")
     ambiguity: float = float("nan")
     T_rivals: tuple[np.ndarray, ...] = ()
+    views_disagreeing: int = 0  # the teacher's views that disagree with the pose (teacher_views)
+    # False: a second choice, trained only where the step's pool has too few first choices
+    # (``prefer_agreeing_views``, ``labelling.first_usable``).
+    preferred: bool = True
 
 
 def gate_label(
@@ -82,6 +86,14 @@ def gate_label(
     if why:
         return replace(label, usable=False, reason="; ".join(why))
     return label
+
+
+def prefer_agreeing_views(label: PoseLabel, max_disagreeing: int) -> PoseLabel:
+    """``label`` as a second choice where more than ``max_disagreeing`` of the teacher's views
+    disagree with it (none do with one view)."""
+    if label.views_disagreeing <= max_disagreeing:
+        return label
+    return replace(label, preferred=False)
 
 
 def gate_fitness(label: PoseLabel, fitness: float, min_fitness: float) -> PoseLabel:
@@ -226,6 +238,7 @@ def registration_labels(regs: Sequence[Any]) -> list[PoseLabel]:
             float(r.cycle_error_deg),
             float(r.ambiguity),
             r.T_rivals_target_from_source,
+            int(r.views_disagreeing),
         )
         for r in regs
     ]
