@@ -7,8 +7,10 @@ the RR thresholds (0.5 m, 1 deg), a *near miss* within 1.5 m / 3 deg, else *wron
 precision is the fraction of its positives (pairs within tau_2 under the pseudo-pose) that are
 within tau_2 under the true pose too. Then, for each gate (none, the inlier-ratio gate
 ``train.min_label_inlier_ratio``, the forward-backward gate ``train.label_max_cycle_m/_deg``,
-the ambiguity gate ``train.label_max_ambiguity`` alone and with the forward-backward one),
-the fraction of labels it keeps and their quality.
+the ambiguity gate ``train.label_max_ambiguity`` alone and with the forward-backward one, and
+the teacher's views: with ``--set train.teacher_views=3``, the labels that at most 1 or none of the
+views disagree with, ``train.label_max_disagreeing_views``), the fraction of labels it keeps and
+their quality.
 
 The config is ``--config`` (default: the built-in defaults; ``--config paper``: the paper's
 settings) with ``--set`` overrides.
