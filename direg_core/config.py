@@ -258,8 +258,9 @@ class TrainConfig:
     teacher_source_frame: Literal["own", "prior"] = "prior"
     # The teacher's registrar.views (1: each source once, as the paper). With more, labels that
     # more than label_max_disagreeing_views views disagree with are second choices: they train
-    # only where the step's pool has too few others (the views seldom agree on a slide along
-    # periodic posts; as a hard gate it left an early teacher 2 pairs per step and no progress).
+    # only where the step's pool has too few others (a hard gate would starve an early teacher).
+    # 3 views: wrong labels 8.1 -> 1.1 % of the first choices, but the run scored 90.6 / 93.4 %
+    # held out (1 / 3 inference views) against 92.4 / 95.8 (docs/RESULTS.md, 2026-12-25, third).
     teacher_views: int = 1
     label_max_disagreeing_views: int = 1
     # Label step t + 1 on a second thread (core) while the student trains on step t: its teacher
