@@ -315,7 +315,7 @@ def test_teacher_views_register_turned_sources_and_rank_their_labels(
     tr.fit(progress=False)
     assert views and set(views) == {3}  # the teacher's views, not registrar.views (1)
     rec = [r for r in tr.log.read() if r["kind"] == "train"][-1]
-    assert rec["views_agree_labels"] == 0.0 and rec["usable_labels"] > 0
+    assert rec["preferred_labels"] == 0.0 and rec["usable_labels"] > 0
     # second choices only, and still a batch: training goes on
     assert any(not torch.equal(v, s0[k]) for k, v in tr.student.state_dict().items())
 

@@ -129,11 +129,12 @@ class StepStats:
         views: bool = False,
     ) -> None:
         """Label statistics: the usable fraction of the ``candidates`` the label source labelled
-        (``views``: also the fraction usable and preferred by the teacher's views); the inlier
-        ratio and positives per pair of the ``labels`` kept for the student."""
+        (``views``: also ``preferred_labels``, the fraction usable and first choices by the
+        teacher's views); the inlier ratio and positives per pair of the ``labels`` kept for the
+        student."""
         self.values["usable_labels"] = float(np.mean([lab.usable for lab in candidates]))
         if views and candidates:
-            self.values["views_agree_labels"] = float(
+            self.values["preferred_labels"] = float(
                 np.mean([lab.usable and lab.preferred for lab in candidates])
             )
         if labels:
