@@ -260,7 +260,8 @@ class TrainConfig:
     # more than label_max_disagreeing_views views disagree with are second choices: they train
     # only where the step's pool has too few others (a hard gate would starve an early teacher).
     # 3 views: wrong labels 8.1 -> 1.1 % of the first choices, but the run scored 90.6 / 93.4 %
-    # held out (1 / 3 inference views) against 92.4 / 95.8 (docs/RESULTS.md, 2026-12-25, third).
+    # held out (1 / 3 inference views), one-view teachers 91.2-92.4 / 92.8-95.8 (docs/RESULTS.md,
+    # 2026-12-25, third).
     teacher_views: int = 1
     label_max_disagreeing_views: int = 1
     # Label step t + 1 on a second thread (core) while the student trains on step t: its teacher
