@@ -309,7 +309,8 @@ def test_teacher_views_register_turned_sources_and_rank_their_labels(
                 r.views_disagreeing = 2  # neither turned view agrees with the kept pose
             return regs
 
-    cfg = _cfg(max_steps=2, teacher_views=3, label_max_disagreeing_views=1)
+    # A pool of two batches: with one (the paper's) every label is kept, second choices or not.
+    cfg = _cfg(max_steps=2, teacher_views=3, label_max_disagreeing_views=1, label_pool=2)
     tr = _trainer(cfg, tmp_path, registrar_factory=Disputed)
     s0 = _state(tr.student)
     tr.fit(progress=False)
