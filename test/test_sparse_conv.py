@@ -332,3 +332,39 @@ def test_smaller_kernel_map_from_a_larger_one_equals_its_own(dim: int) -> None:
     for derived, own in zip(maps(True), maps(False)):
         assert derived.counts == own.counts and derived.identity == own.identity
         assert torch.equal(derived.in_idx, own.in_idx) and torch.equal(derived.out_idx, own.out_idx)
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_inference_path_equals_the_autograd_path(dim: int, method: str) -> None:
+    """Without grad a conv skips its autograd node and adds the bias inside its first GEMM: the
+    same outputs as with grad, for submanifold, strided, transposed and 1x1 convs, with a bias
+    and with a folded (weight, bias) passed in."""
+    torch.manual_seed(3)
+    n = 12 if dim == 2 else 8
+    mask = _grid(dim, n, 2, 0.35, seed=30 + dim)
+    coords = torch.cat([mask.nonzero()[:, :1], mask.nonzero()[:, 1:] + SHIFT], 1)
+    x = SparseTensor(coords, torch.randn(len(coords), 6, dtype=torch.float64))
+    convs = [
+        SparseConv(6, 5, 3, dim=dim, bias=True, method=method),
+        SparseConv(5, 4, 3, stride=2, dim=dim, bias=True, method=method),
+        SparseConv(4, 3, 3, stride=2, dim=dim, transposed=True, bias=True, method=method),
+        SparseConv(3, 2, 1, dim=dim, bias=True, method=method),
+    ]
+    convs = [c.double() for c in convs]
+
+    def chain(folded: bool) -> list[torch.Tensor]:
+        out, feats = x, []
+        for c in convs:
+            params = (c.weight * 0.5, c.bias + 1.0) if folded else None
+            out = c(out, params)
+            feats.append(out.feats)
+        return feats
+
+    for folded in (False, True):
+        with torch.enable_grad():
+            ref = chain(folded)
+        assert all(r.requires_grad for r in ref)  # the weights are parameters: autograd ran
+        with torch.inference_mode():
+            got = chain(folded)
+        for g, r in zip(got, ref):
+            torch.testing.assert_close(g, r.detach(), rtol=1e-12, atol=1e-12)

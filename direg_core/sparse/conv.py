@@ -31,19 +31,23 @@ from direg_core.sparse.tensor import SparseTensor
 _RUN_PAIRS = 1 << 16
 
 
-def _forward(feats: Tensor, weight: Tensor, kmap: KernelMap) -> Tensor:
-    """out[o] = sum over taps k and pairs (i, o) of feats[i] @ weight[k]."""
+def _forward(feats: Tensor, weight: Tensor, kmap: KernelMap, bias: Tensor | None = None) -> Tensor:
+    """out[o] = bias + sum over taps k and pairs (i, o) of feats[i] @ weight[k]."""
     if kmap.identity is not None:
         # The centre tap of a submanifold conv touches every row once, in order: a plain matmul
-        # that also initialises the output (no zero fill, no scatter).
-        out = feats @ weight[kmap.identity]
-    else:
+        # that also initialises the output (no zero fill, no scatter), the bias added in the GEMM.
+        w = weight[kmap.identity]
+        out = feats @ w if bias is None else torch.addmm(bias, feats, w)
+    elif bias is None:
         out = feats.new_zeros((kmap.n_out, weight.shape[2]))
+    else:
+        out = bias.expand(kmap.n_out, weight.shape[2]).clone()
+    taps = weight.unbind(0)  # views made once: per-op overhead sets a small cloud's time
     for run in kmap.chunks(_RUN_PAIRS):
         rows = feats.index_select(0, run.in_idx)
         y = rows.new_empty((rows.shape[0], weight.shape[2]))
-        for k, a, b in run.taps:
-            torch.mm(rows[a:b], weight[k], out=y[a:b])
+        for k, r, o in zip(run.offsets, rows.split(run.sizes), y.split(run.sizes)):
+            torch.mm(r, taps[k], out=o)
         out.index_add_(0, run.out_idx, y)  # an output row of several taps sums them
     return out
 
@@ -78,17 +82,19 @@ class _SparseConvFunction(torch.autograd.Function):
         if need_w and kmap.identity is not None:
             assert grad_w is not None  # set above when need_w
             grad_w[kmap.identity] = feats.T @ grad_out
+        taps_t = [w.T for w in weight.unbind(0)] if need_x else []
+        grad_taps = grad_w.unbind(0) if grad_w is not None else ()
         for run in kmap.chunks(_RUN_PAIRS):
             g = grad_out.index_select(0, run.out_idx)
-            rows = feats.index_select(0, run.in_idx) if need_w else None
+            g_taps = g.split(run.sizes)
+            if need_w:
+                rows = feats.index_select(0, run.in_idx)
+                for k, r, gk in zip(run.offsets, rows.split(run.sizes), g_taps):
+                    torch.mm(r.T, gk, out=grad_taps[k])
             y = g.new_empty((g.shape[0], weight.shape[1])) if need_x else None
-            for k, a, b in run.taps:
-                if rows is not None:
-                    assert grad_w is not None
-                    torch.mm(rows[a:b].T, g[a:b], out=grad_w[k])
-                if y is not None:
-                    torch.mm(g[a:b], weight[k].T, out=y[a:b])
             if y is not None:
+                for k, gk, o in zip(run.offsets, g_taps, y.split(run.sizes)):
+                    torch.mm(gk, taps_t[k], out=o)
                 assert grad_x is not None
                 grad_x.index_add_(0, run.in_idx, y)
         return grad_x, grad_w, None
@@ -145,21 +151,46 @@ def _choose_method(kmap: KernelMap, cin: int) -> str:
     return "im2col" if cin <= _IM2COL_MAX_CIN else "gather"
 
 
-def sparse_conv(feats: Tensor, weight: Tensor, kmap: KernelMap, method: str = "auto") -> Tensor:
-    """Differentiable sparse conv of (n_in, Cin) ``feats`` with (K, Cin, Cout) ``weight``.
+def _inference(
+    feats: Tensor, weight: Tensor, kmap: KernelMap, method: str, bias: Tensor | None
+) -> Tensor:
+    """The forward without an autograd node and with the bias inside the first GEMM: a radar
+    cloud's forward is per-op bound on one core (``bench.perf.latency``)."""
+    if weight.shape[0] == 1 and kmap.identity == 0:
+        return feats @ weight[0] if bias is None else torch.addmm(bias, feats, weight[0])
+    if method == "im2col":
+        cols = _columns(feats, kmap.neighbour_table())
+        w2 = weight.reshape(-1, weight.shape[2])
+        return cols @ w2 if bias is None else torch.addmm(bias, cols, w2)
+    return _forward(feats, weight, kmap, bias)
+
+
+def sparse_conv(
+    feats: Tensor,
+    weight: Tensor,
+    kmap: KernelMap,
+    method: str = "auto",
+    bias: Tensor | None = None,
+) -> Tensor:
+    """Differentiable sparse conv of (n_in, Cin) ``feats`` with (K, Cin, Cout) ``weight``, plus
+    ``bias`` (Cout) where given.
 
     ``method``: ``"gather"`` (per-tap gather -> matmul -> scatter-add), ``"im2col"`` (one gather,
     one GEMM) or ``"auto"`` (by size; both give the same result to float rounding).
     """
-    if weight.shape[0] == 1 and kmap.identity == 0:
-        return feats @ weight[0]  # 1x1 conv: plain autograd matmul
     if method == "auto":
         method = _choose_method(kmap, feats.shape[1])
-    if method == "im2col":
-        return _Im2colConvFunction.apply(feats, weight, kmap)
-    if method == "gather":
-        return _SparseConvFunction.apply(feats, weight, kmap)
-    raise DiregInputError(f"sparse_conv method must be auto, gather or im2col, got {method!r}")
+    elif method not in ("im2col", "gather"):
+        raise DiregInputError(f"sparse_conv method must be auto, gather or im2col, got {method!r}")
+    if not torch.is_grad_enabled():
+        return _inference(feats, weight, kmap, method, bias)
+    if weight.shape[0] == 1 and kmap.identity == 0:
+        out = feats @ weight[0]  # 1x1 conv: plain autograd matmul
+    elif method == "im2col":
+        out = _Im2colConvFunction.apply(feats, weight, kmap)
+    else:
+        out = _SparseConvFunction.apply(feats, weight, kmap)
+    return out if bias is None else out + bias
 
 
 class SparseConv(nn.Module):
@@ -236,9 +267,7 @@ class SparseConv(nn.Module):
         # A transposed map already runs coarse -> fine and tap k keeps weight k (ME convention),
         # so one code path serves every kind.
         weight, bias = (self.weight, self.bias) if params is None else params
-        out = sparse_conv(x.feats, weight, kmap, self.method)
-        if bias is not None:
-            out = out + bias
+        out = sparse_conv(x.feats, weight, kmap, self.method, bias)
         return SparseTensor(x.cache.coords[out_stride], out, out_stride, x.cache)
 
     def extra_repr(self) -> str:

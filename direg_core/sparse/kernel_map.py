@@ -90,12 +90,19 @@ def _duplicate_error() -> DiregInputError:
 
 
 class TapChunk(NamedTuple):
-    """Consecutive taps of a kernel map: their pairs' input and output rows, and each tap's
-    ``(offset index, start, end)`` slice of those rows."""
+    """Consecutive taps of a kernel map: their pairs' input and output rows, each tap's
+    ``(offset index, start, end)`` slice of those rows, and the same as offsets and slice sizes
+    (the conv splits a run's rows in one call: ``rows.split(sizes)``)."""
 
     in_idx: Tensor
     out_idx: Tensor
     taps: list[tuple[int, int, int]]
+    offsets: list[int]
+    sizes: list[int]
+
+
+def _tap_chunk(in_idx: Tensor, out_idx: Tensor, taps: list[tuple[int, int, int]]) -> TapChunk:
+    return TapChunk(in_idx, out_idx, taps, [k for k, _, _ in taps], [b - a for _, a, b in taps])
 
 
 @dataclass(eq=False)
@@ -133,12 +140,12 @@ class KernelMap:
                 if c == 0:
                     continue
                 if taps and end + c - lo > max_pairs:
-                    runs.append(TapChunk(self.in_idx[lo:end], self.out_idx[lo:end], taps))
+                    runs.append(_tap_chunk(self.in_idx[lo:end], self.out_idx[lo:end], taps))
                     lo, taps = end, []
                 taps.append((k, end - lo, end - lo + c))
                 end += c
             if taps:
-                runs.append(TapChunk(self.in_idx[lo:end], self.out_idx[lo:end], taps))
+                runs.append(_tap_chunk(self.in_idx[lo:end], self.out_idx[lo:end], taps))
             self._chunks[max_pairs] = runs
         return self._chunks[max_pairs]
 
