@@ -9,12 +9,12 @@ import pytest
 
 from direg_core.cloud import Scan
 from direg_core.errors import DiregInputError
+from direg_core.io.cloud_formats import lzf_decompress
 from direg_core.io.files import (
     PairEntry,
     load_cloud,
     load_matrix_txt,
     load_pairs_csv,
-    lzf_decompress,
     read_pairs_csv,
     save_cloud,
     save_matrix_txt,
