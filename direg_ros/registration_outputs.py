@@ -32,7 +32,7 @@ def correspondence_views(
             src[c[:, 0]], ref[c[:, 1]], reg.inliers, stamp_ns, frame_id
         )
     if clouds:
-        from direg_core.io.pointcloud2 import scan_to_pointcloud2
+        from direg_core.io.pointcloud2_encode import scan_to_pointcloud2
 
         scan_msg, ref_msg = (
             scan_to_pointcloud2(

@@ -278,7 +278,7 @@ def synthetic_scan(
 
 def scan_msg(scan: Any) -> Any:
     """rclpy PointCloud2 of a Scan."""
-    from direg_core.io.pointcloud2 import scan_to_pointcloud2
+    from direg_core.io.pointcloud2_encode import scan_to_pointcloud2
 
     return scan_to_pointcloud2(scan, msg_cls="rclpy")
 

@@ -14,12 +14,10 @@ from hypothesis import strategies as st
 
 from direg_core.cloud import Scan
 from direg_core.errors import PointCloud2Error
-from direg_core.io.pointcloud2 import (
-    DATATYPES,
+from direg_core.io.pointcloud2 import DATATYPES, pointcloud2_to_array, pointcloud2_to_scan
+from direg_core.io.pointcloud2_encode import (
     array_to_pointcloud2,
     default_typestore,
-    pointcloud2_to_array,
-    pointcloud2_to_scan,
     scan_to_pointcloud2,
 )
 

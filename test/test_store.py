@@ -24,7 +24,7 @@ from direg_core.io.bag_writer import _odometry, write_drive_bag
 from direg_core.io.bags import ODOMETRY, POINTCLOUD2, BagError, BagReader
 from direg_core.io.mining import CHUNK, ScanTable, mine_ids
 from direg_core.io.pairs import mine_pairs, scan_table
-from direg_core.io.pointcloud2 import default_typestore, scan_to_pointcloud2
+from direg_core.io.pointcloud2_encode import default_typestore, scan_to_pointcloud2
 from direg_core.sources import training_pairs
 from direg_core.store.index import index_recordings
 from direg_core.store.pairs import StorePairs, mined_for, store_splits

@@ -24,7 +24,8 @@ from bench.common import SHARED_DATA, add_json_arg, write_json
 from direg_core.cloud import Scan
 from direg_core.io.bag_writer import write_drive_bag
 from direg_core.io.bags import BagReader
-from direg_core.io.pointcloud2 import pointcloud2_to_scan, scan_to_pointcloud2
+from direg_core.io.pointcloud2 import pointcloud2_to_scan
+from direg_core.io.pointcloud2_encode import scan_to_pointcloud2
 from direg_core.transforms import se2
 
 LIDAR_PCD = SHARED_DATA / "lidar_hdl32_pair_fast_gicp" / "251370668.pcd"

@@ -193,7 +193,7 @@ def main(argv: list[str] | None = None) -> int:
     from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
     from sensor_msgs.msg import PointCloud2
 
-    from direg_core.io.pointcloud2 import scan_to_pointcloud2
+    from direg_core.io.pointcloud2_encode import scan_to_pointcloud2
     from direg_ros.messages import diagnostic_values
 
     tmp = Path(tempfile.mkdtemp(prefix="bench_register_node_"))

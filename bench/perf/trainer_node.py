@@ -58,7 +58,7 @@ def main(argv: list[str] | None = None) -> int:
     from rclpy.qos import qos_profile_sensor_data
     from sensor_msgs.msg import PointCloud2
 
-    from direg_core.io.pointcloud2 import scan_to_pointcloud2
+    from direg_core.io.pointcloud2_encode import scan_to_pointcloud2
     from direg_core.transforms import se2
     from direg_ros.messages import diagnostic_values, odometry_msg
 

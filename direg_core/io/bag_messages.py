@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Any, NamedTuple
 
 from direg_core.errors import DiregInputError
-from direg_core.io.pointcloud2 import default_typestore
+from direg_core.io.pointcloud2_encode import default_typestore
 
 
 class BagError(DiregInputError):

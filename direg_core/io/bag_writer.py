@@ -25,7 +25,7 @@ from direg_core.io.bags import (
     TFMESSAGE,
     BagError,
 )
-from direg_core.io.pointcloud2 import default_typestore, scan_to_pointcloud2
+from direg_core.io.pointcloud2_encode import default_typestore, scan_to_pointcloud2
 from direg_core.io.poses import PoseSample, quaternion_from_matrix
 from direg_core.transforms import invert
 

@@ -234,7 +234,8 @@ def read_points(bag: Path, stamps: set[int]) -> dict[int, np.ndarray]:
     messages are decoded, the rest of the bag is skipped undecoded."""
     from rosbags.highlevel import AnyReader
 
-    from direg_core.io.pointcloud2 import default_typestore, pointcloud2_to_scan
+    from direg_core.io.pointcloud2 import pointcloud2_to_scan
+    from direg_core.io.pointcloud2_encode import default_typestore
 
     topic = DataConfig().points_topic  # the topic write_drive_bag writes by default
     out: dict[int, np.ndarray] = {}
