@@ -57,7 +57,7 @@ def add_config_arg(ap: argparse.ArgumentParser, help: str = CONFIG_HELP) -> None
 
 
 def add_set_arg(ap: argparse.ArgumentParser, help: str | None = None) -> None:
-    """``--set KEY=VALUE`` (repeatable), read with ``direg_core.config.parse_overrides``."""
+    """``--set KEY=VALUE`` (repeatable), read with ``direg_core.config_io.parse_overrides``."""
     ap.add_argument(
         "--set",
         action="append",
@@ -112,7 +112,7 @@ def load_bench_config(
     value: str | Path | None = None, overrides: dict[str, Any] | None = None
 ) -> DiregConfig:
     """``load_config`` of a ``--config`` value (None: the built-in defaults)."""
-    from direg_core.config import load_config
+    from direg_core.config_io import load_config
 
     return load_config(config_path(value), overrides)
 
@@ -377,7 +377,7 @@ def finished_run(run: Path, steps: int, train_args: Sequence[str] = ()) -> bool:
     """Whether ``run/last.pt`` holds ``steps`` steps of the network that ``direg train
     *train_args`` builds today. A run left by other defaults (the network widths changed on
     2026-12-20) is trained again rather than scored as this one."""
-    from direg_core.config import load_config, parse_overrides
+    from direg_core.config_io import load_config, parse_overrides
     from direg_core.errors import DiregError
     from direg_core.training.checkpoint import load_checkpoint
 

@@ -14,7 +14,7 @@ from direg_core.errors import DiregError
 
 
 def _config(args: argparse.Namespace) -> Any:
-    from direg_core.config import load_config, parse_overrides
+    from direg_core.config_io import load_config, parse_overrides
 
     return load_config(args.config, parse_overrides(getattr(args, "set", None)))
 
@@ -98,7 +98,7 @@ def _without(argv: list[str], *options: str) -> list[str]:
 
 
 def cmd_config(args: argparse.Namespace) -> int:
-    from direg_core.config import to_yaml
+    from direg_core.config_io import to_yaml
 
     cfg = _config(args)
     source = f"--config {args.config}" if args.config else "the built-in defaults"

@@ -1,7 +1,7 @@
 """`direg register`, `eval` and `align`: the verbs that register with a trained checkpoint.
 
 Each takes the checkpoint's configuration; ``--set`` overrides its registration settings only
-(``config.REGISTRATION_SECTIONS``), anything else is refused by name.
+(``config_io.REGISTRATION_SECTIONS``), anything else is refused by name.
 """
 
 from __future__ import annotations
@@ -14,14 +14,14 @@ from typing import Any
 
 import numpy as np
 
-from direg_core.config import load_config, parse_overrides
+from direg_core.config_io import load_config, parse_overrides
 from direg_core.errors import DiregError
 
 
 def _checkpoint_overrides(args: argparse.Namespace, command: str) -> dict[str, Any]:
     """``--set`` of a command that registers with ``--checkpoint``: registration settings only
     (the checkpoint's config holds the rest), anything else refused by name."""
-    from direg_core.config import registration_overrides
+    from direg_core.config_io import registration_overrides
 
     return registration_overrides(parse_overrides(getattr(args, "set", None)), command)
 
@@ -133,7 +133,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
 
 def cmd_align(args: argparse.Namespace) -> int:
-    from direg_core.config import REGISTRATION_SECTIONS
+    from direg_core.config_io import REGISTRATION_SECTIONS
     from direg_core.mapping.align import align_store
     from direg_core.mapping.report import report_line
     from direg_core.store.index import index_recordings

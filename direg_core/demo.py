@@ -21,7 +21,8 @@ import torch
 
 from direg_core import __version__
 from direg_core.cloud import Scan, ScanPair
-from direg_core.config import DiregConfig, TrainMode, to_yaml
+from direg_core.config import DiregConfig, TrainMode
+from direg_core.config_io import to_yaml
 from direg_core.errors import DiregInputError
 from direg_core.evaluation.evaluate import (
     Method,

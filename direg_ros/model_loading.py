@@ -63,7 +63,7 @@ def load_registrar(
     config wants fields the stream lacks is refused) against itself and checks that the forward
     pass and solver return a finite pose. Any problem raises ``DiregError`` naming the file.
     """
-    from direg_core.config import with_overrides
+    from direg_core.config_io import with_overrides
     from direg_core.model import build_model
     from direg_core.registrar import STREAM_CACHE, Registrar
     from direg_core.training.checkpoint import load_checkpoint, load_state

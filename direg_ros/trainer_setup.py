@@ -11,7 +11,8 @@ from pathlib import Path
 from typing import Any
 
 from direg_core.cloud import Scan, ScanPair
-from direg_core.config import DiregConfig, load_config, merge, parse_override
+from direg_core.config import DiregConfig
+from direg_core.config_io import load_config, merge, parse_override
 from direg_ros.params import TrainerNodeParams
 
 LIVE_UNBOUNDED_STEPS = 1_000_000_000  # live runs have no planned end: the EMA stays at its start

@@ -221,7 +221,8 @@ def test_a_slid_odometry_edge_is_gated_and_its_step_bridged_by_gnss() -> None:
 
 
 def test_a_cross_drive_edge_its_turned_views_disagree_on_is_gated() -> None:
-    from direg_core.config import DiregConfig, with_overrides
+    from direg_core.config import DiregConfig
+    from direg_core.config_io import with_overrides
     from direg_core.errors import ConfigError
 
     fleet = _fleet(6)
@@ -254,7 +255,8 @@ def test_an_odometry_edge_turned_away_from_the_gnss_heading_change_is_gated() ->
     assert len(graph.edges) == len(rows) - 1  # every gap-1 step kept: no GNSS bridge
     _, why = build_graph(fleet, rows, kinds, _measured(z), AlignConfig(odometry_gate_deg=1.0))
     assert why == {"odometry turns away from the GNSS heading change": 3}
-    from direg_core.config import DiregConfig, with_overrides
+    from direg_core.config import DiregConfig
+    from direg_core.config_io import with_overrides
     from direg_core.errors import ConfigError
 
     with pytest.raises(ConfigError, match="align.odometry_gate_deg must be > 0"):
@@ -272,7 +274,8 @@ def test_gnss_fixes_are_inflated_for_their_correlation_time() -> None:
     scaled = gnss_information(fleet, dataclasses.replace(receiver, gnss_prior_scale=0.5))
     assert np.allclose(scaled, 4.0 * info)
     assert AlignConfig().gnss_prior_scale == 0.7  # the default: docs/RESULTS.md, 2026-12-24
-    from direg_core.config import DiregConfig, with_overrides
+    from direg_core.config import DiregConfig
+    from direg_core.config_io import with_overrides
     from direg_core.errors import ConfigError
 
     with pytest.raises(ConfigError, match="align.gnss_prior_scale must be > 0"):
@@ -280,7 +283,8 @@ def test_gnss_fixes_are_inflated_for_their_correlation_time() -> None:
 
 
 def test_a_retired_gnss_option_names_its_replacement_and_old_checkpoints_load() -> None:
-    from direg_core.config import ConfigError, DiregConfig, from_dict, to_dict, without_retired
+    from direg_core.config import ConfigError, DiregConfig
+    from direg_core.config_io import from_dict, to_dict, without_retired
 
     old = to_dict(DiregConfig())
     old["align"]["gnss_sigma_m"] = 2.9  # what a checkpoint of an older direg holds
@@ -390,7 +394,7 @@ def test_direg_align_indexes_recordings_and_names_a_bad_source(bags: Path, tmp_p
     bad = _align(str(empty), "--checkpoint", str(ckpt), "--out", str(tmp_path / "x"))
     assert bad.returncode == 2 and "Traceback" not in bad.stderr, bad.stderr[-2000:]
     # A 3-D model (LiDAR, 3DMatch) is refused by name, not projected onto SE(2) without a word.
-    from direg_core.config import load_config
+    from direg_core.config_io import load_config
 
     lidar = write_untrained_checkpoint(tmp_path / "3d.pt", step=0, cfg=load_config("3dmatch"))
     bad = _align(str(out / "store"), "--checkpoint", str(lidar), "--out", str(tmp_path / "y"))
@@ -434,7 +438,8 @@ def test_odometry_registrations_are_refined_by_icp_and_cross_drive_ones_are_not(
 ) -> None:
     from types import SimpleNamespace
 
-    from direg_core.config import DiregConfig, with_overrides
+    from direg_core.config import DiregConfig
+    from direg_core.config_io import with_overrides
     from direg_core.errors import ConfigError
     from direg_core.mapping import edges
 
@@ -511,7 +516,8 @@ def test_the_registration_settings_of_set_reach_every_worker_and_the_cache_key(
 ) -> None:
     from types import SimpleNamespace
 
-    from direg_core.config import DiregConfig, with_overrides, with_registration
+    from direg_core.config import DiregConfig
+    from direg_core.config_io import with_overrides, with_registration
     from direg_core.errors import ConfigError
     from direg_core.mapping import edges
     from direg_core.mapping.align import register_fleet

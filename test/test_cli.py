@@ -138,7 +138,7 @@ def test_eval_refuses_a_3d_npy_whose_z_would_be_read_as_rcs(tmp_path, capsys) ->
 
 
 def test_register_refuses_planar_clouds_with_a_3d_checkpoint(pair_files, tmp_path, capsys) -> None:
-    from direg_core.config import load_config
+    from direg_core.config_io import load_config
 
     cfg = load_config("3dmatch")
     cfg.model.encoder_channels, cfg.model.decoder_channels = [4, 8, 8, 8], [8, 8, 8, 8]
@@ -152,7 +152,8 @@ def test_register_refuses_planar_clouds_with_a_3d_checkpoint(pair_files, tmp_pat
 
 
 def test_config_prints_what_a_run_uses_and_reads_back(tmp_path, capsys) -> None:
-    from direg_core.config import DiregConfig, load_config
+    from direg_core.config import DiregConfig
+    from direg_core.config_io import load_config
 
     assert main(["config"]) == 0
     out = capsys.readouterr().out

@@ -7,7 +7,8 @@ from pathlib import Path
 
 import pytest
 
-from direg_core.config import DiregConfig, from_dict, load_config, parse_override, to_dict
+from direg_core.config import DiregConfig
+from direg_core.config_io import from_dict, load_config, parse_override, to_dict
 from direg_core.errors import ConfigError
 
 CONFIG = Path(__file__).resolve().parents[1] / "config"
@@ -102,7 +103,7 @@ def test_an_unknown_preset_or_a_missing_file_is_an_error_naming_the_presets(tmp_
 
 
 def test_to_yaml_gives_the_same_config_back(tmp_path):
-    from direg_core.config import to_yaml
+    from direg_core.config_io import to_yaml
 
     cfg = load_config("paper", parse_override("train.lr=0.07"))
     f = tmp_path / "dumped.yaml"
@@ -112,7 +113,7 @@ def test_to_yaml_gives_the_same_config_back(tmp_path):
 
 
 def test_with_overrides_applies_dotted_keys_and_validates():
-    from direg_core.config import with_overrides
+    from direg_core.config_io import with_overrides
 
     cfg = with_overrides(DiregConfig(), {"ransac.prior_sigma_m": 2.0, "icp.enabled": True})
     assert cfg.ransac.prior_sigma_m == 2.0 and cfg.icp.enabled

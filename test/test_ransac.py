@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from direg_core.config import ConfigError, DiregConfig, RansacConfig
+from direg_core.config import DiregConfig, RansacConfig
 from direg_core.config_checks import validate
-from direg_core.errors import DiregInputError
+from direg_core.errors import ConfigError, DiregInputError
 from direg_core.solvers import SolverResult, ransac_2d, ransac_3d, rigid_fit, solve
 from direg_core.transforms import (
     from_rt,

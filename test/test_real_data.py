@@ -15,7 +15,8 @@ import pytest
 import torch
 from scipy.spatial import cKDTree
 
-from direg_core.config import IcpConfig, load_config
+from direg_core.config import IcpConfig
+from direg_core.config_io import load_config
 from direg_core.evaluation.baselines import fpfh_register
 from direg_core.evaluation.metrics import rre_deg, rte
 from direg_core.io.datasets.oxford import load_oxford_scans, oxford_pairs

@@ -406,7 +406,8 @@ def test_a_cached_scans_turned_views_are_computed_once_for_all_its_pairs(
 def test_turned_views_register_a_pair_with_one_forward_and_the_teacher_sees_one_view(
     forwarded: list[int],
 ):
-    from direg_core.config import teacher_config, with_overrides
+    from direg_core.config import teacher_config
+    from direg_core.config_io import with_overrides
     from direg_core.errors import ConfigError
 
     source, target = _pair_10m_apart()

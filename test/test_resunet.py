@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 import torch
 
-from direg_core.config import DiregConfig, ModelConfig, load_config
+from direg_core.config import DiregConfig, ModelConfig
+from direg_core.config_io import load_config
 from direg_core.errors import DiregInputError
 from direg_core.model import ResUNet, build_model, extract_features
 from direg_core.sparse import SparseTensor, batch_voxels

@@ -155,7 +155,8 @@ def test_installed_direg_trains_with_the_product_defaults(install: Path) -> None
         [str(exe), "config"], env=env, capture_output=True, text=True, timeout=120, cwd=install
     )
     assert dumped.returncode == 0, dumped.stderr
-    from direg_core.config import DiregConfig, to_yaml
+    from direg_core.config import DiregConfig
+    from direg_core.config_io import to_yaml
 
     assert dumped.stdout.split("\n", 1)[1] == to_yaml(DiregConfig())
     paper = subprocess.run(

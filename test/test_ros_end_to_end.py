@@ -27,7 +27,7 @@ if os.environ.get("DIREG_E2E") == "0":
 
 
 def _small_world_config():
-    from direg_core.config import load_config
+    from direg_core.config_io import load_config
 
     cfg = load_config()  # the radar setting the package ships: the built-in defaults
     w, f = cfg.sim.world, cfg.sim.fleet

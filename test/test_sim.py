@@ -12,7 +12,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from direg_core.config import DiregConfig, PairMiningConfig, load_config
+from direg_core.config import DiregConfig, PairMiningConfig
+from direg_core.config_io import load_config
 from direg_core.errors import ConfigError, DiregInputError
 from direg_core.sim.config import SimConfig
 from direg_core.sim.drives import FEATURE_NAMES, SimDrive, simulate_drive, simulate_fleet

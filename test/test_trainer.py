@@ -14,7 +14,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from direg_core.cloud import Scan, ScanPair
-from direg_core.config import DiregConfig, load_config
+from direg_core.config import DiregConfig
+from direg_core.config_io import load_config
 from direg_core.errors import CheckpointError, DiregInputError
 from direg_core.training.checkpoint import load_checkpoint, load_model_for_inference
 from direg_core.training.logging import StepStats

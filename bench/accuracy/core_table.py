@@ -43,7 +43,8 @@ from bench.common import (
     write_json,
 )
 from direg_core.cloud import ScanPair
-from direg_core.config import DiregConfig, parse_overrides
+from direg_core.config import DiregConfig
+from direg_core.config_io import parse_overrides
 from direg_core.demo import train_or_resume
 from direg_core.evaluation.evaluate import (
     evaluate,

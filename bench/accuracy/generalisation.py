@@ -111,7 +111,8 @@ def main() -> None:
     args = ap.parse_args()
     set_threads(1)
     from bench.common import load_bench_config, test_pairs
-    from direg_core.config import DiregConfig, parse_overrides, with_overrides
+    from direg_core.config import DiregConfig
+    from direg_core.config_io import parse_overrides, with_overrides
     from direg_core.evaluation.evaluate import evaluate
 
     n = 20 if args.quick else args.pairs

@@ -34,7 +34,7 @@ from bench.common import (
     test_pairs,
     write_json,
 )
-from direg_core.config import parse_overrides
+from direg_core.config_io import parse_overrides
 from direg_core.evaluation.evaluate import evaluate, learned_method
 from direg_core.evaluation.metrics import format_table
 from direg_core.registrar import Registrar

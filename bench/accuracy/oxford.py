@@ -48,7 +48,8 @@ from bench.common import (
     write_json,
 )
 from direg_core.cloud import Scan, ScanPair
-from direg_core.config import DiregConfig, load_config, merge, parse_overrides
+from direg_core.config import DiregConfig
+from direg_core.config_io import load_config, merge, parse_overrides
 from direg_core.evaluation.evaluate import (
     Method,
     evaluate,

@@ -48,7 +48,7 @@ from bench.common import (
     write_json,
 )
 from direg_core.cloud import Scan
-from direg_core.config import load_config
+from direg_core.config_io import load_config
 from direg_core.evaluation.evaluate import Method, evaluate, fpfh_method
 from direg_core.evaluation.metrics import format_table, rre_deg, rte
 from direg_core.io.datasets.threedmatch import load_demo_pairs

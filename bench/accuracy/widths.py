@@ -49,7 +49,8 @@ VARIANTS = {"default": [], "wide": ["--config", "wide"]}
 
 def _model(extra: list[str]) -> Any:
     """The model config of a variant, read from its preset."""
-    from direg_core.config import DiregConfig, load_config
+    from direg_core.config import DiregConfig
+    from direg_core.config_io import load_config
 
     return load_config(extra[1]).model if extra else DiregConfig().model
 

@@ -40,7 +40,8 @@ from bench.common import (
     set_threads,
     write_json,
 )
-from direg_core.config import parse_overrides, teacher_config
+from direg_core.config import teacher_config
+from direg_core.config_io import parse_overrides
 from direg_core.evaluation.metrics import format_table, rre_deg, rte
 from direg_core.io.pairs import mine_pairs
 from direg_core.model import build_model

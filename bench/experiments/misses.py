@@ -39,7 +39,8 @@ from bench.common import (
     write_json,
 )
 from direg_core.cloud import ScanPair
-from direg_core.config import EvalConfig, inlier_threshold, parse_overrides, with_overrides
+from direg_core.config import EvalConfig, inlier_threshold
+from direg_core.config_io import parse_overrides, with_overrides
 from direg_core.evaluation.metrics import rre_deg, rte, success_of_errors
 from direg_core.registrar import Registrar
 from direg_core.transforms import invert

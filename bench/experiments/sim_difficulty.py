@@ -38,7 +38,8 @@ from bench.common import (
     write_json,
 )
 from direg_core.cloud import ScanPair
-from direg_core.config import DiregConfig, inlier_threshold, parse_overrides
+from direg_core.config import DiregConfig, inlier_threshold
+from direg_core.config_io import parse_overrides
 from direg_core.evaluation.evaluate import evaluate, fpfh_method, prior_icp_baseline, prior_method
 from direg_core.evaluation.metrics import format_table
 from direg_core.io.pairs import format_pair_statistics, mine_pairs, pair_statistics

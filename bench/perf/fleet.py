@@ -113,7 +113,7 @@ def run_measured(code: str, args: list[str]) -> tuple[dict[str, Any], float]:
 
 
 def simulate_fleet(n: int, out: Path, workers: int) -> tuple[int, float]:
-    from direg_core.config import load_config, parse_overrides
+    from direg_core.config_io import load_config, parse_overrides
     from direg_core.sim.record import simulate
 
     cfg = load_config(None, parse_overrides([f"sim.fleet.num_drives={n}"]))

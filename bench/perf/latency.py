@@ -54,7 +54,8 @@ from bench.common import (
     write_json,
 )
 from direg_core.cloud import Scan, ScanPair
-from direg_core.config import DiregConfig, load_config
+from direg_core.config import DiregConfig
+from direg_core.config_io import load_config
 from direg_core.evaluation.baselines import fpfh_register
 from direg_core.model import build_model
 from direg_core.registrar import STREAM_CACHE, Registrar

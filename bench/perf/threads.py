@@ -52,7 +52,7 @@ from bench.common import (
     markdown_table,
     write_json,
 )
-from direg_core.config import parse_overrides
+from direg_core.config_io import parse_overrides
 
 DEFAULT_LABEL = "default"
 

@@ -41,7 +41,7 @@ from bench.common import (
     write_json,
 )
 from direg_core.cloud import Scan, ScanPair
-from direg_core.config import merge, parse_overrides
+from direg_core.config_io import merge, parse_overrides
 from direg_core.evaluation.baselines import fpfh_register
 from direg_core.training.trainer import Trainer
 from direg_core.transforms import apply, invert, se2

@@ -10,7 +10,8 @@ import numpy as np
 from tqdm import tqdm
 
 from direg_core.cloud import ScanPair, dimension_mismatch
-from direg_core.config import DiregConfig, IcpConfig, inlier_threshold, with_overrides
+from direg_core.config import DiregConfig, IcpConfig, inlier_threshold
+from direg_core.config_io import with_overrides
 from direg_core.errors import DiregInputError
 from direg_core.evaluation.baselines import fpfh_register
 from direg_core.evaluation.metrics import PairRecord, summarize

@@ -178,8 +178,8 @@ def register_fleet(
     """The registration stage (the slow part): fleet, pairs (fleet rows), kinds, results. With
     ``cache``, results saved there for the same store, checkpoint and options are reused, and
     new ones are saved there. ``registration``: nested overrides of the checkpoint's
-    registration settings (``config.with_registration``)."""
-    from direg_core.config import with_registration
+    registration settings (``config_io.with_registration``)."""
+    from direg_core.config_io import with_registration
     from direg_core.training.checkpoint import load_checkpoint
 
     if "views" in (registration or {}).get("registrar", {}):

@@ -21,7 +21,8 @@ from typing import Any
 
 from tqdm import tqdm
 
-from direg_core.config import DataConfig, from_dict
+from direg_core.config import DataConfig
+from direg_core.config_io import from_dict
 from direg_core.errors import DiregInputError
 from direg_core.io.bags import BagError, BagReader, RecordingReport, drive_name, find_bags
 from direg_core.store.pairs import mine_store

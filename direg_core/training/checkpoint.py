@@ -23,7 +23,8 @@ import torch
 from torch import nn
 
 from direg_core import __version__
-from direg_core.config import DiregConfig, from_dict, to_dict, with_registration, without_retired
+from direg_core.config import DiregConfig
+from direg_core.config_io import from_dict, to_dict, with_registration, without_retired
 from direg_core.errors import CheckpointError, ConfigError
 
 # Bumped whenever the layout of the checkpoint dict changes incompatibly.
@@ -207,7 +208,7 @@ def load_model_for_inference(
 
     The teacher is the deployed model (DiReg evaluates the EMA teacher). ``builder`` defaults to
     ``direg_core.model.build_model``. ``overrides``: nested registration settings
-    (``config.REGISTRATION_SECTIONS``, e.g. ``{"registrar": {"views": 3}}``) applied to the
+    (``config_io.REGISTRATION_SECTIONS``, e.g. ``{"registrar": {"views": 3}}``) applied to the
     returned config; the model is built from the checkpoint's own.
     """
     ckpt = load_checkpoint(path)

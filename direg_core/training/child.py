@@ -19,7 +19,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from direg_core.config import DiregConfig, to_yaml
+from direg_core.config import DiregConfig
+from direg_core.config_io import to_yaml
 from direg_core.training.checkpoint import load_checkpoint
 
 STOP_TIMEOUT_S = 120.0  # a step and a checkpoint write; then the group is killed
