@@ -10,8 +10,10 @@ import torch.nn.functional as F
 from direg_core.errors import DiregInputError
 from direg_core.sparse import SparseConv, SparseTensor, batch_voxels, kernel_offsets, split_rows
 from direg_core.sparse import conv as conv_module
+from direg_core.sparse import coord_index as ci
 from direg_core.sparse import kernel_map as km
-from direg_core.sparse.kernel_map import _KeyTable, coords_at
+from direg_core.sparse.coord_index import KeyTable
+from direg_core.sparse.kernel_map import coords_at
 from direg_core.voxelize import Voxels
 
 TOL = dict(rtol=1e-5, atol=1e-5)
@@ -252,7 +254,7 @@ def test_duplicate_coordinates_raise():
 def test_hash_table_many_collisions():
     """Keys on a lattice (what packed coordinates are) all round-trip; absent keys miss."""
     keys = torch.arange(0, 5000 * 64, 64)
-    table = _KeyTable(keys)
+    table = KeyTable(keys)
     assert torch.equal(table.lookup(keys), torch.arange(5000))
     assert bool((table.lookup(keys + 1) == -1).all())
 
@@ -277,9 +279,9 @@ def test_hash_and_dense_indexes_give_the_same_maps(dim, monkeypatch):
         return [(m.counts, m.in_idx, m.out_idx) for m in out], kinds
 
     dense, kinds_d = maps()
-    monkeypatch.setattr(km, "_DENSE_MAX_CELLS", 0)
+    monkeypatch.setattr(ci, "DENSE_MAX_CELLS", 0)
     hashed, kinds_h = maps()
-    assert "_DenseTable" in kinds_d and kinds_h == {"_KeyTable"}
+    assert "DenseTable" in kinds_d and kinds_h == {"KeyTable"}
     for (cd, i_d, o_d), (ch, i_h, o_h) in zip(dense, hashed):
         assert cd == ch and torch.equal(i_d, i_h) and torch.equal(o_d, o_h)
 
