@@ -189,8 +189,9 @@ def test_gnss_fixes_are_inflated_for_their_correlation_time() -> None:
 
 
 def test_a_retired_gnss_option_names_its_replacement_and_old_checkpoints_load() -> None:
-    from direg_core.config import ConfigError, DiregConfig
+    from direg_core.config import DiregConfig
     from direg_core.config_io import from_dict, to_dict, without_retired
+    from direg_core.errors import ConfigError
 
     old = to_dict(DiregConfig())
     old["align"]["gnss_sigma_m"] = 2.9  # what a checkpoint of an older direg holds
@@ -228,7 +229,7 @@ def test_drives_in_opposite_directions_are_paired_where_they_face_each_other() -
 
 
 def test_training_mines_facing_pairs_only_when_asked_and_names_a_bad_distance() -> None:
-    from direg_core.config import ConfigError
+    from direg_core.errors import ConfigError
     from direg_core.io.mining import mine_ids
 
     table, mining = _two_way_road(), DataConfig().mining
