@@ -420,12 +420,18 @@ def test_a_label_pool_fills_the_batch_with_pairs_that_pass(tmp_path: Path) -> No
     assert sup.spe == 4  # ground truth refuses nothing: no pool
 
 
-def test_time_budget_fits_the_schedule_and_stops(tmp_path: Path) -> None:
+def test_time_budget_fits_the_schedule_and_stops(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     tr = _trainer(_cfg(max_steps=0, epochs=1000, time_budget_s=2.0, val_every_steps=0), tmp_path)
     assert tr.total_steps == 3000
-    res = tr.fit(progress=False)
+    res = tr.fit(progress=True)
     assert res.total_steps < 3000 and res.elapsed_s < 6.0
     assert res.stopped_by in ("steps", "time_budget")
+    # The bar shows the fitted plan, never the unfitted 3,000 steps (an ETA of a budget's x1000).
+    bar = capsys.readouterr().err
+    assert "train[direg]" in bar and "/3000" not in bar
+    assert f"/{res.total_steps}" in bar
 
 
 def test_request_stop_and_incompatible_resume(tmp_path: Path) -> None:

@@ -361,7 +361,9 @@ class Trainer:
         t_start, elapsed0, run_steps, step_time = time.perf_counter(), self.elapsed_s, 0, 0.0
         window = Window()
         bar = tqdm(
-            total=self.total_steps,
+            # A budget run's plan is epochs x steps per epoch until its first steps are timed
+            # (often millions): no total, so no absurd ETA, until ``_fit_budget`` sets it.
+            total=None if budget > 0 and self.step == 0 else self.total_steps,
             initial=self.step,
             disable=not progress or not self.is_main,
             desc=f"train[{self.mode}]",
