@@ -361,8 +361,7 @@ class Trainer:
         t_start, elapsed0, run_steps, step_time = time.perf_counter(), self.elapsed_s, 0, 0.0
         window = Window()
         bar = tqdm(
-            # A budget run's plan is epochs x steps per epoch until its first steps are timed
-            # (often millions): no total, so no absurd ETA, until ``_fit_budget`` sets it.
+            # Until ``_fit_budget``, a budget run's plan is epochs x steps per epoch: no total.
             total=None if budget > 0 and self.step == 0 else self.total_steps,
             initial=self.step,
             disable=not progress or not self.is_main,
