@@ -26,14 +26,11 @@ from typing import Any
 import numpy as np
 import rclpy
 import torch
-from diagnostic_msgs.msg import DiagnosticArray
-from geometry_msgs.msg import PoseWithCovarianceStamped
 from nav_msgs.msg import Odometry
 from rclpy.node import Node
 from sensor_msgs.msg import PointCloud2
 from std_msgs.msg import String
 from std_srvs.srv import Trigger
-from visualization_msgs.msg import MarkerArray
 
 from direg_core.cloud import Scan
 from direg_core.errors import DiregError, DiregInputError
@@ -44,9 +41,9 @@ from direg_ros.entry import node_main, spin_node
 from direg_ros.keyframes import KeyframeTracker
 from direg_ros.model_loading import LoadedModel, ModelHandoff, load_registrar, resolve_device
 from direg_ros.params import RegisterNodeParams, declare_overrides, declare_parameters
-from direg_ros.qos import input_qos, latched_qos, output_qos
+from direg_ros.qos import input_qos, latched_qos
 from direg_ros.register_stats import RegisterStats
-from direg_ros.registration_outputs import correspondence_views, registration_covariance
+from direg_ros.registration_outputs import RegisterOutputs, registration_covariance
 from direg_ros.service_thread import ServiceThread
 from direg_ros.sync import PoseBuffer, StampSynchroniser
 
@@ -98,7 +95,6 @@ class RegisterNode(Node):
         self._stream_frame = self.p.sensor_frame
         self._T_base_from_sensor = messages.matrix_from_xyz_rpy(list(self.p.base_from_sensor))
         self._mount_from_tf = False
-        self._last_odom: tuple[int, np.ndarray] | None = None
         self._last_scan: Scan | None = None
         # Model: the active one is touched only by callbacks; a loaded one (the loader thread's)
         # waits in the handoff until the next scan callback swaps it in.
@@ -112,18 +108,7 @@ class RegisterNode(Node):
         # Every callback is in the node's default (mutually exclusive) group: one runs at a time
         # whatever executor spins the node, so the pending queue and the model need no lock.
         qin = input_qos(self.p.qos_reliability, self.p.qos_depth)
-        self.pub_pose = self.create_publisher(
-            PoseWithCovarianceStamped, "~/relative_pose", output_qos()
-        )
-        self.pub_odom = self.create_publisher(Odometry, "~/odometry", output_qos())
-        self.pub_markers = self.create_publisher(MarkerArray, "~/correspondences", output_qos(2))
-        self.pub_cloud_scan = self.create_publisher(
-            PointCloud2, "~/correspondences/scan", output_qos(2)
-        )
-        self.pub_cloud_ref = self.create_publisher(
-            PointCloud2, "~/correspondences/reference", output_qos(2)
-        )
-        self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", output_qos())
+        self.out = RegisterOutputs(self, self.p.odom_frame, self.p.base_frame)
         if self.p.pairing == "consecutive":
             self.create_subscription(PointCloud2, "points", self._on_points, qin)
         else:
@@ -155,7 +140,6 @@ class RegisterNode(Node):
             period = min(0.05, max(0.005, self.p.initial_guess_wait_s / 4))
             self.create_timer(period, self._drain_pending)
 
-        self.tf_broadcaster = None
         self.tf_buffer = None
         if self.p.publish_tf:
             if TransformBroadcaster is None:
@@ -164,7 +148,7 @@ class RegisterNode(Node):
                     "published (~/odometry still is)"
                 )
             else:
-                self.tf_broadcaster = TransformBroadcaster(self)
+                self.out.tf_broadcaster = TransformBroadcaster(self)
         if TfBuffer is not None:
             self.tf_buffer = TfBuffer()
             self._tf_listener = TransformListener(self.tf_buffer, self)
@@ -360,7 +344,7 @@ class RegisterNode(Node):
                 "(a replay restarted?): keyframe reset to this scan"
             )
             self.tracker.reset(scan, scan.T_map_from_sensor_coarse)
-            self._last_odom = None
+            self.out.restart_odometry()
             self.stats.keyframe_resets += 1
             self._reject(why)
             return
@@ -369,13 +353,13 @@ class RegisterNode(Node):
         if reg is None or not reg.ok:
             if self.tracker.reject(scan, scan.T_map_from_sensor_coarse):
                 self.stats.keyframe_resets += 1
-                self._last_odom = None
+                self.out.restart_odometry()
             return
         cov = self._covariance(reg)
         T_odom, cov_odom, _ = self.tracker.accept(
             scan, reg.T_target_from_source, scan.T_map_from_sensor_coarse, cov
         )
-        self._publish_result(scan, kf.scan, reg, cov)
+        self.out.result(scan, kf.scan, reg, cov)
         self._publish_odometry(scan.stamp_ns, T_odom, cov_odom)
 
     def _on_synced(self, role: str, msg: PointCloud2) -> None:
@@ -405,7 +389,7 @@ class RegisterNode(Node):
             prior = invert(reference.T_map_from_sensor_coarse) @ scan.T_map_from_sensor_coarse
         reg = self._register(scan, reference, prior)
         if reg is not None and reg.ok:
-            self._publish_result(scan, reference, reg, self._covariance(reg))
+            self.out.result(scan, reference, reg, self._covariance(reg))
 
     # -- registration and outputs --------------------------------------------------------------
     def _register(self, scan: Scan, reference: Scan, prior: np.ndarray | None) -> Any:
@@ -452,55 +436,10 @@ class RegisterNode(Node):
     def _covariance(self, reg: Any) -> np.ndarray:
         return registration_covariance(reg, self.model.registrar.cfg.voxel)
 
-    def _publish_result(self, scan: Scan, reference: Scan, reg: Any, cov: np.ndarray) -> None:
-        self.pub_pose.publish(
-            messages.relative_pose_msg(
-                reg.T_target_from_source, cov, scan.stamp_ns, reference.frame_id
-            )
-        )
-        views = correspondence_views(
-            reg,
-            scan.stamp_ns,
-            reference.frame_id,
-            markers=self.pub_markers.get_subscription_count() > 0,
-            clouds=(
-                self.pub_cloud_scan.get_subscription_count() > 0
-                or self.pub_cloud_ref.get_subscription_count() > 0
-            ),
-        )
-        for pub, msg in zip((self.pub_markers, self.pub_cloud_scan, self.pub_cloud_ref), views):
-            if msg is not None:
-                pub.publish(msg)
-
     def _publish_odometry(
         self, stamp_ns: int, T_odom_from_sensor: np.ndarray, cov: np.ndarray
     ) -> None:
-        T_b_s = self._T_base_from_sensor
-        # odom is the base pose at the first scan: T_odom_from_base = T_b_s T_s0_from_s T_s_b
-        T_odom_from_base = T_b_s @ T_odom_from_sensor @ invert(T_b_s)
-        twist, twist_cov = np.zeros(6), np.eye(6) * 1e6
-        if self._last_odom is not None and stamp_ns > self._last_odom[0]:
-            dt = (stamp_ns - self._last_odom[0]) * 1e-9
-            twist = messages.twist_between(self._last_odom[1], T_odom_from_base, dt)
-            twist_cov = np.diag(np.clip(np.diag(cov), 1e-9, None)) * (2.0 / dt**2)
-        self._last_odom = (stamp_ns, T_odom_from_base)
-        self.pub_odom.publish(
-            messages.odometry_msg(
-                T_odom_from_base,
-                twist,
-                cov,
-                twist_cov,
-                stamp_ns,
-                self.p.odom_frame,
-                self.p.base_frame,
-            )
-        )
-        if self.tf_broadcaster is not None:
-            self.tf_broadcaster.sendTransform(
-                messages.transform_msg(
-                    T_odom_from_base, stamp_ns, self.p.odom_frame, self.p.base_frame
-                )
-            )
+        self.out.odometry(stamp_ns, T_odom_from_sensor, cov, self._T_base_from_sensor)
 
     # -- diagnostics ---------------------------------------------------------------------------
     def _set_state(self, level: str, message: str) -> None:
@@ -522,7 +461,7 @@ class RegisterNode(Node):
             **self.stats.as_values(),
         }
         now = self.get_clock().now().nanoseconds
-        self.pub_diag.publish(
+        self.out.diagnostics.publish(
             messages.diagnostic_array(
                 f"{self.get_name()}: registration",
                 self._stream_frame or "radar",
