@@ -141,7 +141,25 @@ class NpyPreadReader(Reader):
 _META = ("offsets", "stamps", "coarse", "gt")
 
 
-class NpyMmapReader(Reader):
+class _FlatReader(Reader):
+    """Drives as dicts of flat arrays (``points`` / ``features`` by point, ``_META`` by scan); a
+    scan is its offsets' slice, copied out where ``copy`` (a memory map's pages stay mapped)."""
+
+    drives: list[dict[str, Any]]
+    copy = False
+
+    def read(self, d: int, i: int) -> Scan:
+        dr = self.drives[d]
+        a, b = int(dr["offsets"][i]), int(dr["offsets"][i + 1])
+        pts, feats = dr["points"][a:b], dr["features"][a:b]
+        if self.copy:
+            pts, feats = np.array(pts), np.array(feats)
+        return pts, feats, int(dr["stamps"][i]), dr["coarse"][i], dr["gt"][i]
+
+
+class NpyMmapReader(_FlatReader):
+    copy = True
+
     def __init__(self, root: Path) -> None:
         self.drives = []
         for folder in sorted(p for p in root.iterdir() if p.is_dir()):
@@ -150,17 +168,6 @@ class NpyMmapReader(Reader):
                 d[name] = np.load(folder / f"{name}.npy", mmap_mode="r")
             self.drives.append(d)
         self.counts = [len(d["stamps"]) for d in self.drives]
-
-    def read(self, d: int, i: int) -> Scan:
-        dr = self.drives[d]
-        a, b = int(dr["offsets"][i]), int(dr["offsets"][i + 1])
-        return (
-            np.array(dr["points"][a:b]),
-            np.array(dr["features"][a:b]),
-            int(dr["stamps"][i]),
-            dr["coarse"][i],
-            dr["gt"][i],
-        )
 
 
 def _list_array(flat: np.ndarray, offsets: np.ndarray, width: int) -> Any:
@@ -312,7 +319,7 @@ def write_zarr(drive: Drive, out: Path, chunk: int) -> None:
         _zarr_save(root / name, data, data.shape)
 
 
-class ZarrReader(Reader):
+class ZarrReader(_FlatReader):
     def __init__(self, root: Path) -> None:
         import zarr
 
@@ -324,17 +331,6 @@ class ZarrReader(Reader):
                 d[name] = zarr.open_array(str(z / name), mode="r")
             self.drives.append(d)
         self.counts = [len(d["stamps"]) for d in self.drives]
-
-    def read(self, d: int, i: int) -> Scan:
-        dr = self.drives[d]
-        a, b = int(dr["offsets"][i]), int(dr["offsets"][i + 1])
-        return (
-            dr["points"][a:b],
-            dr["features"][a:b],
-            int(dr["stamps"][i]),
-            dr["coarse"][i],
-            dr["gt"][i],
-        )
 
 
 def writer_for(name: str, args: argparse.Namespace) -> Callable[[Drive, Path], None]:
