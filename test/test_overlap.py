@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from test_trainer import _cfg, _pairs, _state, _trainer
+from trainer_support import state_copy, synthetic_pairs, tiny_cfg, tiny_trainer
 
 from direg_core.errors import DiregInputError
 from direg_core.registrar import Registrar
@@ -44,10 +44,10 @@ def _recording(log: list[tuple[str, float, str]]):
 def _run(tmp_path: Path, steps: int = 5, **train) -> tuple[object, list, list[float]]:
     """An overlapped direg run; the teacher's checksum after each update, the initial one first."""
     log: list = []
-    cfg = _cfg(
+    cfg = tiny_cfg(
         max_steps=steps, val_every_steps=0, overlap_teacher=True, overlap_worker="thread", **train
     )
-    tr = _trainer(cfg, tmp_path, registrar_factory=_recording(log))
+    tr = tiny_trainer(cfg, tmp_path, registrar_factory=_recording(log))
     teacher_sums = [_checksum(tr.teacher)]
     real = tr._train_step
 
@@ -78,17 +78,17 @@ def test_the_next_step_is_labelled_on_a_worker_by_the_teacher_one_update_back(
 
 
 def test_an_overlapped_run_resumes_bit_identically(tmp_path: Path) -> None:
-    cfg = _cfg(max_steps=4, overlap_teacher=True, overlap_worker="thread")
-    straight = _trainer(cfg, tmp_path / "a")
+    cfg = tiny_cfg(max_steps=4, overlap_teacher=True, overlap_worker="thread")
+    straight = tiny_trainer(cfg, tmp_path / "a")
     straight.fit(progress=False)
-    first = _trainer(cfg, tmp_path / "b")
+    first = tiny_trainer(cfg, tmp_path / "b")
     first.fit(progress=False, until_step=2)
     ck = load_checkpoint(tmp_path / "b" / "last.pt")
     assert "label_teacher" in ck.trainer_state  # the weights that label step 2
-    second = _trainer(cfg, tmp_path / "b", resume_from=True)
+    second = tiny_trainer(cfg, tmp_path / "b", resume_from=True)
     second.fit(progress=False)
     for part in ("student", "teacher"):
-        a, b = _state(getattr(straight, part)), _state(getattr(second, part))
+        a, b = state_copy(getattr(straight, part)), state_copy(getattr(second, part))
         for k in a:
             assert torch.equal(a[k], b[k]), f"{part}.{k} differs"
 
@@ -96,8 +96,8 @@ def test_an_overlapped_run_resumes_bit_identically(tmp_path: Path) -> None:
 def test_overlap_changes_the_run_only_by_the_teacher_lag(tmp_path: Path) -> None:
     # With the EMA frozen at alpha = 1 the lagged teacher is the same teacher: identical runs.
     runs = [
-        _trainer(
-            _cfg(
+        tiny_trainer(
+            tiny_cfg(
                 max_steps=3, ema_start=1.0, ema_end=1.0, overlap_teacher=o, overlap_worker="thread"
             ),
             tmp_path / str(o),
@@ -106,13 +106,15 @@ def test_overlap_changes_the_run_only_by_the_teacher_lag(tmp_path: Path) -> None
     ]
     for tr in runs:
         tr.fit(progress=False)
-    a, b = _state(runs[0].student), _state(runs[1].student)
+    a, b = state_copy(runs[0].student), state_copy(runs[1].student)
     assert all(torch.equal(a[k], b[k]) for k in a)
 
 
 @pytest.mark.parametrize("mode", ["shared", "supervised", "sgp"])
 def test_modes_without_an_ema_teacher_do_not_overlap(mode: str, tmp_path: Path) -> None:
-    tr = _trainer(_cfg(mode, max_steps=2, overlap_teacher=True, overlap_worker="thread"), tmp_path)
+    tr = tiny_trainer(
+        tiny_cfg(mode, max_steps=2, overlap_teacher=True, overlap_worker="thread"), tmp_path
+    )
     assert tr.labeller is None
     tr.fit(progress=False)
 
@@ -124,8 +126,8 @@ def test_a_worker_error_reaches_the_caller(tmp_path: Path) -> None:
                 raise ValueError("labeller broke")
             return super().register_many(pairs, voxels, check_cycle, **kw)
 
-    tr = _trainer(
-        _cfg(max_steps=4, overlap_teacher=True, overlap_worker="thread"),
+    tr = tiny_trainer(
+        tiny_cfg(max_steps=4, overlap_teacher=True, overlap_worker="thread"),
         tmp_path,
         registrar_factory=Failing,
     )
@@ -154,7 +156,7 @@ class _DiesInTheLabeller(Registrar):
 def test_a_labeller_process_labels_exactly_as_a_thread(tmp_path: Path) -> None:
     # The EMA moves the teacher every step, so equal weights mean equal labels at every step.
     runs = {
-        w: _trainer(_cfg(max_steps=4, overlap_teacher=True, overlap_worker=w), tmp_path / w)
+        w: tiny_trainer(tiny_cfg(max_steps=4, overlap_teacher=True, overlap_worker=w), tmp_path / w)
         for w in ("thread", "process")
     }
     for tr in runs.values():
@@ -162,7 +164,7 @@ def test_a_labeller_process_labels_exactly_as_a_thread(tmp_path: Path) -> None:
         assert tr.labeller is not None and tr.labeller.prefetched_steps == 3
     assert runs["process"].labeller._spec is not None and runs["thread"].labeller._spec is None
     for part in ("student", "teacher"):
-        a, b = _state(getattr(runs["thread"], part)), _state(getattr(runs["process"], part))
+        a, b = state_copy(getattr(runs["thread"], part)), state_copy(getattr(runs["process"], part))
         assert all(torch.equal(a[k], b[k]) for k in a), part
     assert not multiprocessing.active_children()  # no worker outlives fit
 
@@ -174,17 +176,17 @@ def test_a_labeller_process_follows_the_teacher_of_the_sparse_network(tmp_path: 
     from direg_core.model import build_model
 
     # A large step rate moves the teacher far in a few steps, so stale folds change its matches.
-    cfg = _cfg(max_steps=6, overlap_teacher=True, lr=2.0, ema_start=0.5)
+    cfg = tiny_cfg(max_steps=6, overlap_teacher=True, lr=2.0, ema_start=0.5)
     # a small ResUNet: the folds matter, not the width
     cfg.model.encoder_channels, cfg.model.decoder_channels = [8, 8, 8, 8], [8, 8, 8, 8]
     runs = {}
     for w in ("thread", "process"):
         cfg.train.overlap_worker = w
         torch.manual_seed(0)
-        runs[w] = _trainer(cfg, tmp_path / w, model=build_model(cfg))
+        runs[w] = tiny_trainer(cfg, tmp_path / w, model=build_model(cfg))
         runs[w].fit(progress=False)
     for part in ("student", "teacher"):
-        a, b = _state(getattr(runs["thread"], part)), _state(getattr(runs["process"], part))
+        a, b = state_copy(getattr(runs["thread"], part)), state_copy(getattr(runs["process"], part))
         assert all(torch.equal(a[k], b[k]) for k in a), part
 
 
@@ -195,9 +197,9 @@ def test_a_ctrl_c_while_the_labeller_process_starts_does_not_kill_it(tmp_path: P
     from direg_core.training.label_worker import ProcessWorker
     from direg_core.training.labelling import LabellerSpec
 
-    cfg = _cfg(max_steps=2)
+    cfg = tiny_cfg(max_steps=2)
     worker = ProcessWorker(
-        LabellerSpec(cfg, "direg", _pairs(4, 1), 1, Registrar, "cpu"),
+        LabellerSpec(cfg, "direg", synthetic_pairs(4, 1), 1, Registrar, "cpu"),
         build_model(cfg).eval(),
         threads=1,
     )
@@ -213,10 +215,10 @@ def test_a_ctrl_c_while_the_labeller_process_starts_does_not_kill_it(tmp_path: P
 
 def test_a_kept_labeller_process_serves_the_next_fit_as_a_straight_run(tmp_path: Path) -> None:
     """trainer_node trains in chunks (``until_step``); the process need not restart per chunk."""
-    cfg = _cfg(max_steps=4, overlap_teacher=True, overlap_worker="process")
-    straight = _trainer(cfg, tmp_path / "a")
+    cfg = tiny_cfg(max_steps=4, overlap_teacher=True, overlap_worker="process")
+    straight = tiny_trainer(cfg, tmp_path / "a")
     straight.fit(progress=False)
-    chunked = _trainer(cfg, tmp_path / "b")
+    chunked = tiny_trainer(cfg, tmp_path / "b")
     chunked.fit(progress=False, until_step=2, keep_labeller=True)
     worker = chunked.labeller._worker
     assert worker is not None and worker._proc.is_alive()
@@ -224,24 +226,24 @@ def test_a_kept_labeller_process_serves_the_next_fit_as_a_straight_run(tmp_path:
     assert chunked.labeller._worker is worker and chunked.labeller.prefetched_steps == 2
     chunked.close()
     assert chunked.labeller._worker is None and not multiprocessing.active_children()
-    a, b = _state(straight.student), _state(chunked.student)
+    a, b = state_copy(straight.student), state_copy(chunked.student)
     assert all(torch.equal(a[k], b[k]) for k in a)
 
 
 def test_a_labeller_process_resumes_bit_identically(tmp_path: Path) -> None:
-    cfg = _cfg(max_steps=4, overlap_teacher=True, overlap_worker="process")
-    straight = _trainer(cfg, tmp_path / "a")
+    cfg = tiny_cfg(max_steps=4, overlap_teacher=True, overlap_worker="process")
+    straight = tiny_trainer(cfg, tmp_path / "a")
     straight.fit(progress=False)
-    _trainer(cfg, tmp_path / "b").fit(progress=False, until_step=2)
-    second = _trainer(cfg, tmp_path / "b", resume_from=True)
+    tiny_trainer(cfg, tmp_path / "b").fit(progress=False, until_step=2)
+    second = tiny_trainer(cfg, tmp_path / "b", resume_from=True)
     second.fit(progress=False)
-    a, b = _state(straight.student), _state(second.student)
+    a, b = state_copy(straight.student), state_copy(second.student)
     assert all(torch.equal(a[k], b[k]) for k in a)
 
 
 def test_a_labeller_process_error_reaches_the_caller(tmp_path: Path) -> None:
-    tr = _trainer(
-        _cfg(max_steps=4, overlap_teacher=True, overlap_worker="process"),
+    tr = tiny_trainer(
+        tiny_cfg(max_steps=4, overlap_teacher=True, overlap_worker="process"),
         tmp_path,
         registrar_factory=_FailsInTheLabeller,
     )
@@ -252,8 +254,8 @@ def test_a_labeller_process_error_reaches_the_caller(tmp_path: Path) -> None:
 
 
 def test_a_dead_labeller_process_is_a_clear_error(tmp_path: Path) -> None:
-    tr = _trainer(
-        _cfg(max_steps=4, overlap_teacher=True, overlap_worker="process"),
+    tr = tiny_trainer(
+        tiny_cfg(max_steps=4, overlap_teacher=True, overlap_worker="process"),
         tmp_path,
         registrar_factory=_DiesInTheLabeller,
     )
@@ -266,8 +268,8 @@ def test_an_unpicklable_registrar_factory_names_the_thread_worker(tmp_path: Path
     class Local(Registrar):
         pass
 
-    tr = _trainer(
-        _cfg(max_steps=2, overlap_teacher=True, overlap_worker="process"),
+    tr = tiny_trainer(
+        tiny_cfg(max_steps=2, overlap_teacher=True, overlap_worker="process"),
         tmp_path,
         registrar_factory=Local,
     )

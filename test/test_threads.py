@@ -71,7 +71,7 @@ def test_default_trainer_caps_every_pool_at_its_share(tmp_path: Path, monkeypatc
     """The trainer with the default train.num_threads (0) on 2 cores: the student's process runs
     1 thread in torch, faiss and every BLAS, and hands the labeller process 1 as well."""
     import faiss  # noqa: F401 - its OpenMP and BLAS pools must be capped too
-    from test_trainer import _cfg, _trainer
+    from trainer_support import tiny_cfg, tiny_trainer
 
     from direg_core.threads import POOL_VARIABLES
 
@@ -79,8 +79,8 @@ def test_default_trainer_caps_every_pool_at_its_share(tmp_path: Path, monkeypatc
     for var in POOL_VARIABLES:
         monkeypatch.setenv(var, "2")
     torch.set_num_threads(2)
-    cfg = _cfg(overlap_teacher=True, overlap_worker="process", num_threads=0)
-    tr = _trainer(cfg, tmp_path)
+    cfg = tiny_cfg(overlap_teacher=True, overlap_worker="process", num_threads=0)
+    tr = tiny_trainer(cfg, tmp_path)
     try:
         assert tr.threads == ThreadPlan(2, 1, 1)
         assert torch.get_num_threads() == 1
